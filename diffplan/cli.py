@@ -1,0 +1,334 @@
+"""The `diffplan` command line: parses, renders, maps errors to exit codes.
+
+Heavy imports (torch, sympy, matplotlib) happen inside the commands so that
+`diffplan --help` is instant. Results and `--json` documents go to stdout;
+progress, logs and human summaries to stderr.
+
+Exit codes: 0 ok, 1 a check failed, 2 invalid input, 130 interrupted.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from pathlib import Path
+from typing import Callable, List, Optional
+
+import typer
+
+from .errors import EXIT_INTERRUPTED, DiffplanError
+
+app = typer.Typer(
+    name="diffplan",
+    help="Feedback control and planning of nonlinear systems by score-matching diffusion.\n\n"
+         "A problem file declares the dynamics, domain, obstacles, target and horizon; the stages "
+         "check -> forward -> train -> rollout -> report turn it into a feedback law and a report. "
+         "Each stage caches its artifact (default ./.diffplan, or $DIFFPLAN_CACHE_DIR).\n\n"
+         "Exit codes: 0 ok, 1 a check failed, 2 invalid input, 130 interrupted.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+ProblemArg = typer.Argument(..., help="The problem file (YAML).", exists=False, dir_okay=False)
+SetOpt = typer.Option(None, "--set", help="Override an option: --set train.epochs=200 (repeatable).",
+                      metavar="KEY=VALUE")
+JsonOpt = typer.Option(False, "--json", help="Print a JSON document on stdout.")
+CacheOpt = typer.Option(None, "--cache-dir", help="Cache folder (default ./.diffplan or $DIFFPLAN_CACHE_DIR).",
+                        envvar="DIFFPLAN_CACHE_DIR", show_envvar=True)
+DeviceOpt = typer.Option("cpu", "--device", help="Where tensors are made: cpu or cuda.")
+ForceOpt = typer.Option(False, "--force", help="Recompute this stage even if it is cached.")
+
+
+def _stderr():
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def _stdout():
+    from rich.console import Console
+
+    return Console(highlight=False)
+
+
+def _guard(fn: Callable) -> Callable:
+    """One place that maps errors to exit codes and messages (never a traceback for user errors)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except DiffplanError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            raise typer.Exit(exc.exit_code)
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            raise typer.Exit(EXIT_INTERRUPTED)
+
+    return wrapper
+
+
+def _check_device(device: str) -> str:
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise DiffplanError(f"--device: expected cpu or cuda, got {device!r}")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise DiffplanError("--device cuda: no CUDA device is available here (try --device cpu)")
+    return device
+
+
+def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Optional[Path],
+              device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False):
+    from .cache import Cache
+    from .loader import load_problem
+    from .pipeline import Pipeline
+
+    overrides = list(overrides or [])
+    problem = load_problem(problem_path, overrides)
+    return Pipeline(problem, cache=Cache(cache_dir), device=_check_device(device), force=force,
+                    resume=resume, overrides=overrides)
+
+
+def _emit(doc) -> None:
+    from .pipeline import dumps
+
+    sys.stdout.write(dumps(doc) + "\n")
+    sys.stdout.flush()
+
+
+def _artifact_doc(art) -> dict:
+    return {"stage": art.stage, "key": art.key, "path": str(art.path),
+            "wall_s": art.manifest.get("wall_s"), "meta": art.meta}
+
+
+# ------------------------------------------------------------------------ commands
+@app.command()
+@_guard
+def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+          strict: bool = typer.Option(False, "--strict", help="Exit 1 on any boundary failure, "
+                                      "even on a set of measure zero."),
+          cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+    """Controllability (Lie brackets / Kalman rank) and the non-characteristic boundary.
+
+    Example: diffplan check problems/unicycle.yaml
+    """
+    from .check import check_exit_code, render_check
+
+    pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else ())
+    art = pipe.get("check")
+    result = art.meta
+    if json_:
+        _emit(result)
+    else:
+        render_check(result, _stdout())
+    raise typer.Exit(check_exit_code(result, strict=strict))
+
+
+@app.command()
+@_guard
+def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+            device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+    """Simulate the forward diffusion from the target and record its marginals.
+
+    Example: diffplan forward problems/unicycle.yaml --set forward.particles=20000
+    """
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("forward",) if force else ())
+    art = pipe.get("forward")
+    _finish_stage(art, json_)
+
+
+@app.command()
+@_guard
+def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+          device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt,
+          resume: bool = typer.Option(False, "--resume", help="Continue an interrupted training.")):
+    """Learn the feedback law (runs forward first if needed).
+
+    Example: diffplan train problems/unicycle.yaml --set train.epochs=500
+    """
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("train",) if force else (), resume=resume)
+    art = pipe.get("train")
+    _finish_stage(art, json_)
+
+
+@app.command()
+@_guard
+def rollout(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+            device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+    """Apply the learned feedback to fresh particles and measure it against the target.
+
+    Example: diffplan rollout problems/unicycle.yaml --json | jq .energy_ratio
+    """
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("rollout",) if force else ())
+    art = pipe.get("rollout")
+    metrics = art.meta.get("metrics", {})
+    if json_:
+        _emit(metrics)
+        return
+    _print_metrics(metrics)
+    print(art.path)
+
+
+@app.command()
+@_guard
+def report(problem: Optional[Path] = typer.Argument(None, help="The problem file; default: the most "
+                                                     "recent rollout in the cache."),
+           set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+           fmt: Optional[str] = typer.Option(None, "--format", help="html (default) or md."),
+           device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+    """Write the HTML (or Markdown) report with figures and metrics; print its path.
+
+    Example: diffplan report problems/unicycle.yaml   (or just: diffplan report)
+    """
+    from .cache import Cache
+    from .pipeline import latest_problem_ref
+
+    overrides = list(set_ or [])
+    if problem is None:
+        ref = latest_problem_ref(Cache(cache_dir))
+        if ref is None or not ref.get("source"):
+            raise DiffplanError("no rollout in the cache to report on: run `diffplan run PROBLEM` first, "
+                                "or name a problem file")
+        problem = Path(ref["source"])
+        overrides = list(ref.get("overrides", [])) + overrides
+    if fmt is not None:
+        if fmt not in ("html", "md"):
+            raise DiffplanError(f"--format: expected html or md, got {fmt!r}")
+        overrides.append(f"report.format={fmt}")
+    pipe = _pipeline(problem, overrides, cache_dir, device, force=("report",) if force else ())
+    art = pipe.get("report")
+    _finish_report(pipe, art, json_)
+
+
+@app.command()
+@_guard
+def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+        device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt,
+        no_check: bool = typer.Option(False, "--no-check", help="Go on even if `check` fails."),
+        strict: bool = typer.Option(False, "--strict", help="Any boundary failure fails the check.")):
+    """Run check, forward, train, rollout and report, reusing the cache; print the report path.
+
+    Example: diffplan run problems/unicycle.yaml
+    """
+    from .check import check_exit_code, check_summary
+    from .errors import CheckFailed
+
+    pipe = _pipeline(problem, set_, cache_dir, device)
+    result = pipe.get("check").meta
+    _stderr().print(f"check: {check_summary(result)}")
+    if check_exit_code(result, strict=strict) != 0 and not no_check:
+        raise CheckFailed("check failed (see `diffplan check` for details); --no-check runs anyway")
+    for stage in ("forward", "train", "rollout"):
+        pipe.get(stage)
+    art = pipe.get("report")
+    if not json_:
+        _print_metrics(pipe.get("rollout").meta.get("metrics", {}))
+    _finish_report(pipe, art, json_)
+
+
+@app.command()
+@_guard
+def status(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+           cache_dir: Optional[Path] = CacheOpt):
+    """List each stage as cached / stale / missing, and why it is stale.
+
+    Example: diffplan status problems/unicycle.yaml --set horizon=8
+    """
+    pipe = _pipeline(problem, set_, cache_dir)
+    rows = pipe.status()
+    if json_:
+        _emit(rows)
+        return
+    from rich.table import Table
+
+    table = Table(title=f"{pipe.problem.name}: cache {pipe.cache.root}")
+    for col in ("stage", "state", "key", "why"):
+        table.add_column(col)
+    colours = {"cached": "green", "stale": "yellow", "missing": "red", "incomplete": "yellow"}
+    for r in rows:
+        table.add_row(r["stage"], f"[{colours[r['state']]}]{r['state']}[/]", r["key"][:12],
+                      "; ".join(r["reasons"]))
+    _stdout().print(table)
+
+
+@app.command()
+@_guard
+def clean(problem: Optional[Path] = typer.Argument(None, help="Remove only this problem's entries."),
+          set_: Optional[List[str]] = SetOpt, cache_dir: Optional[Path] = CacheOpt):
+    """Remove cache entries (all of them, or one problem's).
+
+    Example: diffplan clean problems/unicycle.yaml
+    """
+    from .cache import Cache
+
+    if problem is None:
+        cache = Cache(cache_dir)
+        cache.clear()
+        print(f"removed {cache.root}", file=sys.stderr)
+        return
+    pipe = _pipeline(problem, set_, cache_dir)
+    n = pipe.clean()
+    print(f"removed {n} entr{'y' if n == 1 else 'ies'} of {pipe.problem.name}", file=sys.stderr)
+
+
+@app.command()
+@_guard
+def init(name: str = typer.Argument(..., help="Name of the new problem (file NAME.yaml)."),
+         like: Optional[Path] = typer.Option(None, "--like", help="Start from this problem's settings."),
+         output: Optional[Path] = typer.Option(None, "--output", "-o", help="Where to write it "
+                                               "(default ./NAME.yaml)."),
+         overwrite: bool = typer.Option(False, "--force", help="Overwrite an existing file.")):
+    """Write a new, commented problem file (valid as written).
+
+    Example: diffplan init my_robot --like problems/unicycle.yaml
+    """
+    from .loader import load_problem, load_problem_text, render_init
+
+    base = load_problem(like) if like else None
+    text = render_init(name, base)
+    path = output or Path(f"{name}.yaml")
+    if path.exists() and not overwrite:
+        raise DiffplanError(f"{path} exists; use --force to overwrite it")
+    load_problem_text(text, file=str(path), base_dir=path.parent)  # written files are always valid
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    print(path)
+
+
+# ----------------------------------------------------------------------- rendering
+def _finish_stage(art, json_: bool) -> None:
+    if json_:
+        _emit(_artifact_doc(art))
+    else:
+        wall = art.manifest.get("wall_s")
+        _stderr().print(f"{art.stage}: {art.key[:12]}" + (f"  ({wall:.1f} s)" if wall else ""))
+        print(art.path)
+
+
+def _finish_report(pipe, art, json_: bool) -> None:
+    path = art.path / art.meta.get("path", "report.html")
+    if json_:
+        _emit({"report": str(path), "metrics": pipe.get("rollout").meta.get("metrics", {})})
+    else:
+        print(path)
+
+
+def _print_metrics(metrics: dict) -> None:
+    try:
+        from .report import summary_table
+    except ImportError:  # pragma: no cover - report stage not installed
+        return
+    _stderr().print(summary_table(metrics))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,103 @@
+"""Stage options: one frozen dataclass per stage section of the problem file.
+
+Each field carries its documentation and its constraints in `metadata`, so
+the loader validates every option (file and `--set` alike) from this one
+description, and the docs/tests can list them. Keep this module free of torch.
+
+metadata keys:
+  doc      one line for help text and docs (required)
+  min/max  inclusive numeric bounds; gt: exclusive lower bound
+  choices  allowed strings (for str fields, or the string half of `float | str`)
+  names    True for a tuple of state names (validated against `states`)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+
+def opt(default: Any, doc: str, **constraints: Any) -> Any:
+    if isinstance(default, (list, dict)):
+        raise TypeError("use tuples for sequence defaults")
+    return field(default=default, metadata={"doc": doc, **constraints})
+
+
+@dataclass(frozen=True)
+class ForwardOptions:
+    particles: int = opt(2000, "number of forward particles drawn from p_target", min=2)
+    snapshots: int = opt(50, "recorded marginals, t = 0 first and t = T last", min=2)
+    seed: int = opt(0, "seed of the forward stage's random draws", min=0)
+    process: str = opt("auto", "forward SDE: isotropic (Algorithm 1), system (Algorithm 2), "
+                       "auto (from train.algorithm)", choices=("auto", "isotropic", "system"))
+    batch: int = opt(200_000, "particles simulated at once (memory bound)", min=1)
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    algorithm: str = opt("auto", "score (Algorithm 2) | kl (Algorithm 1) | gramian (LTI closed form) "
+                         "| kde (KDE score, no network) | auto (gramian for LTI, else score)",
+                         choices=("auto", "score", "kl", "gramian", "kde"))
+    epochs: int = opt(2000, "optimisation steps (score: passes over minibatches; kl: rollouts)", min=0)
+    lr: float = opt(1.0e-3, "Adam learning rate", gt=0.0)
+    lr_schedule: str = opt("cosine", "learning-rate schedule", choices=("constant", "cosine"))
+    hidden: tuple[int, ...] = opt((128, 128, 128), "hidden layer widths of the MLP", min=1)
+    activation: str = opt("silu", "hidden activation", choices=("relu", "silu", "tanh", "gelu"))
+    time_features: int = opt(16, "size of the sinusoidal time embedding", min=1)
+    batch_size: int = opt(4096, "minibatch size (score regression)", min=1)
+    val_fraction: float = opt(0.1, "held-out fraction whose loss is reported", min=0.0, max=0.5)
+    seed: int = opt(0, "seed of initialisation, minibatches and fresh draws", min=0)
+    bandwidth: Any = opt("scott", "KDE bandwidth: scott | silverman (on whitened coordinates) "
+                         "or a positive number", choices=("scott", "silverman"), gt=0.0)
+    kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
+    loss: str = opt("kl", "Algorithm 1 loss: kl (the paper's KDE-KL) | energy (energy distance)",
+                    choices=("kl", "energy"))
+    particles: int = opt(1000, "Algorithm 1: particles per rollout", min=2)
+    terminal_weight: float = opt(10.0, "Algorithm 1: weight of the terminal snapshot", min=0.0)
+    loss_snapshots: int = opt(20, "Algorithm 1: snapshot times in the loss", min=1)
+
+
+@dataclass(frozen=True)
+class RolloutOptions:
+    particles: int = opt(2000, "fresh particles the feedback is applied to", min=1)
+    seed: int = opt(1, "seed of the fresh particles and target samples", min=0)
+    integrator: str = opt("rk4", "ODE scheme", choices=("euler", "heun", "rk4"))
+    grid: str = opt("uniform", "time grid: uniform, or dense_end (refined near T)",
+                    choices=("uniform", "dense_end"))
+    steps: int = opt(0, "integration steps (0: horizon / dt)", min=0)
+    eps: float = opt(0.0, "stop at T - eps (Dirac targets need eps > 0)", min=0.0)
+    trajectories: int = opt(32, "trajectories stored for the report", min=0)
+    target_samples: int = opt(2000, "fresh target samples the metrics compare against", min=2)
+    dirac_radius: float = opt(0.05, "a particle within this of a Dirac counts as on it", gt=0.0)
+    snapshots: int = opt(11, "times at which the time-resolved metrics are taken", min=2)
+
+
+@dataclass(frozen=True)
+class ReportOptions:
+    plot: tuple[str, ...] = opt((), "the two state coordinates the pictures show "
+                                "(default: the first two states)", names=True)
+    snapshots: int = opt(6, "panels in the snapshot strip", min=2)
+    format: str = opt("html", "report format", choices=("html", "md"))
+
+
+@dataclass(frozen=True)
+class CheckOptions:
+    depth: int = opt(0, "Lie bracket depth (0: enough for the dimension, at most 8)", min=0)
+    samples: int = opt(256, "interior points where the bracket rank is evaluated", min=1)
+    boundary_samples: int = opt(2000, "points sampled per boundary surface when not solved "
+                                "symbolically", min=1)
+    seed: int = opt(0, "seed of the sample points", min=0)
+    tol: float = opt(1e-8, "rank and |n . g| tolerance", gt=0.0)
+
+
+STAGE_OPTIONS: dict[str, type] = {
+    "forward": ForwardOptions,
+    "train": TrainOptions,
+    "rollout": RolloutOptions,
+    "report": ReportOptions,
+    "check": CheckOptions,
+}
+
+
+def option_docs() -> dict[str, dict[str, str]]:
+    """{section: {option: doc}} for help text and the documentation test."""
+    return {sec: {f.name: f.metadata["doc"] for f in fields(cls)} for sec, cls in STAGE_OPTIONS.items()}
