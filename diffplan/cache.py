@@ -100,8 +100,13 @@ class Cache:
 
     # ---- writing --------------------------------------------------------------
     def put(self, stage: str, key: str, material: dict[str, Any], upstream: dict[str, str],
-            produce: Callable[[Path], dict[str, Any]], *, extra: dict[str, Any] | None = None) -> Artifact:
-        """Run `produce(tmpdir) -> meta` and move the result into place atomically."""
+            produce: Callable[[Path], dict[str, Any]], *, extra: dict[str, Any] | None = None,
+            replace: bool = False) -> Artifact:
+        """Run `produce(tmpdir) -> meta` and move the result into place atomically.
+
+        If a complete entry appeared meanwhile (a concurrent writer), it is kept
+        and ours discarded, unless `replace` (a forced recomputation).
+        """
         stage_dir = self.root / stage
         stage_dir.mkdir(parents=True, exist_ok=True)
         tmp = stage_dir / f".tmp-{key[:16]}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -122,7 +127,7 @@ class Cache:
             (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True, allow_nan=True))
             final = self.entry_dir(stage, key)
             if final.exists():
-                if self.get(stage, key) is not None:
+                if not replace and self.get(stage, key) is not None:
                     # Another process finished the same stage first: keep theirs.
                     shutil.rmtree(tmp, ignore_errors=True)
                     return self.get(stage, key)  # type: ignore[return-value]

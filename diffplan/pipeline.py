@@ -104,7 +104,7 @@ class Pipeline:
             log(f"diffplan: running {stage} ({self.problem.name})")
             art = self.cache.put(stage, key, self.material(stage), self.upstream_keys(stage),
                                  lambda out: self._produce(stage, out),
-                                 extra={"problem": self._problem_ref()})
+                                 extra={"problem": self._problem_ref()}, replace=stage in self.force)
             self.ran.append(stage)
             if not art.complete:
                 self.cache.record_run(problem_id(self.problem), stage, art)

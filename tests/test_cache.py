@@ -99,3 +99,13 @@ def test_explain_stale_names_the_changed_section():
     new = {"horizon": 6.0, "forward": {"particles": 100, "seed": 1}}
     assert explain_stale(old, new, {}, {}) == ["`forward.seed` changed", "`horizon` changed"]
     assert explain_stale(old, old, {"forward": "a"}, {"forward": "b"}) == ["upstream `forward` changed"]
+
+
+def test_forced_put_replaces_a_valid_entry(tmp_path):
+    cache = Cache(tmp_path)
+    cache.put("report", "k", {}, {}, lambda out: _write_array(out, 1.0))
+    cache.put("report", "k", {}, {}, lambda out: _write_array(out, 2.0))  # concurrent-writer rule: keep first
+    assert cache.get("report", "k").meta == {"value": 1.0}
+    cache.put("report", "k", {}, {}, lambda out: _write_array(out, 3.0), replace=True)
+    art = cache.get("report", "k")
+    assert art.meta == {"value": 3.0} and np.all(np.load(art.path / "a.npy") == 3.0)

@@ -1,0 +1,34 @@
+# The unicycle of the paper's experiments: steer a cloud of unicycles spread
+# uniformly over the arena to a Gaussian at the origin, pointing anywhere.
+description: >-
+  Unicycle (x, y, heading theta; inputs forward speed v and turn rate omega)
+  carried from uniform noise on the arena to N(0, 0.2 I) at the origin, with
+  Algorithm 2 (forward SDE through the system, KDE nonholonomic score).
+
+states: [x, y, theta]
+controls: [v, omega]
+
+# Driftless: xdot = v (cos theta, sin theta, 0) + omega (0, 0, 1).
+# [g_v, g_omega] = (sin theta, -cos theta, 0): controllable at bracket depth 2.
+dynamics:
+  inputs:
+    v: [cos(theta), sin(theta), 0]
+    omega: [0, 0, 1]
+
+domain:
+  box: {x: [-3, 3], y: [-3, 3], theta: [-pi, pi]}
+  periodic: [theta]             # the heading wraps around
+
+target:
+  gaussian: {mean: [0, 0, 0], cov: 0.2}
+
+noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
+
+horizon: 5.0
+dt: 0.05
+
+forward: {particles: 5000, snapshots: 50}
+train:
+  algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
+rollout: {particles: 2000}
+report: {plot: [x, y]}

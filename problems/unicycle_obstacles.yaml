@@ -1,0 +1,37 @@
+# The paper's unicycle among obstacles: the particles must reach the origin
+# through the gap between two discs on the y axis.
+description: >-
+  Unicycle from uniform noise on the arena minus two discs, at (0, 1.8) and
+  (0, -1.8) with radius 0.6, to N(0, 0.2 I) at the origin; horizon 10.
+  Forward and reverse particles are mirrored at the discs and the box.
+
+states: [x, y, theta]
+controls: [v, omega]
+
+dynamics:
+  inputs:
+    v: [cos(theta), sin(theta), 0]
+    omega: [0, 0, 1]
+
+domain:
+  box: {x: [-3, 3], y: [-3, 3], theta: [-pi, pi]}
+  periodic: [theta]
+
+# Discs in the (x, y) plane; theta is free inside them (cylinders in R^3).
+obstacles:
+  - {ball: {center: {x: 0, y: 1.8}, radius: 0.6}}
+  - {ball: {center: {x: 0, y: -1.8}, radius: 0.6}}
+
+target:
+  gaussian: {mean: [0, 0, 0], cov: 0.2}
+
+noise: {uniform: {}}            # uniform on the box minus the discs
+
+horizon: 10.0
+dt: 0.05
+
+forward: {particles: 5000, snapshots: 50}
+train:
+  algorithm: score
+rollout: {particles: 2000}
+report: {plot: [x, y]}
