@@ -1,0 +1,116 @@
+"""The report renders, references only files that exist, and its figures are real PNGs."""
+from __future__ import annotations
+
+import json
+import re
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from diffplan.loader import load_problem_text
+from diffplan.report import ReportInputs, build_report, figure_loss, summary_table
+from diffplan.rollout import RolloutData
+
+PROBLEM = """
+name: toy-report
+description: A point in the plane pushed to a Gaussian around a disc.
+states: [x, theta]
+controls: [u1, u2]
+dynamics:
+  inputs:
+    u1: [1, 0]
+    u2: [0, 1]
+domain:
+  box: {x: [-3, 3], theta: [-pi, pi]}
+  periodic: [theta]
+obstacles:
+  - {ball: {center: {x: 1.5, theta: 1.5}, radius: 0.5}}
+  - {box: {lower: {x: -2.5}, upper: {x: -2.0}}}
+target:
+  gaussian: {mean: [0, 0], cov: [0.2, 0.1]}
+noise: {uniform: {}}
+horizon: 2.0
+dt: 0.1
+"""
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _inputs(problem) -> ReportInputs:
+    rng = np.random.default_rng(0)
+    N, S = 300, 5
+    start = rng.uniform(-3, 3, (N, 2))
+    target = rng.multivariate_normal([0, 0], np.diag([0.2, 0.1]), N)
+    snaps = np.stack([(1 - a) * start + a * target for a in np.linspace(0, 1, S)]).astype(np.float32)
+    times = np.linspace(0, 2, 21)
+    traj = np.stack([(1 - a) * start[:8] + a * target[:8] for a in times / 2]).astype(np.float32)
+    series = {"t": np.linspace(0, 2, S).tolist(), "kl": [1.0, 0.6, 0.3, 0.1, None],
+              "mean": snaps.mean(1).tolist(), "cov": [np.cov(s.T).tolist() for s in snaps],
+              "forward_mean": snaps.mean(1).tolist(), "forward_cov": [np.cov(s.T).tolist() for s in snaps]}
+    metrics = {"energy_distance": 0.01, "energy_distance_start": 1.0, "energy_ratio": 0.01,
+               "kl": None, "kl_start": 2.0, "kl_ratio": None, "in_target": 0.9, "in_target_start": 0.05,
+               "obstacle_crossed_fraction": 0.1, "effort_mean": 3.0}
+    rollout = RolloutData(terminal=snaps[-1], start=snaps[0], target=target.astype(np.float32),
+                          trajectories=traj, times=times, snapshots=snaps, snapshot_times=np.linspace(0, 2, S),
+                          effort=np.ones(N, np.float32), metrics=metrics, series=series,
+                          meta={"integrator": "rk4", "grid": "uniform", "steps": 20})
+    forward = SimpleNamespace(times=np.linspace(0, 2, 11), particles=np.stack([snaps[-1]] * 11))
+    train = {"algorithm": "score", "wall_s": 1.0,
+             "history": {"epoch": [0, 10, 20], "train": [1.0, 0.5, 0.2], "val": [1.1, 0.6, 0.3]}}
+    check = {"verdict": {"status": "applies", "sentence": "The paper's theorem applies <really>."}}
+    return ReportInputs(rollout=rollout, check=check, forward=forward, train=train,
+                        wall_times={"forward": 1.5, "train": None}, cache_keys={"rollout": "k" * 64},
+                        settings={name: problem.fingerprint(name) for name, _ in problem.sections})
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return load_problem_text(PROBLEM, file="toy.yaml")
+
+
+def test_html_report_references_existing_pngs(problem, tmp_path):
+    meta = build_report(problem, _inputs(problem), tmp_path, fmt="html")
+    assert meta["path"] == "report.html"
+    html = (tmp_path / "report.html").read_text()
+    srcs = re.findall(r'<img[^>]*\ssrc="([^"]+)"', html)
+    assert {"snapshots.png", "terminal.png", "trajectories.png", "kl.png", "loss.png"} <= set(srcs)
+    for src in srcs:
+        data = (tmp_path / src).read_bytes()
+        assert data.startswith(PNG) and len(data) > 5000, src
+    for href in re.findall(r'href="([^"#]+)"', html):
+        assert (tmp_path / href).exists(), href
+    assert json.loads((tmp_path / "metrics.json").read_text())["energy_ratio"] == 0.01
+    assert "&lt;really&gt;" in html  # escaped, not markup
+    assert "<math" in html and "toy-report" in html and "k" * 64 in html
+
+
+def test_markdown_report(problem, tmp_path):
+    meta = build_report(problem, _inputs(problem), tmp_path, fmt="md")
+    assert meta["path"] == "report.md"
+    md = (tmp_path / "report.md").read_text()
+    for src in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md):
+        assert (tmp_path / src).read_bytes().startswith(PNG)
+    assert "| `energy_distance` | 0.01 | 1 | 0.01 |" in md
+    assert "dθ/dt = u₂" in md
+
+
+def test_loss_history_as_rows(tmp_path):
+    rows = [{"epoch": 0, "train": 1.0, "val": None}, {"epoch": 5, "train": 0.4, "val": 0.5}]
+    path = figure_loss({"algorithm": "score", "history": rows}, tmp_path / "loss.png")
+    assert path.read_bytes().startswith(PNG)
+
+
+def test_no_loss_figure_without_history(tmp_path):
+    assert figure_loss({"algorithm": "gramian", "history": {}}, tmp_path / "loss.png") is None
+    assert figure_loss(None, tmp_path / "loss.png") is None
+
+
+def test_summary_table_renders():
+    from rich.console import Console
+
+    console = Console(record=True, width=100)
+    console.print(summary_table({"energy_distance": 0.5, "energy_distance_start": 1.0, "energy_ratio": 0.5,
+                                 "in_target": 0.7, "in_target_start": 0.1}))
+    text = console.export_text()
+    assert "energy_distance" in text and "0.5" in text and "in_target" in text

@@ -1,0 +1,167 @@
+"""Integrators, time grids and reflection counting of the reverse rollout."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from diffplan.errors import StageError
+from diffplan.geometry import Geometry
+from diffplan.problem import BallObstacle
+from diffplan.rollout import GRIDS, INTEGRATORS, dense_end_grid, reverse_rollout, uniform_grid
+
+
+def _decay(t, x):
+    return -x, -x  # xdot = u = -x
+
+
+def _end_error(integrator: str, steps: int) -> float:
+    x0 = torch.ones(1, 1, dtype=torch.float64)
+    res = reverse_rollout(_decay, x0, uniform_grid(1.0, steps, 1.0), integrator=integrator)
+    return abs(float(res.terminal) - math.exp(-1.0))
+
+
+@pytest.mark.parametrize("integrator, order", [("euler", 1), ("heun", 2), ("rk4", 4)])
+def test_integrator_order(integrator, order):
+    e1, e2 = _end_error(integrator, 16), _end_error(integrator, 32)
+    assert math.log2(e1 / e2) == pytest.approx(order, abs=0.15)
+
+
+def test_registry_and_effort_quadrature():
+    assert set(INTEGRATORS) == {"euler", "heun", "rk4"} and set(GRIDS) == {"uniform", "dense_end"}
+    x0 = torch.ones(3, 1, dtype=torch.float64)
+    res = reverse_rollout(_decay, x0, uniform_grid(1.0, 20, 1.0), integrator="rk4")
+    # int_0^1 |u|^2 dt with u = -e^{-t}
+    assert res.effort.numpy() == pytest.approx(np.full(3, (1 - math.exp(-2)) / 2), rel=1e-5)
+
+
+def test_dense_end_grid_shape():
+    g = dense_end_grid(0.999, 100, 1.0)
+    assert len(g) == 101 and g[0] == 0.0 and g[-1] == pytest.approx(0.999)
+    dt = np.diff(g)
+    assert (dt > 0).all() and dt[-1] < dt[0] / 50
+    with pytest.raises(StageError, match="rollout.eps"):
+        dense_end_grid(1.0, 100, 1.0)
+
+
+def test_dense_end_grid_resolves_a_dirac_score():
+    # forward dX = sqrt(2) dW from a Dirac at 0: p^f_s = N(0, 2 s); the reverse
+    # feedback xdot = grad log p^f_{T-t}(x) = -x / (2 (T - t)) gives x(t) = x0 sqrt((T - t) / T)
+    T, eps, steps = 1.0, 1e-4, 60
+    field = lambda t, x: (-x / (2 * (T - t)), -x / (2 * (T - t)))  # noqa: E731
+    x0 = torch.ones(1, 1, dtype=torch.float64)
+    exact = math.sqrt(eps / T)
+    end = lambda integ, grid: float(reverse_rollout(field, x0, GRIDS[grid](T - eps, steps, T),  # noqa: E731
+                                                    integrator=integ).terminal)
+    assert abs(end("rk4", "dense_end") - exact) < 1e-3 * exact
+    assert abs(end("euler", "uniform") - exact) > 5 * exact  # a uniform Euler grid misses it by ~sqrt(dt)
+
+
+def test_reflection_counts_obstacle_crossings():
+    geo = Geometry(2, (-3.0, -3.0), (3.0, 3.0), obstacles=(BallObstacle(dims=(0, 1), center=(0.0, 0.0), radius=0.5),))
+    # particles driven straight at a disc: those with |y| < 0.5 hit it, the others pass
+    y = torch.tensor([-1.0, -0.2, 0.0, 0.3, 1.0], dtype=torch.float64)
+    x0 = torch.stack([torch.full_like(y, -2.0), y], 1)
+    push = lambda t, x: (torch.tensor([[1.0, 0.0]], dtype=x.dtype).expand_as(x), x[:, :1] * 0 + 1)  # noqa: E731
+    res = reverse_rollout(push, x0, uniform_grid(6.0, 120, 6.0), integrator="euler", geometry=geo,
+                          snapshot_index=np.arange(121), n_traj=5)
+    hits = res.crossings.numpy()
+    assert hits[[0, 4]].tolist() == [0, 0]
+    assert (hits[1:4] > 0).all()
+    assert not geo.in_obstacle(res.snapshots.reshape(-1, 2)).any()
+    # the box stops the two that pass: the right wall reflects them
+    assert (res.reflections.numpy()[[0, 4]] > 0).all()
+    assert res.trajectories.shape == (121, 5, 2)
+
+
+PROBLEM = """
+name: toy-rollout
+states: [x, y]
+controls: [u1, u2]
+dynamics:
+  inputs:
+    u1: [1, 0]
+    u2: [0, 1]
+domain:
+  box: {x: [-3, 3], y: [-3, 3]}
+obstacles:
+  - {ball: {center: {x: -1.2, y: 0}, radius: 0.4}}
+target:
+  gaussian: {mean: [1, 0], cov: 0.05}
+noise: {uniform: {}}
+horizon: 3.0
+dt: 0.05
+rollout: {particles: 400, target_samples: 400, trajectories: 5, snapshots: 4}
+"""
+
+
+class _ToController:
+    """u = 2 (m - x): contracts everything onto the target mean (a toy feedback)."""
+
+    def __call__(self, t, x):
+        return 2.0 * (torch.tensor([1.0, 0.0], dtype=x.dtype) - x)
+
+
+def test_run_rollout_end_to_end(tmp_path):
+    import json
+
+    from diffplan.loader import load_problem_text
+    from diffplan.rollout import load_rollout, run_rollout
+    from diffplan.system import compile_system
+
+    p = load_problem_text(PROBLEM, file="toy.yaml")
+    meta = run_rollout(p, compile_system(p), _ToController(), None, tmp_path)
+    m = meta["metrics"]
+    assert json.loads((tmp_path / "metrics.json").read_text()) == m
+    # the feedback beats doing nothing, and particles pass the disc only around it
+    assert m["energy_ratio"] < 0.2 and m["energy_ratio_plot"] < 0.2 and m["mean_error_ratio"] < 0.2
+    assert m["in_target"] > m["in_target_start"]
+    assert m["in_obstacle_final"] == 0.0 and m["outside_domain_final"] == 0.0
+    assert m["obstacle_crossings"] > 0 and 0 < m["obstacle_crossed_fraction"] < 1
+    assert m["effort_mean"] > 0 and m["effort_max"] >= m["effort_mean"]
+    r = load_rollout(tmp_path, meta)
+    assert r.terminal.shape == (400, 2) and r.terminal.dtype == np.float32
+    assert r.trajectories.shape == (len(r.times), 5, 2) and r.times[-1] == pytest.approx(3.0)
+    assert r.snapshots.shape == (4, 400, 2) and len(meta["series"]["mean"]) == 4
+    # the same seed gives the same artifact
+    (tmp_path / "again").mkdir()
+    again = run_rollout(p, compile_system(p), _ToController(), None, tmp_path / "again")
+    assert again["metrics"] == m
+
+
+@pytest.mark.slow
+def test_gramian_rollout_lands_on_the_diracs(tmp_path):
+    """method.md, LTI: RK4 on the dense_end grid reaches the exact law p^f_eps at T - eps,
+    where plain Euler with dt 0.01 stopping one step early misses the Diracs by ~0.35."""
+    from diffplan.forward import load_forward, run_forward
+    from diffplan.loader import load_problem
+    from diffplan.rollout import run_rollout
+    from diffplan.system import compile_system
+    from diffplan.train import load_controller, run_train
+
+    root = Path(__file__).resolve().parent.parent
+    small = ["forward.particles=300", "rollout.particles=300", "rollout.target_samples=300",
+             "rollout.snapshots=3", "rollout.trajectories=0"]
+
+    def median_miss(*over):
+        p = load_problem(root / "problems" / "lti_bistable.yaml", small + list(over))
+        s = compile_system(p)
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        for d in ("f", "t", "r"):
+            (out / d).mkdir(parents=True)
+        fd = load_forward(out / "f", run_forward(p, s, out / "f"))
+        c = load_controller(out / "t", run_train(p, s, fd, out / "t"), p, s, fd)
+        return run_rollout(p, s, c, fd, out / "r")["metrics"], fd
+
+    m, fd = median_miss("rollout.steps=150")
+    # the floor: the exact p^f_eps itself has velocity spread sqrt(2 eps) around each Dirac
+    x = fd.lti_law().sample(1e-3, 4000, torch.Generator().manual_seed(0)).numpy()
+    diracs = np.array([[-5.0, 0, 5, 0], [5.0, 0, -5, 0]])
+    floor = np.median(np.linalg.norm(x[:, None] - diracs[None], axis=2).min(1))
+    assert m["dirac_distance_median"] < 1.15 * floor + 0.005
+    assert m["energy_ratio"] < 0.05
+    euler, _ = median_miss("rollout.integrator=euler", "rollout.grid=uniform", "rollout.eps=0.01")
+    assert euler["dirac_distance_median"] > 0.25
