@@ -1,0 +1,400 @@
+"""Stage `forward`: the forward SDE that carries p_target to the noise, recorded as marginals p^f_t.
+
+Processes (method.md):
+  isotropic  Algorithm 1:  dX = grad log p_n(X) dt + sqrt(2) dW                       (reflected)
+  system     Algorithm 2:  dX = [-g0 + sum_i v_i g_i + sum_i (Dg_i) g_i] dt + sqrt(2) sum_i g_i dW_i,
+             v_i = div g_i + Y_i log p_n: the Ito form of the Stratonovich SDE   (reflected)
+  lti        dX = -A X dt + sqrt(2) B dW, sampled exactly: X_{t+h} = e^{-Ah} X_t + N(0, Sigma_h)
+
+The SDE drift and noise are assembled symbolically (sympy) into one increment
+per state, b_j(x) dt + sqrt(2 dt) sum_i G_ji(x) w_i, lambdified to torch once:
+a step is a handful of column kernels, one `normal_` and the reflection.
+
+Artifact: particles.npy (K, N, d) float32, written snapshot by snapshot through
+`numpy.lib.format.open_memmap`; times.npy (K,). The meta holds the times, the SDE
+in words, per-snapshot mean / covariance / explored fraction, and for LTI the
+closed-form law (`lti.LTIForwardLaw.to_json`).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import sympy
+import torch
+from numpy.lib.format import open_memmap
+
+from .distributions import target_distribution
+from .errors import StageError
+from .geometry import Geometry
+from .lti import LTIForwardLaw, psd_sqrt, transition
+from .problem import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
+from .progress import progress
+
+PROCESSES = ("isotropic", "system", "lti")
+# train.algorithm -> forward process, when forward.process is auto
+_PROCESS_OF_ALGORITHM = {"kl": "isotropic", "score": "system", "kde": "system", "gramian": "lti"}
+EXPLORED_CELLS = 20  # per plot axis
+EXPLORED_THRESHOLD = 0.1  # a cell is occupied with >= 10% of a uniform spread's count (and >= 1)
+MAX_DIRAC_COMPONENTS = 4096  # a samples target becomes an exact Dirac mixture up to this size
+
+
+def resolve_process(problem: Problem) -> str:
+    """forward.process, else from train.algorithm: kl -> isotropic; score, kde -> system;
+    gramian -> lti; auto -> lti for an LTI system, system otherwise."""
+    if problem.forward.process != "auto":
+        return problem.forward.process
+    alg = problem.train.algorithm
+    if alg == "auto":
+        return "lti" if problem.dynamics.is_lti else "system"
+    if alg == "gramian" and not problem.dynamics.is_lti:
+        raise StageError("train.algorithm: gramian needs an LTI system (dynamics {A, B} or linear "
+                         "expressions); try train.algorithm: score")
+    return _PROCESS_OF_ALGORITHM[alg]
+
+
+# ------------------------------------------------------------------------ the SDE
+@dataclass(eq=False)
+class ForwardSDE:
+    """dX = drift(X) dt + sqrt(2) diffusion(X) dW (Ito), drift (d,) and diffusion (d, m) symbolic."""
+
+    process: str
+    states: tuple[sympy.Symbol, ...]
+    drift: sympy.Matrix
+    diffusion: sympy.Matrix
+    description: str
+    # G(x) (B, d, m): reflect along the noise's conormal G G^T n (geometry._mirror); None: mirror
+    conormal: Callable | None = None
+    _fn: Callable = field(init=False, repr=False)
+
+    def __post_init__(self):
+        d, m = self.diffusion.shape
+        w = sympy.symbols(f"_w0:{m}", cls=sympy.Dummy)
+        dt, c = sympy.Dummy("dt"), sympy.Dummy("c")
+        inc = [self.drift[j] * dt + c * sum(self.diffusion[j, i] * w[i] for i in range(m)) for j in range(d)]
+        self._exprs = [sympy.expand(e) if e.is_polynomial(*w, dt, c) else e for e in inc]
+        self._fn = sympy.lambdify([*self.states, *w, dt, c], self._exprs, modules=[_torch_ns()])
+        self.d, self.m = d, m
+
+    def increment(self, x: torch.Tensor, w: torch.Tensor, dt: float, out: torch.Tensor | None = None) -> torch.Tensor:
+        """b(x) dt + sqrt(2 dt) G(x) w for standard normal w (B, m): (B, d)."""
+        vals = self._fn(*x.unbind(1), *w.unbind(1), dt, math.sqrt(2 * dt))
+        out = torch.empty_like(x) if out is None else out
+        for j, v in enumerate(vals):
+            out[:, j] = v
+        return out
+
+
+def _torch_ns():
+    from .system import _torch_namespace  # the same function table the compiled system uses
+
+    return _torch_namespace()
+
+
+def _grad_log_noise(problem: Problem, x: tuple[sympy.Symbol, ...]) -> sympy.Matrix:
+    """grad log p_n: zero for a uniform (or unknown) p_n, -P (x - mu) for a Gaussian."""
+    d = len(x)
+    if isinstance(problem.noise, GaussianNoise):
+        P = sympy.Matrix(np.linalg.inv(np.array(problem.noise.cov, dtype=float)).tolist())
+        return -P * (sympy.Matrix(x) - sympy.Matrix(problem.noise.mean))
+    return sympy.zeros(d, 1)
+
+
+def forward_sde(problem: Problem, system, process: str | None = None, *, correction: bool = True,
+                shaping: bool = True, conormal: bool = True) -> ForwardSDE:
+    """The forward SDE of `process` (default resolve_process). correction / shaping / conormal
+    False drop the Stratonovich correction sum_i (Dg_i) g_i / the noise-shaping drift
+    sum_i v_i g_i / the conormal reflection of the system process (tests only)."""
+    process = process or resolve_process(problem)
+    x = system.x
+    d, m = problem.d, problem.m
+    gradlog = _grad_log_noise(problem, x)
+    refl = "reflected at the domain boundary and obstacles; " if (problem.domain.bounded or problem.obstacles) else ""
+    per = "periodic coordinates wrapped; " if problem.domain.periodic else ""
+    if process == "isotropic":
+        drift = gradlog if shaping else sympy.zeros(d, 1)
+        text = (f"isotropic (Algorithm 1): dX = grad log p_n(X) dt + sqrt(2) dW, {refl}{per}"
+                f"p_n = {problem.noise.kind}; Euler-Maruyama")
+        return ForwardSDE(process, x, drift, sympy.eye(d), text)
+    if process == "system":
+        drift = sympy.zeros(d, 1)
+        if not system.is_driftless:
+            drift -= system.g0
+        if shaping:
+            for gi, div in zip(system.g, system.divergences):
+                v = div + (gi.T * gradlog)[0, 0]
+                drift += v * gi
+        if correction:
+            drift += system.correction
+        drift = sympy.Matrix([sympy.simplify(e) for e in drift])
+        text = ("system (Algorithm 2): dX = [-g0 + sum_i v_i g_i + sum_i (Dg_i) g_i] dt + sqrt(2) sum_i g_i dW_i, "
+                f"v_i = div g_i + Y_i log p_n (Ito form of the Stratonovich SDE), {refl}{per}"
+                f"p_n = {problem.noise.kind}; Euler-Maruyama")
+        return ForwardSDE(process, x, drift, system.G, text,
+                          system.inputs if conormal else None)
+    if process == "lti":
+        A, B = np.array(problem.dynamics.A, dtype=float), np.array(problem.dynamics.B, dtype=float)
+        drift = -sympy.Matrix(A.tolist()) * sympy.Matrix(x)
+        text = ("lti (closed form): dX = -A X dt + sqrt(2) B dW, sampled exactly: "
+                "X_{t+h} = e^{-Ah} X_t + N(0, Sigma_h), Sigma_h = 2 int_0^h e^{-As} B B^T e^{-A^T s} ds")
+        return ForwardSDE(process, x, drift, sympy.Matrix(B.tolist()), text)
+    raise StageError(f"forward.process: unknown process {process!r}; expected one of {', '.join(PROCESSES)}")
+
+
+def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator: torch.Generator, *,
+             geometry: Geometry | None = None, boundary: Callable | None = None, batch: int | None = None,
+             on_step: Callable[[int, torch.Tensor], None] | None = None) -> tuple[torch.Tensor, int]:
+    """Euler-Maruyama for `steps` steps from x0 (modified in place), batch rows at a time.
+
+    boundary(x_prev, x_new) -> (x, hit) handles the boundary (default geometry.reflect);
+    on_step(k, x) is called after each step k = 1..steps. Returns (x, obstacle hits).
+    """
+    if boundary is None and geometry is not None and (geometry.has_boundary or geometry.periodic):
+        boundary = lambda a, b: geometry.reflect(a, b, inplace=True, conormal=sde.conormal)  # noqa: E731
+    n = x0.shape[0]
+    batch = batch or n
+    x = x0
+    w = torch.empty(min(batch, n), sde.m, dtype=x.dtype, device=x.device)
+    inc = torch.empty(min(batch, n), sde.d, dtype=x.dtype, device=x.device)
+    hits = torch.zeros((), dtype=torch.long, device=x.device)
+    for k in range(1, steps + 1):
+        for s in range(0, n, batch):
+            xs = x[s:s + batch]
+            nb = xs.shape[0]
+            ws = w[:nb].normal_(generator=generator)
+            step = sde.increment(xs, ws, dt, out=inc[:nb])
+            if boundary is None:
+                xs.add_(step)
+            else:
+                new, hit = boundary(xs, step.add_(xs))
+                xs.copy_(new)
+                hits += hit.sum()
+        if on_step is not None:
+            on_step(k, x)
+    return x, int(hits)
+
+
+# --------------------------------------------------------------------- the stage
+def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
+    """(steps, dt on the grid, snapshot step indices): steps = round(T/dt), K indices spread over them."""
+    T, K = problem.horizon, problem.forward.snapshots
+    steps = max(1, int(round(T / problem.dt)))
+    if K > steps + 1:
+        raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt gives "
+                         f"{steps}; lower forward.snapshots or dt")
+    idx = np.floor(np.linspace(0, steps, K) + 0.5).astype(int)
+    return steps, T / steps, idx
+
+
+def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
+                dtype: torch.dtype = torch.float32) -> dict[str, Any]:
+    """Simulate the forward SDE from p_target; write particles.npy and times.npy into `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    process = resolve_process(problem)
+    geo = Geometry.from_problem(problem)
+    if process == "lti":
+        if not problem.dynamics.is_lti:
+            raise StageError("forward.process lti needs an LTI system")
+        if problem.domain.bounded or problem.obstacles:
+            raise StageError("the closed-form LTI forward law holds on R^d only, but this problem has a "
+                             "bounded domain or obstacles; use domain: {unbounded: true}, or "
+                             "forward.process: system with train.algorithm: score")
+    opts = problem.forward
+    steps, dt, idx = snapshot_steps(problem)
+    times = idx * dt
+    N, d, K = opts.particles, problem.d, len(idx)
+    # initial draws on the CPU (rejection sampling), the SDE's noise on the device
+    gen_init = torch.Generator().manual_seed(opts.seed)
+    gen = gen_init if torch.device(device).type == "cpu" else torch.Generator(device=device).manual_seed(opts.seed + 1)
+    sde = forward_sde(problem, system, process)
+
+    path = out / "particles.npy"
+    open_memmap(path, mode="w+", dtype=np.float32, shape=(K, N, d)).flush()
+    stats = _Stats(problem, geo)
+
+    def record(k: int, x: torch.Tensor) -> None:
+        # reopen per snapshot so that written pages leave this process's resident memory
+        mm = open_memmap(path, mode="r+")
+        arr = x.detach().to("cpu", torch.float32).numpy()
+        mm[k] = arr
+        mm.flush()
+        del mm
+        stats.add(k, arr)
+
+    tic = time.perf_counter()
+    x = target_distribution(problem, geo).sample(N, gen_init, device="cpu", dtype=torch.float64)
+    x = x.to(device=device, dtype=dtype)
+    record(0, x)
+    hits = 0
+    law = None
+    with progress(f"forward ({process})", total=steps if process != "lti" else K - 1) as bar:
+        if process == "lti":
+            law = _lti_law(problem)
+            A, B = np.array(problem.dynamics.A, dtype=float), np.array(problem.dynamics.B, dtype=float)
+            for k in range(1, K):
+                Phi, S = transition(A, B, float(times[k] - times[k - 1]))
+                Phi_t = torch.as_tensor(Phi.T, dtype=dtype, device=device)
+                L_t = torch.as_tensor(psd_sqrt(S).T, dtype=dtype, device=device)
+                for s in range(0, N, opts.batch):
+                    xs = x[s:s + opts.batch]
+                    z = torch.randn(xs.shape, generator=gen, dtype=dtype, device=device)
+                    xs.copy_(xs @ Phi_t + z @ L_t)
+                record(k, x)
+                bar.advance(1)
+        else:
+            where = {int(s): k for k, s in enumerate(idx)}
+
+            def on_step(j: int, xx: torch.Tensor) -> None:
+                if j in where:
+                    record(where[j], xx)
+                bar.advance(1)
+
+            x, hits = simulate(sde, x, steps, dt, gen, geometry=geo, batch=opts.batch, on_step=on_step)
+    elapsed = time.perf_counter() - tic
+    np.save(out / "times.npy", times.astype(np.float64))
+    meta: dict[str, Any] = {
+        "process": process,
+        "sde": sde.description,
+        "drift": [str(e) for e in sde.drift],
+        "diffusion": [[str(sde.diffusion[i, j]) for j in range(sde.diffusion.shape[1])]
+                      for i in range(sde.diffusion.shape[0])],
+        "times": times.tolist(),
+        "snapshot_steps": idx.tolist(),
+        "steps": steps, "dt": dt, "particles": N, "dim": d, "states": list(problem.states),
+        "seed": opts.seed, "dtype": str(dtype).replace("torch.", ""), "device": str(device),
+        "obstacle_hits": hits,
+        "stats": stats.finish(path),
+        "elapsed_s": elapsed,
+        "particle_steps_per_s": N * (steps if process != "lti" else K - 1) / max(elapsed, 1e-9),
+        "lti": law.to_json() if law is not None else None,
+    }
+    return meta
+
+
+def _lti_law(problem: Problem) -> LTIForwardLaw | None:
+    """The closed-form law when p_target is a Gaussian mixture (or a small sample set, as Diracs)."""
+    A, B, t, d = problem.dynamics.A, problem.dynamics.B, problem.target, problem.d
+    if isinstance(t, GaussianTarget):
+        return LTIForwardLaw(A, B, [1.0], [t.mean], [t.cov])
+    if isinstance(t, MixtureTarget):
+        return LTIForwardLaw(A, B, t.weights, t.means, t.covs)
+    if isinstance(t, SamplesTarget) and len(t.samples) <= MAX_DIRAC_COMPONENTS:
+        n = len(t.samples)
+        return LTIForwardLaw(A, B, np.full(n, 1.0 / n), t.samples, np.zeros((n, d, d)))
+    return None
+
+
+class _Stats:
+    """Per-snapshot mean, covariance and explored fraction (float64)."""
+
+    def __init__(self, problem: Problem, geo: Geometry):
+        names = problem.report.plot or problem.states[: min(2, problem.d)]
+        self.dims = [problem.state_index(s) for s in names]
+        self.names = list(names)
+        self.problem, self.geo = problem, geo
+        self.mean: dict[int, list] = {}
+        self.cov: dict[int, list] = {}
+        self.explored: dict[int, float] = {}
+        self.box = None
+        if problem.domain.bounded:
+            self.box = (np.array(problem.domain.lower)[self.dims], np.array(problem.domain.upper)[self.dims])
+            self.free = self._free_cells()
+
+    def _free_cells(self) -> np.ndarray:
+        """Cells whose centre is outside every obstacle that lives in the plot coordinates."""
+        lo, hi = self.box
+        c = [lo[i] + (np.arange(EXPLORED_CELLS) + 0.5) * (hi[i] - lo[i]) / EXPLORED_CELLS for i in range(len(lo))]
+        grid = np.stack(np.meshgrid(*c, indexing="ij"), -1).reshape(-1, len(lo))
+        free = np.ones(len(grid), dtype=bool)
+        obs = [ob for ob in self.problem.obstacles if set(ob.dims) <= set(self.dims)]
+        if obs:
+            full = np.zeros((len(grid), self.problem.d))
+            full[:, self.dims] = grid
+            sub = Geometry(self.problem.d, None, None, (), obs)
+            free = ~sub.in_obstacle(torch.as_tensor(full)).numpy()
+        return free.reshape((EXPLORED_CELLS,) * len(lo))
+
+    def _explored(self, pts: np.ndarray, box, free) -> float:
+        lo, hi = box
+        ij = np.floor((pts - lo) / (hi - lo) * EXPLORED_CELLS).astype(np.int64)
+        ok = np.all((ij >= 0) & (ij < EXPLORED_CELLS), 1)
+        flat = np.ravel_multi_index(tuple(ij[ok].T), free.shape)
+        counts = np.bincount(flat, minlength=free.size).reshape(free.shape)
+        need = max(1.0, EXPLORED_THRESHOLD * len(pts) / max(int(free.sum()), 1))
+        return float(((counts >= need) & free).sum() / max(int(free.sum()), 1))
+
+    def add(self, k: int, arr: np.ndarray) -> None:
+        x = arr.astype(np.float64)
+        mu = x.mean(0)
+        xc = x - mu
+        self.mean[k] = mu.tolist()
+        self.cov[k] = (xc.T @ xc / max(len(x) - 1, 1)).tolist()
+        if self.box is not None and self.dims:
+            self.explored[k] = self._explored(x[:, self.dims], self.box, self.free)
+
+    def finish(self, path: Path) -> dict[str, Any]:
+        K = len(self.mean)
+        grid = "domain box" if self.box is not None else "union of the 0.5-99.5% ranges at t = 0 and t = T"
+        if self.box is None and self.dims:
+            mm = np.load(path, mmap_mode="r")
+            q = [np.quantile(np.asarray(mm[k][:, self.dims], dtype=np.float64), [0.005, 0.995], axis=0)
+                 for k in (0, K - 1)]
+            lo, hi = np.minimum(q[0][0], q[1][0]), np.maximum(q[0][1], q[1][1])
+            hi = np.where(hi > lo, hi, lo + 1.0)
+            free = np.ones((EXPLORED_CELLS,) * len(self.dims), dtype=bool)
+            for k in range(K):
+                self.explored[k] = self._explored(np.asarray(mm[k][:, self.dims], dtype=np.float64), (lo, hi), free)
+            self.box = (lo, hi)
+            del mm
+        return {
+            "mean": [self.mean[k] for k in range(K)],
+            "cov": [self.cov[k] for k in range(K)],
+            "explored": [self.explored.get(k) for k in range(K)],
+            "explored_definition": (f"fraction of the free cells of a {EXPLORED_CELLS}-per-axis grid over "
+                                    f"({', '.join(self.names)}) on the {grid} holding at least "
+                                    f"{EXPLORED_THRESHOLD:.0%} of the count a uniform spread would put there "
+                                    "(and at least one particle)"),
+            "explored_box": [np.asarray(self.box[0]).tolist(), np.asarray(self.box[1]).tolist()] if self.dims else None,
+        }
+
+
+# -------------------------------------------------------------------- the artifact
+@dataclass(frozen=True, eq=False)
+class ForwardData:
+    times: np.ndarray  # (K,)
+    particles: np.ndarray  # (K, N, d) float32, memory-mapped
+    process: str
+    meta: dict[str, Any]
+
+    @property
+    def horizon(self) -> float:
+        return float(self.times[-1])
+
+    def lti_law(self) -> LTIForwardLaw:
+        """The closed-form p^f_t of an LTI forward stage."""
+        if self.process != "lti" or not self.meta.get("lti"):
+            raise StageError("this forward artifact has no closed-form law: it needs an LTI system with "
+                             f"process lti and a Gaussian-mixture target (process: {self.process})")
+        return LTIForwardLaw.from_json(self.meta["lti"])
+
+    def snapshot(self, k: int, *, device="cpu", dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.array(self.particles[k]), dtype=dtype, device=device)
+
+
+def load_forward(dir: Path, meta: dict[str, Any]) -> ForwardData:
+    dir = Path(dir)
+    try:
+        times = np.load(dir / "times.npy", allow_pickle=False)
+        particles = np.load(dir / "particles.npy", mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise StageError(f"forward artifact {dir} is unreadable ({e}); run `forward` again") from e
+    K = len(meta.get("times", times))
+    if particles.ndim != 3 or particles.shape[0] != K or times.shape != (K,) or particles.dtype != np.float32:
+        raise StageError(f"forward artifact {dir}: particles {particles.shape} {particles.dtype} and times "
+                         f"{times.shape} do not match the manifest ({K} snapshots); run `forward` again")
+    return ForwardData(times, particles, meta.get("process", "?"), meta)
