@@ -27,6 +27,7 @@ import numpy as np
 import sympy
 
 from . import expr as _expr
+from .resources import template_dir
 from .errors import Location, ProblemError
 from .options import STAGE_OPTIONS
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
@@ -47,15 +48,6 @@ _KEY_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*(\.[A-Za-z_][A-Za-z0-9_
 _SYMMETRY_TOL = 1e-9
 _PSD_TOL = 1e-10
 _TEMPLATE_NAME = "problem.yaml.j2"
-
-
-def _template_dir() -> Path:
-    """templates/ inside the package (installed) or at the repository root (checkout)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here / "templates", here.parent / "templates"):
-        if (cand / _TEMPLATE_NAME).exists():
-            return cand
-    raise FileNotFoundError(f"{_TEMPLATE_NAME} not found next to the diffplan package")
 
 
 # -------------------------------------------------------------------- overrides
@@ -1027,7 +1019,7 @@ def render_init(name: str, like: Problem | None = None) -> str:
         "stages": stages,
         "functions": ", ".join(_expr.FUNCTIONS),
     }
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(_template_dir())),
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir(_TEMPLATE_NAME))),
                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
                              undefined=jinja2.StrictUndefined, autoescape=False)
     return env.get_template(_TEMPLATE_NAME).render(**ctx)

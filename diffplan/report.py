@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from .metrics import DISTANCES
+from .resources import template_dir
 
 # Scatter plots draw at most this many points per cloud (seeded subsample).
 MAX_POINTS = 1500
@@ -36,15 +37,6 @@ class ReportInputs:
     wall_times: dict[str, float | None] = field(default_factory=dict)
     cache_keys: dict[str, str] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)  # {section: problem.fingerprint(section)}
-
-
-def template_dir() -> Path:
-    """templates/ inside the package (installed) or at the repository root (checkout)."""
-    here = Path(__file__).resolve().parent
-    for cand in (here / "templates", here.parent / "templates"):
-        if (cand / "report.html.j2").exists():
-            return cand
-    raise FileNotFoundError(f"report templates not found in {here / 'templates'} or {here.parent / 'templates'}")
 
 
 # ------------------------------------------------------------------ text pieces
@@ -565,7 +557,7 @@ def build_report(problem, inputs: ReportInputs, out: Path, *, fmt: str = "html")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figs = make_figures(problem, inputs, out)
-    env = Environment(loader=FileSystemLoader(str(template_dir())), undefined=StrictUndefined,
+    env = Environment(loader=FileSystemLoader(str(template_dir("report.html.j2"))), undefined=StrictUndefined,
                       autoescape=select_autoescape(enabled_extensions=("html.j2",), default_for_string=False),
                       trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
     env.filters["mdcell"] = lambda v: str(v).replace("|", "\\|").replace("\n", " ")

@@ -1,0 +1,362 @@
+"""Gaussian kernel density estimates of particle clouds, in torch.
+
+    kde = GaussianKDE(points, bandwidth="scott", periodic=((2, 2 * pi),), memory_mb=256)
+    kde.log_prob(x)                       # (B,)    log phat(x)
+    kde.score(x)                          # (B, d)  grad log phat(x)
+    nonholonomic_score(kde, system, x)    # (B, m)  G(x)^T grad log phat(x)
+    kde_kl(q, r)                          # KL(Q || R) from two clouds (method.md, Algorithm 1)
+
+The kernel is N(0, h^2 Sigma): Sigma is the cloud's covariance (the rule
+bandwidths "scott" and "silverman" pick h on whitened coordinates) or the
+identity (a number is h itself, in state units, like the paper's 0.1).
+Periodic coordinates are whitened by their circular spread alone (never mixed
+with other coordinates) and their Gaussian factor exp(-u^2 / (2 h^2)) becomes
+the von Mises factor exp(-(P / pi)^2 sin^2(pi u / P) / (2 h^2)) (P, u, h whitened): the squared
+*chord* of the wrapped difference u, which equals u^2 for small u, is smooth
+and exactly periodic, and is normalised exactly (Bessel I0).
+
+Every log-kernel is one inner product of augmented coordinates,
+[a, |a|^2, 1, kappa cos(w a), kappa sin(w a)] . [2b, -1, -|b|^2 - kappa, cos(w b), sin(w b)]
+= -|a - b|^2 - kappa (1 - cos(w (a - b))), so a block of the kernel matrix is one matmul and
+the score one more. The N x N matrix is never formed: queries and points are
+taken in blocks of at most `memory_mb` and the blocks' log-sum-exps combined
+with logaddexp, stable in float32. All of it is differentiable (Algorithm 1's
+loss); `kde_kl` has a hand-written backward for its per-snapshot blocks.
+
+`leave_one_out=True` means the queries *are* the points, in order: the term
+j = i is dropped from query i (the estimate at a particle then does not see
+the particle itself).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Union
+
+import torch
+
+Bandwidth = Union[str, float]
+BANDWIDTH_RULES = ("scott", "silverman")
+
+
+def bandwidth_factor(rule: str, n: int, d: int) -> float:
+    """h on whitened coordinates: Scott n^(-1/(d+4)), Silverman (4 / (n (d+2)))^(1/(d+4))."""
+    if rule == "scott":
+        return n ** (-1.0 / (d + 4))
+    if rule == "silverman":
+        return (4.0 / (n * (d + 2))) ** (1.0 / (d + 4))
+    raise ValueError(f"unknown bandwidth rule {rule!r}: expected one of {BANDWIDTH_RULES} or a positive number")
+
+
+def _log_floor(dtype: torch.dtype) -> float:
+    """A shifted logit below this contributes < tiny * N: flooring it changes nothing measurable."""
+    return math.log(torch.finfo(dtype).tiny) + 1.0
+
+
+def _wrap(diff: torch.Tensor, period: torch.Tensor) -> torch.Tensor:
+    """Nearest-image difference in [-period/2, period/2)."""
+    return diff - period * torch.round(diff / period)
+
+
+def _whitening(points: torch.Tensor, periodic: dict[int, float]) -> torch.Tensor:
+    """W (d, d) with W Sigma W^T = I; periodic coordinates are scaled only (circular spread)."""
+    n, d = points.shape
+    x = points.detach()
+    per = sorted(periodic)
+    rest = [i for i in range(d) if i not in periodic]
+    W = torch.zeros(d, d, dtype=x.dtype, device=x.device)
+    if rest:
+        xr = x[:, rest]
+        xc = xr - xr.mean(0)
+        cov = xc.T @ xc / max(n - 1, 1)
+        # a ridge keeps degenerate clouds (a Dirac snapshot, a flat coordinate) invertible
+        ridge = 1e-10 * float(torch.diagonal(cov).mean().clamp_min(1e-12)) + 1e-12
+        L = torch.linalg.cholesky(cov + ridge * torch.eye(len(rest), dtype=x.dtype, device=x.device))
+        Winv = torch.linalg.solve_triangular(L, torch.eye(len(rest), dtype=x.dtype, device=x.device),
+                                             upper=False)
+        idx = torch.tensor(rest, device=x.device)
+        W[idx.unsqueeze(1), idx.unsqueeze(0)] = Winv
+    for i in per:
+        P = periodic[i]
+        ang = x[:, i] * (2 * math.pi / P)
+        centre = torch.atan2(torch.sin(ang).mean(), torch.cos(ang).mean()) * (P / (2 * math.pi))
+        spread = _wrap(x[:, i] - centre, torch.tensor(P, dtype=x.dtype, device=x.device))
+        var = float((spread ** 2).mean().clamp_min(1e-12 * P * P))
+        W[i, i] = 1.0 / math.sqrt(var)
+    return W
+
+
+# On a CPU a kernel block is best kept within the L2 cache (every entry is touched about six
+# times: matmul, max, shift, exp, sum, matmul); on a GPU the memory bound alone sets it.
+CPU_BLOCK_ENTRIES = 1 << 19
+
+
+def _chunk_sizes(B: int, N: int, itemsize: int, memory_mb: float, per_elem: int,
+                 cap: int | None = None) -> tuple[int, int]:
+    """(query chunk, point chunk): per_elem tensors of that many entries fit memory_mb (and cap)."""
+    budget = max(int(memory_mb * 2**20 / (itemsize * per_elem)), 1)
+    if cap is not None:
+        budget = min(budget, cap)
+    if budget >= N:  # whole rows: no combining across point blocks
+        return min(B, budget // N), N
+    rows = min(B, 16)
+    return rows, max(1, budget // rows)
+
+
+class _Augmented:
+    """Whitened queries zq (S, B, d), points zp (S, N, d), bandwidths h (S,) and the periodic
+    coordinates' whitened periods (S, p) -> augmented rows A (S, B, k), P (S, N, k) with
+    A_b . P_j = log-kernel(b, j), and the per-dimension log normalisers."""
+
+    def __init__(self, zq, zp, h, per_idx, per_period):
+        S, _, d = zq.shape
+        self.per_idx = list(per_idx)
+        self.lin = [i for i in range(d) if i not in self.per_idx]
+        self.c = (1.0 / (math.sqrt(2.0) * h)).view(S, 1, 1).to(zq.dtype)  # log-kernel = -|c (zq - zp)|^2
+        a, b = zq * self.c, zp * self.c
+        al, bl = a[..., self.lin], b[..., self.lin]
+        colsA = [al, (al * al).sum(-1, keepdim=True), torch.ones_like(al[..., :1])]
+        colsP = [2 * bl, -torch.ones_like(bl[..., :1]), -(bl * bl).sum(-1, keepdim=True)]
+        self.a, self.bl = a, bl
+        self.log_norm = torch.zeros(S, dtype=zq.dtype, device=zq.device)  # periodic dims' log normalisers
+        if self.per_idx:
+            Ps = per_period.to(zq.dtype) * self.c[:, :, 0]  # periods in the scaled coordinates
+            self.omega = (2 * math.pi / Ps).unsqueeze(1)  # (S, 1, p)
+            self.kappa = (Ps ** 2 / (2 * math.pi ** 2)).unsqueeze(1)  # chord^2 = kappa (1 - cos(w u))
+            ang_a, ang_b = a[..., self.per_idx] * self.omega, b[..., self.per_idx] * self.omega
+            self.cos_a, self.sin_a = torch.cos(ang_a), torch.sin(ang_a)
+            self.cos_b, self.sin_b = torch.cos(ang_b), torch.sin(ang_b)
+            colsA += [self.kappa * self.cos_a, self.kappa * self.sin_a]
+            colsP[2] = colsP[2] - self.kappa.sum(-1, keepdim=True).expand_as(colsP[2])
+            colsP += [self.cos_b, self.sin_b]
+            # int over a period of exp(-kappa (1 - cos(w u))) du = P e^{-kappa} I0(kappa), in zq units
+            kap = self.kappa[:, 0].double()
+            self.log_norm = (torch.log(Ps.double() / self.c[:, :, 0].double())
+                             + torch.log(torch.special.i0e(kap))).sum(-1).to(zq.dtype)
+        self.A, self.P = torch.cat(colsA, -1), torch.cat(colsP, -1)
+        # the features the score needs: sum_j w_j [b_lin, sin(w b), cos(w b)]
+        self.F = torch.cat([bl] + ([self.sin_b, self.cos_b] if self.per_idx else []), -1)
+
+    def mean_to_shift(self, m: torch.Tensor, b0: int, b1: int) -> torch.Tensor:
+        """sum_j w_j F_j (S, B', k) -> 'sum_j w_j (zp_j - zq)' in whitened units: half the
+        gradient of the log-kernel sum in zq, divided by c^2 (exact for the Gaussian part)."""
+        S, Bc, _ = m.shape
+        d = len(self.lin) + len(self.per_idx)
+        out = [None] * d
+        nl = len(self.lin)
+        for k, i in enumerate(self.lin):
+            out[i] = m[..., k] - self.a[:, b0:b1, i]
+        for k, i in enumerate(self.per_idx):
+            S_, C_ = m[..., nl + k], m[..., nl + len(self.per_idx) + k]
+            # half of d/da kappa cos(w (a - b)) = (kappa w / 2) (S cos(w a) - C sin(w a))
+            coef = 0.5 * self.kappa[..., k] * self.omega[..., k]
+            out[i] = coef * (S_ * self.cos_a[:, b0:b1, k] - C_ * self.sin_a[:, b0:b1, k])
+        return torch.stack(out, -1) / self.c
+
+
+def _kernel_sums(zq: torch.Tensor, zp: torch.Tensor, h: torch.Tensor, per_idx: Sequence[int],
+                 per_period: torch.Tensor | None, *, loo: bool, want_mean: bool,
+                 memory_mb: float) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """For whitened queries zq (S, B, d) and points zp (S, N, d), with bandwidths h (S,):
+
+    lse (S, B)      = log sum_j K(zq_b, zp_j)    (log-kernel: -|.|^2 / (2 h^2), chord on per_idx)
+    mean (S, B, d)  = h^2 grad_zq lse            (= sum_j w_bj (zp_j - zq_b) for a Gaussian)
+    log_norm (S,)   = the periodic dimensions' log normalisers
+
+    Blocks over B and N combined with logaddexp; j == b dropped when loo.
+    """
+    S, B, d = zq.shape
+    N = zp.shape[1]
+    aug = _Augmented(zq, zp, h, per_idx, per_period)
+    A, F = aug.A, aug.F
+    Pt = aug.P.transpose(1, 2).contiguous()  # (S, k, N): bmm is several times faster on this layout
+    cap = CPU_BLOCK_ENTRIES if zq.device.type == "cpu" else None
+    bc, nc = _chunk_sizes(B * S, N, zq.element_size(), memory_mb, 3 if want_mean else 2, cap)
+    bc = max(1, bc // S)
+    lse_parts, mean_parts = [], []
+    for b0 in range(0, B, bc):
+        b1 = min(B, b0 + bc)
+        lse = mean = None
+        for n0 in range(0, N, nc):
+            n1 = min(N, n0 + nc)
+            logits = torch.bmm(A[:, b0:b1], Pt[:, :, n0:n1])
+            if loo and b0 < n1 and n0 < b1:  # the entries with global row == global column
+                logits.diagonal(offset=b0 - n0, dim1=1, dim2=2).fill_(float("-inf"))
+            # log-sum-exp by hand, reusing exp(logits - top) for the weights: one exp per entry
+            top = logits.detach().amax(-1, keepdim=True)  # any constant shift is exact
+            top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+            # floor the shifted logits above log(tiny): exp of a denormal result is ~5x slower
+            e = logits.sub_(top).clamp_min_(_log_floor(logits.dtype)).exp_()
+            total = e.sum(-1, keepdim=True)
+            lse_c = (torch.log(total) + top).squeeze(-1)
+            if want_mean:
+                mean_c = torch.bmm(e, F[:, n0:n1]) / total.clamp_min(torch.finfo(e.dtype).tiny)
+            if lse is None:
+                lse, mean = lse_c, (mean_c if want_mean else None)
+                continue
+            new = torch.logaddexp(lse, lse_c)
+            if want_mean:
+                safe = torch.where(torch.isfinite(new), new, torch.zeros_like(new))
+                mean = mean * torch.exp(lse - safe)[..., None] + mean_c * torch.exp(lse_c - safe)[..., None]
+            lse = new
+        lse_parts.append(lse)
+        if want_mean:
+            mean_parts.append(aug.mean_to_shift(mean, b0, b1))
+    lse = torch.cat(lse_parts, 1)
+    out_mean = torch.cat(mean_parts, 1) if want_mean else None
+    return lse, out_mean, aug.log_norm
+
+
+def _parse_periodic(periodic, d: int) -> dict[int, float]:
+    out = {}
+    for dim, period in periodic or ():
+        dim, period = int(dim), float(period)
+        if not 0 <= dim < d:
+            raise ValueError(f"periodic dimension {dim} out of range for {d}-dimensional points")
+        if period <= 0:
+            raise ValueError(f"period of dimension {dim} must be > 0, got {period}")
+        out[dim] = period
+    return out
+
+
+class GaussianKDE:
+    """Gaussian KDE of points (N, d); see the module docstring for the kernel."""
+
+    def __init__(self, points: torch.Tensor, bandwidth: Bandwidth = "scott",
+                 periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0):
+        if points.ndim != 2 or points.shape[0] < 2:
+            raise ValueError(f"points must be of shape (N >= 2, d), got {tuple(points.shape)}")
+        self.points = points
+        self.n, self.d = points.shape
+        self.memory_mb = float(memory_mb)
+        self.periodic = _parse_periodic(periodic, self.d)
+        if isinstance(bandwidth, str):
+            self.h = bandwidth_factor(bandwidth, self.n, self.d)
+            self.W = _whitening(points, self.periodic)
+        else:
+            if not float(bandwidth) > 0:
+                raise ValueError(f"bandwidth must be 'scott', 'silverman' or a positive number, got {bandwidth!r}")
+            self.h = float(bandwidth)
+            self.W = torch.eye(self.d, dtype=points.dtype, device=points.device)
+        self.bandwidth = bandwidth
+        self._per_idx = sorted(self.periodic)
+        self._per_period = (torch.tensor([[self.periodic[i] * float(self.W[i, i]) for i in self._per_idx]],
+                                         dtype=points.dtype, device=points.device)
+                            if self._per_idx else None)
+        self._zp = (points @ self.W.T)[None]
+        self._logdetW = float(torch.log(torch.abs(torch.diagonal(self.W))).sum())
+
+    def _check(self, x: torch.Tensor, leave_one_out: bool) -> torch.Tensor:
+        if x.ndim != 2 or x.shape[1] != self.d:
+            raise ValueError(f"queries must be of shape (batch, {self.d}), got {tuple(x.shape)}")
+        if leave_one_out and x.shape[0] != self.n:
+            raise ValueError(f"leave_one_out needs the queries to be the {self.n} points themselves, "
+                             f"got {x.shape[0]} queries")
+        return (x.to(self.points.dtype) @ self.W.T)[None]
+
+    def _sums(self, x, leave_one_out, want_mean):
+        zq = self._check(x, leave_one_out)
+        h = torch.tensor([self.h], dtype=zq.dtype, device=zq.device)
+        return _kernel_sums(zq, self._zp, h, self._per_idx, self._per_period, loo=leave_one_out,
+                            want_mean=want_mean, memory_mb=self.memory_mb)
+
+    def log_prob(self, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
+        """log phat(x): (B,)."""
+        lse, _, log_norm = self._sums(x, leave_one_out, False)
+        n_eff = self.n - 1 if leave_one_out else self.n
+        n_lin = self.d - len(self._per_idx)
+        const = -math.log(n_eff) - 0.5 * n_lin * math.log(2 * math.pi * self.h ** 2) + self._logdetW
+        return lse[0] + const - log_norm[0]
+
+    def score(self, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
+        """grad log phat(x) = W^T sum_j w_j (z_j - z) / h^2 (Gaussian part): (B, d)."""
+        _, mean, _ = self._sums(x, leave_one_out, True)
+        return (mean[0] @ self.W) / self.h ** 2
+
+
+def nonholonomic_score(kde: GaussianKDE, system, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
+    """(Y_1 log phat, ..., Y_m log phat) = G(x)^T grad log phat(x): (B, m) (method.md, Algorithm 2)."""
+    s = kde.score(x, leave_one_out=leave_one_out)
+    G = system.inputs(x.to(s.dtype))
+    return torch.einsum("bdm,bd->bm", G, s)
+
+
+class _KernelLogSumExp(torch.autograd.Function):
+    """log sum_j exp(A_b . P_j) for one block A (B, k), P (N, k), with a hand-written backward.
+
+    The gradient of a log-sum-exp is its softmax, which the forward leaves in place of the
+    logits: forward and backward are a matmul each plus a few in-place passes over one
+    B x N block (which stays in cache), instead of autograd's chain of temporaries.
+    """
+
+    @staticmethod
+    def forward(ctx, A, P, loo: bool):
+        w = A @ P.T
+        if loo:
+            w.fill_diagonal_(float("-inf"))
+        top = w.amax(1, keepdim=True)
+        top = torch.where(torch.isfinite(top), top, torch.zeros_like(top))
+        w.sub_(top).clamp_min_(_log_floor(w.dtype)).exp_()
+        total = w.sum(1, keepdim=True)
+        w.div_(total)
+        ctx.save_for_backward(A, P, w)
+        return (total.log() + top).squeeze(1)
+
+    @staticmethod
+    def backward(ctx, g):
+        A, P, w = ctx.saved_tensors
+        gw = w * g.unsqueeze(1)
+        gA = gw @ P if ctx.needs_input_grad[0] else None
+        gP = gw.T @ A if ctx.needs_input_grad[1] else None
+        return gA, gP, None
+
+
+def _batched_log_kde(queries: torch.Tensor, points: torch.Tensor, bandwidth: Bandwidth,
+                     periodic: dict[int, float], loo: bool, memory_mb: float) -> torch.Tensor:
+    """log phat of clouds points (S, N, d) at queries (S, B, d); per-cloud bandwidth (detached)."""
+    S, N, d = points.shape
+    B = queries.shape[1]
+    if isinstance(bandwidth, str):
+        h = bandwidth_factor(bandwidth, N, d)
+        W = torch.stack([_whitening(points[s], periodic) for s in range(S)])  # (S, d, d)
+    else:
+        h = float(bandwidth)
+        W = torch.eye(d, dtype=points.dtype, device=points.device).expand(S, d, d)
+    per_idx = sorted(periodic)
+    per_period = (torch.stack([W[:, i, i] * periodic[i] for i in per_idx], -1) if per_idx else None)
+    zq = torch.bmm(queries, W.transpose(1, 2))
+    zp = torch.bmm(points, W.transpose(1, 2))
+    hs = torch.full((S,), h, dtype=points.dtype, device=points.device)
+    logdet = torch.log(torch.abs(torch.diagonal(W, dim1=1, dim2=2))).sum(-1)  # (S,)
+    n_eff = N - 1 if loo else N
+    n_lin = d - len(per_idx)
+    const = -math.log(n_eff) - 0.5 * n_lin * math.log(2 * math.pi * h * h) + logdet[:, None]
+    if 2 * B * N * queries.element_size() <= memory_mb * 2**20:
+        # one snapshot at a time: each B x N block stays in cache (Algorithm 1's hot path)
+        aug = _Augmented(zq, zp, hs, per_idx, per_period)
+        lse = torch.stack([_KernelLogSumExp.apply(aug.A[s], aug.P[s], loo) for s in range(S)])
+        return lse + const - aug.log_norm[:, None]
+    lse, _, log_norm = _kernel_sums(zq, zp, hs, per_idx, per_period, loo=loo, want_mean=False,
+                                    memory_mb=memory_mb)
+    return lse + const - log_norm[:, None]
+
+
+def kde_kl(q_points: torch.Tensor, r_points: torch.Tensor, bandwidth: Bandwidth = "scott",
+           periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0) -> torch.Tensor:
+    """KL(Q || R) ~ (1/N) sum_i [log qhat_loo(z_i) - log rhat(z_i)], z_i the points of Q.
+
+    Clouds (N, d) give a scalar; stacks (S, N, d) and (S, M, d) give (S,), one per snapshot.
+    Each cloud gets its own bandwidth (rule or number), held fixed under differentiation.
+    """
+    batched = q_points.ndim == 3
+    q = q_points if batched else q_points[None]
+    r = r_points if batched else r_points[None]
+    if q.shape[0] != r.shape[0] or q.shape[2] != r.shape[2]:
+        raise ValueError(f"clouds must agree in snapshots and dimension, got {tuple(q_points.shape)} "
+                         f"and {tuple(r_points.shape)}")
+    per = _parse_periodic(periodic, q.shape[2])
+    r = r.to(q.dtype)
+    log_q = _batched_log_kde(q, q, bandwidth, per, True, memory_mb)
+    log_r = _batched_log_kde(q, r, bandwidth, per, False, memory_mb)
+    kl = (log_q - log_r).mean(-1)
+    return kl if batched else kl[0]

@@ -1,0 +1,167 @@
+"""Laws of the chunked Gaussian KDE (diffplan.kde)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from diffplan.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score
+
+F64 = torch.float64
+STD = torch.tensor([1.0, 2.0], dtype=F64)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: one thread is faster than two on a shared machine (and deterministic)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _gauss(n: int, seed: int) -> torch.Tensor:
+    return torch.randn(n, 2, dtype=F64, generator=torch.Generator().manual_seed(seed)) * STD
+
+
+def _score_error(n: int) -> float:
+    """Mean relative error of the KDE score of N(0, diag(1, 4)) particles at fixed queries."""
+    q = _gauss(400, 99)
+    true = -q / STD ** 2
+    s = GaussianKDE(_gauss(n, 1)).score(q)
+    return float((s - true).norm(dim=1).mean() / true.norm(dim=1).mean())
+
+
+def test_score_approaches_the_analytic_score():
+    e3, e4 = _score_error(1_000), _score_error(10_000)
+    # Scott's bandwidth shrinks like N^(-1/6): the smoothing bias by a factor of ~2 over a decade
+    assert e4 < 0.7 * e3, (e3, e4)
+    assert e4 < 0.25
+
+
+def test_log_prob_approaches_the_analytic_density():
+    q = _gauss(400, 99)
+    true = -0.5 * (q ** 2 / STD ** 2).sum(1) - math.log(2 * math.pi * 2.0)
+    err = [float((GaussianKDE(_gauss(n, 1)).log_prob(q) - true).abs().mean()) for n in (1_000, 10_000)]
+    assert err[1] < 0.7 * err[0], err
+
+
+def test_chunking_gives_the_unchunked_answer():
+    x = _gauss(700, 3)
+    q = _gauss(333, 4)
+    for per in ((), ((1, 7.0),)):
+        whole = GaussianKDE(x, periodic=per)
+        tiny = GaussianKDE(x, periodic=per, memory_mb=0.005)  # blocks of a few hundred entries
+        for loo, pts in ((False, q), (True, x)):
+            assert torch.allclose(tiny.log_prob(pts, loo), whole.log_prob(pts, loo), rtol=0, atol=1e-12)
+            assert torch.allclose(tiny.score(pts, loo), whole.score(pts, loo), rtol=0, atol=1e-12)
+        # kde_kl's per-snapshot fast path and the blocked path agree, values and gradients
+        a = q.clone().requires_grad_(True)
+        fast, slow = kde_kl(a, x, periodic=per), kde_kl(a, x, periodic=per, memory_mb=0.005)
+        (g_fast,), (g_slow,) = torch.autograd.grad(fast, a), torch.autograd.grad(slow, a)
+        assert float(abs(fast - slow).detach()) < 1e-12 and torch.allclose(g_fast, g_slow, atol=1e-12)
+
+
+def test_matches_the_explicit_formula_and_leave_one_out():
+    x = _gauss(50, 5)
+    kde = GaussianKDE(x, bandwidth=0.3)
+    d2 = ((x[:, None] - x[None]) ** 2).sum(-1)
+    K = torch.exp(-d2 / (2 * 0.3 ** 2)) / (2 * math.pi * 0.3 ** 2)
+    assert torch.allclose(kde.log_prob(x), torch.log(K.mean(1)), atol=1e-12)
+    K_loo = K.clone().fill_diagonal_(0)
+    assert torch.allclose(kde.log_prob(x, leave_one_out=True), torch.log(K_loo.sum(1) / 49), atol=1e-12)
+    # leave-one-out score: sum_j w_j (X_j - x_i) / h^2 over j != i
+    w = K_loo / K_loo.sum(1, keepdim=True)
+    score = (w @ x - x) / 0.3 ** 2
+    assert torch.allclose(kde.score(x, leave_one_out=True), score, atol=1e-10)
+    with pytest.raises(ValueError, match="leave_one_out"):
+        kde.score(x[:10], leave_one_out=True)
+
+
+def test_score_is_the_gradient_of_log_prob_with_whitening():
+    x = _gauss(300, 6) @ torch.tensor([[1.0, 0.6], [0.0, 1.0]], dtype=F64)  # correlated
+    kde = GaussianKDE(x, bandwidth="silverman")
+    q = _gauss(20, 7).requires_grad_(True)
+    (g,) = torch.autograd.grad(kde.log_prob(q).sum(), q)
+    assert torch.allclose(kde.score(q.detach()), g, atol=1e-10)
+
+
+def test_periodic_coordinate_wraps():
+    P = 2 * math.pi
+    g = torch.Generator().manual_seed(8)
+    x = torch.stack([torch.randn(400, generator=g, dtype=F64),
+                     torch.remainder(3.0 + math.pi + 0.4 * torch.randn(400, generator=g, dtype=F64), P) - math.pi], 1)
+    q = torch.stack([torch.zeros(50, dtype=F64), torch.linspace(-math.pi, math.pi, 50, dtype=F64)], 1)
+    kde = GaussianKDE(x, bandwidth=0.3, periodic=((1, P),))
+    # a rotation of the angle (points and queries alike) changes nothing
+    rot = lambda y, a: torch.stack([y[:, 0], torch.remainder(y[:, 1] + a + math.pi, P) - math.pi], 1)  # noqa: E731
+    kde_rot = GaussianKDE(rot(x, 1.7), bandwidth=0.3, periodic=((1, P),))
+    assert torch.allclose(kde_rot.log_prob(rot(q, 1.7)), kde.log_prob(q), atol=1e-10)
+    assert torch.allclose(kde_rot.score(rot(q, 1.7)), kde.score(q), atol=1e-10)
+    # the cloud straddles +-pi: the angle's factor is the von Mises kernel, whose exponent is the
+    # squared chord (P/pi)^2 sin^2(pi u / P) of the wrapped difference u, normalised by P e^-k I0(k)
+    u = q[:, None] - x[None]
+    chord2 = u[..., 0] ** 2 + (P / math.pi) ** 2 * torch.sin(math.pi * u[..., 1] / P) ** 2
+    kap = (P / math.pi) ** 2 / (4 * 0.3 ** 2)  # the exponent is -kap (1 - cos(2 pi u / P))
+    norm = math.sqrt(2 * math.pi) * 0.3 * P * float(torch.special.i0e(torch.tensor(kap, dtype=F64)))
+    K = torch.exp(-chord2 / (2 * 0.3 ** 2)) / norm
+    assert torch.allclose(kde.log_prob(q), torch.log(K.mean(1)), atol=1e-10)
+    # its score is the derivative of that log density (also across the cut)
+    qq = q.clone().requires_grad_(True)
+    uu = qq[:, None] - x[None]
+    lp = torch.log((torch.exp(-(uu[..., 0] ** 2 + (P / math.pi) ** 2 * torch.sin(math.pi * uu[..., 1] / P) ** 2)
+                              / (2 * 0.3 ** 2)) / norm).mean(1))
+    (g,) = torch.autograd.grad(lp.sum(), qq)
+    assert torch.allclose(kde.score(q), g, atol=1e-9)
+    # a narrow kernel is the wrapped Gaussian: normalised like one
+    narrow = GaussianKDE(x, bandwidth=0.05, periodic=((1, P),))
+    grid = torch.stack(torch.meshgrid(torch.linspace(-6, 6, 241, dtype=F64),
+                                      torch.linspace(-math.pi, math.pi, 241, dtype=F64)[:-1], indexing="ij"), -1)
+    mass = float(narrow.log_prob(grid.reshape(-1, 2)).exp().sum()) * (12 / 240) * (P / 240)
+    assert mass == pytest.approx(1.0, abs=2e-3)
+    edge = torch.tensor([[0.0, -math.pi + 0.05]], dtype=F64)
+    assert float(kde.log_prob(edge)) > float(GaussianKDE(x, bandwidth=0.3).log_prob(edge)) + 0.5
+    # rule bandwidths whiten the angle by its circular spread: still rotation invariant
+    a, b = GaussianKDE(x, periodic=((1, P),)), GaussianKDE(rot(x, 1.7), periodic=((1, P),))
+    assert torch.allclose(b.log_prob(rot(q, 1.7)), a.log_prob(q), atol=1e-8)
+
+
+def test_nonholonomic_score_projects_on_the_input_fields():
+    class Unicycle:
+        m = 2
+
+        def inputs(self, x):
+            G = torch.zeros(x.shape[0], 3, 2, dtype=x.dtype)
+            G[:, 0, 0], G[:, 1, 0], G[:, 2, 1] = torch.cos(x[:, 2]), torch.sin(x[:, 2]), 1.0
+            return G
+
+    x = torch.randn(200, 3, dtype=F64, generator=torch.Generator().manual_seed(9))
+    kde = GaussianKDE(x)
+    s = kde.score(x)
+    ns = nonholonomic_score(kde, Unicycle(), x)
+    assert torch.allclose(ns[:, 0], torch.cos(x[:, 2]) * s[:, 0] + torch.sin(x[:, 2]) * s[:, 1])
+    assert torch.allclose(ns[:, 1], s[:, 2])
+
+
+def test_kde_kl_separates_clouds_and_is_differentiable():
+    g = torch.Generator().manual_seed(10)
+    a = torch.randn(400, 2, dtype=F64, generator=g)
+    b = torch.randn(400, 2, dtype=F64, generator=g)
+    far = b + 3.0
+    same, apart = float(kde_kl(a, b)), float(kde_kl(a, far))
+    assert abs(same) < 0.1 and apart > 3.0  # KL(N(0,I) || N(3,I)) = 9 / 2 ... smoothed
+    q = a.clone().requires_grad_(True)
+    kde_kl(q, far).backward()
+    # the gradient of KL(Q || R) moves Q towards R: descending it increases the mean
+    assert float(-q.grad.sum(0).mean()) > 0
+    # stacks of snapshots give one value each
+    stack = kde_kl(torch.stack([a, a]), torch.stack([b, far]))
+    assert stack.shape == (2,) and torch.allclose(stack, torch.tensor([same, apart], dtype=F64))
+
+
+def test_bandwidth_rules():
+    assert bandwidth_factor("scott", 10_000, 2) == pytest.approx(10_000 ** (-1 / 6))
+    assert bandwidth_factor("silverman", 100, 1) == pytest.approx((4 / 300) ** 0.2)
+    with pytest.raises(ValueError, match="bandwidth"):
+        GaussianKDE(_gauss(10, 0), bandwidth=-1.0)

@@ -1,0 +1,265 @@
+"""Stage `train`: the four algorithms, the loop's checkpoints, and closed-loop end-to-end runs.
+
+The problems are built directly from the model (no YAML) and the forward
+particles are simulated here with a few lines of Euler-Maruyama, so these
+tests pin down train.py alone.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pytest
+import sympy
+import torch
+
+from diffplan import train as train_mod
+from diffplan.lti import LTIForwardLaw
+from diffplan.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
+from diffplan.problem import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
+from diffplan.system import compile_system
+from diffplan.train import (ALGORITHMS, energy_distance, kl_setup, load_controller, resolve_algorithm,
+                            run_train)
+
+TARGET_VAR = 0.1
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small tensors: one thread is faster than two on a shared machine (and deterministic)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _problem(*, algorithm="score", lti=False, bounded=True, horizon=2.0, noise=None, **train) -> Problem:
+    one, zero = sympy.Integer(1), sympy.Integer(0)
+    dyn = Dynamics(drift=(zero, zero), inputs=((one, zero), (zero, one)),
+                   A=((0.0, 0.0), (0.0, 0.0)) if lti else None, B=((1.0, 0.0), (0.0, 1.0)) if lti else None)
+    dom = Domain(bounded=True, lower=(-2.0, -2.0), upper=(2.0, 2.0)) if bounded else Domain(bounded=False)
+    return Problem(
+        name="integrator2d", description="", source=None, states=("x", "y"), controls=("u", "v"),
+        parameters=(), dynamics=dyn, domain=dom, obstacles=(),
+        target=GaussianTarget(mean=(0.0, 0.0), cov=((TARGET_VAR, 0.0), (0.0, TARGET_VAR))),
+        noise=noise if noise is not None else (UniformNoise() if bounded else ForwardNoise()),
+        horizon=horizon, dt=0.05, forward=ForwardOptions(), rollout=RolloutOptions(), report=ReportOptions(),
+        check=CheckOptions(), train=TrainOptions(algorithm=algorithm, **train))
+
+
+@dataclass
+class FakeForward:
+    times: np.ndarray
+    particles: np.ndarray
+    process: str = "system"
+    meta: dict = field(default_factory=dict)
+    law: LTIForwardLaw | None = None
+
+    def lti_law(self):
+        return self.law
+
+
+def _fold(x: torch.Tensor, lo=-2.0, hi=2.0) -> torch.Tensor:
+    w = hi - lo
+    return lo + w - torch.abs(w - torch.remainder(x - lo, 2 * w))
+
+
+def _forward(n=1000, snapshots=21, horizon=2.0, seed=0) -> FakeForward:
+    """dX = sqrt(2) dW reflected in the box, from N(0, 0.1 I): the 2-D integrator's forward SDE."""
+    g = torch.Generator().manual_seed(seed)
+    x = math.sqrt(TARGET_VAR) * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    times = np.linspace(0.0, horizon, snapshots)
+    sub = 10
+    dt = horizon / (snapshots - 1) / sub
+    snaps = [x.clone()]
+    for _ in range(snapshots - 1):
+        for _ in range(sub):
+            x = _fold(x + math.sqrt(2 * dt) * torch.randn(n, 2, generator=g, dtype=torch.float64))
+        snaps.append(x.clone())
+    return FakeForward(times, torch.stack(snaps).numpy().astype(np.float32))
+
+
+def _rollout(controller, system, x0: torch.Tensor, horizon=2.0, steps=80, bounded=True) -> torch.Tensor:
+    """Explicit Euler of xdot = G(x) pi(t, x), reflected: enough to compare against no control."""
+    x, dt = x0.clone(), horizon / steps
+    for k in range(steps):
+        u = controller(k * dt, x) if controller is not None else torch.zeros(x.shape[0], system.m, dtype=x.dtype)
+        x = x + dt * system.velocity(x, u.to(x.dtype))
+        if bounded:
+            x = _fold(x)
+    return x
+
+
+def _distance_to_target(x: torch.Tensor, seed=5) -> float:
+    y = math.sqrt(TARGET_VAR) * torch.randn(2000, 2, generator=torch.Generator().manual_seed(seed),
+                                            dtype=torch.float64)
+    return float(energy_distance(x[None].double(), y[None])[0])
+
+
+def _uniform_start(n=1000, seed=3) -> torch.Tensor:
+    return 4 * torch.rand(n, 2, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) - 2
+
+
+@pytest.fixture(scope="module")
+def forward():
+    return _forward()
+
+
+def test_resolve_algorithm_and_registry():
+    assert set(ALGORITHMS) == {"score", "kl", "gramian", "kde"}
+    assert resolve_algorithm(_problem(algorithm="auto")) == "score"
+    assert resolve_algorithm(_problem(algorithm="auto", lti=True)) == "gramian"
+    assert resolve_algorithm(_problem(algorithm="kl", lti=True)) == "kl"
+
+
+def test_kl_setup_compares_reverse_times_with_the_forward_snapshots(forward):
+    s = kl_setup(_problem(algorithm="kl", loss_snapshots=5), forward.times)
+    assert s.steps == 40 and s.loss_steps[-1] == 40 and s.loss_snap[-1] == 0
+    for j, k in zip(s.loss_steps, s.loss_snap):  # controlled time j dt against forward time T - j dt
+        assert forward.times[k] == pytest.approx(2.0 - j * s.dt)
+    assert float(s.weights.sum()) == pytest.approx(1.0) and float(s.weights[-1]) == pytest.approx(10 / 14)
+
+
+def test_score_network_fits_its_kde_targets(forward, tmp_path):
+    p = _problem(epochs=400, hidden=(64, 64), batch_size=1024, lr=3e-3)
+    sysm = compile_system(p)
+    meta = run_train(p, sysm, forward, tmp_path)
+    json.dumps(meta)  # JSON-able
+    assert meta["algorithm"] == "score" and meta["complete"] is True
+    targets = np.load(tmp_path / "targets.npy", allow_pickle=False)
+    assert targets.shape == (21, 1000, 2)
+    rel = meta["validation"]["relative_error"]
+    # the KDE targets are noisy (leave-one-out, 1000 particles): the smooth fit must beat
+    # predicting zero (relative error 1) by a wide margin on held-out points
+    assert rel < 0.5, rel
+    h = meta["history"]
+    assert h[0]["epoch"] == 0 and h[-1]["epoch"] == 400 and h[-1]["val"] < 0.5 * h[0]["val"]
+    # the loaded controller reproduces the network's fitted score (t = T - tau) minus grad_c log p_n = 0
+    ctrl = load_controller(tmp_path, meta, p, sysm, forward)
+    x = torch.as_tensor(forward.particles[5, :200], dtype=torch.float64)
+    u = ctrl(p.horizon - forward.times[5], x)
+    assert u.shape == (200, 2) and u.dtype == torch.float64
+    err = float((u - torch.as_tensor(targets[5, :200])).norm() / torch.as_tensor(targets[5, :200]).norm())
+    assert err < 0.6, err
+
+
+def test_kl_loss_decreases(forward, tmp_path):
+    for loss in ("kl", "energy"):
+        p = _problem(algorithm="kl", loss=loss, epochs=40, hidden=(32, 32), particles=200, lr=5e-3,
+                     loss_snapshots=4)
+        meta = run_train(p, compile_system(p), forward, tmp_path / loss)
+        h = meta["history"]
+        assert h[-1]["val"] < 0.6 * h[0]["val"], (loss, h[0], h[-1])
+        assert meta["validation"]["ratio"] < 0.6
+
+
+def test_gramian_controller_is_the_closed_form_score(tmp_path):
+    # 2-D: A = diag(a), B = diag(b), target N(m0, s0 I): p^f_t = N(e^{-a t} m0, e^{-2at} s0 + b^2 (1 - e^{-2at}) / a)
+    a, b, m0, s0, T = np.array([0.5, -0.3]), np.array([1.0, 2.0]), np.array([1.0, -2.0]), 0.2, 1.5
+    one, zero = sympy.Integer(1), sympy.Integer(0)
+    p = replace(_problem(algorithm="gramian", bounded=False, horizon=T),
+                dynamics=Dynamics(drift=(zero, zero), inputs=((one, zero), (zero, one)),
+                                  A=tuple(tuple(r) for r in np.diag(a).tolist()),
+                                  B=tuple(tuple(r) for r in np.diag(b).tolist())))
+    law = LTIForwardLaw(np.diag(a), np.diag(b), [1.0], [m0], [s0 * np.eye(2)])
+    fwd = FakeForward(np.array([0.0, T]), np.zeros((2, 10, 2), np.float32), process="lti", law=law)
+    meta = run_train(p, compile_system(p), fwd, tmp_path)
+    ctrl = load_controller(tmp_path, meta, p, compile_system(p), fwd)
+    x = torch.randn(50, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    for t in (0.0, 0.7, 1.4):
+        tau = T - t
+        mean = np.exp(-a * tau) * m0
+        var = np.exp(-2 * a * tau) * s0 + b ** 2 * (1 - np.exp(-2 * a * tau)) / a
+        hand = b * (-(x.numpy() - mean) / var)  # B^T grad log p^f_tau
+        assert np.allclose(ctrl(t, x).numpy(), hand, atol=1e-10)
+
+
+@pytest.mark.parametrize("algorithm", ["score", "kl", "kde"])
+def test_controller_beats_no_control_on_the_2d_integrator(forward, tmp_path, algorithm):
+    settings = {"score": dict(epochs=400, hidden=(64, 64), batch_size=1024, lr=3e-3),
+                "kl": dict(epochs=60, hidden=(32, 32), particles=300, lr=5e-3, loss="energy"),
+                "kde": dict()}[algorithm]
+    p = _problem(algorithm=algorithm, **settings)
+    sysm = compile_system(p)
+    meta = run_train(p, sysm, forward, tmp_path)
+    ctrl = load_controller(tmp_path, meta, p, sysm, forward)
+    x0 = _uniform_start()
+    free = _distance_to_target(_rollout(None, sysm, x0))
+    ctl = _distance_to_target(_rollout(ctrl, sysm, x0))
+    assert ctl < 0.25 * free, (algorithm, ctl, free)
+
+
+def test_gramian_beats_no_control_on_the_unbounded_integrator(tmp_path):
+    p = _problem(algorithm="auto", lti=True, bounded=False)
+    law = LTIForwardLaw(np.zeros((2, 2)), np.eye(2), [1.0], [np.zeros(2)], [TARGET_VAR * np.eye(2)])
+    fwd = FakeForward(np.array([0.0, 2.0]), np.zeros((2, 10, 2), np.float32), process="lti", law=law)
+    sysm = compile_system(p)
+    meta = run_train(p, sysm, fwd, tmp_path)
+    assert meta["algorithm"] == "gramian"
+    ctrl = load_controller(tmp_path, meta, p, sysm, fwd)
+    x0 = law.sample(2.0, 1000, torch.Generator().manual_seed(1))
+    free = _distance_to_target(_rollout(None, sysm, x0, bounded=False))
+    ctl = _distance_to_target(_rollout(lambda t, x: ctrl(min(t, 1.99), x), sysm, x0, bounded=False))
+    assert ctl < 0.1 * free, (ctl, free)
+
+
+def test_interrupt_keeps_the_best_model_and_resume_continues(forward, tmp_path, monkeypatch):
+    p = _problem(epochs=100, hidden=(16,), batch_size=256)
+    sysm = compile_system(p)
+    real = train_mod._lr_at
+
+    def interrupt_at_60(opts, epoch):
+        if epoch == 60:
+            raise KeyboardInterrupt
+        return real(opts, epoch)
+
+    monkeypatch.setattr(train_mod, "_lr_at", interrupt_at_60)
+    meta = run_train(p, sysm, forward, tmp_path / "a")
+    assert meta["complete"] is False and meta["epochs_run"] == 60
+    load_controller(tmp_path / "a", meta, p, sysm, forward)  # the best model so far is usable
+    state = torch.load(tmp_path / "a" / "weights.pt", weights_only=True)
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+
+    monkeypatch.setattr(train_mod, "_lr_at", real)
+    meta2 = run_train(p, sysm, forward, tmp_path / "b", resume=tmp_path / "a")
+    assert meta2["complete"] is True and meta2["epochs_run"] == 100
+    epochs = [h["epoch"] for h in meta2["history"]]
+    assert epochs == sorted(epochs) and epochs[0] == 0 and epochs[-1] == 100
+    assert (tmp_path / "b" / "targets.npy").exists()
+
+
+def test_training_put_back_is_differentiable_and_lands_in_the_free_set():
+    from diffplan.geometry import Geometry
+    from diffplan.problem import BallObstacle, BoxObstacle
+    from diffplan.train import _reflector
+
+    p = replace(_problem(), obstacles=(BallObstacle(dims=(0, 1), center=(-1.0, -1.0), radius=0.5),
+                                       BoxObstacle(dims=(0, 1), lower=(0.5, 0.5), upper=(1.0, 1.5))))
+    geo = Geometry.from_problem(p)
+    g = torch.Generator().manual_seed(4)
+    x_prev = 4 * torch.rand(4000, 2, generator=g, dtype=torch.float64) - 2
+    x_prev = x_prev[geo.contains(x_prev)]
+    step = (0.2 * torch.randn(x_prev.shape, generator=g, dtype=torch.float64)).requires_grad_(True)
+    x = _reflector(p)(x_prev, x_prev + step)
+    assert bool(geo.contains(x.detach()).all())
+    stayed = geo.contains(x_prev + step.detach())
+    assert torch.allclose(x.detach()[stayed], (x_prev + step.detach())[stayed], rtol=0, atol=1e-12)  # untouched
+    (grad,) = torch.autograd.grad(x.square().sum(), step)
+    assert bool(torch.isfinite(grad).all()) and float(grad.abs().sum()) > 0
+
+
+def test_rollout_stepper_is_the_network():
+    from diffplan.nets import MLP, NetConfig
+
+    for per in ((), ((1, 6.0),)):
+        cfg = NetConfig(d=3, out=2, hidden=(16, 8), activation="silu", time_features=5, time_scale=2.0,
+                        center=(0.5, 0.0, -1.0), scale=(2.0, 3.0, 1.5), periodic=per)
+        net = MLP(cfg, seed=1).double()
+        x = torch.randn(7, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        ts = torch.linspace(0, 2, 4, dtype=torch.float64)
+        f = net.stepper(ts)
+        for k in range(4):
+            assert torch.allclose(f(k, x), net(float(ts[k]), x), atol=1e-12)
+        assert torch.equal(MLP(cfg, seed=1)(0.3, x.float()), MLP(cfg, seed=1)(0.3, x.float()))  # seeded
