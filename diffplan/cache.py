@@ -60,7 +60,8 @@ class Artifact:
 
 class Cache:
     def __init__(self, root: Path | str | None = None):
-        self.root = Path(root) if root is not None else default_root()
+        # absolute, so printed artifact paths work from anywhere in a pipeline
+        self.root = (Path(root) if root is not None else default_root()).absolute()
 
     # ---- lookup ---------------------------------------------------------------
     def entry_dir(self, stage: str, key: str) -> Path:

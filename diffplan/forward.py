@@ -45,12 +45,12 @@ MAX_DIRAC_COMPONENTS = 4096  # a samples target becomes an exact Dirac mixture u
 
 def resolve_process(problem: Problem) -> str:
     """forward.process, else from train.algorithm: kl -> isotropic; score, kde -> system;
-    gramian -> lti; auto -> lti for an LTI system, system otherwise."""
+    gramian -> lti; auto -> lti for an LTI system on R^d, system otherwise."""
     if problem.forward.process != "auto":
         return problem.forward.process
     alg = problem.train.algorithm
     if alg == "auto":
-        return "lti" if problem.dynamics.is_lti else "system"
+        return "lti" if problem.closed_form else "system"
     if alg == "gramian" and not problem.dynamics.is_lti:
         raise StageError("train.algorithm: gramian needs an LTI system (dynamics {A, B} or linear "
                          "expressions); try train.algorithm: score")
@@ -79,6 +79,57 @@ class ForwardSDE:
         self._exprs = [sympy.expand(e) if e.is_polynomial(*w, dt, c) else e for e in inc]
         self._fn = sympy.lambdify([*self.states, *w, dt, c], self._exprs, modules=[_torch_ns()])
         self.d, self.m = d, m
+        self._build_step()
+
+    def _build_step(self) -> None:
+        """A plan for `step_t`: per state j, its drift and noise coefficients (None: zero,
+        ("const", value) or ("var", k): the k-th output of one lambdified (cse) function)."""
+        exprs: list = []
+
+        def slot(e):
+            e = sympy.sympify(e)
+            if e == 0:
+                return None
+            if not e.free_symbols:
+                return ("const", float(e))
+            exprs.append(e.evalf())
+            return ("var", len(exprs) - 1)
+
+        plan = []
+        for j in range(self.d):
+            b = slot(self.drift[j])
+            gs = [(i, slot(self.diffusion[j, i])) for i in range(self.m)]
+            plan.append((b, [(i, s) for i, s in gs if s is not None]))
+        self._plan = plan
+        self._coef_fn = (sympy.lambdify(list(self.states), exprs, modules=[_torch_ns()], cse=True)
+                         if exprs else None)
+
+    def step_t(self, X: torch.Tensor, W: torch.Tensor, dt: float, out: torch.Tensor) -> torch.Tensor:
+        """x + b(x) dt + sqrt(2 dt) G(x) w for column-major X (d, B), W (m, B), into out (d, B).
+
+        One fused kernel per nonzero term (add / addcmul into the output row)."""
+        rows, wr = X.unbind(0), W.unbind(0)
+        vals = self._coef_fn(*rows) if self._coef_fn is not None else ()
+        c = math.sqrt(2 * dt)
+        for j, (b, gs) in enumerate(self._plan):
+            o, src = out[j], rows[j]
+            if b is not None:
+                v = b[1] if b[0] == "const" else vals[b[1]]
+                if isinstance(v, torch.Tensor):
+                    torch.add(src, v, alpha=dt, out=o)
+                else:
+                    torch.add(src, float(v) * dt, out=o)
+                src = o
+            for i, s in gs:
+                v = s[1] if s[0] == "const" else vals[s[1]]
+                if isinstance(v, torch.Tensor):
+                    torch.addcmul(src, v, wr[i], value=c, out=o)
+                else:
+                    torch.add(src, wr[i], alpha=c * float(v), out=o)
+                src = o
+            if src is not o:
+                o.copy_(src)
+        return out
 
     def increment(self, x: torch.Tensor, w: torch.Tensor, dt: float, out: torch.Tensor | None = None) -> torch.Tensor:
         """b(x) dt + sqrt(2 dt) G(x) w for standard normal w (B, m): (B, d)."""
@@ -86,6 +137,26 @@ class ForwardSDE:
         out = torch.empty_like(x) if out is None else out
         for j, v in enumerate(vals):
             out[:, j] = v
+        return out
+
+
+class _Conormal:
+    """G(x) for the conormal reflection: G(x (B, d)) -> (B, d, m), and columns(p (d, r)) -> (d, m, r)."""
+
+    def __init__(self, system, states):
+        self._inputs = system.inputs
+        G = system.G
+        self.d, self.m = G.shape
+        flat = [sympy.sympify(G[j, i]).evalf() for j in range(self.d) for i in range(self.m)]
+        self._fn = sympy.lambdify(list(states), flat, modules=[_torch_ns()])
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self._inputs(x)
+
+    def columns(self, p: torch.Tensor) -> torch.Tensor:
+        out = torch.empty(self.d, self.m, p.shape[1], dtype=p.dtype, device=p.device)
+        for k, v in enumerate(self._fn(*p.unbind(0))):
+            out[k // self.m, k % self.m] = v  # tensors and python numbers both broadcast
         return out
 
 
@@ -135,7 +206,7 @@ def forward_sde(problem: Problem, system, process: str | None = None, *, correct
                 f"v_i = div g_i + Y_i log p_n (Ito form of the Stratonovich SDE), {refl}{per}"
                 f"p_n = {problem.noise.kind}; Euler-Maruyama")
         return ForwardSDE(process, x, drift, system.G, text,
-                          system.inputs if conormal else None)
+                          _Conormal(system, x) if conormal else None)
     if process == "lti":
         A, B = np.array(problem.dynamics.A, dtype=float), np.array(problem.dynamics.B, dtype=float)
         drift = -sympy.Matrix(A.tolist()) * sympy.Matrix(x)
@@ -151,10 +222,54 @@ def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator
     """Euler-Maruyama for `steps` steps from x0 (modified in place), batch rows at a time.
 
     boundary(x_prev, x_new) -> (x, hit) handles the boundary (default geometry.reflect);
-    on_step(k, x) is called after each step k = 1..steps. Returns (x, obstacle hits).
+    on_step(k, x) is called after each step k = 1..steps with the current state (N, d)
+    (a view, valid during the call). Returns (x, obstacle hits).
+
+    Without a custom boundary the state is kept column-major, (d, N), one contiguous
+    row per coordinate (`ForwardSDE.step_t`, `Geometry.reflect_t`), and copied back
+    into x0 at the end. The noise of a batch of nb rows is one `normal_` of (nb, m),
+    as in the row-major path (the same seed, the same draws), transposed once.
     """
-    if boundary is None and geometry is not None and (geometry.has_boundary or geometry.periodic):
-        boundary = lambda a, b: geometry.reflect(a, b, inplace=True, conormal=sde.conormal)  # noqa: E731
+    if boundary is not None:
+        return _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step)
+    reflect = geometry is not None and (geometry.has_boundary or geometry.periodic)
+    n, d, m = x0.shape[0], sde.d, sde.m
+    batch = min(batch or n, n) if n else 1
+    X = x0.T.contiguous()  # (d, N)
+    # one batch: the new state goes into a second full buffer and the two swap roles;
+    # several: into a (d, batch) buffer, copied back batch by batch (memory bound)
+    swap = batch >= n
+    Y = torch.empty_like(X) if swap else torch.empty(d, batch, dtype=X.dtype, device=X.device)
+    wbuf = torch.empty(m * batch, dtype=X.dtype, device=X.device)
+    wtbuf = torch.empty(m * batch, dtype=X.dtype, device=X.device)
+    hits = torch.zeros((), dtype=torch.long, device=X.device)
+    for k in range(1, steps + 1):
+        for s in range(0, n, batch):
+            Xs = X[:, s:s + batch]
+            nb = Xs.shape[1]
+            Ys = Y[:, :nb]
+            # drawn (nb, m) like the row-major path, so that a seed gives the same noise either way
+            w = wbuf[:m * nb].view(nb, m).normal_(generator=generator)
+            W = wtbuf[:m * nb].view(m, nb)
+            W.copy_(w.T)
+            sde.step_t(Xs, W, dt, Ys)
+            if reflect:
+                R, hit = geometry.reflect_t(Xs, Ys, conormal=sde.conormal)
+                if R is not Ys:
+                    Ys.copy_(R)
+                hits += hit.sum()
+            if not swap:
+                Xs.copy_(Ys)
+        if swap:
+            X, Y = Y, X
+        if on_step is not None:
+            on_step(k, X.T)
+    x0.copy_(X.T)
+    return x0, int(hits)
+
+
+def _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step):
+    """simulate with a custom boundary(x_prev, x_new) on row-major (B, d) states."""
     n = x0.shape[0]
     batch = batch or n
     x = x0
@@ -167,12 +282,9 @@ def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator
             nb = xs.shape[0]
             ws = w[:nb].normal_(generator=generator)
             step = sde.increment(xs, ws, dt, out=inc[:nb])
-            if boundary is None:
-                xs.add_(step)
-            else:
-                new, hit = boundary(xs, step.add_(xs))
-                xs.copy_(new)
-                hits += hit.sum()
+            new, hit = boundary(xs, step.add_(xs))
+            xs.copy_(new)
+            hits += hit.sum()
         if on_step is not None:
             on_step(k, x)
     return x, int(hits)

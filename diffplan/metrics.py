@@ -342,8 +342,8 @@ def compare_to_target(problem, terminal: Any, start: Any, target: Any, *, plot_d
 
     Keys: for each distance D in `DISTANCES`: D, D_start and its ratio (e.g.
     energy_distance, energy_distance_start, energy_ratio); the three distances
-    energy_distance, sliced_w2, kl again on the plot coordinates with a `_plot`
-    suffix (energy_ratio_plot, ...); the target-set fractions (in_target,
+    distances again on the plot coordinates with a `_plot` suffix
+    (energy_ratio_plot, cov_error_plot, ...); the target-set fractions (in_target,
     in_target_start, dirac_*); in_obstacle_final, outside_domain_final.
     """
     terminal, start, target = _as_np(terminal), _as_np(start), _as_np(target)
@@ -357,14 +357,12 @@ def compare_to_target(problem, terminal: Any, start: Any, target: Any, *, plot_d
         out[ratio_name] = ratio(end[name], base[name])
     dims = list(plot_dims)
     pp = restrict_periodic(periodic, dims)
-    for name in ("energy_distance", "sliced_w2", "kl"):
-        fn = {"energy_distance": lambda a, b: energy_distance(a, b, periodic=pp),
-              "sliced_w2": lambda a, b: sliced_w2(a, b, seed=seed, periodic=pp),
-              "kl": lambda a, b: kde_kl_estimate(a, b, periodic=pp, bandwidth=bandwidth)}[name]
-        v, b = fn(terminal[:, dims], target[:, dims]), fn(start[:, dims], target[:, dims])
-        out[f"{name}_plot"] = v
-        out[f"{name}_start_plot"] = b
-        out[f"{DISTANCES[name]}_plot"] = ratio(v, b)
+    end = distribution_metrics(terminal[:, dims], target[:, dims], periodic=pp, seed=seed, bandwidth=bandwidth)
+    base = distribution_metrics(start[:, dims], target[:, dims], periodic=pp, seed=seed, bandwidth=bandwidth)
+    for name, ratio_name in DISTANCES.items():
+        out[f"{name}_plot"] = end[name]
+        out[f"{name}_start_plot"] = base[name]
+        out[f"{ratio_name}_plot"] = ratio(end[name], base[name])
     for key, value in target_set_metrics(problem, terminal, dirac_radius=dirac_radius).items():
         out[key] = value
     for key, value in target_set_metrics(problem, start, dirac_radius=dirac_radius).items():

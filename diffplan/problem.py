@@ -183,6 +183,14 @@ class Problem:
     def m(self) -> int:
         return len(self.controls)
 
+    @property
+    def closed_form(self) -> bool:
+        """The LTI closed form applies: linear dynamics on R^d with no obstacles.
+
+        (Reflection at a boundary breaks the Gaussian-mixture forward law.)
+        """
+        return self.dynamics.is_lti and not self.domain.bounded and not self.obstacles
+
     def state_index(self, name: str) -> int:
         return self.states.index(name)
 

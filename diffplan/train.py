@@ -50,10 +50,10 @@ FORMAT = 1
 
 # ------------------------------------------------------------------ resolution
 def resolve_algorithm(problem) -> str:
-    """The train.algorithm option, with auto -> gramian for LTI problems, else score."""
+    """The train.algorithm option, with auto -> gramian for LTI problems on R^d, else score."""
     algo = problem.train.algorithm
     if algo == "auto":
-        return "gramian" if problem.dynamics.is_lti else "score"
+        return "gramian" if problem.closed_form else "score"
     return algo
 
 
@@ -165,13 +165,24 @@ class PolicyNetController(Controller):
 
 
 class GramianController(Controller):
-    """LTI: pi(t, x) = B^T grad log p^f_{T-t}(x), the exact closed-form score (method.md, LTI)."""
+    """LTI: pi(t, x) = B^T grad log p^f_{T-t}(x), the exact closed-form score (method.md, LTI).
+
+    The law memoises its per-time pieces (e^{-A tau}, Sigma_tau, precisions) by tau = T - t;
+    `prepare(times)` computes them for a whole rollout grid in one batch beforehand (the
+    rollout stage calls it with every time its integrator will ask for). Either way each
+    call reuses them: the values are those of the uncached closed form.
+    """
 
     algorithm = "gramian"
 
     def __init__(self, law, B: np.ndarray, horizon: float):
         self.law, self.horizon = law, float(horizon)
         self.B = torch.as_tensor(np.asarray(B, dtype=np.float64))
+
+    def prepare(self, times) -> None:
+        """Precompute the law's pieces at tau = T - t for every controlled time t in `times`."""
+        taus = [self.horizon - float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1)]
+        self.law.precompute([tau for tau in taus if tau > 0])  # tau <= 0 raises when evaluated
 
     def evaluate(self, t, x):
         try:

@@ -110,7 +110,9 @@ def forward():
 def test_resolve_algorithm_and_registry():
     assert set(ALGORITHMS) == {"score", "kl", "gramian", "kde"}
     assert resolve_algorithm(_problem(algorithm="auto")) == "score"
-    assert resolve_algorithm(_problem(algorithm="auto", lti=True)) == "gramian"
+    assert resolve_algorithm(_problem(algorithm="auto", lti=True, bounded=False)) == "gramian"
+    # on a box the reflected forward law is not the closed form: auto falls back to score
+    assert resolve_algorithm(_problem(algorithm="auto", lti=True)) == "score"
     assert resolve_algorithm(_problem(algorithm="kl", lti=True)) == "kl"
 
 
