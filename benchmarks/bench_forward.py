@@ -1,11 +1,13 @@
 """Forward-stage throughput (particle-steps per second) and the peak memory of a large run.
 
     python benchmarks/bench_forward.py                      # 1e4, 1e5 particles; memory run at 1e6 x 5-D
-    python benchmarks/bench_forward.py --sizes 1e4 1e5 1e6 --steps 20 --threads 2
+    python benchmarks/bench_forward.py --sizes 1e4 1e5 1e6 --steps 20 --threads 2 --reps 5
+    python benchmarks/bench_forward.py --cases "5-D system" --memory-particles 0
 
 Throughput is measured in the stationary regime (particles drawn from p_n, so
 boundary reflections happen at their long-run rate), float32, after one warm-up
-step. The memory figure is the peak RSS of a child process running the whole
+step; each case is timed `--reps` times and the best and the median are
+printed (the machine may be shared: compare figures from the same run). The memory figure is the peak RSS of a child process running the whole
 stage (run_forward: sampling, simulation, 50 snapshots written through a
 memmap) for 10^6 particles of the 5-D system.
 """
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -31,7 +34,9 @@ CASES = [  # (label, problem file, overrides)
 ]
 
 
-def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batch: int) -> tuple[str, float]:
+def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batch: int,
+               reps: int = 1) -> tuple[str, float, float]:
+    """(process, best, median) particle-steps per second over `reps` timed runs."""
     import torch
 
     from diffplan.distributions import noise_distribution
@@ -46,9 +51,12 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
     gen = torch.Generator().manual_seed(0)
     x = noise_distribution(p, geo).sample(n, gen, dtype=torch.float32)
     simulate(sde, x, 1, p.dt, gen, geometry=geo, batch=batch)  # warm-up
-    tic = time.perf_counter()
-    simulate(sde, x, steps, p.dt, gen, geometry=geo, batch=batch)
-    return resolve_process(p), n * steps / (time.perf_counter() - tic)
+    rates = []
+    for _ in range(reps):
+        tic = time.perf_counter()
+        simulate(sde, x, steps, p.dt, gen, geometry=geo, batch=batch)
+        rates.append(n * steps / (time.perf_counter() - tic))
+    return resolve_process(p), max(rates), statistics.median(rates)
 
 
 MEMORY_CHILD = """
@@ -72,6 +80,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--batch", type=int, default=200_000)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--reps", type=int, default=3, help="timed runs per case (best and median reported)")
+    ap.add_argument("--cases", nargs="+", default=None, help="labels of the cases to run (default all)")
     ap.add_argument("--memory-particles", type=float, default=1e6, help="0 skips the memory run")
     args = ap.parse_args()
 
@@ -80,11 +90,13 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float32, {args.steps} steps")
-    print(f"{'case':<16} {'process':<10} {'particles':>10} {'particle-steps/s':>17}")
+    print(f"{'case':<16} {'process':<10} {'particles':>10} {'best/s':>10} {'median/s':>10}  (particle-steps, {args.reps} runs)")
     for label, file, ov in CASES:
+        if args.cases and label not in args.cases:
+            continue
         for n in args.sizes:
-            process, rate = throughput(file, ov, int(n), args.steps, args.batch)
-            print(f"{label:<16} {process:<10} {int(n):>10} {rate:>17.3g}", flush=True)
+            process, best, med = throughput(file, ov, int(n), args.steps, args.batch, args.reps)
+            print(f"{label:<16} {process:<10} {int(n):>10} {best:>10.3g} {med:>10.3g}", flush=True)
 
     if args.memory_particles:
         n = int(args.memory_particles)

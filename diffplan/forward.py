@@ -105,7 +105,7 @@ class ForwardSDE:
                          if exprs else None)
 
     def step_t(self, X: torch.Tensor, W: torch.Tensor, dt: float, out: torch.Tensor) -> torch.Tensor:
-        """x + b(x) dt + sqrt(2 dt) G(x) w for column-major X (d, B), W (m, B), into out (d, B).
+        """x + b(x) dt + sqrt(2 dt) G(x) w for column-major X (d, B), W (m, B) (rows may be strided), into out (d, B).
 
         One fused kernel per nonzero term (add / addcmul into the output row)."""
         rows, wr = X.unbind(0), W.unbind(0)
@@ -228,7 +228,7 @@ def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator
     Without a custom boundary the state is kept column-major, (d, N), one contiguous
     row per coordinate (`ForwardSDE.step_t`, `Geometry.reflect_t`), and copied back
     into x0 at the end. The noise of a batch of nb rows is one `normal_` of (nb, m),
-    as in the row-major path (the same seed, the same draws), transposed once.
+    as in the row-major path (the same seed, the same draws).
     """
     if boundary is not None:
         return _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step)
@@ -241,18 +241,16 @@ def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator
     swap = batch >= n
     Y = torch.empty_like(X) if swap else torch.empty(d, batch, dtype=X.dtype, device=X.device)
     wbuf = torch.empty(m * batch, dtype=X.dtype, device=X.device)
-    wtbuf = torch.empty(m * batch, dtype=X.dtype, device=X.device)
     hits = torch.zeros((), dtype=torch.long, device=X.device)
     for k in range(1, steps + 1):
         for s in range(0, n, batch):
             Xs = X[:, s:s + batch]
             nb = Xs.shape[1]
             Ys = Y[:, :nb]
-            # drawn (nb, m) like the row-major path, so that a seed gives the same noise either way
+            # drawn (nb, m) like the row-major path, so that a seed gives the same noise either
+            # way; its columns are read strided (cheaper than a transposing copy)
             w = wbuf[:m * nb].view(nb, m).normal_(generator=generator)
-            W = wtbuf[:m * nb].view(m, nb)
-            W.copy_(w.T)
-            sde.step_t(Xs, W, dt, Ys)
+            sde.step_t(Xs, w.T, dt, Ys)
             if reflect:
                 R, hit = geometry.reflect_t(Xs, Ys, conormal=sde.conormal)
                 if R is not Ys:

@@ -194,52 +194,392 @@ class Geometry:
         return y
 
     # ---- reflection --------------------------------------------------------------
-    def _near_obstacle(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        """(B,) steps that may meet an obstacle, straight or after mirroring at faces.
+    # The step is handled column-major: states (d, n), one contiguous row per
+    # coordinate, so that the full-size tests are contiguous kernels and the few
+    # rows that need work are gathered once (index_select along dim 1).
+    def _wall_rows(self, X: torch.Tensor) -> torch.Tensor:
+        """The wall coordinates of X (d, n): a view (nw, n) when they are contiguous."""
+        w = self.walls
+        if w == tuple(range(w[0], w[-1] + 1)):
+            return X[w[0]:w[-1] + 1]
+        return X[list(w)]
 
-        Every point of the (mirrored) path lies within |b - a| of a, so a path that
-        meets an obstacle has a within |b - a| of it: a cheap superset.
+    def _set_wall_rows(self, X: torch.Tensor, V: torch.Tensor) -> None:
+        w = self.walls
+        if w == tuple(range(w[0], w[-1] + 1)):
+            X[w[0]:w[-1] + 1] = V
+        else:
+            X[list(w)] = V
+
+    def _wall_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        w = list(self.walls)
+        return (self._t("lo_wc", self.lower[w].reshape(-1, 1), like),
+                self._t("hi_wc", self.upper[w].reshape(-1, 1), like))
+
+    def _out_of_box_t(self, X: torch.Tensor) -> torch.Tensor:
+        """(n,) True where a wall coordinate of X (d, n) may be outside [lower, upper].
+
+        A superset (|x - mid| > half (1 - 1e-5), row by row with scalar bounds, NaN
+        included): the rows it adds are inside, and the exact passes leave them as they are.
         """
-        near = torch.zeros(a.shape[0], dtype=torch.bool, device=a.device)
-        step = (b - a).norm(dim=1)
+        m = None
+        for j in self.walls:
+            mid = 0.5 * (float(self.lower[j]) + float(self.upper[j]))
+            half = 0.5 * (float(self.upper[j]) - float(self.lower[j]))
+            u = (X[j] - mid).abs_()
+            o = ~(u <= half * (1 - 1e-5))
+            m = o if m is None else m.logical_or_(o)
+        return m
+
+    def _wrap_t(self, X: torch.Tensor) -> None:
+        """Periodic rows of X (d, n) into [lower, upper), in place."""
+        for j in self.periodic:
+            lo, hi, p = float(self.lower[j]), float(self.upper[j]), float(self.period[j])
+            col = X[j]
+            mn, mx = torch.aminmax(col)
+            if mn >= lo and mx < hi:
+                continue
+            if mn >= lo - p and mx < hi + p:  # the usual case: less than a period outside
+                col.copy_(torch.where(col < lo, col + p, torch.where(col >= hi, col - p, col)))
+            else:
+                col.copy_(torch.remainder(col - lo, p).add_(lo))
+            col.copy_(torch.where(col >= hi, col - p, col))  # float rounding
+            col.copy_(torch.where(col < lo, torch.full_like(col, lo), col))
+
+    def _near_obstacle_t(self, A: torch.Tensor, B: torch.Tensor, walls_out: torch.Tensor | None) -> torch.Tensor:
+        """(n,) steps A -> B ((d, n) each) that may meet an obstacle.
+
+        A straight step meets a ball only if the segment comes within its radius:
+        for balls over non-periodic coordinates this is tested exactly (with a
+        margin). A step that also crosses a box face (walls_out) is mirrored there,
+        and every point of the mirrored path lies within |B - A| of A: for those
+        rows, and for box obstacles and periodic images, the cheap superset
+        |A - obstacle| < |B - A| is used.
+        """
+        n = A.shape[1]
+        near = torch.zeros(n, dtype=torch.bool, device=A.device)
+        cache: dict = {}
+
+        def delta(j):  # row j of B - A
+            if j not in cache:
+                cache[j] = B[j] - A[j]
+            return cache[j]
+
+        def step():  # |B - A| (n,), from rows (a norm over dim 0 is slow)
+            if "step" not in cache:
+                s2 = torch.zeros(n, dtype=A.dtype, device=A.device)
+                for j in range(self.d):
+                    s2.addcmul_(delta(j), delta(j))
+                cache["step"] = s2.sqrt_()
+            return cache["step"]
+
         for k, ob in enumerate(self.obstacles):
-            As = a[:, list(ob.dims)]
+            dims = list(ob.dims)
+            periodic = any(j in self.periodic for j in dims)
+            if isinstance(ob, BallObstacle) and not periodic:
+                # closest point of the segment to the centre: t = clamp(-(f . D) / |D|^2, 0, 1)
+                f = [A[j] - float(c) for j, c in zip(dims, ob.center)]
+                if ("qa", tuple(dims)) not in cache:
+                    qa = torch.zeros(n, dtype=A.dtype, device=A.device)
+                    for j in dims:
+                        qa.addcmul_(delta(j), delta(j))
+                    cache[("qa", tuple(dims))] = qa.clamp_min_(1e-30)
+                qa = cache[("qa", tuple(dims))]
+                qb = torch.zeros(n, dtype=A.dtype, device=A.device)
+                for fj, j in zip(f, dims):
+                    qb.addcmul_(fj, delta(j))
+                t = qb.div_(qa).neg_().clamp_(0.0, 1.0)
+                dist2 = torch.zeros(n, dtype=A.dtype, device=A.device)
+                f2 = torch.zeros(n, dtype=A.dtype, device=A.device) if walls_out is not None else None
+                for fj, j in zip(f, dims):
+                    if f2 is not None:
+                        f2.addcmul_(fj, fj)
+                    e = fj.addcmul_(t, delta(j))
+                    dist2.addcmul_(e, e)
+                r = ob.radius * (1 + 1e-4) + 1e-6  # rounding margin: a superset
+                near |= dist2 < r * r
+                if walls_out is not None:
+                    near |= walls_out & (f2.sqrt_() < ob.radius + step())
+                continue
+            As = A[dims]
+            Ar = As.T
+            st = step()
             if isinstance(ob, BallObstacle):
-                c = np.asarray(ob.center, dtype=float)
-                rel = As - self._t(f"c{k}", c, a)
-                shift = self._image_shift(ob.dims, As, c)
+                cn = np.asarray(ob.center, dtype=float)
+                rel = Ar - self._t(f"c{k}", cn, A)
+                shift = self._image_shift(ob.dims, Ar, cn)
                 if shift is not None:
                     rel = rel - shift
-                near |= rel.norm(dim=1) < ob.radius + step
+                near |= (rel * rel).sum(1).sqrt_() < ob.radius + st
             else:
                 lo, hi = np.asarray(ob.lower, dtype=float), np.asarray(ob.upper, dtype=float)
-                shift = self._image_shift(ob.dims, As, (lo + hi) / 2)
+                shift = self._image_shift(ob.dims, Ar, (lo + hi) / 2)
                 if shift is not None:
-                    As = As - shift
-                s = step.unsqueeze(1)
-                near |= ((As > self._t(f"lo{k}", lo, a) - s) & (As < self._t(f"hi{k}", hi, a) + s)).all(1)
+                    Ar = Ar - shift
+                s = st.unsqueeze(1)
+                near |= ((Ar > self._t(f"lo{k}", lo, A) - s) & (Ar < self._t(f"hi{k}", hi, A) + s)).all(1)
         return near
 
-    def _fold_walls(self, x: torch.Tensor) -> None:
-        """Mirror every wall coordinate back into [lower, upper], in place.
+    def _fold_walls_t(self, X: torch.Tensor) -> torch.Tensor:
+        """Mirror every wall coordinate of X (d, n) back into [lower, upper]; returns X.
 
         Faces of different coordinates commute, so this is the exact result of the
-        bounces at box faces. One mirror is 2 clamp(x, lo, hi) - x (exactly x inside);
-        a step that overshoots by more than the box width needs another pass.
+        bounces at box faces, row by row (scalar bounds). One mirror is
+        2 clamp(x, lo, hi) - x = lerp(x, clamp(x), 2) (exactly x inside); a step that
+        overshoots by more than the box width needs another pass. In place unless
+        autograd records X (then a new tensor).
         """
-        w = list(self.walls)
-        contiguous = w == list(range(w[0], w[-1] + 1))
-        cols = slice(w[0], w[-1] + 1) if contiguous else w
-        xs = x[:, cols]
-        lo, hi = self._t("lo_w", self.lower[w], x), self._t("hi_w", self.upper[w], x)
-        for _ in range(MAX_BOUNCES):
-            xs = torch.clamp(xs, lo, hi).mul_(2).sub_(xs)
-            mn, mx = torch.aminmax(xs, dim=0)
-            if bool(((mn >= lo) & (mx <= hi)).all()):
-                break
-        else:  # only a step longer than MAX_BOUNCES box widths gets here
-            xs = torch.clamp(xs, lo, hi)
-        x[:, cols] = xs
+        grad = X.requires_grad
+        rows = list(X.unbind(0)) if grad else None  # out of place for autograd
+        for j in self.walls:
+            lo, hi = float(self.lower[j]), float(self.upper[j])
+            x = X[j]
+            for _ in range(MAX_BOUNCES):
+                c = torch.clamp(x, lo, hi)
+                if grad:
+                    x = torch.lerp(x, c, 2.0)
+                else:
+                    torch.lerp(x, c, 2.0, out=x)
+                mn, mx = torch.aminmax(x)
+                if mn >= lo and mx <= hi:
+                    break
+            else:  # only a step longer than MAX_BOUNCES box widths gets here
+                x = torch.clamp(x, lo, hi)
+            if grad:
+                rows[j] = x
+            elif x.data_ptr() != X[j].data_ptr():
+                X[j] = x
+        return torch.stack(rows) if grad else X
+
+    def reflect(self, x_prev: torch.Tensor, x_new: torch.Tensor, *, inplace: bool = False,
+                max_bounces: int = MAX_BOUNCES, conormal=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mirror the steps x_prev -> x_new back across each surface they cross; wrap.
+
+        Returns (x, hit): x free (B, d); hit (B,) True where the step entered an obstacle.
+        With inplace=True x_new is overwritten and returned. Steps that come near an
+        obstacle follow the segment surface by surface; the others only meet box
+        faces and are folded back in closed form. conormal(p) -> G(p) (B, d, m)
+        reflects along G G^T n instead of n (see `_mirror`); the steps that cross a
+        box face then follow the segment face by face (vectorised, `_fold_walls_oblique_t`).
+        """
+        B = x_new.T.clone(memory_format=torch.contiguous_format)
+        X, hit = self.reflect_t(x_prev.T.contiguous(), B, max_bounces=max_bounces, conormal=conormal)
+        if inplace:
+            x_new.copy_(X.T)
+            return x_new, hit
+        return X.T.contiguous(), hit
+
+    def reflect_t(self, A: torch.Tensor, B: torch.Tensor, *, max_bounces: int = MAX_BOUNCES,
+                  conormal=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """`reflect` for column-major states: A, B (d, n) (rows may be strided views).
+
+        B is overwritten (unless autograd records it) and returned with hit (n,).
+        conormal may carry `columns(p (d, r)) -> G (d, m, r)`; else conormal(p.T) is used.
+        """
+        n = B.shape[1]
+        hit = torch.zeros(n, dtype=torch.bool, device=B.device)
+        idx, near, walls_out = None, None, None
+        if self.walls and (conormal is not None or self.obstacles):
+            walls_out = self._out_of_box_t(B)
+        if self.obstacles:
+            near = self._near_obstacle_t(A, B, walls_out)
+            idx = near.nonzero().squeeze(1)
+            if idx.numel():
+                if self._balls_only and not (A.requires_grad or B.requires_grad):
+                    xs, hs = self._bounce_t(A.index_select(1, idx), B.index_select(1, idx), max_bounces, conormal)
+                    xs = xs.T
+                else:
+                    xs, hs = self._bounce(A.index_select(1, idx).T.contiguous(),
+                                          B.index_select(1, idx).T.contiguous(), max_bounces, conormal)
+        if self.walls:
+            if conormal is None:
+                B = self._fold_walls_t(B)
+            else:
+                out = walls_out if near is None else walls_out & ~near
+                jdx = out.nonzero().squeeze(1)
+                if jdx.numel():
+                    res = self._fold_walls_oblique_t(A.index_select(1, jdx), B.index_select(1, jdx), conormal)
+                    B = B.index_copy(1, jdx, res) if B.requires_grad else B.index_copy_(1, jdx, res)
+        if idx is not None and idx.numel():
+            B = B.index_copy(1, idx, xs.T) if (B.requires_grad or xs.requires_grad) else B.index_copy_(1, idx, xs.T)
+            hit[idx] = hs
+        if self.periodic:
+            if B.requires_grad:
+                B = self.wrap(B.T).T
+            else:
+                self._wrap_t(B)
+        return B, hit
+
+    def _fold_walls_oblique_t(self, A0: torch.Tensor, B0: torch.Tensor, conormal) -> torch.Tensor:
+        """Follow steps A0 -> B0 ((d, r), the rows that cross a box face and meet no
+        obstacle), reflecting along the conormal G(p) G(p)^T n at each crossing p.
+
+        Box faces have constant normals n = -+e_k, so gamma / (gamma . n) is column k
+        of M = G G^T divided by M_kk: the step becomes b - 2 (b_k - v) M[:, k] / M_kk
+        (and exactly 2 v - b_k in coordinate k). All rows go through each pass
+        together; only the rows still crossing are carried to the next one. A row
+        still crossing after OBLIQUE_BOUNCES passes, one whose remainder grows
+        (corner ping-pong), or one that lands in an obstacle falls back to A0.
+        """
+        d, r0 = B0.shape
+        wl = list(self.walls)
+        lo, hi = self._wall_bounds(B0)
+        kw0 = self._cache.get(("k_wall", B0.device))
+        if kw0 is None:
+            kw0 = self._cache[("k_wall", B0.device)] = torch.as_tensor(wl, device=B0.device)
+        w_first = wl[0] if tuple(wl) == tuple(range(wl[0], wl[-1] + 1)) else None
+        out = B0.clone()
+        bad = torch.zeros(r0, dtype=torch.bool, device=B0.device)
+        rows = torch.arange(r0, device=B0.device)
+        a, b = A0, B0
+        D = B0 - A0
+        step2 = (D * D).sum(0).mul_(4.0)  # (2 |B0 - A0|)^2
+        for _ in range(OBLIQUE_BOUNCES):
+            # first crossing: a segment leaves a coordinate's [lo, hi] through one face at most
+            aw, bw = self._wall_rows(a), self._wall_rows(b)
+            below, above = bw < lo, bw > hi
+            vw = torch.where(below, lo, hi)
+            sw = torch.where(below | above, ((vw - aw) / (bw - aw)).clamp_min_(0.0), math.inf)  # a on the face: 0
+            s, kw = sw.min(0)
+            crossed = s < math.inf
+            n_cross = int(crossed.sum())
+            if n_cross < rows.numel():
+                done = (~crossed).nonzero().squeeze(1)
+                out.index_copy_(1, rows.index_select(0, done), b.index_select(1, done))
+                if n_cross == 0:
+                    rows = rows[:0]
+                    break
+                sel = crossed.nonzero().squeeze(1)
+                rows, s, kw, step2 = rows[sel], s[sel], kw[sel], step2[sel]
+                a, b, vw = a.index_select(1, sel), b.index_select(1, sel), vw.index_select(1, sel)
+            kw = kw.unsqueeze(0)  # (1, r): which wall
+            v = vw.gather(0, kw)  # (1, r): its face value
+            k = kw + w_first if w_first is not None else kw0[kw]  # (1, r): its coordinate
+            p = torch.addcmul(a, s.unsqueeze(0), b - a)
+            p.scatter_(0, k, v)
+            G = _conormal_t(conormal, p)  # (d, m, r)
+            Gk = G.gather(0, k.unsqueeze(1).expand(1, G.shape[1], -1))  # (1, m, r): row k of G
+            gam = (G * Gk).sum(1)  # (d, r): M[:, k]
+            den = (Gk * Gk).sum(1)  # (1, r): M_kk
+            bk = b.gather(0, k)
+            ok = den > 1e-9  # else a characteristic point: the plain mirror
+            f = torch.where(ok, (bk - v).mul_(2).div_(torch.where(ok, den, 1.0)), 0.0)
+            bn = torch.addcmul(b, f, gam, value=-1.0)
+            bn.scatter_(0, k, torch.lerp(bk, v, 2.0))  # exactly the mirror 2 v - b_k
+            R = bn - p
+            grow = (R * R).sum(0) > step2
+            a, b = p, bn
+            if bool(grow.any()):  # oblique reflections at a corner can ping-pong with a growing remainder
+                bad[rows[grow]] = True
+                keep = (~grow).nonzero().squeeze(1)
+                rows, step2 = rows[keep], step2[keep]
+                a, b = a.index_select(1, keep), b.index_select(1, keep)
+        if rows.numel():  # after OBLIQUE_BOUNCES passes: kept only where it ended in the free set
+            out.index_copy_(1, rows, b)
+        ow = self._wall_rows(out)
+        bad |= ~((ow >= lo) & (ow <= hi)).all(0)  # NaN fails too
+        if self.obstacles:
+            bad |= self.in_obstacle(out.T)
+        if bool(bad.any()):
+            bi = bad.nonzero().squeeze(1)
+            out.index_copy_(1, bi, A0.index_select(1, bi))
+        return out
+
+    @property
+    def _balls_only(self) -> bool:
+        """Every obstacle a ball over non-periodic coordinates (the vectorised `_bounce_t`)."""
+        return all(isinstance(ob, BallObstacle) and not any(j in self.periodic for j in ob.dims)
+                   for ob in self.obstacles)
+
+    def _bounce_t(self, A0: torch.Tensor, B0: torch.Tensor, max_bounces: int, conormal=None):
+        """`_bounce` for column-major rows A0, B0 (d, r) when every obstacle is a ball over
+        non-periodic coordinates: first crossing over the box faces and the spheres, the
+        mirror (or conormal reflection) across the tangent plane there, repeated; the
+        rows still crossing are carried to the next pass. Returns (x (d, r), hit (r,))."""
+        d, r0 = B0.shape
+        dev, dt = B0.device, B0.dtype
+        out = B0.clone()
+        hit = torch.zeros(r0, dtype=torch.bool, device=dev)
+        rows = torch.arange(r0, device=dev)
+        a, b = A0, B0
+        nw = len(self.walls)
+        if nw:
+            wl = list(self.walls)
+            lo, hi = self._wall_bounds(B0)
+            kw0 = self._cache.get(("k_wall", dev))
+            if kw0 is None:
+                kw0 = self._cache[("k_wall", dev)] = torch.as_tensor(wl, device=dev)
+        balls = [(list(ob.dims), [float(c) for c in ob.center], float(ob.radius)) for ob in self.obstacles]
+        for _ in range(max_bounces):
+            cand = []
+            if nw:
+                aw, bw = self._wall_rows(a), self._wall_rows(b)
+                below, above = bw < lo, bw > hi
+                vw = torch.where(below, lo, hi)
+                sw = torch.where(below | above, ((vw - aw) / (bw - aw)).clamp_min_(0.0), math.inf)
+                s_w, kw = sw.min(0)
+                cand.append(s_w)
+            for dims, c, rad in balls:
+                f = [a[j] - cj for j, cj in zip(dims, c)]
+                D = [b[j] - a[j] for j in dims]
+                qa = sum(Dj * Dj for Dj in D)
+                qb = 2 * sum(fj * Dj for fj, Dj in zip(f, D))
+                qc = sum(fj * fj for fj in f) - rad * rad
+                disc = qb * qb - 4 * qa * qc
+                # entering root in the stable form 2 qc / (-qb + sqrt(disc)); needs qb < 0, qc > 0
+                s = 2 * qc / (disc.clamp_min(0).sqrt() - qb)
+                ok = (qb < 0) & (qc > 0) & (disc >= 0) & (s <= 1)
+                cand.append(torch.where(ok, s, math.inf))
+            s, which = torch.stack(cand).min(0)
+            crossed = s < math.inf
+            n_cross = int(crossed.sum())
+            if n_cross < rows.numel():
+                done = (~crossed).nonzero().squeeze(1)
+                out.index_copy_(1, rows.index_select(0, done), b.index_select(1, done))
+                if n_cross == 0:
+                    rows = rows[:0]
+                    break
+                sel = crossed.nonzero().squeeze(1)
+                rows, s, which = rows[sel], s[sel], which[sel]
+                a, b = a.index_select(1, sel), b.index_select(1, sel)
+                if nw:
+                    kw, vw = kw[sel], vw.index_select(1, sel)
+            p = torch.addcmul(a, s.unsqueeze(0), b - a)
+            n = torch.zeros_like(p)  # unit normal at the crossing, into the free set
+            q0 = 0
+            if nw:
+                is_w = which == 0
+                k = kw0[kw].unsqueeze(0)
+                v = vw.gather(0, kw.unsqueeze(0))
+                pk = p.gather(0, k)
+                p.scatter_(0, k, torch.where(is_w.unsqueeze(0), v, pk))
+                sign = torch.where(v == lo[kw].T, 1.0, -1.0).to(dt)  # lower face: +e_k
+                n.scatter_(0, k, torch.where(is_w.unsqueeze(0), sign, 0.0))
+                q0 = 1
+            for q, (dims, c, rad) in enumerate(balls, start=q0):
+                is_b = which == q
+                rel = [p[j] - cj for j, cj in zip(dims, c)]
+                norm = sum(x * x for x in rel).sqrt_().clamp_min_(1e-30)
+                for j, x in zip(dims, rel):
+                    n[j] = torch.where(is_b, x / norm, n[j])
+                hit[rows[is_b]] = True
+            over = ((b - p) * n).sum(0, keepdim=True)  # <= 0: how far b went past the surface
+            if conormal is None:
+                direction = n
+            else:
+                G = _conormal_t(conormal, p)  # (d, m, r)
+                gam = (G * (G * n.unsqueeze(1)).sum(0, keepdim=True)).sum(1)  # G G^T n
+                den = (gam * n).sum(0, keepdim=True)
+                ok = den > 1e-9
+                direction = torch.where(ok, gam / torch.where(ok, den, 1.0), n)
+            a, b = p, torch.addcmul(b, over, direction, value=-2.0)
+        if rows.numel():  # unresolved after max_bounces: fall back
+            out.index_copy_(1, rows, A0.index_select(1, rows))
+        bad = ~self.contains(out.T)
+        if bool(bad.any()):
+            bi = bad.nonzero().squeeze(1)
+            out.index_copy_(1, bi, A0.index_select(1, bi))
+        return out, hit
 
     def _first_crossing(self, a: torch.Tensor, b: torch.Tensor):
         """Segment parameters s in (0, 1] of the first crossing with each surface family.
@@ -268,8 +608,10 @@ class Geometry:
                 qc = (f * f).sum(1) - ob.radius ** 2
                 disc = qb * qb - 4 * qa * qc
                 # entering root in the stable form 2 qc / (-qb + sqrt(disc)); needs qb < 0, qc > 0
-                ok = (qb < 0) & (qc > 0) & (disc >= 0)
-                s = 2 * qc / (-qb + disc.clamp_min(0).sqrt())
+                ok = (qb < 0) & (qc > 0) & (disc > 0)
+                one = torch.ones_like(disc)  # where-guards keep the gradients of unused branches finite
+                den = -qb + torch.where(ok, disc, one).sqrt()
+                s = 2 * qc / torch.where(ok, den, one)
                 cols.append(torch.where(ok & (s <= 1), s, inf))
                 extra.append(shift)
             else:
@@ -287,89 +629,6 @@ class Geometry:
                 cols.append(torch.where(ok, t_in, inf))
                 extra.append((shift, face))
         return torch.stack(cols, 1), extra
-
-    def reflect(self, x_prev: torch.Tensor, x_new: torch.Tensor, *, inplace: bool = False,
-                max_bounces: int = MAX_BOUNCES, conormal=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mirror the steps x_prev -> x_new back across each surface they cross; wrap.
-
-        Returns (x, hit): x free (B, d); hit (B,) True where the step entered an obstacle.
-        With inplace=True x_new is overwritten and returned. Steps that come near an
-        obstacle follow the segment surface by surface; the others only meet box
-        faces and are folded back in closed form. conormal(p) -> G(p) (B, d, m)
-        reflects along G G^T n instead of n (see `_mirror`); then every crossing
-        follows the segment.
-        """
-        x = x_new if inplace else x_new.clone()
-        hit = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
-        idx = None
-        near = None
-        if self.obstacles:
-            near = self._near_obstacle(x_prev, x)
-            idx = near.nonzero().squeeze(1)
-            if idx.numel():
-                xs, hs = self._bounce(x_prev[idx], x[idx], max_bounces, conormal)
-        if self.walls:
-            if conormal is None:
-                self._fold_walls(x)
-            else:
-                out = ~self.in_box(x)
-                if near is not None:
-                    out &= ~near
-                jdx = out.nonzero().squeeze(1)
-                if jdx.numel():
-                    x[jdx] = self._fold_walls_oblique(x_prev[jdx], x[jdx], conormal)
-        if idx is not None and idx.numel():
-            x[idx] = xs
-            hit[idx] = hs
-        return self.wrap(x, inplace=True), hit
-
-    def _fold_walls_oblique(self, a0: torch.Tensor, b0: torch.Tensor, conormal) -> torch.Tensor:
-        """Follow steps that only meet box faces, reflecting along the conormal at each crossing.
-
-        A walls-only, vectorised `_bounce`: first crossing over all faces, the
-        conormal G(p) G(p)^T n at the crossing point p, repeat while outside; only
-        the rows still crossing are carried to the next pass.
-        """
-        wl = list(self.walls)
-        cols = slice(wl[0], wl[-1] + 1) if wl == list(range(wl[0], wl[-1] + 1)) else wl
-        w = torch.as_tensor(wl, device=b0.device)
-        lo, hi = self._t("lo_w", self.lower[wl], b0), self._t("hi_w", self.upper[wl], b0)
-        out = b0.clone()
-        bad = torch.zeros(b0.shape[0], dtype=torch.bool, device=b0.device)
-        rows = torch.arange(b0.shape[0], device=b0.device)
-        a, b, step = a0, b0, (b0 - a0).norm(dim=1)
-        for _ in range(OBLIQUE_BOUNCES):
-            aw, bw = a[:, cols], b[:, cols]
-            dw = bw - aw
-            s_lo = torch.where(bw < lo, ((lo - aw) / dw).clamp_min(0.0), math.inf)
-            s_hi = torch.where(bw > hi, ((hi - aw) / dw).clamp_min(0.0), math.inf)
-            s_lo_min, j_lo = s_lo.min(1)
-            s_hi_min, j_hi = s_hi.min(1)
-            upper = s_hi_min < s_lo_min
-            s = torch.where(upper, s_hi_min, s_lo_min)
-            crossed = torch.isfinite(s)
-            out[rows[~crossed]] = b[~crossed]
-            if not bool(crossed.any()):
-                rows = rows[:0]
-                break
-            rows, s, upper, a, b, step = rows[crossed], s[crossed], upper[crossed], a[crossed], b[crossed], step[crossed]
-            k = torch.where(upper, j_hi[crossed], j_lo[crossed])
-            p = a + s.unsqueeze(1) * (b - a)
-            col, r = w[k], torch.arange(rows.numel(), device=b0.device)
-            p[r, col] = torch.where(upper, hi[k], lo[k])
-            n = torch.zeros_like(p)
-            n[r, col] = torch.where(upper, -1.0, 1.0).to(p.dtype)
-            a, b = p, _mirror(p, b, n, conormal)
-            # oblique reflections at a corner can ping-pong with a growing remainder: give up
-            grow = (b - p).norm(dim=1) > 2 * step
-            if bool(grow.any()):
-                bad[rows[grow]] = True
-                keep = ~grow
-                rows, a, b, step = rows[keep], a[keep], b[keep], step[keep]
-        bad[rows] = True  # still crossing after OBLIQUE_BOUNCES
-        bad |= ~self.contains(out)  # oblique steps can reach an obstacle: then fall back
-        out[bad] = a0[bad]
-        return out
 
     def _bounce(self, a0: torch.Tensor, b0: torch.Tensor, max_bounces: int, conormal=None):
         """Follow the segments a0 -> b0 surface by surface (the rows are few: near a surface)."""
@@ -468,6 +727,14 @@ def _mirror(p: torch.Tensor, b: torch.Tensor, n: torch.Tensor, conormal=None) ->
     ok = den > 1e-9
     direction = torch.where(ok, gam / torch.where(ok, den, torch.ones_like(den)), n)
     return b - 2 * over * direction
+
+
+def _conormal_t(conormal, p: torch.Tensor) -> torch.Tensor:
+    """G at the points p (d, r) as (d, m, r)."""
+    cols = getattr(conormal, "columns", None)
+    if cols is not None:
+        return cols(p)
+    return conormal(p.T).permute(1, 2, 0)
 
 
 def _take(e, mask):

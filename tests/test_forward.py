@@ -249,3 +249,21 @@ def test_lti_with_a_bounded_domain_is_refused(tmp_path):
     p = load_problem_text(text)
     with pytest.raises(StageError, match="forward.process: system"):
         run_forward(p, compile_system(p), tmp_path)
+
+
+@pytest.mark.parametrize("problem_file, alg", [("five_d_bilinear.yaml", "score"), ("unicycle_obstacles.yaml", "score"),
+                                               ("five_d_bilinear.yaml", "kl")])
+def test_column_major_simulation_matches_the_row_major_path(problem_file, alg):
+    """simulate's column-major fast path is Euler-Maruyama with the geometry's reflection:
+    the same draws and, up to rounding, the same particles as the row-major path."""
+    p = load_problem(PROBLEMS / problem_file, [f"train.algorithm={alg}"])
+    system, geo = compile_system(p), Geometry.from_problem(p)
+    sde = forward_sde(p, system)
+    x0 = noise_distribution(p, geo).sample(4000, torch.Generator().manual_seed(3))
+    fast, h1 = simulate(sde, x0.clone(), 5, p.dt, torch.Generator().manual_seed(4), geometry=geo, batch=1500)
+    rows, h2 = simulate(sde, x0.clone(), 5, p.dt, torch.Generator().manual_seed(4), geometry=geo,
+                        batch=1500, boundary=lambda a, b: geo.reflect(a, b, conormal=sde.conormal))
+    same = (fast - rows).abs().max(1).values < 1e-9
+    assert float(same.double().mean()) > 0.995  # a rounding difference can flip a branch for a rare particle
+    assert abs(h1 - h2) <= 0.005 * 4000 * 5 + 2
+    assert bool(geo.contains(fast).all())

@@ -133,3 +133,33 @@ def test_surfaces_and_normals():
         # a small step along the normal goes into the free set (where the domain allows)
         inside = geo.in_box(pts + 1e-3 * n)
         assert bool(geo.contains((pts + 1e-3 * n)[inside]).all())
+
+
+def test_reflection_is_differentiable_with_obstacles():
+    """train's put_back backpropagates through reflect when there are obstacles."""
+    geo = Geometry(3, [-3, -3, -math.pi], [3, 3, math.pi], (2,), [BallObstacle((0, 1), (0.0, 1.8), 0.6)])
+    gen = torch.Generator().manual_seed(0)
+    a = free_points(geo, 500, gen)
+    v = torch.randn(a.shape, generator=gen, dtype=torch.float64, requires_grad=True)
+    x, hit = geo.reflect(a, a + 0.5 * v)
+    x.sum().backward()
+    assert bool(hit.any()) and bool(torch.isfinite(v.grad).all()) and bool(geo.contains(x.detach()).all())
+
+
+@pytest.mark.parametrize("conormal", [False, True])
+def test_column_major_reflection_matches_the_row_major_one(conormal):
+    """reflect_t on (d, n) states is the same map as reflect on (n, d) ones."""
+    geo = Geometry(3, [-3, -3, -math.pi], [3, 3, math.pi], (2,),
+                   [BallObstacle((0, 1), (0.0, 1.8), 0.6), BallObstacle((0, 1), (0.0, -1.8), 0.6)])
+    gen = torch.Generator().manual_seed(1)
+    a = free_points(geo, 2000, gen)
+    b = a + 0.6 * torch.randn(a.shape, generator=gen, dtype=torch.float64)
+
+    def G(x):
+        g1 = torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2]), torch.zeros_like(x[:, 0])], 1)
+        return torch.stack([g1, torch.tensor([0.0, 0.0, 1.0], dtype=x.dtype).expand_as(g1)], 2)
+
+    x, hit = geo.reflect(a, b, conormal=G if conormal else None)
+    xt, ht = geo.reflect_t(a.T.contiguous(), b.T.contiguous(), conormal=G if conormal else None)
+    assert torch.equal(xt.T, x) and torch.equal(ht, hit)
+    assert bool(geo.contains(x).all()) and bool(hit.any())
