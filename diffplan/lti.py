@@ -7,10 +7,17 @@ Forward SDE dX = -A X dt + sqrt(2) B dW, X_0 ~ sum_k w_k N(m_k, S_k) (S_k = 0: a
 
 Sigma_t comes from one matrix exponential (Van Loan). `score` is exact (a
 softmax over the components of the per-component Gaussian scores).
+
+`log_prob` / `score` need, per time t, the components' means, precisions and
+normalising constants: one matrix exponential, K inversions. Those pieces are
+memoised by t (exact float key), and `precompute(times)` fills the memo for a
+whole time grid with one batched matrix exponential, so a rollout that
+evaluates the score thousands of times computes each time's pieces once.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -18,17 +25,24 @@ import scipy.linalg
 import torch
 
 
-def transition(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
-    """(e^{-At}, Sigma_t) by Van Loan: expm([[A, 2BB^T], [0, -A^T]] t) = [[., C12], [0, C22]],
-    e^{-At} = C22^T and Sigma_t = C22^T C12."""
+def transitions(A: np.ndarray, B: np.ndarray, times) -> tuple[np.ndarray, np.ndarray]:
+    """(e^{-At} (n, d, d), Sigma_t (n, d, d)) for times (n,), by Van Loan in one batched call:
+    expm([[A, 2BB^T], [0, -A^T]] t) = [[., C12], [0, C22]], e^{-At} = C22^T, Sigma_t = C22^T C12."""
     A, B = np.asarray(A, dtype=float), np.asarray(B, dtype=float)
     d = A.shape[0]
     M = np.zeros((2 * d, 2 * d))
     M[:d, :d], M[:d, d:], M[d:, d:] = A, 2 * B @ B.T, -A.T
-    C = scipy.linalg.expm(M * t)
-    Phi = C[d:, d:].T
-    S = Phi @ C[:d, d:]
-    return Phi, (S + S.T) / 2
+    t = np.asarray(times, dtype=float).reshape(-1)
+    C = scipy.linalg.expm(M[None] * t[:, None, None])  # batched: the same result as one at a time
+    Phi = C[:, d:, d:].transpose(0, 2, 1)
+    S = Phi @ C[:, :d, d:]
+    return Phi, (S + S.transpose(0, 2, 1)) / 2
+
+
+def transition(A: np.ndarray, B: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """(e^{-At}, Sigma_t) at one time t (see `transitions`)."""
+    Phi, S = transitions(A, B, [t])
+    return Phi[0], S[0]
 
 
 def gramian(A: np.ndarray, B: np.ndarray, t: float) -> np.ndarray:
@@ -41,6 +55,24 @@ def psd_sqrt(c: np.ndarray) -> np.ndarray:
     return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 
 
+# A component covariance whose smallest eigenvalue is below this fraction of its largest is
+# singular (no density). Relative, so that the Dirac-target law just after t = 0 (Sigma_t of the
+# paper's system has condition number ~12 / t^2: 1e9 at t = 1e-4) keeps its score, while an exact
+# zero (t = 0, an uncontrollable direction: round-off ~1e-16 of the largest) does not.
+SINGULAR_RCOND = 1e-13
+# Entries the per-time memo holds before it is emptied (a rollout needs ~3 per step).
+MEMO_SIZE = 200_000
+
+
+@dataclass(frozen=True)
+class _Pieces:
+    """What log_prob / score need at one time: per component (K of them)."""
+
+    logc0: np.ndarray  # (K,) log w_k - log det(C_k) / 2 - d log(2 pi) / 2
+    means: np.ndarray  # (K, d)
+    prec: np.ndarray  # (K, d, d) C_k^{-1}
+
+
 class LTIForwardLaw:
     """p^f_t of an LTI forward SDE started from a Gaussian mixture."""
 
@@ -50,6 +82,7 @@ class LTIForwardLaw:
         self.weights = np.asarray(weights, dtype=float) / np.sum(weights)
         self.means = np.asarray(means, dtype=float).reshape(len(self.weights), -1)
         self.covs = np.asarray(covs, dtype=float).reshape(len(self.weights), self.d, self.d)
+        self._memo: dict[float, _Pieces | str] = {}  # t -> pieces, or why there is no density
 
     @property
     def d(self) -> int:
@@ -88,19 +121,48 @@ class LTIForwardLaw:
         x = torch.as_tensor(m)[k] + (roots @ z.unsqueeze(-1)).squeeze(-1)
         return x.to(dtype=dtype, device=device)
 
+    # ---- per-time pieces, memoised --------------------------------------------------
+    def precompute(self, times) -> None:
+        """Compute the pieces of every time in `times` not yet memoised, in one batch."""
+        ts = [t for t in dict.fromkeys(float(v) for v in np.asarray(times, dtype=float).reshape(-1))
+              if t not in self._memo]
+        if not ts:
+            return
+        if len(self._memo) + len(ts) > MEMO_SIZE:
+            self._memo.clear()
+        Phi, S = transitions(self.A, self.B, ts)  # (n, d, d)
+        means = np.einsum("nij,kj->nki", Phi, self.means)
+        covs = np.einsum("nij,kjl,nml->nkim", Phi, self.covs, Phi) + S[:, None]
+        covs = (covs + covs.transpose(0, 1, 3, 2)) / 2  # (n, K, d, d)
+        ev = np.linalg.eigvalsh(covs)  # (n, K, d) ascending
+        singular = (ev[..., -1] <= 0) | (ev[..., 0] <= SINGULAR_RCOND * ev[..., -1])  # (n, K)
+        logw = np.log(self.weights)
+        half_log2pi = 0.5 * self.d * math.log(2 * math.pi)
+        for i, t in enumerate(ts):
+            if singular[i].any():
+                self._memo[t] = (f"p^f_t has a singular covariance at t = {t:g} (t = 0 with a Dirac "
+                                 "target, or an uncontrollable (A, B)): no density")
+                continue
+            c = covs[i]
+            self._memo[t] = _Pieces(logc0=logw - 0.5 * np.linalg.slogdet(c)[1] - half_log2pi,
+                                    means=means[i], prec=np.linalg.inv(c))
+
+    def _pieces(self, t: float) -> _Pieces:
+        t = float(t)
+        if t not in self._memo:
+            self.precompute([t])
+        p = self._memo[t]
+        if isinstance(p, str):
+            raise ValueError(p)
+        return p
+
     def _parts(self, t: float, x: torch.Tensor):
-        w, m, c = self.components(t)
-        ev = np.linalg.eigvalsh(c).min(1)
-        if np.any(ev <= 1e-12 * max(1.0, float(np.abs(c).max()))):
-            raise ValueError(f"p^f_t has a singular covariance at t = {t:g} (t = 0 with a Dirac target, "
-                             "or an uncontrollable (A, B)): no density")
+        p = self._pieces(t)
         kw = dict(dtype=x.dtype, device=x.device)
-        prec = torch.as_tensor(np.linalg.inv(c), **kw)
-        logdet = torch.as_tensor(np.linalg.slogdet(c)[1], **kw)
-        r = x.unsqueeze(1) - torch.as_tensor(m, **kw)
+        prec = torch.as_tensor(p.prec, **kw)
+        r = x.unsqueeze(1) - torch.as_tensor(p.means, **kw)
         pr = torch.einsum("kij,bkj->bki", prec, r)
-        logc = (torch.as_tensor(np.log(w), **kw) - 0.5 * (r * pr).sum(-1) - 0.5 * logdet
-                - 0.5 * self.d * math.log(2 * math.pi))
+        logc = torch.as_tensor(p.logc0, **kw) - 0.5 * (r * pr).sum(-1)
         return logc, pr
 
     def log_prob(self, t: float, x: torch.Tensor) -> torch.Tensor:
@@ -109,6 +171,16 @@ class LTIForwardLaw:
 
     def score(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """grad log p^f_t(x) (B, d), exact."""
+        if x.device.type == "cpu" and not x.requires_grad:
+            # numpy: on a small CPU batch torch's threaded kernels cost more than the arithmetic
+            # (several ms per op on a loaded 2-core machine); the same formula, float64
+            p = self._pieces(t)
+            r = x.detach().numpy().astype(np.float64)[:, None, :] - p.means  # (B, K, d)
+            pr = np.einsum("kij,bkj->bki", p.prec, r)
+            logc = p.logc0 - 0.5 * (r * pr).sum(-1)
+            w = np.exp(logc - logc.max(1, keepdims=True))
+            w /= w.sum(1, keepdims=True)
+            return torch.from_numpy(-(w[..., None] * pr).sum(1)).to(x.dtype)
         logc, pr = self._parts(t, x)
         return -(torch.softmax(logc, 1).unsqueeze(-1) * pr).sum(1)
 

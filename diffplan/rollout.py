@@ -14,6 +14,9 @@ return the new state and the step's control effort int |u|^2 dt by the
 scheme's own quadrature. Time grids (`GRIDS`): `uniform`, or `dense_end`,
 half its steps uniform in t and half uniform in log(T - t), because the score
 of a Dirac-like target grows like 1/(T - t) (method.md, LTI section).
+A controller with a `prepare(times)` method is handed every time the
+integrator will evaluate it (`stage_times`) before the rollout, so it can
+precompute per-time pieces in one batch (the gramian law does).
 """
 from __future__ import annotations
 
@@ -58,6 +61,18 @@ def rk4_step(f: Field, t: float, x, dt: float):
 
 
 INTEGRATORS: dict[str, Callable] = {"euler": euler_step, "heun": heun_step, "rk4": rk4_step}
+# The fractions c of each step at which a scheme evaluates the field, f(t + c dt, .).
+STAGES: dict[str, tuple[float, ...]] = {"euler": (0.0,), "heun": (0.0, 1.0), "rk4": (0.0, 0.5, 1.0)}
+
+
+def stage_times(times: np.ndarray, integrator: str) -> np.ndarray:
+    """Every time the integrator passes to the field over the grid `times`, computed with the
+    same float arithmetic as the steps (t + c * dt), so a controller can prepare exactly those."""
+    out = []
+    for k in range(len(times) - 1):
+        t, dt = float(times[k]), float(times[k + 1] - times[k])
+        out += [t if c == 0.0 else t + dt if c == 1.0 else t + c * dt for c in STAGES[integrator]]
+    return np.unique(np.array(out, dtype=np.float64))
 
 
 # ------------------------------------------------------------------ time grids
@@ -293,6 +308,9 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
                                                  dtype=torch.float64)
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
     snap_index = np.array([int(np.argmin(np.abs(times - s))) for s in snap_times_wanted])
+    prepare = getattr(controller, "prepare", None)
+    if callable(prepare) and opt.integrator in STAGES:  # e.g. the gramian law's per-time pieces
+        prepare(np.concatenate([[0.0], stage_times(times, opt.integrator)]))
     f = closed_loop(system, controller)
     _check_field(f, x0[: min(8, len(x0))], problem.m)
     res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,

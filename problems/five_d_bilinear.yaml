@@ -25,10 +25,20 @@ noise: {uniform: {}}
 horizon: 6.0
 dt: 0.05
 
-# Placeholder settings, to be tuned.
 forward: {particles: 2000, snapshots: 50}
+# Tuned for a full `diffplan run` in ~3 min on a shared 2-core CPU (measured energy_ratio
+# 0.030 against the target 0.05; training 600 epochs at ~0.25 s). Only the terminal cloud is in the loss (loss_snapshots: 1):
+# the isotropic forward marginals p^f_{T-t} are not paths this nonholonomic system can follow,
+# and tracking them costs terminal accuracy. dt: 0.05 matters: the training rollout is
+# explicit Euler at dt, and at dt = 0.1 the network learns to exploit the Euler steps (energy
+# ratio 0.022 with Euler, 0.047 on the converged ODE); at 0.05 the RK4 rollout agrees.
 train:
   algorithm: kl                 # Algorithm 1
   loss: energy                  # energy distance between clouds instead of the KDE-KL
+  loss_snapshots: 1
+  particles: 800
+  epochs: 600
+  lr: 2.0e-3
+  hidden: [128, 128]
 rollout: {particles: 2000}
 report: {plot: [x1, x2]}

@@ -5,7 +5,7 @@ description: >-
   Linear system xdot = A x + B u with the paper's displayed (A, B), from the
   forward law at T to an even mixture of Diracs at (-5, 0, 5, 0) and
   (5, 0, -5, 0); closed-form Gramian feedback, RK4 on a grid dense near T,
-  stopping eps = 1e-3 before T where the Dirac score blows up.
+  stopping eps = 5e-5 before T where the Dirac score blows up.
 
 states: [x1, x2, x3, x4]
 controls: [u1, u2]
@@ -38,7 +38,9 @@ train:
 rollout:
   particles: 2000
   integrator: rk4
-  grid: dense_end
-  eps: 1.0e-3
+  grid: dense_end               # half the steps uniform in t, half uniform in log(T - t)
+  # The exact law at T - eps has velocity spread sqrt(2 eps) around each Dirac: eps = 1e-3
+  # puts only ~47% within 0.05; at 5e-5 (sigma 0.01) the 99th percentile is ~0.03.
+  eps: 5.0e-5
   dirac_radius: 0.05
 report: {plot: [x1, x3]}

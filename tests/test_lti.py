@@ -60,3 +60,69 @@ def test_json_round_trip():
     law = LTIForwardLaw(A_PAPER, B_PAPER, [0.5, 0.5], [[-5, 0, 5, 0], [5, 0, -5, 0]], np.zeros((2, 4, 4)))
     back = LTIForwardLaw.from_json(law.to_json())
     assert np.allclose(back.cov(1.3), law.cov(1.3)) and np.allclose(back.mean(1.3), law.mean(1.3))
+
+
+def _uncached_score(law, t, x):
+    """The closed-form score straight from components(t): no memo, no batching, torch only."""
+    w, m, c = law.components(t)
+    prec = torch.as_tensor(np.linalg.inv(c))
+    r = x.unsqueeze(1) - torch.as_tensor(m)
+    pr = torch.einsum("kij,bkj->bki", prec, r)
+    logc = torch.as_tensor(np.log(w)) - 0.5 * (r * pr).sum(-1) - 0.5 * torch.as_tensor(np.linalg.slogdet(c)[1])
+    return -(torch.softmax(logc, 1).unsqueeze(-1) * pr).sum(1)
+
+
+def test_batched_transitions_equal_one_at_a_time():
+    from diffplan.lti import transitions
+
+    ts = np.array([1e-5, 0.01, 0.7, 3.0])
+    Phi, S = transitions(A_PAPER, B_PAPER, ts)
+    for i, t in enumerate(ts):
+        P1, S1 = transition(A_PAPER, B_PAPER, t)
+        assert np.array_equal(Phi[i], P1) and np.array_equal(S[i], S1)
+
+
+def test_memoised_score_equals_the_uncached_closed_form(monkeypatch):
+    """The per-time pieces are computed once (one batched expm for a whole grid) and reused;
+    the score they give equals the closed form computed afresh at every call."""
+    import diffplan.lti as lti
+
+    law = LTIForwardLaw(A_PAPER, B_PAPER, [0.3, 0.7], [[-5, 0, 5, 0], [5, 0, -5, 0]],
+                        [np.zeros((4, 4)), 0.1 * np.eye(4)])
+    ts = np.concatenate([[5e-5, 1e-4], np.linspace(0.01, 5.0, 50)])
+    x = law.sample(5.0, 300, torch.Generator().manual_seed(0))
+    check = [0, 1, 2, 10, 30, len(ts) - 1]
+    refs = {i: _uncached_score(law, ts[i], x) for i in check}
+    calls = []
+    real = lti.transitions
+    monkeypatch.setattr(lti, "transitions", lambda A, B, ts: calls.append(len(ts)) or real(A, B, ts))
+    law.precompute(ts)
+    assert calls == [len(ts)]  # one batch for the whole grid
+    for i in check:
+        t, ref = ts[i], refs[i]
+        s = law.score(t, x)
+        assert torch.allclose(s, ref, rtol=1e-10, atol=1e-10 * float(ref.abs().max()))
+        # the torch path (autograd, other devices) agrees with the numpy fast path
+        assert torch.allclose(s, law.score(t, x.clone().requires_grad_()).detach(), rtol=1e-12, atol=1e-9)
+    assert calls == [len(ts)]  # all served from the memo
+    law.score(0.123, x)  # a new time: computed once, then memoised
+    law.score(0.123, x)
+    assert calls == [len(ts), 1]
+    monkeypatch.setattr(lti, "transitions", real)
+    assert np.allclose(law.log_prob(0.5, x).numpy(),
+                       LTIForwardLaw.from_json(law.to_json()).log_prob(0.5, x).numpy(), rtol=1e-12)
+
+
+def test_dirac_law_has_a_score_just_after_zero_but_not_at_zero():
+    # Sigma_t of the paper's system has condition number ~12 / t^2: still a density at t = 5e-5
+    law = LTIForwardLaw(A_PAPER, B_PAPER, [0.5, 0.5], [[-5, 0, 5, 0], [5, 0, -5, 0]], np.zeros((2, 4, 4)))
+    x = law.sample(5e-5, 100, torch.Generator().manual_seed(0))
+    ref = _uncached_score(law, 5e-5, x)
+    assert torch.allclose(law.score(5e-5, x), ref, rtol=1e-8, atol=1e-8 * float(ref.abs().max()))
+    with pytest.raises(ValueError, match="singular"):
+        law.score(0.0, x)
+    with pytest.raises(ValueError, match="singular"):  # the memo keeps the failure too
+        law.score(0.0, x)
+    uncontrollable = LTIForwardLaw(np.zeros((2, 2)), [[1.0], [0.0]], [1.0], [[0.0, 0.0]], [np.zeros((2, 2))])
+    with pytest.raises(ValueError, match="singular"):
+        uncontrollable.score(1.0, torch.zeros(3, 2, dtype=torch.float64))

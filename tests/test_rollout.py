@@ -11,7 +11,8 @@ import torch
 from diffplan.errors import StageError
 from diffplan.geometry import Geometry
 from diffplan.problem import BallObstacle
-from diffplan.rollout import GRIDS, INTEGRATORS, dense_end_grid, reverse_rollout, uniform_grid
+from diffplan.rollout import (GRIDS, INTEGRATORS, STAGES, dense_end_grid, reverse_rollout, stage_times,
+                              uniform_grid)
 
 
 def _decay(t, x):
@@ -58,6 +59,61 @@ def test_dense_end_grid_resolves_a_dirac_score():
                                                     integrator=integ).terminal)
     assert abs(end("rk4", "dense_end") - exact) < 1e-3 * exact
     assert abs(end("euler", "uniform") - exact) > 5 * exact  # a uniform Euler grid misses it by ~sqrt(dt)
+
+
+@pytest.mark.parametrize("integrator", sorted(INTEGRATORS))
+def test_stage_times_are_exactly_the_times_the_integrator_asks_for(integrator):
+    assert set(STAGES) == set(INTEGRATORS)
+    grid = dense_end_grid(1.0 - 1e-4, 40, 1.0)
+    asked = []
+
+    def f(t, x):
+        asked.append(t)
+        return -x, -x
+
+    reverse_rollout(f, torch.ones(2, 1, dtype=torch.float64), grid, integrator=integrator)
+    assert set(asked) == set(stage_times(grid, integrator).tolist())  # float-exact
+
+
+def test_prepared_gramian_controller_equals_the_uncached_one():
+    """The LTI law's per-time pieces, computed for the whole grid at once (prepare) and memoised,
+    give the same feedback as recomputing the closed form (a fresh matrix exponential) per call,
+    and a prepared rollout recomputes nothing."""
+    from diffplan.lti import LTIForwardLaw
+    from diffplan.rollout import closed_loop
+    from diffplan.train import GramianController
+
+    A = np.array([[0, 1, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]], dtype=float)
+    B = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], dtype=float)
+    T, eps = 5.0, 5e-5
+    make = lambda: LTIForwardLaw(A, B, [0.5, 0.5], [[-5, 0, 5, 0], [5, 0, -5, 0]], np.zeros((2, 4, 4)))  # noqa: E731
+
+    class Uncached(GramianController):
+        def evaluate(self, t, x):
+            self.law._memo.clear()  # every call recomputes e^{-A tau}, Sigma_tau and the precisions
+            return super().evaluate(t, x)
+
+    class LTI:
+        def velocity(self, x, u):
+            return x @ torch.as_tensor(A).T + u @ torch.as_tensor(B).T
+
+    law = make()
+    x0 = law.sample(T, 200, torch.Generator().manual_seed(0))
+    grid = dense_end_grid(T - eps, 60, T)
+    cached = GramianController(law, B, T)
+    cached.prepare(stage_times(grid, "rk4"))
+    n_memo = len(law._memo)
+    assert n_memo == len(stage_times(grid, "rk4"))
+    a = reverse_rollout(closed_loop(LTI(), cached), x0, grid, integrator="rk4")
+    assert len(law._memo) == n_memo  # every call was served from the prepared pieces
+    b = reverse_rollout(closed_loop(LTI(), Uncached(make(), B, T)), x0, grid, integrator="rk4")
+    assert torch.allclose(a.terminal, b.terminal, rtol=0, atol=1e-12)
+    for t in (0.0, 2.5, grid[-2], grid[-1]):
+        assert torch.equal(cached(t, x0), Uncached(make(), B, T)(t, x0))
+    # and it lands on the Diracs: the exact law at T - eps is within ~3 sqrt(2 eps) of them
+    diracs = torch.tensor([[-5.0, 0, 5, 0], [5.0, 0, -5, 0]], dtype=torch.float64)
+    miss = (a.terminal[:, None] - diracs[None]).norm(dim=2).min(1).values
+    assert float(miss.max()) < 0.05
 
 
 def test_reflection_counts_obstacle_crossings():
@@ -154,14 +210,16 @@ def test_gramian_rollout_lands_on_the_diracs(tmp_path):
             (out / d).mkdir(parents=True)
         fd = load_forward(out / "f", run_forward(p, s, out / "f"))
         c = load_controller(out / "t", run_train(p, s, fd, out / "t"), p, s, fd)
-        return run_rollout(p, s, c, fd, out / "r")["metrics"], fd
+        return run_rollout(p, s, c, fd, out / "r")["metrics"], fd, p
 
-    m, fd = median_miss("rollout.steps=150")
+    m, fd, p = median_miss("rollout.steps=150")
     # the floor: the exact p^f_eps itself has velocity spread sqrt(2 eps) around each Dirac
-    x = fd.lti_law().sample(1e-3, 4000, torch.Generator().manual_seed(0)).numpy()
+    x = fd.lti_law().sample(p.rollout.eps, 4000, torch.Generator().manual_seed(0)).numpy()
     diracs = np.array([[-5.0, 0, 5, 0], [5.0, 0, -5, 0]])
     floor = np.median(np.linalg.norm(x[:, None] - diracs[None], axis=2).min(1))
     assert m["dirac_distance_median"] < 1.15 * floor + 0.005
     assert m["energy_ratio"] < 0.05
-    euler, _ = median_miss("rollout.integrator=euler", "rollout.grid=uniform", "rollout.eps=0.01")
+    # the shipped eps: at least 99% within dirac_radius = 0.05 of a Dirac, each getting 45-55%
+    assert sum(m["dirac_fraction"]) >= 0.99 and all(0.45 <= f <= 0.55 for f in m["dirac_fraction"])
+    euler, _, _ = median_miss("rollout.integrator=euler", "rollout.grid=uniform", "rollout.eps=0.01")
     assert euler["dirac_distance_median"] > 0.25
