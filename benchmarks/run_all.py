@@ -32,8 +32,8 @@ RUNS = [
     ("lti_bistable/gramian", "lti_bistable.yaml", []),
 ]
 
-COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_rel_error", "cov_rel_error_plot",
-           "fraction_in_target", "obstacle_crossing_fraction", "inside_obstacle_at_T"]
+COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_error_plot", "in_target",
+           "dirac_fraction", "obstacle_crossed_fraction", "in_obstacle_final"]
 
 
 def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) -> dict:
@@ -59,6 +59,8 @@ def fmt(v) -> str:
         return "-"
     if isinstance(v, float):
         return f"{v:.3g}"
+    if isinstance(v, list):
+        return "/".join(fmt(x) for x in v)
     return str(v)
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -95,13 +96,75 @@ class Controller:
     """pi(t, x): t the controlled time in [0, T], x (B, d) -> (B, m). Inference only (no grad)."""
 
     algorithm: str = ""
+    guard: "ObstacleGuard | None" = None  # set by load_controller when the problem has obstacles
 
     def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
-            return self.evaluate(float(t), x)
+            u = self.evaluate(float(t), x)
+            return self.guard(x, u) if self.guard is not None else u
 
     def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+
+class ObstacleGuard:
+    """u -> u' with the closed-loop velocity's component into each obstacle limited to rate times
+    the distance to it: n . (g0 + G u') >= -rate * dist (n the outward normal of the obstacle).
+
+    The exact reverse feedback is tangent to a reflecting surface (zero normal flux), so it never
+    enters an obstacle; a fitted one leaks through it. The guard adds the least-norm correction
+    G^T n (n^T G G^T n)^-1 (-rate dist - n . v) where the bound is violated: the distance then
+    decays at most like exp(-rate t) and stays positive (rate dt <= 1/2 keeps rk4 and Euler steps
+    outside too), inside it pushes out; elsewhere u is untouched.
+    """
+
+    def __init__(self, problem, system, rate: float):
+        self.system, self.rate = system, float(rate)
+        self.obstacles = list(problem.obstacles)
+        # the bound holds off a thin shell (1% of the obstacle's size), not the surface itself, so
+        # particles the field presses against an obstacle hover outside it instead of grazing it
+        self.margin = {id(ob): 0.01 * (float(ob.radius) if ob.kind == "ball" else
+                                      min(b - a for a, b in zip(ob.lower, ob.upper)))
+                       for ob in self.obstacles}
+        dom = problem.domain
+        self.periods = ({i: float(dom.upper[i] - dom.lower[i]) for i in dom.periodic}
+                        if dom.bounded else {})
+
+    def _distance_normal(self, ob, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dims = list(ob.dims)
+        n = torch.zeros_like(x)
+        if ob.kind == "ball":
+            rel = x[:, dims] - torch.tensor(ob.center, dtype=x.dtype, device=x.device)
+            for k, j in enumerate(dims):  # the nearest periodic image
+                if j in self.periods:
+                    P = self.periods[j]
+                    rel[:, k] = rel[:, k] - P * torch.round(rel[:, k] / P)
+            r = rel.norm(dim=1).clamp_min(1e-12)
+            n[:, dims] = rel / r.unsqueeze(1)
+            return r - float(ob.radius), n
+        lo = torch.tensor(ob.lower, dtype=x.dtype, device=x.device)
+        hi = torch.tensor(ob.upper, dtype=x.dtype, device=x.device)
+        xs = x[:, dims]
+        gaps = torch.cat([lo - xs, xs - hi], 1)  # > 0: outside across that face
+        g, face = gaps.max(1)  # signed distance to the box (exact inside, a lower bound outside)
+        k = face % len(dims)
+        sign = torch.where(face < len(dims), -1.0, 1.0).to(x.dtype)
+        n[torch.arange(len(x), device=x.device), torch.as_tensor(dims, device=x.device)[k]] = sign
+        return g, n
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        xd = x.to(torch.float64)
+        ud = u.to(torch.float64)
+        G = self.system.inputs(xd)  # (B, d, m)
+        for ob in self.obstacles:
+            dist, n = self._distance_normal(ob, xd)
+            v = self.system.velocity(xd, ud)
+            gn = torch.einsum("bdm,bd->bm", G, n)  # G^T n
+            need = -self.rate * (dist - self.margin[id(ob)]) - (n * v).sum(1)  # > 0: approaching too fast
+            q = gn.square().sum(1)
+            fix = (need > 0) & (q > 1e-12)
+            ud = ud + torch.where(fix, need / q.clamp_min(1e-12), 0.0).unsqueeze(1) * gn
+        return ud.to(u.dtype)
 
 
 class _NoiseScore:
@@ -215,7 +278,10 @@ class KDEController(Controller):
         return self._kdes[k]
 
     def _at(self, k: int, x: torch.Tensor) -> torch.Tensor:
-        s = self._kde(k).score(x.to(device=self.device, dtype=torch.float32)).to(torch.float64)
+        kde = self._kde(k)
+        s = kde.score(x.to(device=self.device, dtype=torch.float32)).to(torch.float64)
+        if isinstance(self.kw["bandwidth"], str):  # the deconvolution of score_targets
+            s = s * (1.0 + kde.h ** 2)
         G = self.system.inputs(x.to(device=self.device, dtype=torch.float64))
         return torch.einsum("bdm,bd->bm", G, s)
 
@@ -346,8 +412,17 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
 
 # ------------------------------------------------------- Algorithm 2: score
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
-                  label="train: KDE targets") -> np.ndarray:
-    """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32."""
+                  label="train: KDE targets", deconvolve: bool = False) -> np.ndarray:
+    """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32.
+
+    deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
+    Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
+    score is the true one divided by 1 + h^2. Left in, that shrinkage under-contracts the reverse
+    flow at every step (unicycle, 5000 particles, h = 0.30: terminal energy ratio 0.020 -> 0.012);
+    where the density is flat the score, and the change, vanish. (Mirror images across the walls
+    and obstacles were tried too: they impose d p / d n = 0, not the conormal zero-flux condition
+    of the forward SDE, and made the obstacle unicycle worse.)
+    """
     K, N, d = particles.shape
     out = np.empty((K, N, system.m), dtype=np.float32)
     with progress(label, total=K) as bar:
@@ -355,6 +430,8 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
             pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
             kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb)
             s = kde.score(pts, leave_one_out=True).double()
+            if deconvolve and isinstance(bandwidth, str):
+                s = s * (1.0 + kde.h ** 2)
             G = system.inputs(pts.double())
             out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
             bar.advance(1)
@@ -382,8 +459,16 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     else:
         targets = None
     if targets is None:
-        targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
-                                memory_mb=opts.kde_memory_mb, device=device)
+        # one thread on a CPU: cache-sized kernel blocks; on shared cores a second thread cost
+        # ~30x here (unicycle, 50 x 5000 points: 3.7 s on one thread, 122 s on two under load)
+        threads = torch.get_num_threads()
+        if str(device).startswith("cpu"):
+            torch.set_num_threads(1)
+        try:
+            targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
+                                    memory_mb=opts.kde_memory_mb, device=device, deconvolve=True)
+        finally:
+            torch.set_num_threads(threads)
     np.save(out / TARGETS, targets)
     targets_s = time.perf_counter() - t0
 
@@ -421,8 +506,16 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
 
     eval_every = max(1, opts.epochs // 100)
     t1 = time.perf_counter()
-    state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
-                                label="train: score network", resume=resume)
+    # one intra-op thread on a CPU: minibatch matmuls this small (4096 x 128) gain little from a
+    # second thread and lose ~10x when the cores are shared (measured: 32 vs 362 ms a step)
+    threads = torch.get_num_threads()
+    if str(device).startswith("cpu"):
+        torch.set_num_threads(1)
+    try:
+        state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
+                                    label="train: score network", resume=resume)
+    finally:
+        torch.set_num_threads(threads)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
     torch.save(best, out / WEIGHTS)
@@ -732,8 +825,18 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
     eval_every = max(1, opts.epochs // 50)
     start_epoch = _resume_epoch(resume)
     t1 = time.perf_counter()
-    state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
-                                label=f"train: kl ({opts.loss})", resume=resume)
+    # one intra-op thread on a CPU, as for the score network: a BPTT step is ~10^3 particles x
+    # 128 units per op, too little for a second thread, and on shared cores OpenMP waits cost
+    # 2-10x (five_d_bilinear, 800 particles, 120 steps: 0.24 s an epoch on one thread, 0.4-2.3 s
+    # on two, depending on the other jobs)
+    threads = torch.get_num_threads()
+    if str(device).startswith("cpu"):
+        torch.set_num_threads(1)
+    try:
+        state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
+                                    label=f"train: kl ({opts.loss})", resume=resume)
+    finally:
+        torch.set_num_threads(threads)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
     torch.save(best, out / WEIGHTS)
@@ -823,7 +926,17 @@ def _jsonable(v: Any) -> Any:
 
 
 def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
-    """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True)."""
+    """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True); with
+    obstacles, the learned laws (score, kde, kl) come with an `ObstacleGuard` at rate 1 / (2 dt),
+    dt the rollout step."""
+    ctrl = _load_controller(dir, meta, problem, system, forward, device=device)
+    if problem.obstacles and ctrl.algorithm in ("score", "kde", "kl"):
+        steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
+        ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
+    return ctrl
+
+
+def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
     algo = meta.get("algorithm")
     dir = Path(dir)
     # grad log p_n vanishes inside the domain for a uniform p_n: nothing to subtract
@@ -835,7 +948,8 @@ def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: 
         try:
             state = torch.load(dir / meta.get("weights", WEIGHTS), weights_only=True, map_location=device)
             net.load_state_dict(state)
-        except (OSError, RuntimeError, KeyError) as err:
+        except (OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
+            # weights_only refuses anything but tensors and plain containers
             raise StageError(f"train artifact {dir}: cannot load the network weights ({err}); "
                              f"rerun `diffplan train`") from err
         net.eval()

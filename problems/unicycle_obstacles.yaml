@@ -33,5 +33,12 @@ dt: 0.05
 forward: {particles: 5000, snapshots: 50}
 train:
   algorithm: score
+  # 300 Adam steps on 16384-sample minibatches (lr 3e-3, cosine): the score fit takes about
+  # a minute on one core; the same budget keeps `--set train.algorithm=kl` (one
+  # backpropagated 200-step rollout per epoch, ~1.6 s each) inside 10 minutes
+  epochs: 300
+  batch_size: 16384
+  lr: 3.0e-3
+  loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
 rollout: {particles: 2000}
 report: {plot: [x, y]}

@@ -15,5 +15,9 @@ dt: 0.05
 forward: {particles: 5000, snapshots: 50}
 train:
   algorithm: score
+  epochs: 400
+  batch_size: 16384
+  lr: 3.0e-3
+  loss: energy
 rollout: {particles: 2000}
 report: {plot: [x, y]}
