@@ -102,7 +102,7 @@ def test_lti_bistable():
     assert p.target == MixtureTarget((0.5, 0.5), ((-5.0, 0.0, 5.0, 0.0), (5.0, 0.0, -5.0, 0.0)),
                                      (((0.0,) * 4,) * 4,) * 2)
     r = p.rollout
-    assert (r.integrator, r.grid, r.eps, r.dirac_radius, p.dt) == ("rk4", "dense_end", 1e-3, 0.05, 0.01)
+    assert (r.integrator, r.grid, r.eps, r.dirac_radius, p.dt) == ("rk4", "dense_end", 5e-5, 0.05, 0.01)
     assert p.train.algorithm == "gramian"
 
 
