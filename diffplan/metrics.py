@@ -28,6 +28,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .problem import Domain
+
 Periodic = Sequence[tuple[int, float]]
 
 # A cloud whose covariance has an eigenvalue below this (relative to its trace)
@@ -270,7 +272,7 @@ def target_set_metrics(problem, x: Any, *, dirac_radius: float, level: float = 0
     """
     x = _as_np(x)
     t = problem.target
-    periods = _periods_vector(x.shape[1], _problem_periodic(problem))
+    periods = _periods_vector(x.shape[1], problem_periodic(problem))
     out: dict[str, Any] = {}
     if t.kind == "gaussian":
         inside, _ = _component_membership(x.copy(), np.array(t.mean), np.array(t.cov), level,
@@ -298,16 +300,9 @@ def target_set_metrics(problem, x: Any, *, dirac_radius: float, level: float = 0
     return out
 
 
-def _problem_periodic(problem) -> tuple[tuple[int, float], ...]:
-    dom = problem.domain
-    if not dom.bounded:
-        return ()
-    return tuple((i, float(dom.upper[i] - dom.lower[i])) for i in dom.periodic)
-
-
 def problem_periodic(problem) -> tuple[tuple[int, float], ...]:
     """The problem's periodic coordinates as (dim, period) pairs."""
-    return _problem_periodic(problem)
+    return Domain.periods(problem.domain)
 
 
 def inside_obstacle(problem, x: Any) -> np.ndarray:
@@ -347,7 +342,7 @@ def compare_to_target(problem, terminal: Any, start: Any, target: Any, *, plot_d
     in_target_start, dirac_*); in_obstacle_final, outside_domain_final.
     """
     terminal, start, target = _as_np(terminal), _as_np(start), _as_np(target)
-    periodic = _problem_periodic(problem)
+    periodic = problem_periodic(problem)
     out: dict[str, Any] = {}
     end = distribution_metrics(terminal, target, periodic=periodic, seed=seed, bandwidth=bandwidth)
     base = distribution_metrics(start, target, periodic=periodic, seed=seed, bandwidth=bandwidth)

@@ -55,6 +55,12 @@ class Domain:
     upper: Vector | None = None
     periodic: tuple[int, ...] = ()  # state indices that wrap around
 
+    def periods(self) -> tuple[tuple[int, float], ...]:
+        """(state index, period) of each periodic coordinate."""
+        if not self.bounded:
+            return ()
+        return tuple((i, float(self.upper[i] - self.lower[i])) for i in self.periodic)
+
     def volume(self) -> float:
         if not self.bounded:
             return float("inf")
@@ -182,6 +188,11 @@ class Problem:
     @property
     def m(self) -> int:
         return len(self.controls)
+
+    @property
+    def periods(self) -> tuple[tuple[int, float], ...]:
+        """(state index, period) of each periodic coordinate."""
+        return self.domain.periods()
 
     @property
     def closed_form(self) -> bool:

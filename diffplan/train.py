@@ -27,6 +27,7 @@ train_state.json (resume).
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 import math
 import pickle
 import time
@@ -58,11 +59,22 @@ def resolve_algorithm(problem) -> str:
     return algo
 
 
-def _periodic(problem) -> tuple[tuple[int, float], ...]:
-    dom = problem.domain
-    if not dom.bounded:
-        return ()
-    return tuple((i, float(dom.upper[i] - dom.lower[i])) for i in dom.periodic)
+@contextmanager
+def one_cpu_thread(device):
+    """One intra-op thread on a CPU while the block runs (restored after).
+
+    The tensors of KDE blocks, minibatch regression and BPTT rollouts are too small
+    to gain from a second thread, and on shared cores OpenMP waits cost 2-30x
+    (measured: unicycle KDE targets 3.7 s on one thread, 122 s on two under load;
+    a score step 32 vs 362 ms; a five_d kl epoch 0.24 s vs 0.4-2.3 s).
+    """
+    threads = torch.get_num_threads()
+    if str(device).startswith("cpu"):
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _geometry(problem):
@@ -449,7 +461,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     parts = np.array(forward.particles)  # a private copy (the forward artifact is memory-mapped)
     K, N, d = parts.shape
     m = system.m
-    periodic = _periodic(problem)
+    periodic = problem.periods
     cached = Path(resume) / TARGETS if resume is not None else None
     t0 = time.perf_counter()
     if cached is not None and cached.exists():
@@ -459,16 +471,9 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     else:
         targets = None
     if targets is None:
-        # one thread on a CPU: cache-sized kernel blocks; on shared cores a second thread cost
-        # ~30x here (unicycle, 50 x 5000 points: 3.7 s on one thread, 122 s on two under load)
-        threads = torch.get_num_threads()
-        if str(device).startswith("cpu"):
-            torch.set_num_threads(1)
-        try:
+        with one_cpu_thread(device):
             targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
                                     memory_mb=opts.kde_memory_mb, device=device, deconvolve=True)
-        finally:
-            torch.set_num_threads(threads)
     np.save(out / TARGETS, targets)
     targets_s = time.perf_counter() - t0
 
@@ -506,16 +511,9 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
 
     eval_every = max(1, opts.epochs // 100)
     t1 = time.perf_counter()
-    # one intra-op thread on a CPU: minibatch matmuls this small (4096 x 128) gain little from a
-    # second thread and lose ~10x when the cores are shared (measured: 32 vs 362 ms a step)
-    threads = torch.get_num_threads()
-    if str(device).startswith("cpu"):
-        torch.set_num_threads(1)
-    try:
+    with one_cpu_thread(device):
         state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
                                     label="train: score network", resume=resume)
-    finally:
-        torch.set_num_threads(threads)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
     torch.save(best, out / WEIGHTS)
@@ -750,7 +748,7 @@ class KLTrainer:
 
         self.target = target_distribution(problem)
         self.ref = torch.as_tensor(np.array(forward.particles), dtype=dtype, device=device)  # (K, N, d)
-        self.periodic = _periodic(problem)
+        self.periodic = problem.periods
         self.velocity = closed_loop_velocity(system)
         self.grid = torch.arange(self.setup.steps, dtype=torch.float64) * self.setup.dt
         self.weights = self.setup.weights.to(device=device, dtype=dtype)
@@ -825,18 +823,9 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
     eval_every = max(1, opts.epochs // 50)
     start_epoch = _resume_epoch(resume)
     t1 = time.perf_counter()
-    # one intra-op thread on a CPU, as for the score network: a BPTT step is ~10^3 particles x
-    # 128 units per op, too little for a second thread, and on shared cores OpenMP waits cost
-    # 2-10x (five_d_bilinear, 800 particles, 120 steps: 0.24 s an epoch on one thread, 0.4-2.3 s
-    # on two, depending on the other jobs)
-    threads = torch.get_num_threads()
-    if str(device).startswith("cpu"):
-        torch.set_num_threads(1)
-    try:
+    with one_cpu_thread(device):
         state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
                                     label=f"train: kl ({opts.loss})", resume=resume)
-    finally:
-        torch.set_num_threads(threads)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
     torch.save(best, out / WEIGHTS)
@@ -967,6 +956,6 @@ def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device:
         noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
         opts = problem.train
         return KDEController(system, forward.times, forward.particles, problem.horizon,
-                             bandwidth=opts.bandwidth, periodic=_periodic(problem),
+                             bandwidth=opts.bandwidth, periodic=problem.periods,
                              memory_mb=opts.kde_memory_mb, noise_score=noise, device=device)
     raise StageError(f"train artifact {dir}: unknown algorithm {algo!r}: expected one of {sorted(ALGORITHMS)}")
