@@ -181,16 +181,7 @@ class Geometry:
         y = x if inplace else x.clone()
         for j in self.periodic:
             lo, hi, p = float(self.lower[j]), float(self.upper[j]), float(self.period[j])
-            col = y[:, j]
-            mn, mx = torch.aminmax(col)
-            if mn >= lo and mx < hi:
-                continue
-            if mn >= lo - p and mx < hi + p:  # the usual case: less than a period outside
-                col.copy_(torch.where(col < lo, col + p, torch.where(col >= hi, col - p, col)))
-            else:
-                col.copy_(torch.remainder(col - lo, p).add_(lo))
-            col.copy_(torch.where(col >= hi, col - p, col))  # float rounding
-            col.copy_(torch.where(col < lo, torch.full_like(col, lo), col))
+            _wrap_column(y[:, j], lo, hi, p)
         return y
 
     # ---- reflection --------------------------------------------------------------
@@ -235,16 +226,7 @@ class Geometry:
         """Periodic rows of X (d, n) into [lower, upper), in place."""
         for j in self.periodic:
             lo, hi, p = float(self.lower[j]), float(self.upper[j]), float(self.period[j])
-            col = X[j]
-            mn, mx = torch.aminmax(col)
-            if mn >= lo and mx < hi:
-                continue
-            if mn >= lo - p and mx < hi + p:  # the usual case: less than a period outside
-                col.copy_(torch.where(col < lo, col + p, torch.where(col >= hi, col - p, col)))
-            else:
-                col.copy_(torch.remainder(col - lo, p).add_(lo))
-            col.copy_(torch.where(col >= hi, col - p, col))  # float rounding
-            col.copy_(torch.where(col < lo, torch.full_like(col, lo), col))
+            _wrap_column(X[j], lo, hi, p)
 
     def _near_obstacle_t(self, A: torch.Tensor, B: torch.Tensor, walls_out: torch.Tensor | None) -> torch.Tensor:
         """(n,) steps A -> B ((d, n) each) that may meet an obstacle.
@@ -706,6 +688,19 @@ class Geometry:
                                            tuple(ob.dims), obstacle=k, dim=j, value=float(v), side=side,
                                            lower=tuple(ob.lower), upper=tuple(ob.upper)))
         return out
+
+
+def _wrap_column(col: torch.Tensor, lo: float, hi: float, p: float) -> None:
+    """One periodic coordinate (a 1-D view) into [lo, hi), in place."""
+    mn, mx = torch.aminmax(col)
+    if mn >= lo and mx < hi:
+        return
+    if mn >= lo - p and mx < hi + p:  # the usual case: less than a period outside
+        col.copy_(torch.where(col < lo, col + p, torch.where(col >= hi, col - p, col)))
+    else:
+        col.copy_(torch.remainder(col - lo, p).add_(lo))
+    col.copy_(torch.where(col >= hi, col - p, col))  # float rounding
+    col.copy_(torch.where(col < lo, torch.full_like(col, lo), col))
 
 
 def _mirror(p: torch.Tensor, b: torch.Tensor, n: torch.Tensor, conormal=None) -> torch.Tensor:
