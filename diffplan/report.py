@@ -329,18 +329,23 @@ def figure_terminal(problem, dims, terminal, target, start, path: Path) -> Path:
     return path
 
 
+def _state_panels(plt, d: int):
+    """A figure with one panel per state, 3 to a row (unused panels hidden): (fig, [ax] * d)."""
+    cols = min(d, 3)
+    rows = math.ceil(d / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.6 * rows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[d:]:
+        ax.axis("off")
+    return fig, flat[:d]
+
+
 def figure_marginals(problem, terminal, target, start, path: Path) -> Path:
     """One histogram per state: end vs target vs start."""
     plt = _plt()
     d = terminal.shape[1]
-    cols = min(d, 3)
-    rows = math.ceil(d / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.6 * rows), squeeze=False)
-    for j in range(rows * cols):
-        ax = axes[j // cols, j % cols]
-        if j >= d:
-            ax.axis("off")
-            continue
+    fig, panels = _state_panels(plt, d)
+    for j, ax in enumerate(panels):
         allv = np.concatenate([terminal[:, j], target[:, j], start[:, j]])
         lo, hi = np.percentile(allv, [0.5, 99.5])
         bins = np.linspace(lo, hi + 1e-9, 50)
@@ -392,14 +397,8 @@ def figure_moments(problem, series: dict, path: Path) -> Path | None:
     fmu = np.array(series["forward_mean"]) if series.get("forward_mean") else None
     fcov = np.array(series["forward_cov"]) if series.get("forward_cov") else None
     d = mu.shape[1]
-    cols = min(d, 3)
-    rows = math.ceil(d / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.3 * cols, 2.6 * rows), squeeze=False)
-    for j in range(rows * cols):
-        ax = axes[j // cols, j % cols]
-        if j >= d:
-            ax.axis("off")
-            continue
+    fig, panels = _state_panels(plt, d)
+    for j, ax in enumerate(panels):
         sd = np.sqrt(np.maximum(cov[:, j, j], 0))
         ax.plot(t, mu[:, j], color=C_CONTROLLED, label="controlled")
         ax.fill_between(t, mu[:, j] - sd, mu[:, j] + sd, color=C_CONTROLLED, alpha=0.2)
