@@ -38,6 +38,10 @@ JsonOpt = typer.Option(False, "--json", help="Print a JSON document on stdout.")
 CacheOpt = typer.Option(None, "--cache-dir", help="Cache folder (default ./.diffplan or $DIFFPLAN_CACHE_DIR).",
                         envvar="DIFFPLAN_CACHE_DIR", show_envvar=True)
 DeviceOpt = typer.Option("cpu", "--device", help="Where tensors are made: cpu or cuda.")
+ThreadsOpt = typer.Option(0, "--threads", min=0, envvar="DIFFPLAN_THREADS", show_envvar=True, metavar="N",
+                          help="CPU threads torch uses while a stage computes (0: torch's default, all "
+                               "cores). On a busy machine fewer can be faster. Not part of any cache key. "
+                               "Without it, Algorithm 2's KDE targets and score fit run on one thread.")
 ForceOpt = typer.Option(False, "--force", help="Recompute this stage even if it is cached.")
 
 
@@ -82,15 +86,15 @@ def _check_device(device: str) -> str:
 
 
 def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Optional[Path],
-              device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False):
+              device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False, threads: int = 0):
     from .cache import Cache
     from .loader import load_problem
     from .pipeline import Pipeline
 
     overrides = list(overrides or [])
     problem = load_problem(problem_path, overrides)
-    return Pipeline(problem, cache=Cache(cache_dir), device=_check_device(device), force=force,
-                    resume=resume, overrides=overrides)
+    return Pipeline(problem, cache=Cache(cache_dir), device=_check_device(device), threads=threads,
+                    force=force, resume=resume, overrides=overrides)
 
 
 def _emit(doc) -> None:
@@ -131,12 +135,13 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 @app.command()
 @_guard
 def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
-            device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+            device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
+            force: bool = ForceOpt):
     """Simulate the forward diffusion from the target and record its marginals.
 
     Example: diffplan forward problems/unicycle.yaml --set forward.particles=20000
     """
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("forward",) if force else ())
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("forward",) if force else (), threads=threads)
     art = pipe.get("forward")
     _finish_stage(art, json_)
 
@@ -144,13 +149,14 @@ def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json
 @app.command()
 @_guard
 def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
-          device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt,
-          resume: bool = typer.Option(False, "--resume", help="Continue an interrupted training.")):
+          device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
+          force: bool = ForceOpt, resume: bool = typer.Option(False, "--resume", help="Continue an interrupted training.")):
     """Learn the feedback law (runs forward first if needed).
 
     Example: diffplan train problems/unicycle.yaml --set train.epochs=500
     """
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("train",) if force else (), resume=resume)
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("train",) if force else (), resume=resume,
+                     threads=threads)
     art = pipe.get("train")
     _finish_stage(art, json_)
 
@@ -158,12 +164,13 @@ def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 @app.command()
 @_guard
 def rollout(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
-            device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+            device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
+            force: bool = ForceOpt):
     """Apply the learned feedback to fresh particles and measure it against the target.
 
     Example: diffplan rollout problems/unicycle.yaml --json | jq .energy_ratio
     """
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("rollout",) if force else ())
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("rollout",) if force else (), threads=threads)
     art = pipe.get("rollout")
     metrics = art.meta.get("metrics", {})
     if json_:
@@ -179,7 +186,8 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
                                                      "recent rollout in the cache."),
            set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
            fmt: Optional[str] = typer.Option(None, "--format", help="html (default) or md."),
-           device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt, force: bool = ForceOpt):
+           device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
+           force: bool = ForceOpt):
     """Write the HTML (or Markdown) report with figures and metrics; print its path.
 
     Example: diffplan report problems/unicycle.yaml   (or just: diffplan report)
@@ -199,7 +207,8 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
         if fmt not in ("html", "md"):
             raise DiffplanError(f"--format: expected html or md, got {fmt!r}")
         overrides.append(f"report.format={fmt}")
-    pipe = _pipeline(problem, overrides, cache_dir, device, force=("report",) if force else ())
+    pipe = _pipeline(problem, overrides, cache_dir, device, force=("report",) if force else (),
+                     threads=threads)
     art = pipe.get("report")
     _finish_report(pipe, art, json_)
 
@@ -207,7 +216,7 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
 @app.command()
 @_guard
 def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
-        device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt,
+        device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
         no_check: bool = typer.Option(False, "--no-check", help="Go on even if `check` fails."),
         strict: bool = typer.Option(False, "--strict", help="Any boundary failure fails the check.")):
     """Run check, forward, train, rollout and report, reusing the cache; print the report path.
@@ -217,7 +226,7 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     from .check import check_exit_code, check_summary
     from .errors import CheckFailed
 
-    pipe = _pipeline(problem, set_, cache_dir, device)
+    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
     result = pipe.get("check").meta
     _stderr().print(f"check: {check_summary(result)}")
     if check_exit_code(result, strict=strict) != 0 and not no_check:

@@ -16,6 +16,7 @@ from .cache import Artifact, Cache, explain_stale, stage_key
 from .errors import DiffplanError, StageError
 from .problem import Problem
 from .progress import log
+from .threads import cpu_threads  # noqa: F401  (re-exported: diffplan.pipeline.cpu_threads)
 
 STAGES = ("check", "forward", "train", "rollout", "report")
 
@@ -49,10 +50,14 @@ def problem_id(problem: Problem) -> str:
 
 class Pipeline:
     def __init__(self, problem: Problem, *, cache: Cache | None = None, device: str = "cpu",
-                 force: Sequence[str] = (), resume: bool = False, overrides: Sequence[str] = ()):
+                 threads: int = 0, force: Sequence[str] = (), resume: bool = False,
+                 overrides: Sequence[str] = ()):
+        if int(threads) < 0:
+            raise DiffplanError(f"threads: expected 0 (torch's default) or a positive count, got {threads}")
         self.problem = problem
         self.cache = cache or Cache()
         self.device = device
+        self.threads = int(threads)  # CPU threads while a stage computes (0: torch's default); not in any key
         self.force = set(force)
         self.resume = resume
         self.overrides = list(overrides)
@@ -121,6 +126,10 @@ class Pipeline:
         return {"name": self.problem.name, "source": src, "overrides": self.overrides}
 
     def _produce(self, stage: str, out: Path) -> dict[str, Any]:
+        with cpu_threads(self.threads):
+            return self._compute(stage, out)
+
+    def _compute(self, stage: str, out: Path) -> dict[str, Any]:
         p, dev = self.problem, self.device
         if stage == "check":
             from .check import run_check

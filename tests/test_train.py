@@ -2,7 +2,7 @@
 
 The problems are built directly from the model (no YAML) and the forward
 particles are simulated here with a few lines of Euler-Maruyama, so these
-tests pin down train.py alone.
+tests pin down the train package alone.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import pytest
 import sympy
 import torch
 
-from diffplan import train as train_mod
+from diffplan.train import loop as loop_mod
 from diffplan.lti import LTIForwardLaw
 from diffplan.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 from diffplan.problem import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
@@ -210,21 +210,21 @@ def test_gramian_beats_no_control_on_the_unbounded_integrator(tmp_path):
 def test_interrupt_keeps_the_best_model_and_resume_continues(forward, tmp_path, monkeypatch):
     p = _problem(epochs=100, hidden=(16,), batch_size=256)
     sysm = compile_system(p)
-    real = train_mod._lr_at
+    real = loop_mod._lr_at
 
     def interrupt_at_60(opts, epoch):
         if epoch == 60:
             raise KeyboardInterrupt
         return real(opts, epoch)
 
-    monkeypatch.setattr(train_mod, "_lr_at", interrupt_at_60)
+    monkeypatch.setattr(loop_mod, "_lr_at", interrupt_at_60)  # read by loop.fit
     meta = run_train(p, sysm, forward, tmp_path / "a")
     assert meta["complete"] is False and meta["epochs_run"] == 60
     load_controller(tmp_path / "a", meta, p, sysm, forward)  # the best model so far is usable
     state = torch.load(tmp_path / "a" / "weights.pt", weights_only=True)
     assert all(isinstance(v, torch.Tensor) for v in state.values())
 
-    monkeypatch.setattr(train_mod, "_lr_at", real)
+    monkeypatch.setattr(loop_mod, "_lr_at", real)
     meta2 = run_train(p, sysm, forward, tmp_path / "b", resume=tmp_path / "a")
     assert meta2["complete"] is True and meta2["epochs_run"] == 100
     epochs = [h["epoch"] for h in meta2["history"]]

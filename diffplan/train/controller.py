@@ -1,0 +1,79 @@
+"""The controller interface pi(t, x) and the obstacle guard wrapped around learned laws."""
+from __future__ import annotations
+
+import torch
+
+
+class Controller:
+    """pi(t, x): t the controlled time in [0, T], x (B, d) -> (B, m). Inference only (no grad)."""
+
+    algorithm: str = ""
+    guard: "ObstacleGuard | None" = None  # set by load_controller when the problem has obstacles
+
+    def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            u = self.evaluate(float(t), x)
+            return self.guard(x, u) if self.guard is not None else u
+
+    def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class ObstacleGuard:
+    """u -> u' with the closed-loop velocity's component into each obstacle limited to rate times
+    the distance to it: n . (g0 + G u') >= -rate * dist (n the outward normal of the obstacle).
+
+    The exact reverse feedback is tangent to a reflecting surface (zero normal flux), so it never
+    enters an obstacle; a fitted one leaks through it. The guard adds the least-norm correction
+    G^T n (n^T G G^T n)^-1 (-rate dist - n . v) where the bound is violated: the distance then
+    decays at most like exp(-rate t) and stays positive (rate dt <= 1/2 keeps rk4 and Euler steps
+    outside too), inside it pushes out; elsewhere u is untouched.
+    """
+
+    def __init__(self, problem, system, rate: float):
+        self.system, self.rate = system, float(rate)
+        self.obstacles = list(problem.obstacles)
+        # the bound holds off a thin shell (1% of the obstacle's size), not the surface itself, so
+        # particles the field presses against an obstacle hover outside it instead of grazing it
+        self.margin = {id(ob): 0.01 * (float(ob.radius) if ob.kind == "ball" else
+                                      min(b - a for a, b in zip(ob.lower, ob.upper)))
+                       for ob in self.obstacles}
+        dom = problem.domain
+        self.periods = ({i: float(dom.upper[i] - dom.lower[i]) for i in dom.periodic}
+                        if dom.bounded else {})
+
+    def _distance_normal(self, ob, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dims = list(ob.dims)
+        n = torch.zeros_like(x)
+        if ob.kind == "ball":
+            rel = x[:, dims] - torch.tensor(ob.center, dtype=x.dtype, device=x.device)
+            for k, j in enumerate(dims):  # the nearest periodic image
+                if j in self.periods:
+                    P = self.periods[j]
+                    rel[:, k] = rel[:, k] - P * torch.round(rel[:, k] / P)
+            r = rel.norm(dim=1).clamp_min(1e-12)
+            n[:, dims] = rel / r.unsqueeze(1)
+            return r - float(ob.radius), n
+        lo = torch.tensor(ob.lower, dtype=x.dtype, device=x.device)
+        hi = torch.tensor(ob.upper, dtype=x.dtype, device=x.device)
+        xs = x[:, dims]
+        gaps = torch.cat([lo - xs, xs - hi], 1)  # > 0: outside across that face
+        g, face = gaps.max(1)  # signed distance to the box (exact inside, a lower bound outside)
+        k = face % len(dims)
+        sign = torch.where(face < len(dims), -1.0, 1.0).to(x.dtype)
+        n[torch.arange(len(x), device=x.device), torch.as_tensor(dims, device=x.device)[k]] = sign
+        return g, n
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        xd = x.to(torch.float64)
+        ud = u.to(torch.float64)
+        G = self.system.inputs(xd)  # (B, d, m)
+        for ob in self.obstacles:
+            dist, n = self._distance_normal(ob, xd)
+            v = self.system.velocity(xd, ud)
+            gn = torch.einsum("bdm,bd->bm", G, n)  # G^T n
+            need = -self.rate * (dist - self.margin[id(ob)]) - (n * v).sum(1)  # > 0: approaching too fast
+            q = gn.square().sum(1)
+            fix = (need > 0) & (q > 1e-12)
+            ud = ud + torch.where(fix, need / q.clamp_min(1e-12), 0.0).unsqueeze(1) * gn
+        return ud.to(u.dtype)

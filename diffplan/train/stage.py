@@ -1,0 +1,105 @@
+"""The stage entry points: the algorithm registry, `run_train` (writes an artifact) and
+`load_controller` (reads one back as a feedback law)."""
+from __future__ import annotations
+
+import json
+import pickle
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..errors import StageError
+from ..nets import MLP, NetConfig
+from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _jsonable, _noise, resolve_algorithm
+from .controller import Controller, ObstacleGuard
+from .gramian import GramianController, train_gramian
+from .kde_control import KDEController, train_kde
+from .kl import PolicyNetController, train_kl
+from .score import ScoreNetController, _NoiseScore, _ScaleTable, train_score
+
+
+ALGORITHMS: dict[str, Callable[..., dict]] = {
+    "score": train_score, "kl": train_kl, "gramian": train_gramian, "kde": train_kde,
+}
+
+
+def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resume: Path | None = None) -> dict:
+    """Stage `train`: writes the artifact into `out`, returns its JSON-able meta."""
+    algo = resolve_algorithm(problem)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    times = np.asarray(forward.times)
+    parts = np.asarray(forward.particles)
+    if parts.ndim != 3 or parts.shape[0] != len(times) or parts.shape[2] != problem.d:
+        raise StageError(f"forward particles must be of shape (snapshots, particles, {problem.d}) with "
+                         f"{len(times)} snapshots, got {parts.shape}")
+    prev_wall = 0.0
+    if resume is not None:
+        try:
+            prev_wall = float(json.loads((Path(resume) / TRAIN_STATE).read_text()).get("wall_s", 0.0))
+        except (OSError, ValueError):
+            prev_wall = 0.0
+        if not (Path(resume) / CHECKPOINT).exists():
+            resume = None
+    t0 = time.perf_counter()
+    meta = ALGORITHMS[algo](problem, system, forward, out, device, resume)
+    wall = time.perf_counter() - t0 + prev_wall
+    complete = bool(meta.pop("_complete", True))
+    if (out / TRAIN_STATE).exists():  # the wall time carries over to a resumed run
+        st = json.loads((out / TRAIN_STATE).read_text())
+        st["wall_s"] = wall
+        (out / TRAIN_STATE).write_text(json.dumps(st))
+    meta.update({"format": FORMAT, "algorithm": algo, "settings": _jsonable(asdict(problem.train)),
+                 "wall_s": wall, "complete": complete, "device": str(device)})
+    return _jsonable(meta)
+
+
+def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
+    """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True); with
+    obstacles, the learned laws (score, kde, kl) come with an `ObstacleGuard` at rate 1 / (2 dt),
+    dt the rollout step."""
+    ctrl = _load_controller(dir, meta, problem, system, forward, device=device)
+    if problem.obstacles and ctrl.algorithm in ("score", "kde", "kl"):
+        steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
+        ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
+    return ctrl
+
+
+def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
+    algo = meta.get("algorithm")
+    dir = Path(dir)
+    # grad log p_n vanishes inside the domain for a uniform p_n: nothing to subtract
+    subtract = bool(meta.get("noise_score")) and problem.noise.kind != "uniform"
+    geometry = _geometry(problem) if algo in ("score", "kde") and subtract else None
+    if algo in ("score", "kl"):
+        cfg = NetConfig.from_json(meta["net"])
+        net = MLP(cfg).to(device)
+        try:
+            state = torch.load(dir / meta.get("weights", WEIGHTS), weights_only=True, map_location=device)
+            net.load_state_dict(state)
+        except (OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
+            # weights_only refuses anything but tensors and plain containers
+            raise StageError(f"train artifact {dir}: cannot load the network weights ({err}); "
+                             f"rerun `diffplan train`") from err
+        net.eval()
+        if algo == "kl":
+            return PolicyNetController(net)
+        ts = meta["target_scale"]
+        noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
+        return ScoreNetController(net, _ScaleTable(ts["times"], ts["scale"], device), problem.horizon, noise)
+    if algo == "gramian":
+        law = forward.lti_law() if hasattr(forward, "lti_law") else None
+        if law is None:
+            raise StageError("the gramian controller needs the forward stage's closed-form LTI law")
+        return GramianController(law, system.B, problem.horizon)
+    if algo == "kde":
+        noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
+        opts = problem.train
+        return KDEController(system, forward.times, forward.particles, problem.horizon,
+                             bandwidth=opts.bandwidth, periodic=problem.periods,
+                             memory_mb=opts.kde_memory_mb, noise_score=noise, device=device)
+    raise StageError(f"train artifact {dir}: unknown algorithm {algo!r}: expected one of {sorted(ALGORITHMS)}")
