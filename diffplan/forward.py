@@ -290,12 +290,13 @@ def _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step):
 
 # --------------------------------------------------------------------- the stage
 def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
-    """(steps, dt on the grid, snapshot step indices): steps = round(T/dt), K indices spread over them."""
+    """(steps, dt on the grid, snapshot step indices): steps = round(T/dt) * forward.substeps, K
+    indices spread over them."""
     T, K = problem.horizon, problem.forward.snapshots
-    steps = max(1, int(round(T / problem.dt)))
+    steps = max(1, int(round(T / problem.dt))) * problem.forward.substeps
     if K > steps + 1:
-        raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt gives "
-                         f"{steps}; lower forward.snapshots or dt")
+        raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt "
+                         f"* forward.substeps gives {steps}; lower forward.snapshots, or raise forward.substeps")
     idx = np.floor(np.linspace(0, steps, K) + 0.5).astype(int)
     return steps, T / steps, idx
 

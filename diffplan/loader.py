@@ -29,7 +29,7 @@ import sympy
 from . import expr as _expr
 from .resources import template_dir
 from .errors import Location, ProblemError
-from .options import STAGE_OPTIONS
+from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
                       UniformTarget)
@@ -415,7 +415,9 @@ class _Builder:
         dt = self.number(top["dt"], "dt", gt=0.0)
         if dt > horizon:
             raise top["dt"].error("dt", f"must be <= horizon ({_fmt(horizon)}), got {top['dt'].text}")
-        stages = {sec: self.stage(top.get(sec), sec, cls) for sec, cls in STAGE_OPTIONS.items()}
+        closed_form = dynamics.is_lti and not domain.bounded and not obstacles
+        stages = {sec: self.stage(top.get(sec), sec, cls, closed_form=closed_form)
+                  for sec, cls in STAGE_OPTIONS.items()}
 
         sections: dict[str, Any] = {
             "states": list(self.states),
@@ -807,11 +809,30 @@ class _Builder:
         return GaussianNoise(self.mean(e["mean"], _join(p, "mean")),
                              self.cov(e["cov"], _join(p, "cov"), definite=True))
 
-    def stage(self, node: Node | None, section: str, cls: type):
+    def stage(self, node: Node | None, section: str, cls: type, *, closed_form: bool = False):
         fields_ = {f.name: f for f in dataclasses.fields(cls)}
-        entries = self.mapping(node, section, list(fields_), what="option") if node is not None else {}
+        blocks_allowed = ALGORITHM_BLOCKS if section == "train" else ()
+        entries = (self.mapping(node, section, [*fields_, *blocks_allowed], what="option")
+                   if node is not None else {})
+        blocks = {k: entries.pop(k) for k in blocks_allowed if k in entries}
         values = {name: self.option(n, _join(section, name), section, fields_[name])
                   for name, n in entries.items()}
+        if blocks:  # train.<algorithm>: settings that apply when that algorithm runs
+            algo = values.get("algorithm", "auto")
+            if algo == "auto":
+                algo = "gramian" if closed_form else "score"
+            inner = [f for f in fields_ if f != "algorithm"]
+            for name, bnode in blocks.items():
+                where = _join(section, name)
+                sub = self.mapping(bnode, where, inner, what="option")
+                parsed = {k: self.option(n, _join(where, k), section, fields_[k]) for k, n in sub.items()}
+                if name != algo:
+                    continue
+                for k, v in parsed.items():
+                    top_node = entries.get(k)
+                    if top_node is not None and not isinstance(top_node.where, Location):
+                        continue  # `--set train.<k>` given on the command line wins over the block
+                    values[k] = v
         if section == "report" and "plot" not in values:
             values["plot"] = self.states[:2]
         return cls(**values)
@@ -989,7 +1010,7 @@ def render_init(name: str, like: Problem | None = None) -> str:
     stages = []
     for sec, cls in STAGE_OPTIONS.items():
         opts = getattr(problem, sec)
-        stages.append((sec, [(f"{f.name}: {_yaml(getattr(opts, f.name))}".ljust(28), f.metadata["doc"])
+        stages.append((sec, [(f"{f.name}: {_yaml(getattr(opts, f.name))}".ljust(27) + " ", f.metadata["doc"])
                              for f in dataclasses.fields(cls)]))
     domain = problem.domain
     ctx = {

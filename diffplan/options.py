@@ -27,6 +27,7 @@ class ForwardOptions:
     particles: int = opt(2000, "number of forward particles drawn from p_target", min=2)
     snapshots: int = opt(50, "recorded marginals, t = 0 first and t = T last", min=2)
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)
+    substeps: int = opt(1, "SDE steps per dt (a finer forward simulation; the other stages keep dt)", min=1)
     process: str = opt("auto", "forward SDE: isotropic (Algorithm 1), system (Algorithm 2), "
                        "auto (from train.algorithm)", choices=("auto", "isotropic", "system"))
     batch: int = opt(200_000, "particles simulated at once (memory bound)", min=1)
@@ -48,6 +49,8 @@ class TrainOptions:
     seed: int = opt(0, "seed of initialisation, minibatches and fresh draws", min=0)
     bandwidth: Any = opt("scott", "KDE bandwidth: scott | silverman (on whitened coordinates) "
                          "or a positive number", choices=("scott", "silverman"), gt=0.0)
+    extra_queries: int = opt(0, "Algorithm 2: points per snapshot, drawn from the noise distribution, "
+                             "where the KDE score is a target too (covers where few particles go)", min=0)
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
     loss: str = opt("kl", "Algorithm 1 loss: kl (the paper's KDE-KL) | energy (energy distance)",
                     choices=("kl", "energy"))
@@ -88,6 +91,10 @@ class CheckOptions:
     seed: int = opt(0, "seed of the sample points", min=0)
     tol: float = opt(1e-8, "rank and |n . g| tolerance", gt=0.0)
 
+
+# `train.<algorithm>` blocks in a problem file: train options that apply only when that
+# algorithm runs (`train: {epochs: 2000, kl: {epochs: 300}}`); `--set train.<option>` wins.
+ALGORITHM_BLOCKS = ("score", "kl", "gramian", "kde")
 
 STAGE_OPTIONS: dict[str, type] = {
     "forward": ForwardOptions,

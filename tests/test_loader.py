@@ -375,3 +375,45 @@ def test_small_test_problem_loads():
     p = load_problem(TEST_PROBLEMS / "integrator2d.yaml")
     assert p.dynamics.is_lti and p.dynamics.A == ((0.0, 0.0), (0.0, 0.0))
     assert p.noise == UniformNoise() and p.train.algorithm == "kde"
+
+
+# ------------------------------------------------------------ per-algorithm train blocks
+BLOCKS = BASE + """\
+train:
+  algorithm: score
+  epochs: 400
+  lr: 3.0e-3
+  score: {epochs: 900}
+  kl: {epochs: 7, lr: 0.01}
+"""
+
+
+@pytest.mark.parametrize("overrides, algorithm, epochs, lr", [
+    ((), "score", 900, 3e-3),                                   # the running algorithm's block
+    (("train.algorithm=kl",), "kl", 7, 0.01),                   # another algorithm, its block
+    (("train.algorithm=kde",), "kde", 400, 3e-3),               # no block: the top-level values
+    (("train.algorithm=kl", "train.epochs=3"), "kl", 3, 0.01),  # --set wins over the block
+    (("train.algorithm=kl", "train.kl.epochs=5"), "kl", 5, 0.01),
+])
+def test_train_blocks_apply_to_their_algorithm(overrides, algorithm, epochs, lr):
+    p = load(BLOCKS, overrides)
+    assert (p.train.algorithm, p.train.epochs, p.train.lr) == (algorithm, epochs, lr)
+
+
+def test_train_blocks_change_the_key_only_through_the_values_they_set():
+    same = load(BLOCKS.replace("  score: {epochs: 900}\n", "").replace("epochs: 400", "epochs: 900"))
+    assert load(BLOCKS).fingerprint("train") == same.fingerprint("train")
+
+
+def test_auto_picks_its_block_after_resolving():
+    p = load(BLOCKS.replace("algorithm: score", "algorithm: auto"))
+    assert p.train.epochs == 900  # auto on a bounded nonlinear problem is score
+
+
+@pytest.mark.parametrize("change, message", [
+    (("kl: {epochs: 7", "kl: {algorithm: score, epochs: 7"), "p.yaml:18:8: train.kl: unknown option `algorithm`"),
+    (("kl: {epochs: 7", "kl: {epoch: 7"), "did you mean `epochs`?"),
+    (("kl: {epochs: 7", "kl: {epochs: -7"), "p.yaml:18:16: train.kl.epochs: must be >= 0, got -7"),
+])
+def test_train_blocks_are_validated_whichever_algorithm_runs(change, message):
+    assert message in error_of(BLOCKS.replace(*change))

@@ -265,3 +265,25 @@ def test_rollout_stepper_is_the_network():
         for k in range(4):
             assert torch.allclose(f(k, x), net(float(ts[k]), x), atol=1e-12)
         assert torch.equal(MLP(cfg, seed=1)(0.3, x.float()), MLP(cfg, seed=1)(0.3, x.float()))  # seeded
+
+
+def test_extra_queries_add_kde_targets_off_the_particles(forward, tmp_path):
+    """train.extra_queries: M points per snapshot from the noise distribution (uniform on the
+    box here) get the KDE score of that snapshot as their target, after the particles' own."""
+    from diffplan.kde import GaussianKDE
+    from diffplan.train.score import extra_queries
+
+    p = _problem(epochs=20, hidden=(16,), batch_size=256, extra_queries=300)
+    sysm = compile_system(p)
+    meta = run_train(p, sysm, forward, tmp_path)
+    targets = np.load(tmp_path / "targets.npy", allow_pickle=False)
+    assert targets.shape == (21, 1300, 2) and meta["data"]["extra_queries"] == 300
+    q = extra_queries(p, forward.particles, 300, p.train.seed)
+    assert np.array_equal(q, extra_queries(p, forward.particles, 300, p.train.seed))  # seeded
+    assert q.shape == (21, 300, 2) and np.abs(q).max() <= 2.0
+    assert abs(float(q[..., 0].std()) - 4 / math.sqrt(12)) < 0.05  # uniform on [-2, 2], not the particles
+    # the extra targets are the snapshot's KDE score there (scott: times the 1 + h^2 correction)
+    k = 3
+    kde = GaussianKDE(torch.as_tensor(forward.particles[k]))
+    want = kde.score(torch.as_tensor(q[k])).double() * (1 + kde.h ** 2)
+    assert np.allclose(targets[k, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)

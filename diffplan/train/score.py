@@ -12,7 +12,7 @@ from ..kde import GaussianKDE
 from ..nets import MLP
 from ..progress import progress
 from ..threads import one_cpu_thread
-from .common import TARGETS, WEIGHTS, _generator, _net_config, _subtracts_noise_score
+from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
 from .controller import Controller
 from .loop import fit
 
@@ -65,8 +65,9 @@ class ScoreNetController(Controller):
 
 
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
-                  label="train: KDE targets", deconvolve: bool = False) -> np.ndarray:
-    """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32.
+                  label="train: KDE targets", deconvolve: bool = False, queries=None) -> np.ndarray:
+    """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
+    with queries (K, M, d), at those points instead (no point left out): (K, M, m).
 
     deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
     Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
@@ -77,18 +78,37 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     of the forward SDE, and made the obstacle unicycle worse.)
     """
     K, N, d = particles.shape
-    out = np.empty((K, N, system.m), dtype=np.float32)
+    out = np.empty((K, N if queries is None else queries.shape[1], system.m), dtype=np.float32)
     with progress(label, total=K) as bar:
         for k in range(K):
             pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
             kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb)
-            s = kde.score(pts, leave_one_out=True).double()
+            if queries is None:
+                at, s = pts, kde.score(pts, leave_one_out=True).double()
+            else:
+                at = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
+                s = kde.score(at).double()
             if deconvolve and isinstance(bandwidth, str):
                 s = s * (1.0 + kde.h ** 2)
-            G = system.inputs(pts.double())
+            G = system.inputs(at.double())
             out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
             bar.advance(1)
     return out
+
+
+def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarray:
+    """(K, M, d) float32: M points per snapshot where the KDE score is a target too, drawn from
+    the noise distribution p_n (uniform on the free set, or the Gaussian on R^d); with
+    `noise: forward` (no p_n), resampled from all snapshots' particles. Seeded by train.seed."""
+    K, N, d = particles.shape
+    gen = _generator(seed, 3)
+    noise = _noise(problem, _geometry(problem))
+    if noise is not None:
+        q = noise.sample(K * M, gen, dtype=torch.float64).numpy()
+    else:
+        idx = torch.randint(K * N, (K * M,), generator=gen).numpy()
+        q = particles.reshape(K * N, d)[idx]
+    return q.reshape(K, M, d).astype(np.float32)
 
 
 def train_score(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
@@ -97,20 +117,30 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     parts = np.array(forward.particles)  # a private copy (the forward artifact is memory-mapped)
     K, N, d = parts.shape
     m = system.m
+    M = int(opts.extra_queries)
     periodic = problem.periods
     cached = Path(resume) / TARGETS if resume is not None else None
     t0 = time.perf_counter()
     if cached is not None and cached.exists():
         targets = np.load(cached, allow_pickle=False)
-        if targets.shape != (K, N, m):
+        if targets.shape != (K, N + M, m):
             targets = None
     else:
         targets = None
+    kw = dict(bandwidth=opts.bandwidth, periodic=periodic, memory_mb=opts.kde_memory_mb, device=device,
+              deconvolve=True)
+    queries = extra_queries(problem, parts, M, opts.seed) if M else None
     if targets is None:
         with one_cpu_thread(device):
-            targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
-                                    memory_mb=opts.kde_memory_mb, device=device, deconvolve=True)
+            targets = score_targets(system, times, parts, **kw)
+            if M:
+                more = score_targets(system, times, parts, queries=queries, label="train: KDE targets "
+                                     "(extra points)", **kw)
+                targets = np.concatenate([targets, more], axis=1)
     np.save(out / TARGETS, targets)
+    if M:
+        parts = np.concatenate([parts, queries], axis=1)  # the training inputs: particles, then extra
+        N = N + M
     targets_s = time.perf_counter() - t0
 
     # per-snapshot, per-output RMS: every time gets equal weight in the loss, so the small
@@ -175,6 +205,6 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         "validation": {"relative_error": rel, "relative_error_normalised": rel_norm,
                        "points": int(len(idx)), "val_loss": state.best},
         "timing": {"targets_s": targets_s, "fit_s": fit_s},
-        "data": {"snapshots": K, "particles": N, "samples": n_all},
+        "data": {"snapshots": K, "particles": N - M, "extra_queries": M, "samples": n_all},
         "_complete": complete,
     }
