@@ -27,15 +27,22 @@ noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
 horizon: 5.0
 dt: 0.05
 
-forward: {particles: 5000, snapshots: 50}
+# 4 SDE steps per dt and a snapshot every 0.025: the score changes fast near t = 0, where
+# the reverse flow must undo the sideways spread (measured: covariance error 0.41 -> 0.29)
+forward: {particles: 5000, snapshots: 200, substeps: 4}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
-  # 400 Adam steps on 16384-sample minibatches (lr 3e-3, cosine): the score fit converges
-  # in ~1.5 min on one core; the same budget keeps `--set train.algorithm=kl` (one
-  # backpropagated rollout per epoch, ~1 s each) inside 10 minutes
-  epochs: 400
+  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 2 min on one core
+  epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
+  # KDE-score targets also at 5000 uniform points per snapshot, not only at the particles:
+  # the network then knows the field where lagging particles are (with 1500 epochs instead
+  # of 400: covariance error 1.17 -> 0.41)
+  extra_queries: 5000
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
+  # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
+  # 400 of them keep the run inside 10 minutes
+  kl: {epochs: 400}
 rollout: {particles: 2000}
 report: {plot: [x, y]}

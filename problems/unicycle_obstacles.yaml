@@ -30,15 +30,20 @@ noise: {uniform: {}}            # uniform on the box minus the discs
 horizon: 10.0
 dt: 0.05
 
-forward: {particles: 5000, snapshots: 50}
+forward: {particles: 5000, snapshots: 200, substeps: 4}
 train:
   algorithm: score
-  # 300 Adam steps on 16384-sample minibatches (lr 3e-3, cosine): the score fit takes about
-  # a minute on one core; the same budget keeps `--set train.algorithm=kl` (one
-  # backpropagated 200-step rollout per epoch, ~1.6 s each) inside 10 minutes
-  epochs: 300
+  # 2000 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 4 min on one core
+  epochs: 2000
   batch_size: 16384
   lr: 3.0e-3
+  # KDE-score targets also at 5000 uniform points of the free set per snapshot: the network
+  # then knows the field behind the discs, where particles otherwise stall
+  # (energy ratio (x, y) 0.10 -> 0.05 at 300 epochs)
+  extra_queries: 5000
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
+  # with `--set train.algorithm=kl`: one backpropagated 200-step rollout per epoch
+  # (~1.6 s each), so 300 of them keep the run inside 10 minutes
+  kl: {epochs: 300}
 rollout: {particles: 2000}
 report: {plot: [x, y]}

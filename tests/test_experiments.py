@@ -43,7 +43,7 @@ def run(problem: str, overrides: list[str], cache_dir: Path) -> dict:
     return pipe.get("rollout").meta["metrics"]
 
 
-FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400",
+FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400", "train.extra_queries=1500",
                  "rollout.particles=600", "rollout.target_samples=600"]
 
 

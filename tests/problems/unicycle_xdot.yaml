@@ -12,12 +12,14 @@ target:
 noise: {uniform: {}}
 horizon: 5.0
 dt: 0.05
-forward: {particles: 5000, snapshots: 50}
+forward: {particles: 5000, snapshots: 200, substeps: 4}
 train:
   algorithm: score
-  epochs: 400
+  epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
+  extra_queries: 5000
   loss: energy
+  kl: {epochs: 400}
 rollout: {particles: 2000}
 report: {plot: [x, y]}
