@@ -293,11 +293,16 @@ def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     """(steps, dt on the grid, snapshot step indices): steps = round(T/dt) * forward.substeps, K
     indices spread over them."""
     T, K = problem.horizon, problem.forward.snapshots
-    steps = max(1, int(round(T / problem.dt))) * problem.forward.substeps
+    sub = problem.forward.substeps
+    base = max(1, int(round(T / problem.dt)))
+    steps = base * sub
     if K > steps + 1:
         raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt "
                          f"* forward.substeps gives {steps}; lower forward.snapshots, or raise forward.substeps")
-    idx = np.floor(np.linspace(0, steps, K) + 0.5).astype(int)
+    if K <= base + 1:  # on the dt grid, which Algorithm 1's rollout compares against
+        idx = sub * np.floor(np.linspace(0, base, K) + 0.5).astype(int)
+    else:
+        idx = np.floor(np.linspace(0, steps, K) + 0.5).astype(int)
     return steps, T / steps, idx
 
 

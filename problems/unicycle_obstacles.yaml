@@ -30,11 +30,13 @@ noise: {uniform: {}}            # uniform on the box minus the discs
 horizon: 10.0
 dt: 0.05
 
-forward: {particles: 5000, snapshots: 200, substeps: 4}
+# 50 snapshots: 200 at 4 substeps gave the `kl` variant an energy ratio (x, y) of 0.034-0.037
+# and the score variant 0.0225 at 2000 epochs; these settings gave 0.0214 at 1500
+forward: {particles: 5000, snapshots: 50}
 train:
   algorithm: score
-  # 2000 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 4 min on one core
-  epochs: 2000
+  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 2.5 min on one core
+  epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
   # KDE-score targets also at 5000 uniform points of the free set per snapshot: the network

@@ -207,16 +207,18 @@ def test_resolve_process():
 
 
 def test_snapshot_grid():
-    p = load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=7", "horizon=1.0", "dt=0.1"])
+    p = load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=7", "horizon=1.0", "dt=0.1", "forward.substeps=1"])
     steps, dt, idx = snapshot_steps(p)
     assert steps == 10 and dt == pytest.approx(0.1) and idx[0] == 0 and idx[-1] == 10 and len(set(idx)) == 7
     with pytest.raises(StageError, match="snapshots"):
-        snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=50", "horizon=1.0", "dt=0.1"]))
+        snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=50", "horizon=1.0", "dt=0.1",
+                                                         "forward.substeps=1"]))
     # substeps refine the SDE's step; the snapshots stay spread over [0, T]; 41 then fit
     fine = load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=7", "horizon=1.0", "dt=0.1",
                                                      "forward.substeps=4"])
     steps4, dt4, idx4 = snapshot_steps(fine)
-    assert steps4 == 40 and dt4 == pytest.approx(0.025) and np.abs(idx4 * dt4 - np.linspace(0, 1, 7)).max() <= dt4 / 2
+    # snapshots stay on the dt grid (Algorithm 1's rollout compares its steps with them)
+    assert steps4 == 40 and dt4 == pytest.approx(0.025) and np.array_equal(idx4, 4 * idx)
     assert len(snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", [
         "forward.snapshots=41", "horizon=1.0", "dt=0.1", "forward.substeps=4"]))[2]) == 41
 
