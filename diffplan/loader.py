@@ -32,7 +32,7 @@ from .errors import Location, ProblemError
 from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
-                      UniformTarget)
+                      UniformTarget, closed_form_applies)
 from .yamlpos import Node, compose, compose_override
 
 TOP_KEYS = ("name", "description", "states", "controls", "parameters", "dynamics", "domain",
@@ -415,7 +415,7 @@ class _Builder:
         dt = self.number(top["dt"], "dt", gt=0.0)
         if dt > horizon:
             raise top["dt"].error("dt", f"must be <= horizon ({_fmt(horizon)}), got {top['dt'].text}")
-        closed_form = dynamics.is_lti and not domain.bounded and not obstacles
+        closed_form = closed_form_applies(dynamics, domain, obstacles)
         stages = {sec: self.stage(top.get(sec), sec, cls, closed_form=closed_form)
                   for sec, cls in STAGE_OPTIONS.items()}
 

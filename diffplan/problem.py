@@ -157,6 +157,11 @@ Noise = Union[UniformNoise, GaussianNoise, ForwardNoise]
 
 
 # ---------------------------------------------------------------------- problem
+def closed_form_applies(dynamics, domain, obstacles) -> bool:
+    """The LTI closed form applies: linear dynamics on R^d with no obstacles (`Problem.closed_form`)."""
+    return bool(dynamics.is_lti and not domain.bounded and not obstacles)
+
+
 @dataclass(frozen=True, eq=False)
 class Problem:
     name: str
@@ -200,7 +205,7 @@ class Problem:
 
         (Reflection at a boundary breaks the Gaussian-mixture forward law.)
         """
-        return self.dynamics.is_lti and not self.domain.bounded and not self.obstacles
+        return closed_form_applies(self.dynamics, self.domain, self.obstacles)
 
     def state_index(self, name: str) -> int:
         return self.states.index(name)
