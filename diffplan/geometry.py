@@ -424,14 +424,11 @@ class Geometry:
             sw = torch.where(below | above, ((vw - aw) / (bw - aw)).clamp_min_(0.0), math.inf)  # a on the face: 0
             s, kw = sw.min(0)
             crossed = s < math.inf
-            n_cross = int(crossed.sum())
-            if n_cross < rows.numel():
-                done = (~crossed).nonzero().squeeze(1)
-                out.index_copy_(1, rows.index_select(0, done), b.index_select(1, done))
-                if n_cross == 0:
+            sel = _retire_uncrossed(out, rows, crossed, b)
+            if sel is not None:
+                if sel.numel() == 0:
                     rows = rows[:0]
                     break
-                sel = crossed.nonzero().squeeze(1)
                 rows, s, kw, step2 = rows[sel], s[sel], kw[sel], step2[sel]
                 a, b, vw = a.index_select(1, sel), b.index_select(1, sel), vw.index_select(1, sel)
             kw = kw.unsqueeze(0)  # (1, r): which wall
@@ -514,14 +511,11 @@ class Geometry:
                 cand.append(torch.where(ok, s, math.inf))
             s, which = torch.stack(cand).min(0)
             crossed = s < math.inf
-            n_cross = int(crossed.sum())
-            if n_cross < rows.numel():
-                done = (~crossed).nonzero().squeeze(1)
-                out.index_copy_(1, rows.index_select(0, done), b.index_select(1, done))
-                if n_cross == 0:
+            sel = _retire_uncrossed(out, rows, crossed, b)
+            if sel is not None:
+                if sel.numel() == 0:
                     rows = rows[:0]
                     break
-                sel = crossed.nonzero().squeeze(1)
                 rows, s, which = rows[sel], s[sel], which[sel]
                 a, b = a.index_select(1, sel), b.index_select(1, sel)
                 if nw:
@@ -701,6 +695,18 @@ def _wrap_column(col: torch.Tensor, lo: float, hi: float, p: float) -> None:
         col.copy_(torch.remainder(col - lo, p).add_(lo))
     col.copy_(torch.where(col >= hi, col - p, col))  # float rounding
     col.copy_(torch.where(col < lo, torch.full_like(col, lo), col))
+
+
+def _retire_uncrossed(out: torch.Tensor, rows: torch.Tensor, crossed: torch.Tensor,
+                      b: torch.Tensor) -> torch.Tensor | None:
+    """Column-major bounce bookkeeping: the rows whose segment crossed nothing are final, so
+    their end points b[:, j] go into out; returns the indices (into rows) of those that crossed,
+    possibly empty, or None when every row crossed (nothing to drop)."""
+    if bool(crossed.all()):
+        return None
+    done = (~crossed).nonzero().squeeze(1)
+    out.index_copy_(1, rows.index_select(0, done), b.index_select(1, done))
+    return crossed.nonzero().squeeze(1)
 
 
 def _mirror(p: torch.Tensor, b: torch.Tensor, n: torch.Tensor, conormal=None) -> torch.Tensor:
