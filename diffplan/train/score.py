@@ -67,7 +67,8 @@ class ScoreNetController(Controller):
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
                   label="train: KDE targets", deconvolve: bool = False, queries=None) -> np.ndarray:
     """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
-    with queries (K, M, d), at those points instead (no point left out): (K, M, m).
+    with queries (K, M, d), also at those points (no point left out), after the particles':
+    (K, N + M, m).
 
     deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
     Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
@@ -78,16 +79,16 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     of the forward SDE, and made the obstacle unicycle worse.)
     """
     K, N, d = particles.shape
-    out = np.empty((K, N if queries is None else queries.shape[1], system.m), dtype=np.float32)
+    M = 0 if queries is None else queries.shape[1]
+    out = np.empty((K, N + M, system.m), dtype=np.float32)
     with progress(label, total=K) as bar:
         for k in range(K):
             pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
             kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb)
-            if queries is None:
-                at, s = pts, kde.score(pts, leave_one_out=True).double()
-            else:
-                at = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
-                s = kde.score(at).double()
+            at, s = pts, kde.score(pts, leave_one_out=True).double()
+            if M:
+                q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
+                at, s = torch.cat([pts, q]), torch.cat([s, kde.score(q).double()])
             if deconvolve and isinstance(bandwidth, str):
                 s = s * (1.0 + kde.h ** 2)
             G = system.inputs(at.double())
@@ -127,16 +128,12 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
             targets = None
     else:
         targets = None
-    kw = dict(bandwidth=opts.bandwidth, periodic=periodic, memory_mb=opts.kde_memory_mb, device=device,
-              deconvolve=True)
     queries = extra_queries(problem, parts, M, opts.seed) if M else None
     if targets is None:
         with one_cpu_thread(device):
-            targets = score_targets(system, times, parts, **kw)
-            if M:
-                more = score_targets(system, times, parts, queries=queries, label="train: KDE targets "
-                                     "(extra points)", **kw)
-                targets = np.concatenate([targets, more], axis=1)
+            targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
+                                    memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
+                                    queries=queries)
     np.save(out / TARGETS, targets)
     if M:
         parts = np.concatenate([parts, queries], axis=1)  # the training inputs: particles, then extra
