@@ -291,7 +291,8 @@ def _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step):
 # --------------------------------------------------------------------- the stage
 def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     """(steps, dt on the grid, snapshot step indices): steps = round(T/dt) * forward.substeps, K
-    indices spread over them."""
+    indices spread over them, evenly (`forward.spacing: uniform`) or refined towards t = 0
+    (`dense_start`, `dense_start_levels`)."""
     T, K = problem.horizon, problem.forward.snapshots
     sub = problem.forward.substeps
     base = max(1, int(round(T / problem.dt)))
@@ -299,11 +300,42 @@ def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     if K > steps + 1:
         raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt "
                          f"* forward.substeps gives {steps}; lower forward.snapshots, or raise forward.substeps")
-    if K <= base + 1:  # on the dt grid, which Algorithm 1's rollout compares against
-        idx = sub * np.floor(np.linspace(0, base, K) + 0.5).astype(int)
+    # on the dt grid, which Algorithm 1's rollout compares against, whenever K fits on it
+    unit, n = (sub, base) if K <= base + 1 else (1, steps)
+    if problem.forward.spacing == "dense_start":
+        idx = unit * _distinct(dense_start_levels(n, K))
     else:
-        idx = np.floor(np.linspace(0, steps, K) + 0.5).astype(int)
+        idx = unit * np.floor(np.linspace(0, n, K) + 0.5).astype(int)
     return steps, T / steps, idx
+
+
+def dense_start_levels(n: int, K: int) -> np.ndarray:
+    """K grid levels in [0, n], 0 and n included: 0, then K - 1 at equal steps of
+    F(s) = s/n + log(s)/log(n) from s = 1 to n. Far from 0 the first term dominates (uniform
+    steps), near 0 the second (geometric, steps proportional to s), each taking about half.
+
+    The forward marginals change fastest near t = 0, where the reverse flow does its last and
+    largest contraction. On the obstacle unicycle the `kde` controller's energy ratio (x, y) was
+    0.034 with 50 uniform snapshots, 0.024 with 50 of these (0.020 at 4 substeps, as with 200
+    uniform ones at 4 substeps).
+    """
+    if n <= 1 or K <= 2:
+        return np.linspace(0, n, K)
+    s = np.unique(np.concatenate([np.geomspace(1.0, n, 20001), np.linspace(1.0, n, 20001)]))
+    F = s / n + np.log(s) / np.log(n)
+    lv = np.interp(np.linspace(F[0], F[-1], K - 1), F, s)
+    return np.concatenate([[0.0], lv])
+
+
+def _distinct(levels: np.ndarray) -> np.ndarray:
+    """Round to integers, then make them strictly increasing, first and last kept (needs
+    len(levels) <= round(levels[-1]) + 1, which `snapshot_steps` checks)."""
+    idx = np.floor(levels + 0.5).astype(int)
+    for k in range(1, len(idx)):
+        idx[k] = max(idx[k], idx[k - 1] + 1)
+    for k in range(len(idx) - 2, -1, -1):
+        idx[k] = min(idx[k], idx[k + 1] - 1)
+    return idx
 
 
 def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",

@@ -28,6 +28,8 @@ class ForwardOptions:
     snapshots: int = opt(50, "recorded marginals, t = 0 first and t = T last", min=2)
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)
     substeps: int = opt(1, "SDE steps per dt (a finer forward simulation; the other stages keep dt)", min=1)
+    spacing: str = opt("uniform", "snapshot times: uniform, or dense_start (refined near t = 0, "
+                       "where the marginals change fastest)", choices=("uniform", "dense_start"))
     process: str = opt("auto", "forward SDE: isotropic (Algorithm 1), system (Algorithm 2), "
                        "auto (from train.algorithm)", choices=("auto", "isotropic", "system"))
     batch: int = opt(200_000, "particles simulated at once (memory bound)", min=1)

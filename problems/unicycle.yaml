@@ -27,9 +27,11 @@ noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
 horizon: 5.0
 dt: 0.05
 
-# 4 SDE steps per dt and a snapshot every 0.025: the score changes fast near t = 0, where
-# the reverse flow must undo the sideways spread (measured: covariance error 0.41 -> 0.29)
-forward: {particles: 5000, snapshots: 200, substeps: 4}
+# 4 SDE steps per dt and 200 snapshots, dense near t = 0: the score changes fast there, where
+# the reverse flow must undo the sideways spread (uniform snapshots: covariance error
+# 0.41 -> 0.29 with the substeps; dense_start: mean error 0.045 -> 0.023, and 0.066 -> 0.042
+# with train.seed 1)
+forward: {particles: 5000, snapshots: 200, substeps: 4, spacing: dense_start}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
   # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 2 min on one core

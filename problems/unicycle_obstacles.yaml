@@ -30,9 +30,10 @@ noise: {uniform: {}}            # uniform on the box minus the discs
 horizon: 10.0
 dt: 0.05
 
-# 50 snapshots: 200 at 4 substeps gave the `kl` variant an energy ratio (x, y) of 0.034-0.037
-# and the score variant 0.0225 at 2000 epochs; these settings gave 0.0214 at 1500
-forward: {particles: 5000, snapshots: 50}
+# 50 snapshots, dense near t = 0 where the marginals change fastest, 4 SDE steps per dt:
+# energy ratio (x, y) 0.0148 and cov error 0.94 against 0.0214 and 1.08 with 50 uniform
+# snapshots at 1 substep (0.0212 with 100 dense ones)
+forward: {particles: 5000, snapshots: 50, spacing: dense_start, substeps: 4}
 train:
   algorithm: score
   # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 2.5 min on one core

@@ -207,20 +207,41 @@ def test_resolve_process():
 
 
 def test_snapshot_grid():
-    p = load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=7", "horizon=1.0", "dt=0.1", "forward.substeps=1"])
+    p = load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=7", "horizon=1.0", "dt=0.1", "forward.substeps=1",
+                                                  "forward.spacing=uniform"])
     steps, dt, idx = snapshot_steps(p)
     assert steps == 10 and dt == pytest.approx(0.1) and idx[0] == 0 and idx[-1] == 10 and len(set(idx)) == 7
     with pytest.raises(StageError, match="snapshots"):
         snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=50", "horizon=1.0", "dt=0.1",
-                                                         "forward.substeps=1"]))
+                                                         "forward.substeps=1", "forward.spacing=uniform"]))
     # substeps refine the SDE's step; the snapshots stay spread over [0, T]; 41 then fit
     fine = load_problem(PROBLEMS / "unicycle.yaml", ["forward.snapshots=7", "horizon=1.0", "dt=0.1",
-                                                     "forward.substeps=4"])
+                                                     "forward.substeps=4", "forward.spacing=uniform"])
     steps4, dt4, idx4 = snapshot_steps(fine)
     # snapshots stay on the dt grid (Algorithm 1's rollout compares its steps with them)
     assert steps4 == 40 and dt4 == pytest.approx(0.025) and np.array_equal(idx4, 4 * idx)
     assert len(snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", [
-        "forward.snapshots=41", "horizon=1.0", "dt=0.1", "forward.substeps=4"]))[2]) == 41
+        "forward.snapshots=41", "horizon=1.0", "dt=0.1", "forward.substeps=4", "forward.spacing=uniform"]))[2]) == 41
+
+
+@pytest.mark.parametrize("K, sub", [(50, 1), (50, 4), (300, 4), (201, 1)])
+def test_dense_start_snapshots_refine_towards_t0(K, sub):
+    """forward.spacing=dense_start: distinct grid steps from 0 to T, on the dt grid whenever K fits
+    there, spaced by the grid's own step at t = 0 and growing towards T."""
+    p = load_problem(PROBLEMS / "unicycle.yaml", [f"forward.snapshots={K}", "horizon=10.0", "dt=0.05",
+                                                  f"forward.substeps={sub}", "forward.spacing=dense_start"])
+    steps, dt, idx = snapshot_steps(p)
+    uniform = snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", [
+        f"forward.snapshots={K}", "horizon=10.0", "dt=0.05", f"forward.substeps={sub}", "forward.spacing=uniform"]))[2]
+    assert steps == 200 * sub and len(idx) == K and idx[0] == 0 and idx[-1] == steps
+    gaps = np.diff(idx)
+    assert (gaps > 0).all()
+    unit = sub if K <= 201 else 1
+    assert (idx % unit == 0).all() and gaps[0] == unit
+    assert (np.diff(gaps) >= -unit).all()  # growing, up to the rounding onto the grid
+    if K < 201:  # (201 on 200 steps is every step: nothing to spread)
+        assert gaps[-1] >= 1.5 * np.median(np.diff(uniform))
+        assert np.sum(idx * dt < 1.0) > 2 * np.sum(uniform * dt < 1.0)
 
 
 def test_artifact_is_deterministic_and_stays_in_the_free_set(tmp_path):

@@ -124,6 +124,22 @@ def test_kl_setup_compares_reverse_times_with_the_forward_snapshots(forward):
     assert float(s.weights.sum()) == pytest.approx(1.0) and float(s.weights[-1]) == pytest.approx(10 / 14)
 
 
+def test_kl_loss_snapshots_are_evenly_spaced_in_time_on_a_dense_start_grid():
+    """Every n-th snapshot of a grid refined towards tau = 0 would all sit at the end of the
+    rollout; Algorithm 1 takes the snapshots nearest to evenly spaced times instead."""
+    from diffplan.forward import _distinct, dense_start_levels
+
+    times = _distinct(dense_start_levels(40, 21)) * 0.05  # 21 snapshots on the 40 steps of [0, 2]
+    assert np.sum(times < 0.5) == 9  # crowded at the start (uniform: 5)
+    p = replace(_problem(algorithm="kl", loss_snapshots=5), forward=ForwardOptions(spacing="dense_start"))
+    s = kl_setup(p, times)
+    taus = sorted(float(times[k]) for k in s.loss_snap)
+    assert taus[0] == 0.0 and len(taus) == 5
+    assert np.allclose(taus[1:], [0.4, 0.8, 1.2, 1.6], atol=0.1), taus
+    for j, k in zip(s.loss_steps, s.loss_snap):
+        assert times[k] == pytest.approx(2.0 - j * s.dt)
+
+
 def test_score_network_fits_its_kde_targets(forward, tmp_path):
     p = _problem(epochs=400, hidden=(64, 64), batch_size=1024, lr=3e-3)
     sysm = compile_system(p)

@@ -12,7 +12,7 @@ target:
 noise: {uniform: {}}
 horizon: 5.0
 dt: 0.05
-forward: {particles: 5000, snapshots: 200, substeps: 4}
+forward: {particles: 5000, snapshots: 200, substeps: 4, spacing: dense_start}
 train:
   algorithm: score
   epochs: 1500
