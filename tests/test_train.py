@@ -126,7 +126,8 @@ def test_kl_setup_compares_reverse_times_with_the_forward_snapshots(forward):
 
 def test_kl_loss_snapshots_are_evenly_spaced_in_time_on_a_dense_start_grid():
     """Every n-th snapshot of a grid refined towards tau = 0 would all sit at the end of the
-    rollout; Algorithm 1 takes the snapshots nearest to evenly spaced times instead."""
+    rollout; Algorithm 1 takes the snapshots nearest to evenly spaced times instead (on a
+    uniform grid the two agree: test_kl_setup_compares_reverse_times_with_the_forward_snapshots)."""
     from diffplan.forward import _distinct, dense_start_levels
 
     times = _distinct(dense_start_levels(40, 21)) * 0.05  # 21 snapshots on the 40 steps of [0, 2]

@@ -98,13 +98,10 @@ def kl_setup(problem, forward_times) -> KLSetup:
     times = np.asarray(forward_times, dtype=np.float64)
     K = len(times)
     S = min(problem.train.loss_snapshots, K - 1) if K > 1 else 1
-    # forward snapshots evenly spaced in time, always including tau = 0 (controlled t = T, the
-    # target); on a dense_start grid the nearest to evenly spaced times, not every n-th snapshot,
-    # which would crowd the loss into the last steps of the rollout
-    if problem.forward.spacing == "uniform":
-        ks = sorted({int(round(v)) for v in np.linspace(0, K - 1, S + 1)[:-1]} | {0})
-    else:
-        ks = sorted({int(np.argmin(np.abs(times - v))) for v in np.linspace(times[0], times[-1], S + 1)[:-1]} | {0})
+    # the snapshots nearest to evenly spaced times, always including tau = 0 (controlled t = T,
+    # the target); not every n-th snapshot, which on a dense_start grid would crowd the loss
+    # into the last steps of the rollout
+    ks = sorted({int(np.argmin(np.abs(times - v))) for v in np.linspace(times[0], times[-1], S + 1)[:-1]} | {0})
     pairs = {}
     for k in ks:
         j = int(round((T - times[k]) / dt))
