@@ -312,19 +312,19 @@ def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
 def dense_start_levels(n: int, K: int) -> np.ndarray:
     """K grid levels in [0, n], 0 and n included: 0, then K - 1 at equal steps of
     F(s) = s/n + log(s)/log(n) from s = 1 to n. Far from 0 the first term dominates (uniform
-    steps), near 0 the second (geometric, steps proportional to s), each taking about half.
+    steps), near 0 the second (geometric, steps proportional to s), each taking about half:
+    the rollout's `dense_end` grid, mirrored, with eps one grid step.
 
     The forward marginals change fastest near t = 0, where the reverse flow does its last and
     largest contraction. On the obstacle unicycle the `kde` controller's energy ratio (x, y) was
     0.034 with 50 uniform snapshots, 0.024 with 50 of these (0.020 at 4 substeps, as with 200
     uniform ones at 4 substeps).
     """
+    from .rollout import dense_end_grid
+
     if n <= 1 or K <= 2:
         return np.linspace(0, n, K)
-    s = np.unique(np.concatenate([np.geomspace(1.0, n, 20001), np.linspace(1.0, n, 20001)]))
-    F = s / n + np.log(s) / np.log(n)
-    lv = np.interp(np.linspace(F[0], F[-1], K - 1), F, s)
-    return np.concatenate([[0.0], lv])
+    return np.concatenate([[0.0], (n - dense_end_grid(n - 1.0, K - 2, float(n)))[::-1]])
 
 
 def _distinct(levels: np.ndarray) -> np.ndarray:
