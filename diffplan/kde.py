@@ -8,7 +8,8 @@
 
 The kernel is N(0, h^2 Sigma): Sigma is the cloud's covariance (the rule
 bandwidths "scott" and "silverman" pick h on whitened coordinates) or the
-identity (a number is h itself, in state units, like the paper's 0.1).
+identity (a number is h itself, in state units, like the paper's 0.1); `scale`
+multiplies either.
 Periodic coordinates are whitened by their circular spread alone (never mixed
 with other coordinates) and their Gaussian factor exp(-u^2 / (2 h^2)) becomes
 the von Mises factor exp(-(P / pi)^2 sin^2(pi u / P) / (2 h^2)) (P, u, h whitened): the squared
@@ -223,7 +224,8 @@ class GaussianKDE:
     """Gaussian KDE of points (N, d); see the module docstring for the kernel."""
 
     def __init__(self, points: torch.Tensor, bandwidth: Bandwidth = "scott",
-                 periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0):
+                 periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0,
+                 scale: float = 1.0):
         if points.ndim != 2 or points.shape[0] < 2:
             raise ValueError(f"points must be of shape (N >= 2, d), got {tuple(points.shape)}")
         self.points = points
@@ -238,7 +240,10 @@ class GaussianKDE:
                 raise ValueError(f"bandwidth must be 'scott', 'silverman' or a positive number, got {bandwidth!r}")
             self.h = float(bandwidth)
             self.W = torch.eye(self.d, dtype=points.dtype, device=points.device)
-        self.bandwidth = bandwidth
+        if not float(scale) > 0:
+            raise ValueError(f"bandwidth scale must be a positive number, got {scale!r}")
+        self.h *= float(scale)
+        self.bandwidth, self.scale = bandwidth, float(scale)
         self._per_idx = sorted(self.periodic)
         self._per_period = (torch.tensor([[self.periodic[i] * float(self.W[i, i]) for i in self._per_idx]],
                                          dtype=points.dtype, device=points.device)

@@ -165,3 +165,19 @@ def test_bandwidth_rules():
     assert bandwidth_factor("silverman", 100, 1) == pytest.approx((4 / 300) ** 0.2)
     with pytest.raises(ValueError, match="bandwidth"):
         GaussianKDE(_gauss(10, 0), bandwidth=-1.0)
+
+
+def test_bandwidth_scale_narrows_the_kernel_and_its_bias():
+    """The KDE of N(0, 1) with kernel N(0, h^2) is N(0, 1 + h^2) in expectation: its score at x
+    is -x / (1 + h^2), so scale 0.5 (h = 0.25 from 0.5) moves it from -0.8 x to -0.94 x."""
+    pts = torch.randn(50_000, 1, dtype=F64, generator=torch.Generator().manual_seed(3))
+    x = torch.linspace(-1.0, 1.0, 41, dtype=F64).unsqueeze(1)
+    for scale, slope in ((1.0, 1 / 1.25), (0.5, 1 / 1.0625)):
+        kde = GaussianKDE(pts, bandwidth=0.5, scale=scale)
+        assert kde.h == pytest.approx(0.5 * scale)
+        fitted = float(-(kde.score(x) * x).sum() / (x * x).sum())  # least-squares slope
+        assert fitted == pytest.approx(slope, abs=0.03)
+    rule = GaussianKDE(pts, bandwidth="scott", scale=0.6)
+    assert rule.h == pytest.approx(0.6 * bandwidth_factor("scott", 50_000, 1))
+    with pytest.raises(ValueError, match="scale"):
+        GaussianKDE(pts, scale=0.0)

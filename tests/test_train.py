@@ -304,3 +304,25 @@ def test_extra_queries_add_kde_targets_off_the_particles(forward, tmp_path):
     kde = GaussianKDE(torch.as_tensor(forward.particles[k]))
     want = kde.score(torch.as_tensor(q[k])).double() * (1 + kde.h ** 2)
     assert np.allclose(targets[k, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)
+
+
+def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_path):
+    """train.bandwidth_scale: the targets are the KDE score with h times the scale (and the
+    deconvolution factor 1 + h^2 of that narrower h); scale 1 is the rule itself."""
+    from diffplan.kde import GaussianKDE
+    from diffplan.train.score import extra_queries
+
+    got = {}
+    for scale in (1.0, 0.5):
+        p = _problem(epochs=2, hidden=(8,), batch_size=256, extra_queries=200, bandwidth_scale=scale)
+        out = tmp_path / str(scale)
+        out.mkdir()
+        run_train(p, compile_system(p), forward, out)
+        got[scale] = np.load(out / "targets.npy", allow_pickle=False)
+        q = extra_queries(p, forward.particles, 200, p.train.seed)
+        k = 5
+        kde = GaussianKDE(torch.as_tensor(forward.particles[k]), scale=scale)
+        want = kde.score(torch.as_tensor(q[k])).double() * (1 + kde.h ** 2)
+        assert np.allclose(got[scale][k, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)
+    # a narrower kernel gives a visibly different (rougher) field
+    assert np.abs(got[0.5] - got[1.0]).mean() > 0.05 * np.abs(got[1.0]).mean()

@@ -19,11 +19,11 @@ class KDEController(Controller):
     algorithm = "kde"
 
     def __init__(self, system, times, particles, horizon: float, *, bandwidth, periodic, memory_mb,
-                 noise_score=None, device="cpu"):
+                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0):
         self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
         self.times = np.asarray(times, dtype=np.float64)
         self.particles = particles
-        self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb)
+        self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
         self.device = device
         self._kdes: dict[int, GaussianKDE] = {}
 

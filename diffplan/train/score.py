@@ -65,7 +65,8 @@ class ScoreNetController(Controller):
 
 
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
-                  label="train: KDE targets", deconvolve: bool = False, queries=None) -> np.ndarray:
+                  label="train: KDE targets", deconvolve: bool = False, queries=None,
+                  bandwidth_scale: float = 1.0) -> np.ndarray:
     """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
     with queries (K, M, d), also at those points (no point left out), after the particles':
     (K, N + M, m).
@@ -84,7 +85,8 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     with progress(label, total=K) as bar:
         for k in range(K):
             pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
-            kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb)
+            kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
+                              scale=bandwidth_scale)
             at, s = pts, kde.score(pts, leave_one_out=True).double()
             if M:
                 q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
@@ -133,7 +135,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         with one_cpu_thread(device):
             targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
                                     memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
-                                    queries=queries)
+                                    queries=queries, bandwidth_scale=opts.bandwidth_scale)
     np.save(out / TARGETS, targets)
     if M:
         parts = np.concatenate([parts, queries], axis=1)  # the training inputs: particles, then extra

@@ -101,5 +101,6 @@ def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device:
         opts = problem.train
         return KDEController(system, forward.times, forward.particles, problem.horizon,
                              bandwidth=opts.bandwidth, periodic=problem.periods,
-                             memory_mb=opts.kde_memory_mb, noise_score=noise, device=device)
+                             memory_mb=opts.kde_memory_mb, noise_score=noise, device=device,
+                             bandwidth_scale=opts.bandwidth_scale)
     raise StageError(f"train artifact {dir}: unknown algorithm {algo!r}: expected one of {sorted(ALGORITHMS)}")
