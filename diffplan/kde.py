@@ -24,9 +24,9 @@ taken in blocks of at most `memory_mb` and the blocks' log-sum-exps combined
 with logaddexp, stable in float32. All of it is differentiable (Algorithm 1's
 loss); `kde_kl` has a hand-written backward for its per-snapshot blocks.
 
-`leave_one_out=True` means the queries *are* the points, in order: the term
-j = i is dropped from query i (the estimate at a particle then does not see
-the particle itself).
+`leave_one_out=True` means the queries *are* the points, in order (all of them,
+or the first B): the term j = i is dropped from query i (the estimate at a
+particle then does not see the particle itself).
 """
 from __future__ import annotations
 
@@ -254,9 +254,9 @@ class GaussianKDE:
     def _check(self, x: torch.Tensor, leave_one_out: bool) -> torch.Tensor:
         if x.ndim != 2 or x.shape[1] != self.d:
             raise ValueError(f"queries must be of shape (batch, {self.d}), got {tuple(x.shape)}")
-        if leave_one_out and x.shape[0] != self.n:
-            raise ValueError(f"leave_one_out needs the queries to be the {self.n} points themselves, "
-                             f"got {x.shape[0]} queries")
+        if leave_one_out and x.shape[0] > self.n:
+            raise ValueError(f"leave_one_out needs the queries to be the first of the {self.n} points "
+                             f"themselves, in order, got {x.shape[0]} queries")
         return (x.to(self.points.dtype) @ self.W.T)[None]
 
     def _sums(self, x, leave_one_out, want_mean):

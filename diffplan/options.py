@@ -53,6 +53,8 @@ class TrainOptions:
                          "or a positive number", choices=("scott", "silverman"), gt=0.0)
     bandwidth_scale: float = opt(1.0, "Algorithm 2: factor on the KDE bandwidth of the score (targets, the kde "
                                  "controller); below 1, less smoothing bias and more noise", gt=0.0)
+    fit_particles: int = opt(0, "Algorithm 2: forward particles per snapshot where the KDE score is a "
+                             "target (0: all); the KDE itself uses all of them", min=0)
     extra_queries: int = opt(0, "Algorithm 2: points per snapshot, drawn from the noise distribution, "
                              "where the KDE score is a target too (covers where few particles go)", min=0)
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)

@@ -75,8 +75,11 @@ def test_matches_the_explicit_formula_and_leave_one_out():
     w = K_loo / K_loo.sum(1, keepdim=True)
     score = (w @ x - x) / 0.3 ** 2
     assert torch.allclose(kde.score(x, leave_one_out=True), score, atol=1e-10)
+    # the first B points: the same rows as with all of them (each still leaves itself out)
+    assert torch.allclose(kde.score(x[:10], leave_one_out=True), score[:10], atol=1e-10)
+    assert torch.allclose(kde.log_prob(x[:10], leave_one_out=True), torch.log(K_loo.sum(1) / 49)[:10], atol=1e-12)
     with pytest.raises(ValueError, match="leave_one_out"):
-        kde.score(x[:10], leave_one_out=True)
+        kde.score(torch.cat([x, x[:1]]), leave_one_out=True)
 
 
 def test_score_is_the_gradient_of_log_prob_with_whitening():

@@ -326,3 +326,19 @@ def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_pa
         assert np.allclose(got[scale][k, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)
     # a narrower kernel gives a visibly different (rougher) field
     assert np.abs(got[0.5] - got[1.0]).mean() > 0.05 * np.abs(got[1.0]).mean()
+
+
+def test_fit_particles_keeps_the_kde_of_all_particles(forward, tmp_path):
+    """train.fit_particles: targets only at the first n particles of each snapshot (then the extra
+    points), but of the KDE of all of them: the same numbers as those rows of the full targets."""
+    got = {}
+    for fit in (0, 300):
+        p = _problem(epochs=2, hidden=(8,), batch_size=256, extra_queries=100, fit_particles=fit)
+        out = tmp_path / str(fit)
+        out.mkdir()
+        run_train(p, compile_system(p), forward, out)
+        got[fit] = np.load(out / "targets.npy", allow_pickle=False)
+    K, N = forward.particles.shape[:2]
+    assert N > 300 and got[0].shape[:2] == (K, N + 100) and got[300].shape[:2] == (K, 300 + 100)
+    assert np.allclose(got[300][:, :300], got[0][:, :300], rtol=1e-5, atol=1e-6)
+    assert np.allclose(got[300][:, 300:], got[0][:, N:], rtol=1e-5, atol=1e-6)

@@ -66,10 +66,12 @@ class ScoreNetController(Controller):
 
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
                   label="train: KDE targets", deconvolve: bool = False, queries=None,
-                  bandwidth_scale: float = 1.0) -> np.ndarray:
+                  bandwidth_scale: float = 1.0, fit: int = 0) -> np.ndarray:
     """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
     with queries (K, M, d), also at those points (no point left out), after the particles':
-    (K, N + M, m).
+    (K, N + M, m). fit > 0: the targets only at the first `fit` particles of each snapshot (still
+    leave-one-out), the KDE of all of them, (K, fit + M, m): a KDE of many particles costs its
+    size times the points where it is evaluated, not its size squared.
 
     deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
     Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
@@ -79,7 +81,8 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     and obstacles were tried too: they impose d p / d n = 0, not the conormal zero-flux condition
     of the forward SDE, and made the obstacle unicycle worse.)
     """
-    K, N, d = particles.shape
+    K, N_all, d = particles.shape
+    N = min(fit, N_all) if fit else N_all  # targets at the first N particles, KDE of all of them
     M = 0 if queries is None else queries.shape[1]
     out = np.empty((K, N + M, system.m), dtype=np.float32)
     with progress(label, total=K) as bar:
@@ -87,10 +90,11 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
             pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
             kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
                               scale=bandwidth_scale)
-            at, s = pts, kde.score(pts, leave_one_out=True).double()
+            at = pts[:N]
+            s = kde.score(at, leave_one_out=True).double()
             if M:
                 q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
-                at, s = torch.cat([pts, q]), torch.cat([s, kde.score(q).double()])
+                at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
             if deconvolve and isinstance(bandwidth, str):
                 s = s * (1.0 + kde.h ** 2)
             G = system.inputs(at.double())
@@ -119,6 +123,9 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     times = np.asarray(forward.times, dtype=np.float64)
     parts = np.array(forward.particles)  # a private copy (the forward artifact is memory-mapped)
     K, N, d = parts.shape
+    if opts.fit_particles and opts.fit_particles < N:
+        parts = parts[:, :opts.fit_particles]  # the training inputs; the KDE uses all N
+    n_fit = parts.shape[1]
     m = system.m
     M = int(opts.extra_queries)
     periodic = problem.periods
@@ -126,17 +133,18 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     t0 = time.perf_counter()
     if cached is not None and cached.exists():
         targets = np.load(cached, allow_pickle=False)
-        if targets.shape != (K, N + M, m):
+        if targets.shape != (K, n_fit + M, m):
             targets = None
     else:
         targets = None
     queries = extra_queries(problem, parts, M, opts.seed) if M else None
     if targets is None:
         with one_cpu_thread(device):
-            targets = score_targets(system, times, parts, bandwidth=opts.bandwidth, periodic=periodic,
+            targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit, bandwidth=opts.bandwidth, periodic=periodic,
                                     memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
                                     queries=queries, bandwidth_scale=opts.bandwidth_scale)
     np.save(out / TARGETS, targets)
+    N = n_fit
     if M:
         parts = np.concatenate([parts, queries], axis=1)  # the training inputs: particles, then extra
         N = N + M
