@@ -30,11 +30,14 @@ dt: 0.05
 # 4 SDE steps per dt and 200 snapshots, dense near t = 0: the score changes fast there, where
 # the reverse flow must undo the sideways spread (uniform snapshots: covariance error
 # 0.41 -> 0.29 with the substeps; dense_start: mean error 0.045 -> 0.023, and 0.066 -> 0.042
-# with train.seed 1)
-forward: {particles: 5000, snapshots: 200, substeps: 4, spacing: dense_start}
+# with train.seed 1). 40000 particles rather than 5000, with the narrower KDE and the targets
+# at 10000 of them below: energy ratio 0.0067 -> 0.0023, covariance error 0.34 -> 0.19, mean
+# error 0.023 -> 0.029 (train.seed 1: 0.0076 -> 0.0034, 0.35 -> 0.19, 0.042 -> 0.012)
+forward: {particles: 40000, snapshots: 200, substeps: 4, spacing: dense_start}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
-  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 2 min on one core
+  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets
+  # included, takes about 8 min
   epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
@@ -42,6 +45,13 @@ train:
   # the network then knows the field where lagging particles are (with 1500 epochs instead
   # of 400: covariance error 1.17 -> 0.41)
   extra_queries: 5000
+  # the score targets at the first 10000 particles of each snapshot, but of the KDE of all
+  # 40000: a finer density estimate for the cost of 4 x 10000 particles' targets, not 16 x
+  # (with 10000 particles, targets at all of them: covariance error 0.34, 0.21 with seed 1)
+  fit_particles: 10000
+  # the KDE bandwidth of the score targets times 0.75: less smoothing bias, and with many
+  # particles not too noisy (0.6 with 10000 particles: mean error 0.077 with train.seed 1)
+  bandwidth_scale: 0.75
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
   # 400 of them keep the run inside 10 minutes

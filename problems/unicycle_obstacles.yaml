@@ -32,11 +32,14 @@ dt: 0.05
 
 # 50 snapshots, dense near t = 0 where the marginals change fastest, 4 SDE steps per dt:
 # energy ratio (x, y) 0.0148 and cov error 0.94 against 0.0214 and 1.08 with 50 uniform
-# snapshots at 1 substep (0.0212 with 100 dense ones)
-forward: {particles: 5000, snapshots: 50, spacing: dense_start, substeps: 4}
+# snapshots at 1 substep (0.0212 with 100 dense ones). 20000 particles rather than 5000, with
+# the narrower KDE below: energy ratio (x, y) 0.0148 -> 0.0070, cov error (x, y) 0.94 -> 0.50
+# (train.seed 1: 0.0140 -> 0.0049, 0.90 -> 0.53)
+forward: {particles: 20000, snapshots: 50, spacing: dense_start, substeps: 4}
 train:
   algorithm: score
-  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine), about 2.5 min on one core
+  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets of the
+  # 20000 particles included, takes about 4 min
   epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
@@ -44,9 +47,16 @@ train:
   # then knows the field behind the discs, where particles otherwise stall
   # (energy ratio (x, y) 0.10 -> 0.05 at 300 epochs)
   extra_queries: 5000
+  # the KDE bandwidth of the score targets times 0.6: less smoothing bias (with 20000
+  # particles, 0.7 gave energy ratio (x, y) 0.0111 and cov error 0.70; 0.4 with 5000 particles
+  # gave 0.0243, and 0.25% of the particles put back from a disc)
+  bandwidth_scale: 0.6
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: one backpropagated 200-step rollout per epoch
   # (~1.6 s each), so 300 of them keep the run inside 10 minutes
   kl: {epochs: 300}
-rollout: {particles: 2000}
+# 400 rk4 steps, not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
+# put back from a disc (one, held on a disc's outer cap, crossed it in the last step, where the
+# field is strongest); with 400, and the obstacle guard's rate doubled with them, none
+rollout: {particles: 2000, steps: 400}
 report: {plot: [x, y]}
