@@ -140,7 +140,8 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
     queries = extra_queries(problem, parts, M, opts.seed) if M else None
     if targets is None:
         with one_cpu_thread(device):
-            targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit, bandwidth=opts.bandwidth, periodic=periodic,
+            targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit,
+                                    bandwidth=opts.bandwidth, periodic=periodic,
                                     memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
                                     queries=queries, bandwidth_scale=opts.bandwidth_scale)
     np.save(out / TARGETS, targets)
