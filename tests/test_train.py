@@ -306,6 +306,14 @@ def test_extra_queries_add_kde_targets_off_the_particles(forward, tmp_path):
     assert np.allclose(targets[k, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)
 
 
+def _score_targets(forward, out, **train):
+    """A two-epoch score train into out: the problem and its saved KDE targets."""
+    p = _problem(epochs=2, hidden=(8,), batch_size=256, **train)
+    out.mkdir()
+    run_train(p, compile_system(p), forward, out)
+    return p, np.load(out / "targets.npy", allow_pickle=False)
+
+
 def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_path):
     """train.bandwidth_scale: the targets are the KDE score with h times the scale (and the
     deconvolution factor 1 + h^2 of that narrower h); scale 1 is the rule itself."""
@@ -314,11 +322,7 @@ def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_pa
 
     got = {}
     for scale in (1.0, 0.5):
-        p = _problem(epochs=2, hidden=(8,), batch_size=256, extra_queries=200, bandwidth_scale=scale)
-        out = tmp_path / str(scale)
-        out.mkdir()
-        run_train(p, compile_system(p), forward, out)
-        got[scale] = np.load(out / "targets.npy", allow_pickle=False)
+        p, got[scale] = _score_targets(forward, tmp_path / str(scale), extra_queries=200, bandwidth_scale=scale)
         q = extra_queries(p, forward.particles, 200, p.train.seed)
         k = 5
         kde = GaussianKDE(torch.as_tensor(forward.particles[k]), scale=scale)
@@ -331,13 +335,8 @@ def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_pa
 def test_fit_particles_keeps_the_kde_of_all_particles(forward, tmp_path):
     """train.fit_particles: targets only at the first n particles of each snapshot (then the extra
     points), but of the KDE of all of them: the same numbers as those rows of the full targets."""
-    got = {}
-    for fit in (0, 300):
-        p = _problem(epochs=2, hidden=(8,), batch_size=256, extra_queries=100, fit_particles=fit)
-        out = tmp_path / str(fit)
-        out.mkdir()
-        run_train(p, compile_system(p), forward, out)
-        got[fit] = np.load(out / "targets.npy", allow_pickle=False)
+    got = {fit: _score_targets(forward, tmp_path / str(fit), extra_queries=100, fit_particles=fit)[1]
+           for fit in (0, 300)}
     K, N = forward.particles.shape[:2]
     assert N > 300 and got[0].shape[:2] == (K, N + 100) and got[300].shape[:2] == (K, 300 + 100)
     assert np.allclose(got[300][:, :300], got[0][:, :300], rtol=1e-5, atol=1e-6)

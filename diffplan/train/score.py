@@ -121,11 +121,10 @@ def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarr
 def train_score(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
     opts = problem.train
     times = np.asarray(forward.times, dtype=np.float64)
-    parts = np.array(forward.particles)  # a private copy (the forward artifact is memory-mapped)
-    K, N, d = parts.shape
-    if opts.fit_particles and opts.fit_particles < N:
-        parts = parts[:, :opts.fit_particles]  # the training inputs; the KDE uses all N
-    n_fit = parts.shape[1]
+    K, N, d = np.shape(forward.particles)
+    n_fit = min(opts.fit_particles or N, N)  # the training inputs; the KDE uses all N
+    # a private copy of those (the forward artifact is memory-mapped)
+    parts = np.array(forward.particles[:, :n_fit])
     m = system.m
     M = int(opts.extra_queries)
     periodic = problem.periods
