@@ -27,6 +27,9 @@ RUNS = [
     ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl"]),
     ("unicycle_obstacles/score", "unicycle_obstacles.yaml", []),
     ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"]),
+    # Algorithm 1 from random weights (no warm start), at the settings it was shipped with before
+    ("unicycle_obstacles/kl-cold", "unicycle_obstacles.yaml",
+     ["train.algorithm=kl", "train.init=none", "train.epochs=300", "train.lr=3e-3"]),
     ("five_d_bilinear/shipped", "five_d_bilinear.yaml", []),
     ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"]),
     ("lti_bistable/gramian", "lti_bistable.yaml", []),

@@ -44,8 +44,9 @@ MAX_DIRAC_COMPONENTS = 4096  # a samples target becomes an exact Dirac mixture u
 
 
 def resolve_process(problem: Problem) -> str:
-    """forward.process, else from train.algorithm: kl -> isotropic; score, kde -> system;
-    gramian -> lti; auto -> lti for an LTI system on R^d, system otherwise."""
+    """forward.process, else from train.algorithm: kl -> isotropic (system when train.init is
+    score: the warm start reverses the system process); score, kde -> system; gramian -> lti;
+    auto -> lti for an LTI system on R^d, system otherwise."""
     if problem.forward.process != "auto":
         return problem.forward.process
     alg = problem.train.algorithm
@@ -54,6 +55,8 @@ def resolve_process(problem: Problem) -> str:
     if alg == "gramian" and not problem.dynamics.is_lti:
         raise StageError("train.algorithm: gramian needs an LTI system (dynamics {A, B} or linear "
                          "expressions); try train.algorithm: score")
+    if alg == "kl" and problem.train.init == "score":
+        return "system"
     return _PROCESS_OF_ALGORITHM[alg]
 
 

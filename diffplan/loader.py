@@ -222,6 +222,7 @@ class _Builder:
         self.base_dir = base_dir
         self.source = source
         self.stem = stem
+        self.train_init = None  # train.init = score: the options of the score fit (set by `stage`)
         self.states: tuple[str, ...] = ()
         self.controls: tuple[str, ...] = ()
         self.params: dict[str, sympy.Expr] = {}
@@ -436,12 +437,15 @@ class _Builder:
         }
         for sec, opts in stages.items():
             sections[sec] = _canon(opts, False)
+        train_init = self.train_init
+        if train_init is not None:  # the warm start's options are part of what train reads
+            sections["train"]["init_options"] = _canon(train_init, False)
         return Problem(
             name=name, description=description, source=self.source,
             states=self.states, controls=self.controls,
             parameters=tuple((k, float(v)) for k, v in self.params.items()),
             dynamics=dynamics, domain=domain, obstacles=obstacles, target=target, noise=noise,
-            horizon=float(horizon), dt=float(dt), **stages,
+            horizon=float(horizon), dt=float(dt), **stages, train_init=train_init,
             sections=tuple((k, sections[k]) for k in SECTIONS),
         )
 
@@ -817,22 +821,36 @@ class _Builder:
         blocks = {k: entries.pop(k) for k in blocks_allowed if k in entries}
         values = {name: self.option(n, _join(section, name), section, fields_[name])
                   for name, n in entries.items()}
-        if blocks:  # train.<algorithm>: settings that apply when that algorithm runs
+        parsed_blocks: dict[str, dict[str, tuple[Any, bool]]] = {}
+        inner = [f for f in fields_ if f != "algorithm"]
+        for name, bnode in blocks.items():  # every block is validated, whichever algorithm runs
+            where = _join(section, name)
+            sub = self.mapping(bnode, where, inner, what="option")
+            parsed_blocks[name] = {k: (self.option(n, _join(where, k), section, fields_[k]),
+                                       not isinstance(n.where, Location))  # from --set
+                                   for k, n in sub.items()}
+
+        def merged(algo: str) -> dict[str, Any]:
+            """The top-level options with train.<algo>'s on top; `--set train.<k>` wins over the
+            file's block, `--set train.<algo>.<k>` over both."""
+            out = dict(values)
+            for k, (v, from_cli) in parsed_blocks.get(algo, {}).items():
+                top_node = entries.get(k)
+                if not from_cli and top_node is not None and not isinstance(top_node.where, Location):
+                    continue  # `--set train.<k>` given on the command line wins over the block
+                out[k] = v
+            return out
+
+        if section == "train":
             algo = values.get("algorithm", "auto")
             if algo == "auto":
                 algo = "gramian" if closed_form else "score"
-            inner = [f for f in fields_ if f != "algorithm"]
-            for name, bnode in blocks.items():
-                where = _join(section, name)
-                sub = self.mapping(bnode, where, inner, what="option")
-                parsed = {k: self.option(n, _join(where, k), section, fields_[k]) for k, n in sub.items()}
-                if name != algo:
-                    continue
-                for k, v in parsed.items():
-                    top_node = entries.get(k)
-                    if top_node is not None and not isinstance(top_node.where, Location):
-                        continue  # `--set train.<k>` given on the command line wins over the block
-                    values[k] = v
+            final = merged(algo)
+            if algo == "kl" and final.get("init", "none") == "score":
+                # Algorithm 1 warm-started from Algorithm 2: the score network is fitted with the
+                # train options as the `score` algorithm would see them
+                self.train_init = cls(**{**merged("score"), "algorithm": "score", "init": "none"})
+            return cls(**final)
         if section == "report" and "plot" not in values:
             values["plot"] = self.states[:2]
         return cls(**values)

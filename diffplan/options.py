@@ -63,6 +63,9 @@ class TrainOptions:
     particles: int = opt(1000, "Algorithm 1: particles per rollout", min=2)
     terminal_weight: float = opt(10.0, "Algorithm 1: weight of the terminal snapshot", min=0.0)
     loss_snapshots: int = opt(20, "Algorithm 1: snapshot times in the loss", min=1)
+    init: str = opt("none", "Algorithm 1: start from random weights (none) or from Algorithm 2's network "
+                    "(score), fitted first with the train options outside the kl block",
+                    choices=("none", "score"))
 
 
 @dataclass(frozen=True)

@@ -185,6 +185,9 @@ class Problem:
     # Canonical JSON-able content of each top-level section after overrides
     # and defaults (see `fingerprint`); filled by the loader.
     sections: tuple[tuple[str, Any], ...] = ()
+    # train.init = score (Algorithm 1 only): the options of the Algorithm 2 fit it starts from,
+    # the top-level train options with the `score` block on top; None otherwise
+    train_init: TrainOptions | None = None
 
     @property
     def d(self) -> int:

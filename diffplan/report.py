@@ -438,7 +438,7 @@ def figure_loss(train_meta: dict | None, path: Path) -> Path | None:
         ax.set_yscale("log")
     ax.set_xlabel("epoch")
     ax.set_ylabel("loss")
-    ax.set_title(f"training loss ({(train_meta or {}).get('algorithm', '?')})", fontsize=9)
+    ax.set_title(f"training loss ({algorithm_label(train_meta or {})})", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -543,8 +543,15 @@ def _context(problem, inputs: ReportInputs, figs) -> dict[str, Any]:
         "settings": json.dumps(inputs.settings, indent=2, sort_keys=True, default=str),
         "rollout": {k: _fmt(rmeta.get(k)) for k in ("start", "integrator", "grid", "steps", "t_end",
                                                        "dt_min", "dt_max", "particles") if k in rmeta},
-        "algorithm": train.get("algorithm", "—"),
+        "algorithm": algorithm_label(train),
     }
+
+
+def algorithm_label(train: dict) -> str:
+    """The train stage's algorithm, with the network it started from (train.init)."""
+    algo = train.get("algorithm", "—")
+    init = train.get("init")
+    return f"{algo}, started from the {init['algorithm']} network" if isinstance(init, dict) else algo
 
 
 def build_report(problem, inputs: ReportInputs, out: Path, *, fmt: str = "html") -> dict[str, Any]:

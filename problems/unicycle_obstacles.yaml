@@ -52,9 +52,11 @@ train:
   # gave 0.0243, and 0.25% of the particles put back from a disc)
   bandwidth_scale: 0.6
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
-  # with `--set train.algorithm=kl`: one backpropagated 200-step rollout per epoch
-  # (~1.6 s each), so 300 of them keep the run inside 10 minutes
-  kl: {epochs: 300}
+  # with `--set train.algorithm=kl`: Algorithm 1 starts from the score network above (fitted
+  # first, with the options outside this block), then 120 backpropagated 200-step rollouts
+  # (~1.7 s each) at a 30x smaller learning rate. From random weights, 300 epochs (the most
+  # that fit in 10 minutes) reached energy ratio (x, y) 0.038 and cov error 1.93
+  kl: {init: score, epochs: 120, lr: 1.0e-4}
 # 400 rk4 steps, not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
 # put back from a disc (one, held on a disc's outer cap, crossed it in the last step, where the
 # field is strongest); with 400, and the obstacle guard's rate doubled with them, none

@@ -61,6 +61,15 @@ def test_unicycle_obstacles_score(tmp_path):
     assert m["energy_ratio_plot"] <= 0.4, m
 
 
+def test_unicycle_obstacles_kl_warm_start(tmp_path):
+    # the shipped kl: Algorithm 1 from the score network (fitted first), a few epochs of it here
+    m = run("unicycle_obstacles.yaml", FAST_UNICYCLE + ["train.algorithm=kl", "train.kl.epochs=8",
+                                                        "train.particles=300"], tmp_path)
+    assert m["in_obstacle_final"] == 0.0
+    assert m["obstacle_crossed_fraction"] <= 0.01, m
+    assert m["energy_ratio_plot"] <= 0.4, m
+
+
 def test_unicycle_kl_energy(tmp_path):
     m = run("unicycle.yaml", ["train.algorithm=kl", "train.loss=energy", "train.particles=300",
                               "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600"],

@@ -396,6 +396,8 @@ train:
     (("train.algorithm=kde",), "kde", 400, 3e-3),               # no block: the top-level values
     (("train.algorithm=kl", "train.epochs=3"), "kl", 3, 0.01),  # --set wins over the block
     (("train.algorithm=kl", "train.kl.epochs=5"), "kl", 5, 0.01),
+    (("train.algorithm=kl", "train.epochs=3", "train.kl.epochs=5"), "kl", 5, 0.01),  # the block's --set wins
+    (("train.epochs=3", "train.kl.epochs=5"), "score", 3, 3e-3),  # over the file's score block too
 ])
 def test_train_blocks_apply_to_their_algorithm(overrides, algorithm, epochs, lr):
     p = load(BLOCKS, overrides)
@@ -419,3 +421,33 @@ def test_auto_picks_its_block_after_resolving():
 ])
 def test_train_blocks_are_validated_whichever_algorithm_runs(change, message):
     assert message in error_of(BLOCKS.replace(*change))
+
+
+# ------------------------------------------------------------ train.init: score (Algorithm 1 warm start)
+def test_kl_warm_start_reads_the_score_options_outside_the_kl_block():
+    warm = BLOCKS.replace("kl: {epochs: 7, lr: 0.01}", "kl: {epochs: 7, lr: 0.01, init: score}")
+    p = load(warm, ("train.algorithm=kl",))
+    assert (p.train.algorithm, p.train.init, p.train.epochs, p.train.lr) == ("kl", "score", 7, 0.01)
+    # the score network it starts from is fitted as `train.algorithm=score` would fit it
+    score = load(warm).train
+    assert p.train_init == dataclasses.replace(score, init="none")
+    assert (p.train_init.algorithm, p.train_init.epochs, p.train_init.lr) == ("score", 900, 3e-3)
+    # what the warm start reads is part of the train key; the forward process follows it
+    assert p.fingerprint("train")["init_options"]["epochs"] == 900
+    other = load(warm.replace("score: {epochs: 900}", "score: {epochs: 901}"), ("train.algorithm=kl",))
+    assert other.fingerprint("train") != p.fingerprint("train")
+    from diffplan.forward import resolve_process
+    assert resolve_process(p) == "system"
+    # without it, nothing changes: no init options, the isotropic process of Algorithm 1
+    cold = load(BLOCKS, ("train.algorithm=kl",))
+    assert cold.train_init is None and "init_options" not in cold.fingerprint("train")
+    assert resolve_process(cold) == "isotropic"
+    # init is an Algorithm 1 option: the score run ignores it, and --set can switch it off
+    assert load(warm).train_init is None
+    assert load(warm, ("train.algorithm=kl", "train.init=none")).train_init is None
+
+
+def test_kl_init_is_validated():
+    bad = BLOCKS.replace("kl: {epochs: 7, lr: 0.01}", "kl: {epochs: 7, lr: 0.01, init: scor}")
+    msg = error_of(bad)
+    assert "train.kl.init" in msg and "`score`" in msg, msg

@@ -114,3 +114,11 @@ def test_summary_table_renders():
                                  "in_target": 0.7, "in_target_start": 0.1}))
     text = console.export_text()
     assert "energy_distance" in text and "0.5" in text and "in_target" in text
+
+
+def test_the_report_names_the_network_algorithm_1_started_from():
+    from diffplan.report import algorithm_label
+
+    assert algorithm_label({"algorithm": "kl"}) == "kl"
+    assert algorithm_label({"algorithm": "kl", "init": {"algorithm": "score"}}) == \
+        "kl, started from the score network"

@@ -15,6 +15,7 @@ import pytest
 import sympy
 import torch
 
+from diffplan.errors import StageError
 from diffplan.train import loop as loop_mod
 from diffplan.lti import LTIForwardLaw
 from diffplan.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
@@ -341,3 +342,64 @@ def test_fit_particles_keeps_the_kde_of_all_particles(forward, tmp_path):
     assert N > 300 and got[0].shape[:2] == (K, N + 100) and got[300].shape[:2] == (K, 300 + 100)
     assert np.allclose(got[300][:, :300], got[0][:, :300], rtol=1e-5, atol=1e-6)
     assert np.allclose(got[300][:, 300:], got[0][:, N:], rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------ train.init: score (Algorithm 1 warm start)
+def _warm_problem(kl_epochs: int, **kl):
+    score = TrainOptions(algorithm="score", epochs=200, hidden=(32, 32), batch_size=1024, lr=3e-3)
+    p = _problem(algorithm="kl", init="score", epochs=kl_epochs, hidden=(32, 32), particles=300,
+                 loss="energy", loss_snapshots=4, **kl)
+    return replace(p, train_init=score)
+
+
+def test_kl_warm_start_begins_at_the_score_network(forward, tmp_path):
+    sysm = compile_system(_warm_problem(0))
+    # kl with no epochs of its own is Algorithm 2's controller, exactly
+    p = _warm_problem(0)
+    meta = run_train(p, sysm, forward, tmp_path / "kl")
+    assert meta["algorithm"] == "kl" and meta["init"]["algorithm"] == "score" and meta["epochs_run"] == 0
+    s = replace(p, train=p.train_init, train_init=None)
+    smeta = run_train(s, sysm, forward, tmp_path / "score")
+    kl_ctrl = load_controller(tmp_path / "kl", meta, p, sysm, forward)
+    sc_ctrl = load_controller(tmp_path / "score", smeta, s, sysm, forward)
+    x = _uniform_start(200, seed=8)
+    for t in (0.0, 0.9, 1.95):
+        assert torch.equal(kl_ctrl(t, x), sc_ctrl(t, x))
+    # the warm start is a good controller already; backpropagation through the rollout improves
+    # the loss it starts from
+    tuned = run_train(_warm_problem(30, lr=1e-3), sysm, forward, tmp_path / "tuned")
+    v = tuned["validation"]
+    assert v["init_loss"] == pytest.approx(meta["validation"]["val_loss"])
+    assert v["val_loss"] < v["init_loss"] < 0.2 * v["uncontrolled_loss"], v
+    tuned_ctrl = load_controller(tmp_path / "tuned", tuned, p, sysm, forward)
+    x0 = _uniform_start()
+    free = _distance_to_target(_rollout(None, sysm, x0))
+    assert _distance_to_target(_rollout(tuned_ctrl, sysm, x0)) < 0.25 * free
+
+
+def test_kl_warm_start_needs_the_system_forward_process(forward, tmp_path):
+    iso = FakeForward(forward.times, forward.particles, process="isotropic")
+    p = _warm_problem(5)
+    with pytest.raises(StageError, match="forward.process"):
+        run_train(p, compile_system(p), iso, tmp_path)
+
+
+def test_kl_warm_start_interrupted_resumes_where_it_stopped(forward, tmp_path, monkeypatch):
+    p = _warm_problem(10)
+    sysm = compile_system(p)
+    real = loop_mod._lr_at
+
+    def interrupt_in_the_score_fit(opts, epoch):
+        if opts.algorithm == "score" and epoch == 120:
+            raise KeyboardInterrupt
+        return real(opts, epoch)
+
+    monkeypatch.setattr(loop_mod, "_lr_at", interrupt_in_the_score_fit)
+    meta = run_train(p, sysm, forward, tmp_path / "a")
+    assert meta["complete"] is False and meta["init"]["epochs_run"] == 120
+    monkeypatch.setattr(loop_mod, "_lr_at", real)
+    done = run_train(p, sysm, forward, tmp_path / "b", resume=tmp_path / "a")
+    assert done["complete"] is True and done["epochs_run"] == 10
+    assert done["init"]["epochs_run"] == 200  # continued, not restarted: its history has no second 0
+    hist = json.loads((tmp_path / "b" / "init" / "train_state.json").read_text())["history"]
+    assert [h["epoch"] for h in hist].count(0) == 1

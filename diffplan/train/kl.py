@@ -13,9 +13,11 @@ import torch
 
 from ..kde import kde_kl
 from ..nets import MLP
-from .common import WEIGHTS, _generator, _geometry, _net_config, _noise
+from .common import CHECKPOINT, WEIGHTS, _generator, _geometry, _net_config, _noise
 from .controller import Controller
 from .loop import _resume_epoch, fit
+
+INIT_DIR = "init"  # train.init = score: where the warm start's own artifact goes
 
 
 class PolicyNetController(Controller):
@@ -240,6 +242,8 @@ class KLTrainer:
         self.velocity = closed_loop_velocity(system)
         self.grid = torch.arange(self.setup.steps, dtype=torch.float64) * self.setup.dt
         self.weights = self.setup.weights.to(device=device, dtype=dtype)
+        # () -> policy(k, z) for one rollout; None: the network itself, pi(t_k, z) = net(t_k, z)
+        self.policy_factory: Callable[[], Callable] | None = None
 
     def start(self, n: int, gen: torch.Generator) -> torch.Tensor:
         if self.noise is not None:
@@ -265,7 +269,8 @@ class KLTrainer:
         """States at the loss steps (S, n, d); policy(k, z) -> (n, m) defaults to the network."""
         dt = self.setup.dt
         if policy is None:
-            policy = self.net.stepper(self.grid.to(device=self.device, dtype=self.dtype))
+            policy = (self.policy_factory() if self.policy_factory is not None
+                      else self.net.stepper(self.grid.to(device=self.device, dtype=self.dtype)))
         want = set(self.setup.loss_steps)
         snaps = []
         for k in range(self.setup.steps):
@@ -289,11 +294,76 @@ class KLTrainer:
         return self.loss(self.rollout(z0, policy), refs)
 
 
+class _ScorePolicy:
+    """train.init = score: the policy of Algorithm 2's controller on the rollout grid,
+    pi(t_k, z) = sigma(T - t_k) s_theta(T - t_k, z) - grad_c log p_n(z), differentiable in theta."""
+
+    def __init__(self, net: MLP, scales, horizon: float, grid: torch.Tensor, noise_score=None, *,
+                 device="cpu", dtype=torch.float32):
+        tau = (float(horizon) - grid.to(torch.float64)).clamp_min(0.0)
+        self.net, self.noise_score = net, noise_score
+        self.tau = tau.to(device=device, dtype=dtype)
+        self.sigma = scales(tau.to(device)).to(dtype)  # (steps, m)
+
+    def __call__(self) -> Callable:
+        step = self.net.stepper(self.tau)
+        sigma, noise = self.sigma, self.noise_score
+        if noise is None:
+            return lambda k, z: step(k, z) * sigma[k]
+        return lambda k, z: step(k, z) * sigma[k] - noise(z)
+
+
+def _warm_start(problem, system, forward, out: Path, device: str, resume: Path | None):
+    """Fit Algorithm 2's score network into out/init (train.init = score): (net, its meta), or
+    (None, meta) when that fit was interrupted."""
+    from dataclasses import replace
+
+    from ..errors import StageError
+    from ..nets import NetConfig
+    from .score import train_score
+
+    if forward.process != "system":
+        raise StageError(f"train.init: score starts from Algorithm 2's network, which reverses the "
+                         f"system forward process, but the forward stage ran `{forward.process}`; "
+                         f"leave forward.process at auto or set it to system")
+    warm = problem.train_init or replace(problem.train, algorithm="score", init="none")
+    init_dir = Path(out) / INIT_DIR
+    init_dir.mkdir(parents=True, exist_ok=True)
+    prev = Path(resume) / INIT_DIR if resume is not None else None
+    if prev is not None and not (prev / CHECKPOINT).exists():
+        prev = None
+    meta = train_score(replace(problem, train=warm), system, forward, init_dir, device, prev)
+    if not meta.get("_complete", True):
+        return None, meta
+    net = MLP(NetConfig.from_json(meta["net"])).to(device)
+    net.load_state_dict(torch.load(init_dir / WEIGHTS, weights_only=True, map_location=device))
+    return net, meta
+
+
 def train_kl(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
     opts = problem.train
-    cfg = _net_config(problem, opts, system.m, float(problem.horizon), np.asarray(forward.particles))
-    net = MLP(cfg, seed=opts.seed).to(device)
+    init_meta = None
+    if opts.init == "score":
+        net, init_meta = _warm_start(problem, system, forward, out, device, resume)
+        if net is None:  # interrupted in the warm start: --resume continues it
+            return {"init": {k: v for k, v in init_meta.items() if k != "_complete"},
+                    "history": [], "_complete": False}
+        cfg = net.cfg
+        if resume is not None and not (Path(resume) / CHECKPOINT).exists():
+            resume = None  # nothing of Algorithm 1 to resume yet
+    else:
+        cfg = _net_config(problem, opts, system.m, float(problem.horizon), np.asarray(forward.particles))
+        net = MLP(cfg, seed=opts.seed).to(device)
     trainer = KLTrainer(problem, system, forward, net, device=device)
+    if init_meta is not None:
+        from .score import _NoiseScore, _ScaleTable
+
+        ts = init_meta["target_scale"]
+        subtract = bool(init_meta.get("noise_score")) and problem.noise.kind != "uniform"
+        noise = _NoiseScore(system, _noise(problem, trainer.geometry)) if subtract else None
+        trainer.policy_factory = _ScorePolicy(net, _ScaleTable(ts["times"], ts["scale"], device),
+                                              problem.horizon, trainer.grid, noise, device=device,
+                                              dtype=trainer.dtype)
     zero = lambda k, z: z.new_zeros(z.shape[0], system.m)  # noqa: E731
 
     def step(epoch: int) -> float:
@@ -317,7 +387,7 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
     net.load_state_dict(best)
     torch.save(best, out / WEIGHTS)
     s = trainer.setup
-    return {
+    meta = {
         "net": cfg.to_json(),
         "weights": WEIGHTS,
         "time_map": {"network_time": "controlled", "horizon": float(problem.horizon),
@@ -330,3 +400,12 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
         "timing": {"fit_s": fit_s, "s_per_epoch": fit_s / max(state.epoch - start_epoch, 1)},
         "_complete": complete,
     }
+    if init_meta is not None:
+        # the controller keeps Algorithm 2's form (network at forward time, per-time scale)
+        meta["time_map"] = dict(init_meta["time_map"])
+        meta["target_scale"] = init_meta["target_scale"]
+        meta["noise_score"] = init_meta["noise_score"]
+        meta["validation"]["init_loss"] = state.history[0]["val"] if state.history else None
+        meta["init"] = {"algorithm": "score", "dir": INIT_DIR,
+                        **{k: init_meta[k] for k in ("best_epoch", "epochs_run", "validation", "timing", "data")}}
+    return meta

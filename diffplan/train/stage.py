@@ -18,7 +18,7 @@ from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _jsonab
 from .controller import Controller, ObstacleGuard
 from .gramian import GramianController, train_gramian
 from .kde_control import KDEController, train_kde
-from .kl import PolicyNetController, train_kl
+from .kl import INIT_DIR, PolicyNetController, train_kl
 from .score import ScoreNetController, _NoiseScore, _ScaleTable, train_score
 
 
@@ -43,7 +43,7 @@ def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resum
             prev_wall = float(json.loads((Path(resume) / TRAIN_STATE).read_text()).get("wall_s", 0.0))
         except (OSError, ValueError):
             prev_wall = 0.0
-        if not (Path(resume) / CHECKPOINT).exists():
+        if not ((Path(resume) / CHECKPOINT).exists() or (Path(resume) / INIT_DIR / CHECKPOINT).exists()):
             resume = None
     t0 = time.perf_counter()
     meta = ALGORITHMS[algo](problem, system, forward, out, device, resume)
@@ -74,7 +74,8 @@ def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device:
     dir = Path(dir)
     # grad log p_n vanishes inside the domain for a uniform p_n: nothing to subtract
     subtract = bool(meta.get("noise_score")) and problem.noise.kind != "uniform"
-    geometry = _geometry(problem) if algo in ("score", "kde") and subtract else None
+    score_form = algo == "score" or (algo == "kl" and "target_scale" in meta)  # kl: train.init = score
+    geometry = _geometry(problem) if (score_form or algo == "kde") and subtract else None
     if algo in ("score", "kl"):
         cfg = NetConfig.from_json(meta["net"])
         net = MLP(cfg).to(device)
@@ -86,11 +87,13 @@ def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device:
             raise StageError(f"train artifact {dir}: cannot load the network weights ({err}); "
                              f"rerun `diffplan train`") from err
         net.eval()
-        if algo == "kl":
+        if not score_form:
             return PolicyNetController(net)
         ts = meta["target_scale"]
         noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
-        return ScoreNetController(net, _ScaleTable(ts["times"], ts["scale"], device), problem.horizon, noise)
+        ctrl = ScoreNetController(net, _ScaleTable(ts["times"], ts["scale"], device), problem.horizon, noise)
+        ctrl.algorithm = algo
+        return ctrl
     if algo == "gramian":
         law = forward.lti_law() if hasattr(forward, "lti_law") else None
         if law is None:
