@@ -54,8 +54,9 @@ train:
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: Algorithm 1 starts from the score network above (fitted
   # first, with the options outside this block), then 120 backpropagated 200-step rollouts
-  # (~1.7 s each) at a 30x smaller learning rate. From random weights, 300 epochs (the most
-  # that fit in 10 minutes) reached energy ratio (x, y) 0.038 and cov error 1.93
+  # (~1.9 s each) at a 30x smaller learning rate: energy ratio (x, y) 0.0046, cov error (x, y)
+  # 0.65, 469 s. From random weights, 300 epochs at lr 3e-3 (what fits in 10 minutes) reached
+  # 0.038 and 1.93
   kl: {init: score, epochs: 120, lr: 1.0e-4}
 # 400 rk4 steps, not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
 # put back from a disc (one, held on a disc's outer cap, crossed it in the last step, where the
