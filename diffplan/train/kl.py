@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
 
+from ..errors import StageError
 from ..kde import kde_kl
-from ..nets import MLP
+from ..nets import MLP, NetConfig
 from .common import CHECKPOINT, WEIGHTS, _generator, _geometry, _net_config, _noise
 from .controller import Controller
 from .loop import _resume_epoch, fit
+from .score import _NoiseScore, _ScaleTable, train_score
 
 INIT_DIR = "init"  # train.init = score: where the warm start's own artifact goes
 
@@ -316,12 +318,6 @@ class _ScorePolicy:
 def _warm_start(problem, system, forward, out: Path, device: str, resume: Path | None):
     """Fit Algorithm 2's score network into out/init (train.init = score): (net, its meta), or
     (None, meta) when that fit was interrupted."""
-    from dataclasses import replace
-
-    from ..errors import StageError
-    from ..nets import NetConfig
-    from .score import train_score
-
     if forward.process != "system":
         raise StageError(f"train.init: score starts from Algorithm 2's network, which reverses the "
                          f"system forward process, but the forward stage ran `{forward.process}`; "
@@ -356,8 +352,6 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
         net = MLP(cfg, seed=opts.seed).to(device)
     trainer = KLTrainer(problem, system, forward, net, device=device)
     if init_meta is not None:
-        from .score import _NoiseScore, _ScaleTable
-
         ts = init_meta["target_scale"]
         subtract = bool(init_meta.get("noise_score")) and problem.noise.kind != "uniform"
         noise = _NoiseScore(system, _noise(problem, trainer.geometry)) if subtract else None
