@@ -365,6 +365,15 @@ def test_kl_warm_start_begins_at_the_score_network(forward, tmp_path):
     x = _uniform_start(200, seed=8)
     for t in (0.0, 0.9, 1.95):
         assert torch.equal(kl_ctrl(t, x), sc_ctrl(t, x))
+    # the policy Algorithm 1 trains is that controller's formula, step by step of its rollout grid
+    from diffplan.train.kl import KLTrainer, _ScorePolicy
+
+    grid = KLTrainer(p, sysm, forward, kl_ctrl.net).grid
+    policy = _ScorePolicy(kl_ctrl.net, kl_ctrl.scales, p.horizon, grid)()
+    xf = x.to(torch.float32)
+    for k in (0, len(grid) // 2, len(grid) - 1):
+        with torch.no_grad():
+            assert torch.allclose(policy(k, xf).double(), kl_ctrl(float(grid[k]), x), rtol=1e-4, atol=1e-5)
     # the warm start is a good controller already; backpropagation through the rollout improves
     # the loss it starts from
     tuned = run_train(_warm_problem(30, lr=1e-3), sysm, forward, tmp_path / "tuned")
