@@ -29,7 +29,7 @@ import sympy
 from . import expr as _expr
 from .resources import template_dir
 from .errors import Location, ProblemError
-from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS
+from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
                       UniformTarget, closed_form_applies)
@@ -848,8 +848,11 @@ class _Builder:
             final = merged(algo)
             if algo == "kl" and final.get("init", "none") == "score":
                 # Algorithm 1 warm-started from Algorithm 2: the score network is fitted with the
-                # train options as the `score` algorithm would see them
-                self.train_init = cls(**{**merged("score"), "algorithm": "score", "init": "none"})
+                # train options as the `score` algorithm would see them, except for Algorithm 2's
+                # own options given in the kl block (they have no other use there)
+                warm = merged("score")
+                warm.update({k: final[k] for k in WARM_START_OPTIONS if k in parsed_blocks.get("kl", {})})
+                self.train_init = cls(**{**warm, "algorithm": "score", "init": "none"})
             return cls(**final)
         if section == "report" and "plot" not in values:
             values["plot"] = self.states[:2]

@@ -64,8 +64,14 @@ class TrainOptions:
     terminal_weight: float = opt(10.0, "Algorithm 1: weight of the terminal snapshot", min=0.0)
     loss_snapshots: int = opt(20, "Algorithm 1: snapshot times in the loss", min=1)
     init: str = opt("none", "Algorithm 1: start from random weights (none) or from Algorithm 2's network "
-                    "(score), fitted first with the train options outside the kl block",
+                    "(score), fitted first with the train options outside the kl block (and the kl "
+                    "block's bandwidth_scale, fit_particles, extra_queries)",
                     choices=("none", "score"))
+
+
+# Algorithm 2's own options: Algorithm 1 has no use for them except through its warm start, so
+# given in the `kl` block they set the options of the score fit that `init: score` starts from.
+WARM_START_OPTIONS = ("bandwidth_scale", "fit_particles", "extra_queries")
 
 
 @dataclass(frozen=True)

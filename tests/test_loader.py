@@ -447,6 +447,27 @@ def test_kl_warm_start_reads_the_score_options_outside_the_kl_block():
     assert load(warm, ("train.algorithm=kl", "train.init=none")).train_init is None
 
 
+def test_kl_block_algorithm2_options_set_the_warm_start_only():
+    warm = BLOCKS.replace("kl: {epochs: 7, lr: 0.01}",
+                          "kl: {epochs: 7, lr: 0.01, init: score, bandwidth_scale: 0.3, extra_queries: 50}")
+    p = load(warm, ("train.algorithm=kl",))
+    # Algorithm 2's own options in the kl block reach the score fit it starts from ...
+    assert (p.train_init.bandwidth_scale, p.train_init.extra_queries) == (0.3, 50)
+    # ... while its epochs and lr stay the score fit's, and the score run never sees them
+    assert (p.train_init.epochs, p.train_init.lr) == (900, 3e-3)
+    score = load(warm).train
+    assert (score.bandwidth_scale, score.extra_queries) == (1.0, 0)
+    assert p.fingerprint("train")["init_options"]["bandwidth_scale"] == 0.3
+    # --set on the block wins, as for any block option
+    q = load(warm, ("train.algorithm=kl", "train.kl.bandwidth_scale=0.5"))
+    assert q.train_init.bandwidth_scale == 0.5
+    # options the kl block does not name come from outside it
+    plain = load(BLOCKS.replace("kl: {epochs: 7, lr: 0.01}", "kl: {epochs: 7, init: score}")
+                 .replace("score: {epochs: 900}", "score: {epochs: 900, bandwidth_scale: 0.6}"),
+                 ("train.algorithm=kl",))
+    assert plain.train_init.bandwidth_scale == 0.6
+
+
 def test_kl_init_is_validated():
     bad = BLOCKS.replace("kl: {epochs: 7, lr: 0.01}", "kl: {epochs: 7, lr: 0.01, init: scor}")
     msg = error_of(bad)
