@@ -59,6 +59,42 @@ def test_unicycle_obstacles_score(tmp_path):
     assert m["outside_domain_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m
     assert m["energy_ratio_plot"] <= 0.4, m
+    _check_stragglers(tmp_path)
+
+
+def _check_stragglers(cache_dir: Path) -> None:
+    """benchmarks/stragglers.py on the run above: its counts are the artifact's."""
+    import numpy as np
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import stragglers
+    finally:
+        sys.path.pop(0)
+    import contextlib
+    import io
+    buf = io.StringIO()
+    args = [str(PROBLEMS / "unicycle_obstacles.yaml"), "--cache-dir", str(cache_dir), "--radius", "1.0",
+            "--region", "x=-0.6:0.6", "y=2.4:3"]
+    for ov in FAST_UNICYCLE:
+        args += ["--set", ov]
+    with contextlib.redirect_stdout(buf):
+        assert stragglers.main(args) == 0
+    out = buf.getvalue()
+    pipe = Pipeline(load_problem(PROBLEMS / "unicycle_obstacles.yaml", FAST_UNICYCLE), cache=Cache(cache_dir))
+    d = pipe.get("rollout").path
+    end, start = np.load(d / "terminal.npy"), np.load(d / "start.npy")
+    centre = np.load(d / "target_samples.npy")[:, :2].mean(0)
+    far = np.linalg.norm(end[:, :2] - centre, axis=1) > 1.0
+    assert f": {int(far.sum())} of {len(end)} particles" in out, out
+    shadow = (np.abs(start[:, 0]) <= 0.6) & (start[:, 1] >= 2.4)
+    assert (f"{int(shadow.sum())}, of which {int((shadow & far).sum())} stragglers; "
+            f"elsewhere: {int((~shadow & far).sum())}") in out, out
+    assert 0 < far.sum() < len(end)  # a map with something on it, and a covariance without them
+    # a region on a state the problem does not have is refused before anything runs
+    with pytest.raises(SystemExit, match="STATE=LO:HI with STATE one of x, y, theta"):
+        stragglers.main([str(PROBLEMS / "unicycle_obstacles.yaml"), "--cache-dir", str(cache_dir / "none"),
+                         "--region", "z=0:1"])
+    assert not (cache_dir / "none").exists()
 
 
 def test_unicycle_obstacles_kl_warm_start(tmp_path):
