@@ -6,8 +6,9 @@
 
 Runs the pipeline up to the rollout (from the cache when it is there), then, on
 the plot coordinates (report.plot): a straggler is a terminal particle farther
-than --radius from the target mean there (default: 3 standard deviations of
-the target, the largest). Prints how many there are, the covariance error with
+than --radius from the target mean there (periodic coordinates by their
+nearest image; default radius: 3 standard deviations of the target, the
+largest). Prints how many there are, the covariance error with
 and without them (against the target samples of the rollout), ASCII maps of
 where they started and where they ended, and, per --region (a box on named
 states), how many of the particles that started in it are stragglers.
@@ -30,9 +31,13 @@ def parse_region(words: list[str], states: tuple[str, ...]) -> dict[int, tuple[f
     for w in words:
         name, _, rng = w.partition("=")
         lo, _, hi = rng.partition(":")
-        if name not in states or not lo or not hi:
-            raise SystemExit(f"--region: expected STATE=LO:HI with STATE one of {', '.join(states)}, got {w!r}")
-        box[states.index(name)] = (float(lo), float(hi))
+        try:
+            if name not in states:
+                raise ValueError
+            box[states.index(name)] = (float(lo), float(hi))
+        except ValueError:
+            raise SystemExit(f"--region: expected STATE=LO:HI with STATE one of {', '.join(states)} "
+                             f"and LO, HI numbers, got {w!r}") from None
     return box
 
 
@@ -59,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     from diffplan.cache import Cache
     from diffplan.errors import DiffplanError
     from diffplan.loader import load_problem
-    from diffplan.metrics import cov_error
+    from diffplan.metrics import cov_error, problem_periodic, restrict_periodic
     from diffplan.pipeline import Pipeline
     from diffplan.rollout import plot_dims
 
@@ -75,15 +80,28 @@ def main(argv: list[str] | None = None) -> int:
     load = lambda name: np.load(art.path / f"{name}.npy", allow_pickle=False)  # noqa: E731
     start, end, target = load("start"), load("terminal"), load("target_samples")
     dims = plot_dims(prob)
+    if len(dims) != 2:
+        print(f"error: {args.problem}: the maps need two plot coordinates (report.plot), "
+              f"got {len(dims)}", file=sys.stderr)
+        return 2
     names = [prob.states[i] for i in dims]
     s, e, t = start[:, dims], end[:, dims], target[:, dims]
+    periodic = restrict_periodic(problem_periodic(prob), dims)
     centre = t.mean(0)
+    diff = e - centre
+    for k, period in periodic:  # the nearest image (the target's mean taken as is)
+        diff[:, k] -= period * np.round(diff[:, k] / period)
     radius = args.radius if args.radius is not None else 3.0 * float(np.sqrt(np.cov(t.T).diagonal().max()))
-    far = np.linalg.norm(e - centre, axis=1) > radius
+    far = np.linalg.norm(diff, axis=1) > radius
     n = len(e)
     print(f"{prob.name}: {int(far.sum())} of {n} particles ({far.mean():.2%}) end more than {radius:.3g} "
           f"from the target mean in ({', '.join(names)})")
-    print(f"cov error ({', '.join(names)}): {cov_error(e, t):.3f} all, {cov_error(e[~far], t):.3f} without them")
+
+    def cov_text(x):
+        c = cov_error(x, t, periodic=periodic) if len(x) >= 2 else None
+        return "n/a" if c is None else f"{c:.3f}"
+
+    print(f"cov error ({', '.join(names)}): {cov_text(e)} all, {cov_text(e[~far])} without them")
     dom = prob.domain
     if dom.bounded:
         lo, hi = np.array(dom.lower)[dims], np.array(dom.upper)[dims]
