@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("problem")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--cache-dir", default=None,
+                    help="cache folder, as diffplan's (default ./.diffplan or $DIFFPLAN_CACHE_DIR)")
     ap.add_argument("--radius", type=float, default=None)
     ap.add_argument("--region", nargs="+", action="append", default=[], metavar="STATE=LO:HI")
     args = ap.parse_args(argv)
@@ -71,8 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         prob = load_problem(args.problem, args.overrides)
         regions = [(words, parse_region(words, tuple(prob.states))) for words in args.region]
-        pipe = Pipeline(prob, cache=Cache(Path(args.cache_dir)) if args.cache_dir else None,
-                        overrides=args.overrides)
+        pipe = Pipeline(prob, cache=Cache(args.cache_dir), overrides=args.overrides)
         art = pipe.get("rollout")
     except DiffplanError as e:
         print(f"error: {e}", file=sys.stderr)
