@@ -6,9 +6,9 @@
 
 Runs the pipeline up to the rollout (from the cache when it is there), then, on
 the plot coordinates (report.plot): a straggler is a terminal particle farther
-than --radius from the target mean there (periodic coordinates by their
-nearest image; default radius: 3 standard deviations of the target, the
-largest). Prints how many there are, the covariance error with
+than --radius from the target mean there (periodic coordinates unrolled
+around the target's circular mean; default radius: 3 standard deviations of
+the target, the largest, or rollout.dirac_radius for a Dirac). Prints how many there are, the covariance error with
 and without them (against the target samples of the rollout), ASCII maps of
 where they started and where they ended, and, per --region (a box on named
 states), how many of the particles that started in it are stragglers.
@@ -65,13 +65,18 @@ def main(argv: list[str] | None = None) -> int:
     from diffplan.cache import Cache
     from diffplan.errors import DiffplanError
     from diffplan.loader import load_problem
-    from diffplan.metrics import cov_error, problem_periodic, restrict_periodic
+    from diffplan.metrics import circular_mean, cov_error, problem_periodic, restrict_periodic, unroll
     from diffplan.pipeline import Pipeline
     from diffplan.rollout import plot_dims
 
     try:
         prob = load_problem(args.problem, args.overrides)
         regions = [(words, parse_region(words, tuple(prob.states))) for words in args.region]
+        dims = plot_dims(prob)
+        if len(dims) != 2:  # refused before anything runs
+            print(f"error: {args.problem}: the maps need two plot coordinates (report.plot), "
+                  f"got {len(dims)}", file=sys.stderr)
+            return 2
         pipe = Pipeline(prob, cache=Cache(args.cache_dir), overrides=args.overrides)
         art = pipe.get("rollout")
     except DiffplanError as e:
@@ -79,20 +84,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     load = lambda name: np.load(art.path / f"{name}.npy", allow_pickle=False)  # noqa: E731
     start, end, target = load("start"), load("terminal"), load("target_samples")
-    dims = plot_dims(prob)
-    if len(dims) != 2:
-        print(f"error: {args.problem}: the maps need two plot coordinates (report.plot), "
-              f"got {len(dims)}", file=sys.stderr)
-        return 2
     names = [prob.states[i] for i in dims]
     s, e, t = start[:, dims], end[:, dims], target[:, dims]
     periodic = restrict_periodic(problem_periodic(prob), dims)
-    centre = t.mean(0)
-    diff = e - centre
-    for k, period in periodic:  # the nearest image (the target's mean taken as is)
-        diff[:, k] -= period * np.round(diff[:, k] / period)
-    radius = args.radius if args.radius is not None else 3.0 * float(np.sqrt(np.cov(t.T).diagonal().max()))
-    far = np.linalg.norm(diff, axis=1) > radius
+    # periodic coordinates unrolled around the target's circular mean, as the metrics do
+    centres = {k: circular_mean(t[:, [k]], p) for k, p in periodic}
+    tu = unroll(t, periodic, centres)
+    centre = tu.mean(0)
+    spread = float(np.sqrt(np.atleast_2d(np.cov(tu.T)).diagonal().max()))
+    # default: 3 target standard deviations (a Dirac target: the rollout's dirac_radius)
+    radius = args.radius if args.radius is not None else (3.0 * spread or prob.rollout.dirac_radius)
+    far = np.linalg.norm(unroll(e, periodic, centres) - centre, axis=1) > radius
     n = len(e)
     print(f"{prob.name}: {int(far.sum())} of {n} particles ({far.mean():.2%}) end more than {radius:.3g} "
           f"from the target mean in ({', '.join(names)})")
