@@ -29,7 +29,7 @@ import sympy
 from . import expr as _expr
 from .resources import template_dir
 from .errors import Location, ProblemError
-from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
+from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS, RolloutOptions
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
                       UniformTarget, closed_form_applies)
@@ -419,6 +419,12 @@ class _Builder:
         closed_form = closed_form_applies(dynamics, domain, obstacles)
         stages = {sec: self.stage(top.get(sec), sec, cls, closed_form=closed_form)
                   for sec, cls in STAGE_OPTIONS.items()}
+        if stages["rollout"].handover > 0 and isinstance(noise, ForwardNoise):
+            node = self.mapping(top["rollout"], "rollout", [f.name for f in dataclasses.fields(RolloutOptions)],
+                                what="option")["handover"]
+            raise node.error("rollout.handover", "needs a noise density p_n to compare the forward density "
+                                                 "with; `noise: forward` has none: use noise: uniform or "
+                                                 "gaussian, or handover: 0")
 
         sections: dict[str, Any] = {
             "states": list(self.states),

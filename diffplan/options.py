@@ -87,6 +87,11 @@ class RolloutOptions:
     target_samples: int = opt(2000, "fresh target samples the metrics compare against", min=2)
     dirac_radius: float = opt(0.05, "a particle within this of a Dirac counts as on it", gt=0.0)
     snapshots: int = opt(11, "times at which the time-resolved metrics are taken", min=2)
+    handover: float = opt(0.0, "score and kl laws: where the KDE density of the forward snapshots at "
+                          "T - t is below this times the noise density p_n, blend into the KDE field "
+                          "(all of it below 1/e of that); 0: off", min=0.0)
+    handover_bandwidth_scale: float = opt(0.0, "the handover KDE's bandwidth: train.bandwidth times this "
+                                          "(0: train.bandwidth_scale)", min=0.0)
 
 
 @dataclass(frozen=True)

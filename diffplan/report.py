@@ -598,7 +598,7 @@ def summary_table(metrics: dict[str, Any]):
                       _fmt(metrics.get("dirac_fraction_start")), "")
         table.add_row("dirac_distance_median", _fmt(metrics.get("dirac_distance_median")),
                       _fmt(metrics.get("dirac_distance_median_start")), "")
-    for name in ("obstacle_crossed_fraction", "in_obstacle_final", "effort_mean"):
+    for name in ("obstacle_crossed_fraction", "in_obstacle_final", "effort_mean", "handover_share"):
         if name in metrics:
             table.add_row(name, _fmt(metrics.get(name)), "", "")
     return table

@@ -332,6 +332,9 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
         "effort_mean": float(effort.mean()),
         "effort_max": float(effort.max()),
     })
+    share = getattr(controller, "share", None)  # rollout.handover: the mean weight of the KDE field
+    if share is not None:
+        metrics["handover_share"] = float(share)
     series = time_resolved(problem, snaps, times[snap_index], forward, bandwidth=bandwidth)
 
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731

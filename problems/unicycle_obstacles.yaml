@@ -54,12 +54,20 @@ train:
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: Algorithm 1 starts from the score network above (fitted
   # first, with the options outside this block), then 120 backpropagated 200-step rollouts
-  # (~1.9 s each) at a 30x smaller learning rate: energy ratio (x, y) 0.0046, cov error (x, y)
-  # 0.65, 469 s. From random weights, 300 epochs at lr 3e-3 (what fits in 10 minutes) reached
-  # 0.038 and 1.93
+  # (~1.9 s each) at a 30x smaller learning rate: energy ratio (x, y) 0.0027, cov error (x, y)
+  # 0.11 with the rollout's handover below (0.0046 and 0.65 without it), 421 s. From random
+  # weights, 300 epochs at lr 3e-3 (what fits in 10 minutes) reached 0.021 and 0.86 (0.038 and
+  # 1.93 without the handover)
   kl: {init: score, epochs: 120, lr: 1.0e-4}
 # 400 rk4 steps, not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
 # put back from a disc (one, held on a disc's outer cap, crossed it in the last step, where the
-# field is strongest); with 400, and the obstacle guard's rate doubled with them, none
-rollout: {particles: 2000, steps: 400}
+# field is strongest); with 400, and the obstacle guard's rate doubled with them, none.
+# handover: where the forward density at T - t is below 0.1 times the uniform p_n (behind the
+# discs, far from the target late in the rollout) the law blends into the KDE field at kernel
+# 0.35, a network's weak spot: the 74 of 2000 particles the network left more than 1.5 from the
+# origin come home, and the covariance error (x, y) goes from 0.50 to 0.13 with `score`
+# (energy ratio 0.0070 -> 0.0058), from 0.65 to 0.11 with `kl`; one particle of 2000 put back
+# from a disc in each (none without it; 2 of 2000 with rollout.seed 2). The rollout takes
+# about 100 s instead of 10 s. The README has the variants (level, kernel, seeds)
+rollout: {particles: 2000, steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
 report: {plot: [x, y]}

@@ -59,6 +59,8 @@ def test_unicycle_obstacles_score(tmp_path):
     assert m["outside_domain_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m
     assert m["energy_ratio_plot"] <= 0.4, m
+    # the shipped rollout hands over to the KDE field in the sparse regions only
+    assert 0 < m["handover_share"] < 0.2, m
     _check_stragglers(tmp_path)
 
 

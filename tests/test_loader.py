@@ -472,3 +472,15 @@ def test_kl_init_is_validated():
     bad = BLOCKS.replace("kl: {epochs: 7, lr: 0.01}", "kl: {epochs: 7, lr: 0.01, init: scor}")
     msg = error_of(bad)
     assert "train.kl.init" in msg and "`score`" in msg, msg
+
+
+def test_rollout_handover_needs_a_noise_density():
+    """rollout.handover compares the forward density with p_n: `noise: forward` has none."""
+    text = BASE + "noise: forward\nrollout: {particles: 10, handover: 0.1}\n"
+    msg = error_of(text)
+    assert msg.startswith("p.yaml:14:36: rollout.handover:") and "noise: forward" in msg, msg
+    assert "--set rollout.handover" in error_of(BASE + "noise: forward\n", ("rollout.handover=0.1",))
+    assert load(text, ("rollout.handover=0",)).rollout.handover == 0.0
+    p = load(BASE + "noise: {uniform: {}}\nrollout: {handover: 0.1, handover_bandwidth_scale: 0.35}\n")
+    assert (p.rollout.handover, p.rollout.handover_bandwidth_scale) == (0.1, 0.35)
+    assert "rollout.handover" in error_of(BASE + "rollout: {handover: -1}\n")

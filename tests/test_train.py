@@ -211,6 +211,42 @@ def test_controller_beats_no_control_on_the_2d_integrator(forward, tmp_path, alg
     assert ctl < 0.25 * free, (algorithm, ctl, free)
 
 
+def test_handover_blends_into_the_kde_field_where_the_forward_density_is_low(forward, tmp_path):
+    """rollout.handover: w = clamp(log C + log p_n - log phat, 0, 1), log phat the KDE log density
+    of the forward snapshots, linear in T - t between two of them; the law is the network where w = 0, the KDE field where w = 1, and
+    (1 - w) net + w kde between, with w computed here from the KDE itself."""
+    from diffplan.kde import GaussianKDE
+    from diffplan.train.kde_control import KDEController
+
+    p = _problem(epochs=30, hidden=(16,), batch_size=256)
+    sysm = compile_system(p)
+    meta = run_train(p, sysm, forward, tmp_path)
+    plain = load_controller(tmp_path, meta, p, sysm, forward)
+    C, scale = 0.3, 0.5
+    q = replace(p, rollout=RolloutOptions(handover=C, handover_bandwidth_scale=scale))
+    ctrl = load_controller(tmp_path, meta, q, sysm, forward)
+    kde_law = KDEController(sysm, forward.times, forward.particles, p.horizon, bandwidth="scott",
+                            periodic=(), memory_mb=64, bandwidth_scale=scale)
+    t = p.horizon - 0.12  # tau = 0.12: 0.8 of snapshot 1 (tau = 0.1) and 0.2 of snapshot 2 (0.2)
+    kdes = [GaussianKDE(torch.as_tensor(forward.particles[k]), bandwidth="scott", scale=scale) for k in (1, 2)]
+    x = torch.tensor([[0.0, 0.0], [0.05, -0.1], [1.9, 1.9], [-1.9, 0.3]]
+                     + [[0.01 * k, 0.01 * k] for k in range(60, 120)], dtype=torch.float64)
+    log_phat = 0.8 * kdes[0].log_prob(x.float()).double() + 0.2 * kdes[1].log_prob(x.float()).double()
+    w = (math.log(C / 16.0) - log_phat).clamp(0, 1)  # p_n = 1 / 16 on the box
+    assert w[0] == 0 and w[1] == 0 and w[2] == 1 and w[3] == 1, w  # the bulk and two far corners
+    assert ((w > 0.05) & (w < 0.95)).any(), w  # the test covers the blend too
+    want = (1 - w[:, None]) * plain(t, x) + w[:, None] * kde_law(t, x)
+    got = ctrl(t, x)
+    assert torch.allclose(got, want, rtol=1e-5, atol=1e-6), (got - want).abs().max()
+    assert torch.equal(got[:2], plain(t, x)[:2])  # untouched where the forward density is high
+    assert not torch.allclose(got[2:4], plain(t, x)[2:4], rtol=0.1)  # the two fields differ there
+    assert ctrl.share == pytest.approx(float(w.mean()), rel=1e-6)
+    # the kde law is the KDE field already: nothing to hand over to
+    kq = replace(q, train=TrainOptions(algorithm="kde"))
+    kmeta = run_train(kq, sysm, forward, tmp_path / "kde")
+    assert not hasattr(load_controller(tmp_path / "kde", kmeta, kq, sysm, forward), "share")
+
+
 def test_gramian_beats_no_control_on_the_unbounded_integrator(tmp_path):
     p = _problem(algorithm="auto", lti=True, bounded=False)
     law = LTIForwardLaw(np.zeros((2, 2)), np.eye(2), [1.0], [np.zeros(2)], [TARGET_VAR * np.eye(2)])

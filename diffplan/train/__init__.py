@@ -13,6 +13,9 @@
 - `gramian` (LTI, `gramian.py`): pi(t, x) = B^T grad log p^f_{T-t}(x) from the closed-form law.
 - `kde` (`kde_control.py`): Algorithm 2's controller with the KDE score evaluated on the fly.
 
+With `rollout.handover` > 0, `load_controller` wraps a score or kl law in a
+`HandoverController` (`handover.py`): the KDE field where the forward density is low.
+
 The optimisation loop (`loop.fit`) is one function shared by the two network
 algorithms: a step function computes a minibatch loss and its gradients,
 gradients pass `_all_reduce_gradients` (the data-parallel point; a no-op in
@@ -34,6 +37,7 @@ from __future__ import annotations
 from .common import CHECKPOINT, FORMAT, TARGETS, TRAIN_STATE, WEIGHTS, _generator, _net_config, resolve_algorithm
 from .controller import Controller, ObstacleGuard
 from .gramian import GramianController, train_gramian
+from .handover import HandoverController
 from .kde_control import KDEController, train_kde
 from .kl import (KLSetup, KLTrainer, PolicyNetController, _reflector, closed_loop_velocity, energy_distance,
                  kl_setup, train_kl)
@@ -43,7 +47,7 @@ from .stage import ALGORITHMS, load_controller, run_train
 
 __all__ = [
     "ALGORITHMS", "CHECKPOINT", "FORMAT", "TARGETS", "TRAIN_STATE", "WEIGHTS",
-    "Controller", "GramianController", "KDEController", "KLSetup", "KLTrainer", "LoopState",
+    "Controller", "GramianController", "HandoverController", "KDEController", "KLSetup", "KLTrainer", "LoopState",
     "ObstacleGuard", "PolicyNetController", "ScoreNetController",
     "closed_loop_velocity", "energy_distance", "fit", "kl_setup", "load_controller", "one_cpu_thread",
     "resolve_algorithm", "run_train", "score_targets",

@@ -17,6 +17,7 @@ from ..nets import MLP, NetConfig
 from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _jsonable, _noise, resolve_algorithm
 from .controller import Controller, ObstacleGuard
 from .gramian import GramianController, train_gramian
+from .handover import HandoverController
 from .kde_control import KDEController, train_kde
 from .kl import INIT_DIR, PolicyNetController, train_kl
 from .score import ScoreNetController, _NoiseScore, _ScaleTable, train_score
@@ -61,12 +62,30 @@ def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resum
 def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
     """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True); with
     obstacles, the learned laws (score, kde, kl) come with an `ObstacleGuard` at rate 1 / (2 dt),
-    dt the rollout step."""
+    dt the rollout step; with `rollout.handover` > 0 a score or kl law is wrapped in a
+    `HandoverController` (the KDE field where the forward density is low) first."""
     ctrl = _load_controller(dir, meta, problem, system, forward, device=device)
+    if problem.rollout.handover > 0 and ctrl.algorithm in ("score", "kl"):
+        ctrl = _handover(ctrl, problem, system, forward, device)
     if problem.obstacles and ctrl.algorithm in ("score", "kde", "kl"):
         steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
         ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
     return ctrl
+
+
+def _handover(ctrl: Controller, problem, system, forward, device: str) -> HandoverController:
+    """`rollout.handover`: ctrl blended into the KDE field where the forward density is low."""
+    if problem.noise.kind == "forward":
+        raise StageError("rollout.handover compares the forward density with the noise density p_n, and "
+                         "`noise: forward` has none: use noise: uniform or gaussian, or handover: 0")
+    geometry = _geometry(problem)
+    noise = _noise(problem, geometry)
+    opts, ro = problem.train, problem.rollout
+    kde = KDEController(system, forward.times, forward.particles, problem.horizon,
+                        bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
+                        noise_score=_NoiseScore(system, noise) if problem.noise.kind != "uniform" else None,
+                        device=device, bandwidth_scale=ro.handover_bandwidth_scale or opts.bandwidth_scale)
+    return HandoverController(ctrl, kde, noise, ro.handover)
 
 
 def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
