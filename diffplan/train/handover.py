@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
 import torch
 
 from .controller import Controller
@@ -45,22 +44,12 @@ class HandoverController(Controller):
 
     def weight(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """w(t, x) in [0, 1]: (B,) float64."""
-        times = self.kde.times
-        tau = min(max(self.kde.horizon - t, times[0]), times[-1])
-        i = int(np.clip(np.searchsorted(times, tau, side="right"), 1, len(times) - 1))
-        t0, t1 = times[i - 1], times[i]
-        a = (tau - t0) / (t1 - t0) if t1 > t0 else 0.0
         xd = x.to(torch.float64)
         xk = x.to(device=self.kde.device, dtype=torch.float32)
-
-        def log_density(k: int) -> torch.Tensor:
-            return self.kde._kde(k).log_prob(xk).to(device=x.device, dtype=torch.float64)
-
         # the log density linear in tau between the two snapshots around it, like the KDE field:
         # w is then continuous in t (a jump at a snapshot switch is a jump in the field, which an
         # rk4 step and the obstacle guard both assume away)
-        lp = log_density(i - 1) if a < 1e-9 else log_density(i) if a > 1 - 1e-9 else \
-            (1 - a) * log_density(i - 1) + a * log_density(i)
+        lp = self.kde.in_time(t, lambda k: self.kde._kde(k).log_prob(xk).double()).to(x.device)
         ln = self.noise.log_prob(xd)
         w = (ln + self.log_level - lp).clamp(0.0, 1.0)
         # outside p_n's support (ln = -inf) nothing is handed over

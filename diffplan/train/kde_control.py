@@ -41,14 +41,17 @@ class KDEController(Controller):
         G = self.system.inputs(x.to(device=self.device, dtype=torch.float64))
         return torch.einsum("bdm,bd->bm", G, s)
 
-    def evaluate(self, t, x):
+    def in_time(self, t: float, at):
+        """at(k) of the two snapshots around tau = T - t, linear in tau between them (clamped
+        to the recorded times; one evaluation when tau is on a snapshot)."""
         tau = min(max(self.horizon - t, self.times[0]), self.times[-1])
         i = int(np.clip(np.searchsorted(self.times, tau, side="right"), 1, len(self.times) - 1))
         t0, t1 = self.times[i - 1], self.times[i]
         w = (tau - t0) / (t1 - t0) if t1 > t0 else 0.0
-        u = self._at(i - 1, x) if w < 1e-9 else self._at(i, x) if w > 1 - 1e-9 else \
-            (1 - w) * self._at(i - 1, x) + w * self._at(i, x)
-        u = u.to(device=x.device, dtype=x.dtype)
+        return at(i - 1) if w < 1e-9 else at(i) if w > 1 - 1e-9 else (1 - w) * at(i - 1) + w * at(i)
+
+    def evaluate(self, t, x):
+        u = self.in_time(t, lambda k: self._at(k, x)).to(device=x.device, dtype=x.dtype)
         return u - self.noise_score(x) if self.noise_score is not None else u
 
 
