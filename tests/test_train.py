@@ -213,8 +213,9 @@ def test_controller_beats_no_control_on_the_2d_integrator(forward, tmp_path, alg
 
 def test_handover_blends_into_the_kde_field_where_the_forward_density_is_low(forward, tmp_path):
     """rollout.handover: w = clamp(log C + log p_n - log phat, 0, 1), log phat the KDE log density
-    of the forward snapshots, linear in T - t between two of them; the law is the network where w = 0, the KDE field where w = 1, and
-    (1 - w) net + w kde between, with w computed here from the KDE itself."""
+    of the forward snapshots, linear in T - t between two of them; the law is the network where
+    w = 0, the KDE field where w = 1, and (1 - w) net + w kde between, with w computed here from
+    the KDE itself."""
     from diffplan.kde import GaussianKDE
     from diffplan.train.kde_control import KDEController
 

@@ -47,7 +47,8 @@ from .stage import ALGORITHMS, load_controller, run_train
 
 __all__ = [
     "ALGORITHMS", "CHECKPOINT", "FORMAT", "TARGETS", "TRAIN_STATE", "WEIGHTS",
-    "Controller", "GramianController", "HandoverController", "KDEController", "KLSetup", "KLTrainer", "LoopState",
+    "Controller", "GramianController", "HandoverController", "KDEController", "KLSetup", "KLTrainer",
+    "LoopState",
     "ObstacleGuard", "PolicyNetController", "ScoreNetController",
     "closed_loop_velocity", "energy_distance", "fit", "kl_setup", "load_controller", "one_cpu_thread",
     "resolve_algorithm", "run_train", "score_targets",

@@ -5,8 +5,9 @@ density is low.
     w = clamp(log C + log p_n(x) - log phat_tau(x), 0, 1),
 
 log phat_tau the log KDE density of the forward snapshots, linear in tau = T - t between the
-two snapshots around it (so w is continuous in t), p_n the noise density, C the option's value: w = 0 where the forward marginal holds at least C times the noise density,
-w = 1 where it holds less than C / e of it, linear in the log density between. pi_kde is the
+two snapshots around it (so w is continuous in t), p_n the noise density, C the option's
+value: w = 0 where the forward marginal holds at least C times the noise density, w = 1 where
+it holds less than C / e of it, linear in the log density between. pi_kde is the
 `kde` controller (Algorithm 2's field evaluated from the particles, no network), at the
 bandwidth `train.bandwidth` times `rollout.handover_bandwidth_scale`.
 
