@@ -29,7 +29,7 @@ import sympy
 from . import expr as _expr
 from .resources import template_dir
 from .errors import Location, ProblemError
-from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS, RolloutOptions
+from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
                       UniformTarget, closed_form_applies)
@@ -420,8 +420,8 @@ class _Builder:
         stages = {sec: self.stage(top.get(sec), sec, cls, closed_form=closed_form)
                   for sec, cls in STAGE_OPTIONS.items()}
         if stages["rollout"].handover > 0 and isinstance(noise, ForwardNoise):
-            node = self.mapping(top["rollout"], "rollout", [f.name for f in dataclasses.fields(RolloutOptions)],
-                                what="option")["handover"]
+            fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
+            node = self.mapping(top["rollout"], "rollout", fields_, what="option")["handover"]
             raise node.error("rollout.handover", "needs a noise density p_n to compare the forward density "
                                                  "with; `noise: forward` has none: use noise: uniform or "
                                                  "gaussian, or handover: 0")

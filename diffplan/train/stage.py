@@ -80,12 +80,19 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
                          "`noise: forward` has none: use noise: uniform or gaussian, or handover: 0")
     geometry = _geometry(problem)
     noise = _noise(problem, geometry)
-    opts, ro = problem.train, problem.rollout
-    kde = KDEController(system, forward.times, forward.particles, problem.horizon,
-                        bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
-                        noise_score=_NoiseScore(system, noise) if problem.noise.kind != "uniform" else None,
-                        device=device, bandwidth_scale=ro.handover_bandwidth_scale or opts.bandwidth_scale)
+    ro = problem.rollout
+    kde = _kde_controller(problem, system, forward, device,
+                          _NoiseScore(system, noise) if problem.noise.kind != "uniform" else None,
+                          ro.handover_bandwidth_scale or problem.train.bandwidth_scale)
     return HandoverController(ctrl, kde, noise, ro.handover)
+
+
+def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float) -> KDEController:
+    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale."""
+    opts = problem.train
+    return KDEController(system, forward.times, forward.particles, problem.horizon,
+                         bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
+                         noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale)
 
 
 def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
@@ -120,9 +127,5 @@ def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device:
         return GramianController(law, system.B, problem.horizon)
     if algo == "kde":
         noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
-        opts = problem.train
-        return KDEController(system, forward.times, forward.particles, problem.horizon,
-                             bandwidth=opts.bandwidth, periodic=problem.periods,
-                             memory_mb=opts.kde_memory_mb, noise_score=noise, device=device,
-                             bandwidth_scale=opts.bandwidth_scale)
+        return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale)
     raise StageError(f"train artifact {dir}: unknown algorithm {algo!r}: expected one of {sorted(ALGORITHMS)}")
