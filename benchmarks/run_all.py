@@ -1,16 +1,26 @@
-"""Run the paper's experiments with their shipped settings; print one table and write JSON.
+"""Run the paper's experiments with their shipped settings; print one table and write a results file.
 
     python benchmarks/run_all.py                  # all runs, fresh cache in a temp folder
     python benchmarks/run_all.py --only unicycle  # runs whose label contains 'unicycle'
     python benchmarks/run_all.py --stages         # also the forward/train stage benchmarks
+    python benchmarks/run_all.py --render FILE    # the README's results table from a results file
 
 Each run goes through the same pipeline as `diffplan run` (check, forward,
 train, rollout, report) with a fresh cache, so the wall times are honest.
+
+The results file is `benchmarks/results/<date>-<commit>.json`: the machine
+(processor, cores, memory), the versions (Python, torch, numpy, scipy, sympy,
+the git commit and whether the tree was dirty), and for every run its
+overrides, every metric of the rollout and the wall time of every stage. The
+README's results table is `--render` of the committed file it names (a test
+checks that they agree), so every figure in it traces back to a run.
 """
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -19,21 +29,25 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
 RUNS = [
-    # label, problem, overrides, the target metrics of the experiment issue
-    ("unicycle/score", "unicycle.yaml", []),
-    ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl"]),
-    ("unicycle_obstacles/score", "unicycle_obstacles.yaml", []),
-    ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"]),
+    # label, problem, overrides, the row's name in the README table
+    ("unicycle/score", "unicycle.yaml", [], "unicycle, `score` (shipped)"),
+    ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl"], "unicycle, `kl` (energy loss)"),
+    ("unicycle_obstacles/score", "unicycle_obstacles.yaml", [], "unicycle_obstacles, `score` (shipped)"),
+    ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"],
+     "unicycle_obstacles, `kl` (energy loss, from the score network)"),
     # Algorithm 1 from random weights (no warm start), at the settings it was shipped with before
     ("unicycle_obstacles/kl-cold", "unicycle_obstacles.yaml",
-     ["train.algorithm=kl", "train.init=none", "train.epochs=300", "train.lr=3e-3"]),
-    ("five_d_bilinear/shipped", "five_d_bilinear.yaml", []),
-    ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"]),
-    ("lti_bistable/gramian", "lti_bistable.yaml", []),
+     ["train.algorithm=kl", "train.init=none", "train.epochs=300", "train.lr=3e-3"],
+     "unicycle_obstacles, `kl` from random weights (`kl-cold`)"),
+    ("five_d_bilinear/shipped", "five_d_bilinear.yaml", [], "five_d_bilinear, `kl` (shipped, energy loss)"),
+    ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"], "five_d_bilinear, `score`"),
+    ("lti_bistable/gramian", "lti_bistable.yaml", [], "lti_bistable, `gramian` (shipped)"),
 ]
+TITLES = {label: title for label, _, _, title in RUNS}
 
 COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_error_plot", "in_target",
            "dirac_fraction", "obstacle_crossed_fraction", "in_obstacle_final"]
@@ -52,9 +66,89 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
     total = time.perf_counter() - t0
     walls = {s: pipe.get(s).manifest.get("wall_s") for s in STAGES}
     metrics = pipe.get("rollout").meta.get("metrics", {})
-    return {"label": label, "problem": problem, "overrides": overrides, "algorithm": pipe.material("train")["algorithm"],
-            "wall_s": walls, "total_s": total, "metrics": metrics,
-            "report": str(pipe.get("report").path / pipe.get("report").meta.get("path", "report.html"))}
+    return {"label": label, "problem": problem, "overrides": overrides,
+            "algorithm": pipe.material("train")["algorithm"], "obstacles": len(prob.obstacles),
+            "keys": {s: pipe.key(s) for s in STAGES},
+            "wall_s": walls, "total_s": total, "metrics": metrics}
+
+
+def machine_info() -> dict:
+    """What the figures were measured on: enough to tell two machines apart."""
+    info: dict = {"platform": platform.platform(), "machine": platform.machine(),
+                  "python": platform.python_version(), "cpus": os.cpu_count()}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                info["processor"] = line.split(":", 1)[1].strip()
+                break
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                info["memory_gib"] = round(int(line.split()[1]) / 2**20, 1)
+                break
+    except OSError:
+        info["processor"] = platform.processor()
+    import numpy
+    import scipy
+    import sympy
+    import torch
+
+    info["versions"] = {"torch": torch.__version__, "numpy": numpy.__version__, "scipy": scipy.__version__,
+                        "sympy": sympy.__version__}
+    info["torch_threads"] = torch.get_num_threads()
+    info["cuda"] = torch.cuda.is_available()
+    return info
+
+
+def git_state() -> dict:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+
+    return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+
+
+# ----------------------------------------------------------------------------- rendering
+def _sig(v, digits: int = 2) -> str:
+    """`digits` significant figures, no exponent for the sizes a table holds."""
+    if v is None:
+        return "-"
+    if v == 0:
+        return "0"
+    from math import floor, log10
+
+    places = max(digits - 1 - int(floor(log10(abs(v)))), 0)
+    return f"{v:.{places}f}"
+
+
+def _seconds(v) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.1f}" if v < 10 else f"{v:.0f}"
+
+
+def _percent(v) -> str:
+    if v is None:
+        return "-"
+    return "0" if v == 0 else f"{100 * v:.2g}%"
+
+
+TABLE_HEADER = ("| run | energy ratio | energy ratio (plot) | mean error | cov error | cov error (plot) "
+                "| ever into an obstacle | train s | total s |")
+
+
+def render_table(doc: dict) -> str:
+    """The README's results table: one row per run of a results file."""
+    lines = [TABLE_HEADER, "|" + "---|" * 9]
+    for r in doc["runs"]:
+        m = r["metrics"]
+        has_obstacles = bool(r.get("obstacles"))
+        dirac = "dirac_fraction" in m  # mean and covariance of a Dirac mixture: not the figure that counts
+        cells = [TITLES.get(r["label"], r["label"]), _sig(m.get("energy_ratio")), _sig(m.get("energy_ratio_plot")),
+                 *(["-", "-", "-"] if dirac else
+                   [_sig(m.get("mean_error")), _sig(m.get("cov_error")), _sig(m.get("cov_error_plot"))]),
+                 _percent(m.get("obstacle_crossed_fraction")) if has_obstacles else "-",
+                 _seconds(r["wall_s"].get("train")), _seconds(r["total_s"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def fmt(v) -> str:
@@ -67,22 +161,7 @@ def fmt(v) -> str:
     return str(v)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", default="", help="run only labels containing this text")
-    ap.add_argument("--json", default=str(ROOT / "benchmarks" / "results.json"), help="where to write the JSON")
-    ap.add_argument("--cache-dir", default=None, help="cache folder (default: a fresh temporary one)")
-    ap.add_argument("--stages", action="store_true", help="also run the stage benchmarks")
-    args = ap.parse_args()
-
-    cache_root = Path(args.cache_dir) if args.cache_dir else Path(tempfile.mkdtemp(prefix="diffplan-bench-"))
-    results = []
-    for label, problem, overrides in RUNS:
-        if args.only and args.only not in label:
-            continue
-        print(f"== {label}", file=sys.stderr, flush=True)
-        results.append(run_one(label, problem, overrides, cache_root))
-
+def print_wide_table(results: list[dict]) -> None:
     header = ["run", "algorithm", *COLUMNS, "forward_s", "train_s", "rollout_s", "total_s"]
     rows = []
     for r in results:
@@ -96,27 +175,50 @@ def main() -> None:
     for row in rows:
         print("| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |")
 
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", default="", help="run only labels containing this text")
+    ap.add_argument("--out", default=None,
+                    help="where to write the results (default benchmarks/results/<date>-<commit>.json)")
+    ap.add_argument("--cache-dir", default=None, help="cache folder (default: a fresh temporary one)")
+    ap.add_argument("--stages", action="store_true", help="also run the stage benchmarks")
+    ap.add_argument("--render", metavar="FILE", default=None,
+                    help="print the README's results table from a results file and exit")
+    args = ap.parse_args(argv)
+
+    if args.render:
+        print(render_table(json.loads(Path(args.render).read_text())))
+        return 0
+
+    started = _dt.datetime.now(_dt.timezone.utc)
+    cache_root = Path(args.cache_dir) if args.cache_dir else Path(tempfile.mkdtemp(prefix="diffplan-bench-"))
+    results = []
+    for label, problem, overrides, _ in RUNS:
+        if args.only and args.only not in label:
+            continue
+        print(f"== {label}", file=sys.stderr, flush=True)
+        results.append(run_one(label, problem, overrides, cache_root))
+    print_wide_table(results)
+
     stage_figures = {}
     if args.stages:
         for script in ("bench_forward.py", "bench_train.py"):
             out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / script)], capture_output=True, text=True)
             print(out.stdout)
             stage_figures[script] = out.stdout
-    machine = {"platform": platform.platform(), "processor": platform.processor(), "python": platform.python_version()}
-    try:
-        import os
-
-        machine["cpus"] = os.cpu_count()
-        import torch
-
-        machine["torch"] = torch.__version__
-        machine["torch_threads"] = torch.get_num_threads()
-    except Exception:  # pragma: no cover
-        pass
-    Path(args.json).write_text(json.dumps({"machine": machine, "runs": results, "stages": stage_figures},
-                                          indent=1, default=str))
-    print(f"wrote {args.json}", file=sys.stderr)
+    git = git_state()
+    doc = {"started": started.isoformat(timespec="seconds"), "git": git, "machine": machine_info(),
+           "command": " ".join(["python", "benchmarks/run_all.py", *(argv if argv is not None else sys.argv[1:])]),
+           "runs": results, "stages": stage_figures}
+    out = Path(args.out) if args.out else RESULTS / f"{started:%Y-%m-%d}-{git['commit'][:7] or 'nogit'}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1, default=str) + "\n")
+    os.replace(tmp, out)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
