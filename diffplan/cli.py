@@ -4,7 +4,10 @@ Heavy imports (torch, sympy, matplotlib) happen inside the commands so that
 `diffplan --help` is instant. Results and `--json` documents go to stdout;
 progress, logs and human summaries to stderr.
 
-Exit codes: 0 ok, 1 a check failed, 2 invalid input, 130 interrupted.
+Exit codes (the table is `diffplan.errors`): 0 ok, 1 a check failed, 2 invalid
+input or a refused size, 3 internal error, 4 numerical failure, 130 interrupted.
+Any unexpected exception is one line (`internal error: ...`, and the file that
+holds its traceback) and exit 3; `--debug` shows the traceback instead.
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ from typing import Callable, List, Optional
 
 import typer
 
-from .errors import EXIT_INTERRUPTED, DiffplanError
+from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_INVALID, DiffplanError, exit_codes_line
 
 app = typer.Typer(
     name="diffplan",
@@ -24,7 +27,7 @@ app = typer.Typer(
          "A problem file declares the dynamics, domain, obstacles, target and horizon; the stages "
          "check -> forward -> train -> rollout -> report turn it into a feedback law and a report. "
          "Each stage caches its artifact (default ./.diffplan, or $DIFFPLAN_CACHE_DIR).\n\n"
-         "Exit codes: 0 ok, 1 a check failed, 2 invalid input, 130 interrupted.",
+         f"Exit codes: {exit_codes_line()}.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
@@ -57,8 +60,39 @@ def _stdout():
     return Console(highlight=False)
 
 
+_DEBUG = {"on": False}
+
+
+@app.callback()
+def _options(debug: bool = typer.Option(False, "--debug", envvar="DIFFPLAN_DEBUG",
+                                        help="Show the traceback of an internal error instead of one line.")):
+    _DEBUG["on"] = debug
+
+
+def _write_traceback(exc: BaseException) -> Path | None:
+    """The full traceback of an internal error, in a file of its own (None if even that fails)."""
+    import tempfile
+    import time
+    import traceback
+
+    from . import __version__
+
+    text = (f"diffplan {__version__}, python {sys.version.split()[0]}, argv {sys.argv!r}\n\n"
+            + "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
+    try:
+        fd, name = tempfile.mkstemp(prefix=f"diffplan-internal-error-{time.strftime('%Y%m%d-%H%M%S')}-",
+                                    suffix=".txt")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        return Path(name)
+    except OSError:
+        return None
+
+
 def _guard(fn: Callable) -> Callable:
-    """One place that maps errors to exit codes and messages (never a traceback for user errors)."""
+    """One place that maps errors to exit codes and messages (never a traceback, unless --debug)."""
+    passthrough = tuple(e for e in (typer.Exit, getattr(typer, "Abort", None), getattr(typer, "TyperException", None))
+                        if isinstance(e, type))
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -70,6 +104,22 @@ def _guard(fn: Callable) -> Callable:
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             raise typer.Exit(EXIT_INTERRUPTED)
+        except passthrough:  # typer's own exits and usage errors
+            raise
+        except MemoryError:
+            print("error: out of memory; use fewer particles (forward.particles, rollout.particles) or a "
+                  "smaller batch", file=sys.stderr)
+            raise typer.Exit(EXIT_INVALID)
+        except Exception as exc:
+            if _DEBUG["on"]:
+                raise
+            where = _write_traceback(exc)
+            msg = str(exc).splitlines()[0] if str(exc) else ""
+            print(f"internal error: {type(exc).__name__}: {msg} (a bug in diffplan; "
+                  + (f"the traceback is in {where}; " if where else "")
+                  + "rerun with --debug to see it, and report it with that file and the problem file)",
+                  file=sys.stderr)
+            raise typer.Exit(EXIT_INTERNAL)
 
     return wrapper
 
@@ -276,8 +326,8 @@ def clean(problem: Optional[Path] = typer.Argument(None, help="Remove only this 
 
     if problem is None:
         cache = Cache(cache_dir)
-        cache.clear()
-        print(f"removed {cache.root}", file=sys.stderr)
+        n = cache.clear()
+        print(f"removed {n} entr{'y' if n == 1 else 'ies'} from {cache.root}", file=sys.stderr)
         return
     pipe = _pipeline(problem, set_, cache_dir)
     n = pipe.clean()

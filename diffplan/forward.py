@@ -10,8 +10,9 @@ The SDE drift and noise are assembled symbolically (sympy) into one increment
 per state, b_j(x) dt + sqrt(2 dt) sum_i G_ji(x) w_i, lambdified to torch once:
 a step is a handful of column kernels, one `normal_` and the reflection.
 
-Artifact: particles.npy (K, N, d) float32, written snapshot by snapshot through
-`numpy.lib.format.open_memmap`; times.npy (K,). The meta holds the times, the SDE
+Artifact: particles.npy (K, N, d) float32, its whole size reserved on disk
+first and then written snapshot by snapshot (`fileio.NpyWriter`: plain writes,
+no memory map, so a full disk is an error and not a SIGBUS); times.npy (K,). The meta holds the times, the SDE
 in words, per-snapshot mean / covariance / explored fraction, and for LTI the
 closed-form law (`lti.LTIForwardLaw.to_json`).
 """
@@ -26,10 +27,9 @@ from typing import Any, Callable
 import numpy as np
 import sympy
 import torch
-from numpy.lib.format import open_memmap
-
 from .distributions import target_distribution
-from .errors import StageError
+from .errors import NumericalError, StageError
+from .fileio import NpyWriter, save_npy
 from .geometry import Geometry
 from .lti import LTIForwardLaw, psd_sqrt, transition
 from .problem import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
@@ -365,16 +365,17 @@ def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
     sde = forward_sde(problem, system, process)
 
     path = out / "particles.npy"
-    open_memmap(path, mode="w+", dtype=np.float32, shape=(K, N, d)).flush()
+    writer = NpyWriter(path, (K, N, d), np.float32)  # reserves the file's size: a full disk fails here
     stats = _Stats(problem, geo)
 
     def record(k: int, x: torch.Tensor) -> None:
-        # reopen per snapshot so that written pages leave this process's resident memory
-        mm = open_memmap(path, mode="r+")
         arr = x.detach().to("cpu", torch.float32).numpy()
-        mm[k] = arr
-        mm.flush()
-        del mm
+        if not np.isfinite(arr).all():
+            bad = int((~np.isfinite(arr).all(1)).sum())
+            raise NumericalError(
+                f"forward: {bad} of {N} particles are not finite at t = {times[k]:.4g}: the forward SDE "
+                f"diverged; try a smaller dt or more forward.substeps (now {opts.substeps})")
+        writer.write(k, arr)
         stats.add(k, arr)
 
     tic = time.perf_counter()
@@ -407,7 +408,8 @@ def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
 
             x, hits = simulate(sde, x, steps, dt, gen, geometry=geo, batch=opts.batch, on_step=on_step)
     elapsed = time.perf_counter() - tic
-    np.save(out / "times.npy", times.astype(np.float64))
+    writer.close()
+    save_npy(out / "times.npy", times.astype(np.float64))
     meta: dict[str, Any] = {
         "process": process,
         "sde": sde.description,

@@ -12,13 +12,11 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any, Sequence
 
-from .cache import Artifact, Cache, explain_stale, stage_key
+from .cache import STAGES, Artifact, Cache, explain_stale, stage_key
 from .errors import DiffplanError, StageError
 from .problem import Problem
 from .progress import log
 from .threads import cpu_threads  # noqa: F401  (re-exported: diffplan.pipeline.cpu_threads)
-
-STAGES = ("check", "forward", "train", "rollout", "report")
 
 UPSTREAM: dict[str, tuple[str, ...]] = {
     "check": (),
@@ -106,6 +104,7 @@ class Pipeline:
         if art is None:
             for up in UPSTREAM[stage]:
                 self.get(up)
+            self.preflight(stage)
             log(f"diffplan: running {stage} ({self.problem.name})")
             art = self.cache.put(stage, key, self.material(stage), self.upstream_keys(stage),
                                  lambda out: self._produce(stage, out),
@@ -120,6 +119,13 @@ class Pipeline:
         self.cache.record_run(problem_id(self.problem), stage, art)
         self._artifacts[stage] = art
         return art
+
+    def preflight(self, stage: str) -> None:
+        """Refuse (exit 2) a stage whose arrays cannot fit in this machine's memory or the cache's disk."""
+        from .sizes import preflight
+
+        algorithm = self.material("train")["algorithm"] if stage == "train" else ""
+        preflight(stage, self.problem, self.cache.root, algorithm)
 
     def _problem_ref(self) -> dict[str, Any]:
         src = str(self.problem.source.resolve()) if self.problem.source else None
@@ -214,6 +220,7 @@ class Pipeline:
 
     def clean(self) -> int:
         """Remove this problem's entries (current keys and the recorded latest ones)."""
+        self.cache.require_owned("clean")
         n = 0
         runs = self.cache.runs(problem_id(self.problem))
         for stage in STAGES:

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from .fileio import save_figure, write_json, write_text
 from .metrics import DISTANCES
 from .resources import template_dir
 
@@ -305,7 +306,7 @@ def figure_snapshots(problem, dims, times, clouds, path: Path, *, forward=None, 
                  + (" above, forward diffusion at the matching time below" if forward is not None else ""),
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -324,7 +325,7 @@ def figure_terminal(problem, dims, terminal, target, start, path: Path) -> Path:
                    rasterized=True)
     draw_scene(ax, problem, dims, legend=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -359,7 +360,7 @@ def figure_marginals(problem, terminal, target, start, path: Path) -> Path:
             ax.legend(fontsize=7)
     fig.suptitle(f"{problem.name}: marginals of each state at the end", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -382,7 +383,7 @@ def figure_kl(series: dict, path: Path) -> Path | None:
     ax.set_title("How closely the controlled density tracks the reversed forward one", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -412,7 +413,7 @@ def figure_moments(problem, series: dict, path: Path) -> Path | None:
             ax.legend(fontsize=7)
     fig.suptitle(f"{problem.name}: mean and spread over time", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -441,7 +442,7 @@ def figure_loss(train_meta: dict | None, path: Path) -> Path | None:
     ax.set_title(f"training loss ({algorithm_label(train_meta or {})})", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -474,7 +475,7 @@ def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16)
     ax.scatter(tr[-1, :, a], tr[-1, :, b], marker="s", s=18, color="k", zorder=3, label="end")
     draw_scene(ax, problem, dims, legend=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
 
@@ -569,8 +570,8 @@ def build_report(problem, inputs: ReportInputs, out: Path, *, fmt: str = "html")
     env.filters["mdcell"] = lambda v: str(v).replace("|", "\\|").replace("\n", " ")
     name = "report.html" if fmt == "html" else "report.md"
     text = env.get_template(name + ".j2").render(**_context(problem, inputs, figs))
-    (out / name).write_text(text, encoding="utf-8")
-    (out / "metrics.json").write_text(json.dumps(inputs.rollout.metrics, indent=2) + "\n")
+    write_text(out / name, text)
+    write_json(out / "metrics.json", inputs.rollout.metrics, indent=2)
     return {"path": name, "format": fmt, "figures": [f["file"] for f in figs]}
 
 

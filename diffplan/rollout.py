@@ -29,7 +29,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import StageError
+from .fileio import save_npy, write_json
+from .errors import NumericalError, StageError
 from .progress import progress
 
 Field = Callable[[float, Any], tuple[Any, Any]]  # (t, x) -> (xdot (B, d), u (B, m))
@@ -180,7 +181,7 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
             x_new, de = step(stage_f, t, x, dt)
             if not bool(torch.isfinite(x_new).all()):
                 bad = int((~torch.isfinite(x_new).all(1)).sum())
-                raise StageError(f"the rollout diverged: {bad} particles are not finite after step {k + 1} "
+                raise NumericalError(f"the rollout diverged: {bad} particles are not finite after step {k + 1} "
                                  f"(t = {times[k + 1]:.6g}); near a Dirac target try --set rollout.eps=1e-3 "
                                  f"--set rollout.grid=dense_end, or more rollout.steps")
             if geometry is not None:
@@ -338,17 +339,17 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
     series = time_resolved(problem, snaps, times[snap_index], forward, bandwidth=bandwidth)
 
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
-    np.save(out / "terminal.npy", f32(terminal))
-    np.save(out / "start.npy", f32(start))
-    np.save(out / "target_samples.npy", f32(tgt))
-    np.save(out / "trajectories.npy", f32(as_np(res.trajectories)))
-    np.save(out / "times.npy", times[res.stored_index].astype(np.float64))
-    np.save(out / "snapshots.npy", f32(snaps))
-    np.save(out / "snapshot_times.npy", times[snap_index].astype(np.float64))
-    np.save(out / "effort.npy", f32(effort))
-    np.save(out / "crossings.npy", crossings.astype(np.int64))
+    save_npy(out / "terminal.npy", f32(terminal))
+    save_npy(out / "start.npy", f32(start))
+    save_npy(out / "target_samples.npy", f32(tgt))
+    save_npy(out / "trajectories.npy", f32(as_np(res.trajectories)))
+    save_npy(out / "times.npy", times[res.stored_index].astype(np.float64))
+    save_npy(out / "snapshots.npy", f32(snaps))
+    save_npy(out / "snapshot_times.npy", times[snap_index].astype(np.float64))
+    save_npy(out / "effort.npy", f32(effort))
+    save_npy(out / "crossings.npy", crossings.astype(np.int64))
     metrics = _clean(metrics)
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    write_json(out / "metrics.json", metrics, indent=2)
     meta = {
         "metrics": metrics,
         "series": _clean(series),

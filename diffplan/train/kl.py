@@ -11,6 +11,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..fileio import save_torch
 from ..errors import StageError
 from ..kde import kde_kl
 from ..nets import MLP, NetConfig
@@ -379,7 +380,7 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
                                 label=f"train: kl ({opts.loss})", resume=resume)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
-    torch.save(best, out / WEIGHTS)
+    save_torch(best, out / WEIGHTS)
     s = trainer.setup
     meta = {
         "net": cfg.to_json(),

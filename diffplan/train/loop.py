@@ -16,7 +16,8 @@ from typing import Callable
 
 import torch
 
-from ..errors import StageError
+from ..fileio import save_torch, write_text
+from ..errors import NumericalError
 from ..progress import log, progress
 from .common import CHECKPOINT, TRAIN_STATE
 
@@ -27,6 +28,8 @@ class LoopState:
     history: list = field(default_factory=list)  # {epoch, train, val}
     best: float = math.inf
     best_epoch: int = -1
+    running: float = 0.0  # sum of the training losses since the last evaluation
+    n_run: int = 0  # how many
 
 
 def _all_reduce_gradients(model: torch.nn.Module) -> None:
@@ -61,11 +64,12 @@ def _save_checkpoint(out: Path, model, opt, best: dict, state: LoopState) -> Non
     """checkpoint.pt (tensors and plain containers only) and train_state.json, each written to a
     temporary name and renamed, so an interrupt mid-write never leaves a torn checkpoint."""
     tmp = out / (CHECKPOINT + ".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "best": best}, tmp)
+    save_torch({"model": model.state_dict(), "optimizer": opt.state_dict(), "best": best}, tmp)
     tmp.replace(out / CHECKPOINT)
     tmp = out / (TRAIN_STATE + ".tmp")
-    tmp.write_text(json.dumps({"epoch": state.epoch, "history": state.history, "best": state.best,
-                               "best_epoch": state.best_epoch}))
+    write_text(tmp, json.dumps({"epoch": state.epoch, "history": state.history, "best": state.best,
+                                "best_epoch": state.best_epoch, "running": state.running,
+                                "n_run": state.n_run}))
     tmp.replace(out / TRAIN_STATE)
 
 
@@ -86,7 +90,8 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
         best = ck["best"]
         st = json.loads((Path(resume) / TRAIN_STATE).read_text())
         state = LoopState(epoch=int(st["epoch"]), history=list(st["history"]), best=float(st["best"]),
-                          best_epoch=int(st["best_epoch"]))
+                          best_epoch=int(st["best_epoch"]), running=float(st.get("running", 0.0)),
+                          n_run=int(st.get("n_run", 0)))
         log(f"diffplan: train: resuming at epoch {state.epoch} of {opts.epochs}")
 
     def evaluate(epoch: int, train_loss: float | None) -> None:
@@ -98,7 +103,6 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
         _save_checkpoint(out, model, opt, best, state)
 
     complete = True
-    running, n_run = 0.0, 0
     try:
         if not state.history:
             with torch.no_grad():
@@ -111,19 +115,20 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
                 opt.zero_grad(set_to_none=True)
                 loss = step(epoch)
                 if not math.isfinite(loss):
-                    raise StageError(f"{label}: the loss is {loss} at epoch {epoch}; try a smaller "
-                                     f"train.lr (now {opts.lr:g})")
+                    raise NumericalError(f"{label}: the training diverged (the loss is {loss} at epoch "
+                                         f"{epoch}); the likely cause is too large a learning rate: try a "
+                                         f"smaller train.lr (now {opts.lr:g})")
                 _all_reduce_gradients(model)
                 opt.step()
-                running += loss
-                n_run += 1
+                state.running += loss
+                state.n_run += 1
                 state.epoch = epoch + 1
                 if state.epoch % eval_every == 0 or state.epoch == opts.epochs:
                     model.eval()
                     with torch.no_grad():
-                        evaluate(state.epoch, running / max(n_run, 1))
+                        evaluate(state.epoch, state.running / max(state.n_run, 1))
                     model.train()
-                    running, n_run = 0.0, 0
+                    state.running, state.n_run = 0.0, 0
                 bar.advance(1, loss=float(loss))
     except KeyboardInterrupt:
         complete = False

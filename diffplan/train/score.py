@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..fileio import save_npy, save_torch
 from ..kde import GaussianKDE
 from ..nets import MLP
 from ..progress import progress
@@ -143,7 +144,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
                                     bandwidth=opts.bandwidth, periodic=periodic,
                                     memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
                                     queries=queries, bandwidth_scale=opts.bandwidth_scale)
-    np.save(out / TARGETS, targets)
+    save_npy(out / TARGETS, targets)
     N = n_fit
     if M:
         parts = np.concatenate([parts, queries], axis=1)  # the training inputs: particles, then extra
@@ -189,7 +190,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
                                     label="train: score network", resume=resume)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
-    torch.save(best, out / WEIGHTS)
+    save_torch(best, out / WEIGHTS)
 
     # held-out relative error in the targets' own units: |s_theta - s| / |s| over the held-out set
     idx = val_idx if len(val_idx) else train_idx[:50_000]

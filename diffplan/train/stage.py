@@ -12,6 +12,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ..fileio import write_text
 from ..errors import StageError
 from ..nets import MLP, NetConfig
 from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _jsonable, _noise, resolve_algorithm
@@ -53,7 +54,7 @@ def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resum
     if (out / TRAIN_STATE).exists():  # the wall time carries over to a resumed run
         st = json.loads((out / TRAIN_STATE).read_text())
         st["wall_s"] = wall
-        (out / TRAIN_STATE).write_text(json.dumps(st))
+        write_text(out / TRAIN_STATE, json.dumps(st))
     meta.update({"format": FORMAT, "algorithm": algo, "settings": _jsonable(asdict(problem.train)),
                  "wall_s": wall, "complete": complete, "device": str(device)})
     return _jsonable(meta)
