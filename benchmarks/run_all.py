@@ -60,16 +60,20 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
 
     prob = load_problem(ROOT / "problems" / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
     for stage in STAGES:
         pipe.get(stage)
     total = time.perf_counter() - t0
+    load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     walls = {s: pipe.get(s).manifest.get("wall_s") for s in STAGES}
     metrics = pipe.get("rollout").meta.get("metrics", {})
     return {"label": label, "problem": problem, "overrides": overrides,
             "algorithm": pipe.material("train")["algorithm"], "obstacles": len(prob.obstacles),
             "keys": {s: pipe.key(s) for s in STAGES},
-            "wall_s": walls, "total_s": total, "metrics": metrics}
+            "wall_s": walls, "total_s": total, "metrics": metrics,
+            # the 1-minute load average before and after: wall times on a loaded machine are not comparable
+            "load_average": [load_before, load_after]}
 
 
 def machine_info() -> dict:

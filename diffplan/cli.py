@@ -352,6 +352,8 @@ def init(name: str = typer.Argument(..., help="Name of the new problem (file NAM
     path = output or Path(f"{name}.yaml")
     if path.exists() and not overwrite:
         raise DiffplanError(f"{path} exists; use --force to overwrite it")
+    if not path.parent.is_dir():
+        raise DiffplanError(f"--output: the folder {path.parent} does not exist; create it first")
     load_problem_text(text, file=str(path), base_dir=path.parent)  # written files are always valid
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)

@@ -80,7 +80,7 @@ class ForwardSDE:
         dt, c = sympy.Dummy("dt"), sympy.Dummy("c")
         inc = [self.drift[j] * dt + c * sum(self.diffusion[j, i] * w[i] for i in range(m)) for j in range(d)]
         self._exprs = [sympy.expand(e) if e.is_polynomial(*w, dt, c) else e for e in inc]
-        self._fn = sympy.lambdify([*self.states, *w, dt, c], self._exprs, modules=[_torch_ns()])
+        self._fn = _lambdify([*self.states, *w, dt, c], self._exprs)
         self.d, self.m = d, m
         self._build_step()
 
@@ -104,7 +104,7 @@ class ForwardSDE:
             gs = [(i, slot(self.diffusion[j, i])) for i in range(self.m)]
             plan.append((b, [(i, s) for i, s in gs if s is not None]))
         self._plan = plan
-        self._coef_fn = (sympy.lambdify(list(self.states), exprs, modules=[_torch_ns()], cse=True)
+        self._coef_fn = (_lambdify(list(self.states), exprs, cse=True)
                          if exprs else None)
 
     def step_t(self, X: torch.Tensor, W: torch.Tensor, dt: float, out: torch.Tensor) -> torch.Tensor:
@@ -151,7 +151,7 @@ class _Conormal:
         G = system.G
         self.d, self.m = G.shape
         flat = [sympy.sympify(G[j, i]).evalf() for j in range(self.d) for i in range(self.m)]
-        self._fn = sympy.lambdify(list(states), flat, modules=[_torch_ns()])
+        self._fn = _lambdify(list(states), flat)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return self._inputs(x)
@@ -163,10 +163,12 @@ class _Conormal:
         return out
 
 
-def _torch_ns():
-    from .system import _torch_namespace  # the same function table the compiled system uses
+def _lambdify(args, exprs, **kwargs):
+    """sympy.lambdify with the function table the compiled system uses (sign and DiracDelta
+    made elementwise: system.elementwise)."""
+    from .system import lambdify_torch
 
-    return _torch_namespace()
+    return lambdify_torch(args, exprs, **kwargs)
 
 
 def _grad_log_noise(problem: Problem, x: tuple[sympy.Symbol, ...]) -> sympy.Matrix:

@@ -23,6 +23,25 @@ import sympy
 from . import symbolic
 from .problem import Problem
 
+# Elementwise stand-ins (undefined sympy functions, printed as plain calls) for what lambdify's
+# Python printer writes as Python conditionals or operators, which fail on a tensor of more than
+# one element: sign(e) -> `(0.0 if e == 0 else copysign(1, e))`, Piecewise -> `(a if c else b)`,
+# And/Or/Not -> `and`/`or`/`not`. See `elementwise`.
+_SIGN_NAME, _WHERE_NAME = "_elementwise_sign", "_elementwise_where"
+_AND_NAME, _OR_NAME, _NOT_NAME = "_elementwise_and", "_elementwise_or", "_elementwise_not"
+_SIGN, _WHERE = sympy.Function(_SIGN_NAME), sympy.Function(_WHERE_NAME)
+_AND, _OR, _NOT = sympy.Function(_AND_NAME), sympy.Function(_OR_NAME), sympy.Function(_NOT_NAME)
+
+
+def _elementwise_table(lib) -> dict[str, Any]:
+    """The stand-ins' implementations in torch or numpy (sign is 0 at 0, like sympy's)."""
+    from functools import reduce
+
+    return {_SIGN_NAME: lib.sign, _WHERE_NAME: lib.where,
+            _AND_NAME: lambda *a: reduce(lib.logical_and, a),
+            _OR_NAME: lambda *a: reduce(lib.logical_or, a), _NOT_NAME: lib.logical_not}
+
+
 # sympy function name (as printed by lambdify) -> torch implementation. The
 # same names the expression whitelist accepts; nothing else can appear.
 def _torch_namespace() -> dict[str, Any]:
@@ -34,12 +53,60 @@ def _torch_namespace() -> dict[str, Any]:
         "sinh": torch.sinh, "cosh": torch.cosh, "atan": torch.atan, "asin": torch.asin,
         "acos": torch.acos, "atan2": torch.atan2, "sign": torch.sign,
         "Heaviside": lambda x: (x > 0).to(x.dtype), "pi": math.pi, "E": math.e,
-        "Max": torch.maximum, "Min": torch.minimum,
+        "Max": torch.maximum, "Min": torch.minimum, **_elementwise_table(torch),
     }
 
 
 _NUMPY_NS = {"Abs": np.abs, "Heaviside": lambda x: (np.asarray(x) > 0).astype(float),
-             "Max": np.maximum, "Min": np.minimum}
+             "Max": np.maximum, "Min": np.minimum, **_elementwise_table(np)}
+
+
+def _as_where(*pairs) -> sympy.Expr:
+    """Piecewise((e1, c1), (e2, c2), ...) as where(c1, e1, where(c2, e2, ...)), NaN where no
+    condition holds (both branches are evaluated; the one not taken is discarded)."""
+    out = sympy.nan
+    for e, c in reversed(pairs):
+        if c == sympy.true:
+            out = e
+        else:
+            c = c.replace(sympy.And, _AND).replace(sympy.Or, _OR).replace(sympy.Not, _NOT)
+            out = _WHERE(c, e, out)
+    return out
+
+
+_CONDITIONAL = (sympy.sign, sympy.DiracDelta, sympy.Piecewise)
+
+
+def elementwise(expr):
+    """`expr` (an expression, or a nested list / Matrix of them) made safe to lambdify on batches.
+
+    - sign(e): lambdify's Python printer writes it as `(0.0 if e == 0 else copysign(1, e))`, a
+      Python conditional that bypasses the namespace and fails on a tensor of more than one
+      element; it becomes a call of `_SIGN_NAME`, which both namespaces map to an elementwise
+      sign (torch.sign / np.sign, 0 at 0 like sympy's sign). The divergence of a field with
+      abs(...) holds sign(...).
+    - Piecewise (which sympy.simplify makes of sign, e.g. Piecewise((0, Eq(x, 0)),
+      (x*(0.5 + 1/Abs(x)), True))): the same problem; it becomes nested elementwise `where`s.
+    - DiracDelta(e) and its derivatives (d/dx sign(x) = 2 DiracDelta(x)), which no namespace
+      defines: 0, the derivative almost everywhere (the set where e = 0 has measure zero, and
+      the delta has no pointwise value there anyway).
+
+    Expressions with none of these are returned as they are (the same object), so their
+    lambdified code, and everything computed from it, is unchanged.
+    """
+    if isinstance(expr, sympy.MatrixBase):
+        return expr.applyfunc(elementwise) if expr.has(*_CONDITIONAL) else expr
+    if isinstance(expr, (list, tuple)):
+        return type(expr)(elementwise(e) for e in expr)
+    if not isinstance(expr, sympy.Basic) or not expr.has(*_CONDITIONAL):
+        return expr
+    out = expr.replace(sympy.DiracDelta, lambda *args: sympy.S.Zero)
+    return out.replace(sympy.sign, _SIGN).replace(sympy.Piecewise, _as_where)
+
+
+def lambdify_torch(args, exprs, **kwargs) -> Callable:
+    """sympy.lambdify of `exprs` (after `elementwise`) with the torch function table."""
+    return sympy.lambdify(args, elementwise(exprs), modules=[_torch_namespace()], **kwargs)
 
 
 def _lambdify_matrix(symbols, rows: list[list[sympy.Expr]]) -> Callable:
@@ -49,7 +116,7 @@ def _lambdify_matrix(symbols, rows: list[list[sympy.Expr]]) -> Callable:
     n_rows, n_cols = len(rows), len(rows[0]) if rows else 0
     # evalf: constants such as sqrt(2) or log(2) would reach torch functions as Python numbers
     flat = [sympy.sympify(e).evalf() for row in rows for e in row]
-    fn = sympy.lambdify([list(symbols)], flat, modules=[_torch_namespace()])
+    fn = lambdify_torch([list(symbols)], flat)
 
     def evaluate(x: "torch.Tensor") -> "torch.Tensor":
         if x.ndim != 2 or x.shape[1] != len(symbols):
@@ -170,7 +237,7 @@ class CompiledSystem:
     def numpy_fn(self, expr: sympy.Matrix | sympy.Expr) -> Callable[[np.ndarray], np.ndarray]:
         """Vectorised numpy evaluation of an expression (matrix) at points (N, d)."""
         mat = expr if isinstance(expr, sympy.MatrixBase) else sympy.Matrix([[expr]])
-        fn = sympy.lambdify([list(self.x)], mat.tolist(), modules=[_NUMPY_NS, "numpy"])
+        fn = sympy.lambdify([list(self.x)], elementwise(mat.tolist()), modules=[_NUMPY_NS, "numpy"])
 
         def evaluate(pts: np.ndarray) -> np.ndarray:
             pts = np.atleast_2d(np.asarray(pts, dtype=float))

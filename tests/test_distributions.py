@@ -11,6 +11,8 @@ from diffplan.distributions import GaussianMixture, noise_distribution, target_d
 from diffplan.geometry import Geometry
 from diffplan.loader import load_problem_text
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
+
 BASE = """
 states: [x, y]
 controls: [u, v]

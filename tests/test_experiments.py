@@ -1,9 +1,16 @@
 """Fast versions of the paper's four experiments, end to end through the pipeline.
 
 Each runs check, forward, train, rollout and report on a shipped problem with
-fewer particles and epochs (via overrides) and asserts a loose version of the
-experiment's target, so that a regression in any stage shows. The full-size
-figures are measured by `benchmarks/run_all.py`.
+fewer particles and epochs (via overrides). The thresholds are calibrated: each
+test asserts within 2x of what its fast settings reach (`MEASURED`, covariance
+error included), and a broken law on the same forward stage (zero control, and
+the trained law's network back at random weights) must miss them, so the test can fail.
+The full-size figures are measured by `benchmarks/run_all.py`.
+
+Recalibrate (after a change that moves the figures) with
+    DIFFPLAN_PRINT_METRICS=1 python -m pytest tests/test_experiments.py -s
+which prints each test's metrics; the runs pin one thread, so they repeat bit
+for bit on one machine.
 """
 from __future__ import annotations
 
@@ -24,23 +31,124 @@ ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # the CI machine has 2 cores; small tensors run faster on one thread
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+# the CI machine has 2 cores; small tensors run faster on one thread (and MEASURED repeats)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-def run(problem: str, overrides: list[str], cache_dir: Path) -> dict:
+#: What each test's fast settings reach (2026-12-16, 2-core Intel Xeon CI machine, torch 2.13.0+cpu,
+#: one thread; printed by the command in the module docstring). Each test asserts every figure
+#: within 2x of these (fractions: within 0.05 of the ideal split).
+MEASURED: dict[str, dict] = {
+    "unicycle_score": {
+        "energy_ratio": 0.02572, "energy_ratio_plot": 0.03774, "mean_error": 0.08773,
+        "mean_error_plot": 0.06638, "cov_error": 0.9988, "cov_error_plot": 1.203
+    },
+    "unicycle_obstacles_score": {
+        "energy_ratio": 0.01517, "energy_ratio_plot": 0.01957, "mean_error": 0.08784,
+        "mean_error_plot": 0.08531, "cov_error": 0.4206, "cov_error_plot": 0.4308
+    },
+    "unicycle_obstacles_kl": {
+        "energy_ratio": 0.01285, "energy_ratio_plot": 0.01044, "mean_error": 0.07574,
+        "mean_error_plot": 0.04102, "cov_error": 0.3797, "cov_error_plot": 0.429
+    },
+    "unicycle_kl": {
+        "energy_ratio": 0.1404, "energy_ratio_plot": 0.2471, "mean_error": 0.1908, "mean_error_plot": 0.1814,
+        "cov_error": 4.625, "cov_error_plot": 5.302
+    },
+    "five_d_bilinear_kl": {
+        "energy_ratio": 0.1641, "energy_ratio_plot": 0.1246, "mean_error": 0.187, "mean_error_plot": 0.1688,
+        "cov_error": 3.866, "cov_error_plot": 1.512
+    },
+    "lti_bistable_gramian": {
+        "energy_ratio": 0.00577, "energy_ratio_plot": 0.002511, "mean_error": 0.1344,
+        "mean_error_plot": 0.1344, "cov_error": 0.00217, "cov_error_plot": 0.002169,
+        "dirac_fraction": [0.504, 0.496]
+    },
+}
+
+
+def run(problem: str, overrides: list[str], cache_dir: Path, name: str) -> tuple[dict, Pipeline]:
     prob = load_problem(PROBLEMS / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_dir), overrides=overrides)
     for stage in STAGES:
         pipe.get(stage)
     report = pipe.get("report")
     assert (report.path / report.meta["path"]).is_file()
-    return pipe.get("rollout").meta["metrics"]
+    m = pipe.get("rollout").meta["metrics"]
+    if os.environ.get("DIFFPLAN_PRINT_METRICS"):
+        keys = ("energy_ratio", "energy_ratio_plot", "mean_error", "mean_error_plot", "cov_error",
+                "cov_error_plot", "obstacle_crossed_fraction", "handover_share", "dirac_fraction", "in_target")
+        print(f"\nMEASURED {name}: " + json.dumps({k: m[k] for k in keys if m.get(k) is not None}))
+    return m, pipe
+
+
+class _Zero:
+    """A broken law: no control at all."""
+
+    def __init__(self, m: int):
+        self.m = m
+
+    def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(len(x), self.m, dtype=x.dtype, device=x.device)
+
+
+def _modules(obj, seen=None) -> list[torch.nn.Module]:
+    """The networks inside a controller (and inside the laws it wraps)."""
+    seen = set() if seen is None else seen
+    if id(obj) in seen:
+        return []
+    seen.add(id(obj))
+    if isinstance(obj, torch.nn.Module):
+        return [obj]
+    found = []
+    for v in vars(obj).values() if hasattr(obj, "__dict__") else ():
+        if isinstance(v, torch.nn.Module) or (hasattr(v, "__dict__") and not isinstance(v, (type, Path))):
+            found += _modules(v, seen)
+    return found
+
+
+def _untrained(pipe: Pipeline):
+    """A broken law: the trained law's own controller with its network back at random weights."""
+    from diffplan.train import load_controller
+
+    art = pipe.get("train")
+    law = load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.forward_data)
+    nets = _modules(law)
+    assert nets, f"no network in {type(law).__name__}"
+    torch.manual_seed(0)
+    for net in nets:
+        for mod in net.modules():
+            if hasattr(mod, "reset_parameters"):
+                mod.reset_parameters()
+    return law
+
+
+def _calibrated(name: str, m: dict, keys: tuple[str, ...]) -> list[str]:
+    """The figures of `keys` that are not within 2x of what the fast settings reach."""
+    want = MEASURED[name]
+    return [f"{k} = {m.get(k)} (measured {want[k]:.4g})" for k in keys
+            if m.get(k) is None or not m[k] <= 2.0 * want[k]]
+
+
+def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
+                      keys: tuple[str, ...], broken: tuple[str, ...] = ("zero", "untrained")) -> None:
+    """Every figure of `keys` within 2x of MEASURED[name]; and each broken law misses at least one."""
+    from diffplan.rollout import run_rollout
+
+    printing = bool(os.environ.get("DIFFPLAN_PRINT_METRICS"))
+    if not printing:
+        missed = _calibrated(name, m, keys)
+        assert not missed, missed
+
+    for kind in broken:
+        law = _Zero(pipe.problem.m) if kind == "zero" else _untrained(pipe)
+        out = tmp_path / f"broken-{kind}"
+        out.mkdir()
+        bm = run_rollout(pipe.problem, pipe.system, law, pipe.forward_data, out)["metrics"]
+        if printing:
+            print(f"BROKEN {name} {kind}: " + json.dumps({k: bm.get(k) for k in keys}))
+            continue
+        assert _calibrated(name, bm, keys), (kind, {k: bm.get(k) for k in keys})
 
 
 FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400", "train.extra_queries=1500",
@@ -48,19 +156,19 @@ FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs
 
 
 def test_unicycle_score(tmp_path):
-    m = run("unicycle.yaml", FAST_UNICYCLE, tmp_path)
-    assert m["energy_ratio"] <= 0.3, m
-    assert m["mean_error"] <= 0.3, m
+    m, pipe = run("unicycle.yaml", FAST_UNICYCLE, tmp_path, "unicycle_score")
+    assert_calibrated("unicycle_score", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 
 
 def test_unicycle_obstacles_score(tmp_path):
-    m = run("unicycle_obstacles.yaml", FAST_UNICYCLE, tmp_path)
+    m, pipe = run("unicycle_obstacles.yaml", FAST_UNICYCLE, tmp_path, "unicycle_obstacles_score")
     assert m["in_obstacle_final"] == 0.0
     assert m["outside_domain_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m
-    assert m["energy_ratio_plot"] <= 0.4, m
     # the shipped rollout hands over to the KDE field in the sparse regions only
     assert 0 < m["handover_share"] < 0.2, m
+    assert_calibrated("unicycle_obstacles_score", m, pipe, tmp_path,
+                      ("energy_ratio_plot", "mean_error_plot", "cov_error_plot"))
     _check_stragglers(tmp_path)
 
 
@@ -101,33 +209,38 @@ def _check_stragglers(cache_dir: Path) -> None:
 
 def test_unicycle_obstacles_kl_warm_start(tmp_path):
     # the shipped kl: Algorithm 1 from the score network (fitted first), a few epochs of it here
-    m = run("unicycle_obstacles.yaml", FAST_UNICYCLE + ["train.algorithm=kl", "train.kl.epochs=8",
-                                                        "train.particles=300"], tmp_path)
+    m, pipe = run("unicycle_obstacles.yaml", FAST_UNICYCLE + ["train.algorithm=kl", "train.kl.epochs=8",
+                                                              "train.particles=300"], tmp_path,
+                  "unicycle_obstacles_kl")
     assert m["in_obstacle_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m
-    assert m["energy_ratio_plot"] <= 0.4, m
+    assert_calibrated("unicycle_obstacles_kl", m, pipe, tmp_path,
+                      ("energy_ratio_plot", "mean_error_plot", "cov_error_plot"))
 
 
 def test_unicycle_kl_energy(tmp_path):
-    m = run("unicycle.yaml", ["train.algorithm=kl", "train.loss=energy", "train.particles=300",
-                              "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600"],
-            tmp_path)
-    assert m["energy_ratio"] <= 0.3, m
+    m, pipe = run("unicycle.yaml", ["train.algorithm=kl", "train.loss=energy", "train.particles=300",
+                                    "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600"],
+                  tmp_path, "unicycle_kl")
+    assert_calibrated("unicycle_kl", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 
 
 def test_five_d_bilinear(tmp_path):
     # a higher lr than shipped: at 80 epochs the shipped 2e-3 has not converged
-    m = run("five_d_bilinear.yaml", ["train.particles=300", "train.epochs=80", "train.lr=5e-3",
-                                     "rollout.particles=600",
-                                     "rollout.target_samples=600"], tmp_path)
-    assert m["energy_ratio"] <= 0.3, m
+    m, pipe = run("five_d_bilinear.yaml", ["train.particles=300", "train.epochs=80", "train.lr=5e-3",
+                                           "rollout.particles=600", "rollout.target_samples=600"], tmp_path,
+                  "five_d_bilinear_kl")
+    assert_calibrated("five_d_bilinear_kl", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 
 
 def test_lti_bistable_gramian(tmp_path):
-    m = run("lti_bistable.yaml", ["forward.particles=500", "rollout.particles=500"], tmp_path)
+    m, pipe = run("lti_bistable.yaml", ["forward.particles=500", "rollout.particles=500"], tmp_path,
+                  "lti_bistable_gramian")
     # Dirac targets: nearly everyone ends on one of the two points, split evenly
-    assert min(m["dirac_fraction"]) >= 0.4 and max(m["dirac_fraction"]) <= 0.6, m
-    assert sum(m["dirac_fraction"]) >= 0.9, m
+    assert min(m["dirac_fraction"]) >= 0.45 and max(m["dirac_fraction"]) <= 0.55, m
+    assert sum(m["dirac_fraction"]) >= 0.5 * sum(MEASURED["lti_bistable_gramian"]["dirac_fraction"]), m
+    assert_calibrated("lti_bistable_gramian", m, pipe, tmp_path, ("energy_ratio", "energy_ratio_plot"),
+                      broken=("zero",))  # the closed-form law has no network
 
 
 def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:

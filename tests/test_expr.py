@@ -1,6 +1,7 @@
 """The expression whitelist: known parses, and refusals that prove nothing executes."""
 from __future__ import annotations
 
+import math
 import os
 
 import pytest
@@ -29,10 +30,59 @@ def test_known_parses(text, expected):
     assert parse_expr(text, NAMES) == expected
 
 
-def test_every_whitelisted_function_parses():
-    for name, (fn, arity) in FUNCTIONS.items():
-        args = ", ".join(["x", "y"][:arity])
-        assert parse_expr(f"{name}({args})", NAMES) == fn(*[x, y][:arity])
+# Each whitelisted name, written out here rather than read from FUNCTIONS: the sympy function it
+# must build, and its value at a fixed point by Python's math module.
+KNOWN_FUNCTIONS = {
+    "sin": (sympy.sin, (0.3,), math.sin(0.3)),
+    "cos": (sympy.cos, (0.3,), math.cos(0.3)),
+    "tan": (sympy.tan, (0.3,), math.tan(0.3)),
+    "exp": (sympy.exp, (0.3,), math.exp(0.3)),
+    "log": (sympy.log, (0.3,), math.log(0.3)),
+    "sqrt": (sympy.sqrt, (0.3,), math.sqrt(0.3)),
+    "tanh": (sympy.tanh, (0.3,), math.tanh(0.3)),
+    "abs": (sympy.Abs, (-0.3,), 0.3),
+    "sinh": (sympy.sinh, (0.3,), math.sinh(0.3)),
+    "cosh": (sympy.cosh, (0.3,), math.cosh(0.3)),
+    "atan": (sympy.atan, (0.3,), math.atan(0.3)),
+    "asin": (sympy.asin, (0.3,), math.asin(0.3)),
+    "acos": (sympy.acos, (0.3,), math.acos(0.3)),
+    "atan2": (sympy.atan2, (0.4, -0.3), math.atan2(0.4, -0.3)),  # second quadrant: pi - atan(4/3)
+    "sign": (sympy.sign, (-0.3,), -1.0),
+}
+
+
+def test_the_whitelist_is_the_documented_one():
+    # the module docstring and docs/problem-format.md list exactly these
+    assert set(FUNCTIONS) == set(KNOWN_FUNCTIONS)
+    assert {name: arity for name, (_, arity) in FUNCTIONS.items()} == {
+        name: len(args) for name, (_, args, _) in KNOWN_FUNCTIONS.items()}
+
+
+@pytest.mark.parametrize("name", sorted(KNOWN_FUNCTIONS))
+def test_every_whitelisted_function_builds_the_right_sympy_function(name):
+    fn, args, _ = KNOWN_FUNCTIONS[name]
+    symbols = [x, y][:len(args)] if name != "atan2" else [y, x]
+    text = f"{name}({', '.join(str(s) for s in symbols)})"
+    assert parse_expr(text, NAMES) == fn(*symbols)
+
+
+@pytest.mark.parametrize("name", sorted(KNOWN_FUNCTIONS))
+def test_every_whitelisted_function_has_its_known_value(name):
+    _, args, value = KNOWN_FUNCTIONS[name]
+    text = f"{name}({', '.join(repr(a) for a in args)})"
+    assert parse_constant(text) == pytest.approx(value, rel=1e-14, abs=1e-15)
+    # the same through symbols, substituted afterwards
+    symbols = [x, y][:len(args)]
+    expr = parse_expr(f"{name}({', '.join(str(s) for s in symbols)})", NAMES)
+    assert float(expr.subs(dict(zip(symbols, args)))) == pytest.approx(value, rel=1e-14, abs=1e-15)
+
+
+def test_known_constant_values():
+    assert parse_constant("pi") == math.pi
+    assert parse_constant("-pi/2") == -math.pi / 2
+    assert parse_constant("exp(1)") == pytest.approx(math.e, rel=1e-15)
+    assert parse_constant("2**-3 + 3*0.5") == 1.625
+    assert parse_constant("atan2(-1, -1)") == pytest.approx(-3 * math.pi / 4, rel=1e-15)
 
 
 def test_constants():

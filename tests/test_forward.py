@@ -18,6 +18,8 @@ from diffplan.system import compile_system
 
 from conftest import PROBLEMS
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
+
 P_MIN = 1e-4  # a correct scheme passes every test at this level; the broken variants give p ~ 0
 
 SQUARE = """

@@ -10,6 +10,8 @@ from hypothesis import given, settings, strategies as st
 from diffplan.geometry import Geometry
 from diffplan.problem import BallObstacle, BoxObstacle
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
+
 
 def free_points(geo: Geometry, n: int, gen: torch.Generator) -> torch.Tensor:
     lo, hi = torch.as_tensor(geo.lower), torch.as_tensor(geo.upper)

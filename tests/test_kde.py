@@ -12,13 +12,7 @@ F64 = torch.float64
 STD = torch.tensor([1.0, 2.0], dtype=F64)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: one thread is faster than two on a shared machine (and deterministic)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # deterministic floats, fast small tensors
 
 
 def _gauss(n: int, seed: int) -> torch.Tensor:

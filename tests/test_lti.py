@@ -8,6 +8,8 @@ from scipy.integrate import solve_ivp
 
 from diffplan.lti import LTIForwardLaw, gramian, transition
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
+
 A_PAPER = np.array([[0, 1, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]], dtype=float)
 B_PAPER = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], dtype=float)
 

@@ -14,6 +14,8 @@ from diffplan.problem import BallObstacle
 from diffplan.rollout import (GRIDS, INTEGRATORS, STAGES, dense_end_grid, reverse_rollout, stage_times,
                               uniform_grid)
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
+
 
 def _decay(t, x):
     return -x, -x  # xdot = u = -x

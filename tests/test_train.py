@@ -27,13 +27,7 @@ from diffplan.train import (ALGORITHMS, energy_distance, kl_setup, load_controll
 TARGET_VAR = 0.1
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: one thread is faster than two on a shared machine (and deterministic)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # deterministic floats, fast small tensors
 
 
 def _problem(*, algorithm="score", lti=False, bounded=True, horizon=2.0, noise=None, **train) -> Problem:
@@ -285,6 +279,56 @@ def test_interrupt_keeps_the_best_model_and_resume_continues(forward, tmp_path, 
     epochs = [h["epoch"] for h in meta2["history"]]
     assert epochs == sorted(epochs) and epochs[0] == 0 and epochs[-1] == 100
     assert (tmp_path / "b" / "targets.npy").exists()
+
+
+def _interrupt_at(monkeypatch, epoch: int, algorithm: str | None = None):
+    real = loop_mod._lr_at
+
+    def interrupt(opts, e):
+        if e == epoch and (algorithm is None or opts.algorithm == algorithm):
+            raise KeyboardInterrupt
+        return real(opts, e)
+
+    monkeypatch.setattr(loop_mod, "_lr_at", interrupt)
+    return real
+
+
+def _weights_and_history(out) -> tuple[dict, list]:
+    state = torch.load(out / "weights.pt", weights_only=True)
+    return state, json.loads((out / "train_state.json").read_text())["history"]
+
+
+@pytest.mark.parametrize("algorithm,settings,stop", [
+    # eval every 3 epochs: the interrupt at 61 falls between two evaluations
+    ("score", dict(epochs=300, hidden=(16,), batch_size=256), 61),
+    ("kl", dict(loss="energy", epochs=12, hidden=(16,), particles=100, loss_snapshots=4), 7),
+])
+def test_resume_continues_bit_for_bit(forward, tmp_path, monkeypatch, algorithm, settings, stop):
+    """Interrupted at `stop` and resumed, a training ends with the weights and the history of one
+    that ran straight through, bit for bit (one thread, pinned by the module fixture)."""
+    assert torch.get_num_threads() == 1
+    p = _problem(algorithm=algorithm, **settings)
+    sysm = compile_system(p)
+    straight = run_train(p, sysm, forward, tmp_path / "straight")
+    real = _interrupt_at(monkeypatch, stop)
+    cut = run_train(p, sysm, forward, tmp_path / "a")
+    assert cut["complete"] is False and cut["epochs_run"] == stop
+    steps = []
+
+    def counting(opts, e):
+        steps.append(e)
+        return real(opts, e)
+
+    monkeypatch.setattr(loop_mod, "_lr_at", counting)
+    resumed = run_train(p, sysm, forward, tmp_path / "b", resume=tmp_path / "a")
+    assert resumed["complete"] is True
+    # it continued: only the epochs after the cut were run, none again from 0
+    assert steps == list(range(stop, p.train.epochs))
+    w1, h1 = _weights_and_history(tmp_path / "straight")
+    w2, h2 = _weights_and_history(tmp_path / "b")
+    assert h1 == h2  # every evaluation's train and validation loss, the one after the cut included
+    assert w1.keys() == w2.keys() and all(torch.equal(w1[k], w2[k]) for k in w1)
+    assert resumed["history"] == straight["history"]
 
 
 def test_training_put_back_is_differentiable_and_lands_in_the_free_set():

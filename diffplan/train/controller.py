@@ -56,7 +56,11 @@ class ObstacleGuard:
             return r - float(ob.radius), n
         lo = torch.tensor(ob.lower, dtype=x.dtype, device=x.device)
         hi = torch.tensor(ob.upper, dtype=x.dtype, device=x.device)
-        xs = x[:, dims]
+        xs = x[:, dims]  # a copy (list indexing)
+        for k, j in enumerate(dims):  # the image of the point nearest the box's centre, as
+            if j in self.periods:     # Geometry.in_obstacle (no-op off periodic coordinates)
+                P, c = self.periods[j], 0.5 * (float(ob.lower[k]) + float(ob.upper[k]))
+                xs[:, k] = xs[:, k] - P * torch.round((xs[:, k] - c) / P)
         gaps = torch.cat([lo - xs, xs - hi], 1)  # > 0: outside across that face
         g, face = gaps.max(1)  # signed distance to the box (exact inside, a lower bound outside)
         k = face % len(dims)

@@ -212,11 +212,11 @@ def closed_loop_velocity(system) -> Callable:
     """
     import sympy
 
-    from ..system import _torch_namespace
+    from ..system import lambdify_torch
 
     us = sympy.symbols(f"_u0:{system.m}", real=True)
     exprs = list(system.g0 + system.G * sympy.Matrix(us))
-    fn = sympy.lambdify([list(system.x), list(us)], exprs, modules=[_torch_namespace()])
+    fn = lambdify_torch([list(system.x), list(us)], exprs)
 
     def velocity(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         vals = fn(x.unbind(1), u.unbind(1))
