@@ -5,7 +5,7 @@
     check_exit_code(result, strict)       # 0 / 1
     check_summary(result)                 # the one-sentence verdict
 
-Two checks (method.md, "The two checks of `check`"): controllability
+Two checks (docs/theory.md#the-checks): controllability
 (Chow-Rashevsky via Lie brackets, check_lie.py; Kalman rank, eigenvalues of
 the forward drift -A and the Gramian for LTI systems, check_lti.py) and the
 non-characteristic boundary (check_boundary.py). The verdict names the

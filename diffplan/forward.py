@@ -1,6 +1,6 @@
 """Stage `forward`: the forward SDE that carries p_target to the noise, recorded as marginals p^f_t.
 
-Processes (method.md):
+Processes (docs/theory.md#the-forward-processes):
   isotropic  Algorithm 1:  dX = grad log p_n(X) dt + sqrt(2) dW                       (reflected)
   system     Algorithm 2:  dX = [-g0 + sum_i v_i g_i + sum_i (Dg_i) g_i] dt + sqrt(2) sum_i g_i dW_i,
              v_i = div g_i + Y_i log p_n: the Ito form of the Stratonovich SDE   (reflected)

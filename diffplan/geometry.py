@@ -6,12 +6,13 @@
     geo.reflect(x_prev, x_new) # (x, hit): the step mirrored back across every surface it crossed
     geo.surfaces()             # box faces and obstacle surfaces, for `check` and `report`
 
-Reflection is the discretisation of the zero-flux boundary condition (method.md,
-"Boundaries and obstacles"): the segment x_prev -> x_new is followed to its
-first crossing with a surface, the rest of the step is mirrored across the
-tangent plane there, and this repeats (bounded) until the step stays in the
-free set. A step that cannot be resolved falls back to x_prev, so a particle
-never ends outside the box or inside an obstacle. `x_prev` must be free.
+Reflection is the discretisation of the zero-flux boundary condition
+(docs/theory.md#reflection-at-walls-and-obstacles): the segment x_prev -> x_new
+is followed to its first crossing with a surface, the rest of the step is
+mirrored across the tangent plane there, and this repeats (bounded) until the
+step stays in the free set. A step that cannot be resolved falls back to
+x_prev, so a particle never ends outside the box or inside an obstacle.
+`x_prev` must be free.
 Periodic coordinates have no faces; the step is taken unwrapped and wrapped
 at the end (obstacles over a periodic coordinate use its nearest image).
 """

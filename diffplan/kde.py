@@ -4,7 +4,10 @@
     kde.log_prob(x)                       # (B,)    log phat(x)
     kde.score(x)                          # (B, d)  grad log phat(x)
     nonholonomic_score(kde, system, x)    # (B, m)  G(x)^T grad log phat(x)
-    kde_kl(q, r)                          # KL(Q || R) from two clouds (method.md, Algorithm 1)
+    kde_kl(q, r)                          # KL(Q || R) from two clouds (Algorithm 1)
+
+The estimators are derived in docs/theory.md#kde-score-estimates, `kde_kl` in
+docs/theory.md#algorithm-1-backpropagation-through-the-rollout.
 
 The kernel is N(0, h^2 Sigma): Sigma is the cloud's covariance (the rule
 bandwidths "scott" and "silverman" pick h on whitened coordinates) or the
@@ -280,7 +283,8 @@ class GaussianKDE:
 
 
 def nonholonomic_score(kde: GaussianKDE, system, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
-    """(Y_1 log phat, ..., Y_m log phat) = G(x)^T grad log phat(x): (B, m) (method.md, Algorithm 2)."""
+    """(Y_1 log phat, ..., Y_m log phat) = G(x)^T grad log phat(x): (B, m)
+    (docs/theory.md#kde-score-estimates)."""
     s = kde.score(x, leave_one_out=leave_one_out)
     G = system.inputs(x.to(s.dtype))
     return torch.einsum("bdm,bd->bm", G, s)

@@ -1,4 +1,4 @@
-"""The closed-form forward law of an LTI system (method.md, "LTI systems").
+"""The closed-form forward law of an LTI system (docs/theory.md#lti-systems-in-closed-form).
 
 Forward SDE dX = -A X dt + sqrt(2) B dW, X_0 ~ sum_k w_k N(m_k, S_k) (S_k = 0: a Dirac):
 

@@ -6,14 +6,15 @@
 Particles start from p_n (or, with `noise: forward`, the exact p^f_T of an LTI
 system or the forward process's terminal particles) and follow the
 deterministic reverse ODE xdot = g0(x) + G(x) pi(t, x) from t = 0 to T - eps
-(method.md, Algorithm 1 rollout / Theorem "Existence of deterministic reverse
-process"), with the geometry's reflection at the boundary and obstacles.
+(docs/theory.md#why-the-reverse-feedback-works and
+docs/theory.md#the-reverse-rollout), with the geometry's reflection at the
+boundary and obstacles.
 
 Integrators (`INTEGRATORS`) take one step of a field f(t, x) -> (xdot, u) and
 return the new state and the step's control effort int |u|^2 dt by the
 scheme's own quadrature. Time grids (`GRIDS`): `uniform`, or `dense_end`,
 half its steps uniform in t and half uniform in log(T - t), because the score
-of a Dirac-like target grows like 1/(T - t) (method.md, LTI section).
+of a Dirac-like target grows like 1/(T - t) (docs/theory.md#the-reverse-rollout).
 A controller with a `prepare(times)` method is handed every time the
 integrator will evaluate it (`stage_times`) before the rollout, so it can
 precompute per-time pieces in one batch (the gramian law does).

@@ -30,7 +30,7 @@ def lie_bracket(f: sympy.Matrix, g: sympy.Matrix, x: Sequence[sympy.Symbol]) -> 
 def stratonovich_correction(fields: Sequence[sympy.Matrix], x: Sequence[sympy.Symbol]) -> sympy.Matrix:
     """sum_i (Dg_i) g_i: the Ito drift that makes sqrt(2) sum_i g_i dW_i a Stratonovich noise.
 
-    (The factor is 1, not 1/2, because the noise carries sqrt(2); method.md, Algorithm 2.)
+    (The factor is 1, not 1/2, because the noise carries sqrt(2); docs/theory.md#system-algorithm-2.)
     """
     d = len(x)
     total = sympy.zeros(d, 1)

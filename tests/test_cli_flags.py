@@ -611,3 +611,32 @@ def test_debug_prints_the_traceback_in_a_real_process(tmp_path):
     assert "Traceback (most recent call last)" in dbg.stderr
     assert "ZeroDivisionError: injected bug" in dbg.stderr and "internal error" not in dbg.stderr
     assert dbg.stdout == plain.stdout == ""
+
+
+# ------------------------------------------------------------------------- a full disk, a read-only cache
+@pytest.mark.parametrize("err", ["ENOSPC", "EROFS"])
+def test_a_full_disk_or_read_only_cache_is_one_line_and_exit_2(tmp_path, monkeypatch, err):
+    import errno
+
+    import diffplan.fileio as fileio
+
+    cache = tmp_path / "cache"
+    code = getattr(errno, err)
+    real_open = fileio._open
+
+    def failing(path):
+        if Path(path).name.startswith("particles"):  # the forward stage's big array
+            raise OSError(code, os.strerror(code), str(path))
+        return real_open(path)
+
+    monkeypatch.setattr(fileio, "_open", failing)
+    res = cli("forward", TINY, *SMALL, "--cache-dir", cache)
+    assert res.exit_code == 2, (res.stderr, res.exception)
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and os.strerror(code) in lines[0] and "--cache-dir" in lines[0], res.stderr
+    assert "Traceback" not in res.stderr and res.stdout == ""
+    assert not entries(cache, "forward") and not scratch(cache)
+    monkeypatch.setattr(fileio, "_open", real_open)  # the disk has room again: the next run recovers
+    ok = cli("forward", TINY, *SMALL, "--cache-dir", cache)
+    assert ok.exit_code == 0, ok.stderr
+    assert len(entries(cache, "forward")) == 1

@@ -34,27 +34,41 @@ def test_ci_runs_the_readme_test_command():
     assert "<!-- test-command -->" in (ROOT / ".ci" / "run").read_text()
 
 
-def test_readme_results_table_is_the_committed_results_file():
-    """The README's results table is `run_all.py --render` of the results file it names, which is
-    committed: every figure in it traces back to one run's machine, versions and commit."""
+def test_results_tables_are_the_committed_results_file():
+    """Every results table in the README and docs/results.md is `run_all.py --render` of the results
+    file it names, which is committed: every figure traces back to one run's machine, versions and
+    commit."""
     import json
     import sys
 
-    readme = (ROOT / "README.md").read_text()
-    m = re.search(r"<!-- results-table: (\S+) -->\n(.*?)\n<!-- /results-table -->", readme, re.S)
-    assert m, "README.md has no <!-- results-table: FILE --> block"
-    path = ROOT / m.group(1)
-    assert path.is_file() and path.parent == ROOT / "benchmarks" / "results", path
-    doc = json.loads(path.read_text())
-    assert doc["git"]["commit"] and doc["machine"]["cpus"] and doc["machine"]["versions"]["torch"]
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         import run_all
     finally:
         sys.path.pop(0)
-    assert m.group(2).strip() == run_all.render_table(doc).strip()
+    for page in ("README.md", "docs/results.md"):
+        text = (ROOT / page).read_text()
+        blocks = re.findall(r"<!-- results-table: (\S+) -->\n(.*?)\n<!-- /results-table -->", text, re.S)
+        assert blocks, f"{page} has no <!-- results-table: FILE --> block"
+        for name, table in blocks:
+            path = ROOT / name
+            assert path.is_file() and path.parent == ROOT / "benchmarks" / "results", (page, path)
+            doc = json.loads(path.read_text())
+            assert doc["git"]["commit"] and doc["machine"]["cpus"] and doc["machine"]["versions"]["torch"]
+            assert table.strip() == run_all.render_table(doc).strip(), page
     # the renderer does show the figures of the file (a changed figure changes the table)
-    first = doc["runs"][0]
     changed = json.loads(json.dumps(doc))
-    changed["runs"][0]["metrics"]["energy_ratio"] = 12.5 * (first["metrics"]["energy_ratio"] or 1.0) + 1.0
+    changed["runs"][0]["metrics"]["energy_ratio"] = 12.5 * (doc["runs"][0]["metrics"]["energy_ratio"] or 1.0) + 1.0
     assert run_all.render_table(changed) != run_all.render_table(doc)
+
+
+def test_the_readme_example_problem_loads_and_its_stages_fit_the_defaults():
+    from diffplan.forward import snapshot_steps
+    from diffplan.loader import load_problem_text
+
+    readme = (ROOT / "README.md").read_text()
+    m = re.search(r"<!-- example-problem -->\n```yaml\n(.*?)```", readme, re.S)
+    assert m
+    example = load_problem_text(m.group(1), file="README.md")
+    assert example.states == ("x", "y") and example.train.algorithm == "kde"
+    snapshot_steps(example)  # the default snapshots fit its horizon / dt (else a StageError)

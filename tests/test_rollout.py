@@ -192,7 +192,7 @@ def test_run_rollout_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_gramian_rollout_lands_on_the_diracs(tmp_path):
-    """method.md, LTI: RK4 on the dense_end grid reaches the exact law p^f_eps at T - eps,
+    """docs/theory.md, "LTI systems in closed form": RK4 on the dense_end grid reaches the exact law p^f_eps at T - eps,
     where plain Euler with dt 0.01 stopping one step early misses the Diracs by ~0.35."""
     from diffplan.forward import load_forward, run_forward
     from diffplan.loader import load_problem

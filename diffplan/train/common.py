@@ -42,7 +42,8 @@ def _noise(problem, geometry):
 def _subtracts_noise_score(problem) -> bool:
     """Algorithm 2's -grad_c log p_n term: the forward drift carries v_i = div g_i + Y_i log p_n
     whenever p_n is known (with or without g0), so the reverse subtracts Y_i log p_n back.
-    With `noise: forward` there is no p_n and pi_i = Y_i log p^f_{T-t} alone (method.md)."""
+    With `noise: forward` there is no p_n and pi_i = Y_i log p^f_{T-t} alone
+    (docs/theory.md#why-the-reverse-feedback-works)."""
     return problem.noise.kind != "forward"
 
 

@@ -11,7 +11,8 @@ from .controller import Controller
 
 
 class GramianController(Controller):
-    """LTI: pi(t, x) = B^T grad log p^f_{T-t}(x), the exact closed-form score (method.md, LTI).
+    """LTI: pi(t, x) = B^T grad log p^f_{T-t}(x), the exact closed-form score
+    (docs/theory.md#lti-systems-in-closed-form).
 
     The law memoises its per-time pieces (e^{-A tau}, Sigma_tau, precisions) by tau = T - t;
     `prepare(times)` computes them for a whole rollout grid in one batch beforehand (the
