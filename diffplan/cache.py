@@ -81,9 +81,11 @@ def _pid_alive(pid: int) -> bool:
 
 
 def _disk_error(exc: OSError, where: Path) -> CacheError:
+    full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+    what = "free some space, or pass" if full else "pass"
     return CacheError(f"cannot write the cache at {where}: {exc.strerror or exc} "
-                      f"(errno {exc.errno}); free some space, or pass --cache-dir (or set "
-                      f"${ENV_VAR}) to a writable folder")
+                      f"(errno {exc.errno}); {what} --cache-dir (or set ${ENV_VAR}) to a "
+                      f"{'folder on a larger disk' if full else 'writable folder'}")
 
 
 def default_root() -> Path:

@@ -6,6 +6,9 @@ Processes (docs/theory.md#the-forward-processes):
              v_i = div g_i + Y_i log p_n: the Ito form of the Stratonovich SDE   (reflected)
   lti        dX = -A X dt + sqrt(2) B dW, sampled exactly: X_{t+h} = e^{-Ah} X_t + N(0, Sigma_h)
 
+Steps (`WEAK_ORDER`): isotropic and system by Euler-Maruyama on the Ito form, weak order 1;
+lti exact (`EXACT`) at any step size.
+
 The SDE drift and noise are assembled symbolically (sympy) into one increment
 per state, b_j(x) dt + sqrt(2 dt) sum_i G_ji(x) w_i, lambdified to torch once:
 a step is a handful of column kernels, one `normal_` and the reflection.
@@ -36,6 +39,11 @@ from .problem import GaussianNoise, GaussianTarget, MixtureTarget, Problem, Samp
 from .progress import progress
 
 PROCESSES = ("isotropic", "system", "lti")
+# The declared weak order of each process's step (tests/test_solvers.py measures it):
+# Euler-Maruyama on the Ito form has weak order 1; the LTI step samples the transition law
+# exactly (EXACT: no discretisation error at any step size, only rounding).
+EXACT = math.inf
+WEAK_ORDER: dict[str, float] = {"isotropic": 1, "system": 1, "lti": EXACT}
 # train.algorithm -> forward process, when forward.process is auto
 _PROCESS_OF_ALGORITHM = {"kl": "isotropic", "score": "system", "kde": "system", "gramian": "lti"}
 EXPLORED_CELLS = 20  # per plot axis
@@ -224,7 +232,8 @@ def forward_sde(problem: Problem, system, process: str | None = None, *, correct
 def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator: torch.Generator, *,
              geometry: Geometry | None = None, boundary: Callable | None = None, batch: int | None = None,
              on_step: Callable[[int, torch.Tensor], None] | None = None) -> tuple[torch.Tensor, int]:
-    """Euler-Maruyama for `steps` steps from x0 (modified in place), batch rows at a time.
+    """Euler-Maruyama (weak order 1: `WEAK_ORDER`) for `steps` steps from x0 (modified in
+    place), batch rows at a time.
 
     boundary(x_prev, x_new) -> (x, hit) handles the boundary (default geometry.reflect);
     on_step(k, x) is called after each step k = 1..steps with the current state (N, d)

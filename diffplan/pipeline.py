@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from .cache import STAGES, Artifact, Cache, explain_stale, stage_key
-from .errors import DiffplanError, StageError
+from .errors import EXIT_INTERRUPTED, DiffplanError, StageError
 from .problem import Problem
 from .progress import log
 from .threads import cpu_threads  # noqa: F401  (re-exported: diffplan.pipeline.cpu_threads)
@@ -38,7 +38,7 @@ SECTIONS: dict[str, tuple[str, ...]] = {
 
 
 class Interrupted(DiffplanError):
-    exit_code = 130
+    exit_code = EXIT_INTERRUPTED
 
 
 def problem_id(problem: Problem) -> str:

@@ -12,7 +12,8 @@ boundary and obstacles.
 
 Integrators (`INTEGRATORS`) take one step of a field f(t, x) -> (xdot, u) and
 return the new state and the step's control effort int |u|^2 dt by the
-scheme's own quadrature. Time grids (`GRIDS`): `uniform`, or `dense_end`,
+scheme's own quadrature; `ORDER` declares each one's order (euler 1, heun 2,
+rk4 4). Time grids (`GRIDS`): `uniform`, or `dense_end`,
 half its steps uniform in t and half uniform in log(T - t), because the score
 of a Dirac-like target grows like 1/(T - t) (docs/theory.md#the-reverse-rollout).
 A controller with a `prepare(times)` method is handed every time the
@@ -63,6 +64,9 @@ def rk4_step(f: Field, t: float, x, dt: float):
 
 
 INTEGRATORS: dict[str, Callable] = {"euler": euler_step, "heun": heun_step, "rk4": rk4_step}
+# Each scheme's declared order p: the global error at a fixed end time is O(dt^p) for a smooth
+# field, for the state and for the effort quadrature alike (tests/test_solvers.py measures it).
+ORDER: dict[str, int] = {"euler": 1, "heun": 2, "rk4": 4}
 # The fractions c of each step at which a scheme evaluates the field, f(t + c dt, .).
 STAGES: dict[str, tuple[float, ...]] = {"euler": (0.0,), "heun": (0.0, 1.0), "rk4": (0.0, 0.5, 1.0)}
 

@@ -6,7 +6,7 @@ that fits is never refused; what is refused cannot fit):
 | stage | memory | disk (the artifact) |
 |---|---|---|
 | forward | N x d x 32 bytes: the particles in float64 while drawn, in float32 while stepped, and a step's temporaries | K x N x d x 4 bytes (particles.npy) |
-| train, `score`/`kde` | K x (n + M) x (d + m) x 8 bytes (the score targets, the training inputs) + one KDE kernel block (train.kde_memory_mb) | K x (n + M) x m x 8 bytes (targets.npy) |
+| train, `score`/`kde` | K x (n + M) x (d + m) x 8 bytes (the score targets, the training inputs) + one KDE kernel block (train.kde_memory_mb) | K x (n + M) x m x 4 bytes (targets.npy, float32) |
 | train, `kl` | P x S x d x 4 x 4 bytes: every step of a rollout kept for backpropagation | - |
 | rollout | R x d x 8 x (k + 4) bytes: the particles, the snapshots and temporaries | R x d x 4 x k bytes |
 
@@ -48,7 +48,7 @@ def estimate(stage: str, problem: Problem, algorithm: str = "") -> Estimate | No
         N, K = f.particles, f.snapshots
         n = min(t.fit_particles or N, N)
         M = t.extra_queries
-        return Estimate(K * (n + M) * (d + m) * 8 + int(t.kde_memory_mb * 1e6), K * (n + M) * m * 8,
+        return Estimate(K * (n + M) * (d + m) * 8 + int(t.kde_memory_mb * 1e6), K * (n + M) * m * 4,
                         "train.fit_particles" if t.fit_particles else "forward.particles",
                         f"{K} snapshots x ({n} fitted particles + {M} extra queries) and a "
                         f"{t.kde_memory_mb:g} MB KDE block (train.kde_memory_mb)")

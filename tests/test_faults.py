@@ -217,3 +217,15 @@ def test_a_damaged_artifact_is_recomputed_with_a_warning(reference, tmp_path, ca
     err = capsys.readouterr().err
     assert "corrupt cache entry" in err and f"running {stage}" in err
     _same_artifact(stage, art.path, reference / stage / key)
+
+
+def test_the_size_estimates_are_the_artifacts_sizes(reference):
+    """What `sizes.estimate` says a stage writes is what it writes (the arrays, without the
+    .npy headers): the refusal of a size beyond the disk is made on the real figure."""
+    from diffplan.sizes import estimate
+
+    pipe = _pipe(reference)
+    for stage, name, algorithm in (("forward", "particles.npy", ""), ("train", "targets.npy", "score")):
+        f = reference / stage / pipe.key(stage) / name
+        arr = np.load(f, mmap_mode="r", allow_pickle=False)
+        assert estimate(stage, pipe.problem, algorithm).disk == arr.nbytes, (stage, arr.shape, arr.dtype)
