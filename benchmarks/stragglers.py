@@ -67,12 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     from diffplan.loader import load_problem
     from diffplan.metrics import circular_mean, cov_error, problem_periodic, restrict_periodic, unroll
     from diffplan.pipeline import Pipeline
-    from diffplan.rollout import plot_dims
 
     try:
         prob = load_problem(args.problem, args.overrides)
         regions = [(words, parse_region(words, tuple(prob.states))) for words in args.region]
-        dims = plot_dims(prob)
+        dims = prob.plot_dims()
         if len(dims) != 2:  # refused before anything runs
             print(f"error: {args.problem}: the maps need two plot coordinates (report.plot), "
                   f"got {len(dims)}", file=sys.stderr)

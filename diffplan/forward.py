@@ -457,7 +457,7 @@ class _Stats:
     """Per-snapshot mean, covariance and explored fraction (float64)."""
 
     def __init__(self, problem: Problem, geo: Geometry):
-        names = problem.report.plot or problem.states[: min(2, problem.d)]
+        names = problem.plot_coords()
         self.dims = [problem.state_index(s) for s in names]
         self.names = list(names)
         self.problem, self.geo = problem, geo

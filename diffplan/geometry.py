@@ -196,13 +196,6 @@ class Geometry:
             return X[w[0]:w[-1] + 1]
         return X[list(w)]
 
-    def _set_wall_rows(self, X: torch.Tensor, V: torch.Tensor) -> None:
-        w = self.walls
-        if w == tuple(range(w[0], w[-1] + 1)):
-            X[w[0]:w[-1] + 1] = V
-        else:
-            X[list(w)] = V
-
     def _wall_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         w = list(self.walls)
         return (self._t("lo_wc", self.lower[w].reshape(-1, 1), like),

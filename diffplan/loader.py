@@ -32,7 +32,7 @@ from .errors import Location, ProblemError
 from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
 from .problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
-                      UniformTarget, closed_form_applies)
+                      UniformTarget, closed_form_applies, default_plot)
 from .yamlpos import Node, compose, compose_override
 
 TOP_KEYS = ("name", "description", "states", "controls", "parameters", "dynamics", "domain",
@@ -861,7 +861,7 @@ class _Builder:
                 self.train_init = cls(**{**warm, "algorithm": "score", "init": "none"})
             return cls(**final)
         if section == "report" and "plot" not in values:
-            values["plot"] = self.states[:2]
+            values["plot"] = default_plot(self.states)
         return cls(**values)
 
     def option(self, node: Node, path: str, section: str, f: dataclasses.Field) -> Any:

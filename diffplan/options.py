@@ -12,7 +12,7 @@ metadata keys:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 
@@ -124,7 +124,3 @@ STAGE_OPTIONS: dict[str, type] = {
     "check": CheckOptions,
 }
 
-
-def option_docs() -> dict[str, dict[str, str]]:
-    """{section: {option: doc}} for help text and the documentation test."""
-    return {sec: {f.name: f.metadata["doc"] for f in fields(cls)} for sec, cls in STAGE_OPTIONS.items()}

@@ -81,12 +81,8 @@ class Pipeline:
 
             mat["algorithm"] = resolve_algorithm(p)
         if stage == "rollout":
-            mat["plot"] = list(self.plot_coords())
+            mat["plot"] = list(p.plot_coords())
         return mat
-
-    def plot_coords(self) -> tuple[str, ...]:
-        plot = self.problem.report.plot
-        return tuple(plot) if plot else tuple(self.problem.states[:2])
 
     def upstream_keys(self, stage: str) -> dict[str, str]:
         return {up: self.key(up) for up in UPSTREAM[stage]}

@@ -157,6 +157,11 @@ Noise = Union[UniformNoise, GaussianNoise, ForwardNoise]
 
 
 # ---------------------------------------------------------------------- problem
+def default_plot(states: tuple[str, ...]) -> tuple[str, ...]:
+    """The coordinates the pictures show when `report.plot` is not given: the first two states."""
+    return tuple(states[:2])
+
+
 def closed_form_applies(dynamics, domain, obstacles) -> bool:
     """The LTI closed form applies: linear dynamics on R^d with no obstacles (`Problem.closed_form`)."""
     return bool(dynamics.is_lti and not domain.bounded and not obstacles)
@@ -212,6 +217,14 @@ class Problem:
 
     def state_index(self, name: str) -> int:
         return self.states.index(name)
+
+    def plot_coords(self) -> tuple[str, ...]:
+        """The state names the pictures show: `report.plot`, or the first two states (one if d = 1)."""
+        return tuple(self.report.plot) or default_plot(self.states)
+
+    def plot_dims(self) -> list[int]:
+        """The state indices of `plot_coords`."""
+        return [self.state_index(s) for s in self.plot_coords()]
 
     def symbols(self) -> tuple[sympy.Symbol, ...]:
         return tuple(sympy.Symbol(s, real=True) for s in self.states)

@@ -55,12 +55,6 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def _state_symbols(problem):
-    import sympy
-
-    return [sympy.Symbol(s, real=True) for s in problem.states]
-
-
 def dynamics_equations(problem) -> list[dict[str, str]]:
     """One {text, mathml} per state: dx/dt = g0(x) + G(x) u, as written after substitution."""
     import sympy
@@ -481,15 +475,10 @@ def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16)
 
 
 # ------------------------------------------------------------------ the stage
-def _plot_dims(problem) -> list[int]:
-    names = tuple(problem.report.plot) or tuple(problem.states[:2])
-    return [problem.state_index(s) for s in names]
-
-
 def make_figures(problem, inputs: ReportInputs, out: Path) -> list[dict[str, str]]:
     """All figures as [{file, title, caption}] (files relative to out)."""
     r = inputs.rollout
-    dims = _plot_dims(problem)
+    dims = problem.plot_dims()
     figs: list[dict[str, str]] = []
 
     def add(path, title, caption):

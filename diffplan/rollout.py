@@ -33,6 +33,7 @@ import numpy as np
 
 from .fileio import save_npy, write_json
 from .errors import NumericalError, StageError
+from .jsonutil import jsonable
 from .progress import progress
 
 Field = Callable[[float, Any], tuple[Any, Any]]  # (t, x) -> (xdot (B, d), u (B, m))
@@ -213,12 +214,6 @@ def _generator(seed: int, stream: int):
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
 
 
-def plot_dims(problem) -> list[int]:
-    """Indices of report.plot (default: the first two states; one state if d = 1)."""
-    names = tuple(problem.report.plot) or tuple(problem.states[:2])
-    return [problem.state_index(s) for s in names]
-
-
 def start_particles(problem, forward, n: int, seed: int, geometry) -> tuple[Any, str]:
     """Fresh particles for t = 0 and where they came from (noise | lti_exact | forward_terminal)."""
     import torch
@@ -241,19 +236,6 @@ def start_particles(problem, forward, n: int, seed: int, geometry) -> tuple[Any,
         return pts[idx], "forward_terminal"
     idx = torch.randint(len(pts), (n,), generator=gen)
     return pts[idx], "forward_terminal_resampled"
-
-
-def _clean(v: Any) -> Any:
-    """JSON-able: numpy scalars to python, NaN/inf to None (a shell `jq` must read it)."""
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple, np.ndarray)):
-        return [_clean(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)]
-    if isinstance(v, (np.floating, float)):
-        return float(v) if math.isfinite(float(v)) else None
-    if isinstance(v, np.integer):
-        return int(v)
-    return v
 
 
 def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *,
@@ -325,7 +307,7 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     terminal, start, tgt = as_np(res.terminal), as_np(x0), as_np(target)
     snaps = as_np(res.snapshots)
-    dims = plot_dims(problem)
+    dims = problem.plot_dims()
     bandwidth = problem.train.bandwidth
     metrics = M.compare_to_target(problem, terminal, start, tgt, plot_dims=dims,
                                   dirac_radius=opt.dirac_radius, seed=opt.seed, bandwidth=bandwidth)
@@ -353,11 +335,11 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
     save_npy(out / "snapshot_times.npy", times[snap_index].astype(np.float64))
     save_npy(out / "effort.npy", f32(effort))
     save_npy(out / "crossings.npy", crossings.astype(np.int64))
-    metrics = _clean(metrics)
+    metrics = jsonable(metrics)
     write_json(out / "metrics.json", metrics, indent=2)
     meta = {
         "metrics": metrics,
-        "series": _clean(series),
+        "series": jsonable(series),
         "start": source,
         "integrator": opt.integrator,
         "grid": opt.grid,

@@ -180,11 +180,6 @@ class CompiledSystem:
         return None if B is None else np.array(B, dtype=float)
 
     @cached_property
-    def jacobians(self) -> tuple[sympy.Matrix, ...]:
-        """Dg_i for each input field."""
-        return tuple(symbolic.jacobian(gi, self.x) for gi in self.g)
-
-    @cached_property
     def divergences(self) -> tuple[sympy.Expr, ...]:
         return tuple(symbolic.divergence(gi, self.x) for gi in self.g)
 
@@ -192,9 +187,6 @@ class CompiledSystem:
     def correction(self) -> sympy.Matrix:
         """sum_i (Dg_i) g_i (Stratonovich -> Ito for the noise sqrt(2) sum_i g_i o dW_i)."""
         return symbolic.stratonovich_correction(self.g, self.x)
-
-    def lie_bracket(self, f: sympy.Matrix, g: sympy.Matrix) -> sympy.Matrix:
-        return symbolic.lie_bracket(f, g, self.x)
 
     # ---- batched torch ------------------------------------------------------
     @cached_property

@@ -219,10 +219,11 @@ def test_lie_bracket_of_the_unicycle_is_sin_minus_cos_0():
     # g1 = (cos th, sin th, 0), g2 = (0, 0, 1): Dg2 = 0 and (Dg1) g2 = (-sin th, cos th, 0), so
     # with the documented [f, g] = (Dg) f - (Df) g, [g1, g2] = (sin th, -cos th, 0)
     from diffplan.check_lie import lie_bracket as expanded_bracket
+    from diffplan.symbolic import lie_bracket
 
     system = compile_system(load_problem(PROBLEMS / "unicycle.yaml"))
     g1, g2 = system.g
-    for bracket in (system.lie_bracket(g1, g2), expanded_bracket(g1, g2, system.x)):
+    for bracket in (lie_bracket(g1, g2, system.x), expanded_bracket(g1, g2, system.x)):
         for th in (0.0, 0.3, 2.0, -1.2):
             values = [float(e.subs(system.x[2], th)) for e in bracket]
             assert values == pytest.approx([math.sin(th), -math.cos(th), 0.0], abs=1e-15)

@@ -2,10 +2,6 @@
 random streams, the network configuration, and small problem-derived helpers."""
 from __future__ import annotations
 
-import math
-from typing import Any
-
-import numpy as np
 import torch
 
 from ..nets import NetConfig
@@ -55,15 +51,3 @@ def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:
 def _net_config(problem, opts, out: int, time_scale: float, particles) -> NetConfig:
     return NetConfig.for_problem(problem, out=out, hidden=opts.hidden, activation=opts.activation,
                                  time_features=opts.time_features, time_scale=time_scale, particles=particles)
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, (np.floating, float)):
-        return float(v) if math.isfinite(float(v)) else None
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    return v

@@ -14,8 +14,9 @@ import torch
 
 from ..fileio import write_text
 from ..errors import StageError
+from ..jsonutil import jsonable
 from ..nets import MLP, NetConfig
-from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _jsonable, _noise, resolve_algorithm
+from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise, resolve_algorithm
 from .controller import Controller, ObstacleGuard
 from .gramian import GramianController, train_gramian
 from .handover import HandoverController
@@ -55,9 +56,9 @@ def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resum
         st = json.loads((out / TRAIN_STATE).read_text())
         st["wall_s"] = wall
         write_text(out / TRAIN_STATE, json.dumps(st))
-    meta.update({"format": FORMAT, "algorithm": algo, "settings": _jsonable(asdict(problem.train)),
+    meta.update({"format": FORMAT, "algorithm": algo, "settings": jsonable(asdict(problem.train)),
                  "wall_s": wall, "complete": complete, "device": str(device)})
-    return _jsonable(meta)
+    return jsonable(meta)
 
 
 def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
