@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from .check_boundary import HOLDS, MEASURE_ZERO, POSITIVE, Region, boundary_analysis
-from .check_lie import lie_rank_analysis, show
+from .check_lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
 from .check_lti import format_complex, lti_analysis
 from .errors import EXIT_CHECK_FAILED, EXIT_OK
 from .problem import (GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget,
@@ -102,25 +102,57 @@ def _densities(problem: Problem) -> dict:
 
 # ---------------------------------------------------------------- run
 def run_check(problem: Problem, system: CompiledSystem) -> dict:
-    """The whole JSON-able result of `check` (options from `problem.check`)."""
+    """The whole JSON-able result of `check` (options from `problem.check`).
+
+    Never raises for a valid problem: every sympy step runs under one `Symbolic` guard, and
+    where one fails (an exception, a non-polynomial determinant, too long) that part is done
+    numerically and the result says so (`controllability.method`, each surface's `method`).
+    """
+    with np.errstate(all="ignore"):  # poles and branch cuts of the fields: NaN/inf, handled
+        return _run_check(problem, system)
+
+
+def _classify(system: CompiledSystem, points: np.ndarray, tol: float, guard: Symbolic) -> tuple[bool, str | None]:
+    """Driftless? sympy's answer; numerically (g0 = 0 at every sample) when sympy fails."""
+    try:
+        return bool(guard("is the drift zero", lambda: system.is_driftless)), None
+    except SymbolicFailed as exc:
+        if all(e == 0 for e in system.g0):
+            return True, None
+        vals = system.numpy_fn(system.g0)(points) if points.shape[0] else np.zeros((0, system.d, 1))
+        return bool(np.all(np.abs(np.nan_to_num(vals)) < tol)), str(exc)
+
+
+def _run_check(problem: Problem, system: CompiledSystem) -> dict:
     opts = problem.check
     timing: dict[str, float] = {}
     t_all = time.perf_counter()
     rng = np.random.default_rng(opts.seed)
     region = Region(problem)
     d, m = problem.d, problem.m
+    guard = Symbolic()
 
     t0 = time.perf_counter()
-    driftless = system.is_driftless
+    depth = opts.depth or default_depth(d)
+    points = _interior_points(problem, region, opts.samples, rng)
+    if points.shape[0] == 0:  # the obstacles cover the sampled box: rank at box points instead
+        points = region.uniform(rng, opts.samples, scale=1.0 + _target_scale(problem))
+    driftless, classify_reason = _classify(system, points, opts.tol, guard)
     lti = system.is_lti
     cls = "driftless" if driftless else ("lti" if lti else "drift")
     timing["classify"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    depth = opts.depth or default_depth(d)
-    points = _interior_points(problem, region, opts.samples, rng)
-    lie = lie_rank_analysis(system, points, depth, opts.tol, project=region.wrap,
-                            valid=region.contains, with_drift=not driftless)
+    lie_args = dict(project=region.wrap, valid=region.contains, with_drift=not driftless)
+    try:
+        lie = lie_rank_analysis(system, points, depth, opts.tol, guard=guard, **lie_args)
+    except Exception as exc:  # a failure outside the guarded steps: redo it all numerically
+        lie = lie_rank_analysis(system, points, depth, opts.tol, guard=Symbolic(per_step=0), **lie_args)
+        lie["method_reasons"].insert(0, f"the symbolic route failed ({type(exc).__name__}: "
+                                        f"{str(exc).splitlines()[0][:120] if str(exc) else ''})")
+    if classify_reason:
+        lie["method_reasons"].insert(0, classify_reason + " (drift tested at the samples)")
+        lie["method"] = "numerical"
     lie["samples"] = int(points.shape[0])
     lie["criterion"] = ("Chow-Rashevsky (Lie algebra of g_1..g_m)" if driftless else
                         "Lie algebra rank condition with the drift (accessibility; necessary for "
@@ -133,10 +165,18 @@ def run_check(problem: Problem, system: CompiledSystem) -> dict:
         t0 = time.perf_counter()
         lti_res = lti_analysis(system.A, system.B, problem.horizon, opts.tol)
         timing["lti"] = time.perf_counter() - t0
-    controllable = lti_res["controllable"] if (lti and not driftless) else lie_full
+    basis = "kalman" if (lti and not driftless) else "lie"
+    controllable = lti_res["controllable"] if basis == "kalman" else lie_full
 
     t0 = time.perf_counter()
-    boundary = boundary_analysis(problem, system, region, opts.boundary_samples, rng, opts.tol)
+    state = rng.bit_generator.state
+    try:
+        boundary = boundary_analysis(problem, system, region, opts.boundary_samples, rng, opts.tol, guard)
+    except Exception as exc:  # a failure outside the guarded steps: the same samples, numerically
+        rng.bit_generator.state = state
+        boundary = boundary_analysis(problem, system, region, opts.boundary_samples, rng, opts.tol,
+                                     Symbolic(per_step=0))
+        boundary["method_reason"] = f"the symbolic route failed ({type(exc).__name__})"
     timing["boundary"] = time.perf_counter() - t0
 
     result: dict[str, Any] = {
@@ -154,8 +194,11 @@ def run_check(problem: Problem, system: CompiledSystem) -> dict:
             "drift": [show(e) for e in system.g0],
             "inputs": {f"g{i + 1}": [show(e) for e in g] for i, g in enumerate(system.g)},
         },
-        "controllability": {"controllable": bool(controllable),
-                            "basis": "kalman" if (lti and not driftless) else "lie", "lie": lie},
+        "controllability": {"controllable": bool(controllable), "basis": basis,
+                            # how the deciding test ran: the Kalman rank, or the Lie route taken
+                            "method": "kalman" if basis == "kalman" else lie["method"],
+                            "method_reasons": [] if basis == "kalman" else list(lie["method_reasons"]),
+                            "lie": lie},
         "lti": lti_res,
         "boundary": boundary,
         "densities": _densities(problem),
@@ -319,8 +362,16 @@ def render_check(result: dict, console) -> None:
     t.add_column("depth", justify="right")
     t.add_column("field")
     for b in lie["spanning_brackets"]:
-        t.add_row(esc(b["name"]), str(b["depth"]), esc("(" + ", ".join(b["field"]) + ")"))
+        field = "(" + ", ".join(b["field"]) + ")" if b["field"] is not None else "(numerical: no expression)"
+        t.add_row(esc(b["name"]), str(b["depth"]), esc(field))
     console.print(t)
+    if lie.get("method") == "numerical":
+        console.print("[yellow]route: numerical[/yellow] (the rank at the samples, brackets by automatic "
+                      "differentiation where sympy could not build them, singular set by Newton only), because:")
+        for why in lie.get("method_reasons", []):
+            console.print(f"  - {esc(why)}")
+    elif "method" in lie:
+        console.print("[dim]route: symbolic (sympy brackets and determinant, rank at the samples)[/dim]")
     drop = lie["rank_drop"]
     if drop["found"]:
         where = esc("; ".join(drop["equations"])) or "at the points " + ", ".join(map(_pt, drop["points"]))
@@ -360,6 +411,13 @@ def render_check(result: dict, console) -> None:
             t.add_row(esc(s["surface"]), f"[{colour[s['status']]}]{s['status']}[/]", esc(detail),
                       f"{s.get('fraction_within_tol', 0.0):.4f}", s["method"])
         console.print(t)
+        reasons = sorted({s["method_reason"] for s in b["surfaces"] if s.get("method_reason")})
+        if b.get("method_reason"):
+            reasons.insert(0, b["method_reason"])
+        if reasons:
+            console.print("[yellow]boundary route: numerical[/yellow] on the surfaces marked so, because:")
+            for why in reasons:
+                console.print(f"  - {esc(why)}")
         if b["bounded"]:
             console.print("note: a box is not a C^2 boundary (edges and corners), which the theorems assume.")
     v = result["verdict"]

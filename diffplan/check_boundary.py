@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import sympy
 
-from .check_lie import _few, newton_zeros, show, tidy
+from .check_lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy
 from .problem import BallObstacle, BoxObstacle, Problem
 from .system import CompiledSystem
 
@@ -184,9 +184,31 @@ def _factored(e: sympy.Expr) -> sympy.Expr:
     return sympy.factor(e) if sympy.count_ops(e) <= 80 else e
 
 
-def check_surface(s: Surface, system: CompiledSystem, n: int, rng: np.random.Generator, tol: float) -> dict:
+def _symbolic_restriction(s: Surface) -> tuple[list[sympy.Expr], list[bool]]:
+    """n . g_i restricted to the surface, simplified, and which of them vanish identically there."""
     restricted = [sympy.simplify(e) if sympy.count_ops(e) <= 200 else e for e in s.restricted]
-    zero = [_is_zero(e) for e in restricted]
+    return restricted, [_is_zero(e) for e in restricted]
+
+
+def _equations(s: Surface, crossing: list[int], guard: Symbolic) -> list[str]:
+    """`n . g_i = 0` for the inputs i that may cross, factored where sympy can (display only)."""
+    out = []
+    for i in crossing:
+        e = s.display[i]
+        if s.kind != "ball":
+            e = guard.attempt("factor n . g on a surface", _factored, e, default=e)
+        out.append(f"{show(e)} = 0")
+    return out
+
+
+def check_surface(s: Surface, system: CompiledSystem, n: int, rng: np.random.Generator, tol: float,
+                  guard: Symbolic | None = None) -> dict:
+    """One surface: symbolic where sympy can restrict n . g_i to it, else sampled + Newton.
+
+    On the numerical route (sympy failed or ran out of time) an input counts as vanishing on the
+    surface when |n . g_i| < tol at every sample; `method` says which route and why.
+    """
+    guard = guard if guard is not None else Symbolic()
     fn = system.numpy_fn(sympy.Matrix([s.normal_dot]))
 
     def residual(p):
@@ -199,42 +221,55 @@ def check_surface(s: Surface, system: CompiledSystem, n: int, rng: np.random.Gen
         entry.update(status=HOLDS, method="outside the domain", failing_set=None,
                      fraction_within_tol=0.0, points=[], crossing="")
         return entry
-    mags = np.abs(np.nan_to_num(residual(pts), nan=0.0)).max(axis=1)
+    try:
+        restricted, zero = guard(f"restrict n . g to {s.name}", _symbolic_restriction, s)
+        numerical = None
+    except SymbolicFailed as exc:
+        numerical = str(exc)
+    per_input = np.abs(np.nan_to_num(residual(pts), nan=0.0))  # (N, m)
+    mags = per_input.max(axis=1) if per_input.shape[1] else np.zeros(pts.shape[0])
+    if numerical is not None:
+        zero = [bool(np.all(per_input[:, i] < tol)) for i in range(per_input.shape[1])]
     frac = float(np.mean(mags < tol))
     entry["fraction_within_tol"] = frac
     entry["min_max_abs_n_dot_g"] = float(mags.min())
     entry["crossing"] = ", ".join(f"g{i + 1}" for i, z in enumerate(zero) if not z) or "none"
+    prefix = "" if numerical is None else "numerical: "  # the reason is in `method_reason`
+    if numerical is not None:
+        entry["method_reason"] = numerical
 
     if all(zero):
-        entry.update(status=POSITIVE, method="symbolic", failing_set=f"{s.equation} (everywhere: n . g_i = 0 "
-                     "for every input)", points=_few(pts))
+        entry.update(status=POSITIVE, method="symbolic" if numerical is None else prefix + "sampled",
+                     failing_set=f"{s.equation} (everywhere: n . g_i = 0 for every input)", points=_few(pts))
         return entry
-    if any(e.is_number and e != 0 for e in restricted):
+    if numerical is None and any(e.is_number and e != 0 for e in restricted):
         i = next(i for i, e in enumerate(restricted) if e.is_number and e != 0)
         entry.update(status=HOLDS, method="symbolic", failing_set=None, points=[],
                      reason=f"n . g{i + 1} = {show(restricted[i])} on the surface")
         return entry
-    eqs = [f"{show(_factored(s.display[i]) if s.kind != 'ball' else s.display[i])} = 0"
-           for i, z in enumerate(zero) if not z]
+    eqs = _equations(s, [i for i, z in enumerate(zero) if not z], guard)
     if frac > 0.01:  # not analytic (Abs, Heaviside, ...): a sampled positive fraction
-        entry.update(status=POSITIVE, method="sampled", failing_set=", ".join([s.equation] + eqs),
+        entry.update(status=POSITIVE, method=prefix + "sampled", failing_set=", ".join([s.equation] + eqs),
                      points=_few(pts[mags < tol]))
         return entry
     order = np.argsort(mags)[: min(128, len(mags))]
     zeros = newton_zeros(residual, pts[order], s.project, tol=tol)
     zeros = zeros[s.valid(zeros)] if zeros.shape[0] else zeros
     if zeros.shape[0] == 0:
-        entry.update(status=HOLDS, method="sampled + Newton (no zero on the surface)", failing_set=None, points=[])
+        entry.update(status=HOLDS, method=prefix + "sampled + Newton (no zero on the surface)", failing_set=None,
+                     points=[])
         return entry
-    entry.update(status=MEASURE_ZERO, method="symbolic equations, located by Newton",
+    entry.update(status=MEASURE_ZERO, method=("symbolic equations, located by Newton" if numerical is None
+                                              else prefix + "sampled, located by Newton"),
                  failing_set=", ".join([s.equation] + eqs), points=_few(zeros))
     return entry
 
 
 def boundary_analysis(problem: Problem, system: CompiledSystem, region: Region, n: int,
-                      rng: np.random.Generator, tol: float) -> dict:
+                      rng: np.random.Generator, tol: float, guard: Symbolic | None = None) -> dict:
+    guard = guard if guard is not None else Symbolic()
     surfs = surfaces(problem, system, region)
-    results = [check_surface(s, system, n, rng, tol) for s in surfs]
+    results = [check_surface(s, system, n, rng, tol, guard) for s in surfs]
     fails = [r["surface"] for r in results if r["status"] != HOLDS]
     positive = [r["surface"] for r in results if r["status"] == POSITIVE]
     periodic = [problem.states[k] for k in region.periodic]
@@ -247,4 +282,5 @@ def boundary_analysis(problem: Problem, system: CompiledSystem, region: Region, 
         "positive_measure_failures": positive,
         "non_characteristic": not fails,
         "c2_boundary": box_c2 and not any(isinstance(o, BoxObstacle) for o in problem.obstacles),
+        "method": "numerical" if any("method_reason" in r for r in results) else "symbolic",
     }

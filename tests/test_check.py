@@ -4,6 +4,8 @@ from __future__ import annotations
 import io
 import json
 import math
+import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +16,7 @@ from rich.console import Console
 
 from diffplan.check import (NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_LTI, check_exit_code, check_summary,
                             render_check, run_check)
+from diffplan import check_lie
 from diffplan.check_boundary import HOLDS, MEASURE_ZERO, POSITIVE
 from diffplan.check_lie import lyndon_words, standard_factorization
 from diffplan.check_lti import gramian, is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
@@ -327,6 +330,153 @@ def test_render_spells_out_failing_sets(unicycle, paper_lti):
     for needle in ("[g1, g2]", "x = 3, cos(theta) = 0", "fails on a set of measure zero", "C^2",
                    "Kalman rank", "-1, -1, 0, 0", THM_ALG2):
         assert needle in text
+
+
+# ---------------------------------------------------------------- symbolic failures: the numerical route
+def test_tan_steering_car_gets_a_verdict():
+    # det of the spanning brackets is 1/cos(phi)^4: sympy's factor_list raised PolynomialError here
+    r = make("x y th phi", [("cos(th)", "sin(th)", "tan(phi)", "0"), ("0", "0", "0", "1")],
+             lower=(-3, -3, -math.pi, -0.6), upper=(3, 3, math.pi, 0.6), periodic=(2,))
+    lie = r["controllability"]["lie"]
+    assert r["controllability"]["controllable"] and lie["full_rank_everywhere_depth"] == 3
+    assert lie["method"] == "symbolic" and lie["method_reasons"] == []  # the numerator is constant
+    assert r["verdict"]["status"] == "up_to_measure_zero" and check_exit_code(r) == 0
+
+
+def test_rational_determinant_is_factored_through_its_numerator():
+    x1, x2 = sympy.symbols("x1 x2", real=True)
+    assert check_lie._det_factors(sympy.Matrix([[1, 0], [0, 4.0 / sympy.cos(x2) ** 4]])) is None
+    got = check_lie._det_factors(sympy.Matrix([[1, 0], [0, x1 / sympy.sqrt(1 + x1 ** 2)]]))
+    assert got == [x1]
+
+
+def test_double_zero_of_the_determinant_is_a_rank_drop():
+    # xdot = (x2, -x1) + u (x1, x2): det = x1^2 + x2^2, every field vanishes at the origin
+    r = make("x1 x2", [("x1", "x2")], drift=("x2", "-x1"), lower=(-1, -1), upper=(1, 1))
+    lie = r["controllability"]["lie"]
+    assert not r["controllability"]["controllable"] and lie["rank"] == 0 and lie["generic_rank"] == 2
+    assert lie["rank_drop"]["equations"] == ["x1**2 + x2**2 = 0"]
+    assert all(max(map(abs, p)) < 1e-6 for p in lie["rank_drop"]["points"])
+
+
+def test_symbolic_guard_reports_exceptions_and_time():
+    guard = check_lie.Symbolic(per_step=0.2)
+    with pytest.raises(check_lie.SymbolicFailed, match="ZeroDivisionError"):
+        guard("divide", lambda: 1 / 0)
+
+    def stubborn():  # swallows every Exception, as some sympy code does
+        while True:
+            try:
+                time.sleep(0.01)
+            except Exception:
+                pass
+
+    before = signal.getsignal(signal.SIGALRM)
+    t0 = time.perf_counter()
+    with pytest.raises(check_lie.SymbolicFailed, match="took longer than 0.2 s"):
+        guard("loop", stubborn)
+    assert time.perf_counter() - t0 < 2.0
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)  # the alarm is off again
+    assert signal.getsignal(signal.SIGALRM) == before
+    time.sleep(0.2)  # and no late alarm goes off
+    with pytest.raises(check_lie.SymbolicFailed, match="disabled"):
+        check_lie.Symbolic(per_step=0)("anything", lambda: 1)
+    assert guard.attempt("divide", lambda: 1 / 0, default="x") == "x" and "divide" in guard.notes[0]
+
+
+def test_numerical_brackets_match_the_symbolic_ones():
+    import torch
+
+    xs = sympy.symbols("x y th phi", real=True)
+    g1 = sympy.Matrix([sympy.cos(xs[2]), sympy.sin(xs[2]), sympy.tan(xs[3]), 0])
+    g2 = sympy.Matrix([0, 0, 0, 1])
+
+    class _Sys:  # what torch_field needs of a CompiledSystem
+        x = xs
+
+    t1, t2 = check_lie.torch_field(_Sys, g1), check_lie.torch_field(_Sys, g2)
+    sym = check_lie.lie_bracket(g1, check_lie.lie_bracket(g1, g2, xs), xs)
+    num = check_lie.bracket_torch(t1, check_lie.bracket_torch(t1, t2))
+    pts = np.random.default_rng(0).uniform(-0.6, 0.6, (50, 4))
+    want = sympy.lambdify([xs], list(sym), "numpy")
+    ref = np.stack([np.broadcast_to(np.asarray(v, float), (50,)) for v in want(list(pts.T))], axis=1)
+    got = num(torch.as_tensor(pts)).numpy()
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_factor_list_failure_takes_the_numerical_route(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise NotImplementedError("no factorisation today")
+
+    monkeypatch.setattr(sympy, "factor_list", refuse)
+    r = make("x1 x2", [("1", "0"), ("0", "x1")], lower=(-1, -1), upper=(1, 1))  # Grushin
+    lie = r["controllability"]["lie"]
+    assert r["controllability"]["controllable"] and lie["full_rank_everywhere_depth"] == 2
+    assert lie["levels"][0]["singular_points"] > 0  # found by Newton, without the equations
+    assert lie["method"] == "numerical" and r["controllability"]["method"] == "numerical"
+    assert any("NotImplementedError (no factorisation today)" in w for w in lie["method_reasons"])
+    r = make("x1 x2", [("x1", "0"), ("0", "x1")], lower=(-1, -1), upper=(1, 1))
+    lie = r["controllability"]["lie"]
+    assert not r["controllability"]["controllable"] and lie["rank_drop"]["equations"] == []
+    assert lie["rank_drop"]["found"] and all(abs(p[0]) < 1e-6 for p in lie["rank_drop"]["points"])
+    assert "rank drops to 0 < 2 on the points (" in check_summary(r)
+
+
+def test_slow_bracket_times_out_into_automatic_differentiation(monkeypatch):
+    real = check_lie.lie_bracket
+
+    def slow(f, g, x):
+        time.sleep(30)
+        return real(f, g, x)
+
+    monkeypatch.setattr(check_lie, "SYMBOLIC_SECONDS", 0.2)
+    monkeypatch.setattr(check_lie, "lie_bracket", slow)
+    t0 = time.perf_counter()
+    r = make("x y theta", [("cos(theta)", "sin(theta)", "0"), ("0", "0", "1")],
+             lower=(-3, -3, -math.pi), upper=(3, 3, math.pi), periodic=(2,))
+    assert time.perf_counter() - t0 < 10.0
+    lie = r["controllability"]["lie"]
+    assert r["controllability"]["controllable"] and lie["full_rank_everywhere_depth"] == 2
+    assert lie["method"] == "numerical" and lie["numerical_brackets"] == 1
+    assert lie["method_reasons"][0] == "Lie bracket [g1, g2]: sympy took longer than 0.2 s"
+    assert lie["spanning_brackets"][2] == {"name": "[g1, g2]", "depth": 2, "field": None}
+    out = io.StringIO()
+    render_check(r, Console(file=out, width=200, color_system=None))
+    text = out.getvalue()
+    assert "route: numerical" in text and "took longer than 0.2 s" in text and "numerical: no expression" in text
+
+
+def test_failure_outside_the_guard_reruns_everything_numerically(monkeypatch):
+    import diffplan.check as check_mod
+
+    real = check_mod.lie_rank_analysis
+
+    def flaky(*args, guard, **kwargs):
+        if guard.per_step > 0:
+            raise RuntimeError("unexpected")
+        return real(*args, guard=guard, **kwargs)
+
+    monkeypatch.setattr(check_mod, "lie_rank_analysis", flaky)
+    r = make("x1 x2 x3", [("1", "0", "-x2"), ("0", "1", "x1")], lower=(-1,) * 3, upper=(1,) * 3)
+    lie = r["controllability"]["lie"]
+    assert r["controllability"]["controllable"] and lie["full_rank_everywhere_depth"] == 2
+    assert lie["method"] == "numerical"
+    assert lie["method_reasons"][0].startswith("the symbolic route failed (RuntimeError: unexpected")
+
+
+def test_boundary_numerical_route_keeps_the_statuses(monkeypatch, unicycle, flat):
+    monkeypatch.setattr(check_lie, "SYMBOLIC_SECONDS", 0.0)
+    u = make("x y theta", [("cos(theta)", "sin(theta)", "0"), ("0", "0", "1")],
+             lower=(-3, -3, -math.pi), upper=(3, 3, math.pi), periodic=(2,),
+             obstacles=[BallObstacle((0, 1), (1.0, 0.5), 0.5)])
+    f = make("x1 x2 x3", [("1", "0", "0"), ("0", "1", "0")], lower=(-1,) * 3, upper=(1,) * 3)
+    for num, ref in ((u, unicycle), (f, flat)):
+        assert [s["status"] for s in num["boundary"]["surfaces"]] == [s["status"] for s in ref["boundary"]["surfaces"]]
+        assert all(s["method"].startswith("numerical: ") and "symbolic route disabled" in s["method_reason"]
+                   for s in num["boundary"]["surfaces"])
+        assert num["boundary"]["method"] == "numerical" and ref["boundary"]["method"] == "symbolic"
+        assert num["verdict"]["status"] == ref["verdict"]["status"] and num["exit_code"] == ref["exit_code"]
+    assert surface(u, "x = 3")["failing_set"] == "x = 3, cos(theta) = 0"  # unfactored, still readable
 
 
 # ---------------------------------------------------------------- shipped problems
