@@ -31,7 +31,8 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator
 
 from .errors import DiffplanError
 from .fileio import DISK_ERRNOS, write_text
@@ -80,12 +81,19 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _disk_error(exc: OSError, where: Path) -> CacheError:
-    full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
-    what = "free some space, or pass" if full else "pass"
-    return CacheError(f"cannot write the cache at {where}: {exc.strerror or exc} "
-                      f"(errno {exc.errno}); {what} --cache-dir (or set ${ENV_VAR}) to a "
-                      f"{'folder on a larger disk' if full else 'writable folder'}")
+@contextmanager
+def _disk_errors(where: Path) -> Iterator[None]:
+    """A full disk or a read-only folder under `where` becomes a one-line `CacheError`."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.errno not in DISK_ERRNOS:
+            raise
+        full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+        what = "free some space, or pass" if full else "pass"
+        raise CacheError(f"cannot write the cache at {where}: {exc.strerror or exc} "
+                         f"(errno {exc.errno}); {what} --cache-dir (or set ${ENV_VAR}) to a "
+                         f"{'folder on a larger disk' if full else 'writable folder'}") from exc
 
 
 def default_root() -> Path:
@@ -176,7 +184,7 @@ class Cache:
         """Make sure the folder is diffplan's before writing into it (tag it if it is new)."""
         if self._claimed:
             return
-        try:
+        with _disk_errors(self.root):
             if not self.is_tagged():
                 if self.root.exists() and not self.root.is_dir():
                     raise CacheError(f"cache folder {self.root} is a file, not a folder; pass --cache-dir "
@@ -189,10 +197,6 @@ class Cache:
                         f"empty folder, which diffplan then tags as its own")
                 self.root.mkdir(parents=True, exist_ok=True)
                 self._write_tag()
-        except OSError as exc:
-            if exc.errno in DISK_ERRNOS:
-                raise _disk_error(exc, self.root) from exc
-            raise
         self._claimed = True
 
     def _write_tag(self) -> None:
@@ -263,39 +267,30 @@ class Cache:
         """
         self.claim()
         stage_dir = self.root / stage
-        try:
+        with _disk_errors(stage_dir):
             stage_dir.mkdir(parents=True, exist_ok=True)
             self.reclaim(stage_dir)
             tmp = stage_dir / f".tmp-{key[:16]}-{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             tmp.mkdir()
-        except OSError as exc:
-            if exc.errno in DISK_ERRNOS:
-                raise _disk_error(exc, stage_dir) from exc
-            raise
-        try:
-            t0 = time.perf_counter()
-            meta = produce(tmp)
-            wall = time.perf_counter() - t0
-            complete = bool(meta.pop("complete", True)) if isinstance(meta, dict) else True
-            paths = [p for p in sorted(tmp.rglob("*")) if p.is_file()]
-            files = {p.relative_to(tmp).as_posix(): p.stat().st_size for p in paths}
-            digests = {p.relative_to(tmp).as_posix(): _sha256(p) for p in paths}
-            manifest = {
-                "format": FORMAT_VERSION, "stage": stage, "key": key, "complete": complete,
-                "created": time.time(), "wall_s": wall, "material": material, "upstream": upstream,
-                "files": files, "sha256": digests, "meta": meta, **(extra or {}),
-            }
-            # Manifest last: until it exists the folder is not an artifact.
-            write_text(tmp / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True, allow_nan=True))
-            theirs = self._move_into_place(tmp, stage, key, replace)
-        except OSError as exc:
-            shutil.rmtree(tmp, ignore_errors=True)
-            if exc.errno in DISK_ERRNOS:
-                raise _disk_error(exc, stage_dir) from exc
-            raise
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
+            try:  # the stage's own writes fail here too: they all go through fileio
+                t0 = time.perf_counter()
+                meta = produce(tmp)
+                wall = time.perf_counter() - t0
+                complete = bool(meta.pop("complete", True)) if isinstance(meta, dict) else True
+                paths = [p for p in sorted(tmp.rglob("*")) if p.is_file()]
+                files = {p.relative_to(tmp).as_posix(): p.stat().st_size for p in paths}
+                digests = {p.relative_to(tmp).as_posix(): _sha256(p) for p in paths}
+                manifest = {
+                    "format": FORMAT_VERSION, "stage": stage, "key": key, "complete": complete,
+                    "created": time.time(), "wall_s": wall, "material": material, "upstream": upstream,
+                    "files": files, "sha256": digests, "meta": meta, **(extra or {}),
+                }
+                # Manifest last: until it exists the folder is not an artifact.
+                write_text(tmp / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True, allow_nan=True))
+                theirs = self._move_into_place(tmp, stage, key, replace)
+            except BaseException:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
         return theirs or Artifact(stage, key, self.entry_dir(stage, key), manifest)
 
     def _move_into_place(self, tmp: Path, stage: str, key: str, replace: bool) -> Artifact | None:
@@ -367,15 +362,14 @@ class Cache:
         data[stage] = {"key": art.key, "material": art.manifest.get("material", {}),
                        "upstream": art.manifest.get("upstream", {}), "time": time.time()}
         tmp = path.with_suffix(f".{uuid.uuid4().hex[:8]}.tmp")
-        try:
-            runs.mkdir(parents=True, exist_ok=True)
-            write_text(tmp, json.dumps(data, indent=1, sort_keys=True))
-            os.replace(tmp, path)
-        except OSError as exc:
-            tmp.unlink(missing_ok=True)
-            if exc.errno in DISK_ERRNOS:
-                raise _disk_error(exc, runs) from exc
-            raise
+        with _disk_errors(runs):
+            try:
+                runs.mkdir(parents=True, exist_ok=True)
+                write_text(tmp, json.dumps(data, indent=1, sort_keys=True))
+                os.replace(tmp, path)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
 
     def runs(self, problem_id: str) -> dict[str, Any]:
         path = self.root / RUNS_DIR / f"{problem_id}.json"
@@ -386,18 +380,27 @@ class Cache:
         return data if isinstance(data, dict) else {}
 
     def latest(self, stage: str) -> Artifact | None:
-        """The most recently created complete artifact of a stage."""
-        best: Artifact | None = None
+        """The most recently created complete artifact of a stage.
+
+        Candidates are ordered by their manifests' creation time, and only the newest ones are
+        validated (checksums) until one holds: not every entry's files are read.
+        """
         stage_dir = self.root / stage
         if not stage_dir.is_dir():
             return None
+        created = []
         for p in stage_dir.iterdir():
-            if p.name.startswith("."):
+            if p.name.startswith(".") or p.is_symlink():
                 continue
-            art = self.get(stage, p.name)
-            if art and (best is None or art.manifest["created"] > best.manifest["created"]):
-                best = art
-        return best
+            try:
+                created.append((float(json.loads((p / MANIFEST).read_text())["created"]), p.name))
+            except (OSError, ValueError, KeyError, TypeError):
+                continue  # no readable manifest: not an artifact
+        for _, key in sorted(created, reverse=True):
+            art = self.get(stage, key)
+            if art is not None:
+                return art
+        return None
 
     def remove(self, stage: str, key: str) -> bool:
         path = self.entry_dir(stage, key)

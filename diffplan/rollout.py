@@ -187,9 +187,9 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
             x_new, de = step(stage_f, t, x, dt)
             if not bool(torch.isfinite(x_new).all()):
                 bad = int((~torch.isfinite(x_new).all(1)).sum())
-                raise NumericalError(f"the rollout diverged: {bad} particles are not finite after step {k + 1} "
-                                 f"(t = {times[k + 1]:.6g}); near a Dirac target try --set rollout.eps=1e-3 "
-                                 f"--set rollout.grid=dense_end, or more rollout.steps")
+                raise NumericalError(f"the rollout diverged: {bad} particles are not finite after step "
+                                     f"{k + 1} (t = {times[k + 1]:.6g}); near a Dirac target try --set "
+                                     f"rollout.eps=1e-3 --set rollout.grid=dense_end, or more rollout.steps")
             if geometry is not None:
                 x_ref, hit = geometry.reflect(x, x_new)
                 moved = (x_ref != geometry.wrap(x_new)).any(1)

@@ -385,3 +385,14 @@ def test_sizes_are_refused_before_allocating_naming_the_option_and_the_estimate(
     kl = load_problem(root, ["train.algorithm=kl", "train.particles=100000000"])
     with pytest.raises(SizeError, match="train.particles"):
         preflight("train", kl, tmp_path, "kl", memory=10**9, disk=10**12)
+
+
+def test_latest_is_the_newest_valid_entry_and_skips_a_damaged_one(tmp_path, capsys):
+    cache = Cache(tmp_path)
+    old = cache.put("rollout", "aa" * 32, {}, {}, lambda out: _write_array(out, 1.0))
+    new = cache.put("rollout", "bb" * 32, {}, {}, lambda out: _write_array(out, 2.0))
+    assert new.manifest["created"] > old.manifest["created"]
+    assert cache.latest("rollout").key == new.key
+    (new.path / "a.npy").write_bytes(bytes((new.path / "a.npy").stat().st_size))  # damaged, same size
+    assert cache.latest("rollout").key == old.key
+    assert "corrupt cache entry" in capsys.readouterr().err
