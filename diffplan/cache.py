@@ -215,13 +215,9 @@ class Cache:
         path = self.entry_dir(stage, key)
         if not path.exists():
             return None
-        problem = self._validate(path)
+        manifest, problem = self._validate(path)
         if problem:
             log(f"warning: ignoring corrupt cache entry {path} ({problem}); it will be recomputed")
-            return None
-        try:
-            manifest = json.loads((path / MANIFEST).read_text())
-        except (OSError, ValueError):  # replaced under us by a concurrent writer
             return None
         art = Artifact(stage, key, path, manifest)
         if not art.complete and not allow_incomplete:
@@ -229,31 +225,31 @@ class Cache:
         return art
 
     @staticmethod
-    def _validate(path: Path) -> str | None:
-        mpath = path / MANIFEST
-        if not mpath.is_file():
-            return "no manifest"
+    def _validate(path: Path) -> tuple[dict[str, Any], str | None]:
+        """(the manifest, None) for a sound entry, or (whatever was read, what is wrong)."""
         try:
-            manifest = json.loads(mpath.read_text())
+            manifest = json.loads((path / MANIFEST).read_text())
+        except FileNotFoundError:
+            return {}, "no manifest"
         except (OSError, ValueError) as exc:
-            return f"unreadable manifest: {exc}"
+            return {}, f"unreadable manifest: {exc}"
         if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_VERSION:
-            return "unknown manifest format"
+            return {}, "unknown manifest format"
         files = manifest.get("files", {})
         if not isinstance(files, dict):
-            return "unknown manifest format"
+            return manifest, "unknown manifest format"
         for name, size in files.items():
             f = path / name
             if not f.is_file() or f.stat().st_size != size:
-                return f"file {name} missing or truncated"
+                return manifest, f"file {name} missing or truncated"
         digests = manifest.get("sha256", {})  # entries written before the digests have sizes only
         for name, digest in (digests.items() if isinstance(digests, dict) else ()):
             try:
                 if _sha256(path / name) != digest:
-                    return f"file {name} does not match its checksum"
+                    return manifest, f"file {name} does not match its checksum"
             except OSError as exc:
-                return f"file {name} unreadable: {exc}"
-        return None
+                return manifest, f"file {name} unreadable: {exc}"
+        return manifest, None
 
     # ---- writing --------------------------------------------------------------
     def put(self, stage: str, key: str, material: dict[str, Any], upstream: dict[str, str],

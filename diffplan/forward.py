@@ -15,7 +15,8 @@ a step is a handful of column kernels, one `normal_` and the reflection.
 
 Artifact: particles.npy (K, N, d) float32, its whole size reserved on disk
 first and then written snapshot by snapshot (`fileio.NpyWriter`: plain writes,
-no memory map, so a full disk is an error and not a SIGBUS); times.npy (K,). The meta holds the times, the SDE
+no memory map, so a full disk is an error and not a SIGBUS); times.npy (K,).
+The meta holds the times, the SDE
 in words, per-snapshot mean / covariance / explored fraction, and for LTI the
 closed-form law (`lti.LTIForwardLaw.to_json`).
 """
@@ -30,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 import sympy
 import torch
+
 from .distributions import target_distribution
 from .errors import NumericalError, StageError
 from .fileio import NpyWriter, save_npy
@@ -37,6 +39,7 @@ from .geometry import Geometry
 from .lti import LTIForwardLaw, psd_sqrt, transition
 from .problem import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
 from .progress import progress
+from .system import lambdify_torch  # the compiled system's function table (elementwise sign)
 
 PROCESSES = ("isotropic", "system", "lti")
 # The declared weak order of each process's step (tests/test_solvers.py measures it):
@@ -88,7 +91,7 @@ class ForwardSDE:
         dt, c = sympy.Dummy("dt"), sympy.Dummy("c")
         inc = [self.drift[j] * dt + c * sum(self.diffusion[j, i] * w[i] for i in range(m)) for j in range(d)]
         self._exprs = [sympy.expand(e) if e.is_polynomial(*w, dt, c) else e for e in inc]
-        self._fn = _lambdify([*self.states, *w, dt, c], self._exprs)
+        self._fn = lambdify_torch([*self.states, *w, dt, c], self._exprs)
         self.d, self.m = d, m
         self._build_step()
 
@@ -112,7 +115,7 @@ class ForwardSDE:
             gs = [(i, slot(self.diffusion[j, i])) for i in range(self.m)]
             plan.append((b, [(i, s) for i, s in gs if s is not None]))
         self._plan = plan
-        self._coef_fn = (_lambdify(list(self.states), exprs, cse=True)
+        self._coef_fn = (lambdify_torch(list(self.states), exprs, cse=True)
                          if exprs else None)
 
     def step_t(self, X: torch.Tensor, W: torch.Tensor, dt: float, out: torch.Tensor) -> torch.Tensor:
@@ -159,7 +162,7 @@ class _Conormal:
         G = system.G
         self.d, self.m = G.shape
         flat = [sympy.sympify(G[j, i]).evalf() for j in range(self.d) for i in range(self.m)]
-        self._fn = _lambdify(list(states), flat)
+        self._fn = lambdify_torch(list(states), flat)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return self._inputs(x)
@@ -169,14 +172,6 @@ class _Conormal:
         for k, v in enumerate(self._fn(*p.unbind(0))):
             out[k // self.m, k % self.m] = v  # tensors and python numbers both broadcast
         return out
-
-
-def _lambdify(args, exprs, **kwargs):
-    """sympy.lambdify with the function table the compiled system uses (sign and DiracDelta
-    made elementwise: system.elementwise)."""
-    from .system import lambdify_torch
-
-    return lambdify_torch(args, exprs, **kwargs)
 
 
 def _grad_log_noise(problem: Problem, x: tuple[sympy.Symbol, ...]) -> sympy.Matrix:
