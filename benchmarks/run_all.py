@@ -4,6 +4,14 @@
     python benchmarks/run_all.py --only unicycle  # runs whose label contains 'unicycle'
     python benchmarks/run_all.py --stages         # also the forward/train stage benchmarks
     python benchmarks/run_all.py --render FILE    # the README's results table from a results file
+    python benchmarks/run_all.py --small --threads 1 --out A.json   # every run at toy sizes (minutes)
+    python benchmarks/run_all.py --small --threads 1 --compare A.json  # same figures as A, to 1e-6?
+
+`--small` appends `SMALL` overrides to every run: the same code paths (every
+algorithm, warm start, guard, handover) at sizes that take minutes in all. With
+the thread count pinned it is deterministic, so `--compare` is the check that a
+change which should not move a float (a refactor) did not: every metric and
+every cache key of every run equal to the file's, to `--rtol` relative.
 
 Each run goes through the same pipeline as `diffplan run` (check, forward,
 train, rollout, report) with a fresh cache, so the wall times are honest.
@@ -48,6 +56,11 @@ RUNS = [
     ("lti_bistable/gramian", "lti_bistable.yaml", [], "lti_bistable, `gramian` (shipped)"),
 ]
 TITLES = {label: title for label, _, _, title in RUNS}
+
+# toy sizes for --small: a few minutes for all runs on 2 cores
+SMALL = ["forward.particles=1500", "forward.snapshots=12", "train.epochs=12", "train.batch_size=512",
+         "train.fit_particles=0", "train.extra_queries=100", "train.particles=200", "train.kl.epochs=3",
+         "train.kl.particles=200", "rollout.particles=300", "rollout.target_samples=300"]
 
 COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_error_plot", "in_target",
            "dirac_fraction", "obstacle_crossed_fraction", "in_obstacle_final"]
@@ -189,6 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stages", action="store_true", help="also run the stage benchmarks")
     ap.add_argument("--render", metavar="FILE", default=None,
                     help="print the README's results table from a results file and exit")
+    ap.add_argument("--small", action="store_true", help="every run at toy sizes (SMALL overrides)")
+    ap.add_argument("--threads", type=int, default=0, help="pin torch's CPU threads (0: its default)")
+    ap.add_argument("--compare", metavar="FILE", default=None,
+                    help="after the runs, check every metric and cache key against this results file")
+    ap.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of --compare")
     args = ap.parse_args(argv)
 
     if args.render:
@@ -198,11 +216,14 @@ def main(argv: list[str] | None = None) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
     cache_root = Path(args.cache_dir) if args.cache_dir else Path(tempfile.mkdtemp(prefix="diffplan-bench-"))
     results = []
-    for label, problem, overrides, _ in RUNS:
-        if args.only and args.only not in label:
-            continue
-        print(f"== {label}", file=sys.stderr, flush=True)
-        results.append(run_one(label, problem, overrides, cache_root))
+    from diffplan.threads import cpu_threads
+
+    with cpu_threads(args.threads):
+        for label, problem, overrides, _ in RUNS:
+            if args.only and args.only not in label:
+                continue
+            print(f"== {label}", file=sys.stderr, flush=True)
+            results.append(run_one(label, problem, [*overrides, *(SMALL if args.small else [])], cache_root))
     print_wide_table(results)
 
     stage_figures = {}
@@ -221,7 +242,40 @@ def main(argv: list[str] | None = None) -> int:
     tmp.write_text(json.dumps(doc, indent=1, default=str) + "\n")
     os.replace(tmp, out)
     print(f"wrote {out}", file=sys.stderr)
+    if args.compare:
+        differences = compare(json.loads(Path(args.compare).read_text()), doc, args.rtol)
+        for line in differences:
+            print(line)
+        print(f"{len(differences)} difference(s) from {args.compare} (rtol {args.rtol:g})", file=sys.stderr)
+        return 1 if differences else 0
     return 0
+
+
+def compare(before: dict, after: dict, rtol: float) -> list[str]:
+    """Every metric and cache key of `after`'s runs that differs from `before`'s, one line each."""
+    import math
+
+    old = {r["label"]: r for r in before["runs"]}
+    lines = []
+    for r in after["runs"]:
+        b = old.get(r["label"])
+        if b is None:
+            lines.append(f"{r['label']}: not in the earlier file")
+            continue
+        for stage, key in r["keys"].items():
+            if b["keys"].get(stage) != key:
+                lines.append(f"{r['label']}: {stage} key {b['keys'].get(stage, '-')[:12]} -> {key[:12]}")
+        for name in sorted(set(b["metrics"]) | set(r["metrics"])):
+            x, y = b["metrics"].get(name), r["metrics"].get(name)
+            xs = x if isinstance(x, list) else [x]
+            ys = y if isinstance(y, list) else [y]
+            same = len(xs) == len(ys) and all(
+                (u == v) or (isinstance(u, (int, float)) and isinstance(v, (int, float))
+                             and math.isclose(u, v, rel_tol=rtol, abs_tol=1e-12))
+                for u, v in zip(xs, ys))
+            if not same:
+                lines.append(f"{r['label']}: {name} {x} -> {y}")
+    return lines
 
 
 if __name__ == "__main__":
