@@ -39,11 +39,11 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
     """(process, best, median) particle-steps per second over `reps` timed runs."""
     import torch
 
-    from diffplan.distributions import noise_distribution
-    from diffplan.forward import forward_sde, resolve_process, simulate
-    from diffplan.geometry import Geometry
-    from diffplan.loader import load_problem
-    from diffplan.system import compile_system
+    from diffplan.numerics.distributions import noise_distribution
+    from diffplan.stages.forward.stage import forward_sde, resolve_process, simulate
+    from diffplan.geometry.free_set import Geometry
+    from diffplan.problem.loader import load_problem
+    from diffplan.numerics.system import compile_system
 
     p = load_problem(ROOT / "problems" / problem_file, overrides)
     system, geo = compile_system(p), Geometry.from_problem(p)
@@ -62,9 +62,9 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
 MEMORY_CHILD = """
 import json, resource, sys, time
 sys.path.insert(0, {root!r})
-from diffplan.forward import run_forward
-from diffplan.loader import load_problem
-from diffplan.system import compile_system
+from diffplan.stages.forward.stage import run_forward
+from diffplan.problem.loader import load_problem
+from diffplan.numerics.system import compile_system
 p = load_problem({problem!r}, ["train.algorithm=score", "forward.particles={n}", "forward.snapshots=50",
                                "horizon=2.5", "dt=0.05"])
 tic = time.perf_counter()

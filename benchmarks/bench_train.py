@@ -25,11 +25,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from diffplan.forward import load_forward, run_forward  # noqa: E402
-from diffplan.loader import load_problem  # noqa: E402
-from diffplan.nets import MLP  # noqa: E402
-from diffplan.system import compile_system  # noqa: E402
-from diffplan.train import KLTrainer, _generator, _net_config, run_train  # noqa: E402
+from diffplan.stages.forward.stage import load_forward, run_forward  # noqa: E402
+from diffplan.problem.loader import load_problem  # noqa: E402
+from diffplan.numerics.nets import MLP  # noqa: E402
+from diffplan.numerics.system import compile_system  # noqa: E402
+from diffplan.stages.train import KLTrainer, _generator, _net_config, run_train  # noqa: E402
 
 
 def _forward(problem, device):

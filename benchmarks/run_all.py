@@ -67,9 +67,9 @@ COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_
 
 
 def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) -> dict:
-    from diffplan.cache import Cache
-    from diffplan.loader import load_problem
-    from diffplan.pipeline import STAGES, Pipeline
+    from diffplan.pipeline.cache import Cache
+    from diffplan.problem.loader import load_problem
+    from diffplan.pipeline.runner import STAGES, Pipeline
 
     prob = load_problem(ROOT / "problems" / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)
@@ -216,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     started = _dt.datetime.now(_dt.timezone.utc)
     cache_root = Path(args.cache_dir) if args.cache_dir else Path(tempfile.mkdtemp(prefix="diffplan-bench-"))
     results = []
-    from diffplan.threads import cpu_threads
+    from diffplan.pipeline.threads import cpu_threads
 
     with cpu_threads(args.threads):
         for label, problem, overrides, _ in RUNS:

@@ -137,9 +137,9 @@ def _check_device(device: str) -> str:
 
 def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Optional[Path],
               device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False, threads: int = 0):
-    from .cache import Cache
-    from .loader import load_problem
-    from .pipeline import Pipeline
+    from .pipeline.cache import Cache
+    from .problem.loader import load_problem
+    from .pipeline.runner import Pipeline
 
     overrides = list(overrides or [])
     problem = load_problem(problem_path, overrides)
@@ -148,7 +148,7 @@ def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Opt
 
 
 def _emit(doc) -> None:
-    from .pipeline import dumps
+    from .pipeline.runner import dumps
 
     sys.stdout.write(dumps(doc) + "\n")
     sys.stdout.flush()
@@ -170,7 +170,7 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 
     Example: diffplan check problems/unicycle.yaml
     """
-    from .check import check_exit_code, render_check
+    from .stages.check.stage import check_exit_code, render_check
 
     pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else ())
     art = pipe.get("check")
@@ -242,8 +242,8 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
 
     Example: diffplan report problems/unicycle.yaml   (or just: diffplan report)
     """
-    from .cache import Cache
-    from .pipeline import latest_problem_ref
+    from .pipeline.cache import Cache
+    from .pipeline.runner import latest_problem_ref
 
     overrides = list(set_ or [])
     if problem is None:
@@ -273,7 +273,7 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
 
     Example: diffplan run problems/unicycle.yaml
     """
-    from .check import check_exit_code, check_summary
+    from .stages.check.stage import check_exit_code, check_summary
     from .errors import CheckFailed
 
     pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
@@ -322,7 +322,7 @@ def clean(problem: Optional[Path] = typer.Argument(None, help="Remove only this 
 
     Example: diffplan clean problems/unicycle.yaml
     """
-    from .cache import Cache
+    from .pipeline.cache import Cache
 
     if problem is None:
         cache = Cache(cache_dir)
@@ -345,7 +345,7 @@ def init(name: str = typer.Argument(..., help="Name of the new problem (file NAM
 
     Example: diffplan init my_robot --like problems/unicycle.yaml
     """
-    from .loader import load_problem, load_problem_text, render_init
+    from .problem.loader import load_problem, load_problem_text, render_init
 
     base = load_problem(like) if like else None
     text = render_init(name, base)
@@ -381,7 +381,7 @@ def _finish_report(pipe, art, json_: bool) -> None:
 
 def _print_metrics(metrics: dict) -> None:
     try:
-        from .report import summary_table
+        from .stages.report.stage import summary_table
     except ImportError:  # pragma: no cover - report stage not installed
         return
     _stderr().print(summary_table(metrics))

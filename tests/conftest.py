@@ -42,7 +42,7 @@ def one_thread():
 @pytest.fixture
 def load_text(tmp_path):
     """load_text(text, overrides=(), name="problem.yaml") -> Problem, via a file in tmp_path."""
-    from diffplan.loader import load_problem
+    from diffplan.problem.loader import load_problem
 
     def load(text: str, overrides=(), name: str = "problem.yaml"):
         path = tmp_path / name

@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.cache import Cache
+from diffplan.pipeline.cache import Cache
 from diffplan.errors import StageError
-from diffplan.forward import load_forward
-from diffplan.loader import load_problem
-from diffplan.pipeline import Pipeline
-from diffplan.train import load_controller
+from diffplan.stages.forward.stage import load_forward
+from diffplan.problem.loader import load_problem
+from diffplan.pipeline.runner import Pipeline
+from diffplan.stages.train import load_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 MARK = "PWNED_BY_PICKLE"

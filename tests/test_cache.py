@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffplan.cache import MANIFEST, Cache, explain_stale, stage_key
+from diffplan.pipeline.cache import MANIFEST, Cache, explain_stale, stage_key
 
 
 def _write_array(out: Path, value: float = 1.0) -> dict:
@@ -112,7 +112,7 @@ def test_forced_put_replaces_a_valid_entry(tmp_path):
 
 
 # ---------------------------------------------------------------- ownership: the cache owns only what it wrote
-from diffplan.cache import MARKER_FILE, TAG_FILE, CacheError  # noqa: E402
+from diffplan.pipeline.cache import MARKER_FILE, TAG_FILE, CacheError  # noqa: E402
 
 KEY = "ab" * 32  # a key of the pipeline's shape (64 hex digits)
 
@@ -196,7 +196,7 @@ def test_a_cache_root_that_is_a_file_is_refused(tmp_path):
 def test_losing_the_rename_race_keeps_the_winners_entry(tmp_path, monkeypatch):
     """Writer B finishes between writer A's `final.exists()` check and A's rename: A must not
     raise (before: OSError ENOTEMPTY), must discard its copy and return B's entry."""
-    import diffplan.cache as cache_mod
+    import diffplan.pipeline.cache as cache_mod
 
     real_replace = os.replace
     state = {"raced": False}
@@ -240,7 +240,7 @@ def test_two_real_writers_that_overlap_both_succeed(tmp_path):
 
 
 def test_scratch_folders_of_dead_writers_are_reclaimed(tmp_path):
-    import diffplan.cache as cache_mod
+    import diffplan.pipeline.cache as cache_mod
 
     cache = Cache(tmp_path)
     cache.put("forward", KEY, {}, {}, _write_array)
@@ -300,7 +300,7 @@ class _FullDisk:
 
 @pytest.mark.parametrize("budget", [0, 200, 2000, 2700])  # in a.npy, in b.npy, in the manifest
 def test_a_full_disk_leaves_no_entry_and_says_so(tmp_path, monkeypatch, budget):
-    import diffplan.fileio as fileio
+    import diffplan.pipeline.fileio as fileio
 
     Cache(tmp_path).claim()  # the tag is written before the disk fills
     left = [budget]
@@ -320,7 +320,7 @@ def test_a_full_disk_leaves_no_entry_and_says_so(tmp_path, monkeypatch, budget):
 
 
 def test_a_read_only_cache_folder_is_one_clear_error(tmp_path, monkeypatch):
-    import diffplan.fileio as fileio
+    import diffplan.pipeline.fileio as fileio
 
     def read_only(path):
         raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
@@ -332,7 +332,7 @@ def test_a_read_only_cache_folder_is_one_clear_error(tmp_path, monkeypatch):
 
 
 def test_the_disk_is_reserved_before_a_large_array_is_written(tmp_path, monkeypatch):
-    import diffplan.fileio as fileio
+    import diffplan.pipeline.fileio as fileio
 
     calls = []
 
@@ -366,8 +366,8 @@ def test_garbage_of_the_same_size_is_a_miss(tmp_path, capsys, name, garbage):
 # ---------------------------------------------------------------- sizes beyond the machine
 def test_sizes_are_refused_before_allocating_naming_the_option_and_the_estimate(tmp_path):
     from diffplan.errors import SizeError
-    from diffplan.loader import load_problem
-    from diffplan.sizes import estimate, preflight
+    from diffplan.problem.loader import load_problem
+    from diffplan.pipeline.sizes import estimate, preflight
 
     root = Path(__file__).resolve().parent / "problems" / "integrator2d.yaml"
     p = load_problem(root, ["forward.particles=1000", "forward.snapshots=11"])

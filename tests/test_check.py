@@ -14,16 +14,16 @@ import scipy.integrate
 import sympy
 from rich.console import Console
 
-from diffplan.check import (NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_LTI, check_exit_code, check_summary,
+from diffplan.stages.check.stage import (NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_LTI, check_exit_code, check_summary,
                             render_check, run_check)
-from diffplan import check_lie
-from diffplan.check_boundary import HOLDS, MEASURE_ZERO, POSITIVE
-from diffplan.check_lie import lyndon_words, standard_factorization
-from diffplan.check_lti import gramian, is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
-from diffplan.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.problem import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
+from diffplan.stages.check import lie as check_lie
+from diffplan.stages.check.boundary import HOLDS, MEASURE_ZERO, POSITIVE
+from diffplan.stages.check.lie import lyndon_words, standard_factorization
+from diffplan.stages.check.lti import gramian, is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
+from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
+from diffplan.problem.model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                               GaussianTarget, MixtureTarget, Problem, UniformNoise)
-from diffplan.system import compile_system
+from diffplan.numerics.system import compile_system
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_A = ((0, 1, 0, 0), (0, 1, 0, 0), (0, 0, 0, 1), (0, 0, 0, 1))
@@ -447,7 +447,7 @@ def test_slow_bracket_times_out_into_automatic_differentiation(monkeypatch):
 
 
 def test_failure_outside_the_guard_reruns_everything_numerically(monkeypatch):
-    import diffplan.check as check_mod
+    import diffplan.stages.check.stage as check_mod
 
     real = check_mod.lie_rank_analysis
 
@@ -485,7 +485,7 @@ SHIPPED = ["unicycle", "unicycle_obstacles", "five_d_bilinear", "lti_bistable"]
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_problems(name):
-    loader = pytest.importorskip("diffplan.loader")
+    loader = pytest.importorskip("diffplan.problem.loader")
     path = ROOT / "problems" / f"{name}.yaml"
     if not path.exists():
         pytest.skip(f"{path} not written yet")

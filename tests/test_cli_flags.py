@@ -233,7 +233,7 @@ def test_check_strict_force_and_json(tmp_path):
 def test_forward_json_threads_device_force(built, copy_of, monkeypatch):
     import torch
 
-    import diffplan.pipeline as pipeline
+    import diffplan.pipeline.runner as pipeline
 
     seen: list[tuple[int, int]] = []
     real = pipeline.cpu_threads
@@ -282,12 +282,12 @@ def test_device_cuda_without_cuda_exits_2(monkeypatch, tmp_path):
 
 
 def test_refused_size_exits_2_before_allocating(tmp_path, monkeypatch):
-    import diffplan.forward
+    import diffplan.stages.forward.stage
 
     def never(*args, **kwargs):  # the stage must not start: the size is refused from its estimate
         raise AssertionError("run_forward was called")
 
-    monkeypatch.setattr(diffplan.forward, "run_forward", never)
+    monkeypatch.setattr(diffplan.stages.forward.stage, "run_forward", never)
     cache = tmp_path / "cache"
     res = cli("forward", TINY, "--set", "forward.particles=20000000000", "--cache-dir", cache)
     assert res.exit_code == 2, res.stderr
@@ -525,7 +525,7 @@ def test_clean_refuses_a_folder_of_user_files(tmp_path):
 
 # -------------------------------------------------------------------------- init
 def test_init_like_output_and_force(tmp_path):
-    from diffplan.loader import load_problem
+    from diffplan.problem.loader import load_problem
 
     out = tmp_path / "out"
     out.mkdir()
@@ -564,12 +564,12 @@ def test_init_output_into_a_missing_folder_is_not_an_internal_error(tmp_path, mo
 
 # ---------------------------------------------------------------- internal errors
 def test_internal_error_is_one_line_and_debug_shows_the_traceback(monkeypatch, tmp_path):
-    import diffplan.check
+    import diffplan.stages.check.stage
 
     def boom(*args, **kwargs):
         raise ZeroDivisionError("injected bug")
 
-    monkeypatch.setattr(diffplan.check, "run_check", boom)
+    monkeypatch.setattr(diffplan.stages.check.stage, "run_check", boom)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the traceback file goes
     cache = tmp_path / "cache"
     res = cli("check", TINY, "--cache-dir", cache)
@@ -595,9 +595,9 @@ def test_internal_error_is_one_line_and_debug_shows_the_traceback(monkeypatch, t
 
 
 def test_debug_prints_the_traceback_in_a_real_process(tmp_path):
-    code = ("import sys\nimport diffplan.check\n"
+    code = ("import sys\nimport diffplan.stages.check.stage\n"
             "def boom(*args, **kwargs):\n    raise ZeroDivisionError('injected bug')\n"
-            "diffplan.check.run_check = boom\n"
+            "diffplan.stages.check.stage.run_check = boom\n"
             "from diffplan.cli import main\nsys.argv = ['diffplan', *sys.argv[1:]]\nmain()\n")
     env = proc_env(TMPDIR=str(tmp_path))
     args = ["check", str(TINY), "--cache-dir", str(tmp_path / "cache")]
@@ -618,7 +618,7 @@ def test_debug_prints_the_traceback_in_a_real_process(tmp_path):
 def test_a_full_disk_or_read_only_cache_is_one_line_and_exit_2(tmp_path, monkeypatch, err):
     import errno
 
-    import diffplan.fileio as fileio
+    import diffplan.pipeline.fileio as fileio
 
     cache = tmp_path / "cache"
     code = getattr(errno, err)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.distributions import GaussianMixture, noise_distribution, target_distribution
-from diffplan.geometry import Geometry
-from diffplan.loader import load_problem_text
+from diffplan.numerics.distributions import GaussianMixture, noise_distribution, target_distribution
+from diffplan.geometry.free_set import Geometry
+from diffplan.problem.loader import load_problem_text
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 
@@ -81,7 +81,7 @@ def test_samples_target_resampling(tmp_path):
     text = BASE.format(target="{samples: t.npy}", noise="{uniform: {}}",
                        domain="{box: {x: [-1, 1], y: [-1, 1]}}", obstacles="")
     (tmp_path / "p.yaml").write_text(text)
-    from diffplan.loader import load_problem
+    from diffplan.problem.loader import load_problem
 
     t = target_distribution(load_problem(tmp_path / "p.yaml"))
     x = t.sample(500, torch.Generator().manual_seed(3))

@@ -5,8 +5,8 @@ import re
 from dataclasses import fields
 from pathlib import Path
 
-from diffplan.expr import FUNCTIONS
-from diffplan.options import STAGE_OPTIONS
+from diffplan.problem.expr import FUNCTIONS
+from diffplan.problem.options import STAGE_OPTIONS
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -63,8 +63,8 @@ def test_results_tables_are_the_committed_results_file():
 
 
 def test_the_readme_example_problem_loads_and_its_stages_fit_the_defaults():
-    from diffplan.forward import snapshot_steps
-    from diffplan.loader import load_problem_text
+    from diffplan.stages.forward.stage import snapshot_steps
+    from diffplan.problem.loader import load_problem_text
 
     readme = (ROOT / "README.md").read_text()
     m = re.search(r"<!-- example-problem -->\n```yaml\n(.*?)```", readme, re.S)

@@ -23,9 +23,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from diffplan.cache import Cache
-from diffplan.loader import load_problem
-from diffplan.pipeline import STAGES, Pipeline
+from diffplan.pipeline.cache import Cache
+from diffplan.problem.loader import load_problem
+from diffplan.pipeline.runner import STAGES, Pipeline
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
@@ -109,7 +109,7 @@ def _modules(obj, seen=None) -> list[torch.nn.Module]:
 
 def _untrained(pipe: Pipeline):
     """A broken law: the trained law's own controller with its network back at random weights."""
-    from diffplan.train import load_controller
+    from diffplan.stages.train import load_controller
 
     art = pipe.get("train")
     law = load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.forward_data)
@@ -133,7 +133,7 @@ def _calibrated(name: str, m: dict, keys: tuple[str, ...]) -> list[str]:
 def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
                       keys: tuple[str, ...], broken: tuple[str, ...] = ("zero", "untrained")) -> None:
     """Every figure of `keys` within 2x of MEASURED[name]; and each broken law misses at least one."""
-    from diffplan.rollout import run_rollout
+    from diffplan.stages.rollout.stage import run_rollout
 
     printing = bool(os.environ.get("DIFFPLAN_PRINT_METRICS"))
     if not printing:

@@ -24,9 +24,9 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.cache import STAGES, Cache
-from diffplan.loader import load_problem
-from diffplan.pipeline import UPSTREAM, Pipeline
+from diffplan.pipeline.cache import STAGES, Cache
+from diffplan.problem.loader import load_problem
+from diffplan.pipeline.runner import UPSTREAM, Pipeline
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEM = ROOT / "tests" / "problems" / "integrator2d.yaml"
@@ -47,7 +47,7 @@ def _pipe(cache_dir: Path) -> Pipeline:
 def _child(cache_dir: str, stage: str, point: str) -> None:
     """Run one stage; at `point` (one of WRITE_POINTS) kill this process with SIGKILL."""
     torch.set_num_threads(1)
-    import diffplan.cache as cache_mod
+    import diffplan.pipeline.cache as cache_mod
 
     def die() -> None:
         os.kill(os.getpid(), signal.SIGKILL)
@@ -79,8 +79,8 @@ def _child(cache_dir: str, stage: str, point: str) -> None:
 @pytest.fixture(scope="module")
 def server():
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["torch", "numpy", "sympy", "matplotlib", "diffplan.pipeline", "diffplan.forward",
-                                "diffplan.train", "diffplan.rollout", "diffplan.report", "diffplan.check"])
+    ctx.set_forkserver_preload(["torch", "numpy", "sympy", "matplotlib", "diffplan.pipeline.runner", "diffplan.stages.forward.stage",
+                                "diffplan.stages.train", "diffplan.stages.rollout.stage", "diffplan.stages.report.stage", "diffplan.stages.check.stage"])
     warm = ctx.Process(target=time.sleep, args=(0,))  # starts the server: later forks are fast
     warm.start()
     warm.join(120)
@@ -222,7 +222,7 @@ def test_a_damaged_artifact_is_recomputed_with_a_warning(reference, tmp_path, ca
 def test_the_size_estimates_are_the_artifacts_sizes(reference):
     """What `sizes.estimate` says a stage writes is what it writes (the arrays, without the
     .npy headers): the refusal of a size beyond the disk is made on the real figure."""
-    from diffplan.sizes import estimate
+    from diffplan.pipeline.sizes import estimate
 
     pipe = _pipe(reference)
     for stage, name, algorithm in (("forward", "particles.npy", ""), ("train", "targets.npy", "score")):

@@ -9,12 +9,12 @@ import pytest
 import torch
 from scipy import stats
 
-from diffplan.distributions import noise_distribution
+from diffplan.numerics.distributions import noise_distribution
 from diffplan.errors import StageError
-from diffplan.forward import forward_sde, load_forward, resolve_process, run_forward, simulate, snapshot_steps
-from diffplan.geometry import Geometry
-from diffplan.loader import load_problem, load_problem_text
-from diffplan.system import compile_system
+from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, simulate, snapshot_steps
+from diffplan.geometry.free_set import Geometry
+from diffplan.problem.loader import load_problem, load_problem_text
+from diffplan.numerics.system import compile_system
 
 from conftest import PROBLEMS
 

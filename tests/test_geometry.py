@@ -7,8 +7,8 @@ import pytest
 import torch
 from hypothesis import given, settings, strategies as st
 
-from diffplan.geometry import Geometry
-from diffplan.problem import BallObstacle, BoxObstacle
+from diffplan.geometry.free_set import Geometry
+from diffplan.problem.model import BallObstacle, BoxObstacle
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 

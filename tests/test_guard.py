@@ -14,10 +14,10 @@ import math
 import pytest
 import torch
 
-from diffplan.geometry import Geometry
-from diffplan.loader import load_problem_text
-from diffplan.system import compile_system
-from diffplan.train.controller import ObstacleGuard
+from diffplan.geometry.free_set import Geometry
+from diffplan.problem.loader import load_problem_text
+from diffplan.numerics.system import compile_system
+from diffplan.stages.train.controller import ObstacleGuard
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # deterministic floats, fast small tensors

@@ -1,4 +1,4 @@
-"""Laws of the chunked Gaussian KDE (diffplan.kde)."""
+"""Laws of the chunked Gaussian KDE (diffplan.numerics.kde)."""
 from __future__ import annotations
 
 import math
@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from diffplan.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score
+from diffplan.numerics.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score
 
 F64 = torch.float64
 STD = torch.tensor([1.0, 2.0], dtype=F64)

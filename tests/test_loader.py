@@ -10,9 +10,9 @@ import sympy
 
 from conftest import PROBLEMS, ROOT, SHIPPED, TEST_PROBLEMS, shipped_ids
 from diffplan.errors import ProblemError
-from diffplan.loader import load_problem, load_problem_text, parse_override, render_init
-from diffplan.options import STAGE_OPTIONS
-from diffplan.problem import (BallObstacle, ForwardNoise, GaussianTarget, MixtureTarget,
+from diffplan.problem.loader import load_problem, load_problem_text, parse_override, render_init
+from diffplan.problem.options import STAGE_OPTIONS
+from diffplan.problem.model import (BallObstacle, ForwardNoise, GaussianTarget, MixtureTarget,
                               UniformNoise, UniformTarget)
 
 BASE = """\
@@ -436,7 +436,7 @@ def test_kl_warm_start_reads_the_score_options_outside_the_kl_block():
     assert p.fingerprint("train")["init_options"]["epochs"] == 900
     other = load(warm.replace("score: {epochs: 900}", "score: {epochs: 901}"), ("train.algorithm=kl",))
     assert other.fingerprint("train") != p.fingerprint("train")
-    from diffplan.forward import resolve_process
+    from diffplan.stages.forward.stage import resolve_process
     assert resolve_process(p) == "system"
     # without it, nothing changes: no init options, the isotropic process of Algorithm 1
     cold = load(BLOCKS, ("train.algorithm=kl",))

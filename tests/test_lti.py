@@ -6,7 +6,7 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from diffplan.lti import LTIForwardLaw, gramian, transition
+from diffplan.numerics.lti import LTIForwardLaw, gramian, transition
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 
@@ -75,7 +75,7 @@ def _uncached_score(law, t, x):
 
 
 def test_batched_transitions_equal_one_at_a_time():
-    from diffplan.lti import transitions
+    from diffplan.numerics.lti import transitions
 
     ts = np.array([1e-5, 0.01, 0.7, 3.0])
     Phi, S = transitions(A_PAPER, B_PAPER, ts)
@@ -87,7 +87,7 @@ def test_batched_transitions_equal_one_at_a_time():
 def test_memoised_score_equals_the_uncached_closed_form(monkeypatch):
     """The per-time pieces are computed once (one batched expm for a whole grid) and reused;
     the score they give equals the closed form computed afresh at every call."""
-    import diffplan.lti as lti
+    import diffplan.numerics.lti as lti
 
     law = LTIForwardLaw(A_PAPER, B_PAPER, [0.3, 0.7], [[-5, 0, 5, 0], [5, 0, -5, 0]],
                         [np.zeros((4, 4)), 0.1 * np.eye(4)])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from diffplan import metrics as M
+from diffplan.numerics import metrics as M
 
 
 def _rng(seed=0):

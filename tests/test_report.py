@@ -8,9 +8,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from diffplan.loader import load_problem_text
-from diffplan.report import ReportInputs, build_report, figure_loss, summary_table
-from diffplan.rollout import RolloutData
+from diffplan.problem.loader import load_problem_text
+from diffplan.stages.report.stage import ReportInputs, build_report, figure_loss, summary_table
+from diffplan.stages.rollout.stage import RolloutData
 
 PROBLEM = """
 name: toy-report
@@ -117,7 +117,7 @@ def test_summary_table_renders():
 
 
 def test_the_report_names_the_network_algorithm_1_started_from():
-    from diffplan.report import algorithm_label
+    from diffplan.stages.report.stage import algorithm_label
 
     assert algorithm_label({"algorithm": "kl"}) == "kl"
     assert algorithm_label({"algorithm": "kl", "init": {"algorithm": "score"}}) == \

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from diffplan.errors import StageError
-from diffplan.geometry import Geometry
-from diffplan.problem import BallObstacle
-from diffplan.rollout import (GRIDS, INTEGRATORS, STAGES, dense_end_grid, reverse_rollout, stage_times,
+from diffplan.geometry.free_set import Geometry
+from diffplan.problem.model import BallObstacle
+from diffplan.stages.rollout.stage import (GRIDS, INTEGRATORS, STAGES, dense_end_grid, reverse_rollout, stage_times,
                               uniform_grid)
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
@@ -81,9 +81,9 @@ def test_prepared_gramian_controller_equals_the_uncached_one():
     """The LTI law's per-time pieces, computed for the whole grid at once (prepare) and memoised,
     give the same feedback as recomputing the closed form (a fresh matrix exponential) per call,
     and a prepared rollout recomputes nothing."""
-    from diffplan.lti import LTIForwardLaw
-    from diffplan.rollout import closed_loop
-    from diffplan.train import GramianController
+    from diffplan.numerics.lti import LTIForwardLaw
+    from diffplan.stages.rollout.stage import closed_loop
+    from diffplan.stages.train import GramianController
 
     A = np.array([[0, 1, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]], dtype=float)
     B = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], dtype=float)
@@ -166,9 +166,9 @@ class _ToController:
 def test_run_rollout_end_to_end(tmp_path):
     import json
 
-    from diffplan.loader import load_problem_text
-    from diffplan.rollout import load_rollout, run_rollout
-    from diffplan.system import compile_system
+    from diffplan.problem.loader import load_problem_text
+    from diffplan.stages.rollout.stage import load_rollout, run_rollout
+    from diffplan.numerics.system import compile_system
 
     p = load_problem_text(PROBLEM, file="toy.yaml")
     meta = run_rollout(p, compile_system(p), _ToController(), None, tmp_path)
@@ -194,11 +194,11 @@ def test_run_rollout_end_to_end(tmp_path):
 def test_gramian_rollout_lands_on_the_diracs(tmp_path):
     """docs/theory.md, "LTI systems in closed form": RK4 on the dense_end grid reaches the exact law p^f_eps at T - eps,
     where plain Euler with dt 0.01 stopping one step early misses the Diracs by ~0.35."""
-    from diffplan.forward import load_forward, run_forward
-    from diffplan.loader import load_problem
-    from diffplan.rollout import run_rollout
-    from diffplan.system import compile_system
-    from diffplan.train import load_controller, run_train
+    from diffplan.stages.forward.stage import load_forward, run_forward
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.rollout.stage import run_rollout
+    from diffplan.numerics.system import compile_system
+    from diffplan.stages.train import load_controller, run_train
 
     root = Path(__file__).resolve().parent.parent
     small = ["forward.particles=300", "rollout.particles=300", "rollout.target_samples=300",

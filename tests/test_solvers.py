@@ -18,11 +18,11 @@ import scipy.integrate
 import scipy.linalg
 import torch
 
-from diffplan.forward import EXACT, PROCESSES, WEAK_ORDER, forward_sde, simulate
-from diffplan.loader import load_problem_text
-from diffplan.lti import psd_sqrt, transition
-from diffplan.rollout import INTEGRATORS, ORDER, reverse_rollout, uniform_grid
-from diffplan.system import compile_system
+from diffplan.stages.forward.stage import EXACT, PROCESSES, WEAK_ORDER, forward_sde, simulate
+from diffplan.problem.loader import load_problem_text
+from diffplan.numerics.lti import psd_sqrt, transition
+from diffplan.stages.rollout.stage import INTEGRATORS, ORDER, reverse_rollout, uniform_grid
+from diffplan.numerics.system import compile_system
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # floats repeat bit for bit, small tensors run fast
 
@@ -127,7 +127,7 @@ class _Forward:  # what KLTrainer reads of the forward artifact
 def test_kl_training_rollout_is_first_order():
     """The same ODE as above, as the closed loop of a system (drift A (x1, x2), input field
     x3^2 d/dx3) and the policy u = -cos(t_k), stepped by Algorithm 1's own Euler loop."""
-    from diffplan.train.kl import KLTrainer
+    from diffplan.stages.train.kl import KLTrainer
 
     xT, _ = _ode_exact(X0_ODE, T_ODE)
     hs, errs = [], []
@@ -268,7 +268,7 @@ def test_lti_step_is_exact_at_every_step_size(tmp_path):
                         np.abs(C - C_ref).max() / np.abs(C_ref).max()))
     assert max(errs) < 1e-11, errs  # relative; a first-order step (I - Ah, 2h BB^T) is ~4e-3 at n = 128
 
-    from diffplan.forward import load_forward, run_forward
+    from diffplan.stages.forward.stage import load_forward, run_forward
 
     errs = []
     for n in LTI_STEPS[::2]:

@@ -10,8 +10,8 @@ import sympy
 import torch
 
 from conftest import PROBLEMS, SHIPPED, shipped_ids
-from diffplan.loader import load_problem, load_problem_text
-from diffplan.system import compile_system
+from diffplan.problem.loader import load_problem, load_problem_text
+from diffplan.numerics.system import compile_system
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 
@@ -157,7 +157,7 @@ dt: 0.1
 
 
 def test_every_whitelisted_function_has_a_known_point():
-    from diffplan.expr import FUNCTIONS
+    from diffplan.problem.expr import FUNCTIONS
 
     assert set(FUNCTION_POINTS) == set(FUNCTIONS)
 
@@ -218,8 +218,8 @@ def test_every_function_has_its_hand_derived_derivative_on_a_batch(name):
 def test_lie_bracket_of_the_unicycle_is_sin_minus_cos_0():
     # g1 = (cos th, sin th, 0), g2 = (0, 0, 1): Dg2 = 0 and (Dg1) g2 = (-sin th, cos th, 0), so
     # with the documented [f, g] = (Dg) f - (Df) g, [g1, g2] = (sin th, -cos th, 0)
-    from diffplan.check_lie import lie_bracket as expanded_bracket
-    from diffplan.symbolic import lie_bracket
+    from diffplan.stages.check.lie import lie_bracket as expanded_bracket
+    from diffplan.numerics.symbolic import lie_bracket
 
     system = compile_system(load_problem(PROBLEMS / "unicycle.yaml"))
     g1, g2 = system.g
@@ -231,8 +231,8 @@ def test_lie_bracket_of_the_unicycle_is_sin_minus_cos_0():
 
 def test_lie_bracket_sign_convention_on_linear_fields():
     # f = (y, 0), g = (0, x): (Dg) f = (0, y), (Df) g = (x, 0), so [f, g] = (-x, y) and [g, f] = (x, -y)
-    from diffplan.check_lie import lie_bracket as expanded_bracket
-    from diffplan.symbolic import lie_bracket
+    from diffplan.stages.check.lie import lie_bracket as expanded_bracket
+    from diffplan.numerics.symbolic import lie_bracket
 
     xs, ys = sympy.symbols("x y", real=True)
     f, g = sympy.Matrix([ys, 0]), sympy.Matrix([0, xs])
@@ -301,8 +301,8 @@ rollout: {particles: 200, steps: 20}
 def test_forward_stage_runs_with_abs_in_an_input_field(tmp_path):
     # the system process's drift holds div g_1 = 0.5 sign(x) and (Dg_1) g_1 = 0.5 (1 + 0.5 |x|) sign(x),
     # evaluated on a batch of 100 particles (this crashed: `Boolean value of Tensor ... ambiguous`)
-    from diffplan.cache import Cache
-    from diffplan.pipeline import Pipeline
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
 
     path = tmp_path / "abs_field.yaml"
     path.write_text(ABS_FIELD)

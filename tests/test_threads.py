@@ -11,15 +11,15 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from diffplan import forward as forward_mod
-from diffplan import rollout as rollout_mod
-from diffplan import train as train_pkg
-from diffplan.cache import Cache
+from diffplan.stages.forward import stage as forward_mod
+from diffplan.stages.rollout import stage as rollout_mod
+from diffplan.stages import train as train_pkg
+from diffplan.pipeline.cache import Cache
 from diffplan.cli import app
 from diffplan.errors import DiffplanError
-from diffplan.loader import load_problem
-from diffplan.pipeline import Pipeline, cpu_threads
-from diffplan.train import kl as kl_mod
+from diffplan.problem.loader import load_problem
+from diffplan.pipeline.runner import Pipeline, cpu_threads
+from diffplan.stages.train import kl as kl_mod
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "tests" / "problems" / "integrator2d.yaml"  # 200 particles, 5 snapshots, train: kde
@@ -118,7 +118,7 @@ def test_negative_threads_exit_2_with_a_message(tmp_path, how):
 
 
 def test_an_explicit_thread_count_wins_over_the_score_default():
-    from diffplan.threads import chosen_threads, one_cpu_thread
+    from diffplan.pipeline.threads import chosen_threads, one_cpu_thread
 
     before = torch.get_num_threads()
     with one_cpu_thread("cpu"):  # no user choice: one thread

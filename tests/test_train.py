@@ -16,12 +16,12 @@ import sympy
 import torch
 
 from diffplan.errors import StageError
-from diffplan.train import loop as loop_mod
-from diffplan.lti import LTIForwardLaw
-from diffplan.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.problem import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
-from diffplan.system import compile_system
-from diffplan.train import (ALGORITHMS, energy_distance, kl_setup, load_controller, resolve_algorithm,
+from diffplan.stages.train import loop as loop_mod
+from diffplan.numerics.lti import LTIForwardLaw
+from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
+from diffplan.problem.model import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
+from diffplan.numerics.system import compile_system
+from diffplan.stages.train import (ALGORITHMS, energy_distance, kl_setup, load_controller, resolve_algorithm,
                             run_train)
 
 TARGET_VAR = 0.1
@@ -123,7 +123,7 @@ def test_kl_loss_snapshots_are_evenly_spaced_in_time_on_a_dense_start_grid():
     """Every n-th snapshot of a grid refined towards tau = 0 would all sit at the end of the
     rollout; Algorithm 1 takes the snapshots nearest to evenly spaced times instead (on a
     uniform grid the two agree: test_kl_setup_compares_reverse_times_with_the_forward_snapshots)."""
-    from diffplan.forward import _distinct, dense_start_levels
+    from diffplan.stages.forward.stage import _distinct, dense_start_levels
 
     times = _distinct(dense_start_levels(40, 21)) * 0.05  # 21 snapshots on the 40 steps of [0, 2]
     assert np.sum(times < 0.5) == 9  # crowded at the start (uniform: 5)
@@ -210,8 +210,8 @@ def test_handover_blends_into_the_kde_field_where_the_forward_density_is_low(for
     of the forward snapshots, linear in T - t between two of them; the law is the network where
     w = 0, the KDE field where w = 1, and (1 - w) net + w kde between, with w computed here from
     the KDE itself."""
-    from diffplan.kde import GaussianKDE
-    from diffplan.train.kde_control import KDEController
+    from diffplan.numerics.kde import GaussianKDE
+    from diffplan.stages.train.kde_control import KDEController
 
     p = _problem(epochs=30, hidden=(16,), batch_size=256)
     sysm = compile_system(p)
@@ -332,9 +332,9 @@ def test_resume_continues_bit_for_bit(forward, tmp_path, monkeypatch, algorithm,
 
 
 def test_training_put_back_is_differentiable_and_lands_in_the_free_set():
-    from diffplan.geometry import Geometry
-    from diffplan.problem import BallObstacle, BoxObstacle
-    from diffplan.train import _reflector
+    from diffplan.geometry.free_set import Geometry
+    from diffplan.problem.model import BallObstacle, BoxObstacle
+    from diffplan.stages.train import _reflector
 
     p = replace(_problem(), obstacles=(BallObstacle(dims=(0, 1), center=(-1.0, -1.0), radius=0.5),
                                        BoxObstacle(dims=(0, 1), lower=(0.5, 0.5), upper=(1.0, 1.5))))
@@ -352,7 +352,7 @@ def test_training_put_back_is_differentiable_and_lands_in_the_free_set():
 
 
 def test_rollout_stepper_is_the_network():
-    from diffplan.nets import MLP, NetConfig
+    from diffplan.numerics.nets import MLP, NetConfig
 
     for per in ((), ((1, 6.0),)):
         cfg = NetConfig(d=3, out=2, hidden=(16, 8), activation="silu", time_features=5, time_scale=2.0,
@@ -369,8 +369,8 @@ def test_rollout_stepper_is_the_network():
 def test_extra_queries_add_kde_targets_off_the_particles(forward, tmp_path):
     """train.extra_queries: M points per snapshot from the noise distribution (uniform on the
     box here) get the KDE score of that snapshot as their target, after the particles' own."""
-    from diffplan.kde import GaussianKDE
-    from diffplan.train.score import extra_queries
+    from diffplan.numerics.kde import GaussianKDE
+    from diffplan.stages.train.score import extra_queries
 
     p = _problem(epochs=20, hidden=(16,), batch_size=256, extra_queries=300)
     sysm = compile_system(p)
@@ -399,8 +399,8 @@ def _score_targets(forward, out, **train):
 def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_path):
     """train.bandwidth_scale: the targets are the KDE score with h times the scale (and the
     deconvolution factor 1 + h^2 of that narrower h); scale 1 is the rule itself."""
-    from diffplan.kde import GaussianKDE
-    from diffplan.train.score import extra_queries
+    from diffplan.numerics.kde import GaussianKDE
+    from diffplan.stages.train.score import extra_queries
 
     got = {}
     for scale in (1.0, 0.5):
@@ -447,7 +447,7 @@ def test_kl_warm_start_begins_at_the_score_network(forward, tmp_path):
     for t in (0.0, 0.9, 1.95):
         assert torch.equal(kl_ctrl(t, x), sc_ctrl(t, x))
     # the policy Algorithm 1 trains is that controller's formula, step by step of its rollout grid
-    from diffplan.train.kl import KLTrainer, _ScorePolicy
+    from diffplan.stages.train.kl import KLTrainer, _ScorePolicy
 
     grid = KLTrainer(p, sysm, forward, kl_ctrl.net).grid
     policy = _ScorePolicy(kl_ctrl.net, kl_ctrl.scales, p.horizon, grid)()

@@ -1,0 +1,1 @@
+"""Where the particles may be: the domain box, the obstacle shapes, the free set and its reflections."""

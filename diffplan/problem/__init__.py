@@ -1,0 +1,1 @@
+"""The problem model: the YAML reader (located errors, overrides), the options, the expressions."""

@@ -1,0 +1,243 @@
+"""The validated problem model: one immutable object every stage reads.
+
+`diffplan.problem.loader.load_problem` builds it from a YAML file (plus `--set`
+overrides); nothing downstream ever sees the raw YAML. Vectors are tuples in
+state order (the order of `states`), matrices tuples of row tuples, so the
+model is hashable and cannot be mutated by accident.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+import sympy
+
+from .options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
+
+Vector = tuple[float, ...]
+Matrix = tuple[tuple[float, ...], ...]
+
+
+# --------------------------------------------------------------------- dynamics
+@dataclass(frozen=True)
+class Dynamics:
+    """xdot = drift(x) + sum_i inputs[i](x) u_i, parameters already substituted.
+
+    `drift` has one sympy expression per state; `inputs` one vector field
+    (a tuple of d expressions) per control. `A`, `B` are set when the system
+    is linear time-invariant (drift = A x, constant inputs = columns of B),
+    whether it was written as matrices or as expressions.
+    """
+
+    drift: tuple[sympy.Expr, ...]
+    inputs: tuple[tuple[sympy.Expr, ...], ...]
+    A: Matrix | None = None
+    B: Matrix | None = None
+
+    @property
+    def is_lti(self) -> bool:
+        return self.A is not None and self.B is not None
+
+    @property
+    def is_driftless(self) -> bool:
+        return all(sympy.simplify(e) == 0 for e in self.drift)
+
+
+# ----------------------------------------------------------------------- domain
+@dataclass(frozen=True)
+class Domain:
+    """A box (every state bounded) with optional periodic coordinates, or R^d."""
+
+    bounded: bool
+    lower: Vector | None = None  # (d,) when bounded
+    upper: Vector | None = None
+    periodic: tuple[int, ...] = ()  # state indices that wrap around
+
+    def periods(self) -> tuple[tuple[int, float], ...]:
+        """(state index, period) of each periodic coordinate."""
+        if not self.bounded:
+            return ()
+        return tuple((i, float(self.upper[i] - self.lower[i])) for i in self.periodic)
+
+    def volume(self) -> float:
+        if not self.bounded:
+            return float("inf")
+        return float(np.prod(np.subtract(self.upper, self.lower)))
+
+
+# -------------------------------------------------------------------- obstacles
+@dataclass(frozen=True)
+class BallObstacle:
+    """{x : |x[dims] - center| < radius}, a disc/ball in the named coordinates."""
+
+    dims: tuple[int, ...]
+    center: Vector
+    radius: float
+    kind: str = "ball"
+
+
+@dataclass(frozen=True)
+class BoxObstacle:
+    """{x : lower < x[dims] < upper} in the named coordinates."""
+
+    dims: tuple[int, ...]
+    lower: Vector
+    upper: Vector
+    kind: str = "box"
+
+
+Obstacle = Union[BallObstacle, BoxObstacle]
+
+
+# ---------------------------------------------------------------------- targets
+@dataclass(frozen=True)
+class GaussianTarget:
+    mean: Vector
+    cov: Matrix  # full (d, d), symmetric PSD
+    kind: str = "gaussian"
+
+
+@dataclass(frozen=True)
+class MixtureTarget:
+    """sum_k weights[k] N(means[k], covs[k]); a zero covariance is a Dirac."""
+
+    weights: Vector  # normalised to sum 1
+    means: tuple[Vector, ...]
+    covs: tuple[Matrix, ...]
+    kind: str = "mixture"
+
+
+@dataclass(frozen=True)
+class UniformTarget:
+    """Uniform on the box lower < x < upper (full d-vectors; unnamed coordinates span the domain)."""
+
+    lower: Vector
+    upper: Vector
+    kind: str = "uniform"
+
+
+@dataclass(frozen=True, eq=False)
+class SamplesTarget:
+    """An empirical target: the rows of an (n, d) `.npy` file."""
+
+    path: str  # absolute path of the file
+    sha256: str  # of the file's bytes; this is what cache keys use
+    samples: np.ndarray = field(repr=False)  # (n, d) float64, read-only
+    kind: str = "samples"
+
+
+Target = Union[GaussianTarget, MixtureTarget, UniformTarget, SamplesTarget]
+
+
+# ------------------------------------------------------------------------ noise
+@dataclass(frozen=True)
+class UniformNoise:
+    """Uniform on the domain minus the obstacles (bounded domains only)."""
+
+    kind: str = "uniform"
+
+
+@dataclass(frozen=True)
+class GaussianNoise:
+    mean: Vector
+    cov: Matrix
+    kind: str = "gaussian"
+
+
+@dataclass(frozen=True)
+class ForwardNoise:
+    """The reverse starts from the forward process's own terminal particles."""
+
+    kind: str = "forward"
+
+
+Noise = Union[UniformNoise, GaussianNoise, ForwardNoise]
+
+
+# ---------------------------------------------------------------------- problem
+def default_plot(states: tuple[str, ...]) -> tuple[str, ...]:
+    """The coordinates the pictures show when `report.plot` is not given: the first two states."""
+    return tuple(states[:2])
+
+
+def closed_form_applies(dynamics, domain, obstacles) -> bool:
+    """The LTI closed form applies: linear dynamics on R^d with no obstacles (`Problem.closed_form`)."""
+    return bool(dynamics.is_lti and not domain.bounded and not obstacles)
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    name: str
+    description: str
+    source: Path | None  # the problem file, if any
+    states: tuple[str, ...]
+    controls: tuple[str, ...]
+    parameters: tuple[tuple[str, float], ...]
+    dynamics: Dynamics
+    domain: Domain
+    obstacles: tuple[Obstacle, ...]
+    target: Target
+    noise: Noise
+    horizon: float
+    dt: float
+    forward: ForwardOptions
+    train: TrainOptions
+    rollout: RolloutOptions
+    report: ReportOptions
+    check: CheckOptions
+    # Canonical JSON-able content of each top-level section after overrides
+    # and defaults (see `fingerprint`); filled by the loader.
+    sections: tuple[tuple[str, Any], ...] = ()
+    # train.init = score (Algorithm 1 only): the options of the Algorithm 2 fit it starts from,
+    # the top-level train options with the `score` block on top; None otherwise
+    train_init: TrainOptions | None = None
+
+    @property
+    def d(self) -> int:
+        return len(self.states)
+
+    @property
+    def m(self) -> int:
+        return len(self.controls)
+
+    @property
+    def periods(self) -> tuple[tuple[int, float], ...]:
+        """(state index, period) of each periodic coordinate."""
+        return self.domain.periods()
+
+    @property
+    def closed_form(self) -> bool:
+        """The LTI closed form applies: linear dynamics on R^d with no obstacles.
+
+        (Reflection at a boundary breaks the Gaussian-mixture forward law.)
+        """
+        return closed_form_applies(self.dynamics, self.domain, self.obstacles)
+
+    def state_index(self, name: str) -> int:
+        return self.states.index(name)
+
+    def plot_coords(self) -> tuple[str, ...]:
+        """The state names the pictures show: `report.plot`, or the first two states (one if d = 1)."""
+        return tuple(self.report.plot) or default_plot(self.states)
+
+    def plot_dims(self) -> list[int]:
+        """The state indices of `plot_coords`."""
+        return [self.state_index(s) for s in self.plot_coords()]
+
+    def symbols(self) -> tuple[sympy.Symbol, ...]:
+        return tuple(sympy.Symbol(s, real=True) for s in self.states)
+
+    def fingerprint(self, section: str) -> Any:
+        """Canonical JSON-able content of one section, for cache keys.
+
+        Sections: states, controls, dynamics, domain, obstacles, target, noise,
+        horizon, dt, forward, train, rollout, report, check. Defaults are filled
+        in, so writing a default explicitly changes no key; `name` and
+        `description` are not sections and invalidate nothing.
+        """
+        for key, value in self.sections:
+            if key == section:
+                return value
+        raise KeyError(f"unknown problem section {section!r}")

@@ -1,0 +1,1 @@
+"""The five stages, one subpackage each: check, forward, train, rollout, report."""

@@ -1,0 +1,1 @@
+"""Stage `check`: controllability (Lie brackets or Kalman rank) and the non-characteristic boundary."""

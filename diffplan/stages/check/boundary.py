@@ -1,0 +1,286 @@
+"""Non-characteristic boundary (the paper's Definition; Assumption "Compact Domain").
+
+At every boundary point some input field must cross the surface:
+max_i |n(x) . g_i(x)| > 0. Per surface (box faces, obstacle surfaces), the
+expressions n . g_i are restricted to the surface symbolically: all zero there
+means failure on the whole surface (positive measure), a nonzero constant
+means it holds, and otherwise the failing set is their common zero set,
+written as equations and located by Newton from dense seeded samples (an
+analytic function that is not identically zero vanishes on a set of measure
+zero, so the sampled fraction within tolerance is ~0 there).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import sympy
+
+from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy
+from ...problem.model import BallObstacle, BoxObstacle, Problem
+from ...numerics.system import CompiledSystem
+
+HOLDS, MEASURE_ZERO, POSITIVE = "holds", "fails on a set of measure zero", "fails on a set of positive measure"
+
+
+def _num(v: float) -> str:
+    return show(sympy.Float(v)) if float(v) != int(v) else str(int(v))
+
+
+# ---------------------------------------------------------------- geometry
+class Region:
+    """The domain box minus the obstacles, in numpy (membership, wrapping, sampling)."""
+
+    def __init__(self, problem: Problem):
+        self.d = problem.d
+        dom = problem.domain
+        self.bounded = dom.bounded
+        self.lower = np.array(dom.lower, dtype=float) if dom.bounded else None
+        self.upper = np.array(dom.upper, dtype=float) if dom.bounded else None
+        self.periodic = tuple(dom.periodic)
+        self.obstacles = problem.obstacles
+
+    def wrap(self, x: np.ndarray) -> np.ndarray:
+        x = np.array(x, dtype=float)
+        for k in self.periodic:
+            lo, hi = self.lower[k], self.upper[k]
+            x[:, k] = lo + np.mod(x[:, k] - lo, hi - lo)
+        return x
+
+    def in_box(self, x: np.ndarray, slack: float = 1e-9) -> np.ndarray:
+        if not self.bounded:
+            return np.ones(x.shape[0], dtype=bool)
+        return np.all((x >= self.lower - slack) & (x <= self.upper + slack), axis=1)
+
+    def outside_obstacles(self, x: np.ndarray, skip: object = None, slack: float = 1e-9) -> np.ndarray:
+        ok = np.ones(x.shape[0], dtype=bool)
+        for ob in self.obstacles:
+            if ob is skip:
+                continue
+            xs = x[:, list(ob.dims)]
+            if isinstance(ob, BallObstacle):
+                ok &= np.linalg.norm(xs - np.array(ob.center), axis=1) >= ob.radius - slack
+            else:
+                ok &= ~np.all((xs > np.array(ob.lower) + slack) & (xs < np.array(ob.upper) - slack), axis=1)
+        return ok
+
+    def contains(self, x: np.ndarray) -> np.ndarray:
+        return self.in_box(x) & self.outside_obstacles(x)
+
+    def uniform(self, rng: np.random.Generator, n: int, scale: float = 3.0) -> np.ndarray:
+        if self.bounded:
+            return self.lower + (self.upper - self.lower) * rng.random((n, self.d))
+        return scale * rng.standard_normal((n, self.d))
+
+
+# ---------------------------------------------------------------- surfaces
+@dataclass
+class Surface:
+    name: str  # "x = 3", "obstacle 1: |(x, y) - (0, 0)| = 0.5"
+    equation: str  # the surface's own equation: "x = 3", "|(x, y) - (0, 0)| = 0.5"
+    kind: str  # "face" | "ball" | "box obstacle face"
+    normal_dot: list[sympy.Expr]  # n(x) . g_i(x), i = 1..m, in the state symbols
+    restricted: list[sympy.Expr]  # the same restricted to the surface (substituted / parametrised)
+    display: list[sympy.Expr]  # what `= 0` is printed for (original coordinates)
+    sample: Callable[[np.random.Generator, int], np.ndarray]
+    project: Callable[[np.ndarray], np.ndarray]
+    valid: Callable[[np.ndarray], np.ndarray]  # on the part of the surface that bounds Omega
+
+
+def _face(region: Region, x, G: sympy.Matrix, k: int, c: float, name: str, kind: str,
+          lo: np.ndarray, hi: np.ndarray, valid, sign: int = 1) -> Surface:
+    exprs = [sign * G[k, i] for i in range(G.cols)]  # n = sign e_k, pointing out of Omega
+    restricted = [e.subs(x[k], c) for e in exprs]
+    display = [G[k, i].subs(x[k], c) for i in range(G.cols)]  # the sign is irrelevant in `= 0`
+
+    def sample(rng, n):
+        p = lo + (hi - lo) * rng.random((n, region.d))
+        p[:, k] = c
+        return p
+
+    def project(p):
+        p = np.array(p, dtype=float)
+        p[:, k] = c
+        return region.wrap(p)
+
+    return Surface(name, f"{x[k]} = {_num(c)}", kind, exprs, restricted, display, sample, project, valid)
+
+
+def surfaces(problem: Problem, system: CompiledSystem, region: Region) -> list[Surface]:
+    """Box faces (none for periodic coordinates) and obstacle surfaces that meet the domain."""
+    x, G, d = system.x, system.G, problem.d
+    out: list[Surface] = []
+    if region.bounded:
+        lo, hi = region.lower, region.upper
+        for k in range(d):
+            if k in region.periodic:
+                continue
+            for c, sign in ((lo[k], -1), (hi[k], 1)):
+                def valid(p, k=k):
+                    return region.in_box(p) & region.outside_obstacles(p)
+                out.append(_face(region, x, G, k, float(c), f"{x[k]} = {_num(c)}", "face", lo, hi, valid,
+                                 sign))
+    for j, ob in enumerate(problem.obstacles, start=1):
+        names = ", ".join(str(x[i]) for i in ob.dims)
+        if isinstance(ob, BoxObstacle):
+            olo, ohi = np.array(ob.lower), np.array(ob.upper)
+            blo = region.lower.copy() if region.bounded else np.full(d, -3.0)
+            bhi = region.upper.copy() if region.bounded else np.full(d, 3.0)
+            blo[list(ob.dims)], bhi[list(ob.dims)] = olo, ohi
+            for a, k in enumerate(ob.dims):
+                for c, sign in ((olo[a], 1), (ohi[a], -1)):  # out of Omega = into the obstacle
+                    def valid(p, ob=ob):
+                        inside = np.all((p[:, list(ob.dims)] >= olo - 1e-9) & (p[:, list(ob.dims)] <= ohi + 1e-9), axis=1)
+                        return region.in_box(p) & region.outside_obstacles(p, skip=ob) & inside
+                    out.append(_face(region, x, G, k, float(c), f"obstacle {j} (box in {names}): {x[k]} = {_num(c)}",
+                                     "box obstacle face", blo, bhi, valid, sign))
+        else:
+            eq = f"|({names}) - ({', '.join(_num(c) for c in ob.center)})| = {_num(ob.radius)}"
+            out.append(_ball(region, x, G, ob, f"obstacle {j}: {eq}", eq))
+    return out
+
+
+def _ball(region: Region, x, G: sympy.Matrix, ob: BallObstacle, name: str, equation: str) -> Surface:
+    dims, c, r = list(ob.dims), np.array(ob.center, dtype=float), float(ob.radius)
+    offsets = [x[k] - tidy(sympy.Float(c[a])) for a, k in enumerate(dims)]
+    display = [sympy.Add(*[offsets[a] * G[k, i] for a, k in enumerate(dims)]) for i in range(G.cols)]
+    exprs = [e / r for e in display]
+    if len(dims) == 2:  # parametrise the circle: the restriction is exact
+        phi = sympy.Symbol("phi", real=True)
+        sub = {x[dims[0]]: c[0] + r * sympy.cos(phi), x[dims[1]]: c[1] + r * sympy.sin(phi)}
+        restricted = [e.subs(sub) for e in exprs]
+    else:
+        restricted = list(exprs)
+
+    def sample(rng, n):
+        p = region.uniform(rng, n)
+        v = rng.standard_normal((n, len(dims)))
+        p[:, dims] = c + r * v / np.linalg.norm(v, axis=1, keepdims=True)
+        return p
+
+    def project(p):
+        p = np.array(p, dtype=float)
+        v = p[:, dims] - c
+        p[:, dims] = c + r * v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+        return region.wrap(p)
+
+    def valid(p):
+        return region.in_box(p) & region.outside_obstacles(p, skip=ob)
+
+    return Surface(name, equation, "ball", exprs, restricted, display, sample, project, valid)
+
+
+# ---------------------------------------------------------------- the check
+def _is_zero(e: sympy.Expr) -> bool:
+    if e == 0:
+        return True
+    if sympy.count_ops(e) <= 200:
+        return sympy.simplify(e) == 0
+    return False
+
+
+def _factored(e: sympy.Expr) -> sympy.Expr:
+    return sympy.factor(e) if sympy.count_ops(e) <= 80 else e
+
+
+def _symbolic_restriction(s: Surface) -> tuple[list[sympy.Expr], list[bool]]:
+    """n . g_i restricted to the surface, simplified, and which of them vanish identically there."""
+    restricted = [sympy.simplify(e) if sympy.count_ops(e) <= 200 else e for e in s.restricted]
+    return restricted, [_is_zero(e) for e in restricted]
+
+
+def _equations(s: Surface, crossing: list[int], guard: Symbolic) -> list[str]:
+    """`n . g_i = 0` for the inputs i that may cross, factored where sympy can (display only)."""
+    out = []
+    for i in crossing:
+        e = s.display[i]
+        if s.kind != "ball":
+            e = guard.attempt("factor n . g on a surface", _factored, e, default=e)
+        out.append(f"{show(e)} = 0")
+    return out
+
+
+def check_surface(s: Surface, system: CompiledSystem, n: int, rng: np.random.Generator, tol: float,
+                  guard: Symbolic | None = None) -> dict:
+    """One surface: symbolic where sympy can restrict n . g_i to it, else sampled + Newton.
+
+    On the numerical route (sympy failed or ran out of time) an input counts as vanishing on the
+    surface when |n . g_i| < tol at every sample; `method` says which route and why.
+    """
+    guard = guard if guard is not None else Symbolic()
+    fn = system.numpy_fn(sympy.Matrix([s.normal_dot]))
+
+    def residual(p):
+        return fn(p)[:, 0, :]
+
+    pts = s.sample(rng, n)
+    pts = pts[s.valid(pts)]
+    entry = {"surface": s.name, "kind": s.kind, "samples": int(pts.shape[0])}
+    if pts.shape[0] == 0:
+        entry.update(status=HOLDS, method="outside the domain", failing_set=None,
+                     fraction_within_tol=0.0, points=[], crossing="")
+        return entry
+    try:
+        restricted, zero = guard(f"restrict n . g to {s.name}", _symbolic_restriction, s)
+        numerical = None
+    except SymbolicFailed as exc:
+        numerical = str(exc)
+    per_input = np.abs(np.nan_to_num(residual(pts), nan=0.0))  # (N, m)
+    mags = per_input.max(axis=1) if per_input.shape[1] else np.zeros(pts.shape[0])
+    if numerical is not None:
+        zero = [bool(np.all(per_input[:, i] < tol)) for i in range(per_input.shape[1])]
+    frac = float(np.mean(mags < tol))
+    entry["fraction_within_tol"] = frac
+    entry["min_max_abs_n_dot_g"] = float(mags.min())
+    entry["crossing"] = ", ".join(f"g{i + 1}" for i, z in enumerate(zero) if not z) or "none"
+    prefix = "" if numerical is None else "numerical: "  # the reason is in `method_reason`
+    if numerical is not None:
+        entry["method_reason"] = numerical
+
+    if all(zero):
+        entry.update(status=POSITIVE, method="symbolic" if numerical is None else prefix + "sampled",
+                     failing_set=f"{s.equation} (everywhere: n . g_i = 0 for every input)", points=_few(pts))
+        return entry
+    if numerical is None and any(e.is_number and e != 0 for e in restricted):
+        i = next(i for i, e in enumerate(restricted) if e.is_number and e != 0)
+        entry.update(status=HOLDS, method="symbolic", failing_set=None, points=[],
+                     reason=f"n . g{i + 1} = {show(restricted[i])} on the surface")
+        return entry
+    eqs = _equations(s, [i for i, z in enumerate(zero) if not z], guard)
+    if frac > 0.01:  # not analytic (Abs, Heaviside, ...): a sampled positive fraction
+        entry.update(status=POSITIVE, method=prefix + "sampled", failing_set=", ".join([s.equation] + eqs),
+                     points=_few(pts[mags < tol]))
+        return entry
+    order = np.argsort(mags)[: min(128, len(mags))]
+    zeros = newton_zeros(residual, pts[order], s.project, tol=tol)
+    zeros = zeros[s.valid(zeros)] if zeros.shape[0] else zeros
+    if zeros.shape[0] == 0:
+        entry.update(status=HOLDS, method=prefix + "sampled + Newton (no zero on the surface)", failing_set=None,
+                     points=[])
+        return entry
+    entry.update(status=MEASURE_ZERO, method=("symbolic equations, located by Newton" if numerical is None
+                                              else prefix + "sampled, located by Newton"),
+                 failing_set=", ".join([s.equation] + eqs), points=_few(zeros))
+    return entry
+
+
+def boundary_analysis(problem: Problem, system: CompiledSystem, region: Region, n: int,
+                      rng: np.random.Generator, tol: float, guard: Symbolic | None = None) -> dict:
+    guard = guard if guard is not None else Symbolic()
+    surfs = surfaces(problem, system, region)
+    results = [check_surface(s, system, n, rng, tol, guard) for s in surfs]
+    fails = [r["surface"] for r in results if r["status"] != HOLDS]
+    positive = [r["surface"] for r in results if r["status"] == POSITIVE]
+    periodic = [problem.states[k] for k in region.periodic]
+    box_c2 = not region.bounded  # a box has edges and corners: never C^2
+    return {
+        "bounded": region.bounded,
+        "periodic": periodic,
+        "surfaces": results,
+        "failures": fails,
+        "positive_measure_failures": positive,
+        "non_characteristic": not fails,
+        "c2_boundary": box_c2 and not any(isinstance(o, BoxObstacle) for o in problem.obstacles),
+        "method": "numerical" if any("method_reason" in r for r in results) else "symbolic",
+    }

@@ -1,0 +1,430 @@
+"""Stage `check`: do the paper's guarantees apply to this problem, and where do they fail?
+
+    result = run_check(problem, system)   # JSON-able dict (cached by the CLI, shown by `report`)
+    render_check(result, console)         # rich tables, failing sets spelled out
+    check_exit_code(result, strict)       # 0 / 1
+    check_summary(result)                 # the one-sentence verdict
+
+Two checks (docs/theory.md#the-checks): controllability
+(Chow-Rashevsky via Lie brackets, check_lie.py; Kalman rank, eigenvalues of
+the forward drift -A and the Gramian for LTI systems, check_lti.py) and the
+non-characteristic boundary (check_boundary.py). The verdict names the
+theorem that applies, or says that none does.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from .boundary import HOLDS, MEASURE_ZERO, POSITIVE, Region, boundary_analysis
+from .lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
+from .lti import format_complex, lti_analysis
+from ...errors import EXIT_CHECK_FAILED, EXIT_OK
+from ...problem.model import (GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget,
+                      UniformNoise, UniformTarget)
+from ...numerics.system import CompiledSystem
+
+SCHEMA = 1
+THM_ALG2 = 'Theorem "Existence of deterministic reverse process"'
+THM_ALG1 = 'Theorem "Deterministic realization of reverse process"'
+THM_LTI = ('the LTI theorem (deterministic realization of the reverse process under Assumption '
+           '"Controllable Stable Linear Time Invariant System")')
+NO_GUARANTEE = "no guarantee from the paper; the method may still work"
+
+
+def default_depth(d: int) -> int:
+    """Enough for the chained/bilinear systems of dimension d (the paper's 5-D needs 4), at most 8."""
+    return max(2, min(d, 8))
+
+
+# ---------------------------------------------------------------- sample points
+def _interior_points(problem: Problem, region: Region, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Seeded points of Omega: uniform, plus a quarter pushed to within 1e-3 of a box face."""
+    if not region.bounded:
+        scale = 1.0 + _target_scale(problem)
+        return region.uniform(rng, n, scale=scale)
+    pts = np.zeros((0, problem.d))
+    for _ in range(20):  # rejection from the obstacles
+        p = region.uniform(rng, 2 * n)
+        near = rng.random(p.shape[0]) < 0.25
+        free = [k for k in range(problem.d) if k not in region.periodic] or list(range(problem.d))
+        k = rng.choice(free, size=p.shape[0])
+        side = rng.random(p.shape[0]) < 0.5
+        width = region.upper - region.lower
+        edge = np.where(side, region.lower[k] + 1e-3 * width[k], region.upper[k] - 1e-3 * width[k])
+        p[near, k[near]] = edge[near]
+        pts = np.concatenate([pts, p[region.contains(p)]])
+        if pts.shape[0] >= n:
+            break
+    return pts[:n]
+
+
+def _target_scale(problem: Problem) -> float:
+    t = problem.target
+    if isinstance(t, GaussianTarget):
+        return float(np.max(np.abs(t.mean)))
+    if isinstance(t, MixtureTarget):
+        return float(np.max(np.abs(np.array(t.means))))
+    if isinstance(t, UniformTarget):
+        return float(np.max(np.abs(np.concatenate([t.lower, t.upper]))))
+    if isinstance(t, SamplesTarget):
+        return float(np.max(np.abs(t.samples)))
+    return 1.0
+
+
+# ---------------------------------------------------------------- densities
+def _densities(problem: Problem) -> dict:
+    """Assumption "Smoothness of Density": p_target, p_n in C^inf(closure Omega), p_n > 0."""
+    t, nz, dom = problem.target, problem.noise, problem.domain
+    if isinstance(t, GaussianTarget):
+        target_ok, target_why = True, "Gaussian"
+    elif isinstance(t, MixtureTarget):
+        dirac = [k for k, c in enumerate(t.covs) if np.linalg.eigvalsh(np.array(c)).min() <= 0]
+        target_ok = not dirac
+        target_why = "Gaussian mixture" if target_ok else "mixture with Dirac (or degenerate) components"
+    elif isinstance(t, UniformTarget):
+        whole = dom.bounded and np.allclose(t.lower, dom.lower) and np.allclose(t.upper, dom.upper)
+        target_ok = bool(whole)
+        target_why = "uniform on the domain" if whole else "uniform on a sub-box (discontinuous)"
+    else:
+        target_ok, target_why = False, "empirical samples (no density)"
+    if isinstance(nz, UniformNoise):
+        noise_ok, noise_why = True, "uniform"
+    elif isinstance(nz, GaussianNoise):
+        noise_ok, noise_why = True, "Gaussian"
+    else:
+        noise_ok, noise_why = False, "the forward terminal law (no chosen p_n)"
+    return {"smooth": target_ok and noise_ok, "target": target_why, "target_smooth": target_ok,
+            "noise": noise_why, "noise_smooth": noise_ok}
+
+
+# ---------------------------------------------------------------- run
+def run_check(problem: Problem, system: CompiledSystem) -> dict:
+    """The whole JSON-able result of `check` (options from `problem.check`).
+
+    Never raises for a valid problem: every sympy step runs under one `Symbolic` guard, and
+    where one fails (an exception, a non-polynomial determinant, too long) that part is done
+    numerically and the result says so (`controllability.method`, each surface's `method`).
+    """
+    with np.errstate(all="ignore"):  # poles and branch cuts of the fields: NaN/inf, handled
+        return _run_check(problem, system)
+
+
+def _classify(system: CompiledSystem, points: np.ndarray, tol: float, guard: Symbolic) -> tuple[bool, str | None]:
+    """Driftless? sympy's answer; numerically (g0 = 0 at every sample) when sympy fails."""
+    try:
+        return bool(guard("is the drift zero", lambda: system.is_driftless)), None
+    except SymbolicFailed as exc:
+        if all(e == 0 for e in system.g0):
+            return True, None
+        vals = system.numpy_fn(system.g0)(points) if points.shape[0] else np.zeros((0, system.d, 1))
+        return bool(np.all(np.abs(np.nan_to_num(vals)) < tol)), str(exc)
+
+
+def _run_check(problem: Problem, system: CompiledSystem) -> dict:
+    opts = problem.check
+    timing: dict[str, float] = {}
+    t_all = time.perf_counter()
+    rng = np.random.default_rng(opts.seed)
+    region = Region(problem)
+    d, m = problem.d, problem.m
+    guard = Symbolic()
+
+    t0 = time.perf_counter()
+    depth = opts.depth or default_depth(d)
+    points = _interior_points(problem, region, opts.samples, rng)
+    if points.shape[0] == 0:  # the obstacles cover the sampled box: rank at box points instead
+        points = region.uniform(rng, opts.samples, scale=1.0 + _target_scale(problem))
+    driftless, classify_reason = _classify(system, points, opts.tol, guard)
+    lti = system.is_lti
+    cls = "driftless" if driftless else ("lti" if lti else "drift")
+    timing["classify"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    lie_args = dict(project=region.wrap, valid=region.contains, with_drift=not driftless)
+    try:
+        lie = lie_rank_analysis(system, points, depth, opts.tol, guard=guard, **lie_args)
+    except Exception as exc:  # a failure outside the guarded steps: redo it all numerically
+        lie = lie_rank_analysis(system, points, depth, opts.tol, guard=Symbolic(per_step=0), **lie_args)
+        lie["method_reasons"].insert(0, f"the symbolic route failed ({type(exc).__name__}: "
+                                        f"{str(exc).splitlines()[0][:120] if str(exc) else ''})")
+    if classify_reason:
+        lie["method_reasons"].insert(0, classify_reason + " (drift tested at the samples)")
+        lie["method"] = "numerical"
+    lie["samples"] = int(points.shape[0])
+    lie["criterion"] = ("Chow-Rashevsky (Lie algebra of g_1..g_m)" if driftless else
+                        "Lie algebra rank condition with the drift (accessibility; necessary for "
+                        "controllability, not sufficient)")
+    lie_full = lie["rank"] == d
+    timing["lie_brackets"] = time.perf_counter() - t0
+
+    lti_res = None
+    if lti:
+        t0 = time.perf_counter()
+        lti_res = lti_analysis(system.A, system.B, problem.horizon, opts.tol)
+        timing["lti"] = time.perf_counter() - t0
+    basis = "kalman" if (lti and not driftless) else "lie"
+    controllable = lti_res["controllable"] if basis == "kalman" else lie_full
+
+    t0 = time.perf_counter()
+    state = rng.bit_generator.state
+    try:
+        boundary = boundary_analysis(problem, system, region, opts.boundary_samples, rng, opts.tol, guard)
+    except Exception as exc:  # a failure outside the guarded steps: the same samples, numerically
+        rng.bit_generator.state = state
+        boundary = boundary_analysis(problem, system, region, opts.boundary_samples, rng, opts.tol,
+                                     Symbolic(per_step=0))
+        boundary["method_reason"] = f"the symbolic route failed ({type(exc).__name__})"
+    timing["boundary"] = time.perf_counter() - t0
+
+    result: dict[str, Any] = {
+        "schema": SCHEMA,
+        "problem": problem.name,
+        "states": list(problem.states),
+        "controls": list(problem.controls),
+        "options": {"depth": depth, "samples": opts.samples, "boundary_samples": opts.boundary_samples,
+                    "seed": opts.seed, "tol": opts.tol},
+        "system": {
+            "control_affine": True,  # guaranteed by the loader: xdot = g0(x) + G(x) u
+            "class": cls,
+            "also_lti": bool(lti and driftless),
+            "d": d, "m": m,
+            "drift": [show(e) for e in system.g0],
+            "inputs": {f"g{i + 1}": [show(e) for e in g] for i, g in enumerate(system.g)},
+        },
+        "controllability": {"controllable": bool(controllable), "basis": basis,
+                            # how the deciding test ran: the Kalman rank, or the Lie route taken
+                            "method": "kalman" if basis == "kalman" else lie["method"],
+                            "method_reasons": [] if basis == "kalman" else list(lie["method_reasons"]),
+                            "lie": lie},
+        "lti": lti_res,
+        "boundary": boundary,
+        "densities": _densities(problem),
+    }
+    result["verdict"] = _verdict(result)
+    result["exit_code"] = check_exit_code(result)
+    timing["total"] = time.perf_counter() - t_all
+    result["timing_s"] = {k: round(v, 4) for k, v in timing.items()}
+    return result
+
+
+# ---------------------------------------------------------------- verdict
+def _boundary_phrase(boundary: dict) -> str:
+    fails = [s for s in boundary["surfaces"] if s["status"] != HOLDS]
+    sets = "; ".join(s["failing_set"] or s["surface"] for s in fails)
+    return f"the boundary is characteristic on {len(fails)} surface{'s' * (len(fails) != 1)} ({sets})"
+
+
+def _not_controllable(lie: dict, d: int) -> str:
+    drop = lie["rank_drop"]
+    if lie["generic_rank"] == d and drop["found"]:
+        where = "; ".join(drop["equations"]) or "the points " + ", ".join(_pt(p) for p in drop["points"][:3])
+        return (f"the system is not controllable (the Lie bracket rank drops to {lie['rank']} < {d} on {where}, "
+                f"up to depth {lie['max_depth']}; Chow-Rashevsky needs full rank everywhere)")
+    return f"the system is not controllable (Lie bracket rank {lie['rank']} < {d} up to depth {lie['max_depth']})"
+
+
+def _verdict(r: dict) -> dict:
+    cls, d = r["system"]["class"], r["system"]["d"]
+    b, dens, ctrl = r["boundary"], r["densities"], r["controllability"]
+    reasons: list[str] = []
+    caveats: list[str] = []
+    if cls == "driftless":
+        theorems = [THM_ALG2 + " (Algorithm 2)", THM_ALG1 + " (Algorithm 1)"]
+        if not ctrl["controllable"]:
+            reasons.append(_not_controllable(ctrl["lie"], d))
+        if not b["bounded"]:
+            reasons.append('the domain is not compact (Assumption "Compact Domain")')
+        if b["positive_measure_failures"]:
+            reasons.append(_boundary_phrase(b) + " on a set of positive measure")
+        if not dens["smooth"]:
+            bad = [f"p_target is {dens['target']}"] * (not dens["target_smooth"]) + \
+                  [f"p_n is {dens['noise']}"] * (not dens["noise_smooth"])
+            reasons.append('Assumption "Smoothness of Density" fails (' + ", ".join(bad) + ")")
+        if b["failures"] and not b["positive_measure_failures"]:
+            caveats.append(_boundary_phrase(b) + ", a set of measure zero")
+        if b["bounded"] and not b["c2_boundary"]:
+            caveats.append("a box is not a C^2 boundary (its edges and corners)")
+        if reasons:
+            status = "none"
+            sentence = f"{NO_GUARANTEE}: " + "; ".join(reasons) + "."
+            sentence = sentence[0].upper() + sentence[1:]
+        elif caveats:
+            status = "up_to_measure_zero"
+            sentence = (f"The paper's {THM_ALG2} (Algorithm 2; {THM_ALG1} for Algorithm 1) applies to this "
+                        "controllable driftless system only up to sets of measure zero, as in the paper's own "
+                        "examples: " + ", and ".join(caveats) + ".")
+        else:
+            status = "applies"
+            sentence = (f"The paper's {THM_ALG2} (Algorithm 2; {THM_ALG1} for Algorithm 1) applies: the system "
+                        "is controllable and driftless, the boundary non-characteristic and C^2, the densities "
+                        "smooth.")
+    elif cls == "lti":
+        theorems = [THM_LTI]
+        lti = r["lti"]
+        if not lti["controllable"]:
+            reasons.append(f"(A, B) is not controllable (Kalman rank {lti['kalman_rank']} < {d})")
+        if not lti["hurwitz"]:
+            eig = ", ".join(format_complex(*e) for e in lti["eigenvalues_forward_drift"])
+            reasons.append(f"the forward drift -A is not Hurwitz (eigenvalues {eig}), so there is no "
+                           "stationary noise law and the reverse starts from the exact forward terminal law p^f_T")
+        if lti["controllable"] and not lti["gramian_invertible"]:
+            reasons.append("the Gramian Sigma_T is numerically singular")
+        if b["bounded"]:
+            reasons.append("the LTI theorem is stated for Omega = R^d, not a bounded domain")
+        if isinstance(dens["target"], str) and "Dirac" in dens["target"]:
+            caveats.append("the theorem asks p_target in L^2; Dirac targets need a stop at T - eps")
+        if reasons:
+            status = "none"
+            sentence = f"{NO_GUARANTEE[0].upper()}{NO_GUARANTEE[1:]}: " + "; ".join(reasons) + "."
+        else:
+            status = "applies"
+            sentence = (f"The paper's {THM_LTI} applies: (A, B) is controllable and the forward drift -A is "
+                        "Hurwitz, with stationary noise law N(0, Sigma_inf)"
+                        + (f" ({caveats[0]})" if caveats else "") + ".")
+    else:
+        theorems = []
+        status = "none"
+        reasons.append("the system has a general drift, and the paper proves guarantees only for driftless "
+                       "and LTI systems")
+        if not ctrl["controllable"]:
+            reasons.append(_not_controllable(ctrl["lie"], d).replace("the system is not controllable",
+                                                                      "the system is not even accessible"))
+        sentence = f"{NO_GUARANTEE[0].upper()}{NO_GUARANTEE[1:]}: " + "; ".join(reasons) + "."
+    return {"status": status, "theorems": theorems, "reasons": reasons, "caveats": caveats,
+            "sentence": sentence}
+
+
+# ---------------------------------------------------------------- exit code, summary
+def check_exit_code(result: dict, strict: bool = False) -> int:
+    """1 when not controllable or the boundary fails on positive measure; strict: any boundary failure."""
+    if not result["controllability"]["controllable"]:
+        return EXIT_CHECK_FAILED
+    b = result["boundary"]
+    if b["positive_measure_failures"] or (strict and b["failures"]):
+        return EXIT_CHECK_FAILED
+    return EXIT_OK
+
+
+def check_summary(result: dict) -> str:
+    return result["verdict"]["sentence"]
+
+
+# ---------------------------------------------------------------- render
+def render_check(result: dict, console) -> None:
+    """A table per check, failing sets spelled out, the verdict last."""
+    from rich.markup import escape as esc
+    from rich.panel import Panel
+    from rich.table import Table
+
+    sysr = result["system"]
+    ok = "[green]yes[/green]"
+    no = "[red]no[/red]"
+    t = Table(title=f"check: {result['problem']}", show_header=False, title_justify="left")
+    t.add_column(style="bold")
+    t.add_column()
+    t.add_row("states / controls", f"{', '.join(result['states'])}  /  {', '.join(result['controls'])}")
+    t.add_row("control-affine", ok + "  (xdot = g0(x) + G(x) u)")
+    t.add_row("class", sysr["class"] + ("  (also LTI with A = 0)" if sysr["also_lti"] else ""))
+    if sysr["class"] != "driftless":
+        t.add_row("drift g0", esc("(" + ", ".join(sysr["drift"]) + ")"))
+    for name, g in sysr["inputs"].items():
+        t.add_row(name, esc("(" + ", ".join(g) + ")"))
+    console.print(t)
+
+    lie = result["controllability"]["lie"]
+    t = Table(title=f"Lie brackets: {lie['criterion']}", title_justify="left")
+    for col in ("depth", "brackets", "rank at samples (min-max)", "full-rank fraction", "singular-set points"):
+        t.add_column(col, justify="right")
+    d = sysr["d"]
+    for lv in lie["levels"]:
+        sing = (f"{lv['singular_points_full_rank']}/{lv['singular_points']} full" if lv["singular_points"]
+                else "-")
+        t.add_row(str(lv["depth"]), str(lv["brackets"]), f"{lv['rank_min']}-{lv['rank_max']} of {d}",
+                  f"{lv['full_rank_fraction']:.3f}", sing)
+    console.print(t)
+    if lie["full_rank_everywhere_depth"]:
+        console.print(f"full rank {d} first reached at depth [bold]{lie['full_rank_at_samples_depth']}[/bold]"
+                      + (f" at the samples, everywhere at depth {lie['full_rank_everywhere_depth']}"
+                         if lie["full_rank_everywhere_depth"] != lie["full_rank_at_samples_depth"] else "")
+                      + f" ({lie['samples']} points, near-boundary ones included); spanned by:")
+    elif lie["generic_rank"] == d:
+        console.print(f"full rank {d} at generic points from depth {lie['full_rank_at_samples_depth']}, but "
+                      f"[red]not everywhere[/red] up to depth {lie['max_depth']} (rank {lie['rank']} on the set "
+                      "below); spanned at generic points by:")
+    else:
+        console.print(f"[red]rank {lie['rank']} < {d}[/red] up to depth {lie['max_depth']} "
+                      f"(try `--set check.depth=...` if more depth could help); the brackets found:")
+    t = Table(show_header=True)
+    t.add_column("bracket")
+    t.add_column("depth", justify="right")
+    t.add_column("field")
+    for b in lie["spanning_brackets"]:
+        field = "(" + ", ".join(b["field"]) + ")" if b["field"] is not None else "(numerical: no expression)"
+        t.add_row(esc(b["name"]), str(b["depth"]), esc(field))
+    console.print(t)
+    if lie.get("method") == "numerical":
+        console.print("[yellow]route: numerical[/yellow] (the rank at the samples, brackets by automatic "
+                      "differentiation where sympy could not build them, singular set by Newton only), because:")
+        for why in lie.get("method_reasons", []):
+            console.print(f"  - {esc(why)}")
+    elif "method" in lie:
+        console.print("[dim]route: symbolic (sympy brackets and determinant, rank at the samples)[/dim]")
+    drop = lie["rank_drop"]
+    if drop["found"]:
+        where = esc("; ".join(drop["equations"])) or "at the points " + ", ".join(map(_pt, drop["points"]))
+        console.print(f"[yellow]rank drops[/yellow] on: {where}  (e.g. {', '.join(map(_pt, drop['points'][:3]))})")
+
+    lti = result["lti"]
+    if lti is not None:
+        t = Table(title="LTI: xdot = A x + B u, forward drift -A", show_header=False, title_justify="left")
+        t.add_column(style="bold")
+        t.add_column()
+        t.add_row("Kalman rank [B, AB, ..., A^(d-1)B]", f"{lti['kalman_rank']} of {d}  "
+                  + (ok if lti["controllable"] else no))
+        t.add_row("eigenvalues of -A", ", ".join(format_complex(*e) for e in lti["eigenvalues_forward_drift"]))
+        t.add_row("-A Hurwitz", ok if lti["hurwitz"] else
+                  no + "  (no stationary noise law: the reverse starts from the exact p^f_T)")
+        cond = lti["gramian_condition"]
+        t.add_row(f"Gramian Sigma_T (T = {lti['horizon']:g})",
+                  (ok if lti["gramian_invertible"] else no) + " invertible, condition number "
+                  + (f"{cond:.3g}" if cond is not None else "inf"))
+        console.print(t)
+
+    b = result["boundary"]
+    title = "Non-characteristic boundary: max_i |n . g_i| > 0"
+    if b["periodic"]:
+        title += f"  (periodic, no faces: {', '.join(b['periodic'])})"
+    if not b["bounded"] and not b["surfaces"]:
+        console.print(f"{title}: no boundary (Omega = R^d)")
+    else:
+        t = Table(title=title, title_justify="left")
+        for col in ("surface", "status", "failing set / reason", "within tol", "method"):
+            t.add_column(col)
+        colour = {HOLDS: "green", MEASURE_ZERO: "yellow", POSITIVE: "red"}
+        for s in b["surfaces"]:
+            detail = s.get("failing_set") or s.get("reason") or f"crossed by {s.get('crossing', '')}"
+            if s["status"] != HOLDS and s.get("points"):
+                detail += "\n  e.g. " + ", ".join(map(_pt, s["points"][:2]))
+            t.add_row(esc(s["surface"]), f"[{colour[s['status']]}]{s['status']}[/]", esc(detail),
+                      f"{s.get('fraction_within_tol', 0.0):.4f}", s["method"])
+        console.print(t)
+        reasons = sorted({s["method_reason"] for s in b["surfaces"] if s.get("method_reason")})
+        if b.get("method_reason"):
+            reasons.insert(0, b["method_reason"])
+        if reasons:
+            console.print("[yellow]boundary route: numerical[/yellow] on the surfaces marked so, because:")
+            for why in reasons:
+                console.print(f"  - {esc(why)}")
+        if b["bounded"]:
+            console.print("note: a box is not a C^2 boundary (edges and corners), which the theorems assume.")
+    v = result["verdict"]
+    style = {"applies": "green", "up_to_measure_zero": "yellow", "none": "red"}[v["status"]]
+    console.print(Panel(esc(v["sentence"]), title="verdict", border_style=style))
+    console.print(f"[dim]check took {result['timing_s']['total']:.2f} s[/dim]")
+
+
+def _pt(p: list[float]) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in p) + ")"

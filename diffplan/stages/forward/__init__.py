@@ -1,0 +1,1 @@
+"""Stage `forward`: the forward diffusion from the target, its recorded marginals."""

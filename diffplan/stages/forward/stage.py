@@ -1,0 +1,559 @@
+"""Stage `forward`: the forward SDE that carries p_target to the noise, recorded as marginals p^f_t.
+
+Processes (docs/theory.md#the-forward-processes):
+  isotropic  Algorithm 1:  dX = grad log p_n(X) dt + sqrt(2) dW                       (reflected)
+  system     Algorithm 2:  dX = [-g0 + sum_i v_i g_i + sum_i (Dg_i) g_i] dt + sqrt(2) sum_i g_i dW_i,
+             v_i = div g_i + Y_i log p_n: the Ito form of the Stratonovich SDE   (reflected)
+  lti        dX = -A X dt + sqrt(2) B dW, sampled exactly: X_{t+h} = e^{-Ah} X_t + N(0, Sigma_h)
+
+Steps (`WEAK_ORDER`): isotropic and system by Euler-Maruyama on the Ito form, weak order 1;
+lti exact (`EXACT`) at any step size.
+
+The SDE drift and noise are assembled symbolically (sympy) into one increment
+per state, b_j(x) dt + sqrt(2 dt) sum_i G_ji(x) w_i, lambdified to torch once:
+a step is a handful of column kernels, one `normal_` and the reflection.
+
+Artifact: particles.npy (K, N, d) float32, its whole size reserved on disk
+first and then written snapshot by snapshot (`fileio.NpyWriter`: plain writes,
+no memory map, so a full disk is an error and not a SIGBUS); times.npy (K,).
+The meta holds the times, the SDE
+in words, per-snapshot mean / covariance / explored fraction, and for LTI the
+closed-form law (`lti.LTIForwardLaw.to_json`).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import sympy
+import torch
+
+from ...numerics.distributions import target_distribution
+from ...errors import NumericalError, StageError
+from ...pipeline.fileio import NpyWriter, save_npy
+from ...geometry.free_set import Geometry
+from ...numerics.lti import LTIForwardLaw, psd_sqrt, transition
+from ...problem.model import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
+from ...progress import progress
+from ...numerics.system import lambdify_torch  # the compiled system's function table (elementwise sign)
+
+PROCESSES = ("isotropic", "system", "lti")
+# The declared weak order of each process's step (tests/test_solvers.py measures it):
+# Euler-Maruyama on the Ito form has weak order 1; the LTI step samples the transition law
+# exactly (EXACT: no discretisation error at any step size, only rounding).
+EXACT = math.inf
+WEAK_ORDER: dict[str, float] = {"isotropic": 1, "system": 1, "lti": EXACT}
+# train.algorithm -> forward process, when forward.process is auto
+_PROCESS_OF_ALGORITHM = {"kl": "isotropic", "score": "system", "kde": "system", "gramian": "lti"}
+EXPLORED_CELLS = 20  # per plot axis
+EXPLORED_THRESHOLD = 0.1  # a cell is occupied with >= 10% of a uniform spread's count (and >= 1)
+MAX_DIRAC_COMPONENTS = 4096  # a samples target becomes an exact Dirac mixture up to this size
+
+
+def resolve_process(problem: Problem) -> str:
+    """forward.process, else from train.algorithm: kl -> isotropic (system when train.init is
+    score: the warm start reverses the system process); score, kde -> system; gramian -> lti;
+    auto -> lti for an LTI system on R^d, system otherwise."""
+    if problem.forward.process != "auto":
+        return problem.forward.process
+    alg = problem.train.algorithm
+    if alg == "auto":
+        return "lti" if problem.closed_form else "system"
+    if alg == "gramian" and not problem.dynamics.is_lti:
+        raise StageError("train.algorithm: gramian needs an LTI system (dynamics {A, B} or linear "
+                         "expressions); try train.algorithm: score")
+    if alg == "kl" and problem.train.init == "score":
+        return "system"
+    return _PROCESS_OF_ALGORITHM[alg]
+
+
+# ------------------------------------------------------------------------ the SDE
+@dataclass(eq=False)
+class ForwardSDE:
+    """dX = drift(X) dt + sqrt(2) diffusion(X) dW (Ito), drift (d,) and diffusion (d, m) symbolic."""
+
+    process: str
+    states: tuple[sympy.Symbol, ...]
+    drift: sympy.Matrix
+    diffusion: sympy.Matrix
+    description: str
+    # G(x) (B, d, m): reflect along the noise's conormal G G^T n (geometry._mirror); None: mirror
+    conormal: Callable | None = None
+    _fn: Callable = field(init=False, repr=False)
+
+    def __post_init__(self):
+        d, m = self.diffusion.shape
+        w = sympy.symbols(f"_w0:{m}", cls=sympy.Dummy)
+        dt, c = sympy.Dummy("dt"), sympy.Dummy("c")
+        inc = [self.drift[j] * dt + c * sum(self.diffusion[j, i] * w[i] for i in range(m)) for j in range(d)]
+        self._exprs = [sympy.expand(e) if e.is_polynomial(*w, dt, c) else e for e in inc]
+        self._fn = lambdify_torch([*self.states, *w, dt, c], self._exprs)
+        self.d, self.m = d, m
+        self._build_step()
+
+    def _build_step(self) -> None:
+        """A plan for `step_t`: per state j, its drift and noise coefficients (None: zero,
+        ("const", value) or ("var", k): the k-th output of one lambdified (cse) function)."""
+        exprs: list = []
+
+        def slot(e):
+            e = sympy.sympify(e)
+            if e == 0:
+                return None
+            if not e.free_symbols:
+                return ("const", float(e))
+            exprs.append(e.evalf())
+            return ("var", len(exprs) - 1)
+
+        plan = []
+        for j in range(self.d):
+            b = slot(self.drift[j])
+            gs = [(i, slot(self.diffusion[j, i])) for i in range(self.m)]
+            plan.append((b, [(i, s) for i, s in gs if s is not None]))
+        self._plan = plan
+        self._coef_fn = (lambdify_torch(list(self.states), exprs, cse=True)
+                         if exprs else None)
+
+    def step_t(self, X: torch.Tensor, W: torch.Tensor, dt: float, out: torch.Tensor) -> torch.Tensor:
+        """x + b(x) dt + sqrt(2 dt) G(x) w for column-major X (d, B), W (m, B) (rows may be strided), into out (d, B).
+
+        One fused kernel per nonzero term (add / addcmul into the output row)."""
+        rows, wr = X.unbind(0), W.unbind(0)
+        vals = self._coef_fn(*rows) if self._coef_fn is not None else ()
+        c = math.sqrt(2 * dt)
+        for j, (b, gs) in enumerate(self._plan):
+            o, src = out[j], rows[j]
+            if b is not None:
+                v = b[1] if b[0] == "const" else vals[b[1]]
+                if isinstance(v, torch.Tensor):
+                    torch.add(src, v, alpha=dt, out=o)
+                else:
+                    torch.add(src, float(v) * dt, out=o)
+                src = o
+            for i, s in gs:
+                v = s[1] if s[0] == "const" else vals[s[1]]
+                if isinstance(v, torch.Tensor):
+                    torch.addcmul(src, v, wr[i], value=c, out=o)
+                else:
+                    torch.add(src, wr[i], alpha=c * float(v), out=o)
+                src = o
+            if src is not o:
+                o.copy_(src)
+        return out
+
+    def increment(self, x: torch.Tensor, w: torch.Tensor, dt: float, out: torch.Tensor | None = None) -> torch.Tensor:
+        """b(x) dt + sqrt(2 dt) G(x) w for standard normal w (B, m): (B, d)."""
+        vals = self._fn(*x.unbind(1), *w.unbind(1), dt, math.sqrt(2 * dt))
+        out = torch.empty_like(x) if out is None else out
+        for j, v in enumerate(vals):
+            out[:, j] = v
+        return out
+
+
+class _Conormal:
+    """G(x) for the conormal reflection: G(x (B, d)) -> (B, d, m), and columns(p (d, r)) -> (d, m, r)."""
+
+    def __init__(self, system, states):
+        self._inputs = system.inputs
+        G = system.G
+        self.d, self.m = G.shape
+        flat = [sympy.sympify(G[j, i]).evalf() for j in range(self.d) for i in range(self.m)]
+        self._fn = lambdify_torch(list(states), flat)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return self._inputs(x)
+
+    def columns(self, p: torch.Tensor) -> torch.Tensor:
+        out = torch.empty(self.d, self.m, p.shape[1], dtype=p.dtype, device=p.device)
+        for k, v in enumerate(self._fn(*p.unbind(0))):
+            out[k // self.m, k % self.m] = v  # tensors and python numbers both broadcast
+        return out
+
+
+def _grad_log_noise(problem: Problem, x: tuple[sympy.Symbol, ...]) -> sympy.Matrix:
+    """grad log p_n: zero for a uniform (or unknown) p_n, -P (x - mu) for a Gaussian."""
+    d = len(x)
+    if isinstance(problem.noise, GaussianNoise):
+        P = sympy.Matrix(np.linalg.inv(np.array(problem.noise.cov, dtype=float)).tolist())
+        return -P * (sympy.Matrix(x) - sympy.Matrix(problem.noise.mean))
+    return sympy.zeros(d, 1)
+
+
+def forward_sde(problem: Problem, system, process: str | None = None, *, correction: bool = True,
+                shaping: bool = True, conormal: bool = True) -> ForwardSDE:
+    """The forward SDE of `process` (default resolve_process). correction / shaping / conormal
+    False drop the Stratonovich correction sum_i (Dg_i) g_i / the noise-shaping drift
+    sum_i v_i g_i / the conormal reflection of the system process (tests only)."""
+    process = process or resolve_process(problem)
+    x = system.x
+    d, m = problem.d, problem.m
+    gradlog = _grad_log_noise(problem, x)
+    refl = "reflected at the domain boundary and obstacles; " if (problem.domain.bounded or problem.obstacles) else ""
+    per = "periodic coordinates wrapped; " if problem.domain.periodic else ""
+    if process == "isotropic":
+        drift = gradlog if shaping else sympy.zeros(d, 1)
+        text = (f"isotropic (Algorithm 1): dX = grad log p_n(X) dt + sqrt(2) dW, {refl}{per}"
+                f"p_n = {problem.noise.kind}; Euler-Maruyama")
+        return ForwardSDE(process, x, drift, sympy.eye(d), text)
+    if process == "system":
+        drift = sympy.zeros(d, 1)
+        if not system.is_driftless:
+            drift -= system.g0
+        if shaping:
+            for gi, div in zip(system.g, system.divergences):
+                v = div + (gi.T * gradlog)[0, 0]
+                drift += v * gi
+        if correction:
+            drift += system.correction
+        drift = sympy.Matrix([sympy.simplify(e) for e in drift])
+        text = ("system (Algorithm 2): dX = [-g0 + sum_i v_i g_i + sum_i (Dg_i) g_i] dt + sqrt(2) sum_i g_i dW_i, "
+                f"v_i = div g_i + Y_i log p_n (Ito form of the Stratonovich SDE), {refl}{per}"
+                f"p_n = {problem.noise.kind}; Euler-Maruyama")
+        return ForwardSDE(process, x, drift, system.G, text,
+                          _Conormal(system, x) if conormal else None)
+    if process == "lti":
+        A, B = np.array(problem.dynamics.A, dtype=float), np.array(problem.dynamics.B, dtype=float)
+        drift = -sympy.Matrix(A.tolist()) * sympy.Matrix(x)
+        text = ("lti (closed form): dX = -A X dt + sqrt(2) B dW, sampled exactly: "
+                "X_{t+h} = e^{-Ah} X_t + N(0, Sigma_h), Sigma_h = 2 int_0^h e^{-As} B B^T e^{-A^T s} ds")
+        return ForwardSDE(process, x, drift, sympy.Matrix(B.tolist()), text)
+    raise StageError(f"forward.process: unknown process {process!r}; expected one of {', '.join(PROCESSES)}")
+
+
+def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator: torch.Generator, *,
+             geometry: Geometry | None = None, boundary: Callable | None = None, batch: int | None = None,
+             on_step: Callable[[int, torch.Tensor], None] | None = None) -> tuple[torch.Tensor, int]:
+    """Euler-Maruyama (weak order 1: `WEAK_ORDER`) for `steps` steps from x0 (modified in
+    place), batch rows at a time.
+
+    boundary(x_prev, x_new) -> (x, hit) handles the boundary (default geometry.reflect);
+    on_step(k, x) is called after each step k = 1..steps with the current state (N, d)
+    (a view, valid during the call). Returns (x, obstacle hits).
+
+    Without a custom boundary the state is kept column-major, (d, N), one contiguous
+    row per coordinate (`ForwardSDE.step_t`, `Geometry.reflect_t`), and copied back
+    into x0 at the end. The noise of a batch of nb rows is one `normal_` of (nb, m),
+    as in the row-major path (the same seed, the same draws).
+    """
+    if boundary is not None:
+        return _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step)
+    reflect = geometry is not None and (geometry.has_boundary or geometry.periodic)
+    n, d, m = x0.shape[0], sde.d, sde.m
+    batch = min(batch or n, n) if n else 1
+    X = x0.T.contiguous()  # (d, N)
+    # one batch: the new state goes into a second full buffer and the two swap roles;
+    # several: into a (d, batch) buffer, copied back batch by batch (memory bound)
+    swap = batch >= n
+    Y = torch.empty_like(X) if swap else torch.empty(d, batch, dtype=X.dtype, device=X.device)
+    wbuf = torch.empty(m * batch, dtype=X.dtype, device=X.device)
+    hits = torch.zeros((), dtype=torch.long, device=X.device)
+    for k in range(1, steps + 1):
+        for s in range(0, n, batch):
+            Xs = X[:, s:s + batch]
+            nb = Xs.shape[1]
+            Ys = Y[:, :nb]
+            # drawn (nb, m) like the row-major path, so that a seed gives the same noise either
+            # way; its columns are read strided (cheaper than a transposing copy)
+            w = wbuf[:m * nb].view(nb, m).normal_(generator=generator)
+            sde.step_t(Xs, w.T, dt, Ys)
+            if reflect:
+                R, hit = geometry.reflect_t(Xs, Ys, conormal=sde.conormal)
+                if R is not Ys:
+                    Ys.copy_(R)
+                hits += hit.sum()
+            if not swap:
+                Xs.copy_(Ys)
+        if swap:
+            X, Y = Y, X
+        if on_step is not None:
+            on_step(k, X.T)
+    x0.copy_(X.T)
+    return x0, int(hits)
+
+
+def _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step):
+    """simulate with a custom boundary(x_prev, x_new) on row-major (B, d) states."""
+    n = x0.shape[0]
+    batch = batch or n
+    x = x0
+    w = torch.empty(min(batch, n), sde.m, dtype=x.dtype, device=x.device)
+    inc = torch.empty(min(batch, n), sde.d, dtype=x.dtype, device=x.device)
+    hits = torch.zeros((), dtype=torch.long, device=x.device)
+    for k in range(1, steps + 1):
+        for s in range(0, n, batch):
+            xs = x[s:s + batch]
+            nb = xs.shape[0]
+            ws = w[:nb].normal_(generator=generator)
+            step = sde.increment(xs, ws, dt, out=inc[:nb])
+            new, hit = boundary(xs, step.add_(xs))
+            xs.copy_(new)
+            hits += hit.sum()
+        if on_step is not None:
+            on_step(k, x)
+    return x, int(hits)
+
+
+# --------------------------------------------------------------------- the stage
+def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
+    """(steps, dt on the grid, snapshot step indices): steps = round(T/dt) * forward.substeps, K
+    indices spread over them, evenly (`forward.spacing: uniform`) or refined towards t = 0
+    (`dense_start`, `dense_start_levels`)."""
+    T, K = problem.horizon, problem.forward.snapshots
+    sub = problem.forward.substeps
+    base = max(1, int(round(T / problem.dt)))
+    steps = base * sub
+    if K > steps + 1:
+        raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt "
+                         f"* forward.substeps gives {steps}; lower forward.snapshots, or raise forward.substeps")
+    # on the dt grid, which Algorithm 1's rollout compares against, whenever K fits on it
+    unit, n = (sub, base) if K <= base + 1 else (1, steps)
+    if problem.forward.spacing == "dense_start":
+        idx = unit * _distinct(dense_start_levels(n, K))
+    else:
+        idx = unit * np.floor(np.linspace(0, n, K) + 0.5).astype(int)
+    return steps, T / steps, idx
+
+
+def dense_start_levels(n: int, K: int) -> np.ndarray:
+    """K grid levels in [0, n], 0 and n included: 0, then K - 1 at equal steps of
+    F(s) = s/n + log(s)/log(n) from s = 1 to n. Far from 0 the first term dominates (uniform
+    steps), near 0 the second (geometric, steps proportional to s), each taking about half:
+    the rollout's `dense_end` grid, mirrored, with eps one grid step.
+
+    The forward marginals change fastest near t = 0, where the reverse flow does its last and
+    largest contraction. On the obstacle unicycle the `kde` controller's energy ratio (x, y) was
+    0.034 with 50 uniform snapshots, 0.024 with 50 of these (0.020 at 4 substeps, as with 200
+    uniform ones at 4 substeps).
+    """
+    from ..rollout.stage import dense_end_grid
+
+    if n <= 1 or K <= 2:
+        return np.linspace(0, n, K)
+    return np.concatenate([[0.0], (n - dense_end_grid(n - 1.0, K - 2, float(n)))[::-1]])
+
+
+def _distinct(levels: np.ndarray) -> np.ndarray:
+    """Round to integers, then make them strictly increasing, first and last kept (needs
+    len(levels) <= round(levels[-1]) + 1, which `snapshot_steps` checks)."""
+    idx = np.floor(levels + 0.5).astype(int)
+    for k in range(1, len(idx)):
+        idx[k] = max(idx[k], idx[k - 1] + 1)
+    for k in range(len(idx) - 2, -1, -1):
+        idx[k] = min(idx[k], idx[k + 1] - 1)
+    return idx
+
+
+def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
+                dtype: torch.dtype = torch.float32) -> dict[str, Any]:
+    """Simulate the forward SDE from p_target; write particles.npy and times.npy into `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    process = resolve_process(problem)
+    geo = Geometry.from_problem(problem)
+    if process == "lti":
+        if not problem.dynamics.is_lti:
+            raise StageError("forward.process lti needs an LTI system")
+        if problem.domain.bounded or problem.obstacles:
+            raise StageError("the closed-form LTI forward law holds on R^d only, but this problem has a "
+                             "bounded domain or obstacles; use domain: {unbounded: true}, or "
+                             "forward.process: system with train.algorithm: score")
+    opts = problem.forward
+    steps, dt, idx = snapshot_steps(problem)
+    times = idx * dt
+    N, d, K = opts.particles, problem.d, len(idx)
+    # initial draws on the CPU (rejection sampling), the SDE's noise on the device
+    gen_init = torch.Generator().manual_seed(opts.seed)
+    gen = gen_init if torch.device(device).type == "cpu" else torch.Generator(device=device).manual_seed(opts.seed + 1)
+    sde = forward_sde(problem, system, process)
+
+    path = out / "particles.npy"
+    writer = NpyWriter(path, (K, N, d), np.float32)  # reserves the file's size: a full disk fails here
+    stats = _Stats(problem, geo)
+
+    def record(k: int, x: torch.Tensor) -> None:
+        arr = x.detach().to("cpu", torch.float32).numpy()
+        if not np.isfinite(arr).all():
+            bad = int((~np.isfinite(arr).all(1)).sum())
+            raise NumericalError(
+                f"forward: {bad} of {N} particles are not finite at t = {times[k]:.4g}: the forward SDE "
+                f"diverged; try a smaller dt or more forward.substeps (now {opts.substeps})")
+        writer.write(k, arr)
+        stats.add(k, arr)
+
+    tic = time.perf_counter()
+    x = target_distribution(problem, geo).sample(N, gen_init, device="cpu", dtype=torch.float64)
+    x = x.to(device=device, dtype=dtype)
+    record(0, x)
+    hits = 0
+    law = None
+    with progress(f"forward ({process})", total=steps if process != "lti" else K - 1) as bar:
+        if process == "lti":
+            law = _lti_law(problem)
+            A, B = np.array(problem.dynamics.A, dtype=float), np.array(problem.dynamics.B, dtype=float)
+            for k in range(1, K):
+                Phi, S = transition(A, B, float(times[k] - times[k - 1]))
+                Phi_t = torch.as_tensor(Phi.T, dtype=dtype, device=device)
+                L_t = torch.as_tensor(psd_sqrt(S).T, dtype=dtype, device=device)
+                for s in range(0, N, opts.batch):
+                    xs = x[s:s + opts.batch]
+                    z = torch.randn(xs.shape, generator=gen, dtype=dtype, device=device)
+                    xs.copy_(xs @ Phi_t + z @ L_t)
+                record(k, x)
+                bar.advance(1)
+        else:
+            where = {int(s): k for k, s in enumerate(idx)}
+
+            def on_step(j: int, xx: torch.Tensor) -> None:
+                if j in where:
+                    record(where[j], xx)
+                bar.advance(1)
+
+            x, hits = simulate(sde, x, steps, dt, gen, geometry=geo, batch=opts.batch, on_step=on_step)
+    elapsed = time.perf_counter() - tic
+    writer.close()
+    save_npy(out / "times.npy", times.astype(np.float64))
+    meta: dict[str, Any] = {
+        "process": process,
+        "sde": sde.description,
+        "drift": [str(e) for e in sde.drift],
+        "diffusion": [[str(sde.diffusion[i, j]) for j in range(sde.diffusion.shape[1])]
+                      for i in range(sde.diffusion.shape[0])],
+        "times": times.tolist(),
+        "snapshot_steps": idx.tolist(),
+        "steps": steps, "dt": dt, "particles": N, "dim": d, "states": list(problem.states),
+        "seed": opts.seed, "dtype": str(dtype).replace("torch.", ""), "device": str(device),
+        "obstacle_hits": hits,
+        "stats": stats.finish(path),
+        "elapsed_s": elapsed,
+        "particle_steps_per_s": N * (steps if process != "lti" else K - 1) / max(elapsed, 1e-9),
+        "lti": law.to_json() if law is not None else None,
+    }
+    return meta
+
+
+def _lti_law(problem: Problem) -> LTIForwardLaw | None:
+    """The closed-form law when p_target is a Gaussian mixture (or a small sample set, as Diracs)."""
+    A, B, t, d = problem.dynamics.A, problem.dynamics.B, problem.target, problem.d
+    if isinstance(t, GaussianTarget):
+        return LTIForwardLaw(A, B, [1.0], [t.mean], [t.cov])
+    if isinstance(t, MixtureTarget):
+        return LTIForwardLaw(A, B, t.weights, t.means, t.covs)
+    if isinstance(t, SamplesTarget) and len(t.samples) <= MAX_DIRAC_COMPONENTS:
+        n = len(t.samples)
+        return LTIForwardLaw(A, B, np.full(n, 1.0 / n), t.samples, np.zeros((n, d, d)))
+    return None
+
+
+class _Stats:
+    """Per-snapshot mean, covariance and explored fraction (float64)."""
+
+    def __init__(self, problem: Problem, geo: Geometry):
+        names = problem.plot_coords()
+        self.dims = [problem.state_index(s) for s in names]
+        self.names = list(names)
+        self.problem, self.geo = problem, geo
+        self.mean: dict[int, list] = {}
+        self.cov: dict[int, list] = {}
+        self.explored: dict[int, float] = {}
+        self.box = None
+        if problem.domain.bounded:
+            self.box = (np.array(problem.domain.lower)[self.dims], np.array(problem.domain.upper)[self.dims])
+            self.free = self._free_cells()
+
+    def _free_cells(self) -> np.ndarray:
+        """Cells whose centre is outside every obstacle that lives in the plot coordinates."""
+        lo, hi = self.box
+        c = [lo[i] + (np.arange(EXPLORED_CELLS) + 0.5) * (hi[i] - lo[i]) / EXPLORED_CELLS for i in range(len(lo))]
+        grid = np.stack(np.meshgrid(*c, indexing="ij"), -1).reshape(-1, len(lo))
+        free = np.ones(len(grid), dtype=bool)
+        obs = [ob for ob in self.problem.obstacles if set(ob.dims) <= set(self.dims)]
+        if obs:
+            full = np.zeros((len(grid), self.problem.d))
+            full[:, self.dims] = grid
+            sub = Geometry(self.problem.d, None, None, (), obs)
+            free = ~sub.in_obstacle(torch.as_tensor(full)).numpy()
+        return free.reshape((EXPLORED_CELLS,) * len(lo))
+
+    def _explored(self, pts: np.ndarray, box, free) -> float:
+        lo, hi = box
+        ij = np.floor((pts - lo) / (hi - lo) * EXPLORED_CELLS).astype(np.int64)
+        ok = np.all((ij >= 0) & (ij < EXPLORED_CELLS), 1)
+        flat = np.ravel_multi_index(tuple(ij[ok].T), free.shape)
+        counts = np.bincount(flat, minlength=free.size).reshape(free.shape)
+        need = max(1.0, EXPLORED_THRESHOLD * len(pts) / max(int(free.sum()), 1))
+        return float(((counts >= need) & free).sum() / max(int(free.sum()), 1))
+
+    def add(self, k: int, arr: np.ndarray) -> None:
+        x = arr.astype(np.float64)
+        mu = x.mean(0)
+        xc = x - mu
+        self.mean[k] = mu.tolist()
+        self.cov[k] = (xc.T @ xc / max(len(x) - 1, 1)).tolist()
+        if self.box is not None and self.dims:
+            self.explored[k] = self._explored(x[:, self.dims], self.box, self.free)
+
+    def finish(self, path: Path) -> dict[str, Any]:
+        K = len(self.mean)
+        grid = "domain box" if self.box is not None else "union of the 0.5-99.5% ranges at t = 0 and t = T"
+        if self.box is None and self.dims:
+            mm = np.load(path, mmap_mode="r")
+            q = [np.quantile(np.asarray(mm[k][:, self.dims], dtype=np.float64), [0.005, 0.995], axis=0)
+                 for k in (0, K - 1)]
+            lo, hi = np.minimum(q[0][0], q[1][0]), np.maximum(q[0][1], q[1][1])
+            hi = np.where(hi > lo, hi, lo + 1.0)
+            free = np.ones((EXPLORED_CELLS,) * len(self.dims), dtype=bool)
+            for k in range(K):
+                self.explored[k] = self._explored(np.asarray(mm[k][:, self.dims], dtype=np.float64), (lo, hi), free)
+            self.box = (lo, hi)
+            del mm
+        return {
+            "mean": [self.mean[k] for k in range(K)],
+            "cov": [self.cov[k] for k in range(K)],
+            "explored": [self.explored.get(k) for k in range(K)],
+            "explored_definition": (f"fraction of the free cells of a {EXPLORED_CELLS}-per-axis grid over "
+                                    f"({', '.join(self.names)}) on the {grid} holding at least "
+                                    f"{EXPLORED_THRESHOLD:.0%} of the count a uniform spread would put there "
+                                    "(and at least one particle)"),
+            "explored_box": [np.asarray(self.box[0]).tolist(), np.asarray(self.box[1]).tolist()] if self.dims else None,
+        }
+
+
+# -------------------------------------------------------------------- the artifact
+@dataclass(frozen=True, eq=False)
+class ForwardData:
+    times: np.ndarray  # (K,)
+    particles: np.ndarray  # (K, N, d) float32, memory-mapped
+    process: str
+    meta: dict[str, Any]
+
+    @property
+    def horizon(self) -> float:
+        return float(self.times[-1])
+
+    def lti_law(self) -> LTIForwardLaw:
+        """The closed-form p^f_t of an LTI forward stage."""
+        if self.process != "lti" or not self.meta.get("lti"):
+            raise StageError("this forward artifact has no closed-form law: it needs an LTI system with "
+                             f"process lti and a Gaussian-mixture target (process: {self.process})")
+        return LTIForwardLaw.from_json(self.meta["lti"])
+
+    def snapshot(self, k: int, *, device="cpu", dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.array(self.particles[k]), dtype=dtype, device=device)
+
+
+def load_forward(dir: Path, meta: dict[str, Any]) -> ForwardData:
+    dir = Path(dir)
+    try:
+        times = np.load(dir / "times.npy", allow_pickle=False)
+        particles = np.load(dir / "particles.npy", mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise StageError(f"forward artifact {dir} is unreadable ({e}); run `forward` again") from e
+    K = len(meta.get("times", times))
+    if particles.ndim != 3 or particles.shape[0] != K or times.shape != (K,) or particles.dtype != np.float32:
+        raise StageError(f"forward artifact {dir}: particles {particles.shape} {particles.dtype} and times "
+                         f"{times.shape} do not match the manifest ({K} snapshots); run `forward` again")
+    return ForwardData(times, particles, meta.get("process", "?"), meta)

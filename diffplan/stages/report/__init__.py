@@ -1,0 +1,1 @@
+"""Stage `report`: the HTML or Markdown report (figures, metrics, settings)."""

@@ -1,0 +1,53 @@
+"""What every training algorithm shares: artifact names, the algorithm's resolution, seeded
+random streams, the network configuration, and small problem-derived helpers."""
+from __future__ import annotations
+
+import torch
+
+from ...numerics.nets import NetConfig
+
+WEIGHTS = "weights.pt"
+CHECKPOINT = "checkpoint.pt"
+TRAIN_STATE = "train_state.json"
+TARGETS = "targets.npy"
+FORMAT = 1
+
+
+def resolve_algorithm(problem) -> str:
+    """The train.algorithm option, with auto -> gramian for LTI problems on R^d, else score."""
+    algo = problem.train.algorithm
+    if algo == "auto":
+        return "gramian" if problem.closed_form else "score"
+    return algo
+
+
+def _geometry(problem):
+    from ...geometry.free_set import Geometry
+
+    return Geometry.from_problem(problem)
+
+
+def _noise(problem, geometry):
+    if problem.noise.kind == "forward":
+        return None
+    from ...numerics.distributions import noise_distribution
+
+    return noise_distribution(problem, geometry)
+
+
+def _subtracts_noise_score(problem) -> bool:
+    """Algorithm 2's -grad_c log p_n term: the forward drift carries v_i = div g_i + Y_i log p_n
+    whenever p_n is known (with or without g0), so the reverse subtracts Y_i log p_n back.
+    With `noise: forward` there is no p_n and pi_i = Y_i log p^f_{T-t} alone
+    (docs/theory.md#why-the-reverse-feedback-works)."""
+    return problem.noise.kind != "forward"
+
+
+def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:
+    """An independent, reproducible stream per (seed, purpose, epoch): resuming needs no RNG state."""
+    return torch.Generator().manual_seed((int(seed) * 1_000_003 + stream * 7919 + epoch) % (2**63))
+
+
+def _net_config(problem, opts, out: int, time_scale: float, particles) -> NetConfig:
+    return NetConfig.for_problem(problem, out=out, hidden=opts.hidden, activation=opts.activation,
+                                 time_features=opts.time_features, time_scale=time_scale, particles=particles)

@@ -1,0 +1,62 @@
+"""`kde`: Algorithm 2's controller with the KDE score of the forward snapshots evaluated on
+the fly (no network). The estimator itself is `diffplan.numerics.kde`."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ...numerics.kde import GaussianKDE
+from .common import _subtracts_noise_score
+from .controller import Controller
+
+
+class KDEController(Controller):
+    """Algorithm 2 without a network: the KDE nonholonomic score of the stored forward snapshots,
+    linearly interpolated in time between the two snapshots around T - t."""
+
+    algorithm = "kde"
+
+    def __init__(self, system, times, particles, horizon: float, *, bandwidth, periodic, memory_mb,
+                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0):
+        self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
+        self.times = np.asarray(times, dtype=np.float64)
+        self.particles = particles
+        self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
+        self.device = device
+        self._kdes: dict[int, GaussianKDE] = {}
+
+    def _kde(self, k: int) -> GaussianKDE:
+        if k not in self._kdes:
+            pts = torch.as_tensor(np.array(self.particles[k]), dtype=torch.float32, device=self.device)
+            self._kdes[k] = GaussianKDE(pts, **self.kw)
+        return self._kdes[k]
+
+    def _at(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        kde = self._kde(k)
+        s = kde.score(x.to(device=self.device, dtype=torch.float32)).to(torch.float64)
+        if isinstance(self.kw["bandwidth"], str):  # the deconvolution of score_targets
+            s = s * (1.0 + kde.h ** 2)
+        G = self.system.inputs(x.to(device=self.device, dtype=torch.float64))
+        return torch.einsum("bdm,bd->bm", G, s)
+
+    def in_time(self, t: float, at):
+        """at(k) of the two snapshots around tau = T - t, linear in tau between them (clamped
+        to the recorded times; one evaluation when tau is on a snapshot)."""
+        tau = min(max(self.horizon - t, self.times[0]), self.times[-1])
+        i = int(np.clip(np.searchsorted(self.times, tau, side="right"), 1, len(self.times) - 1))
+        t0, t1 = self.times[i - 1], self.times[i]
+        w = (tau - t0) / (t1 - t0) if t1 > t0 else 0.0
+        return at(i - 1) if w < 1e-9 else at(i) if w > 1 - 1e-9 else (1 - w) * at(i - 1) + w * at(i)
+
+    def evaluate(self, t, x):
+        u = self.in_time(t, lambda k: self._at(k, x)).to(device=x.device, dtype=x.dtype)
+        return u - self.noise_score(x) if self.noise_score is not None else u
+
+
+def train_kde(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
+    return {"time_map": {"horizon": float(problem.horizon),
+                         "controller": "pi(t, x) = G^T grad log phat_{T-t}(x) - grad_c log p_n(x), "
+                                       "KDE of the forward snapshots, linear in time between them"},
+            "noise_score": _subtracts_noise_score(problem), "history": []}

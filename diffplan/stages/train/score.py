@@ -1,0 +1,218 @@
+"""Algorithm 2 (`score`): KDE nonholonomic-score targets at every forward snapshot and a
+network s_theta(t, x) fitted to them; pi(t, x) = s_theta(T - t, x) - grad_c log p_n(x)."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ...pipeline.fileio import save_npy, save_torch
+from ...numerics.kde import GaussianKDE
+from ...numerics.nets import MLP
+from ...progress import progress
+from ...pipeline.threads import one_cpu_thread
+from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
+from .controller import Controller
+from .loop import fit
+
+
+class _NoiseScore:
+    """grad_c log p_n(x) = G(x)^T grad log p_n(x): (B, m)."""
+
+    def __init__(self, system, noise):
+        self.system, self.noise = system, noise
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        s = torch.as_tensor(self.noise.score(x.double()), dtype=torch.float64, device=x.device)
+        G = self.system.inputs(x.double())
+        return torch.einsum("bdm,bd->bm", G, s).to(x.dtype)
+
+
+class _ScaleTable:
+    """Per-output target scale sigma(tau), log-linearly interpolated between snapshot times."""
+
+    def __init__(self, times, scale, device="cpu"):
+        self.times = torch.as_tensor(np.asarray(times, dtype=np.float64), device=device)
+        self.log_scale = torch.log(torch.as_tensor(np.asarray(scale, dtype=np.float64), device=device))
+
+    def __call__(self, tau: torch.Tensor) -> torch.Tensor:
+        tau = tau.to(self.times.dtype).clamp(self.times[0], self.times[-1])
+        i = torch.searchsorted(self.times, tau.contiguous(), right=True).clamp(1, len(self.times) - 1)
+        t0, t1 = self.times[i - 1], self.times[i]
+        w = ((tau - t0) / (t1 - t0).clamp_min(1e-300)).unsqueeze(-1)
+        return torch.exp((1 - w) * self.log_scale[i - 1] + w * self.log_scale[i])
+
+
+class ScoreNetController(Controller):
+    """Algorithm 2: pi(t, x) = sigma(T - t) s_theta(T - t, x) - grad_c log p_n(x)."""
+
+    algorithm = "score"
+
+    def __init__(self, net: MLP, scales: _ScaleTable, horizon: float, noise_score=None):
+        self.net, self.scales, self.horizon, self.noise_score = net.eval(), scales, float(horizon), noise_score
+
+    def nonholonomic_score(self, tau: float, x: torch.Tensor) -> torch.Tensor:
+        """The fitted Y log p^f_tau(x) at forward time tau: (B, m)."""
+        p = next(self.net.parameters())
+        tt = torch.full((x.shape[0],), float(tau), dtype=torch.float64, device=p.device)
+        out = self.net(tt.to(p.dtype), x.to(device=p.device, dtype=p.dtype)).double()
+        return (out * self.scales(tt)).to(device=x.device, dtype=x.dtype)
+
+    def evaluate(self, t, x):
+        u = self.nonholonomic_score(self.horizon - t, x)
+        return u - self.noise_score(x) if self.noise_score is not None else u
+
+
+def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
+                  label="train: KDE targets", deconvolve: bool = False, queries=None,
+                  bandwidth_scale: float = 1.0, fit: int = 0) -> np.ndarray:
+    """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
+    with queries (K, M, d), also at those points (no point left out), after the particles':
+    (K, N + M, m). fit > 0: the targets only at the first `fit` particles of each snapshot (still
+    leave-one-out), the KDE of all of them, (K, fit + M, m): a KDE of many particles costs its
+    size times the points where it is evaluated, not its size squared.
+
+    deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
+    Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
+    score is the true one divided by 1 + h^2. Left in, that shrinkage under-contracts the reverse
+    flow at every step (unicycle, 5000 particles, h = 0.30: terminal energy ratio 0.020 -> 0.012);
+    where the density is flat the score, and the change, vanish. (Mirror images across the walls
+    and obstacles were tried too: they impose d p / d n = 0, not the conormal zero-flux condition
+    of the forward SDE, and made the obstacle unicycle worse.)
+    """
+    K, N_all, d = particles.shape
+    N = min(fit, N_all) if fit else N_all  # targets at the first N particles, KDE of all of them
+    M = 0 if queries is None else queries.shape[1]
+    out = np.empty((K, N + M, system.m), dtype=np.float32)
+    with progress(label, total=K) as bar:
+        for k in range(K):
+            pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
+            kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
+                              scale=bandwidth_scale)
+            at = pts[:N]
+            s = kde.score(at, leave_one_out=True).double()
+            if M:
+                q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
+                at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
+            if deconvolve and isinstance(bandwidth, str):
+                s = s * (1.0 + kde.h ** 2)
+            G = system.inputs(at.double())
+            out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
+            bar.advance(1)
+    return out
+
+
+def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarray:
+    """(K, M, d) float32: M points per snapshot where the KDE score is a target too, drawn from
+    the noise distribution p_n (uniform on the free set, or the Gaussian on R^d); with
+    `noise: forward` (no p_n), resampled from all snapshots' particles. Seeded by train.seed."""
+    K, N, d = particles.shape
+    gen = _generator(seed, 3)
+    noise = _noise(problem, _geometry(problem))
+    if noise is not None:
+        q = noise.sample(K * M, gen, dtype=torch.float64).numpy()
+    else:
+        idx = torch.randint(K * N, (K * M,), generator=gen).numpy()
+        q = particles.reshape(K * N, d)[idx]
+    return q.reshape(K, M, d).astype(np.float32)
+
+
+def train_score(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
+    opts = problem.train
+    times = np.asarray(forward.times, dtype=np.float64)
+    K, N, d = np.shape(forward.particles)
+    n_fit = min(opts.fit_particles or N, N)  # the training inputs; the KDE uses all N
+    # a private copy of those (the forward artifact is memory-mapped)
+    parts = np.array(forward.particles[:, :n_fit])
+    m = system.m
+    M = int(opts.extra_queries)
+    periodic = problem.periods
+    cached = Path(resume) / TARGETS if resume is not None else None
+    t0 = time.perf_counter()
+    if cached is not None and cached.exists():
+        targets = np.load(cached, allow_pickle=False)
+        if targets.shape != (K, n_fit + M, m):
+            targets = None
+    else:
+        targets = None
+    queries = extra_queries(problem, parts, M, opts.seed) if M else None
+    if targets is None:
+        with one_cpu_thread(device):
+            targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit,
+                                    bandwidth=opts.bandwidth, periodic=periodic,
+                                    memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
+                                    queries=queries, bandwidth_scale=opts.bandwidth_scale)
+    save_npy(out / TARGETS, targets)
+    N = n_fit
+    if M:
+        parts = np.concatenate([parts, queries], axis=1)  # the training inputs: particles, then extra
+        N = N + M
+    targets_s = time.perf_counter() - t0
+
+    # per-snapshot, per-output RMS: every time gets equal weight in the loss, so the small
+    # forward times, where the score is large and changes fast, are not drowned out (or vice versa)
+    scale = np.sqrt(np.mean(targets.astype(np.float64) ** 2, axis=1))  # (K, m)
+    floor = 1e-3 * max(float(scale.max()), 1e-12)
+    scale = np.maximum(scale, floor)
+
+    gen = _generator(opts.seed, 1)
+    n_all = K * N
+    perm = torch.randperm(n_all, generator=gen)
+    n_val = int(round(opts.val_fraction * n_all))
+    val_idx, train_idx = perm[:n_val], perm[n_val:]
+    X = torch.as_tensor(parts.reshape(n_all, d), dtype=torch.float32, device=device)
+    Tm = torch.as_tensor(np.repeat(times, N), dtype=torch.float32, device=device)
+    Y = torch.as_tensor((targets / scale[:, None, :]).reshape(n_all, m), dtype=torch.float32, device=device)
+    train_idx = train_idx.to(device)
+    val_idx = val_idx[:50_000].to(device)  # the reported held-out loss needs no more
+
+    cfg = _net_config(problem, opts, m, float(times[-1]) if times[-1] > 0 else 1.0, parts)
+    net = MLP(cfg, seed=opts.seed).to(device)
+    bs = min(opts.batch_size, len(train_idx))
+
+    def step(epoch: int) -> float:
+        g = _generator(opts.seed, 2, epoch)
+        b = train_idx[torch.randint(len(train_idx), (bs,), generator=g).to(device)]
+        loss = (net(Tm[b], X[b]) - Y[b]).square().sum(-1).mean()
+        loss.backward()
+        return float(loss.detach())
+
+    def validate() -> float:
+        idx = val_idx if len(val_idx) else train_idx[:50_000]
+        return float((net(Tm[idx], X[idx]) - Y[idx]).square().sum(-1).mean())
+
+    eval_every = max(1, opts.epochs // 100)
+    t1 = time.perf_counter()
+    with one_cpu_thread(device):
+        state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
+                                    label="train: score network", resume=resume)
+    fit_s = time.perf_counter() - t1
+    net.load_state_dict(best)
+    save_torch(best, out / WEIGHTS)
+
+    # held-out relative error in the targets' own units: |s_theta - s| / |s| over the held-out set
+    idx = val_idx if len(val_idx) else train_idx[:50_000]
+    with torch.no_grad():
+        sc = torch.as_tensor(scale, dtype=torch.float32, device=device)
+        k_of = (idx // N)
+        pred = net(Tm[idx], X[idx]) * sc[k_of]
+        true = Y[idx] * sc[k_of]
+        rel = float((pred - true).norm() / true.norm().clamp_min(1e-30))
+        rel_norm = float((net(Tm[idx], X[idx]) - Y[idx]).norm() / Y[idx].norm().clamp_min(1e-30))
+    return {
+        "net": cfg.to_json(),
+        "weights": WEIGHTS,
+        "targets": TARGETS,
+        "time_map": {"network_time": "forward", "horizon": float(problem.horizon),
+                     "controller": "pi(t, x) = sigma(T - t) * net(T - t, x) - grad_c log p_n(x)"},
+        "target_scale": {"times": times.tolist(), "scale": scale.tolist()},
+        "noise_score": _subtracts_noise_score(problem),
+        "history": state.history, "best_epoch": state.best_epoch, "epochs_run": state.epoch,
+        "validation": {"relative_error": rel, "relative_error_normalised": rel_norm,
+                       "points": int(len(idx)), "val_loss": state.best},
+        "timing": {"targets_s": targets_s, "fit_s": fit_s},
+        "data": {"snapshots": K, "particles": N - M, "extra_queries": M, "samples": n_all},
+        "_complete": complete,
+    }

@@ -1,0 +1,133 @@
+"""The stage entry points: the algorithm registry, `run_train` (writes an artifact) and
+`load_controller` (reads one back as a feedback law)."""
+from __future__ import annotations
+
+import json
+import pickle
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ...pipeline.fileio import write_text
+from ...errors import StageError
+from ...jsonutil import jsonable
+from ...numerics.nets import MLP, NetConfig
+from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise, resolve_algorithm
+from .controller import Controller, ObstacleGuard
+from .gramian import GramianController, train_gramian
+from .handover import HandoverController
+from .kde_control import KDEController, train_kde
+from .kl import INIT_DIR, PolicyNetController, train_kl
+from .score import ScoreNetController, _NoiseScore, _ScaleTable, train_score
+
+
+ALGORITHMS: dict[str, Callable[..., dict]] = {
+    "score": train_score, "kl": train_kl, "gramian": train_gramian, "kde": train_kde,
+}
+
+
+def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resume: Path | None = None) -> dict:
+    """Stage `train`: writes the artifact into `out`, returns its JSON-able meta."""
+    algo = resolve_algorithm(problem)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    times = np.asarray(forward.times)
+    parts = np.asarray(forward.particles)
+    if parts.ndim != 3 or parts.shape[0] != len(times) or parts.shape[2] != problem.d:
+        raise StageError(f"forward particles must be of shape (snapshots, particles, {problem.d}) with "
+                         f"{len(times)} snapshots, got {parts.shape}")
+    prev_wall = 0.0
+    if resume is not None:
+        try:
+            prev_wall = float(json.loads((Path(resume) / TRAIN_STATE).read_text()).get("wall_s", 0.0))
+        except (OSError, ValueError):
+            prev_wall = 0.0
+        if not ((Path(resume) / CHECKPOINT).exists() or (Path(resume) / INIT_DIR / CHECKPOINT).exists()):
+            resume = None
+    t0 = time.perf_counter()
+    meta = ALGORITHMS[algo](problem, system, forward, out, device, resume)
+    wall = time.perf_counter() - t0 + prev_wall
+    complete = bool(meta.pop("_complete", True))
+    if (out / TRAIN_STATE).exists():  # the wall time carries over to a resumed run
+        st = json.loads((out / TRAIN_STATE).read_text())
+        st["wall_s"] = wall
+        write_text(out / TRAIN_STATE, json.dumps(st))
+    meta.update({"format": FORMAT, "algorithm": algo, "settings": jsonable(asdict(problem.train)),
+                 "wall_s": wall, "complete": complete, "device": str(device)})
+    return jsonable(meta)
+
+
+def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
+    """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True); with
+    obstacles, the learned laws (score, kde, kl) come with an `ObstacleGuard` at rate 1 / (2 dt),
+    dt the rollout step; with `rollout.handover` > 0 a score or kl law is wrapped in a
+    `HandoverController` (the KDE field where the forward density is low) first."""
+    ctrl = _load_controller(dir, meta, problem, system, forward, device=device)
+    if problem.rollout.handover > 0 and ctrl.algorithm in ("score", "kl"):
+        ctrl = _handover(ctrl, problem, system, forward, device)
+    if problem.obstacles and ctrl.algorithm in ("score", "kde", "kl"):
+        steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
+        ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
+    return ctrl
+
+
+def _handover(ctrl: Controller, problem, system, forward, device: str) -> HandoverController:
+    """`rollout.handover`: ctrl blended into the KDE field where the forward density is low."""
+    if problem.noise.kind == "forward":
+        raise StageError("rollout.handover compares the forward density with the noise density p_n, and "
+                         "`noise: forward` has none: use noise: uniform or gaussian, or handover: 0")
+    geometry = _geometry(problem)
+    noise = _noise(problem, geometry)
+    ro = problem.rollout
+    kde = _kde_controller(problem, system, forward, device,
+                          _NoiseScore(system, noise) if problem.noise.kind != "uniform" else None,
+                          ro.handover_bandwidth_scale or problem.train.bandwidth_scale)
+    return HandoverController(ctrl, kde, noise, ro.handover)
+
+
+def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float) -> KDEController:
+    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale."""
+    opts = problem.train
+    return KDEController(system, forward.times, forward.particles, problem.horizon,
+                         bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
+                         noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale)
+
+
+def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
+    algo = meta.get("algorithm")
+    dir = Path(dir)
+    # grad log p_n vanishes inside the domain for a uniform p_n: nothing to subtract
+    subtract = bool(meta.get("noise_score")) and problem.noise.kind != "uniform"
+    score_form = algo == "score" or (algo == "kl" and "target_scale" in meta)  # kl: train.init = score
+    geometry = _geometry(problem) if (score_form or algo == "kde") and subtract else None
+    if algo in ("score", "kl"):
+        cfg = NetConfig.from_json(meta["net"])
+        net = MLP(cfg).to(device)
+        try:
+            state = torch.load(dir / meta.get("weights", WEIGHTS), weights_only=True, map_location=device)
+            net.load_state_dict(state)
+        except (OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
+            # weights_only refuses anything but tensors and plain containers
+            raise StageError(f"train artifact {dir}: cannot load the network weights ({err}); "
+                             f"rerun `diffplan train`") from err
+        net.eval()
+        if not score_form:
+            return PolicyNetController(net)
+        ts = meta["target_scale"]
+        noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
+        ctrl = ScoreNetController(net, _ScaleTable(ts["times"], ts["scale"], device), problem.horizon, noise)
+        ctrl.algorithm = algo
+        return ctrl
+    if algo == "gramian":
+        law = forward.lti_law() if hasattr(forward, "lti_law") else None
+        if law is None:
+            raise StageError("the gramian controller needs the forward stage's closed-form LTI law")
+        return GramianController(law, system.B, problem.horizon)
+    if algo == "kde":
+        noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
+        return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale)
+    raise StageError(f"train artifact {dir}: unknown algorithm {algo!r}: expected one of {sorted(ALGORITHMS)}")
