@@ -21,7 +21,8 @@ from diffplan.stages.check.boundary import HOLDS, MEASURE_ZERO, POSITIVE
 from diffplan.stages.check.lie import lyndon_words, standard_factorization
 from diffplan.stages.check.lti import gramian, is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.problem.model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
+from diffplan.geometry.shapes import Ball, Box
+from diffplan.problem.model import (Domain, Dynamics, ForwardNoise, GaussianNoise,
                               GaussianTarget, MixtureTarget, Problem, UniformNoise)
 from diffplan.numerics.system import compile_system
 
@@ -71,7 +72,7 @@ def with_drift_lti(A, B, **kw):
 def unicycle():
     return make("x y theta", [("cos(theta)", "sin(theta)", "0"), ("0", "0", "1")],
                 lower=(-3, -3, -math.pi), upper=(3, 3, math.pi), periodic=(2,),
-                obstacles=[BallObstacle((0, 1), (1.0, 0.5), 0.5)])
+                obstacles=[Ball((0, 1), (1.0, 0.5), 0.5)])
 
 
 @pytest.fixture(scope="module")
@@ -201,7 +202,7 @@ def test_face_with_no_crossing_field_fails_on_positive_measure(flat):
 def test_box_obstacle_faces():
     r = make("x y theta", [("cos(theta)", "sin(theta)", "0"), ("0", "0", "1")],
              lower=(-3, -3, -math.pi), upper=(3, 3, math.pi), periodic=(2,),
-             obstacles=[BoxObstacle((0, 1), (-1.0, -1.0), (1.0, 2.0))])
+             obstacles=[Box((0, 1), (-1.0, -1.0), (1.0, 2.0))])
     s = surface(r, "obstacle 1 (box in x, y): y = 2")
     assert s["status"] == MEASURE_ZERO and s["failing_set"] == "y = 2, sin(theta) = 0"
     assert all(-1 <= p[0] <= 1 for p in s["points"])
@@ -468,7 +469,7 @@ def test_boundary_numerical_route_keeps_the_statuses(monkeypatch, unicycle, flat
     monkeypatch.setattr(check_lie, "SYMBOLIC_SECONDS", 0.0)
     u = make("x y theta", [("cos(theta)", "sin(theta)", "0"), ("0", "0", "1")],
              lower=(-3, -3, -math.pi), upper=(3, 3, math.pi), periodic=(2,),
-             obstacles=[BallObstacle((0, 1), (1.0, 0.5), 0.5)])
+             obstacles=[Ball((0, 1), (1.0, 0.5), 0.5)])
     f = make("x1 x2 x3", [("1", "0", "0"), ("0", "1", "0")], lower=(-1,) * 3, upper=(1,) * 3)
     for num, ref in ((u, unicycle), (f, flat)):
         assert [s["status"] for s in num["boundary"]["surfaces"]] == [s["status"] for s in ref["boundary"]["surfaces"]]

@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings, strategies as st
 
 from diffplan.geometry.free_set import Geometry
-from diffplan.problem.model import BallObstacle, BoxObstacle
+from diffplan.geometry.shapes import Ball, Box
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 
@@ -32,10 +32,10 @@ def geometries(draw):
     for _ in range(draw(st.integers(0, 3))):
         if draw(st.booleans()):
             c = (draw(st.floats(-1.5, 1.5)), draw(st.floats(-1.5, 1.5)))
-            obstacles.append(BallObstacle((0, 1), c, draw(st.floats(0.1, 0.8))))
+            obstacles.append(Ball((0, 1), c, draw(st.floats(0.1, 0.8))))
         else:
             lo = (draw(st.floats(-1.5, 1.0)), draw(st.floats(-1.5, 1.0)))
-            obstacles.append(BoxObstacle((0, 1), lo, (lo[0] + draw(st.floats(0.1, 1.0)),
+            obstacles.append(Box((0, 1), lo, (lo[0] + draw(st.floats(0.1, 1.0)),
                                                       lo[1] + draw(st.floats(0.1, 1.0)))))
     return Geometry(d, lower, upper, periodic, obstacles)
 
@@ -80,7 +80,7 @@ def test_clamping_is_not_reflecting():
 
 
 def test_ball_mirror_across_the_tangent_plane():
-    geo = Geometry(2, None, None, (), [BallObstacle((0, 1), (0.0, 0.0), 1.0)])
+    geo = Geometry(2, None, None, (), [Ball((0, 1), (0.0, 0.0), 1.0)])
     a = torch.tensor([[2.0, 0.5], [2.0, 0.0], [3.0, 3.0]], dtype=torch.float64)
     b = torch.tensor([[0.0, 0.5], [0.5, 0.0], [3.5, 3.0]], dtype=torch.float64)
     x, hit = geo.reflect(a, b)
@@ -95,13 +95,13 @@ def test_ball_mirror_across_the_tangent_plane():
 
 def test_a_step_through_a_disc_is_caught():
     """Both ends outside, the segment through the disc: mirrored, not tunnelled."""
-    geo = Geometry(2, [-5, -5], [5, 5], (), [BallObstacle((0, 1), (0.0, 0.0), 0.5)])
+    geo = Geometry(2, [-5, -5], [5, 5], (), [Ball((0, 1), (0.0, 0.0), 0.5)])
     x, hit = geo.reflect(torch.tensor([[-1.0, 0.1]]), torch.tensor([[1.0, 0.1]]))
     assert bool(hit.all()) and x[0, 0] < -0.4
 
 
 def test_box_obstacle_face_mirror():
-    geo = Geometry(2, [-3, -3], [3, 3], (), [BoxObstacle((0, 1), (0.0, -1.0), (1.0, 1.0))])
+    geo = Geometry(2, [-3, -3], [3, 3], (), [Box((0, 1), (0.0, -1.0), (1.0, 1.0))])
     x, hit = geo.reflect(torch.tensor([[-0.5, 0.2]]), torch.tensor([[0.3, 0.4]]))
     assert torch.allclose(x, torch.tensor([[-0.3, 0.4]])) and bool(hit.all())
 
@@ -117,13 +117,13 @@ def test_periodic_wrap():
 
 
 def test_periodic_obstacle_uses_the_nearest_image():
-    geo = Geometry(2, [-1, -1], [1, 1], (1,), [BallObstacle((0, 1), (0.0, 0.95), 0.2)])
+    geo = Geometry(2, [-1, -1], [1, 1], (1,), [Ball((0, 1), (0.0, 0.95), 0.2)])
     assert bool(geo.in_obstacle(torch.tensor([[0.0, -0.95]])).all())  # 0.1 away across the seam
 
 
 def test_surfaces_and_normals():
     geo = Geometry(3, [-3, -3, -math.pi], [3, 3, math.pi], (2,),
-                   [BallObstacle((0, 1), (0.0, 1.8), 0.6), BoxObstacle((0, 1), (1.0, -2.0), (2.0, -1.0))])
+                   [Ball((0, 1), (0.0, 1.8), 0.6), Box((0, 1), (1.0, -2.0), (2.0, -1.0))])
     surf = geo.surfaces()
     kinds = [s.kind for s in surf]
     assert kinds.count("face") == 4 and kinds.count("ball") == 1 and kinds.count("box_face") == 4
@@ -139,7 +139,7 @@ def test_surfaces_and_normals():
 
 def test_reflection_is_differentiable_with_obstacles():
     """train's put_back backpropagates through reflect when there are obstacles."""
-    geo = Geometry(3, [-3, -3, -math.pi], [3, 3, math.pi], (2,), [BallObstacle((0, 1), (0.0, 1.8), 0.6)])
+    geo = Geometry(3, [-3, -3, -math.pi], [3, 3, math.pi], (2,), [Ball((0, 1), (0.0, 1.8), 0.6)])
     gen = torch.Generator().manual_seed(0)
     a = free_points(geo, 500, gen)
     v = torch.randn(a.shape, generator=gen, dtype=torch.float64, requires_grad=True)
@@ -152,7 +152,7 @@ def test_reflection_is_differentiable_with_obstacles():
 def test_column_major_reflection_matches_the_row_major_one(conormal):
     """reflect_t on (d, n) states is the same map as reflect on (n, d) ones."""
     geo = Geometry(3, [-3, -3, -math.pi], [3, 3, math.pi], (2,),
-                   [BallObstacle((0, 1), (0.0, 1.8), 0.6), BallObstacle((0, 1), (0.0, -1.8), 0.6)])
+                   [Ball((0, 1), (0.0, 1.8), 0.6), Ball((0, 1), (0.0, -1.8), 0.6)])
     gen = torch.Generator().manual_seed(1)
     a = free_points(geo, 2000, gen)
     b = a + 0.6 * torch.randn(a.shape, generator=gen, dtype=torch.float64)

@@ -12,7 +12,8 @@ from conftest import PROBLEMS, ROOT, SHIPPED, TEST_PROBLEMS, shipped_ids
 from diffplan.errors import ProblemError
 from diffplan.problem.loader import load_problem, load_problem_text, parse_override, render_init
 from diffplan.problem.options import STAGE_OPTIONS
-from diffplan.problem.model import (BallObstacle, ForwardNoise, GaussianTarget, MixtureTarget,
+from diffplan.geometry.shapes import Ball
+from diffplan.problem.model import (ForwardNoise, GaussianTarget, MixtureTarget,
                               UniformNoise, UniformTarget)
 
 BASE = """\
@@ -81,7 +82,7 @@ def test_unicycle_matches_the_paper_table():
 def test_unicycle_obstacles():
     p = load_problem(PROBLEMS / "unicycle_obstacles.yaml")
     assert p.horizon == 10.0
-    assert p.obstacles == (BallObstacle((0, 1), (0.0, 1.8), 0.6), BallObstacle((0, 1), (0.0, -1.8), 0.6))
+    assert p.obstacles == (Ball((0, 1), (0.0, 1.8), 0.6), Ball((0, 1), (0.0, -1.8), 0.6))
 
 
 def test_five_d_bilinear_split_from_xdot():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
+from diffplan.geometry.shapes import Ball, Box
 from diffplan.numerics import metrics as M
 
 
@@ -106,8 +107,8 @@ def test_dirac_fractions():
 
 def test_uniform_target_and_obstacles():
     t = SimpleNamespace(kind="uniform", lower=(-0.5, -0.5), upper=(0.5, 0.5))
-    ball = SimpleNamespace(kind="ball", dims=(0, 1), center=(2.0, 2.0), radius=0.5)
-    box = SimpleNamespace(kind="box", dims=(1,), lower=(-3.0,), upper=(-2.0,))
+    ball = Ball(dims=(0, 1), center=(2.0, 2.0), radius=0.5)
+    box = Box(dims=(1,), lower=(-3.0,), upper=(-2.0,))
     p = _problem(t, obstacles=(ball, box), bounded=True)
     x = np.array([[0.0, 0.0], [2.1, 2.1], [0.0, -2.5], [4.0, 0.0]])
     assert M.target_set_metrics(p, x, dirac_radius=0.1)["in_target"] == 0.25

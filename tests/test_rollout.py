@@ -10,7 +10,7 @@ import torch
 
 from diffplan.errors import StageError
 from diffplan.geometry.free_set import Geometry
-from diffplan.problem.model import BallObstacle
+from diffplan.geometry.shapes import Ball
 from diffplan.stages.rollout.stage import (GRIDS, INTEGRATORS, STAGES, dense_end_grid, reverse_rollout, stage_times,
                               uniform_grid)
 
@@ -119,7 +119,7 @@ def test_prepared_gramian_controller_equals_the_uncached_one():
 
 
 def test_reflection_counts_obstacle_crossings():
-    geo = Geometry(2, (-3.0, -3.0), (3.0, 3.0), obstacles=(BallObstacle(dims=(0, 1), center=(0.0, 0.0), radius=0.5),))
+    geo = Geometry(2, (-3.0, -3.0), (3.0, 3.0), obstacles=(Ball(dims=(0, 1), center=(0.0, 0.0), radius=0.5),))
     # particles driven straight at a disc: those with |y| < 0.5 hit it, the others pass
     y = torch.tensor([-1.0, -0.2, 0.0, 0.3, 1.0], dtype=torch.float64)
     x0 = torch.stack([torch.full_like(y, -2.0), y], 1)

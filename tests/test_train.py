@@ -333,11 +333,11 @@ def test_resume_continues_bit_for_bit(forward, tmp_path, monkeypatch, algorithm,
 
 def test_training_put_back_is_differentiable_and_lands_in_the_free_set():
     from diffplan.geometry.free_set import Geometry
-    from diffplan.problem.model import BallObstacle, BoxObstacle
+    from diffplan.geometry.shapes import Ball, Box
     from diffplan.stages.train import _reflector
 
-    p = replace(_problem(), obstacles=(BallObstacle(dims=(0, 1), center=(-1.0, -1.0), radius=0.5),
-                                       BoxObstacle(dims=(0, 1), lower=(0.5, 0.5), upper=(1.0, 1.5))))
+    p = replace(_problem(), obstacles=(Ball(dims=(0, 1), center=(-1.0, -1.0), radius=0.5),
+                                       Box(dims=(0, 1), lower=(0.5, 0.5), upper=(1.0, 1.5))))
     geo = Geometry.from_problem(p)
     g = torch.Generator().manual_seed(4)
     x_prev = 4 * torch.rand(4000, 2, generator=g, dtype=torch.float64) - 2

@@ -310,11 +310,7 @@ def inside_obstacle(problem, x: Any) -> np.ndarray:
     x = _as_np(x)
     hit = np.zeros(len(x), dtype=bool)
     for ob in problem.obstacles:
-        sub = x[:, list(ob.dims)]
-        if ob.kind == "ball":
-            hit |= np.linalg.norm(sub - np.array(ob.center), axis=1) < ob.radius
-        else:
-            hit |= np.all((sub > np.array(ob.lower)) & (sub < np.array(ob.upper)), axis=1)
+        hit |= ob.contains(x[:, list(ob.dims)])
     return hit
 
 

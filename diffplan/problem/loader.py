@@ -30,7 +30,8 @@ from . import expr as _expr
 from ..resources import template_dir
 from ..errors import Location, ProblemError
 from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
-from .model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
+from ..geometry.shapes import SHAPES
+from .model import (Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
                       UniformTarget, closed_form_applies, default_plot)
 from .yamlpos import Node, compose, compose_override
@@ -644,44 +645,8 @@ class _Builder:
         out = []
         for k, item in enumerate(self.seq(node, path, what="obstacles")):
             p = f"{path}[{k}]"
-            kind, body = self.one_of(item, p, ("ball", "box"))
-            p = _join(p, kind)
-            if kind == "ball":
-                e = self.mapping(body, p, ("center", "radius"), ("center", "radius"))
-                center = self.named(e["center"], _join(p, "center"))
-                dims = tuple(center)
-                c = tuple(self.number(n, q) for n, q in center.values())
-                r = self.number(e["radius"], _join(p, "radius"), gt=0.0)
-                if self.domain.bounded:
-                    lo = np.array([self.domain.lower[i] for i in dims])
-                    hi = np.array([self.domain.upper[i] for i in dims])
-                    gap = float(np.linalg.norm(np.clip(c, lo, hi) - np.array(c)))
-                    if gap >= r:
-                        raise e["center"].error(_join(p, "center"), f"the ball (center {_fmt_vec(c)}, "
-                                                f"radius {_fmt(r)}) lies outside the domain "
-                                                f"({self.describe_domain(dims)})")
-                out.append(BallObstacle(dims, c, r))
-            else:
-                e = self.mapping(body, p, ("lower", "upper"), ("lower", "upper"))
-                lower = self.named(e["lower"], _join(p, "lower"))
-                upper = self.named(e["upper"], _join(p, "upper"))
-                if lower.keys() != upper.keys():
-                    raise e["upper"].error(_join(p, "upper"), "lower and upper must name the same "
-                                           f"coordinates, got {_names_list([self.states[i] for i in lower])}"
-                                           f" and {_names_list([self.states[i] for i in upper])}")
-                dims = tuple(lower)
-                lo = tuple(self.number(n, q) for n, q in lower.values())
-                hi = tuple(self.number(n, q) for n, q in upper.values())
-                for i, a, b in zip(dims, lo, hi):
-                    if not a < b:
-                        n, q = upper[i]
-                        raise n.error(q, f"must be > lower ({_fmt(a)}), got {n.text}")
-                if self.domain.bounded and any(
-                        b <= self.domain.lower[i] or a >= self.domain.upper[i]
-                        for i, a, b in zip(dims, lo, hi)):
-                    raise e["lower"].error(p, f"the box {_fmt_vec(lo)}..{_fmt_vec(hi)} lies outside "
-                                              f"the domain ({self.describe_domain(dims)})")
-                out.append(BoxObstacle(dims, lo, hi))
+            kind, body = self.one_of(item, p, tuple(SHAPES))
+            out.append(SHAPES[kind].parse(self, body, _join(p, kind)))
         return tuple(out)
 
     def cov(self, node: Node, path: str, definite: bool) -> tuple[tuple[float, ...], ...]:
@@ -717,7 +682,7 @@ class _Builder:
         if why:
             raise node.error(path, f"{_fmt_vec(m)} lies outside the domain: {why}")
         for k, ob in enumerate(obstacles):
-            if _inside_obstacle(ob, m):
+            if ob.contains(np.array([m])[:, list(ob.dims)])[0]:
                 raise node.error(path, f"{_fmt_vec(m)} lies inside obstacles[{k}]")
         return m
 
@@ -920,13 +885,6 @@ def _int_or_float(v: float) -> int | float:
     return int(v) if float(v).is_integer() and abs(v) < 2**53 else float(v)
 
 
-def _inside_obstacle(ob, point: Sequence[float]) -> bool:
-    p = np.array([point[i] for i in ob.dims])
-    if isinstance(ob, BallObstacle):
-        return float(np.linalg.norm(p - np.array(ob.center))) < ob.radius
-    return bool(np.all((p > np.array(ob.lower)) & (p < np.array(ob.upper))))
-
-
 def _detect_lti(drift, inputs, names: dict[str, sympy.Expr], states: Sequence[str]):
     """(A, B) when drift = A x (linear, no constant) and the input fields are constant."""
     x = [names[s] for s in states]
@@ -1055,11 +1013,7 @@ def render_init(name: str, like: Problem | None = None) -> str:
         "box": [(s, _yaml([domain.lower[i], domain.upper[i]])) for i, s in enumerate(states)]
         if domain.bounded else [],
         "periodic": _yaml([states[i] for i in domain.periodic]) if domain.periodic else None,
-        "obstacles": [_yaml({"ball": {"center": {states[i]: c for i, c in zip(ob.dims, ob.center)},
-                                      "radius": ob.radius}} if isinstance(ob, BallObstacle) else
-                            {"box": {"lower": {states[i]: v for i, v in zip(ob.dims, ob.lower)},
-                                     "upper": {states[i]: v for i, v in zip(ob.dims, ob.upper)}}})
-                      for ob in problem.obstacles],
+        "obstacles": [_yaml(ob.to_yaml(states)) for ob in problem.obstacles],
         "target": _target_yaml(problem),
         "noise": _noise_yaml(problem),
         "horizon": _yaml(problem.horizon),

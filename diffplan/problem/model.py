@@ -14,6 +14,7 @@ from typing import Any, Union
 import numpy as np
 import sympy
 
+from ..geometry.shapes import Ball, Box
 from .options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 
 Vector = tuple[float, ...]
@@ -68,27 +69,8 @@ class Domain:
 
 
 # -------------------------------------------------------------------- obstacles
-@dataclass(frozen=True)
-class BallObstacle:
-    """{x : |x[dims] - center| < radius}, a disc/ball in the named coordinates."""
-
-    dims: tuple[int, ...]
-    center: Vector
-    radius: float
-    kind: str = "ball"
-
-
-@dataclass(frozen=True)
-class BoxObstacle:
-    """{x : lower < x[dims] < upper} in the named coordinates."""
-
-    dims: tuple[int, ...]
-    lower: Vector
-    upper: Vector
-    kind: str = "box"
-
-
-Obstacle = Union[BallObstacle, BoxObstacle]
+# the obstacles are the geometry's shapes (Ball, Box): one definition of each
+Obstacle = Union[Ball, Box]
 
 
 # ---------------------------------------------------------------------- targets

@@ -18,7 +18,8 @@ import numpy as np
 import sympy
 
 from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy
-from ...problem.model import BallObstacle, BoxObstacle, Problem
+from ...geometry.shapes import Ball, Box
+from ...problem.model import Problem
 from ...numerics.system import CompiledSystem
 
 HOLDS, MEASURE_ZERO, POSITIVE = "holds", "fails on a set of measure zero", "fails on a set of positive measure"
@@ -56,13 +57,8 @@ class Region:
     def outside_obstacles(self, x: np.ndarray, skip: object = None, slack: float = 1e-9) -> np.ndarray:
         ok = np.ones(x.shape[0], dtype=bool)
         for ob in self.obstacles:
-            if ob is skip:
-                continue
-            xs = x[:, list(ob.dims)]
-            if isinstance(ob, BallObstacle):
-                ok &= np.linalg.norm(xs - np.array(ob.center), axis=1) >= ob.radius - slack
-            else:
-                ok &= ~np.all((xs > np.array(ob.lower) + slack) & (xs < np.array(ob.upper) - slack), axis=1)
+            if ob is not skip:
+                ok &= ~ob.contains(x[:, list(ob.dims)], slack=slack)
         return ok
 
     def contains(self, x: np.ndarray) -> np.ndarray:
@@ -86,6 +82,7 @@ class Surface:
     sample: Callable[[np.random.Generator, int], np.ndarray]
     project: Callable[[np.ndarray], np.ndarray]
     valid: Callable[[np.ndarray], np.ndarray]  # on the part of the surface that bounds Omega
+    flat: bool = True  # a face: its `n . g_i = 0` equations are worth factoring
 
 
 def _face(region: Region, x, G: sympy.Matrix, k: int, c: float, name: str, kind: str,
@@ -122,26 +119,30 @@ def surfaces(problem: Problem, system: CompiledSystem, region: Region) -> list[S
                 out.append(_face(region, x, G, k, float(c), f"{x[k]} = {_num(c)}", "face", lo, hi, valid,
                                  sign))
     for j, ob in enumerate(problem.obstacles, start=1):
-        names = ", ".join(str(x[i]) for i in ob.dims)
-        if isinstance(ob, BoxObstacle):
-            olo, ohi = np.array(ob.lower), np.array(ob.upper)
-            blo = region.lower.copy() if region.bounded else np.full(d, -3.0)
-            bhi = region.upper.copy() if region.bounded else np.full(d, 3.0)
-            blo[list(ob.dims)], bhi[list(ob.dims)] = olo, ohi
-            for a, k in enumerate(ob.dims):
-                for c, sign in ((olo[a], 1), (ohi[a], -1)):  # out of Omega = into the obstacle
-                    def valid(p, ob=ob):
-                        inside = np.all((p[:, list(ob.dims)] >= olo - 1e-9) & (p[:, list(ob.dims)] <= ohi + 1e-9), axis=1)
-                        return region.in_box(p) & region.outside_obstacles(p, skip=ob) & inside
-                    out.append(_face(region, x, G, k, float(c), f"obstacle {j} (box in {names}): {x[k]} = {_num(c)}",
-                                     "box obstacle face", blo, bhi, valid, sign))
-        else:
-            eq = f"|({names}) - ({', '.join(_num(c) for c in ob.center)})| = {_num(ob.radius)}"
-            out.append(_ball(region, x, G, ob, f"obstacle {j}: {eq}", eq))
+        out += _OBSTACLE_SURFACES[ob.kind](region, x, G, j, ob)
     return out
 
 
-def _ball(region: Region, x, G: sympy.Matrix, ob: BallObstacle, name: str, equation: str) -> Surface:
+def _box_faces(region: Region, x, G: sympy.Matrix, j: int, ob: Box) -> list[Surface]:
+    """The faces of box obstacle j, sampled over the box in its coordinates and the domain elsewhere."""
+    d, names = region.d, ", ".join(str(x[i]) for i in ob.dims)
+    blo = region.lower.copy() if region.bounded else np.full(d, -3.0)
+    bhi = region.upper.copy() if region.bounded else np.full(d, 3.0)
+    blo[list(ob.dims)], bhi[list(ob.dims)] = np.array(ob.lower), np.array(ob.upper)
+
+    def valid(p):
+        return (region.in_box(p) & region.outside_obstacles(p, skip=ob)
+                & ob.contains_closed(p[:, list(ob.dims)], 1e-9))
+
+    # side -1 (lower face): n = +e_k points out of Omega, into the obstacle
+    return [_face(region, x, G, k, c, f"obstacle {j} (box in {names}): {x[k]} = {_num(c)}",
+                  "box obstacle face", blo, bhi, valid, -side) for _, k, c, side in ob.faces()]
+
+
+def _ball(region: Region, x, G: sympy.Matrix, j: int, ob: Ball) -> list[Surface]:
+    names = ", ".join(str(x[i]) for i in ob.dims)
+    equation = f"|({names}) - ({', '.join(_num(c) for c in ob.center)})| = {_num(ob.radius)}"
+    name = f"obstacle {j}: {equation}"
     dims, c, r = list(ob.dims), np.array(ob.center, dtype=float), float(ob.radius)
     offsets = [x[k] - tidy(sympy.Float(c[a])) for a, k in enumerate(dims)]
     display = [sympy.Add(*[offsets[a] * G[k, i] for a, k in enumerate(dims)]) for i in range(G.cols)]
@@ -154,21 +155,18 @@ def _ball(region: Region, x, G: sympy.Matrix, ob: BallObstacle, name: str, equat
         restricted = list(exprs)
 
     def sample(rng, n):
-        p = region.uniform(rng, n)
-        v = rng.standard_normal((n, len(dims)))
-        p[:, dims] = c + r * v / np.linalg.norm(v, axis=1, keepdims=True)
-        return p
+        return ob.sample_surface(rng, region.uniform(rng, n))
 
     def project(p):
-        p = np.array(p, dtype=float)
-        v = p[:, dims] - c
-        p[:, dims] = c + r * v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-        return region.wrap(p)
+        return region.wrap(ob.project(p))
 
     def valid(p):
         return region.in_box(p) & region.outside_obstacles(p, skip=ob)
 
-    return Surface(name, equation, "ball", exprs, restricted, display, sample, project, valid)
+    return [Surface(name, equation, "ball", exprs, restricted, display, sample, project, valid, flat=False)]
+
+
+_OBSTACLE_SURFACES = {"ball": _ball, "box": _box_faces}  # kind -> the surfaces the check examines
 
 
 # ---------------------------------------------------------------- the check
@@ -195,7 +193,7 @@ def _equations(s: Surface, crossing: list[int], guard: Symbolic) -> list[str]:
     out = []
     for i in crossing:
         e = s.display[i]
-        if s.kind != "ball":
+        if s.flat:
             e = guard.attempt("factor n . g on a surface", _factored, e, default=e)
         out.append(f"{show(e)} = 0")
     return out
@@ -281,6 +279,6 @@ def boundary_analysis(problem: Problem, system: CompiledSystem, region: Region, 
         "failures": fails,
         "positive_measure_failures": positive,
         "non_characteristic": not fails,
-        "c2_boundary": box_c2 and not any(isinstance(o, BoxObstacle) for o in problem.obstacles),
+        "c2_boundary": box_c2 and all(o.smooth for o in problem.obstacles),
         "method": "numerical" if any("method_reason" in r for r in results) else "symbolic",
     }

@@ -81,7 +81,7 @@ class ForwardSDE:
     drift: sympy.Matrix
     diffusion: sympy.Matrix
     description: str
-    # G(x) (B, d, m): reflect along the noise's conormal G G^T n (geometry._mirror); None: mirror
+    # G(x) (B, d, m): reflect along the noise's conormal G G^T n (geometry.reflect.mirror); None: mirror
     conormal: Callable | None = None
     _fn: Callable = field(init=False, repr=False)
 

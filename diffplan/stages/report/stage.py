@@ -96,12 +96,7 @@ def problem_facts(problem) -> dict[str, Any]:
                            for i, (s, lo, hi) in enumerate(zip(problem.states, dom.lower, dom.upper)))
     else:
         domain = f"R^{problem.d} (unbounded)"
-    obstacles = []
-    for ob in problem.obstacles:
-        if ob.kind == "ball":
-            obstacles.append(f"ball: centre {_vec(problem, ob.center, ob.dims)}, radius {_fmt(float(ob.radius))}")
-        else:
-            obstacles.append(f"box: {_vec(problem, ob.lower, ob.dims)} to {_vec(problem, ob.upper, ob.dims)}")
+    obstacles = [ob.describe(lambda v, dims: _vec(problem, v, dims), _fmt) for ob in problem.obstacles]
     return {
         "name": problem.name, "description": problem.description, "states": list(problem.states),
         "controls": list(problem.controls),
@@ -211,28 +206,14 @@ def plot_limits(problem, dims, clouds) -> tuple[tuple[float, float], tuple[float
 
 def draw_scene(ax, problem, dims, *, legend: bool = False) -> None:
     """Obstacles (grey, their projection where they involve other coordinates) and the target outline."""
-    from matplotlib.patches import Circle, Ellipse, Rectangle
+    from matplotlib.patches import Ellipse, Rectangle
 
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
     a, b = dims
     for k, ob in enumerate(problem.obstacles):
         style = dict(facecolor="0.25", edgecolor="0.1", alpha=0.55, zorder=3,
                      label="obstacle" if k == 0 else None)
-        od = list(ob.dims)
-        if ob.kind == "ball":
-            if a in od and b in od:
-                ax.add_patch(Circle((ob.center[od.index(a)], ob.center[od.index(b)]), ob.radius, **style))
-            elif a in od:
-                c = ob.center[od.index(a)]
-                ax.axvspan(c - ob.radius, c + ob.radius, **style)
-            elif b in od:
-                c = ob.center[od.index(b)]
-                ax.axhspan(c - ob.radius, c + ob.radius, **style)
-        else:
-            lo_a, hi_a = (ob.lower[od.index(a)], ob.upper[od.index(a)]) if a in od else (x0 - 1e3, x1 + 1e3)
-            lo_b, hi_b = (ob.lower[od.index(b)], ob.upper[od.index(b)]) if b in od else (y0 - 1e3, y1 + 1e3)
-            if a in od or b in od:
-                ax.add_patch(Rectangle((lo_a, lo_b), hi_a - lo_a, hi_b - lo_b, **style))
+        ob.draw(ax, a, b, style, ((x0, x1), (y0, y1)))
     t = problem.target
     tstyle = dict(fill=False, edgecolor="tab:green", linewidth=1.8, zorder=4)
     if t.kind in ("gaussian", "mixture"):

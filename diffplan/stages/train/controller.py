@@ -35,38 +35,18 @@ class ObstacleGuard:
         self.obstacles = list(problem.obstacles)
         # the bound holds off a thin shell (1% of the obstacle's size), not the surface itself, so
         # particles the field presses against an obstacle hover outside it instead of grazing it
-        self.margin = {id(ob): 0.01 * (float(ob.radius) if ob.kind == "ball" else
-                                      min(b - a for a, b in zip(ob.lower, ob.upper)))
-                       for ob in self.obstacles}
+        self.margin = {id(ob): 0.01 * ob.size for ob in self.obstacles}
         dom = problem.domain
         self.periods = ({i: float(dom.upper[i] - dom.lower[i]) for i in dom.periodic}
                         if dom.bounded else {})
 
     def _distance_normal(self, ob, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(signed distance (B,), outward unit normal (B, d)) of obstacle ob at x."""
         dims = list(ob.dims)
+        dist, n_ob = ob.distance_normal(x[:, dims], self.periods)
         n = torch.zeros_like(x)
-        if ob.kind == "ball":
-            rel = x[:, dims] - torch.tensor(ob.center, dtype=x.dtype, device=x.device)
-            for k, j in enumerate(dims):  # the nearest periodic image
-                if j in self.periods:
-                    P = self.periods[j]
-                    rel[:, k] = rel[:, k] - P * torch.round(rel[:, k] / P)
-            r = rel.norm(dim=1).clamp_min(1e-12)
-            n[:, dims] = rel / r.unsqueeze(1)
-            return r - float(ob.radius), n
-        lo = torch.tensor(ob.lower, dtype=x.dtype, device=x.device)
-        hi = torch.tensor(ob.upper, dtype=x.dtype, device=x.device)
-        xs = x[:, dims]  # a copy (list indexing)
-        for k, j in enumerate(dims):  # the image of the point nearest the box's centre, as
-            if j in self.periods:     # Geometry.in_obstacle (no-op off periodic coordinates)
-                P, c = self.periods[j], 0.5 * (float(ob.lower[k]) + float(ob.upper[k]))
-                xs[:, k] = xs[:, k] - P * torch.round((xs[:, k] - c) / P)
-        gaps = torch.cat([lo - xs, xs - hi], 1)  # > 0: outside across that face
-        g, face = gaps.max(1)  # signed distance to the box (exact inside, a lower bound outside)
-        k = face % len(dims)
-        sign = torch.where(face < len(dims), -1.0, 1.0).to(x.dtype)
-        n[torch.arange(len(x), device=x.device), torch.as_tensor(dims, device=x.device)[k]] = sign
-        return g, n
+        n[:, dims] = n_ob
+        return dist, n
 
     def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         xd = x.to(torch.float64)

@@ -149,13 +149,7 @@ def _reflector(problem, geometry=None):
                 per = torch.zeros(d, dtype=torch.bool, device=like.device)
                 per[list(dom.periodic)] = True
                 box = (lo, torch.tensor(dom.upper, **kw) - lo, per)
-            obs = []
-            for ob in problem.obstacles:
-                if ob.kind == "ball":
-                    obs.append(("ball", list(ob.dims), torch.tensor(ob.center, **kw), float(ob.radius)))
-                else:
-                    obs.append(("box", list(ob.dims), torch.tensor(ob.lower, **kw), torch.tensor(ob.upper, **kw)))
-            cache[key] = (box, obs)
+            cache[key] = box
         return cache[key]
 
     def fold(x, box):
@@ -166,26 +160,10 @@ def _reflector(problem, geometry=None):
             folded = torch.where(per, torch.remainder(y, w), folded)
         return lo + folded
 
-    def out_of_obstacles(x, obs):
-        for kind, dims, a, b in obs:
-            xs = x[:, dims]
-            if kind == "ball":
-                rel = xs - a
-                for k, j in enumerate(dims):  # the nearest periodic image of the ball
-                    if j in per_dims:
-                        P = per_dims[j]
-                        rel = torch.cat([rel[:, :k], (rel[:, k:k + 1] - P * torch.round(rel[:, k:k + 1] / P)),
-                                         rel[:, k + 1:]], 1)
-                dist = rel.norm(dim=1, keepdim=True).clamp_min(1e-12)
-                moved = xs + rel * ((2 * b - dist) / dist - 1)  # radius r - e -> r + e
-                xs = torch.where(dist < b, moved, xs)
-            else:
-                inside = ((xs > a) & (xs < b)).all(1, keepdim=True)
-                depth = torch.cat([xs - a, b - xs], 1)
-                face = torch.nn.functional.one_hot(depth.argmin(1), 2 * len(dims)).bool()
-                moved = torch.where(face[:, :len(dims)], 2 * a - xs,
-                                    torch.where(face[:, len(dims):], 2 * b - xs, xs))
-                xs = torch.where(inside, moved, xs)
+    def out_of_obstacles(x):
+        for ob in problem.obstacles:
+            dims = list(ob.dims)
+            xs = ob.mirror(x[:, dims], per_dims)
             cols = list(x.unbind(1))
             for k, j in enumerate(dims):
                 cols[j] = xs[:, k]
@@ -193,10 +171,10 @@ def _reflector(problem, geometry=None):
         return x
 
     def put_back(x_prev, x_new):
-        box, obs = consts(x_new)
+        box = consts(x_new)
         x = fold(x_new, box) if box is not None else x_new
-        if obs:
-            x = out_of_obstacles(x, obs)
+        if problem.obstacles:
+            x = out_of_obstacles(x)
             if box is not None:
                 x = fold(x, box)
         return x
