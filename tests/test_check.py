@@ -208,6 +208,16 @@ def test_box_obstacle_faces():
     assert all(-1 <= p[0] <= 1 for p in s["points"])
 
 
+def test_each_box_obstacle_face_is_sampled_on_its_own_box():
+    # two boxes: the first one's faces are found on the first box, not filtered by the second's extent
+    r = make("x y theta", [("cos(theta)", "sin(theta)", "0"), ("0", "0", "1")],
+             lower=(-3, -3, -math.pi), upper=(3, 3, math.pi), periodic=(2,),
+             obstacles=[Box((0, 1), (-1.0, -1.0), (1.0, 2.0)), Box((0, 1), (2.0, -2.5), (2.5, -2.0))])
+    s = surface(r, "obstacle 1 (box in x, y): y = 2")
+    assert s["status"] == MEASURE_ZERO and s["failing_set"] == "y = 2, sin(theta) = 0"
+    assert s["points"] and all(-1 <= p[0] <= 1 for p in s["points"])
+
+
 def test_unbounded_domain_has_no_boundary(paper_lti):
     assert paper_lti["boundary"]["surfaces"] == [] and paper_lti["boundary"]["non_characteristic"]
 
