@@ -148,7 +148,7 @@ def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Opt
 
 
 def _emit(doc) -> None:
-    from .pipeline.runner import dumps
+    from .jsonutil import dumps
 
     sys.stdout.write(dumps(doc) + "\n")
     sys.stdout.flush()

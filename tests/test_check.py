@@ -19,7 +19,8 @@ from diffplan.stages.check.stage import (NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_L
 from diffplan.stages.check import lie as check_lie
 from diffplan.stages.check.boundary import HOLDS, MEASURE_ZERO, POSITIVE
 from diffplan.stages.check.lie import lyndon_words, standard_factorization
-from diffplan.stages.check.lti import gramian, is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
+from diffplan.numerics.lti import gramian
+from diffplan.stages.check.lti import is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 from diffplan.problem.model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                               GaussianTarget, MixtureTarget, Problem, UniformNoise)

@@ -218,28 +218,25 @@ def test_every_function_has_its_hand_derived_derivative_on_a_batch(name):
 def test_lie_bracket_of_the_unicycle_is_sin_minus_cos_0():
     # g1 = (cos th, sin th, 0), g2 = (0, 0, 1): Dg2 = 0 and (Dg1) g2 = (-sin th, cos th, 0), so
     # with the documented [f, g] = (Dg) f - (Df) g, [g1, g2] = (sin th, -cos th, 0)
-    from diffplan.stages.check.lie import lie_bracket as expanded_bracket
     from diffplan.numerics.symbolic import lie_bracket
 
     system = compile_system(load_problem(PROBLEMS / "unicycle.yaml"))
     g1, g2 = system.g
-    for bracket in (lie_bracket(g1, g2, system.x), expanded_bracket(g1, g2, system.x)):
-        for th in (0.0, 0.3, 2.0, -1.2):
-            values = [float(e.subs(system.x[2], th)) for e in bracket]
-            assert values == pytest.approx([math.sin(th), -math.cos(th), 0.0], abs=1e-15)
+    bracket = lie_bracket(g1, g2, system.x)
+    for th in (0.0, 0.3, 2.0, -1.2):
+        values = [float(e.subs(system.x[2], th)) for e in bracket]
+        assert values == pytest.approx([math.sin(th), -math.cos(th), 0.0], abs=1e-15)
 
 
 def test_lie_bracket_sign_convention_on_linear_fields():
     # f = (y, 0), g = (0, x): (Dg) f = (0, y), (Df) g = (x, 0), so [f, g] = (-x, y) and [g, f] = (x, -y)
-    from diffplan.stages.check.lie import lie_bracket as expanded_bracket
     from diffplan.numerics.symbolic import lie_bracket
 
     xs, ys = sympy.symbols("x y", real=True)
     f, g = sympy.Matrix([ys, 0]), sympy.Matrix([0, xs])
-    for bracket in (lie_bracket, expanded_bracket):
-        assert bracket(f, g, (xs, ys)) == sympy.Matrix([-xs, ys])
-        assert bracket(g, f, (xs, ys)) == sympy.Matrix([xs, -ys])
-        assert bracket(f, f, (xs, ys)) == sympy.zeros(2, 1)
+    assert lie_bracket(f, g, (xs, ys)) == sympy.Matrix([-xs, ys])
+    assert lie_bracket(g, f, (xs, ys)) == sympy.Matrix([xs, -ys])
+    assert lie_bracket(f, f, (xs, ys)) == sympy.zeros(2, 1)
 
 
 def _unicycle_by_hand(x):

@@ -22,6 +22,7 @@ import torch
 
 from ..errors import StageError
 from ..geometry.free_set import Geometry
+from .lti import psd_sqrt
 from ..problem.model import (ForwardNoise, GaussianNoise, GaussianTarget, MixtureTarget, Problem,
                       SamplesTarget, UniformNoise, UniformTarget)
 
@@ -92,7 +93,7 @@ class GaussianMixture(Distribution):
         self.covs = np.asarray(covs, dtype=float).reshape(len(self.weights), self.means.shape[1], -1)
         self.d = self.means.shape[1]
         self.support, self.name = support, name
-        self._roots = np.stack([_psd_sqrt(c) for c in self.covs])
+        self._roots = np.stack([psd_sqrt(c) for c in self.covs])
         self.singular = bool(any(np.linalg.eigvalsh(c).min() <= 1e-12 * max(1.0, np.abs(c).max())
                                  for c in self.covs))
 
@@ -177,12 +178,6 @@ class Empirical(Distribution):
 
     def score(self, x):
         raise ValueError(f"{self.name}: an empirical target has no score (use a KDE of its samples)")
-
-
-def _psd_sqrt(c: np.ndarray) -> np.ndarray:
-    """Symmetric square root of a PSD matrix (zero for a Dirac)."""
-    w, v = np.linalg.eigh((c + c.T) / 2)
-    return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 
 
 def _support(problem: Problem, geometry: Geometry | None) -> Geometry | None:

@@ -51,6 +51,7 @@ def gramian(A: np.ndarray, B: np.ndarray, t: float) -> np.ndarray:
 
 
 def psd_sqrt(c: np.ndarray) -> np.ndarray:
+    """Symmetric square root of a PSD matrix (eigenvalues clipped at 0: zero for a Dirac)."""
     w, v = np.linalg.eigh((c + c.T) / 2)
     return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 

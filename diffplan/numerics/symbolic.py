@@ -23,8 +23,9 @@ def divergence(f: sympy.Matrix, x: Sequence[sympy.Symbol]) -> sympy.Expr:
 
 
 def lie_bracket(f: sympy.Matrix, g: sympy.Matrix, x: Sequence[sympy.Symbol]) -> sympy.Matrix:
-    """[f, g] = (Dg) f - (Df) g."""
-    return sympy.simplify(jacobian(g, x) * f - jacobian(f, x) * g)
+    """[f, g] = (Dg) f - (Df) g, entries expanded: cheap, and it cancels c*s - s*c (no simplify,
+    which can take minutes on deep brackets; docs/theory.md#controllability)."""
+    return (jacobian(g, x) * f - jacobian(f, x) * g).applyfunc(sympy.expand)
 
 
 def stratonovich_correction(fields: Sequence[sympy.Matrix], x: Sequence[sympy.Symbol]) -> sympy.Matrix:

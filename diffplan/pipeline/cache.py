@@ -35,8 +35,9 @@ from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
 from ..errors import DiffplanError
-from .fileio import DISK_ERRNOS, write_text
+from ..jsonutil import canonical_json
 from ..progress import log
+from .fileio import DISK_ERRNOS, write_text
 
 #: Bump when the layout or meaning of any artifact changes: every key changes.
 FORMAT_VERSION = 1
@@ -98,10 +99,6 @@ def _disk_errors(where: Path) -> Iterator[None]:
 
 def default_root() -> Path:
     return Path(os.environ.get(ENV_VAR) or ".diffplan")
-
-
-def canonical_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=True)
 
 
 def stage_key(stage: str, material: dict[str, Any], upstream: dict[str, str]) -> str:

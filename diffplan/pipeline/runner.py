@@ -7,7 +7,6 @@ anything.
 from __future__ import annotations
 
 import hashlib
-import json
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Sequence
@@ -234,19 +233,3 @@ def latest_problem_ref(cache: Cache) -> dict[str, Any] | None:
     """The problem (source file and overrides) of the most recent rollout in the cache."""
     art = cache.latest("rollout")
     return None if art is None else art.manifest.get("problem")
-
-
-def dumps(obj: Any) -> str:
-    return json.dumps(obj, indent=2, sort_keys=False, default=_json_default, allow_nan=True)
-
-
-def _json_default(o: Any):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import sympy
 
+from ...numerics.symbolic import lie_bracket
 from ...numerics.system import CompiledSystem
 
 #: seconds one sympy step (a bracket, a determinant, a simplification) may take
@@ -151,12 +152,6 @@ def standard_factorization(w: tuple[int, ...]) -> tuple[tuple[int, ...], tuple[i
         if _is_lyndon(w[i:]):
             return w[:i], w[i:]
     raise ValueError(f"{w} has length 1")
-
-
-def lie_bracket(f: sympy.Matrix, g: sympy.Matrix, x: Sequence[sympy.Symbol]) -> sympy.Matrix:
-    """[f, g] = (Dg) f - (Df) g, entries expanded (cheap; cancels c*s - s*c)."""
-    v = g.jacobian(list(x)) * f - f.jacobian(list(x)) * g
-    return v.applyfunc(sympy.expand)
 
 
 # ------------------------------------------------------------------ numerical brackets

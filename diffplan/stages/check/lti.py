@@ -4,6 +4,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
+from ...numerics.lti import gramian
+
 
 def kalman_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """[B, AB, ..., A^{d-1} B]."""
@@ -17,19 +19,6 @@ def kalman_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 def matrix_rank(M: np.ndarray, tol: float) -> int:
     s = np.linalg.svd(M, compute_uv=False)
     return int(np.sum(s > tol * max(1.0, s[0] if s.size else 0.0)))
-
-
-def gramian(A: np.ndarray, B: np.ndarray, t: float) -> np.ndarray:
-    """Sigma_t = 2 int_0^t e^{-As} B B^T e^{-A^T s} ds by Van Loan's block exponential.
-
-    expm([[-A, 2BB^T], [0, A^T]] t) = [[., F12], [0, e^{A^T t}]] and Sigma_t = F12 e^{-A^T t}.
-    """
-    d = A.shape[0]
-    M = np.zeros((2 * d, 2 * d))
-    M[:d, :d], M[:d, d:], M[d:, d:] = -A, 2.0 * B @ B.T, A.T
-    E = scipy.linalg.expm(M * t)
-    S = E[:d, d:] @ scipy.linalg.expm(-A.T * t)
-    return 0.5 * (S + S.T)
 
 
 def is_hurwitz(M: np.ndarray, tol: float = 1e-10) -> bool:
