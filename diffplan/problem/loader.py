@@ -27,7 +27,7 @@ import numpy as np
 import sympy
 
 from . import expr as _expr
-from ..resources import template_dir
+from ..resources import template_loader
 from ..errors import Location, ProblemError
 from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
 from .model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
@@ -1067,7 +1067,7 @@ def render_init(name: str, like: Problem | None = None) -> str:
         "stages": stages,
         "functions": ", ".join(_expr.FUNCTIONS),
     }
-    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(template_dir(_TEMPLATE_NAME))),
+    env = jinja2.Environment(loader=template_loader(),
                              trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True,
                              undefined=jinja2.StrictUndefined, autoescape=False)
     return env.get_template(_TEMPLATE_NAME).render(**ctx)

@@ -20,7 +20,7 @@ import numpy as np
 
 from ...pipeline.fileio import save_figure, write_json, write_text
 from ...numerics.metrics import DISTANCES
-from ...resources import template_dir
+from ...resources import template_loader
 
 # Scatter plots draw at most this many points per cloud (seeded subsample).
 MAX_POINTS = 1500
@@ -546,14 +546,14 @@ def algorithm_label(train: dict) -> str:
 
 def build_report(problem, inputs: ReportInputs, out: Path, *, fmt: str = "html") -> dict[str, Any]:
     """Write the figures, metrics.json and report.html (or report.md) into out."""
-    from jinja2 import Environment, FileSystemLoader, StrictUndefined, select_autoescape
+    from jinja2 import Environment, StrictUndefined, select_autoescape
 
     if fmt not in ("html", "md"):
         raise ValueError(f"report format must be 'html' or 'md', got {fmt!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figs = make_figures(problem, inputs, out)
-    env = Environment(loader=FileSystemLoader(str(template_dir("report.html.j2"))), undefined=StrictUndefined,
+    env = Environment(loader=template_loader(), undefined=StrictUndefined,
                       autoescape=select_autoescape(enabled_extensions=("html.j2",), default_for_string=False),
                       trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
     env.filters["mdcell"] = lambda v: str(v).replace("|", "\\|").replace("\n", " ")
