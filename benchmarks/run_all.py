@@ -69,7 +69,8 @@ COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_
 def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) -> dict:
     from diffplan.pipeline.cache import Cache
     from diffplan.problem.loader import load_problem
-    from diffplan.pipeline.runner import STAGES, Pipeline
+    from diffplan.pipeline.registry import STAGES
+    from diffplan.pipeline.runner import Pipeline
 
     prob = load_problem(ROOT / "problems" / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)

@@ -275,15 +275,15 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     """
     from .stages.check.stage import check_exit_code, check_summary
     from .errors import CheckFailed
+    from .pipeline.registry import STAGES
 
     pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
     result = pipe.get("check").meta
     _stderr().print(f"check: {check_summary(result)}")
     if check_exit_code(result, strict=strict) != 0 and not no_check:
         raise CheckFailed("check failed (see `diffplan check` for details); --no-check runs anyway")
-    for stage in ("forward", "train", "rollout"):
-        pipe.get(stage)
-    art = pipe.get("report")
+    for stage in STAGES:  # in pipeline order, report last
+        art = pipe.get(stage)
     if not json_:
         _print_metrics(pipe.get("rollout").meta.get("metrics", {}))
     _finish_report(pipe, art, json_)

@@ -39,7 +39,7 @@ def test_weights_with_a_pickled_object_are_refused(trained, tmp_path, monkeypatc
     weights = art.path / art.meta.get("weights", "weights.pt")
     torch.save({"evil": Evil()}, weights)
     with pytest.raises(StageError, match="cannot load the network weights"):
-        load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.forward_data)
+        load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.load("forward"))
     assert not (tmp_path / MARK).exists()
 
 

@@ -384,7 +384,7 @@ def test_sizes_are_refused_before_allocating_naming_the_option_and_the_estimate(
         preflight("rollout", big, tmp_path, memory=10**9, disk=10**12)
     kl = load_problem(root, ["train.algorithm=kl", "train.particles=100000000"])
     with pytest.raises(SizeError, match="train.particles"):
-        preflight("train", kl, tmp_path, "kl", memory=10**9, disk=10**12)
+        preflight("train", kl, tmp_path, memory=10**9, disk=10**12)
 
 
 def test_latest_is_the_newest_valid_entry_and_skips_a_damaged_one(tmp_path, capsys):

@@ -25,7 +25,8 @@ import torch
 
 from diffplan.pipeline.cache import Cache
 from diffplan.problem.loader import load_problem
-from diffplan.pipeline.runner import STAGES, Pipeline
+from diffplan.pipeline.registry import STAGES
+from diffplan.pipeline.runner import Pipeline
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
@@ -112,7 +113,7 @@ def _untrained(pipe: Pipeline):
     from diffplan.stages.train import load_controller
 
     art = pipe.get("train")
-    law = load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.forward_data)
+    law = load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.load("forward"))
     nets = _modules(law)
     assert nets, f"no network in {type(law).__name__}"
     torch.manual_seed(0)
@@ -144,7 +145,7 @@ def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
         law = _Zero(pipe.problem.m) if kind == "zero" else _untrained(pipe)
         out = tmp_path / f"broken-{kind}"
         out.mkdir()
-        bm = run_rollout(pipe.problem, pipe.system, law, pipe.forward_data, out)["metrics"]
+        bm = run_rollout(pipe.problem, pipe.system, law, pipe.load("forward"), out)["metrics"]
         if printing:
             print(f"BROKEN {name} {kind}: " + json.dumps({k: bm.get(k) for k in keys}))
             continue

@@ -24,9 +24,10 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.pipeline.cache import STAGES, Cache
+from diffplan.pipeline.cache import Cache
 from diffplan.problem.loader import load_problem
-from diffplan.pipeline.runner import UPSTREAM, Pipeline
+from diffplan.pipeline.registry import STAGES
+from diffplan.pipeline.runner import Pipeline
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEM = ROOT / "tests" / "problems" / "integrator2d.yaml"
@@ -104,11 +105,11 @@ def _upstream_only(reference: Path, stage: str, dest: Path) -> Path:
     """A copy of the reference cache holding only the stage's upstream entries."""
     pipe = _pipe(reference)
     keep = set()
-    todo = list(UPSTREAM[stage])
+    todo = list(STAGES[stage].upstream)
     while todo:
         s = todo.pop()
         keep.add(s)
-        todo.extend(UPSTREAM[s])
+        todo.extend(STAGES[s].upstream)
     shutil.copytree(reference, dest, ignore=shutil.ignore_patterns("runs"))
     for s in STAGES:
         if s not in keep:
@@ -178,7 +179,7 @@ def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, del
     return proc.exitcode == -signal.SIGKILL, ran
 
 
-@pytest.mark.parametrize("stage", STAGES)
+@pytest.mark.parametrize("stage", list(STAGES))
 def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path, stage):
     n = torch.get_num_threads()
     try:
@@ -225,7 +226,7 @@ def test_the_size_estimates_are_the_artifacts_sizes(reference):
     from diffplan.pipeline.sizes import estimate
 
     pipe = _pipe(reference)
-    for stage, name, algorithm in (("forward", "particles.npy", ""), ("train", "targets.npy", "score")):
+    for stage, name in (("forward", "particles.npy"), ("train", "targets.npy")):
         f = reference / stage / pipe.key(stage) / name
         arr = np.load(f, mmap_mode="r", allow_pickle=False)
-        assert estimate(stage, pipe.problem, algorithm).disk == arr.nbytes, (stage, arr.shape, arr.dtype)
+        assert estimate(stage, pipe.problem).disk == arr.nbytes, (stage, arr.shape, arr.dtype)

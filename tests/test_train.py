@@ -21,8 +21,8 @@ from diffplan.numerics.lti import LTIForwardLaw
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 from diffplan.problem.model import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
 from diffplan.numerics.system import compile_system
-from diffplan.stages.train import (ALGORITHMS, energy_distance, kl_setup, load_controller, resolve_algorithm,
-                            run_train)
+from diffplan.stages.train import (ALGORITHMS, algorithm_of, energy_distance, kl_setup, load_controller,
+                                   resolve_algorithm, run_train)
 
 TARGET_VAR = 0.1
 
@@ -104,11 +104,12 @@ def forward():
 
 def test_resolve_algorithm_and_registry():
     assert set(ALGORITHMS) == {"score", "kl", "gramian", "kde"}
-    assert resolve_algorithm(_problem(algorithm="auto")) == "score"
-    assert resolve_algorithm(_problem(algorithm="auto", lti=True, bounded=False)) == "gramian"
+    assert algorithm_of(_problem(algorithm="auto")).name == "score"
+    assert algorithm_of(_problem(algorithm="auto", lti=True, bounded=False)).name == "gramian"
     # on a box the reflected forward law is not the closed form: auto falls back to score
-    assert resolve_algorithm(_problem(algorithm="auto", lti=True)) == "score"
-    assert resolve_algorithm(_problem(algorithm="kl", lti=True)) == "kl"
+    assert algorithm_of(_problem(algorithm="auto", lti=True)).name == "score"
+    assert algorithm_of(_problem(algorithm="kl", lti=True)).name == "kl"
+    assert resolve_algorithm("auto", True) == "gramian" and resolve_algorithm("kde", True) == "kde"
 
 
 def test_kl_setup_compares_reverse_times_with_the_forward_snapshots(forward):

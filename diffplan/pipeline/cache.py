@@ -37,14 +37,13 @@ from typing import Any, Callable, Iterator
 from ..errors import DiffplanError
 from .fileio import DISK_ERRNOS, write_text
 from ..progress import log
+from .registry import STAGES  # each stage has a folder of entries in the cache
 
 #: Bump when the layout or meaning of any artifact changes: every key changes.
 FORMAT_VERSION = 1
 ENV_VAR = "DIFFPLAN_CACHE_DIR"
 MANIFEST = "manifest.json"
 
-#: The pipeline's stages, in order; each has a folder of entries in the cache.
-STAGES = ("check", "forward", "train", "rollout", "report")
 RUNS_DIR = "runs"
 TAG_FILE = "CACHEDIR.TAG"
 MARKER_FILE = "diffplan-cache.json"
@@ -152,7 +151,7 @@ class Cache:
                 if name == TAG_FILE and not self._is_our_tag(path):
                     return f"{name} (another program's cache tag)"
                 continue
-            if name not in STAGES + (RUNS_DIR,) or path.is_symlink() or not path.is_dir():
+            if name not in (*STAGES, RUNS_DIR) or path.is_symlink() or not path.is_dir():
                 return name
             for child in sorted(os.listdir(path)):
                 cpath = path / child
@@ -418,7 +417,7 @@ class Cache:
             return 0
         self.require_owned("clean")
         n = 0
-        for name in STAGES + (RUNS_DIR,):
+        for name in (*STAGES, RUNS_DIR):
             folder = self.root / name
             if folder.is_symlink() or not folder.is_dir():
                 continue

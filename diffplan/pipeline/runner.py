@@ -1,4 +1,5 @@
-"""Runs stages through the cache: a stage whose upstream is missing runs it first.
+"""Runs stages through the cache: a stage whose upstream is missing runs it first. What each
+stage reads, runs and loads is its entry in `registry.STAGES`.
 
 Keys are computed from the problem alone (a stage's key chains the keys of
 its upstream stages), so `status` can say what is cached without running
@@ -12,30 +13,12 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any, Sequence
 
-from .cache import STAGES, Artifact, Cache, explain_stale, stage_key
-from ..errors import EXIT_INTERRUPTED, DiffplanError, StageError
+from .cache import Artifact, Cache, explain_stale, stage_key
+from ..errors import EXIT_INTERRUPTED, DiffplanError
 from ..problem.model import Problem
 from ..progress import log
+from .registry import STAGES
 from .threads import cpu_threads  # noqa: F401  (re-exported: diffplan.pipeline.runner.cpu_threads)
-
-UPSTREAM: dict[str, tuple[str, ...]] = {
-    "check": (),
-    "forward": (),
-    "train": ("forward",),
-    "rollout": ("forward", "train"),
-    "report": ("check", "forward", "train", "rollout"),
-}
-
-_SYSTEM = ("states", "controls", "dynamics", "domain", "obstacles")
-#: Exactly the problem sections each stage reads (its cache key material).
-SECTIONS: dict[str, tuple[str, ...]] = {
-    "check": _SYSTEM + ("horizon", "check"),
-    "forward": _SYSTEM + ("target", "noise", "horizon", "dt", "forward"),
-    "train": _SYSTEM + ("target", "noise", "horizon", "dt", "train"),
-    "rollout": _SYSTEM + ("target", "noise", "horizon", "dt", "rollout"),
-    "report": ("report",),
-}
-
 
 class Interrupted(DiffplanError):
     exit_code = EXIT_INTERRUPTED
@@ -60,6 +43,7 @@ class Pipeline:
         self.resume = resume
         self.overrides = list(overrides)
         self._artifacts: dict[str, Artifact] = {}
+        self._loaded: dict[str, Any] = {}
         self.ran: list[str] = []  # stages actually computed (not from the cache)
 
     # ---- keys -------------------------------------------------------------------
@@ -70,22 +54,11 @@ class Pipeline:
         return compile_system(self.problem)
 
     def material(self, stage: str) -> dict[str, Any]:
-        p = self.problem
-        mat = {name: p.fingerprint(name) for name in SECTIONS[stage]}
-        if stage == "forward":
-            from ..stages.forward.stage import resolve_process
-
-            mat["process"] = resolve_process(p)
-        if stage in ("train", "rollout"):
-            from ..stages.train import resolve_algorithm
-
-            mat["algorithm"] = resolve_algorithm(p)
-        if stage == "rollout":
-            mat["plot"] = list(p.plot_coords())
-        return mat
+        p, st = self.problem, STAGES[stage]
+        return {**{name: p.fingerprint(name) for name in st.sections}, **st.resolved(p)}
 
     def upstream_keys(self, stage: str) -> dict[str, str]:
-        return {up: self.key(up) for up in UPSTREAM[stage]}
+        return {up: self.key(up) for up in STAGES[stage].upstream}
 
     def key(self, stage: str) -> str:
         return stage_key(stage, self.material(stage), self.upstream_keys(stage))
@@ -98,7 +71,7 @@ class Pipeline:
         key = self.key(stage)
         art = None if stage in self.force else self.cache.get(stage, key)
         if art is None:
-            for up in UPSTREAM[stage]:
+            for up in STAGES[stage].upstream:
                 self.get(up)
             self.preflight(stage)
             log(f"diffplan: running {stage} ({self.problem.name})")
@@ -120,8 +93,7 @@ class Pipeline:
         """Refuse (exit 2) a stage whose arrays cannot fit in this machine's memory or the cache's disk."""
         from .sizes import preflight
 
-        algorithm = self.material("train")["algorithm"] if stage == "train" else ""
-        preflight(stage, self.problem, self.cache.root, algorithm)
+        preflight(stage, self.problem, self.cache.root)
 
     def _problem_ref(self) -> dict[str, Any]:
         src = str(self.problem.source.resolve()) if self.problem.source else None
@@ -129,69 +101,14 @@ class Pipeline:
 
     def _produce(self, stage: str, out: Path) -> dict[str, Any]:
         with cpu_threads(self.threads):
-            return self._compute(stage, out)
+            return STAGES[stage].run(self, out)
 
-    def _compute(self, stage: str, out: Path) -> dict[str, Any]:
-        p, dev = self.problem, self.device
-        if stage == "check":
-            from ..stages.check.stage import run_check
-
-            return run_check(p, self.system)
-        if stage == "forward":
-            from ..stages.forward.stage import run_forward
-
-            return run_forward(p, self.system, out, device=dev)
-        if stage == "train":
-            from ..stages.train import run_train
-
-            resume = None
-            if self.resume:
-                prev = self.cache.get("train", self.key("train"), allow_incomplete=True)
-                resume = prev.path if prev is not None else None
-                if resume is None:
-                    log("diffplan: --resume: no interrupted training for these settings; starting afresh")
-            return run_train(p, self.system, self.forward_data, out, device=dev, resume=resume)
-        if stage == "rollout":
-            from ..stages.rollout.stage import run_rollout
-
-            return run_rollout(p, self.system, self.controller, self.forward_data, out, device=dev)
-        if stage == "report":
-            from ..stages.report.stage import ReportInputs, build_report
-
-            inputs = ReportInputs(
-                check=self.get("check").meta,
-                forward=self.forward_data,
-                train=self.get("train").meta,
-                rollout=self.rollout_data,
-                wall_times={s: self.get(s).manifest.get("wall_s") for s in STAGES if s != "report"},
-                cache_keys={s: self.key(s) for s in STAGES},
-                settings={name: p.fingerprint(name) for name, _ in p.sections},
-            )
-            return build_report(p, inputs, out, fmt=p.report.format)
-        raise StageError(f"unknown stage {stage!r}")
-
-    # ---- loaded upstream objects --------------------------------------------------
-    @cached_property
-    def forward_data(self):
-        from ..stages.forward.stage import load_forward
-
-        art = self.get("forward")
-        return load_forward(art.path, art.meta)
-
-    @cached_property
-    def controller(self):
-        from ..stages.train import load_controller
-
-        art = self.get("train")
-        return load_controller(art.path, art.meta, self.problem, self.system, self.forward_data,
-                               device=self.device)
-
-    @cached_property
-    def rollout_data(self):
-        from ..stages.rollout.stage import load_rollout
-
-        art = self.get("rollout")
-        return load_rollout(art.path, art.meta)
+    def load(self, stage: str) -> Any:
+        """What the stages downstream use of the stage's artifact (forward: `ForwardData`, train:
+        the `Controller`, rollout: its data, check and report: the meta), loaded once."""
+        if stage not in self._loaded:
+            self._loaded[stage] = STAGES[stage].load(self, self.get(stage))
+        return self._loaded[stage]
 
     # ---- status -------------------------------------------------------------------
     def status(self) -> list[dict[str, Any]]:

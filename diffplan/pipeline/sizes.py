@@ -23,6 +23,7 @@ from pathlib import Path
 
 from ..errors import SizeError
 from ..problem.model import Problem
+from ..stages.train.registry import algorithm_of
 
 
 @dataclass(frozen=True)
@@ -37,30 +38,40 @@ def _gb(n: float) -> str:
     return f"{n / 1e9:.3g} GB" if n >= 1e8 else f"{n / 1e6:.3g} MB"
 
 
-def estimate(stage: str, problem: Problem, algorithm: str = "") -> Estimate | None:
-    d, m = problem.d, len(problem.controls)
-    f, t, r = problem.forward, problem.train, problem.rollout
+def estimate(stage: str, problem: Problem) -> Estimate | None:
+    d, f, r = problem.d, problem.forward, problem.rollout
     if stage == "forward":
         N, K = f.particles, f.snapshots
         return Estimate(N * d * 32, K * N * d * 4, "forward.particles",
                         f"{N} particles x {d} states (and {K} snapshots on disk)")
-    if stage == "train" and algorithm in ("score", "kde"):
-        N, K = f.particles, f.snapshots
-        n = min(t.fit_particles or N, N)
-        M = t.extra_queries
-        return Estimate(K * (n + M) * (d + m) * 8 + int(t.kde_memory_mb * 1e6), K * (n + M) * m * 4,
-                        "train.fit_particles" if t.fit_particles else "forward.particles",
-                        f"{K} snapshots x ({n} fitted particles + {M} extra queries) and a "
-                        f"{t.kde_memory_mb:g} MB KDE block (train.kde_memory_mb)")
-    if stage == "train" and algorithm == "kl":
-        steps = r.steps or max(1, round(problem.horizon / problem.dt))
-        return Estimate(t.particles * steps * d * 16, 0, "train.particles",
-                        f"{t.particles} particles x {steps} steps x {d} states, kept for backpropagation")
+    if stage == "train":
+        return algorithm_of(problem).size(problem)
     if stage == "rollout":
         R, k = r.particles, r.snapshots
         return Estimate(R * d * 8 * (k + 4), R * d * 4 * k, "rollout.particles",
                         f"{R} particles x {d} states x {k} snapshots")
     return None
+
+
+def kde_targets(problem: Problem) -> Estimate:
+    """score, kde: the KDE score at every snapshot, on the fitted particles and extra queries."""
+    d, m = problem.d, len(problem.controls)
+    f, t = problem.forward, problem.train
+    N, K = f.particles, f.snapshots
+    n = min(t.fit_particles or N, N)
+    M = t.extra_queries
+    return Estimate(K * (n + M) * (d + m) * 8 + int(t.kde_memory_mb * 1e6), K * (n + M) * m * 4,
+                    "train.fit_particles" if t.fit_particles else "forward.particles",
+                    f"{K} snapshots x ({n} fitted particles + {M} extra queries) and a "
+                    f"{t.kde_memory_mb:g} MB KDE block (train.kde_memory_mb)")
+
+
+def backprop_rollout(problem: Problem) -> Estimate:
+    """kl: the rollout's states, kept for backpropagation."""
+    d, t, r = problem.d, problem.train, problem.rollout
+    steps = r.steps or max(1, round(problem.horizon / problem.dt))
+    return Estimate(t.particles * steps * d * 16, 0, "train.particles",
+                    f"{t.particles} particles x {steps} steps x {d} states, kept for backpropagation")
 
 
 def available_memory() -> int | None:
@@ -87,13 +98,13 @@ def free_disk(path: Path) -> int | None:
         return None
 
 
-def preflight(stage: str, problem: Problem, cache_root: Path, algorithm: str = "", *,
+def preflight(stage: str, problem: Problem, cache_root: Path, *,
               memory: int | None = None, disk: int | None = None) -> Estimate | None:
     """Raise `SizeError` (exit 2) when the stage's estimate exceeds the memory or disk at hand.
 
     `memory` / `disk`: what is available (default: measured now).
     """
-    est = estimate(stage, problem, algorithm)
+    est = estimate(stage, problem)
     if est is None:
         return None
     memory = available_memory() if memory is None else memory

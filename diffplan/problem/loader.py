@@ -29,7 +29,8 @@ import sympy
 from . import expr as _expr
 from ..resources import template_dir
 from ..errors import Location, ProblemError
-from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
+from ..stages.train.registry import ALGORITHMS, resolve_algorithm
+from .options import STAGE_OPTIONS, WARM_START_OPTIONS
 from .model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
                       GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
                       UniformTarget, closed_form_applies, default_plot)
@@ -821,7 +822,9 @@ class _Builder:
 
     def stage(self, node: Node | None, section: str, cls: type, *, closed_form: bool = False):
         fields_ = {f.name: f for f in dataclasses.fields(cls)}
-        blocks_allowed = ALGORITHM_BLOCKS if section == "train" else ()
+        # `train.<algorithm>` blocks: train options that apply only when that algorithm runs
+        # (`train: {epochs: 2000, kl: {epochs: 300}}`); `--set train.<option>` wins
+        blocks_allowed = tuple(ALGORITHMS) if section == "train" else ()
         entries = (self.mapping(node, section, [*fields_, *blocks_allowed], what="option")
                    if node is not None else {})
         blocks = {k: entries.pop(k) for k in blocks_allowed if k in entries}
@@ -848,16 +851,14 @@ class _Builder:
             return out
 
         if section == "train":
-            algo = values.get("algorithm", "auto")
-            if algo == "auto":
-                algo = "gramian" if closed_form else "score"
-            final = merged(algo)
-            if algo == "kl" and final.get("init", "none") == "score":
+            algo = ALGORITHMS[resolve_algorithm(values.get("algorithm", "auto"), closed_form)]
+            final = merged(algo.name)
+            if algo.warm_start and final.get("init", "none") == "score":
                 # Algorithm 1 warm-started from Algorithm 2: the score network is fitted with the
                 # train options as the `score` algorithm would see them, except for Algorithm 2's
                 # own options given in the kl block (they have no other use there)
                 warm = merged("score")
-                warm.update({k: final[k] for k in WARM_START_OPTIONS if k in parsed_blocks.get("kl", {})})
+                warm.update({k: final[k] for k in WARM_START_OPTIONS if k in parsed_blocks.get(algo.name, {})})
                 self.train_init = cls(**{**warm, "algorithm": "score", "init": "none"})
             return cls(**final)
         if section == "report" and "plot" not in values:

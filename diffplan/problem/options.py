@@ -15,6 +15,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..stages.forward.processes import PROCESSES
+from ..stages.train.registry import ALGORITHMS
+
 
 def opt(default: Any, doc: str, **constraints: Any) -> Any:
     if isinstance(default, (list, dict)):
@@ -31,7 +34,8 @@ class ForwardOptions:
     spacing: str = opt("uniform", "snapshot times: uniform, or dense_start (refined near t = 0, "
                        "where the marginals change fastest)", choices=("uniform", "dense_start"))
     process: str = opt("auto", "forward SDE: isotropic (Algorithm 1), system (Algorithm 2), "
-                       "auto (from train.algorithm)", choices=("auto", "isotropic", "system"))
+                       "auto (from train.algorithm)",
+                       choices=("auto", *(name for name, pick in PROCESSES.items() if pick)))
     batch: int = opt(200_000, "particles simulated at once (memory bound)", min=1)
 
 
@@ -39,7 +43,7 @@ class ForwardOptions:
 class TrainOptions:
     algorithm: str = opt("auto", "score (Algorithm 2) | kl (Algorithm 1) | gramian (LTI closed form) "
                          "| kde (KDE score, no network) | auto (gramian for LTI, else score)",
-                         choices=("auto", "score", "kl", "gramian", "kde"))
+                         choices=("auto", *ALGORITHMS))
     epochs: int = opt(2000, "optimisation steps (score: passes over minibatches; kl: rollouts)", min=0)
     lr: float = opt(1.0e-3, "Adam learning rate", gt=0.0)
     lr_schedule: str = opt("cosine", "learning-rate schedule", choices=("constant", "cosine"))
@@ -111,10 +115,6 @@ class CheckOptions:
     seed: int = opt(0, "seed of the sample points", min=0)
     tol: float = opt(1e-8, "rank and |n . g| tolerance", gt=0.0)
 
-
-# `train.<algorithm>` blocks in a problem file: train options that apply only when that
-# algorithm runs (`train: {epochs: 2000, kl: {epochs: 300}}`); `--set train.<option>` wins.
-ALGORITHM_BLOCKS = ("score", "kl", "gramian", "kde")
 
 STAGE_OPTIONS: dict[str, type] = {
     "forward": ForwardOptions,

@@ -40,35 +40,30 @@ from ...numerics.lti import LTIForwardLaw, psd_sqrt, transition
 from ...problem.model import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
 from ...progress import progress
 from ...numerics.system import lambdify_torch  # the compiled system's function table (elementwise sign)
+from ..train.registry import algorithm_of
+from .processes import PROCESSES
 
-PROCESSES = ("isotropic", "system", "lti")
 # The declared weak order of each process's step (tests/test_solvers.py measures it):
 # Euler-Maruyama on the Ito form has weak order 1; the LTI step samples the transition law
 # exactly (EXACT: no discretisation error at any step size, only rounding).
 EXACT = math.inf
 WEAK_ORDER: dict[str, float] = {"isotropic": 1, "system": 1, "lti": EXACT}
-# train.algorithm -> forward process, when forward.process is auto
-_PROCESS_OF_ALGORITHM = {"kl": "isotropic", "score": "system", "kde": "system", "gramian": "lti"}
 EXPLORED_CELLS = 20  # per plot axis
 EXPLORED_THRESHOLD = 0.1  # a cell is occupied with >= 10% of a uniform spread's count (and >= 1)
 MAX_DIRAC_COMPONENTS = 4096  # a samples target becomes an exact Dirac mixture up to this size
 
 
 def resolve_process(problem: Problem) -> str:
-    """forward.process, else from train.algorithm: kl -> isotropic (system when train.init is
-    score: the warm start reverses the system process); score, kde -> system; gramian -> lti;
-    auto -> lti for an LTI system on R^d, system otherwise."""
+    """forward.process, else the process of train.algorithm's entry in `ALGORITHMS`: kl ->
+    isotropic (system when train.init is score: the warm start reverses the system process);
+    score, kde -> system; gramian -> lti; auto -> lti for an LTI system on R^d, system otherwise."""
     if problem.forward.process != "auto":
         return problem.forward.process
-    alg = problem.train.algorithm
-    if alg == "auto":
-        return "lti" if problem.closed_form else "system"
-    if alg == "gramian" and not problem.dynamics.is_lti:
-        raise StageError("train.algorithm: gramian needs an LTI system (dynamics {A, B} or linear "
+    algo = algorithm_of(problem)
+    if algo.needs_lti and not problem.dynamics.is_lti:
+        raise StageError(f"train.algorithm: {algo.name} needs an LTI system (dynamics {{A, B}} or linear "
                          "expressions); try train.algorithm: score")
-    if alg == "kl" and problem.train.init == "score":
-        return "system"
-    return _PROCESS_OF_ALGORITHM[alg]
+    return algo.forward_process(problem.train.init)
 
 
 # ------------------------------------------------------------------------ the SDE

@@ -1,6 +1,6 @@
-"""Stage `train`: the feedback law pi(t, x), by one of four algorithms (`ALGORITHMS`).
+"""Stage `train`: the feedback law pi(t, x), by one of four algorithms (`ALGORITHMS`, `registry.py`).
 
-    algo = resolve_algorithm(problem)          # score | kl | gramian | kde
+    algo = algorithm_of(problem)               # ALGORITHMS[score | kl | gramian | kde]
     meta = run_train(problem, system, forward, out)
     ctrl = load_controller(out, meta, problem, system, forward)
     u = ctrl(t, x)                             # t in [0, T] (controlled time), x (B, d) -> (B, m)
@@ -27,32 +27,37 @@ time map, loss history, wall time), weights.pt (state_dict of tensors,
 loaded with weights_only=True), targets.npy (score), checkpoint.pt and
 train_state.json (resume).
 
-Modules: `common` (artifact names, resolution, seeded streams, helpers),
-`controller` (the `Controller` interface, `ObstacleGuard`), `loop` (the fit loop,
-checkpoints), one module per algorithm, and `stage` (`ALGORITHMS`, `run_train`,
-`load_controller`). Everything is re-exported here.
+Modules: `registry` (`ALGORITHMS`: per algorithm its trainer, loader, forward process,
+guard and handover; `resolve_algorithm`, torch-free), `common` (artifact names, seeded
+streams, helpers), `controller` (the `Controller` interface, `ObstacleGuard`), `loop` (the
+fit loop, checkpoints), one module per algorithm, and `stage` (`run_train`,
+`load_controller`). Everything is re-exported here, each name imported when first used, so
+that `registry` (and the option choices made from it) loads without torch.
 """
 from __future__ import annotations
 
-from .common import CHECKPOINT, FORMAT, TARGETS, TRAIN_STATE, WEIGHTS, _generator, _net_config, resolve_algorithm
-from .controller import Controller, ObstacleGuard
-from .gramian import GramianController, train_gramian
-from .handover import HandoverController
-from .kde_control import KDEController, train_kde
-from .kl import (KLSetup, KLTrainer, PolicyNetController, _reflector, closed_loop_velocity, energy_distance,
-                 kl_setup, train_kl)
-from .loop import LoopState, fit
-from .score import ScoreNetController, one_cpu_thread, score_targets, train_score
-from .stage import ALGORITHMS, load_controller, run_train
+from importlib import import_module
 
-__all__ = [
-    "ALGORITHMS", "CHECKPOINT", "FORMAT", "TARGETS", "TRAIN_STATE", "WEIGHTS",
-    "Controller", "GramianController", "HandoverController", "KDEController", "KLSetup", "KLTrainer",
-    "LoopState",
-    "ObstacleGuard", "PolicyNetController", "ScoreNetController",
-    "closed_loop_velocity", "energy_distance", "fit", "kl_setup", "load_controller", "one_cpu_thread",
-    "resolve_algorithm", "run_train", "score_targets",
-    "train_gramian", "train_kde", "train_kl", "train_score",
-    # private helpers the benchmarks and tests reach for
-    "_generator", "_net_config", "_reflector",
-]
+_EXPORTS = {
+    "registry": ("ALGORITHMS", "Algorithm", "algorithm_of", "resolve_algorithm"),
+    "common": ("CHECKPOINT", "FORMAT", "TARGETS", "TRAIN_STATE", "WEIGHTS", "_generator", "_net_config"),
+    "controller": ("Controller", "ObstacleGuard"),
+    "gramian": ("GramianController", "train_gramian"),
+    "handover": ("HandoverController",),
+    "kde_control": ("KDEController", "train_kde"),
+    "kl": ("KLSetup", "KLTrainer", "PolicyNetController", "_reflector", "closed_loop_velocity", "energy_distance",
+           "kl_setup", "train_kl"),
+    "loop": ("LoopState", "fit"),
+    "score": ("ScoreNetController", "one_cpu_thread", "score_targets", "train_score"),
+    "stage": ("load_controller", "run_train"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+__all__ = list(_MODULE_OF)
+
+
+def __getattr__(name: str):
+    if name not in _MODULE_OF:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f".{_MODULE_OF[name]}", __name__), name)
+    globals()[name] = value  # the next lookup is a plain attribute
+    return value

@@ -1,5 +1,5 @@
-"""What every training algorithm shares: artifact names, the algorithm's resolution, seeded
-random streams, the network configuration, and small problem-derived helpers."""
+"""What every training algorithm shares: artifact names, seeded random streams, the network
+configuration, and small problem-derived helpers."""
 from __future__ import annotations
 
 import torch
@@ -11,14 +11,6 @@ CHECKPOINT = "checkpoint.pt"
 TRAIN_STATE = "train_state.json"
 TARGETS = "targets.npy"
 FORMAT = 1
-
-
-def resolve_algorithm(problem) -> str:
-    """The train.algorithm option, with auto -> gramian for LTI problems on R^d, else score."""
-    algo = problem.train.algorithm
-    if algo == "auto":
-        return "gramian" if problem.closed_form else "score"
-    return algo
 
 
 def _geometry(problem):

@@ -1,5 +1,6 @@
-"""The stage entry points: the algorithm registry, `run_train` (writes an artifact) and
-`load_controller` (reads one back as a feedback law)."""
+"""The stage entry points: `run_train` (writes an artifact) and `load_controller` (reads one
+back as a feedback law), both through the algorithm registry (`registry.ALGORITHMS`); the
+artifact loaders the registry names (`load_network`, `load_gramian`, `load_kde`)."""
 from __future__ import annotations
 
 import json
@@ -7,7 +8,6 @@ import pickle
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -16,23 +16,19 @@ from ...pipeline.fileio import write_text
 from ...errors import StageError
 from ...jsonutil import jsonable
 from ...numerics.nets import MLP, NetConfig
-from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise, resolve_algorithm
+from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise
 from .controller import Controller, ObstacleGuard
-from .gramian import GramianController, train_gramian
+from .gramian import GramianController
 from .handover import HandoverController
-from .kde_control import KDEController, train_kde
-from .kl import INIT_DIR, PolicyNetController, train_kl
-from .score import ScoreNetController, _NoiseScore, _ScaleTable, train_score
-
-
-ALGORITHMS: dict[str, Callable[..., dict]] = {
-    "score": train_score, "kl": train_kl, "gramian": train_gramian, "kde": train_kde,
-}
+from .kde_control import KDEController
+from .kl import INIT_DIR, PolicyNetController
+from .registry import ALGORITHMS, algorithm_of
+from .score import ScoreNetController, _NoiseScore, _ScaleTable
 
 
 def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resume: Path | None = None) -> dict:
     """Stage `train`: writes the artifact into `out`, returns its JSON-able meta."""
-    algo = resolve_algorithm(problem)
+    algo = algorithm_of(problem)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     times = np.asarray(forward.times)
@@ -49,27 +45,32 @@ def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resum
         if not ((Path(resume) / CHECKPOINT).exists() or (Path(resume) / INIT_DIR / CHECKPOINT).exists()):
             resume = None
     t0 = time.perf_counter()
-    meta = ALGORITHMS[algo](problem, system, forward, out, device, resume)
+    meta = algo.train(problem, system, forward, out, device, resume)
     wall = time.perf_counter() - t0 + prev_wall
     complete = bool(meta.pop("_complete", True))
     if (out / TRAIN_STATE).exists():  # the wall time carries over to a resumed run
         st = json.loads((out / TRAIN_STATE).read_text())
         st["wall_s"] = wall
         write_text(out / TRAIN_STATE, json.dumps(st))
-    meta.update({"format": FORMAT, "algorithm": algo, "settings": jsonable(asdict(problem.train)),
+    meta.update({"format": FORMAT, "algorithm": algo.name, "settings": jsonable(asdict(problem.train)),
                  "wall_s": wall, "complete": complete, "device": str(device)})
     return jsonable(meta)
 
 
 def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
     """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True); with
-    obstacles, the learned laws (score, kde, kl) come with an `ObstacleGuard` at rate 1 / (2 dt),
-    dt the rollout step; with `rollout.handover` > 0 a score or kl law is wrapped in a
-    `HandoverController` (the KDE field where the forward density is low) first."""
-    ctrl = _load_controller(dir, meta, problem, system, forward, device=device)
-    if problem.rollout.handover > 0 and ctrl.algorithm in ("score", "kl"):
+    obstacles, the laws `ALGORITHMS` marks guarded (score, kde, kl) come with an `ObstacleGuard`
+    at rate 1 / (2 dt), dt the rollout step; with `rollout.handover` > 0 a law marked handover
+    (score, kl) is wrapped in a `HandoverController` (the KDE field where the forward density is
+    low) first."""
+    algo = ALGORITHMS.get(meta.get("algorithm"))
+    if algo is None:
+        raise StageError(f"train artifact {dir}: unknown algorithm {meta.get('algorithm')!r}: "
+                         f"expected one of {sorted(ALGORITHMS)}")
+    ctrl = algo.load(Path(dir), meta, problem, system, forward, device)
+    if problem.rollout.handover > 0 and algo.handover:
         ctrl = _handover(ctrl, problem, system, forward, device)
-    if problem.obstacles and ctrl.algorithm in ("score", "kde", "kl"):
+    if problem.obstacles and algo.guarded:
         steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
         ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
     return ctrl
@@ -97,37 +98,44 @@ def _kde_controller(problem, system, forward, device: str, noise_score, bandwidt
                          noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale)
 
 
-def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
-    algo = meta.get("algorithm")
-    dir = Path(dir)
-    # grad log p_n vanishes inside the domain for a uniform p_n: nothing to subtract
-    subtract = bool(meta.get("noise_score")) and problem.noise.kind != "uniform"
-    score_form = algo == "score" or (algo == "kl" and "target_scale" in meta)  # kl: train.init = score
-    geometry = _geometry(problem) if (score_form or algo == "kde") and subtract else None
-    if algo in ("score", "kl"):
-        cfg = NetConfig.from_json(meta["net"])
-        net = MLP(cfg).to(device)
-        try:
-            state = torch.load(dir / meta.get("weights", WEIGHTS), weights_only=True, map_location=device)
-            net.load_state_dict(state)
-        except (OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
-            # weights_only refuses anything but tensors and plain containers
-            raise StageError(f"train artifact {dir}: cannot load the network weights ({err}); "
-                             f"rerun `diffplan train`") from err
-        net.eval()
-        if not score_form:
-            return PolicyNetController(net)
-        ts = meta["target_scale"]
-        noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
-        ctrl = ScoreNetController(net, _ScaleTable(ts["times"], ts["scale"], device), problem.horizon, noise)
-        ctrl.algorithm = algo
-        return ctrl
-    if algo == "gramian":
-        law = forward.lti_law() if hasattr(forward, "lti_law") else None
-        if law is None:
-            raise StageError("the gramian controller needs the forward stage's closed-form LTI law")
-        return GramianController(law, system.B, problem.horizon)
-    if algo == "kde":
-        noise = _NoiseScore(system, _noise(problem, geometry)) if subtract else None
-        return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale)
-    raise StageError(f"train artifact {dir}: unknown algorithm {algo!r}: expected one of {sorted(ALGORITHMS)}")
+def _subtracts(meta: dict, problem) -> bool:
+    """The law subtracts grad log p_n (`noise_score` in meta); for a uniform p_n it vanishes inside
+    the domain: nothing to subtract."""
+    return bool(meta.get("noise_score")) and problem.noise.kind != "uniform"
+
+
+def load_network(dir: Path, meta: dict, problem, system, forward, device: str) -> Controller:
+    """score and kl: the MLP's weights; a score network (kl too when train.init is score, the
+    meta then holds `target_scale`) becomes s_theta(T - t, x) - grad_c log p_n(x)."""
+    algo = meta["algorithm"]
+    cfg = NetConfig.from_json(meta["net"])
+    net = MLP(cfg).to(device)
+    try:
+        state = torch.load(dir / meta.get("weights", WEIGHTS), weights_only=True, map_location=device)
+        net.load_state_dict(state)
+    except (OSError, RuntimeError, KeyError, pickle.UnpicklingError) as err:
+        # weights_only refuses anything but tensors and plain containers
+        raise StageError(f"train artifact {dir}: cannot load the network weights ({err}); "
+                         f"rerun `diffplan train`") from err
+    net.eval()
+    if algo != "score" and "target_scale" not in meta:
+        return PolicyNetController(net)
+    ts = meta["target_scale"]
+    noise = _NoiseScore(system, _noise(problem, _geometry(problem))) if _subtracts(meta, problem) else None
+    ctrl = ScoreNetController(net, _ScaleTable(ts["times"], ts["scale"], device), problem.horizon, noise)
+    ctrl.algorithm = algo
+    return ctrl
+
+
+def load_gramian(dir: Path, meta: dict, problem, system, forward, device: str) -> Controller:
+    """gramian: B^T grad log p^f_{T-t}, from the forward stage's closed-form law."""
+    law = forward.lti_law() if hasattr(forward, "lti_law") else None
+    if law is None:
+        raise StageError("the gramian controller needs the forward stage's closed-form LTI law")
+    return GramianController(law, system.B, problem.horizon)
+
+
+def load_kde(dir: Path, meta: dict, problem, system, forward, device: str) -> Controller:
+    """kde: the KDE score of the forward snapshots, evaluated on the fly."""
+    noise = _NoiseScore(system, _noise(problem, _geometry(problem))) if _subtracts(meta, problem) else None
+    return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale)

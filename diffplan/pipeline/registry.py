@@ -1,0 +1,134 @@
+"""The pipeline's stages, in order: one `Stage` per stage, owning its upstream stages, the problem
+sections it reads (its cache key material), how it runs and how its artifact is loaded.
+
+`Pipeline` (runner.py) loops over `STAGES`; the cache's folders and the CLI take the names from
+here. The stage modules are imported inside the functions, so that this module (and the keys it
+makes) stays light.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+from ..progress import log
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..problem.model import Problem
+    from .cache import Artifact
+    from .runner import Pipeline
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    upstream: tuple[str, ...]  # stages whose artifacts it reads (their keys chain into its own)
+    sections: tuple[str, ...]  # exactly the problem sections it reads (its cache key material)
+    resolved: Callable[["Problem"], dict[str, Any]]  # choices resolved from them, key material too
+    run: Callable[["Pipeline", Path], dict[str, Any]]  # computes the artifact into out; its meta
+    load: Callable[["Pipeline", "Artifact"], Any]  # what the stages downstream use of the artifact
+
+
+def _nothing(problem) -> dict[str, Any]:
+    return {}
+
+
+def _process(problem) -> dict[str, Any]:
+    from ..stages.forward.stage import resolve_process
+
+    return {"process": resolve_process(problem)}
+
+
+def _algorithm(problem) -> dict[str, Any]:
+    from ..stages.train.registry import algorithm_of
+
+    return {"algorithm": algorithm_of(problem).name}
+
+
+def _algorithm_and_plot(problem) -> dict[str, Any]:
+    return {**_algorithm(problem), "plot": list(problem.plot_coords())}
+
+
+def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:
+    return art.meta
+
+
+def _run_check(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.check.stage import run_check
+
+    return run_check(pipe.problem, pipe.system)
+
+
+def _run_forward(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.forward.stage import run_forward
+
+    return run_forward(pipe.problem, pipe.system, out, device=pipe.device)
+
+
+def _load_forward(pipe: "Pipeline", art: "Artifact"):
+    from ..stages.forward.stage import load_forward
+
+    return load_forward(art.path, art.meta)
+
+
+def _run_train(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.train import run_train
+
+    resume = None
+    if pipe.resume:
+        prev = pipe.cache.get("train", pipe.key("train"), allow_incomplete=True)
+        resume = prev.path if prev is not None else None
+        if resume is None:
+            log("diffplan: --resume: no interrupted training for these settings; starting afresh")
+    return run_train(pipe.problem, pipe.system, pipe.load("forward"), out, device=pipe.device, resume=resume)
+
+
+def _load_train(pipe: "Pipeline", art: "Artifact"):
+    from ..stages.train import load_controller
+
+    return load_controller(art.path, art.meta, pipe.problem, pipe.system, pipe.load("forward"),
+                           device=pipe.device)
+
+
+def _run_rollout(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.rollout.stage import run_rollout
+
+    return run_rollout(pipe.problem, pipe.system, pipe.load("train"), pipe.load("forward"), out,
+                       device=pipe.device)
+
+
+def _load_rollout(pipe: "Pipeline", art: "Artifact"):
+    from ..stages.rollout.stage import load_rollout
+
+    return load_rollout(art.path, art.meta)
+
+
+def _run_report(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.report.stage import ReportInputs, build_report
+
+    p = pipe.problem
+    inputs = ReportInputs(
+        check=pipe.load("check"),
+        forward=pipe.load("forward"),
+        train=pipe.get("train").meta,
+        rollout=pipe.load("rollout"),
+        wall_times={s: pipe.get(s).manifest.get("wall_s") for s in STAGES if s != "report"},
+        cache_keys={s: pipe.key(s) for s in STAGES},
+        settings={name: p.fingerprint(name) for name, _ in p.sections},
+    )
+    return build_report(p, inputs, out, fmt=p.report.format)
+
+
+_SYSTEM = ("states", "controls", "dynamics", "domain", "obstacles")
+
+#: The stages in pipeline order; each has a folder of entries in the cache.
+STAGES: dict[str, Stage] = {s.name: s for s in (
+    Stage("check", (), _SYSTEM + ("horizon", "check"), _nothing, _run_check, _meta),
+    Stage("forward", (), _SYSTEM + ("target", "noise", "horizon", "dt", "forward"), _process,
+          _run_forward, _load_forward),
+    Stage("train", ("forward",), _SYSTEM + ("target", "noise", "horizon", "dt", "train"), _algorithm,
+          _run_train, _load_train),
+    Stage("rollout", ("forward", "train"), _SYSTEM + ("target", "noise", "horizon", "dt", "rollout"),
+          _algorithm_and_plot, _run_rollout, _load_rollout),
+    Stage("report", ("check", "forward", "train", "rollout"), ("report",), _nothing, _run_report, _meta),
+)}
