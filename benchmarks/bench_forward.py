@@ -40,7 +40,8 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
     import torch
 
     from diffplan.numerics.distributions import noise_distribution
-    from diffplan.stages.forward.stage import forward_sde, resolve_process, simulate
+    from diffplan.solvers.sde import euler_maruyama
+    from diffplan.stages.forward.stage import forward_sde, resolve_process
     from diffplan.geometry.free_set import Geometry
     from diffplan.problem.loader import load_problem
     from diffplan.numerics.system import compile_system
@@ -50,11 +51,11 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
     sde = forward_sde(p, system)
     gen = torch.Generator().manual_seed(0)
     x = noise_distribution(p, geo).sample(n, gen, dtype=torch.float32)
-    simulate(sde, x, 1, p.dt, gen, geometry=geo, batch=batch)  # warm-up
+    euler_maruyama(sde, x, 1, p.dt, gen, geometry=geo, batch=batch)  # warm-up
     rates = []
     for _ in range(reps):
         tic = time.perf_counter()
-        simulate(sde, x, steps, p.dt, gen, geometry=geo, batch=batch)
+        euler_maruyama(sde, x, steps, p.dt, gen, geometry=geo, batch=batch)
         rates.append(n * steps / (time.perf_counter() - tic))
     return resolve_process(p), max(rates), statistics.median(rates)
 

@@ -11,7 +11,8 @@ from scipy import stats
 
 from diffplan.numerics.distributions import noise_distribution
 from diffplan.errors import StageError
-from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, simulate, snapshot_steps
+from diffplan.solvers.sde import euler_maruyama, euler_maruyama_step
+from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, snapshot_steps
 from diffplan.geometry.free_set import Geometry
 from diffplan.problem.loader import load_problem, load_problem_text
 from diffplan.numerics.system import compile_system
@@ -44,7 +45,7 @@ def run_sde(problem, steps, dt, n, seed=0, process=None, boundary=None, **kw):
     gen = torch.Generator().manual_seed(seed)
     x0 = noise_distribution(problem, geo).sample(n, gen)
     sde = forward_sde(problem, system, process, **kw)
-    x, _ = simulate(sde, x0, steps, dt, gen, geometry=geo, boundary=boundary)
+    x, _ = euler_maruyama(sde, x0, steps, dt, gen, geometry=geo, boundary=boundary)
     return x.numpy(), geo
 
 
@@ -137,7 +138,7 @@ def test_geometric_brownian_motion_in_stratonovich_form():
     for correction, expected in ((True, math.e), (False, 1.0)):
         sde = forward_sde(p, system, "system", correction=correction, shaping=False)
         x0 = torch.ones(n, 1, dtype=torch.float64)
-        x, _ = simulate(sde, x0, 100, 0.01, torch.Generator().manual_seed(0))
+        x, _ = euler_maruyama(sde, x0, 100, 0.01, torch.Generator().manual_seed(0))
         se = math.sqrt(math.exp(4) - math.exp(2)) / math.sqrt(n)
         if correction:
             assert abs(x.mean().item() - math.e) < 4 * se + 0.015  # Euler bias (1.01)^100 = 2.705
@@ -152,9 +153,9 @@ def heun_stratonovich(problem, x, steps, dt, gen):
     strat = forward_sde(problem, system, "system", correction=False)  # drift without the correction
     for _ in range(steps):
         w = torch.randn(x.shape[0], system.m, generator=gen, dtype=x.dtype)
-        inc0 = strat.increment(x, w, dt)
+        inc0 = euler_maruyama_step(strat, x.T, w.T, dt, torch.empty_like(x.T)).T - x
         xt = x + inc0
-        x = x + 0.5 * (inc0 + strat.increment(xt, w, dt))
+        x = x + 0.5 * (inc0 + euler_maruyama_step(strat, xt.T, w.T, dt, torch.empty_like(x.T)).T - xt)
     return x
 
 
@@ -174,7 +175,7 @@ def test_five_d_ito_form_matches_a_fine_heun_stratonovich_scheme():
     tol_cov = 0.12 * np.outer(sd, sd)  # Monte Carlo and Euler error; the missing correction is ~0.5
     for correction in (True, False):
         sde = forward_sde(p, system, "system", correction=correction)
-        x, _ = simulate(sde, x0.clone(), 50, T / 50, torch.Generator().manual_seed(2))
+        x, _ = euler_maruyama(sde, x0.clone(), 50, T / 50, torch.Generator().manual_seed(2))
         x = x.numpy()
         ok = np.all(np.abs(x.mean(0) - ref.mean(0)) < tol_mean) and np.all(np.abs(np.cov(x.T) - np.cov(ref.T)) < tol_cov)
         assert ok == correction
@@ -286,14 +287,14 @@ def test_lti_with_a_bounded_domain_is_refused(tmp_path):
 @pytest.mark.parametrize("problem_file, alg", [("five_d_bilinear.yaml", "score"), ("unicycle_obstacles.yaml", "score"),
                                                ("five_d_bilinear.yaml", "kl")])
 def test_column_major_simulation_matches_the_row_major_path(problem_file, alg):
-    """simulate's column-major fast path is Euler-Maruyama with the geometry's reflection:
-    the same draws and, up to rounding, the same particles as the row-major path."""
+    """euler_maruyama's column-major reflection (Geometry.reflect_t) gives the same draws and,
+    up to rounding, the same particles as a row-major boundary (Geometry.reflect)."""
     p = load_problem(PROBLEMS / problem_file, [f"train.algorithm={alg}"])
     system, geo = compile_system(p), Geometry.from_problem(p)
     sde = forward_sde(p, system)
     x0 = noise_distribution(p, geo).sample(4000, torch.Generator().manual_seed(3))
-    fast, h1 = simulate(sde, x0.clone(), 5, p.dt, torch.Generator().manual_seed(4), geometry=geo, batch=1500)
-    rows, h2 = simulate(sde, x0.clone(), 5, p.dt, torch.Generator().manual_seed(4), geometry=geo,
+    fast, h1 = euler_maruyama(sde, x0.clone(), 5, p.dt, torch.Generator().manual_seed(4), geometry=geo, batch=1500)
+    rows, h2 = euler_maruyama(sde, x0.clone(), 5, p.dt, torch.Generator().manual_seed(4), geometry=geo,
                         batch=1500, boundary=lambda a, b: geo.reflect(a, b, conormal=sde.conormal))
     same = (fast - rows).abs().max(1).values < 1e-9
     assert float(same.double().mean()) > 0.995  # a rounding difference can flip a branch for a rare particle

@@ -11,8 +11,10 @@ import torch
 from diffplan.errors import StageError
 from diffplan.geometry.free_set import Geometry
 from diffplan.problem.model import BallObstacle
-from diffplan.stages.rollout.stage import (GRIDS, INTEGRATORS, STAGES, dense_end_grid, reverse_rollout, stage_times,
-                              uniform_grid)
+from diffplan.solvers import INTEGRATORS, ODE_SCHEMES
+from diffplan.solvers.grids import GRIDS, dense_end_grid, uniform_grid
+from diffplan.solvers.ode import evaluation_times
+from diffplan.stages.rollout.stage import reverse_rollout
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 
@@ -27,14 +29,16 @@ def _end_error(integrator: str, steps: int) -> float:
     return abs(float(res.terminal) - math.exp(-1.0))
 
 
-@pytest.mark.parametrize("integrator, order", [("euler", 1), ("heun", 2), ("rk4", 4)])
-def test_integrator_order(integrator, order):
+@pytest.mark.parametrize("integrator", ODE_SCHEMES)
+def test_integrator_order(integrator):
     e1, e2 = _end_error(integrator, 16), _end_error(integrator, 32)
-    assert math.log2(e1 / e2) == pytest.approx(order, abs=0.15)
+    assert math.log2(e1 / e2) == pytest.approx(INTEGRATORS[integrator].order, abs=0.15)
 
 
 def test_registry_and_effort_quadrature():
-    assert set(INTEGRATORS) == {"euler", "heun", "rk4"} and set(GRIDS) == {"uniform", "dense_end"}
+    assert ODE_SCHEMES == ("euler", "heun", "rk4") and set(GRIDS) == {"uniform", "dense_end"}
+    with pytest.raises(StageError, match="unknown integrator 'euler_maruyama'"):  # an SDE step is no ODE scheme
+        reverse_rollout(_decay, torch.ones(1, 1), uniform_grid(1.0, 2, 1.0), integrator="euler_maruyama")
     x0 = torch.ones(3, 1, dtype=torch.float64)
     res = reverse_rollout(_decay, x0, uniform_grid(1.0, 20, 1.0), integrator="rk4")
     # int_0^1 |u|^2 dt with u = -e^{-t}
@@ -63,9 +67,9 @@ def test_dense_end_grid_resolves_a_dirac_score():
     assert abs(end("euler", "uniform") - exact) > 5 * exact  # a uniform Euler grid misses it by ~sqrt(dt)
 
 
-@pytest.mark.parametrize("integrator", sorted(INTEGRATORS))
-def test_stage_times_are_exactly_the_times_the_integrator_asks_for(integrator):
-    assert set(STAGES) == set(INTEGRATORS)
+@pytest.mark.parametrize("integrator", ODE_SCHEMES)
+def test_evaluation_times_are_exactly_the_times_the_integrator_asks_for(integrator):
+    assert INTEGRATORS[integrator].nodes
     grid = dense_end_grid(1.0 - 1e-4, 40, 1.0)
     asked = []
 
@@ -74,7 +78,7 @@ def test_stage_times_are_exactly_the_times_the_integrator_asks_for(integrator):
         return -x, -x
 
     reverse_rollout(f, torch.ones(2, 1, dtype=torch.float64), grid, integrator=integrator)
-    assert set(asked) == set(stage_times(grid, integrator).tolist())  # float-exact
+    assert set(asked) == set(evaluation_times(grid, INTEGRATORS[integrator]).tolist())  # float-exact
 
 
 def test_prepared_gramian_controller_equals_the_uncached_one():
@@ -103,9 +107,9 @@ def test_prepared_gramian_controller_equals_the_uncached_one():
     x0 = law.sample(T, 200, torch.Generator().manual_seed(0))
     grid = dense_end_grid(T - eps, 60, T)
     cached = GramianController(law, B, T)
-    cached.prepare(stage_times(grid, "rk4"))
+    cached.prepare(evaluation_times(grid, INTEGRATORS["rk4"]))
     n_memo = len(law._memo)
-    assert n_memo == len(stage_times(grid, "rk4"))
+    assert n_memo == len(evaluation_times(grid, INTEGRATORS["rk4"]))
     a = reverse_rollout(closed_loop(LTI(), cached), x0, grid, integrator="rk4")
     assert len(law._memo) == n_memo  # every call was served from the prepared pieces
     b = reverse_rollout(closed_loop(LTI(), Uncached(make(), B, T)), x0, grid, integrator="rk4")

@@ -1,11 +1,13 @@
-"""Every integrator's measured order of convergence against its declared order.
+"""Every registered integrator's measured order of convergence against its declared order.
 
-One test per integrator: the reverse rollout's ODE schemes (`rollout.ORDER`), Algorithm 1's
-training rollout (an explicit Euler loop of its own, `KLTrainer.rollout`), the forward SDE's
-Euler-Maruyama step (`forward.WEAK_ORDER`) and the exact LTI step (`forward.EXACT`). Each
-integrates a problem with a known solution, in float64, through the code's own API at several
-step sizes h, and fits the slope of log(error) against log(h): it must be within SLOPE_TOL of the
-declared order (the exact step: its error must be rounding at every h).
+One test per integrator of `diffplan.solvers.INTEGRATORS` (and per problem it is measured on),
+driven from the registry, so that a scheme registered without an order test fails: the
+rollout's ODE schemes, the forward SDE's Euler-Maruyama step (weak order, on both forward
+processes) and the exact LTI step; and Algorithm 1's training rollout, which takes the
+registry's Euler step. Each integrates a problem with a known solution, in float64, through
+the code's own API at several step sizes h, and fits the slope of log(error) against log(h):
+it must be within SLOPE_TOL of the declared order (the exact step: its error must be rounding
+at every h).
 """
 from __future__ import annotations
 
@@ -18,11 +20,15 @@ import scipy.integrate
 import scipy.linalg
 import torch
 
-from diffplan.stages.forward.stage import EXACT, PROCESSES, WEAK_ORDER, forward_sde, simulate
-from diffplan.problem.loader import load_problem_text
 from diffplan.numerics.lti import psd_sqrt, transition
-from diffplan.stages.rollout.stage import INTEGRATORS, ORDER, reverse_rollout, uniform_grid
 from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem_text
+from diffplan.solvers import INTEGRATORS, ODE_SCHEMES
+from diffplan.solvers.grids import uniform_grid
+from diffplan.solvers.integrator import EXACT
+from diffplan.solvers.sde import euler_maruyama
+from diffplan.stages.forward.stage import forward_sde
+from diffplan.stages.rollout.stage import reverse_rollout
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # floats repeat bit for bit, small tensors run fast
 
@@ -47,9 +53,11 @@ def _vec_lyapunov_gramian(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
 
 
 def test_every_integrator_declares_its_order():
-    assert set(ORDER) == set(INTEGRATORS)
-    assert set(WEAK_ORDER) == set(PROCESSES) and WEAK_ORDER["lti"] == EXACT == math.inf
-    assert all(isinstance(p, int) and p >= 1 for p in ORDER.values())
+    assert all(name == s.name and s.kind in ("ode", "sde") for name, s in INTEGRATORS.items())
+    assert ODE_SCHEMES == ("euler", "heun", "rk4")
+    assert all(isinstance(INTEGRATORS[n].order, int) and INTEGRATORS[n].order >= 1 and INTEGRATORS[n].nodes
+               for n in ODE_SCHEMES)
+    assert INTEGRATORS["euler_maruyama"].order == 1 and INTEGRATORS["lti_exact"].order == EXACT == math.inf
 
 
 # ------------------------------------------------------------- the reverse rollout's ODE
@@ -91,18 +99,17 @@ def _ode_errors(integrator: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array(hs), np.array(ex), np.array(ee)
 
 
-@pytest.mark.parametrize("integrator", sorted(INTEGRATORS))
-def test_rollout_integrator_converges_at_its_declared_order(integrator):
+def _check_ode(integrator: str, case, tmp_path) -> None:
+    """reverse_rollout with the scheme: its end state and its effort quadrature."""
     h, err_x, err_e = _ode_errors(integrator)
     assert err_x[-1] > 1e3 * np.finfo(np.float64).eps  # the finest grid is still above rounding
-    p = ORDER[integrator]
+    p = INTEGRATORS[integrator].order
     assert abs(slope(h, err_x) - p) <= SLOPE_TOL, (integrator, slope(h, err_x), err_x)
     # the effort int |u|^2 dt is the same scheme on the augmented ODE e' = |u|^2: the same order
     assert abs(slope(h, err_e) - p) <= SLOPE_TOL, (integrator, slope(h, err_e), err_e)
 
 
-# ----------------------------------------------- Algorithm 1's training rollout (explicit Euler)
-KL_ROLLOUT_ORDER = 1  # KLTrainer.rollout: Z_{k+1} = put_back(Z_k, Z_k + dt v(Z_k, pi(t_k, Z_k)))
+# ------------------------------------------- Algorithm 1's training rollout (the registry's Euler)
 KL_PROBLEM = """
 states: [x1, x2, x3]
 controls: [u]
@@ -126,7 +133,7 @@ class _Forward:  # what KLTrainer reads of the forward artifact
 
 def test_kl_training_rollout_is_first_order():
     """The same ODE as above, as the closed loop of a system (drift A (x1, x2), input field
-    x3^2 d/dx3) and the policy u = -cos(t_k), stepped by Algorithm 1's own Euler loop."""
+    x3^2 d/dx3) and the policy u = -cos(t_k), stepped by Algorithm 1's rollout (Euler)."""
     from diffplan.stages.train.kl import KLTrainer
 
     xT, _ = _ode_exact(X0_ODE, T_ODE)
@@ -143,7 +150,7 @@ def test_kl_training_rollout_is_first_order():
         hs.append(dt)
         errs.append(np.abs(end.numpy() - xT).max())
     s = slope(hs, errs)
-    assert abs(s - KL_ROLLOUT_ORDER) <= SLOPE_TOL, (s, errs)
+    assert abs(s - INTEGRATORS["euler"].order) <= SLOPE_TOL, (s, errs)
 
 
 # --------------------------------------------------- the forward SDE: Euler-Maruyama, weak order
@@ -195,7 +202,7 @@ def _weak_error(sde, process: str, n: int, T: float, seed: int) -> float:
         state["y"] = ct + (state["y"] - ct) @ Phit.T + w @ Lt.T
         state["x"] = x.clone()
 
-    x, _ = simulate(sde, x0.clone(), n, h, torch.Generator().manual_seed(seed), on_step=on_step)
+    x, _ = euler_maruyama(sde, x0.clone(), n, h, torch.Generator().manual_seed(seed), on_step=on_step)
     return float((x.square().sum(1) - state["y"].square().sum(1)).mean())
 
 
@@ -212,8 +219,8 @@ def _ou_weak_error_closed_form(process: str, n: int, T: float) -> float:
     return float(m @ m + np.trace(C) - mT @ mT - np.trace(CT))
 
 
-@pytest.mark.parametrize("process", ["isotropic", "system"])
-def test_forward_euler_maruyama_converges_at_its_declared_weak_order(process):
+def _check_euler_maruyama(integrator: str, process: str, tmp_path) -> None:
+    """The forward SDE of `process` by euler_maruyama: the weak error of E|X_T|^2."""
     p = load_problem_text(OU_PROBLEM, overrides=[f"forward.process={process}"])
     sde = forward_sde(p, compile_system(p), process)
     T = float(p.horizon)
@@ -223,7 +230,7 @@ def test_forward_euler_maruyama_converges_at_its_declared_weak_order(process):
     bias = np.array([_ou_weak_error_closed_form(process, n, T) for n in SDE_STEPS])
     assert np.allclose(err, bias, rtol=0.1), (err, bias)
     s = slope(h, np.abs(err))
-    assert abs(s - WEAK_ORDER[process]) <= SLOPE_TOL, (process, s, err)
+    assert abs(s - INTEGRATORS[integrator].order) <= SLOPE_TOL, (process, s, err)
 
 
 # -------------------------------------------------------------------- the exact LTI step
@@ -246,12 +253,14 @@ train: {algorithm: gramian}
 """
 
 
-def test_lti_step_is_exact_at_every_step_size(tmp_path):
-    """run_forward's lti step, X <- X e^{-Ah}^T + Z psd_sqrt(Sigma_h)^T (Z standard normal), is
-    linear: a start N(m, C) stays Gaussian, with m <- e^{-Ah} m and C <- e^{-Ah} C e^{-Ah}^T + L L^T.
+def _check_exact_lti(integrator: str, case, tmp_path) -> None:
+    """The lti step, X <- X e^{-Ah}^T + Z psd_sqrt(Sigma_h)^T (Z standard normal), is linear: a
+    start N(m, C) stays Gaussian, with m <- e^{-Ah} m and C <- e^{-Ah} C e^{-Ah}^T + L L^T.
     Composed over n = T/h steps this must be the closed form at T to rounding, whatever h: an
-    exact step has no order to measure, its error does not fall with h. Then the stage's own loop
-    (run_forward) with the noise off (B = 0), where each particle must follow e^{-At} x0."""
+    exact step has no order to measure, its error does not fall with h. Then the step itself
+    with the noise off (B = 0), where each particle must follow e^{-At} x0, and the stage's loop
+    (run_forward) likewise."""
+    assert INTEGRATORS[integrator].order == EXACT
     A, B, T = LTI_A, LTI_B, LTI_T
     m0 = np.array([-1.0, 0.5, 2.0, 0.0])
     C0 = np.diag([0.2, 0.1, 0.3, 0.05]) + 0.02
@@ -268,6 +277,16 @@ def test_lti_step_is_exact_at_every_step_size(tmp_path):
                         np.abs(C - C_ref).max() / np.abs(C_ref).max()))
     assert max(errs) < 1e-11, errs  # relative; a first-order step (I - Ah, 2h BB^T) is ~4e-3 at n = 128
 
+    step = INTEGRATORS[integrator].step
+    x0 = torch.as_tensor(np.array([m0, -m0, C0[0]]), dtype=torch.float64)
+    errs = []
+    for n in LTI_STEPS:
+        x = x0.clone()
+        for _ in range(n):
+            step(A, np.zeros_like(B), x, T / n, torch.Generator().manual_seed(n), batch=2)
+        errs.append(np.abs(x.numpy() - x0.numpy() @ E.T).max() / np.abs(x0.numpy() @ E.T).max())
+    assert max(errs) < 1e-11, errs
+
     from diffplan.stages.forward.stage import load_forward, run_forward
 
     errs = []
@@ -279,3 +298,21 @@ def test_lti_step_is_exact_at_every_step_size(tmp_path):
         x0, xT = np.asarray(fd.particles[0], np.float64), np.asarray(fd.particles[-1], np.float64)
         errs.append(np.abs(xT - x0 @ E.T).max() / np.abs(x0 @ E.T).max())
     assert max(errs) < 1e-6, errs  # the artifact is float32: its rounding, at every step size
+
+
+# integrator -> (its order test, the problems it is measured on)
+ORDER_TESTS = {
+    "euler": (_check_ode, [None]),
+    "heun": (_check_ode, [None]),
+    "rk4": (_check_ode, [None]),
+    "euler_maruyama": (_check_euler_maruyama, ["isotropic", "system"]),  # both forward processes
+    "lti_exact": (_check_exact_lti, [None]),
+}
+CASES = [(name, case) for name in INTEGRATORS for case in ORDER_TESTS.get(name, (None, [None]))[1]]
+
+
+@pytest.mark.parametrize("integrator, case", CASES, ids=[n if c is None else f"{n}-{c}" for n, c in CASES])
+def test_integrator_converges_at_its_declared_order(integrator, case, tmp_path):
+    assert integrator in ORDER_TESTS, f"{integrator} is registered without an order test"
+    check, _ = ORDER_TESTS[integrator]
+    check(integrator, case, tmp_path)

@@ -123,7 +123,8 @@ def test_kl_loss_snapshots_are_evenly_spaced_in_time_on_a_dense_start_grid():
     """Every n-th snapshot of a grid refined towards tau = 0 would all sit at the end of the
     rollout; Algorithm 1 takes the snapshots nearest to evenly spaced times instead (on a
     uniform grid the two agree: test_kl_setup_compares_reverse_times_with_the_forward_snapshots)."""
-    from diffplan.stages.forward.stage import _distinct, dense_start_levels
+    from diffplan.solvers.grids import dense_start_levels
+    from diffplan.stages.forward.stage import _distinct
 
     times = _distinct(dense_start_levels(40, 21)) * 0.05  # 21 snapshots on the 40 steps of [0, 2]
     assert np.sum(times < 0.5) == 9  # crowded at the start (uniform: 5)

@@ -15,6 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..solvers import ODE_SCHEMES  # torch-free: the registry's names
+
 
 def opt(default: Any, doc: str, **constraints: Any) -> Any:
     if isinstance(default, (list, dict)):
@@ -78,7 +80,7 @@ WARM_START_OPTIONS = ("bandwidth_scale", "fit_particles", "extra_queries")
 class RolloutOptions:
     particles: int = opt(2000, "fresh particles the feedback is applied to", min=1)
     seed: int = opt(1, "seed of the fresh particles and target samples", min=0)
-    integrator: str = opt("rk4", "ODE scheme", choices=("euler", "heun", "rk4"))
+    integrator: str = opt("rk4", "ODE scheme", choices=ODE_SCHEMES)
     grid: str = opt("uniform", "time grid: uniform, or dense_end (refined near T)",
                     choices=("uniform", "dense_end"))
     steps: int = opt(0, "integration steps (0: horizon / dt)", min=0)

@@ -6,12 +6,12 @@ Processes (docs/theory.md#the-forward-processes):
              v_i = div g_i + Y_i log p_n: the Ito form of the Stratonovich SDE   (reflected)
   lti        dX = -A X dt + sqrt(2) B dW, sampled exactly: X_{t+h} = e^{-Ah} X_t + N(0, Sigma_h)
 
-Steps (`WEAK_ORDER`): isotropic and system by Euler-Maruyama on the Ito form, weak order 1;
-lti exact (`EXACT`) at any step size.
+Steps (`diffplan.solvers`): isotropic and system by Euler-Maruyama on the Ito form
+(`solvers.sde`, weak order 1); lti by its exact transition law (`solvers.lti`).
 
 The SDE drift and noise are assembled symbolically (sympy) into one increment
-per state, b_j(x) dt + sqrt(2 dt) sum_i G_ji(x) w_i, lambdified to torch once:
-a step is a handful of column kernels, one `normal_` and the reflection.
+per state, b_j(x) dt + sqrt(2 dt) sum_i G_ji(x) w_i, its coefficients lambdified
+to torch once: a step is a handful of column kernels, one `normal_` and the reflection.
 
 Artifact: particles.npy (K, N, d) float32, its whole size reserved on disk
 first and then written snapshot by snapshot (`fileio.NpyWriter`: plain writes,
@@ -22,11 +22,10 @@ closed-form law (`lti.LTIForwardLaw.to_json`).
 """
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import sympy
@@ -36,17 +35,15 @@ from ...numerics.distributions import target_distribution
 from ...errors import NumericalError, StageError
 from ...pipeline.fileio import NpyWriter, save_npy
 from ...geometry.free_set import Geometry
-from ...numerics.lti import LTIForwardLaw, psd_sqrt, transition
+from ...numerics.lti import LTIForwardLaw
 from ...problem.model import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
 from ...progress import progress
 from ...numerics.system import lambdify_torch  # the compiled system's function table (elementwise sign)
+from ...solvers.grids import dense_start_levels
+from ...solvers.lti import lti_exact_step
+from ...solvers.sde import euler_maruyama
 
 PROCESSES = ("isotropic", "system", "lti")
-# The declared weak order of each process's step (tests/test_solvers.py measures it):
-# Euler-Maruyama on the Ito form has weak order 1; the LTI step samples the transition law
-# exactly (EXACT: no discretisation error at any step size, only rounding).
-EXACT = math.inf
-WEAK_ORDER: dict[str, float] = {"isotropic": 1, "system": 1, "lti": EXACT}
 # train.algorithm -> forward process, when forward.process is auto
 _PROCESS_OF_ALGORITHM = {"kl": "isotropic", "score": "system", "kde": "system", "gramian": "lti"}
 EXPLORED_CELLS = 20  # per plot axis
@@ -83,21 +80,15 @@ class ForwardSDE:
     description: str
     # G(x) (B, d, m): reflect along the noise's conormal G G^T n (geometry._mirror); None: mirror
     conormal: Callable | None = None
-    _fn: Callable = field(init=False, repr=False)
 
     def __post_init__(self):
-        d, m = self.diffusion.shape
-        w = sympy.symbols(f"_w0:{m}", cls=sympy.Dummy)
-        dt, c = sympy.Dummy("dt"), sympy.Dummy("c")
-        inc = [self.drift[j] * dt + c * sum(self.diffusion[j, i] * w[i] for i in range(m)) for j in range(d)]
-        self._exprs = [sympy.expand(e) if e.is_polynomial(*w, dt, c) else e for e in inc]
-        self._fn = lambdify_torch([*self.states, *w, dt, c], self._exprs)
-        self.d, self.m = d, m
-        self._build_step()
+        self.d, self.m = self.diffusion.shape
+        self._build_plan()
 
-    def _build_step(self) -> None:
-        """A plan for `step_t`: per state j, its drift and noise coefficients (None: zero,
-        ("const", value) or ("var", k): the k-th output of one lambdified (cse) function)."""
+    def _build_plan(self) -> None:
+        """`plan` for `solvers.sde.euler_maruyama_step`: per state j, its drift and noise
+        coefficients (None: zero, ("const", value) or ("var", k): the k-th of `coefficients`,
+        the outputs of one lambdified (cse) function)."""
         exprs: list = []
 
         def slot(e):
@@ -114,44 +105,13 @@ class ForwardSDE:
             b = slot(self.drift[j])
             gs = [(i, slot(self.diffusion[j, i])) for i in range(self.m)]
             plan.append((b, [(i, s) for i, s in gs if s is not None]))
-        self._plan = plan
+        self.plan = plan
         self._coef_fn = (lambdify_torch(list(self.states), exprs, cse=True)
                          if exprs else None)
 
-    def step_t(self, X: torch.Tensor, W: torch.Tensor, dt: float, out: torch.Tensor) -> torch.Tensor:
-        """x + b(x) dt + sqrt(2 dt) G(x) w for column-major X (d, B), W (m, B) (rows may be strided), into out (d, B).
-
-        One fused kernel per nonzero term (add / addcmul into the output row)."""
-        rows, wr = X.unbind(0), W.unbind(0)
-        vals = self._coef_fn(*rows) if self._coef_fn is not None else ()
-        c = math.sqrt(2 * dt)
-        for j, (b, gs) in enumerate(self._plan):
-            o, src = out[j], rows[j]
-            if b is not None:
-                v = b[1] if b[0] == "const" else vals[b[1]]
-                if isinstance(v, torch.Tensor):
-                    torch.add(src, v, alpha=dt, out=o)
-                else:
-                    torch.add(src, float(v) * dt, out=o)
-                src = o
-            for i, s in gs:
-                v = s[1] if s[0] == "const" else vals[s[1]]
-                if isinstance(v, torch.Tensor):
-                    torch.addcmul(src, v, wr[i], value=c, out=o)
-                else:
-                    torch.add(src, wr[i], alpha=c * float(v), out=o)
-                src = o
-            if src is not o:
-                o.copy_(src)
-        return out
-
-    def increment(self, x: torch.Tensor, w: torch.Tensor, dt: float, out: torch.Tensor | None = None) -> torch.Tensor:
-        """b(x) dt + sqrt(2 dt) G(x) w for standard normal w (B, m): (B, d)."""
-        vals = self._fn(*x.unbind(1), *w.unbind(1), dt, math.sqrt(2 * dt))
-        out = torch.empty_like(x) if out is None else out
-        for j, v in enumerate(vals):
-            out[:, j] = v
-        return out
+    def coefficients(self, rows: Sequence[torch.Tensor]) -> tuple:
+        """The "var" coefficients at the state rows (d of them, (B,) each)."""
+        return self._coef_fn(*rows) if self._coef_fn is not None else ()
 
 
 class _Conormal:
@@ -224,79 +184,6 @@ def forward_sde(problem: Problem, system, process: str | None = None, *, correct
     raise StageError(f"forward.process: unknown process {process!r}; expected one of {', '.join(PROCESSES)}")
 
 
-def simulate(sde: ForwardSDE, x0: torch.Tensor, steps: int, dt: float, generator: torch.Generator, *,
-             geometry: Geometry | None = None, boundary: Callable | None = None, batch: int | None = None,
-             on_step: Callable[[int, torch.Tensor], None] | None = None) -> tuple[torch.Tensor, int]:
-    """Euler-Maruyama (weak order 1: `WEAK_ORDER`) for `steps` steps from x0 (modified in
-    place), batch rows at a time.
-
-    boundary(x_prev, x_new) -> (x, hit) handles the boundary (default geometry.reflect);
-    on_step(k, x) is called after each step k = 1..steps with the current state (N, d)
-    (a view, valid during the call). Returns (x, obstacle hits).
-
-    Without a custom boundary the state is kept column-major, (d, N), one contiguous
-    row per coordinate (`ForwardSDE.step_t`, `Geometry.reflect_t`), and copied back
-    into x0 at the end. The noise of a batch of nb rows is one `normal_` of (nb, m),
-    as in the row-major path (the same seed, the same draws).
-    """
-    if boundary is not None:
-        return _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step)
-    reflect = geometry is not None and (geometry.has_boundary or geometry.periodic)
-    n, d, m = x0.shape[0], sde.d, sde.m
-    batch = min(batch or n, n) if n else 1
-    X = x0.T.contiguous()  # (d, N)
-    # one batch: the new state goes into a second full buffer and the two swap roles;
-    # several: into a (d, batch) buffer, copied back batch by batch (memory bound)
-    swap = batch >= n
-    Y = torch.empty_like(X) if swap else torch.empty(d, batch, dtype=X.dtype, device=X.device)
-    wbuf = torch.empty(m * batch, dtype=X.dtype, device=X.device)
-    hits = torch.zeros((), dtype=torch.long, device=X.device)
-    for k in range(1, steps + 1):
-        for s in range(0, n, batch):
-            Xs = X[:, s:s + batch]
-            nb = Xs.shape[1]
-            Ys = Y[:, :nb]
-            # drawn (nb, m) like the row-major path, so that a seed gives the same noise either
-            # way; its columns are read strided (cheaper than a transposing copy)
-            w = wbuf[:m * nb].view(nb, m).normal_(generator=generator)
-            sde.step_t(Xs, w.T, dt, Ys)
-            if reflect:
-                R, hit = geometry.reflect_t(Xs, Ys, conormal=sde.conormal)
-                if R is not Ys:
-                    Ys.copy_(R)
-                hits += hit.sum()
-            if not swap:
-                Xs.copy_(Ys)
-        if swap:
-            X, Y = Y, X
-        if on_step is not None:
-            on_step(k, X.T)
-    x0.copy_(X.T)
-    return x0, int(hits)
-
-
-def _simulate_rows(sde, x0, steps, dt, generator, boundary, batch, on_step):
-    """simulate with a custom boundary(x_prev, x_new) on row-major (B, d) states."""
-    n = x0.shape[0]
-    batch = batch or n
-    x = x0
-    w = torch.empty(min(batch, n), sde.m, dtype=x.dtype, device=x.device)
-    inc = torch.empty(min(batch, n), sde.d, dtype=x.dtype, device=x.device)
-    hits = torch.zeros((), dtype=torch.long, device=x.device)
-    for k in range(1, steps + 1):
-        for s in range(0, n, batch):
-            xs = x[s:s + batch]
-            nb = xs.shape[0]
-            ws = w[:nb].normal_(generator=generator)
-            step = sde.increment(xs, ws, dt, out=inc[:nb])
-            new, hit = boundary(xs, step.add_(xs))
-            xs.copy_(new)
-            hits += hit.sum()
-        if on_step is not None:
-            on_step(k, x)
-    return x, int(hits)
-
-
 # --------------------------------------------------------------------- the stage
 def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     """(steps, dt on the grid, snapshot step indices): steps = round(T/dt) * forward.substeps, K
@@ -316,24 +203,6 @@ def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     else:
         idx = unit * np.floor(np.linspace(0, n, K) + 0.5).astype(int)
     return steps, T / steps, idx
-
-
-def dense_start_levels(n: int, K: int) -> np.ndarray:
-    """K grid levels in [0, n], 0 and n included: 0, then K - 1 at equal steps of
-    F(s) = s/n + log(s)/log(n) from s = 1 to n. Far from 0 the first term dominates (uniform
-    steps), near 0 the second (geometric, steps proportional to s), each taking about half:
-    the rollout's `dense_end` grid, mirrored, with eps one grid step.
-
-    The forward marginals change fastest near t = 0, where the reverse flow does its last and
-    largest contraction. On the obstacle unicycle the `kde` controller's energy ratio (x, y) was
-    0.034 with 50 uniform snapshots, 0.024 with 50 of these (0.020 at 4 substeps, as with 200
-    uniform ones at 4 substeps).
-    """
-    from ..rollout.stage import dense_end_grid
-
-    if n <= 1 or K <= 2:
-        return np.linspace(0, n, K)
-    return np.concatenate([[0.0], (n - dense_end_grid(n - 1.0, K - 2, float(n)))[::-1]])
 
 
 def _distinct(levels: np.ndarray) -> np.ndarray:
@@ -395,13 +264,7 @@ def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
             law = _lti_law(problem)
             A, B = np.array(problem.dynamics.A, dtype=float), np.array(problem.dynamics.B, dtype=float)
             for k in range(1, K):
-                Phi, S = transition(A, B, float(times[k] - times[k - 1]))
-                Phi_t = torch.as_tensor(Phi.T, dtype=dtype, device=device)
-                L_t = torch.as_tensor(psd_sqrt(S).T, dtype=dtype, device=device)
-                for s in range(0, N, opts.batch):
-                    xs = x[s:s + opts.batch]
-                    z = torch.randn(xs.shape, generator=gen, dtype=dtype, device=device)
-                    xs.copy_(xs @ Phi_t + z @ L_t)
+                lti_exact_step(A, B, x, float(times[k] - times[k - 1]), gen, batch=opts.batch)
                 record(k, x)
                 bar.advance(1)
         else:
@@ -412,7 +275,7 @@ def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
                     record(where[j], xx)
                 bar.advance(1)
 
-            x, hits = simulate(sde, x, steps, dt, gen, geometry=geo, batch=opts.batch, on_step=on_step)
+            x, hits = euler_maruyama(sde, x, steps, dt, gen, geometry=geo, batch=opts.batch, on_step=on_step)
     elapsed = time.perf_counter() - tic
     writer.close()
     save_npy(out / "times.npy", times.astype(np.float64))

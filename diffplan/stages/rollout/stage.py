@@ -10,15 +10,11 @@ deterministic reverse ODE xdot = g0(x) + G(x) pi(t, x) from t = 0 to T - eps
 docs/theory.md#the-reverse-rollout), with the geometry's reflection at the
 boundary and obstacles.
 
-Integrators (`INTEGRATORS`) take one step of a field f(t, x) -> (xdot, u) and
-return the new state and the step's control effort int |u|^2 dt by the
-scheme's own quadrature; `ORDER` declares each one's order (euler 1, heun 2,
-rk4 4). Time grids (`GRIDS`): `uniform`, or `dense_end`,
-half its steps uniform in t and half uniform in log(T - t), because the score
-of a Dirac-like target grows like 1/(T - t) (docs/theory.md#the-reverse-rollout).
-A controller with a `prepare(times)` method is handed every time the
-integrator will evaluate it (`stage_times`) before the rollout, so it can
-precompute per-time pieces in one batch (the gramian law does).
+The ODE scheme (`rollout.integrator`: euler, heun, rk4) and the time grid
+(`rollout.grid`: uniform, dense_end) come from `diffplan.solvers`
+(`solvers.ode`, `solvers.grids`). A controller with a `prepare(times)` method is
+handed every time the scheme will evaluate it (`solvers.ode.evaluation_times`)
+before the rollout, so it can precompute per-time pieces in one batch (the gramian law does).
 """
 from __future__ import annotations
 
@@ -27,7 +23,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -35,80 +31,12 @@ from ...pipeline.fileio import save_npy, write_json
 from ...errors import NumericalError, StageError
 from ...jsonutil import jsonable
 from ...progress import progress
-
-Field = Callable[[float, Any], tuple[Any, Any]]  # (t, x) -> (xdot (B, d), u (B, m))
+from ...solvers import INTEGRATORS, ODE_SCHEMES
+from ...solvers.grids import GRIDS
+from ...solvers.ode import Field, evaluation_times
 
 # Stored trajectories are thinned to at most this many times (always keeping t = 0 and the end).
 MAX_STORED_TIMES = 1001
-
-
-# ----------------------------------------------------------------- integrators
-def euler_step(f: Field, t: float, x, dt: float):
-    v, u = f(t, x)
-    return x + dt * v, dt * u.square().sum(-1)
-
-
-def heun_step(f: Field, t: float, x, dt: float):
-    v1, u1 = f(t, x)
-    v2, u2 = f(t + dt, x + dt * v1)
-    return x + 0.5 * dt * (v1 + v2), 0.5 * dt * (u1.square().sum(-1) + u2.square().sum(-1))
-
-
-def rk4_step(f: Field, t: float, x, dt: float):
-    v1, u1 = f(t, x)
-    v2, u2 = f(t + 0.5 * dt, x + 0.5 * dt * v1)
-    v3, u3 = f(t + 0.5 * dt, x + 0.5 * dt * v2)
-    v4, u4 = f(t + dt, x + dt * v3)
-    e = [u.square().sum(-1) for u in (u1, u2, u3, u4)]
-    return (x + dt / 6.0 * (v1 + 2 * v2 + 2 * v3 + v4),
-            dt / 6.0 * (e[0] + 2 * e[1] + 2 * e[2] + e[3]))
-
-
-INTEGRATORS: dict[str, Callable] = {"euler": euler_step, "heun": heun_step, "rk4": rk4_step}
-# Each scheme's declared order p: the global error at a fixed end time is O(dt^p) for a smooth
-# field, for the state and for the effort quadrature alike (tests/test_solvers.py measures it).
-ORDER: dict[str, int] = {"euler": 1, "heun": 2, "rk4": 4}
-# The fractions c of each step at which a scheme evaluates the field, f(t + c dt, .).
-STAGES: dict[str, tuple[float, ...]] = {"euler": (0.0,), "heun": (0.0, 1.0), "rk4": (0.0, 0.5, 1.0)}
-
-
-def stage_times(times: np.ndarray, integrator: str) -> np.ndarray:
-    """Every time the integrator passes to the field over the grid `times`, computed with the
-    same float arithmetic as the steps (t + c * dt), so a controller can prepare exactly those."""
-    out = []
-    for k in range(len(times) - 1):
-        t, dt = float(times[k]), float(times[k + 1] - times[k])
-        out += [t if c == 0.0 else t + dt if c == 1.0 else t + c * dt for c in STAGES[integrator]]
-    return np.unique(np.array(out, dtype=np.float64))
-
-
-# ------------------------------------------------------------------ time grids
-def uniform_grid(t_end: float, steps: int, horizon: float) -> np.ndarray:
-    return np.linspace(0.0, t_end, steps + 1)
-
-
-def dense_end_grid(t_end: float, steps: int, horizon: float) -> np.ndarray:
-    """Equal steps of F(s) = s/T + log(s/eps)/log(T/eps) in s = T - t, from s = T to s = eps.
-
-    Far from T the first term dominates (uniform steps), near T the second
-    (a geometric grid, steps proportional to T - t), each taking about half the steps.
-    """
-    eps = horizon - t_end
-    if not eps > 0:
-        raise StageError(f"rollout.grid=dense_end needs rollout.eps > 0 (it refines towards T - eps), "
-                         f"got eps={eps}: try --set rollout.eps=1e-3")
-    T = horizon
-    s = np.unique(np.concatenate([np.geomspace(eps, T, 20001), np.linspace(eps, T, 20001)]))
-    F = s / T + np.log(s / eps) / np.log(T / eps)
-    levels = np.linspace(F[-1], F[0], steps + 1)  # s from T down to eps
-    grid = T - np.interp(levels, F, s)
-    grid[0], grid[-1] = 0.0, t_end
-    return grid
-
-
-GRIDS: dict[str, Callable[[float, int, float], np.ndarray]] = {
-    "uniform": uniform_grid, "dense_end": dense_end_grid,
-}
 
 
 # ------------------------------------------------------------------- the ODE
@@ -156,9 +84,9 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
     """
     import torch
 
-    if integrator not in INTEGRATORS:
-        raise StageError(f"unknown integrator {integrator!r}: expected one of {sorted(INTEGRATORS)}")
-    step = INTEGRATORS[integrator]
+    if integrator not in ODE_SCHEMES:
+        raise StageError(f"unknown integrator {integrator!r}: expected one of {sorted(ODE_SCHEMES)}")
+    step = INTEGRATORS[integrator].step
     n = len(times) - 1
     snapshot_index = np.array([n] if snapshot_index is None else snapshot_index, dtype=int)
     stride = max(1, math.ceil(n / (MAX_STORED_TIMES - 1)))
@@ -297,8 +225,8 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
     snap_index = np.array([int(np.argmin(np.abs(times - s))) for s in snap_times_wanted])
     prepare = getattr(controller, "prepare", None)
-    if callable(prepare) and opt.integrator in STAGES:  # e.g. the gramian law's per-time pieces
-        prepare(np.concatenate([[0.0], stage_times(times, opt.integrator)]))
+    if callable(prepare):  # e.g. the gramian law's per-time pieces
+        prepare(np.concatenate([[0.0], evaluation_times(times, INTEGRATORS[opt.integrator])]))
     f = closed_loop(system, controller)
     _check_field(f, x0[: min(8, len(x0))], problem.m)
     res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,

@@ -15,6 +15,7 @@ from ...pipeline.fileio import save_torch
 from ...errors import StageError
 from ...numerics.kde import kde_kl
 from ...numerics.nets import MLP, NetConfig
+from ...solvers.ode import euler_step
 from .common import CHECKPOINT, WEIGHTS, _generator, _geometry, _net_config, _noise
 from .controller import Controller
 from .loop import _resume_epoch, fit
@@ -227,7 +228,8 @@ def closed_loop_velocity(system) -> Callable:
 
 
 class KLTrainer:
-    """Backpropagation through the reverse rollout Z_{k+1} = Z_k + dt (g0 + G pi_theta(t_k, Z_k))."""
+    """Backpropagation through the reverse rollout Z_{k+1} = Z_k + dt (g0 + G pi_theta(t_k, Z_k)),
+    the registry's Euler step (`solvers.ode.euler_step`) with the differentiable reflection."""
 
     def __init__(self, problem, system, forward, net: MLP, *, device="cpu", dtype=torch.float32):
         self.problem, self.system, self.net = problem, system, net
@@ -277,7 +279,11 @@ class KLTrainer:
         want = set(self.setup.loss_steps)
         snaps = []
         for k in range(self.setup.steps):
-            z = self.put_back(z, z + dt * self.velocity(z, policy(k, z)))
+            def f(t, z, k=k):  # the policy is indexed by the step, t_k = k dt
+                u = policy(k, z)
+                return self.velocity(z, u), u
+
+            z = self.put_back(z, euler_step(f, k * dt, z, dt)[0])
             if k + 1 in want:
                 snaps.append(z)
         return torch.stack(snaps)
