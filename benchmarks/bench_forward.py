@@ -39,7 +39,7 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
     """(process, best, median) particle-steps per second over `reps` timed runs."""
     import torch
 
-    from diffplan.numerics.distributions import noise_distribution
+    from diffplan.numerics.distributions.laws import noise_distribution
     from diffplan.stages.forward.stage import forward_sde, resolve_process, simulate
     from diffplan.geometry.free_set import Geometry
     from diffplan.problem.loader import load_problem

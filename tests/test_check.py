@@ -21,8 +21,9 @@ from diffplan.stages.check.boundary import HOLDS, MEASURE_ZERO, POSITIVE
 from diffplan.stages.check.lie import lyndon_words, standard_factorization
 from diffplan.stages.check.lti import gramian, is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.problem.model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
-                              GaussianTarget, MixtureTarget, Problem, UniformNoise)
+from diffplan.numerics.distributions.kinds import (ForwardNoise, GaussianNoise, GaussianTarget, MixtureTarget,
+                                                   UniformNoise)
+from diffplan.problem.model import BallObstacle, BoxObstacle, Domain, Dynamics, Problem
 from diffplan.numerics.system import compile_system
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.numerics.distributions import GaussianMixture, noise_distribution, target_distribution
+from diffplan.numerics.distributions.laws import GaussianMixture, noise_distribution, target_distribution
 from diffplan.geometry.free_set import Geometry
 from diffplan.problem.loader import load_problem_text
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy import stats
 
-from diffplan.numerics.distributions import noise_distribution
+from diffplan.numerics.distributions.laws import noise_distribution
 from diffplan.errors import StageError
 from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, simulate, snapshot_steps
 from diffplan.geometry.free_set import Geometry

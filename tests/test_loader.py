@@ -12,8 +12,9 @@ from conftest import PROBLEMS, ROOT, SHIPPED, TEST_PROBLEMS, shipped_ids
 from diffplan.errors import ProblemError
 from diffplan.problem.loader import load_problem, load_problem_text, parse_override, render_init
 from diffplan.problem.options import STAGE_OPTIONS
-from diffplan.problem.model import (BallObstacle, ForwardNoise, GaussianTarget, MixtureTarget,
-                              UniformNoise, UniformTarget)
+from diffplan.numerics.distributions.kinds import (ForwardNoise, GaussianTarget, MixtureTarget, UniformNoise,
+                                                   UniformTarget)
+from diffplan.problem.model import BallObstacle
 
 BASE = """\
 states: [x, y, theta]

@@ -9,6 +9,7 @@ import pytest
 from scipy.stats import norm
 
 from diffplan.numerics import metrics as M
+from diffplan.numerics.distributions.kinds import GaussianTarget, MixtureTarget, UniformTarget
 
 
 def _rng(seed=0):
@@ -86,7 +87,7 @@ def _problem(target, d=2, obstacles=(), bounded=False):
 
 def test_target_samples_fill_95_percent_ellipsoid():
     cov = np.array([[1.0, 0.6], [0.6, 0.5]])
-    t = SimpleNamespace(kind="gaussian", mean=(1.0, -1.0), cov=tuple(map(tuple, cov)))
+    t = GaussianTarget(mean=(1.0, -1.0), cov=tuple(map(tuple, cov)))
     x = _rng(7).multivariate_normal(t.mean, cov, size=20000)
     out = M.target_set_metrics(_problem(t), x, dirac_radius=0.05)
     assert out["in_target"] == pytest.approx(0.95, abs=0.01)
@@ -94,7 +95,7 @@ def test_target_samples_fill_95_percent_ellipsoid():
 
 def test_dirac_fractions():
     zero = ((0.0, 0.0), (0.0, 0.0))
-    t = SimpleNamespace(kind="mixture", weights=(0.5, 0.5), means=((-1.0, 0.0), (1.0, 0.0)), covs=(zero, zero))
+    t = MixtureTarget(weights=(0.5, 0.5), means=((-1.0, 0.0), (1.0, 0.0)), covs=(zero, zero))
     x = np.array([[-1.0, 0.01], [1.02, 0.0], [1.0, 0.0], [0.0, 0.0]])
     out = M.target_set_metrics(_problem(t), x, dirac_radius=0.05)
     assert out["in_target"] == 0.75
@@ -105,7 +106,7 @@ def test_dirac_fractions():
 
 
 def test_uniform_target_and_obstacles():
-    t = SimpleNamespace(kind="uniform", lower=(-0.5, -0.5), upper=(0.5, 0.5))
+    t = UniformTarget(lower=(-0.5, -0.5), upper=(0.5, 0.5))
     ball = SimpleNamespace(kind="ball", dims=(0, 1), center=(2.0, 2.0), radius=0.5)
     box = SimpleNamespace(kind="box", dims=(1,), lower=(-3.0,), upper=(-2.0,))
     p = _problem(t, obstacles=(ball, box), bounded=True)
@@ -116,7 +117,7 @@ def test_uniform_target_and_obstacles():
 
 
 def test_compare_to_target_names_and_ratios():
-    t = SimpleNamespace(kind="gaussian", mean=(0.0, 0.0, 0.0), cov=tuple(map(tuple, np.eye(3))))
+    t = GaussianTarget(mean=(0.0, 0.0, 0.0), cov=tuple(map(tuple, np.eye(3))))
     p = _problem(t, d=3)
     target = _rng(8).standard_normal((400, 3))
     terminal = _rng(9).standard_normal((400, 3)) + 0.1

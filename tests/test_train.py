@@ -19,7 +19,8 @@ from diffplan.errors import StageError
 from diffplan.stages.train import loop as loop_mod
 from diffplan.numerics.lti import LTIForwardLaw
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.problem.model import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
+from diffplan.numerics.distributions.kinds import ForwardNoise, GaussianTarget, UniformNoise
+from diffplan.problem.model import Domain, Dynamics, Problem
 from diffplan.numerics.system import compile_system
 from diffplan.stages.train import (ALGORITHMS, energy_distance, kl_setup, load_controller, resolve_algorithm,
                             run_train)

@@ -263,41 +263,19 @@ def _component_membership(x: np.ndarray, mean: np.ndarray, cov: np.ndarray, leve
 
 
 def target_set_metrics(problem, x: Any, *, dirac_radius: float, level: float = 0.95) -> dict[str, Any]:
-    """Fraction of a cloud inside the target set.
+    """Fraction of a cloud inside the target set (the target kind's `target_set`).
 
-    gaussian: inside the `level` ellipsoid (chi2 quantile); mixture: inside the
-    ellipsoid of some component, a Dirac component counting as the ball of
-    `dirac_radius` (plus, when there are Diracs, the fraction on each and the
-    median distance to the nearest); uniform: inside the box; samples: None.
+    A Gaussian component's set is its `level` ellipsoid (chi2 quantile), a Dirac
+    component's the ball of `dirac_radius`; a uniform target's is its box; a
+    samples target has none (None).
     """
     x = _as_np(x)
-    t = problem.target
     periods = _periods_vector(x.shape[1], problem_periodic(problem))
-    out: dict[str, Any] = {}
-    if t.kind == "gaussian":
-        inside, _ = _component_membership(x.copy(), np.array(t.mean), np.array(t.cov), level,
-                                          dirac_radius, periods)
-        out["in_target"] = float(inside.mean())
-    elif t.kind == "mixture":
-        ins, dists, diracs = [], [], []
-        for mean, cov in zip(t.means, t.covs):
-            inside, dist = _component_membership(x.copy(), np.array(mean), np.array(cov), level,
-                                                 dirac_radius, periods)
-            ins.append(inside)
-            dists.append(dist)
-            diracs.append(not np.any(np.array(cov)))
-        out["in_target"] = float(np.any(ins, axis=0).mean())
-        if any(diracs):
-            dd = np.array([d for d, is_d in zip(dists, diracs) if is_d])
-            out["dirac_fraction"] = [float((d <= dirac_radius).mean()) for d in dd]
-            out["dirac_weight"] = [float(w) for w, is_d in zip(t.weights, diracs) if is_d]
-            out["dirac_distance_median"] = float(np.median(dd.min(0)))
-    elif t.kind == "uniform":
-        lo, hi = np.array(t.lower), np.array(t.upper)
-        out["in_target"] = float(np.all((x >= lo) & (x <= hi), axis=1).mean())
-    else:
-        out["in_target"] = None
-    return out
+
+    def member(mean, cov):
+        return _component_membership(x.copy(), np.array(mean), np.array(cov), level, dirac_radius, periods)
+
+    return problem.target.target_set(x, member, dirac_radius)
 
 
 def problem_periodic(problem) -> tuple[tuple[int, float], ...]:

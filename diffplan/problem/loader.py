@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import hashlib
-import io
 import json
 import math
 import re
@@ -30,9 +28,9 @@ from . import expr as _expr
 from ..resources import template_dir
 from ..errors import Location, ProblemError
 from .options import ALGORITHM_BLOCKS, STAGE_OPTIONS, WARM_START_OPTIONS
-from .model import (BallObstacle, BoxObstacle, Domain, Dynamics, ForwardNoise, GaussianNoise,
-                      GaussianTarget, MixtureTarget, Problem, SamplesTarget, UniformNoise,
-                      UniformTarget, closed_form_applies, default_plot)
+from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
+from .model import (BallObstacle, BoxObstacle, Domain, Dynamics, Problem, closed_form_applies,
+                    default_plot)
 from .yamlpos import Node, compose, compose_override
 
 TOP_KEYS = ("name", "description", "states", "controls", "parameters", "dynamics", "domain",
@@ -228,6 +226,10 @@ class _Builder:
         self.params: dict[str, sympy.Expr] = {}
         self.domain: Domain | None = None
 
+    # message paths and numbers, shared with the kinds' readers (numerics/distributions/kinds.py)
+    join = staticmethod(_join)
+    fmt = staticmethod(_fmt)
+
     # ---- generic node checks ------------------------------------------------
     def mapping(self, node: Node, path: str, allowed: Sequence[str], required: Sequence[str] = (),
                 what: str = "key") -> dict[str, Node]:
@@ -419,7 +421,7 @@ class _Builder:
         closed_form = closed_form_applies(dynamics, domain, obstacles)
         stages = {sec: self.stage(top.get(sec), sec, cls, closed_form=closed_form)
                   for sec, cls in STAGE_OPTIONS.items()}
-        if stages["rollout"].handover > 0 and isinstance(noise, ForwardNoise):
+        if stages["rollout"].handover > 0 and not noise.has_density:
             fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
             node = self.mapping(top["rollout"], "rollout", fields_, what="option")["handover"]
             raise node.error("rollout.handover", "needs a noise density p_n to compare the forward density "
@@ -435,8 +437,7 @@ class _Builder:
                        "lower": _canon(domain.lower, True), "upper": _canon(domain.upper, True),
                        "periodic": [self.states[i] for i in domain.periodic]},
             "obstacles": _canon(list(obstacles), True),
-            "target": (_canon(target, True) if not isinstance(target, SamplesTarget)
-                       else {"kind": "samples", "sha256": target.sha256}),
+            "target": _canon(target.cache_content(), True),
             "noise": _canon(noise, True),
             "horizon": float(horizon),
             "dt": float(dt),
@@ -722,102 +723,18 @@ class _Builder:
         return m
 
     def target(self, node: Node, path: str, obstacles: Sequence):
-        kind, body = self.one_of(node, path, ("gaussian", "mixture", "uniform", "samples"))
-        p = _join(path, kind)
-        if kind == "gaussian":
-            e = self.mapping(body, p, ("mean", "cov"), ("mean", "cov"))
-            return GaussianTarget(self.mean(e["mean"], _join(p, "mean"), obstacles),
-                                  self.cov(e["cov"], _join(p, "cov"), definite=False))
-        if kind == "mixture":
-            items = self.seq(body, p, what="components {weight, mean, cov}")
-            if not items:
-                raise body.error(p, "expected at least one component")
-            weights, means, covs = [], [], []
-            for k, item in enumerate(items):
-                q = f"{p}[{k}]"
-                e = self.mapping(item, q, ("weight", "mean", "cov"), ("mean", "cov"))
-                weights.append(self.number(e["weight"], _join(q, "weight"), gt=0.0)
-                               if "weight" in e else 1.0)
-                means.append(self.mean(e["mean"], _join(q, "mean"), obstacles))
-                covs.append(self.cov(e["cov"], _join(q, "cov"), definite=False))
-            total = sum(weights)
-            return MixtureTarget(tuple(w / total for w in weights), tuple(means), tuple(covs))
-        if kind == "uniform":
-            e = self.mapping(body, p, ("box",), ("box",))
-            bpath = _join(p, "box")
-            box = self.named(e["box"], bpath)
-            lower, upper = [], []
-            for i, s in enumerate(self.states):
-                if i in box:
-                    n, q = box[i]
-                    lo, hi = self.interval(n, q)
-                    why = self.outside((lo, hi), (i, i))
-                    if why:
-                        raise n.error(q, f"[{_fmt(lo)}, {_fmt(hi)}] reaches outside the domain: {why}")
-                elif self.domain.bounded:
-                    lo, hi = self.domain.lower[i], self.domain.upper[i]
-                else:
-                    raise e["box"].error(bpath, f"state `{s}` has no interval; on an unbounded domain "
-                                                "a uniform target needs one for every state")
-                lower.append(lo)
-                upper.append(hi)
-            return UniformTarget(tuple(lower), tuple(upper))
-        return self.samples(body, p)
-
-    def samples(self, node: Node, path: str) -> SamplesTarget:
-        rel = self.string(node, path)
-        file = (self.base_dir / rel).resolve()
-        if file.suffix != ".npy":
-            raise node.error(path, f"expected a .npy file, got {rel!r}")
-        try:
-            raw = file.read_bytes()
-        except OSError:
-            raise node.error(path, f"cannot read {rel!r} (looked for {file})") from None
-        try:
-            arr = np.load(io.BytesIO(raw), allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise node.error(path, f"{rel!r} is not a readable .npy array: {exc}") from None
-        d = len(self.states)
-        if arr.ndim != 2 or arr.shape[1] != d or arr.shape[0] < 1:
-            raise node.error(path, f"{rel!r} must hold an array of shape (n, {d}), "
-                                   f"got {tuple(arr.shape)}")
-        if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
-            raise node.error(path, f"{rel!r} must hold real numbers, got dtype {arr.dtype}")
-        arr = np.array(arr, dtype=np.float64)
-        if not np.isfinite(arr).all():
-            raise node.error(path, f"{rel!r} contains non-finite values")
-        if self.domain.bounded:
-            bad = ~((arr >= self.domain.lower) & (arr <= self.domain.upper)).all(axis=1)
-            if bad.any():
-                row = int(np.argmax(bad))
-                raise node.error(path, f"{int(bad.sum())} of {arr.shape[0]} samples lie outside the "
-                                       f"domain (first: row {row}: "
-                                       f"{self.outside(arr[row], range(d))})")
-        arr.setflags(write=False)
-        return SamplesTarget(str(file), hashlib.sha256(raw).hexdigest(), arr)
+        kind, body = self.one_of(node, path, tuple(TARGETS))
+        return TARGETS[kind].read(self, body, _join(path, kind), obstacles)
 
     def noise(self, node: Node | None, path: str, dynamics: Dynamics):
-        bounded = self.domain.bounded
-        if node is None:  # the default
-            return UniformNoise() if bounded and dynamics.is_driftless else ForwardNoise()
+        if node is None:
+            return default_noise(self.domain.bounded, dynamics.is_driftless)
         if node.kind == "scalar" and node.tag == "str":
-            kind = self.string(node, path, ("uniform", "forward"))
+            kind = self.string(node, path, tuple(k for k, c in NOISES.items() if c.bare_word))
             body = None
         else:
-            kind, body = self.one_of(node, path, ("uniform", "gaussian", "forward"))
-        p = _join(path, kind)
-        if kind in ("uniform", "forward") and body is not None:
-            self.mapping(body, p, ())
-        if kind == "uniform":
-            if not bounded:
-                raise node.error(path, "uniform noise needs a bounded domain, and the domain is "
-                                       "unbounded; use `noise: forward` or `noise: {gaussian: ...}`")
-            return UniformNoise()
-        if kind == "forward":
-            return ForwardNoise()
-        e = self.mapping(body, p, ("mean", "cov"), ("mean", "cov"))
-        return GaussianNoise(self.mean(e["mean"], _join(p, "mean")),
-                             self.cov(e["cov"], _join(p, "cov"), definite=True))
+            kind, body = self.one_of(node, path, tuple(NOISES))
+        return NOISES[kind].read(self, node, path, body)
 
     def stage(self, node: Node | None, section: str, cls: type, *, closed_form: bool = False):
         fields_ = {f.name: f for f in dataclasses.fields(cls)}
@@ -998,35 +915,6 @@ def _expr_yaml(e: sympy.Expr) -> Any:
     return _expr.to_text(e)
 
 
-def _cov_yaml(cov) -> Any:
-    c = np.array(cov)
-    if np.allclose(c, np.diag(np.diag(c))):
-        diag = np.diag(c)
-        return float(diag[0]) if np.all(diag == diag[0]) else [float(v) for v in diag]
-    return [[float(v) for v in row] for row in c]
-
-
-def _target_yaml(problem: Problem) -> str:
-    t = problem.target
-    if isinstance(t, GaussianTarget):
-        return _yaml({"gaussian": {"mean": list(t.mean), "cov": _cov_yaml(t.cov)}})
-    if isinstance(t, MixtureTarget):
-        comps = [{"weight": w, "mean": list(m), "cov": _cov_yaml(c)}
-                 for w, m, c in zip(t.weights, t.means, t.covs)]
-        return _yaml({"mixture": comps})
-    if isinstance(t, UniformTarget):
-        return _yaml({"uniform": {"box": {s: [lo, hi] for s, lo, hi in
-                                          zip(problem.states, t.lower, t.upper)}}})
-    return _yaml({"samples": t.path})
-
-
-def _noise_yaml(problem: Problem) -> str:
-    n = problem.noise
-    if isinstance(n, GaussianNoise):
-        return _yaml({"gaussian": {"mean": list(n.mean), "cov": _cov_yaml(n.cov)}})
-    return "forward" if isinstance(n, ForwardNoise) else "{uniform: {}}"
-
-
 def render_init(name: str, like: Problem | None = None) -> str:
     """The text of a new, commented problem file (a copy of `like`, or a unicycle example)."""
     import jinja2
@@ -1060,8 +948,8 @@ def render_init(name: str, like: Problem | None = None) -> str:
                             {"box": {"lower": {states[i]: v for i, v in zip(ob.dims, ob.lower)},
                                      "upper": {states[i]: v for i, v in zip(ob.dims, ob.upper)}}})
                       for ob in problem.obstacles],
-        "target": _target_yaml(problem),
-        "noise": _noise_yaml(problem),
+        "target": _yaml(problem.target.init_value(states)),
+        "noise": _yaml(problem.noise.init_value()),
         "horizon": _yaml(problem.horizon),
         "dt": _yaml(problem.dt),
         "stages": stages,

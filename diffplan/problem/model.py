@@ -7,13 +7,14 @@ model is hashable and cannot be mutated by accident.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
 import sympy
 
+from ..numerics.distributions.kinds import Noise, Target  # each kind's spec with its contract
 from .options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 
 Vector = tuple[float, ...]
@@ -89,71 +90,6 @@ class BoxObstacle:
 
 
 Obstacle = Union[BallObstacle, BoxObstacle]
-
-
-# ---------------------------------------------------------------------- targets
-@dataclass(frozen=True)
-class GaussianTarget:
-    mean: Vector
-    cov: Matrix  # full (d, d), symmetric PSD
-    kind: str = "gaussian"
-
-
-@dataclass(frozen=True)
-class MixtureTarget:
-    """sum_k weights[k] N(means[k], covs[k]); a zero covariance is a Dirac."""
-
-    weights: Vector  # normalised to sum 1
-    means: tuple[Vector, ...]
-    covs: tuple[Matrix, ...]
-    kind: str = "mixture"
-
-
-@dataclass(frozen=True)
-class UniformTarget:
-    """Uniform on the box lower < x < upper (full d-vectors; unnamed coordinates span the domain)."""
-
-    lower: Vector
-    upper: Vector
-    kind: str = "uniform"
-
-
-@dataclass(frozen=True, eq=False)
-class SamplesTarget:
-    """An empirical target: the rows of an (n, d) `.npy` file."""
-
-    path: str  # absolute path of the file
-    sha256: str  # of the file's bytes; this is what cache keys use
-    samples: np.ndarray = field(repr=False)  # (n, d) float64, read-only
-    kind: str = "samples"
-
-
-Target = Union[GaussianTarget, MixtureTarget, UniformTarget, SamplesTarget]
-
-
-# ------------------------------------------------------------------------ noise
-@dataclass(frozen=True)
-class UniformNoise:
-    """Uniform on the domain minus the obstacles (bounded domains only)."""
-
-    kind: str = "uniform"
-
-
-@dataclass(frozen=True)
-class GaussianNoise:
-    mean: Vector
-    cov: Matrix
-    kind: str = "gaussian"
-
-
-@dataclass(frozen=True)
-class ForwardNoise:
-    """The reverse starts from the forward process's own terminal particles."""
-
-    kind: str = "forward"
-
-
-Noise = Union[UniformNoise, GaussianNoise, ForwardNoise]
 
 
 # ---------------------------------------------------------------------- problem

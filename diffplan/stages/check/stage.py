@@ -22,8 +22,7 @@ from .boundary import HOLDS, MEASURE_ZERO, POSITIVE, Region, boundary_analysis
 from .lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
 from .lti import format_complex, lti_analysis
 from ...errors import EXIT_CHECK_FAILED, EXIT_OK
-from ...problem.model import (GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget,
-                      UniformNoise, UniformTarget)
+from ...problem.model import Problem
 from ...numerics.system import CompiledSystem
 
 SCHEMA = 1
@@ -43,7 +42,7 @@ def default_depth(d: int) -> int:
 def _interior_points(problem: Problem, region: Region, n: int, rng: np.random.Generator) -> np.ndarray:
     """Seeded points of Omega: uniform, plus a quarter pushed to within 1e-3 of a box face."""
     if not region.bounded:
-        scale = 1.0 + _target_scale(problem)
+        scale = 1.0 + problem.target.scale()
         return region.uniform(rng, n, scale=scale)
     pts = np.zeros((0, problem.d))
     for _ in range(20):  # rejection from the obstacles
@@ -61,41 +60,11 @@ def _interior_points(problem: Problem, region: Region, n: int, rng: np.random.Ge
     return pts[:n]
 
 
-def _target_scale(problem: Problem) -> float:
-    t = problem.target
-    if isinstance(t, GaussianTarget):
-        return float(np.max(np.abs(t.mean)))
-    if isinstance(t, MixtureTarget):
-        return float(np.max(np.abs(np.array(t.means))))
-    if isinstance(t, UniformTarget):
-        return float(np.max(np.abs(np.concatenate([t.lower, t.upper]))))
-    if isinstance(t, SamplesTarget):
-        return float(np.max(np.abs(t.samples)))
-    return 1.0
-
-
 # ---------------------------------------------------------------- densities
 def _densities(problem: Problem) -> dict:
     """Assumption "Smoothness of Density": p_target, p_n in C^inf(closure Omega), p_n > 0."""
-    t, nz, dom = problem.target, problem.noise, problem.domain
-    if isinstance(t, GaussianTarget):
-        target_ok, target_why = True, "Gaussian"
-    elif isinstance(t, MixtureTarget):
-        dirac = [k for k, c in enumerate(t.covs) if np.linalg.eigvalsh(np.array(c)).min() <= 0]
-        target_ok = not dirac
-        target_why = "Gaussian mixture" if target_ok else "mixture with Dirac (or degenerate) components"
-    elif isinstance(t, UniformTarget):
-        whole = dom.bounded and np.allclose(t.lower, dom.lower) and np.allclose(t.upper, dom.upper)
-        target_ok = bool(whole)
-        target_why = "uniform on the domain" if whole else "uniform on a sub-box (discontinuous)"
-    else:
-        target_ok, target_why = False, "empirical samples (no density)"
-    if isinstance(nz, UniformNoise):
-        noise_ok, noise_why = True, "uniform"
-    elif isinstance(nz, GaussianNoise):
-        noise_ok, noise_why = True, "Gaussian"
-    else:
-        noise_ok, noise_why = False, "the forward terminal law (no chosen p_n)"
+    target_ok, target_why = problem.target.smoothness(problem.domain)
+    noise_ok, noise_why = problem.noise.smoothness()
     return {"smooth": target_ok and noise_ok, "target": target_why, "target_smooth": target_ok,
             "noise": noise_why, "noise_smooth": noise_ok}
 
@@ -136,7 +105,7 @@ def _run_check(problem: Problem, system: CompiledSystem) -> dict:
     depth = opts.depth or default_depth(d)
     points = _interior_points(problem, region, opts.samples, rng)
     if points.shape[0] == 0:  # the obstacles cover the sampled box: rank at box points instead
-        points = region.uniform(rng, opts.samples, scale=1.0 + _target_scale(problem))
+        points = region.uniform(rng, opts.samples, scale=1.0 + problem.target.scale())
     driftless, classify_reason = _classify(system, points, opts.tol, guard)
     lti = system.is_lti
     cls = "driftless" if driftless else ("lti" if lti else "drift")

@@ -32,12 +32,12 @@ import numpy as np
 import sympy
 import torch
 
-from ...numerics.distributions import target_distribution
+from ...numerics.distributions.laws import target_distribution
 from ...errors import NumericalError, StageError
 from ...pipeline.fileio import NpyWriter, save_npy
 from ...geometry.free_set import Geometry
 from ...numerics.lti import LTIForwardLaw, psd_sqrt, transition
-from ...problem.model import GaussianNoise, GaussianTarget, MixtureTarget, Problem, SamplesTarget
+from ...problem.model import Problem
 from ...progress import progress
 from ...numerics.system import lambdify_torch  # the compiled system's function table (elementwise sign)
 
@@ -174,15 +174,6 @@ class _Conormal:
         return out
 
 
-def _grad_log_noise(problem: Problem, x: tuple[sympy.Symbol, ...]) -> sympy.Matrix:
-    """grad log p_n: zero for a uniform (or unknown) p_n, -P (x - mu) for a Gaussian."""
-    d = len(x)
-    if isinstance(problem.noise, GaussianNoise):
-        P = sympy.Matrix(np.linalg.inv(np.array(problem.noise.cov, dtype=float)).tolist())
-        return -P * (sympy.Matrix(x) - sympy.Matrix(problem.noise.mean))
-    return sympy.zeros(d, 1)
-
-
 def forward_sde(problem: Problem, system, process: str | None = None, *, correction: bool = True,
                 shaping: bool = True, conormal: bool = True) -> ForwardSDE:
     """The forward SDE of `process` (default resolve_process). correction / shaping / conormal
@@ -191,7 +182,7 @@ def forward_sde(problem: Problem, system, process: str | None = None, *, correct
     process = process or resolve_process(problem)
     x = system.x
     d, m = problem.d, problem.m
-    gradlog = _grad_log_noise(problem, x)
+    gradlog = problem.noise.symbolic_score(x)
     refl = "reflected at the domain boundary and obstacles; " if (problem.domain.bounded or problem.obstacles) else ""
     per = "periodic coordinates wrapped; " if problem.domain.periodic else ""
     if process == "isotropic":
@@ -437,15 +428,8 @@ def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
 
 def _lti_law(problem: Problem) -> LTIForwardLaw | None:
     """The closed-form law when p_target is a Gaussian mixture (or a small sample set, as Diracs)."""
-    A, B, t, d = problem.dynamics.A, problem.dynamics.B, problem.target, problem.d
-    if isinstance(t, GaussianTarget):
-        return LTIForwardLaw(A, B, [1.0], [t.mean], [t.cov])
-    if isinstance(t, MixtureTarget):
-        return LTIForwardLaw(A, B, t.weights, t.means, t.covs)
-    if isinstance(t, SamplesTarget) and len(t.samples) <= MAX_DIRAC_COMPONENTS:
-        n = len(t.samples)
-        return LTIForwardLaw(A, B, np.full(n, 1.0 / n), t.samples, np.zeros((n, d, d)))
-    return None
+    mixture = problem.target.lti_components(MAX_DIRAC_COMPONENTS)
+    return LTIForwardLaw(problem.dynamics.A, problem.dynamics.B, *mixture) if mixture is not None else None
 
 
 class _Stats:

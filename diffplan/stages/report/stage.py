@@ -114,30 +114,11 @@ def problem_facts(problem) -> dict[str, Any]:
 
 
 def describe_target(problem) -> str:
-    t = problem.target
-    if t.kind == "gaussian":
-        c = np.array(t.cov)
-        cov = (f"covariance diag {_fmt(list(np.diag(c)))}" if np.count_nonzero(c - np.diag(np.diag(c))) == 0
-               else "covariance [" + "; ".join(_fmt(row) for row in c.tolist()) + "]")
-        return f"Gaussian, mean {_vec(problem, t.mean)}, {cov}"
-    if t.kind == "mixture":
-        parts = []
-        for w, m, c in zip(t.weights, t.means, t.covs):
-            kind = "Dirac at" if not np.any(np.array(c)) else "Gaussian at"
-            parts.append(f"{_fmt(float(w))} × {kind} {_vec(problem, m)}")
-        return "mixture: " + " + ".join(parts)
-    if t.kind == "uniform":
-        return f"uniform on the box {_vec(problem, t.lower)} to {_vec(problem, t.upper)}"
-    return f"samples from {t.path} (sha256 {t.sha256[:12]}…)"
+    return problem.target.describe(_fmt, lambda v: _vec(problem, v))
 
 
 def describe_noise(problem) -> str:
-    n = problem.noise
-    if n.kind == "gaussian":
-        return f"Gaussian, mean {_vec(problem, n.mean)}"
-    if n.kind == "uniform":
-        return "uniform on the domain minus the obstacles"
-    return "the forward process's own terminal law (noise: forward)"
+    return problem.noise.describe(_fmt, lambda v: _vec(problem, v))
 
 
 METRIC_DOCS = {
@@ -233,26 +214,22 @@ def draw_scene(ax, problem, dims, *, legend: bool = False) -> None:
             lo_b, hi_b = (ob.lower[od.index(b)], ob.upper[od.index(b)]) if b in od else (y0 - 1e3, y1 + 1e3)
             if a in od or b in od:
                 ax.add_patch(Rectangle((lo_a, lo_b), hi_a - lo_a, hi_b - lo_b, **style))
-    t = problem.target
     tstyle = dict(fill=False, edgecolor="tab:green", linewidth=1.8, zorder=4)
-    if t.kind in ("gaussian", "mixture"):
-        comps = [(t.mean, t.cov)] if t.kind == "gaussian" else list(zip(t.means, t.covs))
-        first = True
-        for mean, cov in comps:
-            m = np.array(mean)[[a, b]]
-            c = np.array(cov)[np.ix_([a, b], [a, b])]
-            if not np.any(c):
-                ax.plot(*m, marker="*", markersize=15, markerfacecolor="none", markeredgecolor="tab:green",
-                        markeredgewidth=1.8, zorder=5,
-                        linestyle="none", label="target (Dirac)" if first else None)
-            else:
-                ev, vec = np.linalg.eigh(c)
-                ang = math.degrees(math.atan2(vec[1, -1], vec[0, -1]))
-                w, h = 4 * np.sqrt(np.maximum(ev[::-1], 0))  # 2 sigma each side
-                ax.add_patch(Ellipse(m, w, h, angle=ang, label="target 2σ" if first else None, **tstyle))
-            first = False
-    elif t.kind == "uniform":
-        lo, hi = np.array(t.lower)[[a, b]], np.array(t.upper)[[a, b]]
+    comps, box = problem.target.outline()
+    for k, (mean, cov) in enumerate(comps):
+        m = np.array(mean)[[a, b]]
+        c = np.array(cov)[np.ix_([a, b], [a, b])]
+        if not np.any(c):
+            ax.plot(*m, marker="*", markersize=15, markerfacecolor="none", markeredgecolor="tab:green",
+                    markeredgewidth=1.8, zorder=5,
+                    linestyle="none", label="target (Dirac)" if k == 0 else None)
+        else:
+            ev, vec = np.linalg.eigh(c)
+            ang = math.degrees(math.atan2(vec[1, -1], vec[0, -1]))
+            w, h = 4 * np.sqrt(np.maximum(ev[::-1], 0))  # 2 sigma each side
+            ax.add_patch(Ellipse(m, w, h, angle=ang, label="target 2σ" if k == 0 else None, **tstyle))
+    if box is not None:
+        lo, hi = np.array(box[0])[[a, b]], np.array(box[1])[[a, b]]
         ax.add_patch(Rectangle(lo, *(hi - lo), label="target box", **tstyle))
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)

@@ -218,10 +218,10 @@ def start_particles(problem, forward, n: int, seed: int, geometry) -> tuple[Any,
     """Fresh particles for t = 0 and where they came from (noise | lti_exact | forward_terminal)."""
     import torch
 
-    from ...numerics.distributions import noise_distribution
+    from ...numerics.distributions.laws import noise_distribution
 
     gen = _generator(seed, 0)
-    noise = noise_distribution(problem, geometry) if problem.noise.kind != "forward" else None
+    noise = noise_distribution(problem, geometry)
     if noise is not None:
         return noise.sample(n, gen, dtype=torch.float64), "noise"
     if forward is not None and getattr(forward, "process", None) == "lti" and forward.meta.get("lti"):
@@ -276,7 +276,7 @@ def run_rollout(problem, system, controller, forward, out: Path, *, device: str 
     import torch
 
     from ...numerics import metrics as M
-    from ...numerics.distributions import target_distribution
+    from ...numerics.distributions.laws import target_distribution
     from ...geometry.free_set import Geometry
 
     t0 = time.perf_counter()

@@ -28,9 +28,7 @@ def _geometry(problem):
 
 
 def _noise(problem, geometry):
-    if problem.noise.kind == "forward":
-        return None
-    from ...numerics.distributions import noise_distribution
+    from ...numerics.distributions.laws import noise_distribution
 
     return noise_distribution(problem, geometry)
 
@@ -40,7 +38,7 @@ def _subtracts_noise_score(problem) -> bool:
     whenever p_n is known (with or without g0), so the reverse subtracts Y_i log p_n back.
     With `noise: forward` there is no p_n and pi_i = Y_i log p^f_{T-t} alone
     (docs/theory.md#why-the-reverse-feedback-works)."""
-    return problem.noise.kind != "forward"
+    return problem.noise.has_density
 
 
 def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:

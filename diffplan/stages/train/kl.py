@@ -237,7 +237,7 @@ class KLTrainer:
         self.geometry = _geometry(problem)
         self.put_back = _reflector(problem)
         self.noise = _noise(problem, self.geometry)
-        from ...numerics.distributions import target_distribution
+        from ...numerics.distributions.laws import target_distribution
 
         self.target = target_distribution(problem)
         self.ref = torch.as_tensor(np.array(forward.particles), dtype=dtype, device=device)  # (K, N, d)
@@ -354,7 +354,7 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
     trainer = KLTrainer(problem, system, forward, net, device=device)
     if init_meta is not None:
         ts = init_meta["target_scale"]
-        subtract = bool(init_meta.get("noise_score")) and problem.noise.kind != "uniform"
+        subtract = bool(init_meta.get("noise_score")) and not problem.noise.score_vanishes
         noise = _NoiseScore(system, _noise(problem, trainer.geometry)) if subtract else None
         trainer.policy_factory = _ScorePolicy(net, _ScaleTable(ts["times"], ts["scale"], device),
                                               problem.horizon, trainer.grid, noise, device=device,

@@ -77,14 +77,14 @@ def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: 
 
 def _handover(ctrl: Controller, problem, system, forward, device: str) -> HandoverController:
     """`rollout.handover`: ctrl blended into the KDE field where the forward density is low."""
-    if problem.noise.kind == "forward":
+    if not problem.noise.has_density:
         raise StageError("rollout.handover compares the forward density with the noise density p_n, and "
                          "`noise: forward` has none: use noise: uniform or gaussian, or handover: 0")
     geometry = _geometry(problem)
     noise = _noise(problem, geometry)
     ro = problem.rollout
     kde = _kde_controller(problem, system, forward, device,
-                          _NoiseScore(system, noise) if problem.noise.kind != "uniform" else None,
+                          None if problem.noise.score_vanishes else _NoiseScore(system, noise),
                           ro.handover_bandwidth_scale or problem.train.bandwidth_scale)
     return HandoverController(ctrl, kde, noise, ro.handover)
 
@@ -101,7 +101,7 @@ def _load_controller(dir: Path, meta: dict, problem, system, forward, *, device:
     algo = meta.get("algorithm")
     dir = Path(dir)
     # grad log p_n vanishes inside the domain for a uniform p_n: nothing to subtract
-    subtract = bool(meta.get("noise_score")) and problem.noise.kind != "uniform"
+    subtract = bool(meta.get("noise_score")) and not problem.noise.score_vanishes
     score_form = algo == "score" or (algo == "kl" and "target_scale" in meta)  # kl: train.init = score
     geometry = _geometry(problem) if (score_form or algo == "kde") and subtract else None
     if algo in ("score", "kl"):

@@ -1,4 +1,4 @@
-"""p_target and p_n: seeded sampling, log-density and score.
+"""The laws of p_target and p_n: seeded sampling, log-density and score.
 
     target = target_distribution(problem)            # restricted to the free set when the domain is bounded
     noise = noise_distribution(problem, geometry)    # None for `noise: forward`
@@ -20,10 +20,9 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..errors import StageError
-from ..geometry.free_set import Geometry
-from ..problem.model import (ForwardNoise, GaussianNoise, GaussianTarget, MixtureTarget, Problem,
-                      SamplesTarget, UniformNoise, UniformTarget)
+from ...errors import StageError
+from ...geometry.free_set import Geometry
+from ...problem.model import Problem
 
 MIN_ACCEPTANCE = 1e-4
 _NORMALISER_DRAWS = 1 << 17
@@ -193,27 +192,9 @@ def _support(problem: Problem, geometry: Geometry | None) -> Geometry | None:
 
 def target_distribution(problem: Problem, geometry: Geometry | None = None) -> Distribution:
     """p_target, restricted to the free set when the domain is bounded or has obstacles."""
-    t, sup = problem.target, _support(problem, geometry)
-    if isinstance(t, GaussianTarget):
-        return GaussianMixture.gaussian(t.mean, t.cov, sup, "target (gaussian)")
-    if isinstance(t, MixtureTarget):
-        return GaussianMixture(t.weights, t.means, t.covs, sup, "target (mixture)")
-    if isinstance(t, UniformTarget):
-        return UniformBox(t.lower, t.upper, sup, "target (uniform)")
-    if isinstance(t, SamplesTarget):
-        return Empirical(t.samples, sup, f"target (samples {t.path})")
-    raise TypeError(f"unknown target {t!r}")
+    return problem.target.law(_support(problem, geometry))
 
 
 def noise_distribution(problem: Problem, geometry: Geometry | None = None) -> Distribution | None:
     """p_n: uniform on the free set, a Gaussian (restricted when bounded), or None for `noise: forward`."""
-    n, sup = problem.noise, _support(problem, geometry)
-    if isinstance(n, ForwardNoise):
-        return None
-    if isinstance(n, UniformNoise):
-        if not problem.domain.bounded:
-            raise StageError("noise: uniform needs a bounded domain; use noise: gaussian or noise: forward")
-        return UniformBox(problem.domain.lower, problem.domain.upper, sup, "noise (uniform)")
-    if isinstance(n, GaussianNoise):
-        return GaussianMixture.gaussian(n.mean, n.cov, sup, "noise (gaussian)")
-    raise TypeError(f"unknown noise {n!r}")
+    return problem.noise.law(problem.domain, _support(problem, geometry))
