@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy import stats
 
-from diffplan.numerics.distributions import noise_distribution
+from diffplan.numerics.distributions.laws import noise_distribution
 from diffplan.errors import StageError
 from diffplan.solvers.sde import euler_maruyama, euler_maruyama_step
 from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, snapshot_steps
