@@ -13,8 +13,8 @@ from diffplan.errors import ProblemError
 from diffplan.problem.loader import load_problem, load_problem_text, parse_override, render_init
 from diffplan.problem.options import STAGE_OPTIONS
 from diffplan.geometry.shapes import Ball
-from diffplan.problem.model import (ForwardNoise, GaussianTarget, MixtureTarget,
-                              UniformNoise, UniformTarget)
+from diffplan.numerics.distributions.kinds import (ForwardNoise, GaussianTarget, MixtureTarget, UniformNoise,
+                                                   UniformTarget)
 
 BASE = """\
 states: [x, y, theta]

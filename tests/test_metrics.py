@@ -10,6 +10,7 @@ from scipy.stats import norm
 
 from diffplan.geometry.shapes import Ball, Box
 from diffplan.numerics import metrics as M
+from diffplan.numerics.distributions.kinds import GaussianTarget, MixtureTarget, UniformTarget
 
 
 def _rng(seed=0):
@@ -87,7 +88,7 @@ def _problem(target, d=2, obstacles=(), bounded=False):
 
 def test_target_samples_fill_95_percent_ellipsoid():
     cov = np.array([[1.0, 0.6], [0.6, 0.5]])
-    t = SimpleNamespace(kind="gaussian", mean=(1.0, -1.0), cov=tuple(map(tuple, cov)))
+    t = GaussianTarget(mean=(1.0, -1.0), cov=tuple(map(tuple, cov)))
     x = _rng(7).multivariate_normal(t.mean, cov, size=20000)
     out = M.target_set_metrics(_problem(t), x, dirac_radius=0.05)
     assert out["in_target"] == pytest.approx(0.95, abs=0.01)
@@ -95,7 +96,7 @@ def test_target_samples_fill_95_percent_ellipsoid():
 
 def test_dirac_fractions():
     zero = ((0.0, 0.0), (0.0, 0.0))
-    t = SimpleNamespace(kind="mixture", weights=(0.5, 0.5), means=((-1.0, 0.0), (1.0, 0.0)), covs=(zero, zero))
+    t = MixtureTarget(weights=(0.5, 0.5), means=((-1.0, 0.0), (1.0, 0.0)), covs=(zero, zero))
     x = np.array([[-1.0, 0.01], [1.02, 0.0], [1.0, 0.0], [0.0, 0.0]])
     out = M.target_set_metrics(_problem(t), x, dirac_radius=0.05)
     assert out["in_target"] == 0.75
@@ -106,7 +107,7 @@ def test_dirac_fractions():
 
 
 def test_uniform_target_and_obstacles():
-    t = SimpleNamespace(kind="uniform", lower=(-0.5, -0.5), upper=(0.5, 0.5))
+    t = UniformTarget(lower=(-0.5, -0.5), upper=(0.5, 0.5))
     ball = Ball(dims=(0, 1), center=(2.0, 2.0), radius=0.5)
     box = Box(dims=(1,), lower=(-3.0,), upper=(-2.0,))
     p = _problem(t, obstacles=(ball, box), bounded=True)
@@ -117,7 +118,7 @@ def test_uniform_target_and_obstacles():
 
 
 def test_compare_to_target_names_and_ratios():
-    t = SimpleNamespace(kind="gaussian", mean=(0.0, 0.0, 0.0), cov=tuple(map(tuple, np.eye(3))))
+    t = GaussianTarget(mean=(0.0, 0.0, 0.0), cov=tuple(map(tuple, np.eye(3))))
     p = _problem(t, d=3)
     target = _rng(8).standard_normal((400, 3))
     terminal = _rng(9).standard_normal((400, 3)) + 0.1

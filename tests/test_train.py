@@ -19,10 +19,11 @@ from diffplan.errors import StageError
 from diffplan.stages.train import loop as loop_mod
 from diffplan.numerics.lti import LTIForwardLaw
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.problem.model import Domain, Dynamics, ForwardNoise, GaussianTarget, Problem, UniformNoise
+from diffplan.numerics.distributions.kinds import ForwardNoise, GaussianTarget, UniformNoise
+from diffplan.problem.model import Domain, Dynamics, Problem
 from diffplan.numerics.system import compile_system
-from diffplan.stages.train import (ALGORITHMS, energy_distance, kl_setup, load_controller, resolve_algorithm,
-                            run_train)
+from diffplan.stages.train import (ALGORITHMS, algorithm_of, energy_distance, kl_setup, load_controller,
+                                   resolve_algorithm, run_train)
 
 TARGET_VAR = 0.1
 
@@ -104,11 +105,12 @@ def forward():
 
 def test_resolve_algorithm_and_registry():
     assert set(ALGORITHMS) == {"score", "kl", "gramian", "kde"}
-    assert resolve_algorithm(_problem(algorithm="auto")) == "score"
-    assert resolve_algorithm(_problem(algorithm="auto", lti=True, bounded=False)) == "gramian"
+    assert algorithm_of(_problem(algorithm="auto")).name == "score"
+    assert algorithm_of(_problem(algorithm="auto", lti=True, bounded=False)).name == "gramian"
     # on a box the reflected forward law is not the closed form: auto falls back to score
-    assert resolve_algorithm(_problem(algorithm="auto", lti=True)) == "score"
-    assert resolve_algorithm(_problem(algorithm="kl", lti=True)) == "kl"
+    assert algorithm_of(_problem(algorithm="auto", lti=True)).name == "score"
+    assert algorithm_of(_problem(algorithm="kl", lti=True)).name == "kl"
+    assert resolve_algorithm("auto", True) == "gramian" and resolve_algorithm("kde", True) == "kde"
 
 
 def test_kl_setup_compares_reverse_times_with_the_forward_snapshots(forward):
@@ -123,7 +125,8 @@ def test_kl_loss_snapshots_are_evenly_spaced_in_time_on_a_dense_start_grid():
     """Every n-th snapshot of a grid refined towards tau = 0 would all sit at the end of the
     rollout; Algorithm 1 takes the snapshots nearest to evenly spaced times instead (on a
     uniform grid the two agree: test_kl_setup_compares_reverse_times_with_the_forward_snapshots)."""
-    from diffplan.stages.forward.stage import _distinct, dense_start_levels
+    from diffplan.solvers.grids import dense_start_levels
+    from diffplan.stages.forward.stage import _distinct
 
     times = _distinct(dense_start_levels(40, 21)) * 0.05  # 21 snapshots on the 40 steps of [0, 2]
     assert np.sum(times < 0.5) == 9  # crowded at the start (uniform: 5)

@@ -1,5 +1,5 @@
-"""What every training algorithm shares: artifact names, the algorithm's resolution, seeded
-random streams, the network configuration, and small problem-derived helpers."""
+"""What every training algorithm shares: artifact names, seeded random streams, the network
+configuration, and small problem-derived helpers."""
 from __future__ import annotations
 
 import torch
@@ -13,14 +13,6 @@ TARGETS = "targets.npy"
 FORMAT = 1
 
 
-def resolve_algorithm(problem) -> str:
-    """The train.algorithm option, with auto -> gramian for LTI problems on R^d, else score."""
-    algo = problem.train.algorithm
-    if algo == "auto":
-        return "gramian" if problem.closed_form else "score"
-    return algo
-
-
 def _geometry(problem):
     from ...geometry.free_set import Geometry
 
@@ -28,9 +20,7 @@ def _geometry(problem):
 
 
 def _noise(problem, geometry):
-    if problem.noise.kind == "forward":
-        return None
-    from ...numerics.distributions import noise_distribution
+    from ...numerics.distributions.laws import noise_distribution
 
     return noise_distribution(problem, geometry)
 
@@ -40,7 +30,7 @@ def _subtracts_noise_score(problem) -> bool:
     whenever p_n is known (with or without g0), so the reverse subtracts Y_i log p_n back.
     With `noise: forward` there is no p_n and pi_i = Y_i log p^f_{T-t} alone
     (docs/theory.md#why-the-reverse-feedback-works)."""
-    return problem.noise.kind != "forward"
+    return problem.noise.has_density
 
 
 def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:
