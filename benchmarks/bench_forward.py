@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import statistics
 import subprocess
 import sys
@@ -39,12 +38,12 @@ def throughput(problem_file: str, overrides: list[str], n: int, steps: int, batc
     """(process, best, median) particle-steps per second over `reps` timed runs."""
     import torch
 
+    from diffplan.geometry.free_set import Geometry
     from diffplan.numerics.distributions.laws import noise_distribution
+    from diffplan.numerics.system import compile_system
+    from diffplan.problem.loader import load_problem
     from diffplan.solvers.sde import euler_maruyama
     from diffplan.stages.forward.stage import forward_sde, resolve_process
-    from diffplan.geometry.free_set import Geometry
-    from diffplan.problem.loader import load_problem
-    from diffplan.numerics.system import compile_system
 
     p = load_problem(ROOT / "problems" / problem_file, overrides)
     system, geo = compile_system(p), Geometry.from_problem(p)

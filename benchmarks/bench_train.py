@@ -25,10 +25,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from diffplan.stages.forward.stage import load_forward, run_forward  # noqa: E402
-from diffplan.problem.loader import load_problem  # noqa: E402
 from diffplan.numerics.nets import MLP  # noqa: E402
 from diffplan.numerics.system import compile_system  # noqa: E402
+from diffplan.problem.loader import load_problem  # noqa: E402
+from diffplan.stages.forward.stage import load_forward, run_forward  # noqa: E402
 from diffplan.stages.train import KLTrainer, _generator, _net_config, run_train  # noqa: E402
 
 

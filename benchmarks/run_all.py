@@ -68,9 +68,9 @@ COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_
 
 def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) -> dict:
     from diffplan.pipeline.cache import Cache
-    from diffplan.problem.loader import load_problem
     from diffplan.pipeline.registry import STAGES
     from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem
 
     prob = load_problem(ROOT / "problems" / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)

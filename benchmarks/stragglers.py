@@ -62,11 +62,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--region", nargs="+", action="append", default=[], metavar="STATE=LO:HI")
     args = ap.parse_args(argv)
 
-    from diffplan.pipeline.cache import Cache
     from diffplan.errors import DiffplanError
-    from diffplan.problem.loader import load_problem
-    from diffplan.numerics.metrics import circular_mean, cov_error, problem_periodic, restrict_periodic, unroll
+    from diffplan.numerics.metrics import (
+        circular_mean,
+        cov_error,
+        problem_periodic,
+        restrict_periodic,
+        unroll,
+    )
+    from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem
 
     try:
         prob = load_problem(args.problem, args.overrides)

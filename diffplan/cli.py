@@ -19,7 +19,18 @@ from typing import Callable, List, Optional
 
 import typer
 
-from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_INVALID, DiffplanError, exit_codes_line
+from .errors import (
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_INVALID,
+    DiffplanError,
+    exit_codes_line,
+)
+
+__all__ = [
+    "ProblemArg", "SetOpt", "JsonOpt", "CacheOpt", "DeviceOpt", "ThreadsOpt", "ForceOpt", "check", "forward",
+    "train", "rollout", "report", "run", "status", "clean", "init", "main",
+]
 
 app = typer.Typer(
     name="diffplan",
@@ -138,8 +149,8 @@ def _check_device(device: str) -> str:
 def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Optional[Path],
               device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False, threads: int = 0):
     from .pipeline.cache import Cache
-    from .problem.loader import load_problem
     from .pipeline.runner import Pipeline
+    from .problem.loader import load_problem
 
     overrides = list(overrides or [])
     problem = load_problem(problem_path, overrides)
@@ -273,9 +284,9 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
 
     Example: diffplan run problems/unicycle.yaml
     """
-    from .stages.check.stage import check_exit_code, check_summary
     from .errors import CheckFailed
     from .pipeline.registry import STAGES
+    from .stages.check.stage import check_exit_code, check_summary
 
     pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
     result = pipe.get("check").meta

@@ -13,6 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+__all__ = [
+    "EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_INVALID", "EXIT_INTERNAL", "EXIT_NUMERICAL", "EXIT_INTERRUPTED",
+    "EXIT_CODES", "exit_codes_line", "DiffplanError", "Location", "ProblemError", "StageError", "SizeError",
+    "NumericalError", "CheckFailed",
+]
+
 EXIT_OK = 0
 EXIT_CHECK_FAILED = 1
 EXIT_INVALID = 2

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+__all__ = ["jsonable", "canonical_json", "dumps"]
+
 
 def jsonable(v: Any) -> Any:
     """Dicts (keys as str), lists, tuples and arrays recursively; floats finite or None; numpy ints int.

@@ -12,6 +12,8 @@ import sys
 from contextlib import contextmanager
 from typing import Iterator
 
+__all__ = ["interactive", "progress", "log"]
+
 
 def interactive() -> bool:
     """Bars and colour only on a terminal, and never with NO_COLOR set."""
@@ -34,8 +36,14 @@ def progress(description: str, total: float | None) -> Iterator[_Bar]:
         yield _Bar(None, None)
         return
     from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     prog = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"),

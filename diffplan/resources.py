@@ -10,6 +10,8 @@ if TYPE_CHECKING:
 
     import jinja2
 
+__all__ = ["templates", "template_loader"]
+
 
 def templates() -> Traversable:
     """The templates folder: `diffplan/templates` in an installed wheel (the build copies it there),

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.pipeline.cache import Cache
 from diffplan.errors import StageError
-from diffplan.stages.forward.stage import load_forward
-from diffplan.problem.loader import load_problem
+from diffplan.pipeline.cache import Cache
 from diffplan.pipeline.runner import Pipeline
+from diffplan.problem.loader import load_problem
+from diffplan.stages.forward.stage import load_forward
 from diffplan.stages.train import load_controller
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -366,8 +366,8 @@ def test_garbage_of_the_same_size_is_a_miss(tmp_path, capsys, name, garbage):
 # ---------------------------------------------------------------- sizes beyond the machine
 def test_sizes_are_refused_before_allocating_naming_the_option_and_the_estimate(tmp_path):
     from diffplan.errors import SizeError
-    from diffplan.problem.loader import load_problem
     from diffplan.pipeline.sizes import estimate, preflight
+    from diffplan.problem.loader import load_problem
 
     root = Path(__file__).resolve().parent / "problems" / "integrator2d.yaml"
     p = load_problem(root, ["forward.particles=1000", "forward.snapshots=11"])

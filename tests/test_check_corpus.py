@@ -34,11 +34,11 @@ from pathlib import Path
 
 import pytest
 
-from diffplan.stages.check import lie as check_lie
-from diffplan.stages.check.stage import check_exit_code, run_check
-from diffplan.stages.check.boundary import POSITIVE
-from diffplan.problem.loader import load_problem
 from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem
+from diffplan.stages.check import lie as check_lie
+from diffplan.stages.check.boundary import POSITIVE
+from diffplan.stages.check.stage import check_exit_code, run_check
 
 BOX3 = "{x1: [-1, 1], x2: [-1, 1], x3: [-1, 1]}"
 

@@ -63,8 +63,8 @@ def test_results_tables_are_the_committed_results_file():
 
 
 def test_the_readme_example_problem_loads_and_its_stages_fit_the_defaults():
-    from diffplan.stages.forward.stage import snapshot_steps
     from diffplan.problem.loader import load_problem_text
+    from diffplan.stages.forward.stage import snapshot_steps
 
     readme = (ROOT / "README.md").read_text()
     m = re.search(r"<!-- example-problem -->\n```yaml\n(.*?)```", readme, re.S)

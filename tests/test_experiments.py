@@ -24,9 +24,9 @@ import pytest
 import torch
 
 from diffplan.pipeline.cache import Cache
-from diffplan.problem.loader import load_problem
 from diffplan.pipeline.registry import STAGES
 from diffplan.pipeline.runner import Pipeline
+from diffplan.problem.loader import load_problem
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"

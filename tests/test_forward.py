@@ -7,17 +7,22 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import PROBLEMS
 from scipy import stats
 
-from diffplan.numerics.distributions.laws import noise_distribution
 from diffplan.errors import StageError
-from diffplan.solvers.sde import euler_maruyama, euler_maruyama_step
-from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, snapshot_steps
 from diffplan.geometry.free_set import Geometry
-from diffplan.problem.loader import load_problem, load_problem_text
+from diffplan.numerics.distributions.laws import noise_distribution
 from diffplan.numerics.system import compile_system
-
-from conftest import PROBLEMS
+from diffplan.problem.loader import load_problem, load_problem_text
+from diffplan.solvers.sde import euler_maruyama, euler_maruyama_step
+from diffplan.stages.forward.stage import (
+    forward_sde,
+    load_forward,
+    resolve_process,
+    run_forward,
+    snapshot_steps,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 

@@ -15,10 +15,9 @@ import pytest
 import torch
 
 from diffplan.geometry.free_set import Geometry
-from diffplan.problem.loader import load_problem_text
 from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem_text
 from diffplan.stages.train.controller import ObstacleGuard
-
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # deterministic floats, fast small tensors
 

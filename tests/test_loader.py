@@ -7,14 +7,24 @@ import hashlib
 import numpy as np
 import pytest
 import sympy
-
 from conftest import PROBLEMS, ROOT, SHIPPED, TEST_PROBLEMS, shipped_ids
+
 from diffplan.errors import ProblemError
-from diffplan.problem.loader import load_problem, load_problem_text, parse_override, render_init
-from diffplan.problem.options import STAGE_OPTIONS
 from diffplan.geometry.shapes import Ball
-from diffplan.numerics.distributions.kinds import (ForwardNoise, GaussianTarget, MixtureTarget, UniformNoise,
-                                                   UniformTarget)
+from diffplan.numerics.distributions.kinds import (
+    ForwardNoise,
+    GaussianTarget,
+    MixtureTarget,
+    UniformNoise,
+    UniformTarget,
+)
+from diffplan.problem.loader import (
+    load_problem,
+    load_problem_text,
+    parse_override,
+    render_init,
+)
+from diffplan.problem.options import STAGE_OPTIONS
 
 BASE = """\
 states: [x, y, theta]

@@ -19,6 +19,7 @@ from diffplan.problem.options import ForwardOptions, TrainOptions
 from diffplan.stages.forward.processes import PROCESSES
 from diffplan.stages.forward.stage import resolve_process
 from diffplan.stages.train import ALGORITHMS, load_controller
+
 PROBLEMS = Path(__file__).resolve().parent / "problems"
 
 

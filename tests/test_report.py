@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from diffplan.problem.loader import load_problem_text
-from diffplan.stages.report.stage import ReportInputs, build_report, figure_loss, summary_table
+from diffplan.stages.report.stage import (
+    ReportInputs,
+    build_report,
+    figure_loss,
+    summary_table,
+)
 from diffplan.stages.rollout.stage import RolloutData
 
 PROBLEM = """

@@ -170,9 +170,9 @@ class _ToController:
 def test_run_rollout_end_to_end(tmp_path):
     import json
 
+    from diffplan.numerics.system import compile_system
     from diffplan.problem.loader import load_problem_text
     from diffplan.stages.rollout.stage import load_rollout, run_rollout
-    from diffplan.numerics.system import compile_system
 
     p = load_problem_text(PROBLEM, file="toy.yaml")
     meta = run_rollout(p, compile_system(p), _ToController(), None, tmp_path)
@@ -198,10 +198,10 @@ def test_run_rollout_end_to_end(tmp_path):
 def test_gramian_rollout_lands_on_the_diracs(tmp_path):
     """docs/theory.md, "LTI systems in closed form": RK4 on the dense_end grid reaches the exact law p^f_eps at T - eps,
     where plain Euler with dt 0.01 stopping one step early misses the Diracs by ~0.35."""
-    from diffplan.stages.forward.stage import load_forward, run_forward
-    from diffplan.problem.loader import load_problem
-    from diffplan.stages.rollout.stage import run_rollout
     from diffplan.numerics.system import compile_system
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.forward.stage import load_forward, run_forward
+    from diffplan.stages.rollout.stage import run_rollout
     from diffplan.stages.train import load_controller, run_train
 
     root = Path(__file__).resolve().parent.parent

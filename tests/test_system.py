@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import sympy
 import torch
-
 from conftest import PROBLEMS, SHIPPED, shipped_ids
-from diffplan.problem.loader import load_problem, load_problem_text
+
 from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem, load_problem_text
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 

@@ -11,14 +11,14 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from diffplan.stages.forward import stage as forward_mod
-from diffplan.stages.rollout import stage as rollout_mod
-from diffplan.stages import train as train_pkg
-from diffplan.pipeline.cache import Cache
 from diffplan.cli import app
 from diffplan.errors import DiffplanError
-from diffplan.problem.loader import load_problem
+from diffplan.pipeline.cache import Cache
 from diffplan.pipeline.runner import Pipeline, cpu_threads
+from diffplan.problem.loader import load_problem
+from diffplan.stages import train as train_pkg
+from diffplan.stages.forward import stage as forward_mod
+from diffplan.stages.rollout import stage as rollout_mod
 from diffplan.stages.train import kl as kl_mod
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -16,14 +16,31 @@ import sympy
 import torch
 
 from diffplan.errors import StageError
-from diffplan.stages.train import loop as loop_mod
+from diffplan.numerics.distributions.kinds import (
+    ForwardNoise,
+    GaussianTarget,
+    UniformNoise,
+)
 from diffplan.numerics.lti import LTIForwardLaw
-from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
-from diffplan.numerics.distributions.kinds import ForwardNoise, GaussianTarget, UniformNoise
-from diffplan.problem.model import Domain, Dynamics, Problem
 from diffplan.numerics.system import compile_system
-from diffplan.stages.train import (ALGORITHMS, algorithm_of, energy_distance, kl_setup, load_controller,
-                                   resolve_algorithm, run_train)
+from diffplan.problem.model import Domain, Dynamics, Problem
+from diffplan.problem.options import (
+    CheckOptions,
+    ForwardOptions,
+    ReportOptions,
+    RolloutOptions,
+    TrainOptions,
+)
+from diffplan.stages.train import (
+    ALGORITHMS,
+    algorithm_of,
+    energy_distance,
+    kl_setup,
+    load_controller,
+    resolve_algorithm,
+    run_train,
+)
+from diffplan.stages.train import loop as loop_mod
 
 TARGET_VAR = 0.1
 

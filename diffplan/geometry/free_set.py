@@ -33,6 +33,8 @@ from . import reflect_fast as fast
 from .reflect_fast import MAX_BOUNCES
 from .shapes import Ball
 
+__all__ = ["Surface", "Geometry"]
+
 
 @dataclass(frozen=True)
 class Surface:

@@ -12,6 +12,8 @@ import math
 
 import torch
 
+__all__ = ["first_crossing", "bounce", "mirror"]
+
 
 def first_crossing(geo, a: torch.Tensor, b: torch.Tensor):
     """Segment parameters s in (0, 1] of the first crossing with each surface family.

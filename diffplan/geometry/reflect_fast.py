@@ -16,6 +16,11 @@ import torch
 
 from .shapes import Ball
 
+__all__ = [
+    "MAX_BOUNCES", "OBLIQUE_BOUNCES", "balls_only", "wall_rows", "wall_bounds", "out_of_box", "near_obstacle",
+    "fold_walls", "fold_walls_oblique", "bounce_balls", "conormal_columns",
+]
+
 MAX_BOUNCES = 16
 # conormal reflections at a corner can cycle; after this many the step falls back to x_prev
 OBLIQUE_BOUNCES = 4

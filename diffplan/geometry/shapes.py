@@ -21,6 +21,8 @@ from typing import Any, ClassVar, Mapping, Sequence
 import numpy as np
 import torch
 
+__all__ = ["Vector", "NO_PERIODS", "Shape", "Ball", "Box", "SHAPES"]
+
 Vector = tuple[float, ...]
 NO_PERIODS: Mapping[int, float] = {}
 
@@ -170,7 +172,11 @@ class Ball(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Ball":
         """From the YAML body of `ball:` (center, radius), checked against the reader's domain."""
-        from ..problem.loader import _fmt, _fmt_vec, _join  # the loader's messages (it imports this module)
+        from ..problem.loader import (  # the loader's messages (it imports this module)
+            _fmt,
+            _fmt_vec,
+            _join,
+        )
         e = reader.mapping(body, path, ("center", "radius"), ("center", "radius"))
         center = reader.named(e["center"], _join(path, "center"))
         dims = tuple(center)
@@ -305,7 +311,12 @@ class Box(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Box":
         """From the YAML body of `box:` (lower, upper over the same coordinates), checked against the domain."""
-        from ..problem.loader import _fmt, _fmt_vec, _join, _names_list  # the loader's messages
+        from ..problem.loader import (  # the loader's messages
+            _fmt,
+            _fmt_vec,
+            _join,
+            _names_list,
+        )
         e = reader.mapping(body, path, ("lower", "upper"), ("lower", "upper"))
         lower = reader.named(e["lower"], _join(path, "lower"))
         upper = reader.named(e["upper"], _join(path, "upper"))

@@ -39,6 +39,11 @@ from typing import Union
 
 import torch
 
+__all__ = [
+    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "CPU_BLOCK_ENTRIES", "GaussianKDE",
+    "nonholonomic_score", "kde_kl",
+]
+
 Bandwidth = Union[str, float]
 BANDWIDTH_RULES = ("scott", "silverman")
 

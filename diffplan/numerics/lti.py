@@ -24,6 +24,10 @@ import numpy as np
 import scipy.linalg
 import torch
 
+__all__ = [
+    "transitions", "transition", "gramian", "psd_sqrt", "SINGULAR_RCOND", "MEMO_SIZE", "LTIForwardLaw",
+]
+
 
 def transitions(A: np.ndarray, B: np.ndarray, times) -> tuple[np.ndarray, np.ndarray]:
     """(e^{-At} (n, d, d), Sigma_t (n, d, d)) for times (n,), by Van Loan in one batched call:

@@ -30,6 +30,13 @@ import numpy as np
 
 from ..problem.model import Domain
 
+__all__ = [
+    "Periodic", "restrict_periodic", "circular_mean", "unroll", "energy_distance", "sliced_w2",
+    "is_degenerate", "kde_kl_estimate", "mean_error", "cov_error", "DISTANCES", "distribution_metrics",
+    "ratio", "target_set_metrics", "problem_periodic", "inside_obstacle", "outside_domain",
+    "compare_to_target", "moments",
+]
+
 Periodic = Sequence[tuple[int, float]]
 
 # A cloud whose covariance has an eigenvalue below this (relative to its trace)

@@ -8,6 +8,8 @@ from collections.abc import Sequence
 
 import sympy
 
+__all__ = ["as_field", "jacobian", "divergence", "lie_bracket", "stratonovich_correction"]
+
 
 def as_field(exprs: Sequence[sympy.Expr]) -> sympy.Matrix:
     return sympy.Matrix(list(exprs))

@@ -20,8 +20,10 @@ from typing import Any, Callable
 import numpy as np
 import sympy
 
-from . import symbolic
 from ..problem.model import Problem
+from . import symbolic
+
+__all__ = ["elementwise", "lambdify_torch", "CompiledSystem", "compile_system"]
 
 # Elementwise stand-ins (undefined sympy functions, printed as plain calls) for what lambdify's
 # Python printer writes as Python conditionals or operators, which fail on a tensor of more than
@@ -133,6 +135,13 @@ def _lambdify_matrix(symbols, rows: list[list[sympy.Expr]]) -> Callable:
 
 @dataclass(frozen=True, eq=False)
 class CompiledSystem:
+    """The dynamics xdot = g0(x) + G(x) u, compiled once from the problem's sympy expressions.
+
+    Batched torch functions (`drift(x) -> (B, d)`, `inputs(x) -> (B, d, m)`, divergences, the
+    Stratonovich correction) and the symbolic pieces `check` reads (`g0`, `g`, `x`);
+    docs/theory.md#notation.
+    """
+
     problem: Problem
 
     # ---- symbolic -----------------------------------------------------------
@@ -245,4 +254,13 @@ class CompiledSystem:
 
 
 def compile_system(problem: Problem) -> CompiledSystem:
+    """The problem's dynamics as batched torch functions and the sympy pieces `check` needs.
+
+    Args:
+        problem: a loaded problem.
+
+    Returns:
+        Its `CompiledSystem` (`drift(x) -> (B, d)`, `inputs(x) -> (B, d, m)`, Lie brackets,
+        divergences, the Stratonovich correction; docs/theory.md#notation).
+    """
     return CompiledSystem(problem)

@@ -29,9 +29,9 @@ import shutil
 import socket
 import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
 from ..errors import DiffplanError
@@ -39,6 +39,11 @@ from ..jsonutil import canonical_json
 from ..progress import log
 from .fileio import DISK_ERRNOS, write_text
 from .registry import STAGES  # each stage has a folder of entries in the cache
+
+__all__ = [
+    "FORMAT_VERSION", "ENV_VAR", "MANIFEST", "RUNS_DIR", "TAG_FILE", "MARKER_FILE", "TAG_TEXT",
+    "STALE_AFTER_S", "CacheError", "default_root", "stage_key", "Artifact", "Cache", "explain_stale",
+]
 
 #: Bump when the layout or meaning of any artifact changes: every key changes.
 FORMAT_VERSION = 1
@@ -122,6 +127,16 @@ class Artifact:
 
 
 class Cache:
+    """The content-addressed artifact store: one folder per stage, one entry per key.
+
+    An entry is written into a scratch folder and renamed into place, so a killed run never
+    leaves a half artifact; a corrupt entry is a miss. diffplan only writes, cleans and
+    adopts folders it tagged (CACHEDIR.TAG), never a folder of user files.
+
+    Args:
+        root: the cache folder (default `./.diffplan`, or `$DIFFPLAN_CACHE_DIR`).
+    """
+
     def __init__(self, root: Path | str | None = None):
         # absolute, so printed artifact paths work from anywhere in a pipeline
         self.root = (Path(root) if root is not None else default_root()).absolute()

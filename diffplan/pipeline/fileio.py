@@ -22,6 +22,11 @@ from typing import IO, Any
 
 import numpy as np
 
+__all__ = [
+    "DISK_ERRNOS", "write_bytes", "write_text", "write_json", "save_npy", "save_torch", "save_figure",
+    "NpyWriter",
+]
+
 #: The errors that mean "the disk or folder cannot take this write", not a bug.
 DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT, errno.EFBIG})
 

@@ -18,6 +18,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .cache import Artifact
     from .runner import Pipeline
 
+__all__ = ["Stage", "STAGES"]
+
 
 @dataclass(frozen=True)
 class Stage:

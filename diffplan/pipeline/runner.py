@@ -12,12 +12,14 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any, Sequence
 
-from .cache import Artifact, Cache, explain_stale, stage_key
 from ..errors import EXIT_INTERRUPTED, DiffplanError
 from ..problem.model import Problem
 from ..progress import log
+from .cache import Artifact, Cache, explain_stale, stage_key
 from .registry import STAGES
 from .threads import cpu_threads  # noqa: F401  (re-exported: diffplan.pipeline.runner.cpu_threads)
+
+__all__ = ["Interrupted", "problem_id", "Pipeline", "latest_problem_ref"]
 
 class Interrupted(DiffplanError):
     exit_code = EXIT_INTERRUPTED
@@ -29,6 +31,22 @@ def problem_id(problem: Problem) -> str:
 
 
 class Pipeline:
+    """Runs the stages of one problem through the cache, upstream first.
+
+    `get(stage)` returns the stage's `Artifact` (from the cache, or computed); `load(stage)`
+    what downstream stages use of it (forward: `ForwardData`, train: the `Controller`);
+    `key(stage)` its cache key; `status()` why each stage is cached, stale or missing.
+
+    Args:
+        problem: the loaded problem.
+        cache: where artifacts live (default `Cache()`).
+        device: the torch device the stages compute on.
+        threads: CPU threads while a stage computes (0: torch's default); in no key.
+        force: stages recomputed even when cached.
+        resume: continue an interrupted `train` of the same key.
+        overrides: the `--set` strings, recorded with the artifacts.
+    """
+
     def __init__(self, problem: Problem, *, cache: Cache | None = None, device: str = "cpu",
                  threads: int = 0, force: Sequence[str] = (), resume: bool = False,
                  overrides: Sequence[str] = ()):

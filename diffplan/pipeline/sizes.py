@@ -25,6 +25,10 @@ from ..errors import SizeError
 from ..problem.model import Problem
 from ..stages.train.registry import algorithm_of
 
+__all__ = [
+    "Estimate", "estimate", "kde_targets", "backprop_rollout", "available_memory", "free_disk", "preflight",
+]
+
 
 @dataclass(frozen=True)
 class Estimate:

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from contextvars import ContextVar
+from typing import Iterator
+
+__all__ = ["chosen_threads", "cpu_threads", "one_cpu_thread"]
 
 _CHOSEN: ContextVar[int] = ContextVar("diffplan_threads", default=0)
 
@@ -13,10 +16,17 @@ def chosen_threads() -> int:
 
 
 @contextmanager
-def cpu_threads(n: int):
+def cpu_threads(n: int) -> Iterator[None]:
     """torch's intra-op CPU threads set to `n` while the block runs, the previous count restored
-    after; n = 0 leaves torch's default (all cores). With a CUDA device it still limits the CPU
-    side. An execution setting, like the device: no cache key depends on it."""
+    after. With a CUDA device it still limits the CPU side. An execution setting, like the
+    device: no cache key depends on it.
+
+    Args:
+        n: the thread count; 0 leaves torch's default (all cores).
+
+    Returns:
+        A context manager.
+    """
     if n <= 0:
         yield
         return

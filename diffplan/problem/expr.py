@@ -20,6 +20,11 @@ from typing import Callable
 import sympy
 from sympy.printing.str import StrPrinter
 
+__all__ = [
+    "FUNCTIONS", "CONSTANTS", "RESERVED", "MAX_LENGTH", "MAX_EXPONENT", "MAX_LOG10", "MAX_NUMBER",
+    "ExprError", "number", "parse_expr", "parse_constant", "to_text",
+]
+
 # name in a problem file -> (sympy function, number of arguments).
 # system.py maps each sympy function to torch; keep the two lists together.
 FUNCTIONS: dict[str, tuple[Callable[..., sympy.Expr], int]] = {

@@ -24,15 +24,20 @@ from typing import Any
 import numpy as np
 import sympy
 
-from . import expr as _expr
-from ..resources import template_loader
 from ..errors import Location, ProblemError
 from ..geometry.shapes import SHAPES
 from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
+from ..resources import template_loader
 from ..stages.train.registry import ALGORITHMS, resolve_algorithm
-from .options import STAGE_OPTIONS, WARM_START_OPTIONS
+from . import expr as _expr
 from .model import Domain, Dynamics, Problem, closed_form_applies, default_plot
+from .options import STAGE_OPTIONS, WARM_START_OPTIONS
 from .yamlpos import Node, compose, compose_override
+
+__all__ = [
+    "TOP_KEYS", "REQUIRED_KEYS", "SECTIONS", "Override", "parse_override", "load_problem",
+    "load_problem_text", "render_init",
+]
 
 TOP_KEYS = ("name", "description", "states", "controls", "parameters", "dynamics", "domain",
             "obstacles", "target", "noise", "horizon", "dt", *STAGE_OPTIONS)
@@ -137,7 +142,18 @@ def _apply_override(root: Node, ov: Override) -> None:
 
 # ------------------------------------------------------------------------- API
 def load_problem(path: str | Path, overrides: Sequence[str] = ()) -> Problem:
-    """Read, validate and compile a problem file (plus `--set` overrides)."""
+    """Read and validate a problem file (docs/problem-format.md).
+
+    Args:
+        path: the YAML problem file. It is parsed, never evaluated as code.
+        overrides: `--set` style `key.path=value` strings applied on top of the file.
+
+    Returns:
+        The immutable `Problem`, defaults filled in.
+
+    Raises:
+        ProblemError: with file, line, column and key path, for any invalid input.
+    """
     p = Path(path)
     try:
         raw = p.read_bytes()
@@ -154,7 +170,17 @@ def load_problem(path: str | Path, overrides: Sequence[str] = ()) -> Problem:
 
 def load_problem_text(text: str, *, file: str = "<string>", overrides: Sequence[str] = (),
                       base_dir: str | Path | None = None) -> Problem:
-    """Like `load_problem` for text; `file` names it in errors, `base_dir` anchors `samples:` paths."""
+    """Like `load_problem`, for a problem given as text.
+
+    Args:
+        text: the YAML document.
+        file: the name errors give for it.
+        overrides: `key.path=value` strings applied on top.
+        base_dir: the folder relative `samples:` paths are read from (default: the working folder).
+
+    Returns:
+        The immutable `Problem`.
+    """
     stem = Path(file).stem if file != "<string>" else "problem"
     base = Path(base_dir) if base_dir is not None else Path.cwd()
     return _load(text, file, overrides, base, None, stem)

@@ -15,8 +15,21 @@ import numpy as np
 import sympy
 
 from ..geometry.shapes import Ball, Box
-from ..numerics.distributions.kinds import Noise, Target  # each kind's spec with its contract
-from .options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
+from ..numerics.distributions.kinds import (  # each kind's spec with its contract
+    Noise,
+    Target,
+)
+from .options import (
+    CheckOptions,
+    ForwardOptions,
+    ReportOptions,
+    RolloutOptions,
+    TrainOptions,
+)
+
+__all__ = [
+    "Vector", "Matrix", "Dynamics", "Domain", "Obstacle", "default_plot", "closed_form_applies", "Problem",
+]
 
 Vector = tuple[float, ...]
 Matrix = tuple[tuple[float, ...], ...]
@@ -87,6 +100,12 @@ def closed_form_applies(dynamics, domain, obstacles) -> bool:
 
 @dataclass(frozen=True, eq=False)
 class Problem:
+    """A validated problem, immutable: what every stage reads (never the raw YAML).
+
+    `load_problem` builds it. `fingerprint(section)` is a section's canonical content, the
+    material of the cache keys; `plot_coords()` the two coordinates the pictures show.
+    """
+
     name: str
     description: str
     source: Path | None  # the problem file, if any

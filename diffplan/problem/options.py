@@ -19,6 +19,11 @@ from ..solvers import ODE_SCHEMES  # torch-free: the registry's names
 from ..stages.forward.processes import PROCESSES
 from ..stages.train.registry import ALGORITHMS
 
+__all__ = [
+    "opt", "ForwardOptions", "TrainOptions", "WARM_START_OPTIONS", "RolloutOptions", "ReportOptions",
+    "CheckOptions", "STAGE_OPTIONS",
+]
+
 
 def opt(default: Any, doc: str, **constraints: Any) -> Any:
     if isinstance(default, (list, dict)):

@@ -14,6 +14,8 @@ import yaml
 
 from ..errors import Location, ProblemError
 
+__all__ = ["Where", "Node", "compose", "compose_override"]
+
 Where = Union[Location, str]
 
 

@@ -14,6 +14,8 @@ from .lti import LTI_EXACT
 from .ode import EULER, HEUN, RK4
 from .sde import EULER_MARUYAMA
 
+__all__ = ["INTEGRATORS", "ODE_SCHEMES"]
+
 INTEGRATORS: dict[str, Integrator] = {s.name: s for s in (EULER, HEUN, RK4, EULER_MARUYAMA, LTI_EXACT)}
 # rollout.integrator's choices
 ODE_SCHEMES: tuple[str, ...] = tuple(n for n, s in INTEGRATORS.items() if s.kind == "ode")

@@ -9,6 +9,8 @@ import numpy as np
 
 from ..errors import StageError
 
+__all__ = ["uniform_grid", "dense_end_grid", "GRIDS", "dense_start_levels"]
+
 
 def uniform_grid(t_end: float, steps: int, horizon: float) -> np.ndarray:
     return np.linspace(0.0, t_end, steps + 1)

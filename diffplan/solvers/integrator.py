@@ -5,6 +5,8 @@ import math
 from dataclasses import dataclass
 from typing import Callable
 
+__all__ = ["EXACT", "Integrator"]
+
 # The order of a step that samples the exact transition law: no discretisation error at any step size.
 EXACT = math.inf
 

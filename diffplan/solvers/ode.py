@@ -10,6 +10,8 @@ import numpy as np
 
 from .integrator import Integrator
 
+__all__ = ["Field", "euler_step", "heun_step", "rk4_step", "EULER", "HEUN", "RK4", "evaluation_times"]
+
 Field = Callable[[float, Any], tuple[Any, Any]]  # (t, x) -> (xdot (B, d), u (B, m))
 
 

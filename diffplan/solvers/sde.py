@@ -16,6 +16,8 @@ from .integrator import Integrator
 if TYPE_CHECKING:
     import torch
 
+__all__ = ["euler_maruyama_step", "EULER_MARUYAMA", "euler_maruyama"]
+
 
 def euler_maruyama_step(sde: Any, X: "torch.Tensor", W: "torch.Tensor", dt: float,
                         out: "torch.Tensor") -> "torch.Tensor":

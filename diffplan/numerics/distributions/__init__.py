@@ -6,3 +6,5 @@ torch, so that loading a problem stays light; `laws` is the torch side: seeded
 sampling, log-density and score (docs/theory.md#notation). Nothing else in
 diffplan branches on a kind.
 """
+
+__all__: list[str] = []

@@ -29,6 +29,11 @@ import sympy
 
 from ...errors import StageError
 
+__all__ = [
+    "Membership", "GaussianTarget", "MixtureTarget", "UniformTarget", "SamplesTarget", "Target", "TARGETS",
+    "UniformNoise", "GaussianNoise", "ForwardNoise", "Noise", "NOISES", "default_noise",
+]
+
 # (mean, cov) -> (inside the component's set (N,) bool, distance to its mean (N,)): metrics' test
 Membership = Callable[[Any, Any], tuple[np.ndarray, np.ndarray]]
 

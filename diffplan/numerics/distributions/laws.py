@@ -25,6 +25,11 @@ from ...geometry.free_set import Geometry
 from ...problem.model import Problem
 from ..lti import psd_sqrt
 
+__all__ = [
+    "MIN_ACCEPTANCE", "Distribution", "GaussianMixture", "UniformBox", "Empirical", "target_distribution",
+    "noise_distribution",
+]
+
 MIN_ACCEPTANCE = 1e-4
 _NORMALISER_DRAWS = 1 << 17
 

@@ -17,10 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 import sympy
 
-from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy
 from ...geometry.shapes import Ball, Box
-from ...problem.model import Problem
 from ...numerics.system import CompiledSystem
+from ...problem.model import Problem
+from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy
+
+__all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis"]
 
 HOLDS, MEASURE_ZERO, POSITIVE = "holds", "fails on a set of measure zero", "fails on a set of positive measure"
 

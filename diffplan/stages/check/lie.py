@@ -23,7 +23,7 @@ import signal
 import threading
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +31,12 @@ import sympy
 
 from ...numerics.symbolic import lie_bracket
 from ...numerics.system import CompiledSystem
+
+__all__ = [
+    "SYMBOLIC_SECONDS", "SYMBOLIC_TOTAL_SECONDS", "NUMERICAL_SECONDS", "SymbolicFailed", "Symbolic",
+    "lyndon_words", "standard_factorization", "TorchField", "torch_field", "bracket_torch", "numpy_of",
+    "point_rank", "newton_zeros", "newton", "tidy", "show", "lie_rank_analysis",
+]
 
 #: seconds one sympy step (a bracket, a determinant, a simplification) may take
 SYMBOLIC_SECONDS = 5.0
@@ -367,7 +373,7 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
     or the determinant is taken numerically and `method` is "numerical", `method_reasons` why.
     """
     guard = guard if guard is not None else Symbolic()
-    d, x = system.d, system.x
+    d = system.d
     gens: list[tuple[str, sympy.Matrix]] = []
     if with_drift:
         gens.append(("g0", system.g0))

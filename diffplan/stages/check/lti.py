@@ -6,6 +6,8 @@ import scipy.linalg
 
 from ...numerics.lti import gramian
 
+__all__ = ["kalman_matrix", "matrix_rank", "is_hurwitz", "lti_analysis", "format_complex"]
+
 
 def kalman_matrix(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """[B, AB, ..., A^{d-1} B]."""

@@ -18,12 +18,17 @@ from typing import Any
 
 import numpy as np
 
+from ...errors import EXIT_CHECK_FAILED, EXIT_OK
+from ...numerics.system import CompiledSystem
+from ...problem.model import Problem
 from .boundary import HOLDS, MEASURE_ZERO, POSITIVE, Region, boundary_analysis
 from .lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
 from .lti import format_complex, lti_analysis
-from ...errors import EXIT_CHECK_FAILED, EXIT_OK
-from ...problem.model import Problem
-from ...numerics.system import CompiledSystem
+
+__all__ = [
+    "SCHEMA", "THM_ALG2", "THM_ALG1", "THM_LTI", "NO_GUARANTEE", "default_depth", "run_check",
+    "check_exit_code", "check_summary", "render_check",
+]
 
 SCHEMA = 1
 THM_ALG2 = 'Theorem "Existence of deterministic reverse process"'
@@ -70,12 +75,19 @@ def _densities(problem: Problem) -> dict:
 
 
 # ---------------------------------------------------------------- run
-def run_check(problem: Problem, system: CompiledSystem) -> dict:
-    """The whole JSON-able result of `check` (options from `problem.check`).
+def run_check(problem: Problem, system: CompiledSystem) -> dict[str, Any]:
+    """Stage `check`: controllability and the non-characteristic boundary (docs/theory.md#the-checks).
 
     Never raises for a valid problem: every sympy step runs under one `Symbolic` guard, and
     where one fails (an exception, a non-polynomial determinant, too long) that part is done
     numerically and the result says so (`controllability.method`, each surface's `method`).
+
+    Args:
+        problem: the problem (options from `problem.check`).
+        system: its compiled system.
+
+    Returns:
+        The whole JSON-able result, with its `verdict` (`check_exit_code` maps it to 0 / 1).
     """
     with np.errstate(all="ignore"):  # poles and branch cuts of the fields: NaN/inf, handled
         return _run_check(problem, system)

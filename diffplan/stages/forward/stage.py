@@ -31,19 +31,27 @@ import numpy as np
 import sympy
 import torch
 
-from ...numerics.distributions.laws import target_distribution
 from ...errors import NumericalError, StageError
-from ...pipeline.fileio import NpyWriter, save_npy
 from ...geometry.free_set import Geometry
+from ...numerics.distributions.laws import target_distribution
 from ...numerics.lti import LTIForwardLaw
+from ...numerics.system import (  # the compiled system's function table (elementwise sign)
+    CompiledSystem,
+    lambdify_torch,
+)
+from ...pipeline.fileio import NpyWriter, save_npy
 from ...problem.model import Problem
 from ...progress import progress
-from ...numerics.system import lambdify_torch  # the compiled system's function table (elementwise sign)
 from ...solvers.grids import dense_start_levels
 from ...solvers.lti import lti_exact_step
 from ...solvers.sde import euler_maruyama
 from ..train.registry import algorithm_of
 from .processes import PROCESSES
+
+__all__ = [
+    "EXPLORED_CELLS", "EXPLORED_THRESHOLD", "MAX_DIRAC_COMPONENTS", "resolve_process", "ForwardSDE",
+    "forward_sde", "snapshot_steps", "run_forward", "ForwardData", "load_forward",
+]
 
 EXPLORED_CELLS = 20  # per plot axis
 EXPLORED_THRESHOLD = 0.1  # a cell is occupied with >= 10% of a uniform spread's count (and >= 1)
@@ -136,7 +144,7 @@ def forward_sde(problem: Problem, system, process: str | None = None, *, correct
     sum_i v_i g_i / the conormal reflection of the system process (tests only)."""
     process = process or resolve_process(problem)
     x = system.x
-    d, m = problem.d, problem.m
+    d = problem.d
     gradlog = problem.noise.symbolic_score(x)
     refl = "reflected at the domain boundary and obstacles; " if (problem.domain.bounded or problem.obstacles) else ""
     per = "periodic coordinates wrapped; " if problem.domain.periodic else ""
@@ -202,9 +210,23 @@ def _distinct(levels: np.ndarray) -> np.ndarray:
     return idx
 
 
-def run_forward(problem: Problem, system, out: Path, *, device: str = "cpu",
+def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: str = "cpu",
                 dtype: torch.dtype = torch.float32) -> dict[str, Any]:
-    """Simulate the forward SDE from p_target; write particles.npy and times.npy into `out`."""
+    """Stage `forward`: simulate the forward diffusion from p_target (docs/theory.md#the-forward-processes).
+
+    Args:
+        problem: the problem (options from `problem.forward`).
+        system: its compiled system.
+        out: the empty folder the artifact is written into (particles.npy, times.npy).
+        device: the torch device.
+        dtype: the simulation's float type (the particles are stored as float32).
+
+    Returns:
+        The JSON-able meta (process, times, statistics, wall time).
+
+    Raises:
+        NumericalError: the simulation produced non-finite values.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     process = resolve_process(problem)
@@ -367,6 +389,8 @@ class _Stats:
 # -------------------------------------------------------------------- the artifact
 @dataclass(frozen=True, eq=False)
 class ForwardData:
+    """The forward artifact, loaded: the recorded marginals p^f_{t_k} as particle clouds."""
+
     times: np.ndarray  # (K,)
     particles: np.ndarray  # (K, N, d) float32, memory-mapped
     process: str
@@ -388,6 +412,18 @@ class ForwardData:
 
 
 def load_forward(dir: Path, meta: dict[str, Any]) -> ForwardData:
+    """The forward artifact in `dir` (its manifest's `meta`), memory-mapped.
+
+    Args:
+        dir: the artifact folder.
+        meta: its meta, as `run_forward` returned it.
+
+    Returns:
+        `ForwardData`: times (K,), particles (K, N, d) float32, the process, the meta.
+
+    Raises:
+        StageError: a file is missing, unreadable or of the wrong shape.
+    """
     dir = Path(dir)
     try:
         times = np.load(dir / "times.npy", allow_pickle=False)

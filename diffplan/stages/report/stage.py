@@ -14,13 +14,23 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ...pipeline.fileio import save_figure, write_json, write_text
 from ...numerics.metrics import DISTANCES
+from ...pipeline.fileio import save_figure, write_json, write_text
 from ...resources import template_loader
+
+if TYPE_CHECKING:  # annotations only
+    from ...problem.model import Problem
+
+__all__ = [
+    "MAX_POINTS", "ReportInputs", "dynamics_equations", "problem_facts", "describe_target", "describe_noise",
+    "METRIC_DOCS", "PAIRED_DOCS", "metric_rows", "plot_limits", "draw_scene", "figure_snapshots",
+    "figure_terminal", "figure_marginals", "figure_kl", "figure_moments", "figure_loss",
+    "figure_trajectories", "make_figures", "algorithm_label", "build_report", "summary_table",
+]
 
 # Scatter plots draw at most this many points per cloud (seeded subsample).
 MAX_POINTS = 1500
@@ -502,8 +512,18 @@ def algorithm_label(train: dict) -> str:
     return f"{algo}, started from the {init['algorithm']} network" if isinstance(init, dict) else algo
 
 
-def build_report(problem, inputs: ReportInputs, out: Path, *, fmt: str = "html") -> dict[str, Any]:
-    """Write the figures, metrics.json and report.html (or report.md) into out."""
+def build_report(problem: Problem, inputs: ReportInputs, out: Path, *, fmt: str = "html") -> dict[str, Any]:
+    """Stage `report`: write the figures, metrics.json and report.html (or report.md) into `out`.
+
+    Args:
+        problem: the problem (options from `problem.report`).
+        inputs: the upstream artifacts' content (`ReportInputs`).
+        out: the empty folder the report is written into.
+        fmt: "html" or "md".
+
+    Returns:
+        The JSON-able meta; `meta["path"]` is the report file.
+    """
     from jinja2 import Environment, StrictUndefined, select_autoescape
 
     if fmt not in ("html", "md"):

@@ -18,22 +18,32 @@ before the rollout, so it can precompute per-time pieces in one batch (the grami
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ...pipeline.fileio import save_npy, write_json
 from ...errors import NumericalError, StageError
 from ...jsonutil import jsonable
+from ...pipeline.fileio import save_npy, write_json
 from ...progress import progress
 from ...solvers import INTEGRATORS, ODE_SCHEMES
 from ...solvers.grids import GRIDS
 from ...solvers.ode import Field, evaluation_times
+
+if TYPE_CHECKING:  # annotations only
+    from ...numerics.system import CompiledSystem
+    from ...problem.model import Problem
+    from ..forward.stage import ForwardData
+    from ..train.controller import Controller
+
+__all__ = [
+    "MAX_STORED_TIMES", "RolloutResult", "closed_loop", "reverse_rollout", "start_particles", "time_resolved",
+    "run_rollout", "RolloutData", "load_rollout",
+]
 
 # Stored trajectories are thinned to at most this many times (always keeping t = 0 and the end).
 MAX_STORED_TIMES = 1001
@@ -76,11 +86,22 @@ def _check_field(f: Field, x0, m: int) -> None:
 def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4", geometry=None,
                     snapshot_index: np.ndarray | None = None, n_traj: int = 0,
                     label: str = "rollout") -> RolloutResult:
-    """Integrate xdot = f(t, x) over the grid `times` from x0 (B, d), reflecting each step.
+    """Integrate xdot = f(t, x) over the grid `times` from x0, reflecting each step
+    (docs/theory.md#the-reverse-rollout).
 
-    geometry: an object with reflect(x_prev, x_new) -> (x, hit) and wrap(x), or
-    None (R^d, nothing to reflect). Records the whole cloud at `snapshot_index`
-    and the first `n_traj` particles at (at most MAX_STORED_TIMES) grid times.
+    Args:
+        f: the closed-loop field f(t, x) -> (B, d) (`closed_loop(system, controller)`).
+        x0: the start particles, a (B, d) tensor.
+        times: the time grid, increasing.
+        integrator: a name in `solvers.ODE_SCHEMES`.
+        geometry: an object with reflect(x_prev, x_new) -> (x, hit) and wrap(x), or None
+            (R^d, nothing to reflect).
+        snapshot_index: grid indices where the whole cloud is recorded.
+        n_traj: how many particles' trajectories are recorded (at most MAX_STORED_TIMES times).
+        label: the progress bar's name.
+
+    Returns:
+        `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort.
     """
     import torch
 
@@ -199,13 +220,29 @@ def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *
     return out
 
 
-def run_rollout(problem, system, controller, forward, out: Path, *, device: str = "cpu") -> dict[str, Any]:
-    """The stage: integrate, store arrays, compute metrics; returns the JSON-able meta."""
+def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller, forward: ForwardData, out: Path,
+                *, device: str = "cpu") -> dict[str, Any]:
+    """Stage `rollout`: apply the feedback to fresh particles and measure them against the target.
+
+    Args:
+        problem: the problem (options from `problem.rollout`).
+        system: its compiled system.
+        controller: the law `load_controller` gives.
+        forward: the forward stage's `ForwardData` (the start draws of `noise: forward`).
+        out: the empty folder the artifact is written into.
+        device: the torch device.
+
+    Returns:
+        The JSON-able meta; `meta["metrics"]` holds the figures (docs/theory.md#metrics).
+
+    Raises:
+        NumericalError: the rollout produced non-finite states.
+    """
     import torch
 
+    from ...geometry.free_set import Geometry
     from ...numerics import metrics as M
     from ...numerics.distributions.laws import target_distribution
-    from ...geometry.free_set import Geometry
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -302,6 +339,15 @@ class RolloutData:
 
 
 def load_rollout(dir: Path, meta: dict[str, Any]) -> RolloutData:
+    """The rollout artifact in `dir`.
+
+    Args:
+        dir: the artifact folder.
+        meta: its meta, as `run_rollout` returned it.
+
+    Returns:
+        `RolloutData`: terminal, start and target samples, trajectories, snapshots, metrics.
+    """
     d = Path(dir)
 
     def load(name: str) -> np.ndarray:

@@ -36,28 +36,19 @@ that `registry` (and the option choices made from it) loads without torch.
 """
 from __future__ import annotations
 
-from importlib import import_module
+from ..._lazy import lazy_exports
 
 _EXPORTS = {
-    "registry": ("ALGORITHMS", "Algorithm", "algorithm_of", "resolve_algorithm"),
-    "common": ("CHECKPOINT", "FORMAT", "TARGETS", "TRAIN_STATE", "WEIGHTS", "_generator", "_net_config"),
-    "controller": ("Controller", "ObstacleGuard"),
-    "gramian": ("GramianController", "train_gramian"),
-    "handover": ("HandoverController",),
-    "kde_control": ("KDEController", "train_kde"),
-    "kl": ("KLSetup", "KLTrainer", "PolicyNetController", "_reflector", "closed_loop_velocity", "energy_distance",
-           "kl_setup", "train_kl"),
-    "loop": ("LoopState", "fit"),
-    "score": ("ScoreNetController", "one_cpu_thread", "score_targets", "train_score"),
-    "stage": ("load_controller", "run_train"),
+    ".registry": ("ALGORITHMS", "Algorithm", "algorithm_of", "resolve_algorithm"),
+    ".common": ("CHECKPOINT", "FORMAT", "TARGETS", "TRAIN_STATE", "WEIGHTS", "_generator", "_net_config"),
+    ".controller": ("Controller", "ObstacleGuard"),
+    ".gramian": ("GramianController", "train_gramian"),
+    ".handover": ("HandoverController",),
+    ".kde_control": ("KDEController", "train_kde"),
+    ".kl": ("KLSetup", "KLTrainer", "PolicyNetController", "_reflector", "closed_loop_velocity", "energy_distance",
+            "kl_setup", "train_kl"),
+    ".loop": ("LoopState", "fit"),
+    ".score": ("ScoreNetController", "one_cpu_thread", "score_targets", "train_score"),
+    ".stage": ("load_controller", "run_train"),
 }
-_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
-__all__ = list(_MODULE_OF)
-
-
-def __getattr__(name: str):
-    if name not in _MODULE_OF:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(import_module(f".{_MODULE_OF[name]}", __name__), name)
-    globals()[name] = value  # the next lookup is a plain attribute
-    return value
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

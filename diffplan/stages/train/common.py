@@ -6,6 +6,8 @@ import torch
 
 from ...numerics.nets import NetConfig
 
+__all__ = ["WEIGHTS", "CHECKPOINT", "TRAIN_STATE", "TARGETS", "FORMAT"]
+
 WEIGHTS = "weights.pt"
 CHECKPOINT = "checkpoint.pt"
 TRAIN_STATE = "train_state.json"

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import torch
 
+__all__ = ["Controller", "ObstacleGuard"]
+
 
 class Controller:
     """pi(t, x): t the controlled time in [0, T], x (B, d) -> (B, m). Inference only (no grad)."""

@@ -9,6 +9,8 @@ import torch
 from ...errors import StageError
 from .controller import Controller
 
+__all__ = ["GramianController", "train_gramian"]
+
 
 class GramianController(Controller):
     """LTI: pi(t, x) = B^T grad log p^f_{T-t}(x), the exact closed-form score

@@ -30,6 +30,8 @@ import torch
 from .controller import Controller
 from .kde_control import KDEController
 
+__all__ = ["HandoverController"]
+
 
 class HandoverController(Controller):
     """(1 - w) inner + w kde, w from the forward KDE density at T - t against C p_n."""

@@ -11,6 +11,8 @@ from ...numerics.kde import GaussianKDE
 from .common import _subtracts_noise_score
 from .controller import Controller
 
+__all__ = ["KDEController", "train_kde"]
+
 
 class KDEController(Controller):
     """Algorithm 2 without a network: the KDE nonholonomic score of the stored forward snapshots,

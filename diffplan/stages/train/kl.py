@@ -11,15 +11,20 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ...pipeline.fileio import save_torch
 from ...errors import StageError
 from ...numerics.kde import kde_kl
 from ...numerics.nets import MLP, NetConfig
+from ...pipeline.fileio import save_torch
 from ...solvers.ode import euler_step
 from .common import CHECKPOINT, WEIGHTS, _generator, _geometry, _net_config, _noise
 from .controller import Controller
 from .loop import _resume_epoch, fit
 from .score import _NoiseScore, _ScaleTable, train_score
+
+__all__ = [
+    "INIT_DIR", "PolicyNetController", "energy_distance", "KLSetup", "kl_setup", "closed_loop_velocity",
+    "KLTrainer", "train_kl",
+]
 
 INIT_DIR = "init"  # train.init = score: where the warm start's own artifact goes
 

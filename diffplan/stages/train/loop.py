@@ -16,10 +16,12 @@ from typing import Callable
 
 import torch
 
-from ...pipeline.fileio import save_torch, write_text
 from ...errors import NumericalError
+from ...pipeline.fileio import save_torch, write_text
 from ...progress import log, progress
 from .common import CHECKPOINT, TRAIN_STATE
+
+__all__ = ["LoopState", "fit"]
 
 
 @dataclass

@@ -12,6 +12,8 @@ from functools import lru_cache
 from importlib import import_module
 from typing import Callable
 
+__all__ = ["Algorithm", "ALGORITHMS", "resolve_algorithm", "algorithm_of"]
+
 
 @lru_cache(maxsize=None)
 def _function(ref: str) -> Callable:

@@ -8,14 +8,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ...pipeline.fileio import save_npy, save_torch
 from ...numerics.kde import GaussianKDE
 from ...numerics.nets import MLP
-from ...progress import progress
+from ...pipeline.fileio import save_npy, save_torch
 from ...pipeline.threads import one_cpu_thread
-from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
+from ...progress import progress
+from .common import (
+    TARGETS,
+    WEIGHTS,
+    _generator,
+    _geometry,
+    _net_config,
+    _noise,
+    _subtracts_noise_score,
+)
 from .controller import Controller
 from .loop import fit
+
+__all__ = ["ScoreNetController", "score_targets", "extra_queries", "train_score"]
 
 
 class _NoiseScore:

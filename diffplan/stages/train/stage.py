@@ -8,14 +8,15 @@ import pickle
 import time
 from dataclasses import asdict
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from ...pipeline.fileio import write_text
 from ...errors import StageError
 from ...jsonutil import jsonable
 from ...numerics.nets import MLP, NetConfig
+from ...pipeline.fileio import write_text
 from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise
 from .controller import Controller, ObstacleGuard
 from .gramian import GramianController
@@ -25,9 +26,30 @@ from .kl import INIT_DIR, PolicyNetController
 from .registry import ALGORITHMS, algorithm_of
 from .score import ScoreNetController, _NoiseScore, _ScaleTable
 
+if TYPE_CHECKING:  # annotations only
+    from ...numerics.system import CompiledSystem
+    from ...problem.model import Problem
+    from ..forward.stage import ForwardData
 
-def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resume: Path | None = None) -> dict:
-    """Stage `train`: writes the artifact into `out`, returns its JSON-able meta."""
+__all__ = ["run_train", "load_controller", "load_network", "load_gramian", "load_kde"]
+
+
+def run_train(problem: Problem, system: CompiledSystem, forward: ForwardData, out: Path, *, device: str = "cpu",
+              resume: Path | None = None) -> dict[str, Any]:
+    """Stage `train`: the feedback law, by the algorithm `ALGORITHMS` resolves for the problem.
+
+    Args:
+        problem: the problem (options from `problem.train`).
+        system: its compiled system.
+        forward: the forward stage's `ForwardData`.
+        out: the empty folder the artifact is written into.
+        device: the torch device.
+        resume: an interrupted artifact of the same key to continue from, or None.
+
+    Returns:
+        The JSON-able meta (algorithm, settings, loss history, wall time; `complete` False
+        when interrupted).
+    """
     algo = algorithm_of(problem)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -57,12 +79,26 @@ def run_train(problem, system, forward, out: Path, *, device: str = "cpu", resum
     return jsonable(meta)
 
 
-def load_controller(dir: Path, meta: dict, problem, system, forward, *, device: str = "cpu") -> Controller:
-    """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True); with
-    obstacles, the laws `ALGORITHMS` marks guarded (score, kde, kl) come with an `ObstacleGuard`
-    at rate 1 / (2 dt), dt the rollout step; with `rollout.handover` > 0 a law marked handover
-    (score, kl) is wrapped in a `HandoverController` (the KDE field where the forward density is
-    low) first."""
+def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: CompiledSystem, forward: ForwardData,
+                    *, device: str = "cpu") -> Controller:
+    """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True).
+
+    With obstacles, the laws `ALGORITHMS` marks guarded (score, kde, kl) come with an
+    `ObstacleGuard` at rate 1 / (2 dt), dt the rollout step; with `rollout.handover` > 0 a law
+    marked handover (score, kl) is wrapped in a `HandoverController` (the KDE field where the
+    forward density is low) first (docs/theory.md#handover-and-obstacle-guard).
+
+    Args:
+        dir: the train artifact folder.
+        meta: its meta.
+        problem: the problem it was trained for.
+        system: its compiled system.
+        forward: the forward stage's `ForwardData`.
+        device: the torch device.
+
+    Returns:
+        A `Controller`: `ctrl(t, x)` with t the controlled time in [0, T], x (B, d) -> (B, m).
+    """
     algo = ALGORITHMS.get(meta.get("algorithm"))
     if algo is None:
         raise StageError(f"train artifact {dir}: unknown algorithm {meta.get('algorithm')!r}: "
