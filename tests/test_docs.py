@@ -72,3 +72,34 @@ def test_the_readme_example_problem_loads_and_its_stages_fit_the_defaults():
     example = load_problem_text(m.group(1), file="README.md")
     assert example.states == ("x", "y") and example.train.algorithm == "kde"
     snapshot_steps(example)  # the default snapshots fit its horizon / dt (else a StageError)
+
+
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def test_every_python_file_the_docs_name_exists():
+    """`a/b.py` in the docs is a path under diffplan/ or the repository: renamed modules break no link."""
+    missing = []
+    for doc in DOCS:
+        for ref in re.findall(r"`([A-Za-z_][\w/]*\.py)`", doc.read_text()):
+            if not ((ROOT / "diffplan" / ref).exists() or (ROOT / ref).exists()):
+                missing.append(f"{doc.relative_to(ROOT)}: `{ref}`")
+    assert not missing, "the docs name files that do not exist:\n" + "\n".join(missing)
+
+
+def test_the_architecture_doc_lists_every_module():
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    tree = text.split("```", 2)[1]  # the package tree, the doc's first code block
+    missing = []
+    for path in sorted((ROOT / "diffplan").rglob("*.py")):
+        rel = path.relative_to(ROOT / "diffplan")
+        if rel.name in ("__init__.py", "__main__.py") and rel.parent != Path("."):
+            continue  # a package is listed by its folder
+        if rel.name.startswith("_") and rel.name != "__init__.py":
+            continue  # private helpers
+        for part in rel.parent.parts:
+            if f"{part}/" not in tree:
+                missing.append(f"{part}/")
+        if rel.name not in tree:
+            missing.append(str(rel))
+    assert not missing, "docs/architecture.md's tree lacks: " + ", ".join(sorted(set(missing)))
