@@ -181,7 +181,8 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 
     Example: diffplan check problems/unicycle.yaml
     """
-    from .stages.check.stage import check_exit_code, render_check
+    from .stages.check.render import render_check
+    from .stages.check.stage import check_exit_code
 
     pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else ())
     art = pipe.get("check")
@@ -286,7 +287,8 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     """
     from .errors import CheckFailed
     from .pipeline.registry import STAGES
-    from .stages.check.stage import check_exit_code, check_summary
+    from .stages.check.render import check_summary
+    from .stages.check.stage import check_exit_code
 
     pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
     result = pipe.get("check").meta

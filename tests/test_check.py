@@ -41,14 +41,13 @@ from diffplan.stages.check.lti import (
     lti_analysis,
     matrix_rank,
 )
+from diffplan.stages.check.render import check_summary, render_check
 from diffplan.stages.check.stage import (
     NO_GUARANTEE,
     THM_ALG1,
     THM_ALG2,
     THM_LTI,
     check_exit_code,
-    check_summary,
-    render_check,
     run_check,
 )
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 from ..._lazy import lazy_exports
 
 _EXPORTS = {
-    ".stage": ("run_check", "render_check", "check_exit_code", "check_summary"),
+    ".stage": ("run_check", "check_exit_code"),
+    ".render": ("render_check", "check_summary"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -1,15 +1,14 @@
 """Stage `check`: do the paper's guarantees apply to this problem, and where do they fail?
 
     result = run_check(problem, system)   # JSON-able dict (cached by the CLI, shown by `report`)
-    render_check(result, console)         # rich tables, failing sets spelled out
     check_exit_code(result, strict)       # 0 / 1
-    check_summary(result)                 # the one-sentence verdict
 
 Two checks (docs/theory.md#the-checks): controllability
-(Chow-Rashevsky via Lie brackets, check_lie.py; Kalman rank, eigenvalues of
-the forward drift -A and the Gramian for LTI systems, check_lti.py) and the
-non-characteristic boundary (check_boundary.py). The verdict names the
-theorem that applies, or says that none does.
+(Chow-Rashevsky via Lie brackets, lie.py; Kalman rank, eigenvalues of
+the forward drift -A and the Gramian for LTI systems, lti.py) and the
+non-characteristic boundary (boundary.py). The verdict names the
+theorem that applies, or says that none does. `render.py` shows the result:
+`render_check(result, console)` (rich tables) and `check_summary(result)` (the verdict's sentence).
 """
 from __future__ import annotations
 
@@ -21,13 +20,13 @@ import numpy as np
 from ...errors import EXIT_CHECK_FAILED, EXIT_OK
 from ...numerics.system import CompiledSystem
 from ...problem.model import Problem
-from .boundary import HOLDS, MEASURE_ZERO, POSITIVE, Region, boundary_analysis
+from .boundary import HOLDS, Region, boundary_analysis
 from .lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
 from .lti import format_complex, lti_analysis
 
 __all__ = [
     "SCHEMA", "THM_ALG2", "THM_ALG1", "THM_LTI", "NO_GUARANTEE", "default_depth", "run_check",
-    "check_exit_code", "check_summary", "render_check",
+    "check_exit_code", "format_point",
 ]
 
 SCHEMA = 1
@@ -201,7 +200,7 @@ def _boundary_phrase(boundary: dict) -> str:
 def _not_controllable(lie: dict, d: int) -> str:
     drop = lie["rank_drop"]
     if lie["generic_rank"] == d and drop["found"]:
-        where = "; ".join(drop["equations"]) or "the points " + ", ".join(_pt(p) for p in drop["points"][:3])
+        where = "; ".join(drop["equations"]) or "the points " + ", ".join(map(format_point, drop["points"][:3]))
         return (f"the system is not controllable (the Lie bracket rank drops to {lie['rank']} < {d} on {where}, "
                 f"up to depth {lie['max_depth']}; Chow-Rashevsky needs full rank everywhere)")
     return f"the system is not controllable (Lie bracket rank {lie['rank']} < {d} up to depth {lie['max_depth']})"
@@ -278,7 +277,7 @@ def _verdict(r: dict) -> dict:
             "sentence": sentence}
 
 
-# ---------------------------------------------------------------- exit code, summary
+# ---------------------------------------------------------------- exit code
 def check_exit_code(result: dict, strict: bool = False) -> int:
     """1 when not controllable or the boundary fails on positive measure; strict: any boundary failure."""
     if not result["controllability"]["controllable"]:
@@ -289,123 +288,6 @@ def check_exit_code(result: dict, strict: bool = False) -> int:
     return EXIT_OK
 
 
-def check_summary(result: dict) -> str:
-    return result["verdict"]["sentence"]
-
-
-# ---------------------------------------------------------------- render
-def render_check(result: dict, console) -> None:
-    """A table per check, failing sets spelled out, the verdict last."""
-    from rich.markup import escape as esc
-    from rich.panel import Panel
-    from rich.table import Table
-
-    sysr = result["system"]
-    ok = "[green]yes[/green]"
-    no = "[red]no[/red]"
-    t = Table(title=f"check: {result['problem']}", show_header=False, title_justify="left")
-    t.add_column(style="bold")
-    t.add_column()
-    t.add_row("states / controls", f"{', '.join(result['states'])}  /  {', '.join(result['controls'])}")
-    t.add_row("control-affine", ok + "  (xdot = g0(x) + G(x) u)")
-    t.add_row("class", sysr["class"] + ("  (also LTI with A = 0)" if sysr["also_lti"] else ""))
-    if sysr["class"] != "driftless":
-        t.add_row("drift g0", esc("(" + ", ".join(sysr["drift"]) + ")"))
-    for name, g in sysr["inputs"].items():
-        t.add_row(name, esc("(" + ", ".join(g) + ")"))
-    console.print(t)
-
-    lie = result["controllability"]["lie"]
-    t = Table(title=f"Lie brackets: {lie['criterion']}", title_justify="left")
-    for col in ("depth", "brackets", "rank at samples (min-max)", "full-rank fraction", "singular-set points"):
-        t.add_column(col, justify="right")
-    d = sysr["d"]
-    for lv in lie["levels"]:
-        sing = (f"{lv['singular_points_full_rank']}/{lv['singular_points']} full" if lv["singular_points"]
-                else "-")
-        t.add_row(str(lv["depth"]), str(lv["brackets"]), f"{lv['rank_min']}-{lv['rank_max']} of {d}",
-                  f"{lv['full_rank_fraction']:.3f}", sing)
-    console.print(t)
-    if lie["full_rank_everywhere_depth"]:
-        console.print(f"full rank {d} first reached at depth [bold]{lie['full_rank_at_samples_depth']}[/bold]"
-                      + (f" at the samples, everywhere at depth {lie['full_rank_everywhere_depth']}"
-                         if lie["full_rank_everywhere_depth"] != lie["full_rank_at_samples_depth"] else "")
-                      + f" ({lie['samples']} points, near-boundary ones included); spanned by:")
-    elif lie["generic_rank"] == d:
-        console.print(f"full rank {d} at generic points from depth {lie['full_rank_at_samples_depth']}, but "
-                      f"[red]not everywhere[/red] up to depth {lie['max_depth']} (rank {lie['rank']} on the set "
-                      "below); spanned at generic points by:")
-    else:
-        console.print(f"[red]rank {lie['rank']} < {d}[/red] up to depth {lie['max_depth']} "
-                      f"(try `--set check.depth=...` if more depth could help); the brackets found:")
-    t = Table(show_header=True)
-    t.add_column("bracket")
-    t.add_column("depth", justify="right")
-    t.add_column("field")
-    for b in lie["spanning_brackets"]:
-        field = "(" + ", ".join(b["field"]) + ")" if b["field"] is not None else "(numerical: no expression)"
-        t.add_row(esc(b["name"]), str(b["depth"]), esc(field))
-    console.print(t)
-    if lie.get("method") == "numerical":
-        console.print("[yellow]route: numerical[/yellow] (the rank at the samples, brackets by automatic "
-                      "differentiation where sympy could not build them, singular set by Newton only), because:")
-        for why in lie.get("method_reasons", []):
-            console.print(f"  - {esc(why)}")
-    elif "method" in lie:
-        console.print("[dim]route: symbolic (sympy brackets and determinant, rank at the samples)[/dim]")
-    drop = lie["rank_drop"]
-    if drop["found"]:
-        where = esc("; ".join(drop["equations"])) or "at the points " + ", ".join(map(_pt, drop["points"]))
-        console.print(f"[yellow]rank drops[/yellow] on: {where}  (e.g. {', '.join(map(_pt, drop['points'][:3]))})")
-
-    lti = result["lti"]
-    if lti is not None:
-        t = Table(title="LTI: xdot = A x + B u, forward drift -A", show_header=False, title_justify="left")
-        t.add_column(style="bold")
-        t.add_column()
-        t.add_row("Kalman rank [B, AB, ..., A^(d-1)B]", f"{lti['kalman_rank']} of {d}  "
-                  + (ok if lti["controllable"] else no))
-        t.add_row("eigenvalues of -A", ", ".join(format_complex(*e) for e in lti["eigenvalues_forward_drift"]))
-        t.add_row("-A Hurwitz", ok if lti["hurwitz"] else
-                  no + "  (no stationary noise law: the reverse starts from the exact p^f_T)")
-        cond = lti["gramian_condition"]
-        t.add_row(f"Gramian Sigma_T (T = {lti['horizon']:g})",
-                  (ok if lti["gramian_invertible"] else no) + " invertible, condition number "
-                  + (f"{cond:.3g}" if cond is not None else "inf"))
-        console.print(t)
-
-    b = result["boundary"]
-    title = "Non-characteristic boundary: max_i |n . g_i| > 0"
-    if b["periodic"]:
-        title += f"  (periodic, no faces: {', '.join(b['periodic'])})"
-    if not b["bounded"] and not b["surfaces"]:
-        console.print(f"{title}: no boundary (Omega = R^d)")
-    else:
-        t = Table(title=title, title_justify="left")
-        for col in ("surface", "status", "failing set / reason", "within tol", "method"):
-            t.add_column(col)
-        colour = {HOLDS: "green", MEASURE_ZERO: "yellow", POSITIVE: "red"}
-        for s in b["surfaces"]:
-            detail = s.get("failing_set") or s.get("reason") or f"crossed by {s.get('crossing', '')}"
-            if s["status"] != HOLDS and s.get("points"):
-                detail += "\n  e.g. " + ", ".join(map(_pt, s["points"][:2]))
-            t.add_row(esc(s["surface"]), f"[{colour[s['status']]}]{s['status']}[/]", esc(detail),
-                      f"{s.get('fraction_within_tol', 0.0):.4f}", s["method"])
-        console.print(t)
-        reasons = sorted({s["method_reason"] for s in b["surfaces"] if s.get("method_reason")})
-        if b.get("method_reason"):
-            reasons.insert(0, b["method_reason"])
-        if reasons:
-            console.print("[yellow]boundary route: numerical[/yellow] on the surfaces marked so, because:")
-            for why in reasons:
-                console.print(f"  - {esc(why)}")
-        if b["bounded"]:
-            console.print("note: a box is not a C^2 boundary (edges and corners), which the theorems assume.")
-    v = result["verdict"]
-    style = {"applies": "green", "up_to_measure_zero": "yellow", "none": "red"}[v["status"]]
-    console.print(Panel(esc(v["sentence"]), title="verdict", border_style=style))
-    console.print(f"[dim]check took {result['timing_s']['total']:.2f} s[/dim]")
-
-
-def _pt(p: list[float]) -> str:
+def format_point(p: list[float]) -> str:
+    """A point as "(x1, x2, ...)", 4 significant digits each."""
     return "(" + ", ".join(f"{v:.4g}" for v in p) + ")"

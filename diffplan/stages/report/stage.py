@@ -484,7 +484,7 @@ def _context(problem, inputs: ReportInputs, figs) -> dict[str, Any]:
     check = None
     if inputs.check:
         try:
-            from ..check.stage import check_summary
+            from ..check.render import check_summary
 
             summary = check_summary(inputs.check)
         except Exception:  # a check result from another version: show what there is
