@@ -394,7 +394,7 @@ def _finish_report(pipe, art, json_: bool) -> None:
 
 def _print_metrics(metrics: dict) -> None:
     try:
-        from .stages.report.stage import summary_table
+        from .stages.report.render import summary_table
     except ImportError:  # pragma: no cover - report stage not installed
         return
     _stderr().print(summary_table(metrics))

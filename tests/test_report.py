@@ -3,18 +3,19 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from diffplan.problem.loader import load_problem_text
-from diffplan.stages.report.stage import (
-    ReportInputs,
-    build_report,
-    figure_loss,
-    summary_table,
-)
+from diffplan.stages.report.content import algorithm_label
+from diffplan.stages.report.figures import figure_loss
+from diffplan.stages.report.render import summary_table
+from diffplan.stages.report.stage import ReportInputs, build_report
 from diffplan.stages.rollout.stage import RolloutData
 
 PROBLEM = """
@@ -40,6 +41,7 @@ dt: 0.1
 """
 
 PNG = b"\x89PNG\r\n\x1a\n"
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def _inputs(problem) -> ReportInputs:
@@ -122,8 +124,24 @@ def test_summary_table_renders():
 
 
 def test_the_report_names_the_network_algorithm_1_started_from():
-    from diffplan.stages.report.stage import algorithm_label
-
     assert algorithm_label({"algorithm": "kl"}) == "kl"
     assert algorithm_label({"algorithm": "kl", "init": {"algorithm": "score"}}) == \
         "kl, started from the score network"
+
+
+def test_what_the_page_says_is_computed_without_matplotlib_jinja2_or_rich():
+    code = ("import sys\n"
+            "sys.path.insert(0, 'tests')\n"
+            "from test_report import PROBLEM, _inputs\n"
+            "from diffplan.problem.loader import load_problem_text\n"
+            "from diffplan.stages.report.content import report_context\n"
+            "p = load_problem_text(PROBLEM, file='toy.yaml')\n"
+            "ctx = report_context(p, _inputs(p), [])\n"
+            "row = ctx['distance_rows'][0]\n"
+            "assert (row['name'], row['value'], row['ratio']) == ('energy_distance', '0.01', '0.01'), row\n"
+            "assert ctx['check'] == {**ctx['check'], 'status': 'applies', 'summary': "
+            "\"The paper's theorem applies <really>.\"}, ctx['check']\n"
+            "assert ctx['wall_times'] == [{'stage': 'forward', 'seconds': '1.5'}, {'stage': 'train', 'seconds': '—'}]\n"
+            "loaded = {'matplotlib', 'jinja2', 'rich'} & set(sys.modules)\n"
+            "assert not loaded, loaded\n")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

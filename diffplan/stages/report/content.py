@@ -1,0 +1,202 @@
+"""What the report says, as plain data: problem facts, equations, metric rows, the template context.
+
+No matplotlib and no Jinja2 here: `figures.py` draws, `render.py` writes text, `stage.py` runs both.
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ...numerics.metrics import DISTANCES
+
+if TYPE_CHECKING:  # annotations only
+    from ...problem.model import Problem
+    from .stage import ReportInputs
+
+__all__ = [
+    "format_value", "dynamics_equations", "problem_facts", "describe_target", "describe_noise", "METRIC_DOCS",
+    "PAIRED_DOCS", "metric_rows", "plot_limits", "algorithm_label", "report_context",
+]
+
+
+def format_value(v: Any) -> str:
+    """A value as the report prints it: 4 significant digits, "—" for None, lists joined by commas."""
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(format_value(x) for x in v)
+    return str(v)
+
+
+def dynamics_equations(problem) -> list[dict[str, str]]:
+    """One {text, mathml} per state: dx/dt = g0(x) + G(x) u, as written after substitution."""
+    import sympy
+
+    us = [sympy.Symbol(c, real=True) for c in problem.controls]
+    rows = []
+    for k, s in enumerate(problem.states):
+        rhs = problem.dynamics.drift[k] + sum((problem.dynamics.inputs[i][k] * us[i]
+                                               for i in range(len(us))), sympy.Integer(0))
+        rhs = sympy.simplify(rhs) if sympy.count_ops(rhs) < 60 else rhs
+        label = f"d{sympy.pretty(sympy.Symbol(s, real=True), use_unicode=True)}/dt"
+        # a placeholder of the label's width keeps multi-line right-hand sides aligned
+        holder = "Q" * len(label)
+        text = sympy.pretty(sympy.Eq(sympy.Symbol(holder), rhs, evaluate=False), use_unicode=True)
+        text = text.replace(holder, label)
+        lhs = sympy.mathml(sympy.Symbol(s, real=True), printer="presentation")
+        mm = (f'<math display="block"><mrow><mover accent="true">{lhs}<mo>&#729;</mo></mover>'
+              f'<mo>=</mo>{sympy.mathml(rhs, printer="presentation")}</mrow></math>')
+        rows.append({"text": text, "mathml": mm})
+    return rows
+
+
+def _matrix_text(name: str, M) -> str:
+    import sympy
+
+    return sympy.pretty(sympy.Eq(sympy.Symbol(name), sympy.Matrix(M), evaluate=False), use_unicode=True)
+
+
+def _vec(problem, v, dims=None) -> str:
+    names = problem.states if dims is None else [problem.states[i] for i in dims]
+    return "(" + ", ".join(f"{n}={format_value(float(x))}" for n, x in zip(names, v)) + ")"
+
+
+def problem_facts(problem) -> dict[str, Any]:
+    """The problem as short lines of text (domain, obstacles, target, noise, horizon)."""
+    dom = problem.domain
+    if dom.bounded:
+        domain = ", ".join(f"{s} ∈ [{format_value(float(lo))}, {format_value(float(hi))}]"
+                           + (" (periodic)" if i in dom.periodic else "")
+                           for i, (s, lo, hi) in enumerate(zip(problem.states, dom.lower, dom.upper)))
+    else:
+        domain = f"R^{problem.d} (unbounded)"
+    obstacles = [ob.describe(lambda v, dims: _vec(problem, v, dims), format_value) for ob in problem.obstacles]
+    return {
+        "name": problem.name, "description": problem.description, "states": list(problem.states),
+        "controls": list(problem.controls),
+        "parameters": ", ".join(f"{k} = {format_value(float(v))}" for k, v in problem.parameters),
+        "domain": domain, "obstacles": obstacles, "target": describe_target(problem),
+        "noise": describe_noise(problem), "horizon": format_value(float(problem.horizon)),
+        "dt": format_value(float(problem.dt)),
+        "matrices": ([_matrix_text("A", problem.dynamics.A), _matrix_text("B", problem.dynamics.B)]
+                     if problem.dynamics.is_lti else []),
+    }
+
+
+def describe_target(problem) -> str:
+    """The target as one line of text (its kind describes itself)."""
+    return problem.target.describe(format_value, lambda v: _vec(problem, v))
+
+
+def describe_noise(problem) -> str:
+    """The noise law p_n as one line of text (its kind describes itself)."""
+    return problem.noise.describe(format_value, lambda v: _vec(problem, v))
+
+
+METRIC_DOCS = {
+    "energy_distance": "energy distance 2E|X-Y| - E|X-X'| - E|Y-Y'| to fresh target samples",
+    "sliced_w2": "sliced Wasserstein-2 (seeded random projections)",
+    "kl": "KDE estimate of KL(particles || target) (the paper's estimator)",
+    "mean_error": "|mean - target mean|",
+    "cov_error": "||Cov - target Cov||_F / ||target Cov||_F",
+}
+
+
+PAIRED_DOCS = {
+    "in_target": "fraction inside the target set (95% ellipsoid / Dirac radius / box)",
+    "dirac_fraction": "fraction within rollout.dirac_radius of each Dirac",
+    "dirac_distance_median": "median distance to the nearest Dirac",
+}
+
+
+def metric_rows(metrics: dict[str, Any]) -> tuple[list[dict], list[dict]]:
+    """(rows with a baseline: value, start, ratio, doc; the other rows: value) for the tables."""
+    paired = []
+    for name, rname in DISTANCES.items():
+        paired.append({"name": name, "doc": METRIC_DOCS[name], "value": format_value(metrics.get(name)),
+                       "start": format_value(metrics.get(f"{name}_start")),
+                       "ratio": format_value(metrics.get(rname))})
+    for name in ("energy_distance", "sliced_w2", "kl"):
+        paired.append({"name": f"{name}_plot", "doc": METRIC_DOCS[name] + ", plot coordinates only",
+                       "value": format_value(metrics.get(f"{name}_plot")),
+                       "start": format_value(metrics.get(f"{name}_start_plot")),
+                       "ratio": format_value(metrics.get(f"{DISTANCES[name]}_plot"))})
+    shown = {r["name"] for r in paired} | {f"{n}_start" for n in DISTANCES} | set(DISTANCES.values())
+    shown |= {f"{n}_start_plot" for n in DISTANCES} | {f"{r}_plot" for r in DISTANCES.values()}
+    for name, doc in PAIRED_DOCS.items():
+        if name in metrics:
+            paired.append({"name": name, "doc": doc, "value": format_value(metrics.get(name)),
+                           "start": format_value(metrics.get(f"{name}_start")), "ratio": ""})
+            shown |= {name, f"{name}_start"}
+    other = [{"name": k, "value": format_value(v)} for k, v in metrics.items() if k not in shown]
+    return paired, other
+
+
+def plot_limits(problem, dims, clouds) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The domain box in the plot coordinates, or robust limits of the clouds when unbounded."""
+    dom = problem.domain
+    lims = []
+    for k, j in enumerate(dims):
+        if dom.bounded:
+            lims.append((float(dom.lower[j]), float(dom.upper[j])))
+            continue
+        vals = np.concatenate([np.asarray(c)[:, j] for c in clouds if c is not None and len(c)])
+        lo, hi = np.percentile(vals, [0.5, 99.5])
+        pad = 0.08 * max(hi - lo, 1e-6)
+        lims.append((float(lo - pad), float(hi + pad)))
+    return lims[0], lims[1]
+
+
+def algorithm_label(train: dict) -> str:
+    """The train stage's algorithm, with the network it started from (train.init)."""
+    algo = train.get("algorithm", "—")
+    init = train.get("init")
+    return f"{algo}, started from the {init['algorithm']} network" if isinstance(init, dict) else algo
+
+
+def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, str]]) -> dict[str, Any]:
+    """The template's variables: the problem, equations, check verdict, figures, metric tables, settings.
+
+    Args:
+        problem: the problem.
+        inputs: the upstream artifacts' content.
+        figs: the figures as `make_figures` lists them.
+
+    Returns:
+        The keyword arguments of `report.html.j2` / `report.md.j2`.
+    """
+    from ... import __version__
+
+    metrics = inputs.rollout.metrics
+    dist, other = metric_rows(metrics)
+    check = None
+    if inputs.check:
+        try:
+            from ..check.render import check_summary
+
+            summary = check_summary(inputs.check)
+        except Exception:  # a check result from another version: show what there is
+            summary = str(inputs.check.get("verdict", ""))
+        check = {"summary": summary, "status": (inputs.check.get("verdict") or {}).get("status", ""),
+                 "json": json.dumps(inputs.check, indent=2, default=str)}
+    train = inputs.train or {}
+    rmeta = inputs.rollout.meta or {}
+    return {
+        "version": __version__, "problem": problem_facts(problem), "equations": dynamics_equations(problem),
+        "check": check, "figures": figs, "distance_rows": dist, "other_rows": other,
+        "wall_times": [{"stage": k, "seconds": format_value(v)} for k, v in inputs.wall_times.items()],
+        "cache_keys": [{"stage": k, "key": v} for k, v in inputs.cache_keys.items()],
+        "settings": json.dumps(inputs.settings, indent=2, sort_keys=True, default=str),
+        "rollout": {k: format_value(rmeta.get(k)) for k in ("start", "integrator", "grid", "steps", "t_end",
+                                                            "dt_min", "dt_max", "particles") if k in rmeta},
+        "algorithm": algorithm_label(train),
+    }
