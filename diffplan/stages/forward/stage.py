@@ -17,8 +17,9 @@ Artifact: particles.npy (K, N, d) float32, its whole size reserved on disk
 first and then written snapshot by snapshot (`fileio.NpyWriter`: plain writes,
 no memory map, so a full disk is an error and not a SIGBUS); times.npy (K,).
 The meta holds the times, the SDE
-in words, per-snapshot mean / covariance / explored fraction, and for LTI the
-closed-form law (`lti.LTIForwardLaw.to_json`).
+in words, per-snapshot mean / covariance / explored fraction, for LTI the
+closed-form law (`lti.LTIForwardLaw.to_json`), and whether p^f_T reached p_n
+(`mixing.measure_mixing`; absent from older artifacts: unknown).
 """
 from __future__ import annotations
 
@@ -41,11 +42,12 @@ from ...numerics.system import (  # the compiled system's function table (elemen
 )
 from ...pipeline.fileio import NpyWriter, save_npy
 from ...problem.model import Problem
-from ...progress import progress
+from ...progress import log, progress
 from ...solvers.grids import dense_start_levels
 from ...solvers.lti import lti_exact_step
 from ...solvers.sde import euler_maruyama
 from ..train.registry import algorithm_of
+from .mixing import measure_mixing, mixing_warning
 from .processes import PROCESSES
 
 __all__ = [
@@ -287,6 +289,12 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
     elapsed = time.perf_counter() - tic
     writer.close()
     save_npy(out / "times.npy", times.astype(np.float64))
+    recorded = np.load(path, mmap_mode="r")
+    mixing = measure_mixing(problem, geo, times, lambda k: recorded[k])
+    del recorded
+    warning = mixing_warning(mixing, problem.horizon)
+    if warning:
+        log(warning)
     meta: dict[str, Any] = {
         "process": process,
         "sde": sde.description,
@@ -302,6 +310,7 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
         "elapsed_s": elapsed,
         "particle_steps_per_s": N * (steps if process != "lti" else K - 1) / max(elapsed, 1e-9),
         "lti": law.to_json() if law is not None else None,
+        "mixing": mixing,
     }
     return meta
 

@@ -1,0 +1,150 @@
+"""Does the forward law reach p_n? (docs/theory.md#does-the-forward-law-reach-p_n)
+
+The reverse starts from p_n, so p^f_T must be close to it. After the simulation the forward
+stage draws a seeded sample of p_n (its own generator stream, so the forward particles do not
+change) and measures the energy distance (`numerics.metrics.energy_distance`, unbiased, periodic
+coordinates wrapped) of p^f_t to it at a few snapshot times, t = 0 (p_target) and t = T among
+them, overall and per coordinate. The ratio E_T / E_0 above `MIXING_THRESHOLD` is a warning
+that names the horizon that would mix, from the decay of the ratio over the snapshots.
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ...geometry.free_set import Geometry
+from ...numerics.distributions.laws import noise_distribution
+from ...numerics.metrics import energy_distance, problem_periodic, restrict_periodic
+from ...problem.model import Problem
+
+__all__ = ["MIXING_THRESHOLD", "MIXING_PARTICLES", "MIXING_TIMES", "NEGLIGIBLE_COORDINATE",
+           "mixing_threshold", "mixing_snapshots", "suggest_horizon", "measure_mixing", "mixing_warning"]
+
+MIXING_THRESHOLD = 0.1  # E_T / E_0 above this: p^f_T is not p_n (calibration: docs/theory.md)
+MIXING_PARTICLES = 500  # of p^f_t and of p_n per measurement: ~0.05 s per snapshot in 3-D
+MIXING_TIMES = 6  # measured snapshots, spread evenly in time over [0, T]
+NEGLIGIBLE_COORDINATE = 0.02  # a coordinate whose E_0 is below this share of the largest has no ratio
+_STREAM = 0x6D6978  # "mix": the p_n sample's generator is seeded with (forward.seed, this)
+
+
+def mixing_snapshots(times: np.ndarray, count: int = MIXING_TIMES) -> np.ndarray:
+    """Indices of the snapshots nearest to `count` evenly spaced times in [0, T], first and last kept."""
+    times = np.asarray(times, dtype=float)
+    want = np.linspace(times[0], times[-1], min(count, len(times)))
+    return np.unique(np.abs(times[None, :] - want[:, None]).argmin(1))
+
+
+def mixing_threshold(n: int) -> float:
+    """`MIXING_THRESHOLD`, raised as 1/n below `MIXING_PARTICLES` particles: the spread of the
+    estimate when p^f_T is p_n grows like 1/n (about 0.02 of E_0 at 500)."""
+    return MIXING_THRESHOLD * max(1.0, MIXING_PARTICLES / n)
+
+
+def suggest_horizon(times, ratios, threshold: float = MIXING_THRESHOLD) -> dict[str, Any]:
+    """The horizon at which the ratio would be threshold / 2, from a least-squares fit of log
+    ratio against t over the later half of the measured times (t > 0), where the slowest decay
+    shows; `at_least` (and 2 T) when the ratio does not decay there."""
+    t, r = np.asarray(times, dtype=float), np.asarray(ratios, dtype=float)
+    T = float(t[-1])
+    late = (t >= T / 2) & (t > 0)
+    t, r = t[late], r[late]
+    if len(t) >= 2 and (r > 0).all():
+        rate, intercept = np.polyfit(t, np.log(r), 1)
+        rate = -rate
+        if rate > 0:
+            horizon = (intercept - math.log(threshold / 2)) / rate
+            return {"horizon": _round_up(max(horizon, 1.25 * T)), "at_least": False, "rate": float(rate),
+                    "fit_times": [float(t[0]), T]}
+    return {"horizon": _round_up(2 * T), "at_least": True, "rate": None,
+            "fit_times": [float(t[0]), T] if len(t) else None}
+
+
+def _round_up(x: float) -> float:
+    """Up to two significant digits, so the suggestion reads as a setting."""
+    step = 10.0 ** (math.floor(math.log10(x)) - 1)
+    return float(math.ceil(x / step - 1e-9) * step)
+
+
+def measure_mixing(problem: Problem, geo: Geometry, times: np.ndarray,
+                   snapshot: Callable[[int], np.ndarray]) -> dict[str, Any]:
+    """The forward meta's "mixing" (docs/theory.md#does-the-forward-law-reach-p_n).
+
+    Args:
+        problem: the problem (p_n from `problem.noise`, the seed from `problem.forward.seed`).
+        geo: its free set, where p_n lives.
+        times: the snapshot times (K,).
+        snapshot: k -> the particles of snapshot k (N, d).
+
+    Returns:
+        times, energy (overall) and energy_per_coordinate at the measured snapshots, ratio and
+        ratio_per_coordinate (E_T / E_0), threshold, mixed, suggest (None when mixed), the
+        particle count and elapsed_s; for `noise: forward` only mixed None and the reason.
+    """
+    if not problem.noise.has_density:
+        return {"mixed": None, "reason": "noise: forward: the reverse starts from p^f_T itself, "
+                                         "so there is no p_n to compare it with"}
+    tic = time.perf_counter()
+    gen = torch.Generator().manual_seed(int(np.random.SeedSequence((problem.forward.seed, _STREAM))
+                                            .generate_state(1)[0]))
+    n = min(MIXING_PARTICLES, problem.forward.particles)
+    noise = noise_distribution(problem, geo).sample(n, gen, dtype=torch.float64).numpy()
+    periodic = problem_periodic(problem)
+    idx = mixing_snapshots(times)
+    names = list(problem.states)
+    energy, per = [], {s: [] for s in names}
+    for k in idx:
+        x = np.asarray(snapshot(int(k))[:n], dtype=np.float64)
+        energy.append(energy_distance(x, noise, periodic=periodic, unbiased=True))
+        for j, s in enumerate(names):
+            per[s].append(energy_distance(x[:, [j]], noise[:, [j]], periodic=restrict_periodic(periodic, [j]),
+                                          unbiased=True))
+    ratios = _ratios(energy)
+    top = max(v[0] for v in per.values())
+    per_ratios = {s: _ratios(v) for s, v in per.items() if v[0] > NEGLIGIBLE_COORDINATE * top}
+    worst = max(per_ratios, key=lambda s: per_ratios[s][-1], default=None)
+    # the law has mixed when it has overall and in every coordinate: the slowest of them decides
+    slowest = np.max([ratios, *per_ratios.values()], axis=0)
+    threshold = mixing_threshold(n)
+    mixed = bool(slowest[-1] <= threshold)
+    t = [float(times[k]) for k in idx]
+    return {
+        "times": t,
+        "energy": [float(e) for e in energy],
+        "energy_per_coordinate": {s: [float(e) for e in v] for s, v in per.items()},
+        "ratio": float(ratios[-1]),
+        "ratio_per_coordinate": {s: (float(per_ratios[s][-1]) if s in per_ratios else None) for s in names},
+        "worst_coordinate": worst,
+        "threshold": threshold,
+        "mixed": mixed,
+        "suggest": None if mixed else suggest_horizon(t, slowest, threshold),
+        "particles": n,
+        "definition": (f"energy distance (unbiased, {n} particles of each) of p^f_t to a sample of p_n, "
+                       "and of each coordinate's marginal; ratio: at t = T over at t = 0 (p_target); "
+                       f"mixed when the ratio, overall and of every coordinate, is at most {threshold:g}"),
+        "elapsed_s": time.perf_counter() - tic,
+    }
+
+
+def _ratios(energy: list[float]) -> np.ndarray:
+    """E_t / E_0; zeros when p_target is already indistinguishable from p_n (unbiased E_0 <= 0)."""
+    e = np.array(energy)
+    return e / e[0] if e[0] > 0 else np.zeros(len(e))
+
+
+def mixing_warning(mixing: dict[str, Any], horizon: float) -> str | None:
+    """The one- or two-line warning for an unmixed forward law, None when mixed or unknown."""
+    if not mixing or mixing.get("mixed") is not False:
+        return None
+    worst = mixing.get("worst_coordinate")
+    coord = f", of coordinate {worst}'s marginal {mixing['ratio_per_coordinate'][worst]:.2g}" if worst else ""
+    s = mixing["suggest"]
+    how = (f"at least {s['horizon']:g} (the ratio does not decay over the later snapshots)" if s["at_least"]
+           else f"about {s['horizon']:g} (log ratio fitted over t in [{s['fit_times'][0]:.3g}, "
+                f"{s['fit_times'][1]:.3g}])")
+    return (f"warning: forward: p^f_T has not reached p_n: energy distance to p_n at T = {horizon:g} is "
+            f"{mixing['ratio']:.2g} of p_target's{coord} (threshold {mixing['threshold']:g}).\n"
+            f"  The reverse starts from p_n: raise horizon to {how}.")

@@ -1,0 +1,149 @@
+"""Does the forward law reach p_n (docs/theory.md#does-the-forward-law-reach-p_n): the forward
+stage measures the energy ratio of p^f_T to p_n, warns with a horizon that mixes, and is
+deterministic; the warning never changes the exit code."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from diffplan.cli import app
+from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem, load_problem_text
+from diffplan.stages.forward.mixing import (
+    MIXING_PARTICLES,
+    MIXING_THRESHOLD,
+    mixing_snapshots,
+    mixing_threshold,
+    mixing_warning,
+    suggest_horizon,
+)
+from diffplan.stages.forward.stage import run_forward
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+ROOT = Path(__file__).resolve().parents[1]
+ROOM = ROOT / "tests" / "problems" / "room_walls.yaml"
+
+SQUARE = """
+states: [x, y]
+controls: [u, v]
+dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
+domain: {box: {x: [-1, 1], y: [-1, 1]}}
+target: {gaussian: {mean: [0.5, 0.5], cov: 0.02}}
+noise: {uniform: {}}
+horizon: %s
+dt: 0.02
+forward: {particles: 500, snapshots: 6}
+train: {algorithm: kde}
+"""
+
+
+def forward(problem, tmp_path, name="f"):
+    return run_forward(problem, compile_system(problem), tmp_path / name)
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    """The under-mixed room at horizon 5, its meta and what it printed."""
+    problem = load_problem(ROOM, overrides=["forward.particles=500"])
+    return problem, run_forward(problem, compile_system(problem), tmp_path_factory.mktemp("room"))
+
+
+def test_the_room_behind_two_walls_is_not_mixed_at_horizon_5_and_says_so(room):
+    problem, meta = room
+    mix = meta["mixing"]
+    assert mix["mixed"] is False and mix["threshold"] == MIXING_THRESHOLD
+    # the walls split the room along x: the x marginal lags behind, y has nothing to cross
+    assert mix["worst_coordinate"] == "x"
+    assert mix["ratio_per_coordinate"]["x"] > 3 * MIXING_THRESHOLD > mix["ratio_per_coordinate"]["y"]
+    assert mix["times"][0] == 0.0 and mix["times"][-1] == pytest.approx(5.0)
+    assert mix["energy"][0] > mix["energy"][-1] > 0
+    s = mix["suggest"]
+    assert not s["at_least"] and s["rate"] > 0 and s["horizon"] > 2 * problem.horizon
+    text = mixing_warning(mix, problem.horizon)
+    assert len(text.splitlines()) == 2
+    assert "coordinate x" in text and f"horizon to about {s['horizon']:g}" in text
+
+
+def test_the_suggested_horizon_mixes_the_room(room, tmp_path):
+    _, meta = room
+    horizon = meta["mixing"]["suggest"]["horizon"]
+    problem = load_problem(ROOM, overrides=["forward.particles=500", f"horizon={horizon}"])
+    mix = forward(problem, tmp_path)["mixing"]
+    assert mix["mixed"] is True and mix["suggest"] is None
+    assert max(mix["ratio"], *mix["ratio_per_coordinate"].values()) <= mix["threshold"]
+
+
+def test_a_well_mixed_forward_law_has_ratio_near_0_and_no_warning(tmp_path, capsys):
+    meta = forward(load_problem_text(SQUARE % 2.0), tmp_path)
+    mix = meta["mixing"]
+    assert mix["mixed"] is True and mix["suggest"] is None
+    assert abs(mix["ratio"]) < 0.3 * MIXING_THRESHOLD
+    assert all(abs(r) < MIXING_THRESHOLD for r in mix["ratio_per_coordinate"].values())
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_a_tiny_horizon_leaves_the_ratio_near_1_and_warns(tmp_path, capsys):
+    problem = load_problem_text(SQUARE % 0.04, overrides=["forward.snapshots=2"])
+    mix = forward(problem, tmp_path)["mixing"]
+    assert mix["ratio"] > 0.7 and mix["mixed"] is False
+    err = capsys.readouterr().err
+    assert err.startswith("warning: forward: p^f_T has not reached p_n") and "T = 0.04" in err
+
+
+def test_noise_forward_has_nothing_to_compare_and_says_why(tmp_path):
+    problem = load_problem(ROOT / "problems" / "lti_bistable.yaml",
+                           overrides=["forward.particles=200", "forward.snapshots=5"])
+    mix = forward(problem, tmp_path)["mixing"]
+    assert mix["mixed"] is None and "noise: forward" in mix["reason"]
+    assert mixing_warning(mix, problem.horizon) is None
+
+
+def test_the_measurement_is_deterministic_and_leaves_the_particles_alone(tmp_path):
+    problem = load_problem_text(SQUARE % 0.3)
+    a, b = forward(problem, tmp_path, "a"), forward(problem, tmp_path, "b")
+    for m in (a, b):
+        m["mixing"].pop("elapsed_s")
+    assert a["mixing"] == b["mixing"]
+    assert np.array_equal(np.load(tmp_path / "a" / "particles.npy"), np.load(tmp_path / "b" / "particles.npy"))
+    other = forward(load_problem_text(SQUARE % 0.3, overrides=["forward.seed=1"]), tmp_path, "c")
+    assert other["mixing"]["energy"] != a["mixing"]["energy"]
+
+
+def test_the_extrapolation_recovers_an_exponential_decay():
+    t = np.linspace(0.0, 4.0, 6)
+    s = suggest_horizon(t, np.exp(-0.5 * t), threshold=0.1)
+    assert s["rate"] == pytest.approx(0.5) and not s["at_least"]
+    # exp(-0.5 T') = 0.05 at T' = 2 log 20 = 5.99, rounded up to two digits
+    assert s["horizon"] == 6.0 and s["fit_times"] == [pytest.approx(2.4), 4.0]
+    flat = suggest_horizon(t, np.full(6, 0.4), threshold=0.1)
+    assert flat["at_least"] and flat["horizon"] == 8.0 and flat["rate"] is None
+    # a decay that already reached the threshold still asks for a quarter more
+    assert suggest_horizon(t, np.exp(-2.0 * t), threshold=0.1)["horizon"] == 5.0
+
+
+def test_the_snapshots_and_the_threshold_follow_their_rules():
+    times = np.concatenate([[0.0], np.geomspace(1e-3, 5.0, 49)])  # dense near t = 0
+    idx = mixing_snapshots(times)
+    assert idx[0] == 0 and idx[-1] == 49 and len(idx) == len(set(idx.tolist())) >= 5
+    assert np.all(np.diff(times[idx][1:]) > 0.5)  # spread in time, not in index
+    assert mixing_threshold(MIXING_PARTICLES) == MIXING_THRESHOLD
+    assert mixing_threshold(MIXING_PARTICLES // 2) == pytest.approx(2 * MIXING_THRESHOLD)
+
+
+def test_an_artifact_without_mixing_is_unknown():
+    assert mixing_warning(None, 5.0) is None and mixing_warning({}, 5.0) is None
+
+
+def test_the_cli_warns_on_stderr_and_exits_0(tmp_path):
+    runner = CliRunner(env={"NO_COLOR": "1", "COLUMNS": "200", "DIFFPLAN_CACHE_DIR": None, "DIFFPLAN_THREADS": None})
+    out = runner.invoke(app, ["forward", str(ROOM), "--set", "forward.particles=200",
+                              "--cache-dir", str(tmp_path / "cache")])
+    assert out.exit_code == 0, out.stderr
+    assert "warning: forward: p^f_T has not reached p_n" in out.stderr
+    assert "raise horizon to about" in out.stderr and "warning" not in out.stdout
+    assert math.isfinite(float(out.stderr.split("raise horizon to about ")[1].split()[0]))
