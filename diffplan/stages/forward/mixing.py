@@ -26,7 +26,7 @@ __all__ = ["MIXING_THRESHOLD", "MIXING_PARTICLES", "MIXING_TIMES", "NEGLIGIBLE_C
 
 MIXING_THRESHOLD = 0.1  # E_T / E_0 above this: p^f_T is not p_n (calibration: docs/theory.md)
 MIXING_PARTICLES = 500  # of p^f_t and of p_n per measurement: ~0.05 s per snapshot in 3-D
-MIXING_TIMES = 6  # measured snapshots, spread evenly in time over [0, T]
+MIXING_TIMES = 5  # measured snapshots, evenly in time over [0, T]: the fit gets T/2, 3T/4, T
 NEGLIGIBLE_COORDINATE = 0.02  # a coordinate whose E_0 is below this share of the largest has no ratio
 _STREAM = 0x6D6978  # "mix": the p_n sample's generator is seeded with (forward.seed, this)
 
