@@ -145,3 +145,31 @@ def test_what_the_page_says_is_computed_without_matplotlib_jinja2_or_rich():
             "loaded = {'matplotlib', 'jinja2', 'rich'} & set(sys.modules)\n"
             "assert not loaded, loaded\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def test_the_report_says_whether_the_forward_law_reached_p_n():
+    from diffplan.stages.report.content import forward_mixing
+
+    mixed = {"mixed": True, "ratio": 0.0012, "threshold": 0.1}
+    assert forward_mixing(mixed, 5.0) == {"status": "mixed", "text": (
+        "p^f_T reached p_n: at T = 5 its energy distance to p_n is 0.0012 of p_target's (threshold 0.1, "
+        "every coordinate too).")}
+    unmixed = {"mixed": False, "ratio": 0.2, "threshold": 0.1, "worst_coordinate": "x",
+               "ratio_per_coordinate": {"x": 0.44, "y": 0.1},
+               "suggest": {"horizon": 22.0, "at_least": False, "fit_times": [2.5, 5.0]}}
+    out = forward_mixing(unmixed, 5.0)
+    assert out["status"] == "not_mixed" and "raise horizon to about 22" in out["text"]
+    assert "\n" not in out["text"] and not out["text"].startswith("warning")
+    assert forward_mixing(None, 5.0)["status"] == "unknown"  # an artifact of an earlier version
+    assert "noise: forward" in forward_mixing({"mixed": None, "reason": "noise: forward has no density"},
+                                              5.0)["text"]
+
+
+def test_the_page_shows_the_forward_verdict(problem, tmp_path):
+    inputs = _inputs(problem)
+    inputs.forward.meta = {"mixing": {"mixed": False, "ratio": 0.2, "threshold": 0.1, "worst_coordinate": None,
+                                      "ratio_per_coordinate": {},
+                                      "suggest": {"horizon": 9.0, "at_least": True, "fit_times": [1, 2]}}}
+    build_report(problem, inputs, tmp_path, fmt="html")
+    html = (tmp_path / "report.html").read_text()
+    assert '<p class="verdict none">' in html and "raise horizon to at least 9" in html

@@ -16,7 +16,7 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from .stage import ReportInputs
 
-__all__ = [
+__all__ = ["forward_mixing", 
     "format_value", "dynamics_equations", "problem_facts", "describe_target", "describe_noise", "METRIC_DOCS",
     "PAIRED_DOCS", "metric_rows", "plot_limits", "algorithm_label", "report_context",
 ]
@@ -190,6 +190,7 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
                  "json": json.dumps(inputs.check, indent=2, default=str)}
     train = inputs.train or {}
     rmeta = inputs.rollout.meta or {}
+    fmeta = getattr(inputs.forward, "meta", None) or {}
     return {
         "version": __version__, "problem": problem_facts(problem), "equations": dynamics_equations(problem),
         "check": check, "figures": figs, "distance_rows": dist, "other_rows": other,
@@ -199,4 +200,28 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
         "rollout": {k: format_value(rmeta.get(k)) for k in ("start", "integrator", "grid", "steps", "t_end",
                                                             "dt_min", "dt_max", "particles") if k in rmeta},
         "algorithm": algorithm_label(train),
+        "mixing": forward_mixing(fmeta.get("mixing"), float(problem.horizon)),
     }
+
+
+def forward_mixing(mixing: dict[str, Any] | None, horizon: float) -> dict[str, str]:
+    """Whether the forward law reached p_n by T, in words (docs/theory.md#does-the-forward-law-reach-p_n).
+
+    Args:
+        mixing: the forward meta's `mixing` (None for an artifact of an earlier version).
+        horizon: the problem's T.
+
+    Returns:
+        {"status": "mixed" | "not_mixed" | "unknown", "text": one or two sentences}.
+    """
+    from ..forward.mixing import mixing_warning
+
+    if not mixing or mixing.get("mixed") is None:
+        reason = (mixing or {}).get("reason") or "not measured (a forward artifact of an earlier version)"
+        return {"status": "unknown", "text": f"Not measured: {reason}."}
+    if mixing["mixed"]:
+        return {"status": "mixed", "text": (
+            f"p^f_T reached p_n: at T = {horizon:g} its energy distance to p_n is {mixing['ratio']:.2g} of "
+            f"p_target's (threshold {mixing['threshold']:g}, every coordinate too).")}
+    text = mixing_warning(mixing, horizon) or ""
+    return {"status": "not_mixed", "text": text.removeprefix("warning: forward: ").replace("\n  ", " ")}
