@@ -356,7 +356,8 @@ def init(name: str = typer.Argument(..., help="Name of the new problem (file NAM
 
     Example: diffplan init my_robot --like problems/unicycle.yaml
     """
-    from .problem.loader import load_problem, load_problem_text, render_init
+    from .problem.loader import load_problem, load_problem_text
+    from .problem.writer import render_init
 
     base = load_problem(like) if like else None
     text = render_init(name, base)

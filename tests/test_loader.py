@@ -18,13 +18,12 @@ from diffplan.numerics.distributions.kinds import (
     UniformNoise,
     UniformTarget,
 )
-from diffplan.problem.loader import (
-    load_problem,
-    load_problem_text,
-    parse_override,
-    render_init,
-)
+from diffplan.problem.loader import load_problem, load_problem_text
+from diffplan.problem.nodes import NodeReader
 from diffplan.problem.options import STAGE_OPTIONS
+from diffplan.problem.overrides import parse_override
+from diffplan.problem.writer import render_init
+from diffplan.problem.yamlpos import compose
 
 BASE = """\
 states: [x, y, theta]
@@ -201,6 +200,20 @@ def test_parse_override():
 
 
 # ------------------------------------------------------------------- features
+def test_node_reader_reads_bare_yaml_without_a_problem():
+    # the generic reader needs no states: its located messages come from the node alone
+    r = NodeReader()
+    a = r.mapping(compose("a: {b: 3.5, c: [1, 2]}\n", "f.yaml"), "", ("a",))["a"]
+    e = r.mapping(a, "a", ("b", "c"))
+    assert r.number(e["b"], "a.b", gt=3.0) == 3.5
+    with pytest.raises(ProblemError, match=r"^f\.yaml:1:8: a\.b: expected an integer, got 3\.5$"):
+        r.integer(e["b"], r.join("a", "b"))
+    with pytest.raises(ProblemError, match=r"^f\.yaml:1:13: a: unknown key `c` \(did you mean `cc`\?\)$"):
+        r.mapping(a, "a", ("b", "cc"))
+    with pytest.raises(ProblemError, match=r"^g\.yaml:1:1: box\.x: lower must be < upper, got \[2, 1\]$"):
+        r.interval(compose("[2, 1]", "g.yaml"), "box.x")
+
+
 def test_lti_detected_from_expressions():
     p = load(BASE.replace(UNICYCLE_INPUTS, "  drift: [2*y, -x + 3*y, 0]\n  inputs: {v: [0, 1, 0], omega: [0, 0, 1]}"))
     assert p.dynamics.A == ((0.0, 2.0, 0.0), (-1.0, 3.0, 0.0), (0.0, 0.0, 0.0))

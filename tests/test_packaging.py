@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from diffplan.problem.loader import render_init
+from diffplan.problem.writer import render_init
 from diffplan.resources import template_loader, templates
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -172,23 +172,23 @@ class Ball(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Ball":
         """From the YAML body of `ball:` (center, radius), checked against the reader's domain."""
-        from ..problem.loader import (  # the loader's messages (it imports this module)
-            _fmt,
-            _fmt_vec,
-            _join,
+        from ..problem.nodes import (  # the loader's messages (diffplan.problem.model imports this module)
+            fmt,
+            fmt_vec,
+            join,
         )
         e = reader.mapping(body, path, ("center", "radius"), ("center", "radius"))
-        center = reader.named(e["center"], _join(path, "center"))
+        center = reader.named(e["center"], join(path, "center"))
         dims = tuple(center)
         c = tuple(reader.number(n, q) for n, q in center.values())
-        r = reader.number(e["radius"], _join(path, "radius"), gt=0.0)
+        r = reader.number(e["radius"], join(path, "radius"), gt=0.0)
         if reader.domain.bounded:
             lo = np.array([reader.domain.lower[i] for i in dims])
             hi = np.array([reader.domain.upper[i] for i in dims])
             gap = float(np.linalg.norm(np.clip(c, lo, hi) - np.array(c)))
             if gap >= r:
-                raise e["center"].error(_join(path, "center"), f"the ball (center {_fmt_vec(c)}, "
-                                        f"radius {_fmt(r)}) lies outside the domain "
+                raise e["center"].error(join(path, "center"), f"the ball (center {fmt_vec(c)}, "
+                                        f"radius {fmt(r)}) lies outside the domain "
                                         f"({reader.describe_domain(dims)})")
         return cls(dims, c, r)
 
@@ -311,30 +311,30 @@ class Box(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Box":
         """From the YAML body of `box:` (lower, upper over the same coordinates), checked against the domain."""
-        from ..problem.loader import (  # the loader's messages
-            _fmt,
-            _fmt_vec,
-            _join,
-            _names_list,
+        from ..problem.nodes import (  # the loader's messages
+            fmt,
+            fmt_vec,
+            join,
+            names_list,
         )
         e = reader.mapping(body, path, ("lower", "upper"), ("lower", "upper"))
-        lower = reader.named(e["lower"], _join(path, "lower"))
-        upper = reader.named(e["upper"], _join(path, "upper"))
+        lower = reader.named(e["lower"], join(path, "lower"))
+        upper = reader.named(e["upper"], join(path, "upper"))
         if lower.keys() != upper.keys():
-            raise e["upper"].error(_join(path, "upper"), "lower and upper must name the same "
-                                   f"coordinates, got {_names_list([reader.states[i] for i in lower])}"
-                                   f" and {_names_list([reader.states[i] for i in upper])}")
+            raise e["upper"].error(join(path, "upper"), "lower and upper must name the same "
+                                   f"coordinates, got {names_list([reader.states[i] for i in lower])}"
+                                   f" and {names_list([reader.states[i] for i in upper])}")
         dims = tuple(lower)
         lo = tuple(reader.number(n, q) for n, q in lower.values())
         hi = tuple(reader.number(n, q) for n, q in upper.values())
         for i, a, b in zip(dims, lo, hi):
             if not a < b:
                 n, q = upper[i]
-                raise n.error(q, f"must be > lower ({_fmt(a)}), got {n.text}")
+                raise n.error(q, f"must be > lower ({fmt(a)}), got {n.text}")
         if reader.domain.bounded and any(
                 b <= reader.domain.lower[i] or a >= reader.domain.upper[i]
                 for i, a, b in zip(dims, lo, hi)):
-            raise e["lower"].error(path, f"the box {_fmt_vec(lo)}..{_fmt_vec(hi)} lies outside "
+            raise e["lower"].error(path, f"the box {fmt_vec(lo)}..{fmt_vec(hi)} lies outside "
                                          f"the domain ({reader.describe_domain(dims)})")
         return cls(dims, lo, hi)
 

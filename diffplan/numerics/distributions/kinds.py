@@ -9,7 +9,7 @@
     target.describe(fmt, vec), target.outline()   # report: words, and what to draw
     target.init_value(states)          # `diffplan init`: the YAML value that reads back to it
 
-`builder` is the loader's (its `mapping`, `mean`, `cov`, `join`, ... give every
+`builder` is the loader's `problem.sections.ProblemReader` (its `mapping`, `mean`, `cov`, `join`, ... give every
 error its place). A spec is a frozen dataclass whose fields (with `kind` last)
 are what `Problem.fingerprint` canonicalises for cache keys. The spec classes
 live here, not in problem/model.py, so that a kind's data and behaviour are one

@@ -1,0 +1,82 @@
+"""The canonical content of each problem section: what `Problem.fingerprint` returns and cache keys hash.
+
+    sections = section_contents(states, controls, dynamics, domain, obstacles, target, noise,
+                                horizon, dt, stages, train_init)
+
+The content is plain JSON-able data (lists, dicts, floats for problem numbers,
+sympy `srepr` for expressions), defaults filled in, so writing a default
+explicitly changes no key; `jsonutil.canonical_json` is the text a key hashes.
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import sympy
+
+from .model import Domain, Dynamics
+from .options import STAGE_OPTIONS
+
+__all__ = ["SECTIONS", "section_contents"]
+
+SECTIONS = ("states", "controls", "dynamics", "domain", "obstacles", "target", "noise",
+            "horizon", "dt", *STAGE_OPTIONS)
+
+
+def _canon(value: Any, floats: bool) -> Any:
+    """Canonical JSON-able form: lists for tuples, floats for problem numbers."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _canon(getattr(value, f.name), floats) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_canon(v, floats) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _canon(v, floats) for k, v in value.items()}
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return float(value) if floats or isinstance(value, (float, np.floating)) else int(value)
+    raise TypeError(f"not canonicalisable: {type(value).__name__}")
+
+
+def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamics: Dynamics,
+                     domain: Domain, obstacles: Sequence, target: Any, noise: Any, horizon: float,
+                     dt: float, stages: Mapping[str, Any], train_init: Any) -> tuple[tuple[str, Any], ...]:
+    """The (section, content) pairs of a problem, in `SECTIONS` order.
+
+    Args:
+        states: the state names.
+        controls: the control names.
+        dynamics: the validated dynamics (expressions kept as `sympy.srepr`).
+        domain: the domain.
+        obstacles: the obstacle shapes.
+        target: the target spec (its `cache_content()` is hashed).
+        noise: the noise spec.
+        horizon: the horizon T.
+        dt: the time step.
+        stages: the stage options by section (`forward`, `train`, ...).
+        train_init: the options of the warm start's score fit, or None.
+
+    Returns:
+        One (name, JSON-able content) pair per section.
+    """
+    sections: dict[str, Any] = {
+        "states": list(states),
+        "controls": list(controls),
+        "dynamics": {"drift": [sympy.srepr(e) for e in dynamics.drift],
+                     "inputs": [[sympy.srepr(e) for e in g] for g in dynamics.inputs]},
+        "domain": {"bounded": domain.bounded,
+                   "lower": _canon(domain.lower, True), "upper": _canon(domain.upper, True),
+                   "periodic": [states[i] for i in domain.periodic]},
+        "obstacles": _canon(list(obstacles), True),
+        "target": _canon(target.cache_content(), True),
+        "noise": _canon(noise, True),
+        "horizon": float(horizon),
+        "dt": float(dt),
+    }
+    for sec, opts in stages.items():
+        sections[sec] = _canon(opts, False)
+    if train_init is not None:  # the warm start's options are part of what train reads
+        sections["train"]["init_options"] = _canon(train_init, False)
+    return tuple((k, sections[k]) for k in SECTIONS)
