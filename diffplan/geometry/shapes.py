@@ -172,7 +172,7 @@ class Ball(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Ball":
         """From the YAML body of `ball:` (center, radius), checked against the reader's domain."""
-        from ..problem.nodes import (  # the loader's messages (diffplan.problem.model imports this module)
+        from ..problem.nodes import (  # the reader's messages (lazily: geometry imports nothing of diffplan.problem)
             fmt,
             fmt_vec,
             join,
@@ -311,7 +311,7 @@ class Box(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Box":
         """From the YAML body of `box:` (lower, upper over the same coordinates), checked against the domain."""
-        from ..problem.nodes import (  # the loader's messages
+        from ..problem.nodes import (  # the reader's messages (lazily, as above)
             fmt,
             fmt_vec,
             join,
