@@ -29,6 +29,7 @@ RUNS = [("unicycle", "problems/unicycle.yaml", []),
 def main() -> int:
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from run_all import git_state, machine_info
+
     from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.runner import Pipeline
     from diffplan.pipeline.threads import cpu_threads

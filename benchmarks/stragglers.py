@@ -63,13 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from diffplan.errors import DiffplanError
-    from diffplan.numerics.metrics import (
-        circular_mean,
-        cov_error,
-        problem_periodic,
-        restrict_periodic,
-        unroll,
-    )
+    from diffplan.numerics.metrics import circular_mean, cov_error, problem_periodic, restrict_periodic, unroll
     from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.runner import Pipeline
     from diffplan.problem.loader import load_problem

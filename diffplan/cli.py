@@ -19,13 +19,7 @@ from typing import Callable, List, Optional
 
 import typer
 
-from .errors import (
-    EXIT_INTERNAL,
-    EXIT_INTERRUPTED,
-    EXIT_INVALID,
-    DiffplanError,
-    exit_codes_line,
-)
+from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_INVALID, DiffplanError, exit_codes_line
 
 __all__ = [
     "ProblemArg", "SetOpt", "JsonOpt", "CacheOpt", "DeviceOpt", "ThreadsOpt", "ForceOpt", "check", "forward",

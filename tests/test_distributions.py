@@ -8,11 +8,7 @@ import pytest
 import torch
 
 from diffplan.geometry.free_set import Geometry
-from diffplan.numerics.distributions.laws import (
-    GaussianMixture,
-    noise_distribution,
-    target_distribution,
-)
+from diffplan.numerics.distributions.laws import GaussianMixture, noise_distribution, target_distribution
 from diffplan.problem.loader import load_problem_text
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat

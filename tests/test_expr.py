@@ -7,13 +7,7 @@ import os
 import pytest
 import sympy
 
-from diffplan.problem.expr import (
-    FUNCTIONS,
-    ExprError,
-    parse_constant,
-    parse_expr,
-    to_text,
-)
+from diffplan.problem.expr import FUNCTIONS, ExprError, parse_constant, parse_expr, to_text
 
 x, y = sympy.Symbol("x", real=True), sympy.Symbol("y", real=True)
 NAMES = {"x": x, "y": y, "r": sympy.Float(0.5)}

@@ -16,13 +16,7 @@ from diffplan.numerics.distributions.laws import noise_distribution
 from diffplan.numerics.system import compile_system
 from diffplan.problem.loader import load_problem, load_problem_text
 from diffplan.solvers.sde import euler_maruyama, euler_maruyama_step
-from diffplan.stages.forward.stage import (
-    forward_sde,
-    load_forward,
-    resolve_process,
-    run_forward,
-    snapshot_steps,
-)
+from diffplan.stages.forward.stage import forward_sde, load_forward, resolve_process, run_forward, snapshot_steps
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 

@@ -6,12 +6,7 @@ import math
 import pytest
 import torch
 
-from diffplan.numerics.kde import (
-    GaussianKDE,
-    bandwidth_factor,
-    kde_kl,
-    nonholonomic_score,
-)
+from diffplan.numerics.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score
 
 F64 = torch.float64
 STD = torch.tensor([1.0, 2.0], dtype=F64)

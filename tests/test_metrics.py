@@ -10,11 +10,7 @@ from scipy.stats import norm
 
 from diffplan.geometry.shapes import Ball, Box
 from diffplan.numerics import metrics as M
-from diffplan.numerics.distributions.kinds import (
-    GaussianTarget,
-    MixtureTarget,
-    UniformTarget,
-)
+from diffplan.numerics.distributions.kinds import GaussianTarget, MixtureTarget, UniformTarget
 
 
 def _rng(seed=0):

@@ -16,21 +16,11 @@ import sympy
 import torch
 
 from diffplan.errors import StageError
-from diffplan.numerics.distributions.kinds import (
-    ForwardNoise,
-    GaussianTarget,
-    UniformNoise,
-)
+from diffplan.numerics.distributions.kinds import ForwardNoise, GaussianTarget, UniformNoise
 from diffplan.numerics.lti import LTIForwardLaw
 from diffplan.numerics.system import compile_system
 from diffplan.problem.model import Domain, Dynamics, Problem
-from diffplan.problem.options import (
-    CheckOptions,
-    ForwardOptions,
-    ReportOptions,
-    RolloutOptions,
-    TrainOptions,
-)
+from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 from diffplan.stages.train import (
     ALGORITHMS,
     algorithm_of,

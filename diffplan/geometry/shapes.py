@@ -311,12 +311,7 @@ class Box(Shape):
     @classmethod
     def parse(cls, reader, body, path: str) -> "Box":
         """From the YAML body of `box:` (lower, upper over the same coordinates), checked against the domain."""
-        from ..problem.nodes import (  # the reader's messages (lazily, as above)
-            fmt,
-            fmt_vec,
-            join,
-            names_list,
-        )
+        from ..problem.nodes import fmt, fmt_vec, join, names_list  # the reader's messages (lazily, as above)
         e = reader.mapping(body, path, ("lower", "upper"), ("lower", "upper"))
         lower = reader.named(e["lower"], join(path, "lower"))
         upper = reader.named(e["upper"], join(path, "upper"))

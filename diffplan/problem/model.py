@@ -15,17 +15,8 @@ import numpy as np
 import sympy
 
 from ..geometry.shapes import Ball, Box
-from ..numerics.distributions.kinds import (  # each kind's spec with its contract
-    Noise,
-    Target,
-)
-from .options import (
-    CheckOptions,
-    ForwardOptions,
-    ReportOptions,
-    RolloutOptions,
-    TrainOptions,
-)
+from ..numerics.distributions.kinds import Noise, Target  # each kind's spec with its contract
+from .options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 
 __all__ = [
     "Vector", "Matrix", "Dynamics", "Domain", "Obstacle", "default_plot", "closed_form_applies", "Problem",

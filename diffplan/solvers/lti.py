@@ -18,10 +18,7 @@ def lti_exact_step(A: Any, B: Any, x: "torch.Tensor", h: float, generator: "torc
     """x (N, d) <- x e^{-Ah}^T + z psd_sqrt(Sigma_h)^T, z standard normal, in place, batch rows at a time."""
     import torch
 
-    from ..numerics.lti import (  # scipy and torch: not at the registry's import
-        psd_sqrt,
-        transition,
-    )
+    from ..numerics.lti import psd_sqrt, transition  # scipy and torch: not at the registry's import
 
     Phi, S = transition(A, B, h)
     Phi_t = torch.as_tensor(Phi.T, dtype=x.dtype, device=x.device)

@@ -36,10 +36,7 @@ from ...errors import NumericalError, StageError
 from ...geometry.free_set import Geometry
 from ...numerics.distributions.laws import target_distribution
 from ...numerics.lti import LTIForwardLaw
-from ...numerics.system import (  # the compiled system's function table (elementwise sign)
-    CompiledSystem,
-    lambdify_torch,
-)
+from ...numerics.system import CompiledSystem, lambdify_torch  # the compiled system's function table (elementwise sign)
 from ...pipeline.fileio import NpyWriter, save_npy
 from ...problem.model import Problem
 from ...progress import log, progress
@@ -290,7 +287,7 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
     writer.close()
     save_npy(out / "times.npy", times.astype(np.float64))
     recorded = np.load(path, mmap_mode="r")
-    mixing = measure_mixing(problem, geo, times, lambda k: recorded[k])
+    mixing = measure_mixing(problem, geo, times, recorded.__getitem__)
     del recorded
     warning = mixing_warning(mixing, problem.horizon)
     if warning:

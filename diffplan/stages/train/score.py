@@ -13,15 +13,7 @@ from ...numerics.nets import MLP
 from ...pipeline.fileio import save_npy, save_torch
 from ...pipeline.threads import one_cpu_thread
 from ...progress import progress
-from .common import (
-    TARGETS,
-    WEIGHTS,
-    _generator,
-    _geometry,
-    _net_config,
-    _noise,
-    _subtracts_noise_score,
-)
+from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
 from .controller import Controller
 from .loop import fit
 
