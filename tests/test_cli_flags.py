@@ -348,21 +348,16 @@ def _epoch_in_progress(cache: Path) -> int:
     return -1
 
 
-#: epochs of the interrupted training: long enough that the signal lands inside it on a loaded machine
-LONG_TRAIN = 10_000
-
-
 def test_sigint_exits_130_and_train_resume_continues(copy_of):
     """Ctrl-C in a real process: exit 130, the best model kept as an incomplete entry that
-    `status` shows, and `train --resume` takes it up where it stopped.
-
-    The training runs about 10 s unloaded (it was 2 s: on a loaded CI machine this test's
-    process could be starved past the end of training, and the signal then came too late)."""
+    `status` shows, and `train --resume` takes it up where it stopped."""
     cache = copy_of()
-    args = ["train", str(TINY), *SMALL, *SCORE, "--set", f"train.epochs={LONG_TRAIN}", "--cache-dir", str(cache)]
+    args = ["train", str(TINY), *SMALL, *SCORE, "--set", "train.epochs=2000", "--cache-dir", str(cache)]
+    # SIGINT at its default in the child: a shell that starts the suite in the background (`cmd &`
+    # without job control) leaves it ignored, and Python then never raises KeyboardInterrupt
     proc = subprocess.Popen([sys.executable, "-m", "diffplan", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=proc_env(DIFFPLAN_THREADS="1"),
-                            cwd=cache.parent)
+                            cwd=cache.parent, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     err: list[str] = []
     reader = threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True)
     reader.start()
@@ -383,23 +378,22 @@ def test_sigint_exits_130_and_train_resume_continues(copy_of):
     assert "interrupted" in stderr and "--resume" in stderr
     assert "Traceback" not in stderr and out == ""
 
-    rows = status_rows(cache, *SCORE, "--set", f"train.epochs={LONG_TRAIN}")
+    rows = status_rows(cache, *SCORE, "--set", "train.epochs=2000")
     assert rows["train"]["state"] == "incomplete"
     assert rows["forward"]["state"] == "cached"
     entry = Path(rows["train"]["path"])
     assert manifest(entry)["complete"] is False
     stopped_at = int(json.loads((entry / "train_state.json").read_text())["epoch"])
-    assert 0 < stopped_at < LONG_TRAIN
+    assert 0 < stopped_at < 2000
 
-    res = cli("train", TINY, *SMALL, *SCORE, "--set", f"train.epochs={LONG_TRAIN}", "--resume",
-              "--cache-dir", cache)
+    res = cli("train", TINY, *SMALL, *SCORE, "--set", "train.epochs=2000", "--resume", "--cache-dir", cache)
     assert res.exit_code == 0, res.stderr + repr(res.exception)
     m = re.search(r"resuming at epoch (\d+)", res.stderr)
     assert m and int(m.group(1)) == stopped_at > 0, res.stderr
     assert res.stdout.strip() == str(entry)
     done = manifest(entry)
-    assert done["complete"] is True and done["meta"]["epochs_run"] == LONG_TRAIN
-    assert status_rows(cache, *SCORE, "--set", f"train.epochs={LONG_TRAIN}")["train"]["state"] == "cached"
+    assert done["complete"] is True and done["meta"]["epochs_run"] == 2000
+    assert status_rows(cache, *SCORE, "--set", "train.epochs=2000")["train"]["state"] == "cached"
 
 
 # ----------------------------------------------------------------------- rollout
