@@ -24,6 +24,7 @@ from diffplan.numerics.distributions.kinds import (
 )
 from diffplan.numerics.lti import gramian
 from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem
 from diffplan.problem.model import Domain, Dynamics, Problem
 from diffplan.problem.options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
 from diffplan.stages.check import lie as check_lie
@@ -503,11 +504,7 @@ SHIPPED = ["unicycle", "unicycle_obstacles", "five_d_bilinear", "lti_bistable"]
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_problems(name):
-    loader = pytest.importorskip("diffplan.problem.loader")
-    path = ROOT / "problems" / f"{name}.yaml"
-    if not path.exists():
-        pytest.skip(f"{path} not written yet")
-    problem = loader.load_problem(path)
+    problem = load_problem(ROOT / "problems" / f"{name}.yaml")
     r = run_check(problem, compile_system(problem))
     json.dumps(r, allow_nan=False)
     assert r["timing_s"]["total"] < 10.0
