@@ -175,12 +175,7 @@ def fold_walls_oblique(geo, A0: torch.Tensor, B0: torch.Tensor, conormal) -> tor
     D = B0 - A0
     step2 = (D * D).sum(0).mul_(4.0)  # (2 |B0 - A0|)^2
     for _ in range(OBLIQUE_BOUNCES):
-        # first crossing: a segment leaves a coordinate's [lo, hi] through one face at most
-        aw, bw = wall_rows(geo, a), wall_rows(geo, b)
-        below, above = bw < lo, bw > hi
-        vw = torch.where(below, lo, hi)
-        sw = torch.where(below | above, ((vw - aw) / (bw - aw)).clamp_min_(0.0), math.inf)  # a on the face: 0
-        s, kw = sw.min(0)
+        s, kw, vw = _first_wall_crossing(geo, a, b, lo, hi)
         crossed = s < math.inf
         sel = _retire_uncrossed(out, rows, crossed, b)
         if sel is not None:
@@ -242,11 +237,7 @@ def bounce_balls(geo, A0: torch.Tensor, B0: torch.Tensor, max_bounces: int, cono
     for _ in range(max_bounces):
         cand = []
         if nw:
-            aw, bw = wall_rows(geo, a), wall_rows(geo, b)
-            below, above = bw < lo, bw > hi
-            vw = torch.where(below, lo, hi)
-            sw = torch.where(below | above, ((vw - aw) / (bw - aw)).clamp_min_(0.0), math.inf)
-            s_w, kw = sw.min(0)
+            s_w, kw, vw = _first_wall_crossing(geo, a, b, lo, hi)
             cand.append(s_w)
         for dims, c, rad in balls:
             f = [a[j] - cj for j, cj in zip(dims, c)]
@@ -306,6 +297,19 @@ def bounce_balls(geo, A0: torch.Tensor, B0: torch.Tensor, max_bounces: int, cono
         bi = bad.nonzero().squeeze(1)
         out.index_copy_(1, bi, A0.index_select(1, bi))
     return out, hit
+
+
+def _first_wall_crossing(geo, a: torch.Tensor, b: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where each column's segment a -> b first leaves the box: (s (r,) the fraction, inf where
+    it stays inside; kw (r,) which wall; vw (W, r) each wall's face value on the side crossed).
+    A segment leaves a coordinate's [lo, hi] through one face at most; a on the face gives s = 0."""
+    aw, bw = wall_rows(geo, a), wall_rows(geo, b)
+    below, above = bw < lo, bw > hi
+    vw = torch.where(below, lo, hi)
+    sw = torch.where(below | above, ((vw - aw) / (bw - aw)).clamp_min_(0.0), math.inf)
+    s, kw = sw.min(0)
+    return s, kw, vw
 
 
 def _retire_uncrossed(out: torch.Tensor, rows: torch.Tensor, crossed: torch.Tensor,
