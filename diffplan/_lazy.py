@@ -5,6 +5,7 @@ surface in one table without importing it.
 """
 from __future__ import annotations
 
+import sys
 from importlib import import_module
 from typing import Any, Callable
 
@@ -29,14 +30,10 @@ def lazy_exports(package: str, table: dict[str, tuple[str, ...]]
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
         module = module_of[name]
         value = getattr(import_module(module, package), name)
-        import sys
-
         setattr(sys.modules[package], name, value)  # the next lookup is a plain attribute
         return value
 
     def __dir__() -> list[str]:
-        import sys
-
         return sorted(set(vars(sys.modules[package])) | set(module_of))
 
     return __getattr__, __dir__, list(module_of)
