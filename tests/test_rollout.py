@@ -18,6 +18,8 @@ from diffplan.stages.rollout.stage import reverse_rollout
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # the bit-for-bit comparisons repeat
 
+FIXED = [n for n in ODE_SCHEMES if INTEGRATORS[n].pair is None]  # the adaptive ones: tests/test_adaptive.py
+
 
 def _decay(t, x):
     return -x, -x  # xdot = u = -x
@@ -29,14 +31,14 @@ def _end_error(integrator: str, steps: int) -> float:
     return abs(float(res.terminal) - math.exp(-1.0))
 
 
-@pytest.mark.parametrize("integrator", ODE_SCHEMES)
+@pytest.mark.parametrize("integrator", FIXED)
 def test_integrator_order(integrator):
     e1, e2 = _end_error(integrator, 16), _end_error(integrator, 32)
     assert math.log2(e1 / e2) == pytest.approx(INTEGRATORS[integrator].order, abs=0.15)
 
 
 def test_registry_and_effort_quadrature():
-    assert ODE_SCHEMES == ("euler", "heun", "rk4") and set(GRIDS) == {"uniform", "dense_end"}
+    assert FIXED == ["euler", "heun", "rk4"] and set(GRIDS) == {"uniform", "dense_end"}
     with pytest.raises(StageError, match="unknown integrator 'euler_maruyama'"):  # an SDE step is no ODE scheme
         reverse_rollout(_decay, torch.ones(1, 1), uniform_grid(1.0, 2, 1.0), integrator="euler_maruyama")
     x0 = torch.ones(3, 1, dtype=torch.float64)
@@ -67,7 +69,7 @@ def test_dense_end_grid_resolves_a_dirac_score():
     assert abs(end("euler", "uniform") - exact) > 5 * exact  # a uniform Euler grid misses it by ~sqrt(dt)
 
 
-@pytest.mark.parametrize("integrator", ODE_SCHEMES)
+@pytest.mark.parametrize("integrator", FIXED)
 def test_evaluation_times_are_exactly_the_times_the_integrator_asks_for(integrator):
     assert INTEGRATORS[integrator].nodes
     grid = dense_end_grid(1.0 - 1e-4, 40, 1.0)
@@ -192,6 +194,25 @@ def test_run_rollout_end_to_end(tmp_path):
     (tmp_path / "again").mkdir()
     again = run_rollout(p, compile_system(p), _ToController(), None, tmp_path / "again")
     assert again["metrics"] == m
+
+
+def test_run_rollout_adaptive_with_walls_and_an_obstacle(tmp_path):
+    """dopri5 in the stage: its steps capped at horizon / steps (the box and the disc reflect), the
+    snapshots at their requested times exactly, the step counts and the wall time in the meta."""
+    from diffplan.numerics.system import compile_system
+    from diffplan.problem.loader import load_problem_text
+    from diffplan.stages.rollout.stage import load_rollout, run_rollout
+
+    p = load_problem_text(PROBLEM, file="toy.yaml", overrides=["rollout.integrator=dopri5"])
+    meta = run_rollout(p, compile_system(p), _ToController(), None, tmp_path)
+    m = meta["metrics"]
+    assert m["energy_ratio"] < 0.2 and m["in_obstacle_final"] == 0.0 and m["outside_domain_final"] == 0.0
+    assert m["obstacle_crossings"] > 0
+    assert meta["grid"] == "adaptive" and meta["max_step"] == pytest.approx(3.0 / 60)
+    assert meta["dt_max"] <= meta["max_step"] and meta["steps"] >= 60
+    assert meta["evaluations"] >= 6 * meta["steps"] and meta["integrate_s"] > 0
+    r = load_rollout(tmp_path, meta)
+    assert r.snapshot_times.tolist() == np.linspace(0.0, 3.0, 4).tolist() and r.times[-1] == 3.0
 
 
 @pytest.mark.slow

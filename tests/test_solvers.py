@@ -54,9 +54,10 @@ def _vec_lyapunov_gramian(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
 
 def test_every_integrator_declares_its_order():
     assert all(name == s.name and s.kind in ("ode", "sde") for name, s in INTEGRATORS.items())
-    assert ODE_SCHEMES == ("euler", "heun", "rk4")
+    assert ODE_SCHEMES == ("euler", "heun", "rk4", "dopri5", "bosh3")
     assert all(isinstance(INTEGRATORS[n].order, int) and INTEGRATORS[n].order >= 1 and INTEGRATORS[n].nodes
                for n in ODE_SCHEMES)
+    assert [n for n in ODE_SCHEMES if INTEGRATORS[n].pair is not None] == ["dopri5", "bosh3"]
     assert INTEGRATORS["euler_maruyama"].order == 1 and INTEGRATORS["lti_exact"].order == EXACT == math.inf
 
 
@@ -107,6 +108,49 @@ def _check_ode(integrator: str, case, tmp_path) -> None:
     assert abs(slope(h, err_x) - p) <= SLOPE_TOL, (integrator, slope(h, err_x), err_x)
     # the effort int |u|^2 dt is the same scheme on the augmented ODE e' = |u|^2: the same order
     assert abs(slope(h, err_e) - p) <= SLOPE_TOL, (integrator, slope(h, err_e), err_e)
+
+
+# ------------------------------------------------------- the embedded pairs: local order of both
+# A faster damped rotation (x1, x2)' = A (x1, x2), A = [[-1, 3], [-3, -1]], and x3' = -x3^2 cos t as
+# above: over one step from (t0, x) the closed form is e^{Ah} (x1, x2) and x3 = c / (1 + c sin t),
+# c = x3 / (1 - x3 sin t0). The linear part dominates the local error (its constant is
+# e^z - R(z) ~ z^(p+1) / (p+1)! - ..., the scheme's stability polynomial R), which keeps the slope
+# asymptotic down to h = 0.2 / 32 for dopri5's fifth-order solution.
+A_FAST = np.array([[-1.0, 3.0], [-3.0, -1.0]])
+PAIR_STEPS = 0.2 / 2.0 ** np.arange(6)
+
+
+def _fast_field(t: float, x):
+    A = torch.as_tensor(A_FAST, dtype=x.dtype)
+    return torch.cat([x[:, :2] @ A.T, -x[:, 2:].square() * math.cos(t)], 1), x
+
+
+def _fast_exact(x: np.ndarray, t0: float, h: float) -> np.ndarray:
+    c = x[:, 2:] / (1 - x[:, 2:] * math.sin(t0))
+    return np.concatenate([x[:, :2] @ scipy.linalg.expm(A_FAST * h).T, c / (1 + c * math.sin(t0 + h))], 1)
+
+
+def _check_pair(integrator: str, case, tmp_path) -> None:
+    """One step of the pair from t0 = 0.3 at each h of PAIR_STEPS: the local error of the solution
+    it advances with is O(h^(p+1)) and that of the embedded one O(h^(q+1)) (x_new - err); the
+    registered fixed step is the first of them, bit for bit."""
+    from diffplan.solvers.embedded import embedded_step
+
+    scheme = INTEGRATORS[integrator]
+    pair, t0 = scheme.pair, 0.3
+    x = torch.as_tensor(X0_ODE, dtype=torch.float64)
+    high, low = [], []
+    for h in PAIR_STEPS:
+        exact = _fast_exact(X0_ODE, t0, h)
+        x_new, err, _, k_end = embedded_step(pair, _fast_field, t0, x, h, _fast_field(t0, x))
+        high.append(np.abs(x_new.numpy() - exact).max())
+        low.append(np.abs((x_new - err).numpy() - exact).max())
+        assert torch.equal(scheme.step(_fast_field, t0, x, h)[0], x_new)
+        assert torch.equal(k_end[0], _fast_field(t0 + h, x_new)[0])  # FSAL: f at the step's end
+    assert high[-1] > 50 * np.finfo(np.float64).eps  # dopri5: 2.2e-14 at the smallest h, above rounding
+    assert abs(slope(PAIR_STEPS, high) - (pair.order + 1)) <= SLOPE_TOL, (integrator, slope(PAIR_STEPS, high))
+    assert abs(slope(PAIR_STEPS, low) - (pair.order_hat + 1)) <= SLOPE_TOL, (integrator, slope(PAIR_STEPS, low))
+    assert scheme.order == pair.order
 
 
 # ------------------------------------------- Algorithm 1's training rollout (the registry's Euler)
@@ -305,6 +349,8 @@ ORDER_TESTS = {
     "euler": (_check_ode, [None]),
     "heun": (_check_ode, [None]),
     "rk4": (_check_ode, [None]),
+    "dopri5": (_check_pair, [None]),
+    "bosh3": (_check_pair, [None]),
     "euler_maruyama": (_check_euler_maruyama, ["isotropic", "system"]),  # both forward processes
     "lti_exact": (_check_exact_lti, [None]),
 }

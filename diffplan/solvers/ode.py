@@ -10,7 +10,7 @@ import numpy as np
 
 from .integrator import Integrator
 
-__all__ = ["Field", "euler_step", "heun_step", "rk4_step", "EULER", "HEUN", "RK4", "evaluation_times"]
+__all__ = ["Field", "euler_step", "heun_step", "rk4_step", "EULER", "HEUN", "RK4", "node_time", "evaluation_times"]
 
 Field = Callable[[float, Any], tuple[Any, Any]]  # (t, x) -> (xdot (B, d), u (B, m))
 
@@ -41,11 +41,16 @@ HEUN = Integrator("heun", heun_step, order=2, kind="ode", nodes=(0.0, 1.0))
 RK4 = Integrator("rk4", rk4_step, order=4, kind="ode", nodes=(0.0, 0.5, 1.0))
 
 
+def node_time(t: float, c: float, dt: float) -> float:
+    """The time of a stage at fraction c of the step, in the float arithmetic every step uses."""
+    return t if c == 0.0 else t + dt if c == 1.0 else t + c * dt
+
+
 def evaluation_times(times: np.ndarray, scheme: Integrator) -> np.ndarray:
     """Every time the scheme passes to the field over the grid `times`, computed with the
-    same float arithmetic as the steps (t + c * dt), so a controller can prepare exactly those."""
+    same float arithmetic as the steps (`node_time`), so a controller can prepare exactly those."""
     out = []
     for k in range(len(times) - 1):
         t, dt = float(times[k]), float(times[k + 1] - times[k])
-        out += [t if c == 0.0 else t + dt if c == 1.0 else t + c * dt for c in scheme.nodes]
+        out += [node_time(t, c, dt) for c in scheme.nodes]
     return np.unique(np.array(out, dtype=np.float64))

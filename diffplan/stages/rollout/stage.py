@@ -22,7 +22,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -31,6 +31,7 @@ from ...jsonutil import jsonable
 from ...pipeline.fileio import save_npy, write_json
 from ...progress import progress
 from ...solvers import INTEGRATORS, ODE_SCHEMES
+from ...solvers.embedded import integrate
 from ...solvers.grids import GRIDS
 from ...solvers.ode import Field, evaluation_times
 
@@ -53,13 +54,15 @@ MAX_STORED_TIMES = 1001
 @dataclass
 class RolloutResult:
     terminal: Any  # (N, d) tensor
-    snapshots: Any  # (S, N, d) tensor at snapshot_index
-    snapshot_index: np.ndarray  # (S,) grid indices
-    trajectories: Any  # (n_times, n_traj, d) at stored_index
+    snapshots: Any  # (S, N, d) tensor at times[snapshot_index]
+    snapshot_index: np.ndarray  # (S,) indices into times
+    trajectories: Any  # (n_times, n_traj, d) at times[stored_index]
     stored_index: np.ndarray
     crossings: Any  # (N,) int: steps that entered an obstacle
     reflections: Any  # (N,) int: steps put back at the domain boundary
     effort: Any  # (N,) int |u|^2 dt
+    times: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the end of every step taken, and t = 0
+    steps: dict[str, Any] = field(default_factory=dict)  # accepted, rejected, h_min, h_max, evaluations
 
 
 def closed_loop(system, controller) -> Field:
@@ -83,75 +86,154 @@ def _check_field(f: Field, x0, m: int) -> None:
         raise StageError(f"the closed-loop velocity must be of shape ({B}, {d}), but got {tuple(v.shape)}")
 
 
+class _Path:
+    """What the rollout keeps of each accepted step: the reflection at walls and obstacles (with its
+    counts), the effort, the step's end time, the stored trajectories and the snapshots."""
+
+    def __init__(self, x0, t0: float, geometry, n_traj: int, snap_stops: set[int]):
+        import torch
+
+        B = x0.shape[0]
+        self.geometry, self.n_traj, self.snap_stops = geometry, n_traj, snap_stops
+        self.crossings = torch.zeros(B, dtype=torch.long, device=x0.device)
+        self.reflections = torch.zeros(B, dtype=torch.long, device=x0.device)
+        self.effort = torch.zeros(B, dtype=x0.dtype, device=x0.device)
+        self.times, self.traj = [float(t0)], [x0[:n_traj].clone()]
+        self.snaps = {0: (0, x0.clone())} if 0 in snap_stops else {}
+
+    def step(self, stop: int, t_new: float, x, x_new, de):
+        """The step x -> x_new (stop: the index of the stop it lands on, or -1) -> (the state the
+        integration goes on from, the (B,) mask of particles the reflection moved, or None)."""
+        moved = None
+        if self.geometry is not None:
+            x_ref, hit = self.geometry.reflect(x, x_new)
+            moved = (x_ref != self.geometry.wrap(x_new)).any(1)
+            self.crossings += hit.long()
+            self.reflections += (moved & ~hit).long()
+            x_new = x_ref
+        self.effort += de
+        self.times.append(float(t_new))
+        self.traj.append(x_new[:self.n_traj].clone())
+        if stop in self.snap_stops:
+            self.snaps[stop] = (len(self.times) - 1, x_new.clone())
+        return x_new, moved
+
+    def result(self, x, snap_stops: np.ndarray, steps: dict[str, Any]) -> RolloutResult:
+        import torch
+
+        n = len(self.times) - 1
+        stride = max(1, math.ceil(n / (MAX_STORED_TIMES - 1)))
+        stored = np.unique(np.append(np.arange(0, n + 1, stride), n))
+        return RolloutResult(
+            terminal=x, snapshots=torch.stack([self.snaps[k][1] for k in snap_stops]),
+            snapshot_index=np.array([self.snaps[k][0] for k in snap_stops], dtype=int),
+            trajectories=torch.stack([self.traj[i] for i in stored]), stored_index=stored,
+            crossings=self.crossings, reflections=self.reflections, effort=self.effort,
+            times=np.array(self.times, dtype=np.float64), steps=steps)
+
+
 def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4", geometry=None,
-                    snapshot_index: np.ndarray | None = None, n_traj: int = 0,
-                    label: str = "rollout") -> RolloutResult:
-    """Integrate xdot = f(t, x) over the grid `times` from x0, reflecting each step
+                    snapshot_index: np.ndarray | None = None, n_traj: int = 0, label: str = "rollout",
+                    rtol: float = 1e-5, atol: float = 1e-6, max_step: float | None = None,
+                    prepare: Callable[[np.ndarray], None] | None = None) -> RolloutResult:
+    """Integrate xdot = f(t, x) over `times` from x0, reflecting each step
     (docs/theory.md#the-reverse-rollout).
+
+    A fixed-step scheme steps from each time of `times` to the next. An adaptive one (a scheme
+    with an embedded pair: dopri5, bosh3) chooses its steps by error control and lands exactly on
+    each time of `times` (t = 0, the snapshot times, the end).
 
     Args:
         f: the closed-loop field f(t, x) -> (B, d) (`closed_loop(system, controller)`).
         x0: the start particles, a (B, d) tensor.
-        times: the time grid, increasing.
+        times: the time grid (an adaptive scheme: the times it must pass), increasing.
         integrator: a name in `solvers.ODE_SCHEMES`.
         geometry: an object with reflect(x_prev, x_new) -> (x, hit) and wrap(x), or None
             (R^d, nothing to reflect).
-        snapshot_index: grid indices where the whole cloud is recorded.
+        snapshot_index: indices into `times` where the whole cloud is recorded (default: the end).
         n_traj: how many particles' trajectories are recorded (at most MAX_STORED_TIMES times).
         label: the progress bar's name.
+        rtol: an adaptive scheme's relative tolerance.
+        atol: an adaptive scheme's absolute tolerance.
+        max_step: an adaptive scheme's largest step (None: unbounded).
+        prepare: called with the times the field will be evaluated at before it is (a fixed
+            scheme: all of them at once; an adaptive one: each step's), e.g. the gramian law's.
 
     Returns:
-        `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort.
+        `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort, the times
+        of the steps taken (`snapshot_index`, `stored_index` index them) and the step counts.
+
+    Raises:
+        NumericalError: the particles are not finite after a fixed step, or an adaptive scheme's
+            step size collapsed.
     """
     import torch
 
     if integrator not in ODE_SCHEMES:
         raise StageError(f"unknown integrator {integrator!r}: expected one of {sorted(ODE_SCHEMES)}")
-    step = INTEGRATORS[integrator].step
+    scheme = INTEGRATORS[integrator]
     n = len(times) - 1
-    snapshot_index = np.array([n] if snapshot_index is None else snapshot_index, dtype=int)
-    stride = max(1, math.ceil(n / (MAX_STORED_TIMES - 1)))
-    stored_index = np.unique(np.append(np.arange(0, n + 1, stride), n))
-    stage_f = f
-    if geometry is not None:
-        def stage_f(t, x):  # intermediate stages see wrapped angles, like the particles
-            return f(t, geometry.wrap(x))
+    snap_stops = np.array([n] if snapshot_index is None else snapshot_index, dtype=int)
+    evaluations = [0]
 
+    def stage_f(t, x):  # intermediate stages see wrapped angles, like the particles
+        evaluations[0] += 1
+        return f(t, x if geometry is None else geometry.wrap(x))
+
+    path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()))
     x = x0.clone()
-    B = x.shape[0]
-    crossings = torch.zeros(B, dtype=torch.long, device=x.device)
-    reflections = torch.zeros(B, dtype=torch.long, device=x.device)
-    effort = torch.zeros(B, dtype=x.dtype, device=x.device)
-    snaps, traj = {}, []
-    snap_set, stored_set = set(snapshot_index.tolist()), set(stored_index.tolist())
-    with torch.no_grad(), progress(label, total=n) as bar:
-        for k in range(n + 1):
-            if k in snap_set:
-                snaps[k] = x.clone()
-            if k in stored_set:
-                traj.append(x[:n_traj].clone())
-            if k == n:
-                break
+    with torch.no_grad():
+        if scheme.pair is None:
+            x, steps = _fixed_steps(scheme, stage_f, x, times, path, label, prepare)
+        else:
+            x, steps = _adaptive_steps(scheme.pair, stage_f, x, times, path, label, prepare,
+                                       rtol=rtol, atol=atol, max_step=max_step)
+    return path.result(x, snap_stops, {**steps, "evaluations": evaluations[0]})
+
+
+def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str, prepare) -> tuple[Any, dict]:
+    """Every step of the grid `times`."""
+    import torch
+
+    if prepare is not None:
+        prepare(evaluation_times(times, scheme))
+    n = len(times) - 1
+    with progress(label, total=n) as bar:
+        for k in range(n):
             t, dt = float(times[k]), float(times[k + 1] - times[k])
-            x_new, de = step(stage_f, t, x, dt)
+            x_new, de = scheme.step(f, t, x, dt)
             if not bool(torch.isfinite(x_new).all()):
                 bad = int((~torch.isfinite(x_new).all(1)).sum())
                 raise NumericalError(f"the rollout diverged: {bad} particles are not finite after step "
                                      f"{k + 1} (t = {times[k + 1]:.6g}); near a Dirac target try --set "
-                                     f"rollout.eps=1e-3 --set rollout.grid=dense_end, or more rollout.steps")
-            if geometry is not None:
-                x_ref, hit = geometry.reflect(x, x_new)
-                moved = (x_ref != geometry.wrap(x_new)).any(1)
-                crossings += hit.to(torch.long)
-                reflections += (moved & ~hit).to(torch.long)
-                x_new = x_ref
-            effort += de
-            x = x_new
+                                     f"rollout.eps=1e-3 --set rollout.integrator=dopri5, or --set "
+                                     f"rollout.grid=dense_end, or more rollout.steps")
+            x, _ = path.step(k + 1, float(times[k + 1]), x, x_new, de)
             bar.advance(1)
-    return RolloutResult(
-        terminal=x, snapshots=torch.stack([snaps[k] for k in snapshot_index]),
-        snapshot_index=snapshot_index, trajectories=torch.stack(traj), stored_index=stored_index,
-        crossings=crossings, reflections=reflections, effort=effort)
+    dts = np.diff(times)
+    return x, {"accepted": n, "rejected": 0, "h_min": float(dts.min(initial=np.inf)),
+               "h_max": float(dts.max(initial=0.0))}
+
+
+# the adaptive rollout's progress bar: the fraction of the time span done, in these units
+PROGRESS_UNITS = 1000
+
+
+def _adaptive_steps(pair, f: Field, x, times: np.ndarray, path: _Path, label: str, prepare, *,
+                    rtol: float, atol: float, max_step: float | None) -> tuple[Any, dict]:
+    """Steps chosen by the pair's error control, landing on every time of `times`."""
+    span = float(times[-1] - times[0])
+    if span <= 0:
+        return x, {"accepted": 0, "rejected": 0, "h_min": 0.0, "h_max": 0.0}
+    with progress(label, total=PROGRESS_UNITS) as bar:
+        def on_step(stop, t_new, x, x_new, de):
+            bar.advance(PROGRESS_UNITS * (t_new - path.times[-1]) / span, t=t_new)
+            return path.step(stop, t_new, x, x_new, de)
+
+        x, stats = integrate(pair, f, x, times, rtol=rtol, atol=atol, max_step=max_step or span,
+                          on_step=on_step, prepare=prepare, label=label)
+    return x, {"accepted": stats.accepted, "rejected": stats.rejected,
+                               "h_min": stats.h_min, "h_max": stats.h_max}
 
 
 # ----------------------------------------------------------------- the stage
@@ -252,7 +334,6 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         raise StageError(f"rollout.eps must be below the horizon {T}, got {opt.eps}")
     t_end = T - opt.eps
     steps = opt.steps or max(1, round(T / problem.dt))
-    times = GRIDS[opt.grid](t_end, steps, T)
 
     geometry = Geometry.from_problem(problem)
     x0, source = start_particles(problem, forward, opt.particles, opt.seed, geometry)
@@ -260,14 +341,23 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     target = target_distribution(problem).sample(opt.target_samples, _generator(opt.seed, 1),
                                                  dtype=torch.float64)
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
+    adaptive = INTEGRATORS[opt.integrator].pair is not None
+    if adaptive:  # it lands on the snapshot times exactly
+        times = np.unique(np.append(snap_times_wanted, t_end))
+    else:
+        times = GRIDS[opt.grid](t_end, steps, T)
     snap_index = np.array([int(np.argmin(np.abs(times - s))) for s in snap_times_wanted])
-    prepare = getattr(controller, "prepare", None)
-    if callable(prepare):  # e.g. the gramian law's per-time pieces
-        prepare(np.concatenate([[0.0], evaluation_times(times, INTEGRATORS[opt.integrator])]))
+    # the obstacle guard's rate and the wall reflection assume steps of at most horizon / steps
+    max_step = opt.max_step or (T / steps if geometry.has_boundary else None)
+    prepare = getattr(controller, "prepare", None)  # e.g. the gramian law's per-time pieces
     f = closed_loop(system, controller)
     _check_field(f, x0[: min(8, len(x0))], problem.m)
+    t_int = time.perf_counter()
     res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,
-                          snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles))
+                          snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles),
+                          rtol=opt.rtol, atol=opt.atol, max_step=max_step,
+                          prepare=prepare if callable(prepare) else None)
+    integrate_s = time.perf_counter() - t_int
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     terminal, start, tgt = as_np(res.terminal), as_np(x0), as_np(target)
@@ -288,16 +378,16 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     share = getattr(controller, "share", None)  # rollout.handover: the mean weight of the KDE field
     if share is not None:
         metrics["handover_share"] = float(share)
-    series = time_resolved(problem, snaps, times[snap_index], forward, bandwidth=bandwidth)
+    series = time_resolved(problem, snaps, res.times[res.snapshot_index], forward, bandwidth=bandwidth)
 
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     save_npy(out / "terminal.npy", f32(terminal))
     save_npy(out / "start.npy", f32(start))
     save_npy(out / "target_samples.npy", f32(tgt))
     save_npy(out / "trajectories.npy", f32(as_np(res.trajectories)))
-    save_npy(out / "times.npy", times[res.stored_index].astype(np.float64))
+    save_npy(out / "times.npy", res.times[res.stored_index])
     save_npy(out / "snapshots.npy", f32(snaps))
-    save_npy(out / "snapshot_times.npy", times[snap_index].astype(np.float64))
+    save_npy(out / "snapshot_times.npy", res.times[res.snapshot_index])
     save_npy(out / "effort.npy", f32(effort))
     save_npy(out / "crossings.npy", crossings.astype(np.int64))
     metrics = jsonable(metrics)
@@ -307,11 +397,16 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "series": jsonable(series),
         "start": source,
         "integrator": opt.integrator,
-        "grid": opt.grid,
-        "steps": int(steps),
+        "grid": "adaptive" if adaptive else opt.grid,
+        "steps": int(res.steps["accepted"]),
+        "rejected_steps": int(res.steps["rejected"]),
+        "evaluations": int(res.steps["evaluations"]),
         "t_end": float(t_end),
-        "dt_min": float(np.diff(times).min()),
-        "dt_max": float(np.diff(times).max()),
+        "dt_min": float(res.steps["h_min"]),
+        "dt_max": float(res.steps["h_max"]),
+        **({"rtol": float(opt.rtol), "atol": float(opt.atol),
+            "max_step": None if max_step is None else float(max_step)} if adaptive else {}),
+        "integrate_s": integrate_s,
         "particles": int(opt.particles),
         "plot": [problem.states[i] for i in dims],
         "states": list(problem.states),
