@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-REFERENCE_STEPS = 4000
+REFERENCE_STEPS = 2000
 # the learned law: the unicycle's score network at sizes that train in about a minute
 SMALL_SCORE = ["forward.particles=4000", "forward.snapshots=50", "forward.substeps=1", "train.epochs=300",
                "train.batch_size=4096", "train.fit_particles=0", "train.extra_queries=1000"]
@@ -42,11 +42,9 @@ SCHEMES = {
         "rollout.integrator=rk4 rollout.grid=dense_end",  # the shipped setting
         "rollout.integrator=heun rollout.grid=dense_end",
         "rollout.integrator=dopri5 rollout.rtol=1e-3",
-        "rollout.integrator=dopri5 rollout.rtol=1e-4",
         "rollout.integrator=dopri5",  # the default tolerances
+        "rollout.integrator=dopri5 rollout.rtol=1e-6",
         "rollout.integrator=dopri5 rollout.rtol=1e-7 rollout.atol=1e-8",
-        "rollout.integrator=bosh3 rollout.rtol=1e-3",
-        "rollout.integrator=bosh3",
     ],
     "unicycle/score-small": [
         "rollout.integrator=euler",
@@ -55,8 +53,6 @@ SCHEMES = {
         "rollout.integrator=dopri5 rollout.rtol=1e-3",
         "rollout.integrator=dopri5",
         "rollout.integrator=dopri5 rollout.max_step=1",  # no cap at dt
-        "rollout.integrator=bosh3 rollout.rtol=1e-3",
-        "rollout.integrator=bosh3",
     ],
 }
 METRICS = ["energy_ratio", "mean_error", "cov_error", "in_target", "dirac_fraction", "dirac_distance_median",

@@ -47,8 +47,8 @@ def _run(integrator: str, stops, **kw):
 @pytest.mark.parametrize("integrator", list(PAIRS))
 def test_error_control_meets_its_tolerance(integrator):
     """Tolerance proportionality: the global error at every stop is a fixed multiple of rtol = atol
-    (dopri5 0.8-1.1 x, bosh3 ~7.6 x: its estimate is of the second-order solution), and the step
-    count grows like tol^(-1/(q+1)) (q the lower order: 1/5 and 1/3)."""
+    (0.8-1.1 x for dopri5, 0.15 x at rtol 1e-3, where the stops cap the steps), and the step count
+    grows like tol^(-1/(q+1)) (q = 4 the lower order)."""
     pair = PAIRS[integrator]
     stops = np.linspace(0.0, T, 5)
     errs, steps = [], []
@@ -57,7 +57,7 @@ def test_error_control_meets_its_tolerance(integrator):
         errs.append(max(np.abs(res.snapshots[i].numpy() - _exact(t)).max() for i, t in enumerate(stops)))
         steps.append(res.steps["accepted"])
     ratio = np.array(errs) / np.array(TOLS)
-    assert ratio.max() <= (2.0 if integrator == "dopri5" else 16.0), ratio
+    assert ratio.max() <= 2.0, ratio
     assert ratio.min() >= ratio.max() / 4, ratio  # proportional, not merely below
     grow = -np.polyfit(np.log(TOLS), np.log(steps), 1)[0]
     assert abs(grow - pair.exponent) <= 0.05, (grow, steps)

@@ -54,10 +54,10 @@ def _vec_lyapunov_gramian(A: np.ndarray, B: np.ndarray, T: float) -> np.ndarray:
 
 def test_every_integrator_declares_its_order():
     assert all(name == s.name and s.kind in ("ode", "sde") for name, s in INTEGRATORS.items())
-    assert ODE_SCHEMES == ("euler", "heun", "rk4", "dopri5", "bosh3")
+    assert ODE_SCHEMES == ("euler", "heun", "rk4", "dopri5")
     assert all(isinstance(INTEGRATORS[n].order, int) and INTEGRATORS[n].order >= 1 and INTEGRATORS[n].nodes
                for n in ODE_SCHEMES)
-    assert [n for n in ODE_SCHEMES if INTEGRATORS[n].pair is not None] == ["dopri5", "bosh3"]
+    assert [n for n in ODE_SCHEMES if INTEGRATORS[n].pair is not None] == ["dopri5"]
     assert INTEGRATORS["euler_maruyama"].order == 1 and INTEGRATORS["lti_exact"].order == EXACT == math.inf
 
 
@@ -350,7 +350,6 @@ ORDER_TESTS = {
     "heun": (_check_ode, [None]),
     "rk4": (_check_ode, [None]),
     "dopri5": (_check_pair, [None]),
-    "bosh3": (_check_pair, [None]),
     "euler_maruyama": (_check_euler_maruyama, ["isotropic", "system"]),  # both forward processes
     "lti_exact": (_check_exact_lti, [None]),
 }

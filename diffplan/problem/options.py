@@ -88,13 +88,13 @@ WARM_START_OPTIONS = ("bandwidth_scale", "fit_particles", "extra_queries")
 class RolloutOptions:
     particles: int = opt(2000, "fresh particles the feedback is applied to", min=1)
     seed: int = opt(1, "seed of the fresh particles and target samples", min=0)
-    integrator: str = opt("rk4", "ODE scheme: euler, heun, rk4 on the grid; dopri5, bosh3 choose their steps "
-                          "by error control (rtol, atol)", choices=ODE_SCHEMES)
+    integrator: str = opt("rk4", "ODE scheme: euler, heun, rk4 on the grid; dopri5 chooses its steps by "
+                          "error control (rtol, atol)", choices=ODE_SCHEMES)
     grid: str = opt("uniform", "time grid of the fixed-step schemes: uniform, or dense_end (refined near T)",
                     choices=("uniform", "dense_end"))
     steps: int = opt(0, "integration steps (0: horizon / dt); the adaptive schemes' largest step is "
                      "horizon / steps where walls or obstacles reflect", min=0)
-    rtol: float = opt(1.0e-5, "adaptive schemes: relative tolerance of each step's error", gt=0.0)
+    rtol: float = opt(1.0e-4, "adaptive schemes: relative tolerance of each step's error", gt=0.0)
     atol: float = opt(1.0e-6, "adaptive schemes: absolute tolerance of each step's error", gt=0.0)
     max_step: float = opt(0.0, "adaptive schemes: the largest step (0: horizon / steps where walls or "
                           "obstacles reflect, else unbounded)", min=0.0)

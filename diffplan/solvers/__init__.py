@@ -3,14 +3,14 @@
     INTEGRATORS[name] -> Integrator(name, step, order, kind, nodes)
 
 `ode`: the rollout's fixed-step schemes (euler, heun, rk4; strong order 1, 2, 4); `embedded`: the
-adaptive ones, embedded Runge-Kutta pairs with error control (dopri5, bosh3: order 5, 3); `sde`: the forward
+adaptive one, an embedded Runge-Kutta pair with error control (dopri5: order 5); `sde`: the forward
 SDE's Euler-Maruyama step (weak order 1) and the exact LTI step (order EXACT); `grids`: the
 time grids. tests/test_solvers.py measures every registered order. This package imports
 neither torch nor the stages, so that the options can take their choices from it.
 """
 from __future__ import annotations
 
-from .embedded import BOSH3, DOPRI5, embedded_integrator
+from .embedded import DOPRI5, embedded_integrator
 from .integrator import Integrator
 from .lti import LTI_EXACT
 from .ode import EULER, HEUN, RK4
@@ -19,6 +19,6 @@ from .sde import EULER_MARUYAMA
 __all__ = ["INTEGRATORS", "ODE_SCHEMES"]
 
 INTEGRATORS: dict[str, Integrator] = {s.name: s for s in (
-    EULER, HEUN, RK4, embedded_integrator(DOPRI5), embedded_integrator(BOSH3), EULER_MARUYAMA, LTI_EXACT)}
+    EULER, HEUN, RK4, embedded_integrator(DOPRI5), EULER_MARUYAMA, LTI_EXACT)}
 # rollout.integrator's choices
 ODE_SCHEMES: tuple[str, ...] = tuple(n for n, s in INTEGRATORS.items() if s.kind == "ode")

@@ -1,15 +1,15 @@
-"""Embedded Runge-Kutta pairs with step-size control (docs/theory.md#the-reverse-rollout).
+"""An embedded Runge-Kutta pair with step-size control (docs/theory.md#the-reverse-rollout).
 
     x_new, err, de, k_end = embedded_step(DOPRI5, f, t, x, h, k1)
     stats = integrate(DOPRI5, f, x0, stops, rtol=1e-5, atol=1e-6, max_step=0.01, on_step=...)
 
-A pair advances with its higher-order solution (Dormand-Prince 5(4), Bogacki-Shampine 3(2))
-and estimates that step's error by the difference to the embedded lower-order one. One step
+The pair (Dormand-Prince 5(4)) advances with its higher-order solution and estimates that
+step's error by the difference to the embedded lower-order one. One step
 size serves the whole batch of particles: the error norm is the largest over particles of
 each particle's RMS over its coordinates, scaled by atol + rtol |x|. The controller takes the
 standard step h_new = h * clip(SAFETY err^(-1/(q+1)), MIN_FACTOR, MAX_FACTOR), q the lower
-order, rejects steps with err > 1, and clips steps to land exactly on every stop time. Both
-pairs are FSAL: the last stage is f at the accepted point, the next step's first.
+order, rejects steps with err > 1, and clips steps to land exactly on every stop time. The
+pair is FSAL: the last stage is f at the accepted point, the next step's first.
 
 Torch is not imported: the steps use tensor methods only, like `ode`.
 """
@@ -27,7 +27,7 @@ from .integrator import Integrator
 from .ode import Field, node_time
 
 __all__ = [
-    "EmbeddedPair", "DOPRI5", "BOSH3", "PAIRS", "embedded_step", "error_norm", "initial_step", "integrate",
+    "EmbeddedPair", "DOPRI5", "PAIRS", "embedded_step", "error_norm", "initial_step", "integrate",
     "StepStats", "SAFETY", "MIN_FACTOR", "MAX_FACTOR", "MAX_STEPS",
 ]
 
@@ -85,16 +85,8 @@ DOPRI5 = _pair(
     b_hat=(Fr(5179, 57600), 0, Fr(7571, 16695), Fr(393, 640), Fr(-92097, 339200), Fr(187, 2100), Fr(1, 40)),
     order=5, order_hat=4)
 
-# Bogacki & Shampine (1989), the pair of MATLAB's ode23 and scipy's RK23: 4 stages, 3 per step (FSAL)
-BOSH3 = _pair(
-    "bosh3",
-    c=(0, Fr(1, 2), Fr(3, 4), 1),
-    a=((), (Fr(1, 2),), (0, Fr(3, 4)), (Fr(2, 9), Fr(1, 3), Fr(4, 9))),
-    b=(Fr(2, 9), Fr(1, 3), Fr(4, 9), 0),
-    b_hat=(Fr(7, 24), Fr(1, 4), Fr(1, 3), Fr(1, 8)),
-    order=3, order_hat=2)
-
-PAIRS: dict[str, EmbeddedPair] = {p.name: p for p in (DOPRI5, BOSH3)}
+# Chosen over Bogacki-Shampine 3(2) by benchmarks/integrators.py (docs/theory.md#the-reverse-rollout)
+PAIRS: dict[str, EmbeddedPair] = {p.name: p for p in (DOPRI5,)}
 
 
 def _combine(x, h: float, coeffs, ks):

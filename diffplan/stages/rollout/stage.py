@@ -140,7 +140,7 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
     (docs/theory.md#the-reverse-rollout).
 
     A fixed-step scheme steps from each time of `times` to the next. An adaptive one (a scheme
-    with an embedded pair: dopri5, bosh3) chooses its steps by error control and lands exactly on
+    with an embedded pair: dopri5) chooses its steps by error control and lands exactly on
     each time of `times` (t = 0, the snapshot times, the end).
 
     Args:
