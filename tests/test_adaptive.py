@@ -71,6 +71,14 @@ def test_snapshots_and_the_end_are_hit_exactly():
     for i, t in enumerate(stops):
         assert np.abs(res.snapshots[i].numpy() - _exact(t)).max() < 2e-8
     assert torch.equal(res.terminal, res.snapshots[-1])
+    # a step straight from 0.0754947... to 0.499995, where t + (stop - t) is no float equal to stop
+    # (every such sum is a tie that rounds to even): the step ends at the stop all the same
+    t_a, stop = 0.07549473194944298, 0.499995
+    assert t_a + (stop - t_a) != stop
+    still = lambda t, x: (0 * x, 0 * x)  # noqa: E731  (steps grow 10x each: it lands from t_a in one)
+    res = reverse_rollout(still, torch.ones(2, 1, dtype=torch.float64), np.array([0.0, t_a, stop]),
+                          integrator="dopri5", snapshot_index=np.arange(3))
+    assert res.times[-2:].tolist() == [t_a, stop] and res.times[res.snapshot_index].tolist() == [0.0, t_a, stop]
 
 
 def test_the_step_cap_is_honoured():

@@ -27,8 +27,8 @@ from .integrator import Integrator
 from .ode import Field, node_time
 
 __all__ = [
-    "EmbeddedPair", "DOPRI5", "PAIRS", "embedded_step", "error_norm", "initial_step", "integrate",
-    "StepStats", "SAFETY", "MIN_FACTOR", "MAX_FACTOR", "MAX_STEPS",
+    "EmbeddedPair", "DOPRI5", "PAIRS", "embedded_step", "stage_times", "fixed_step", "error_norm", "initial_step", "integrate",
+    "StepStats", "embedded_integrator", "SAFETY", "MIN_FACTOR", "MAX_FACTOR", "MAX_STEPS",
 ]
 
 # Step-size control (Hairer, Norsett & Wanner, Solving ODEs I, II.4): the next step is the one
@@ -99,7 +99,7 @@ def _combine(x, h: float, coeffs, ks):
 
 
 def embedded_step(pair: EmbeddedPair, f: Field, t: float, x, h: float, k1: tuple[Any, Any],
-                  *, error: bool = True):
+                  *, error: bool = True, t_next: float | None = None):
     """One step of the pair from (t, x), k1 = f(t, x).
 
     Args:
@@ -111,6 +111,8 @@ def embedded_step(pair: EmbeddedPair, f: Field, t: float, x, h: float, k1: tuple
         k1: f(t, x), already evaluated (the previous step's last stage, for an FSAL pair).
         error: whether to compute the error estimate (the FSAL stage too); without it only the
             stages the step's own weights use are evaluated.
+        t_next: the time of the stages at c = 1 (default t + h): a step that lands on a given time
+            passes it, since t + (stop - t) can miss stop by an ulp in floats.
 
     Returns:
         (x_new (B, d), err (B, d) or None, de (B,) the step's effort int |u|^2 dt by the weights b,
@@ -118,8 +120,9 @@ def embedded_step(pair: EmbeddedPair, f: Field, t: float, x, h: float, k1: tuple
     """
     n = len(pair.c) if error else max(i for i, w in enumerate(pair.b) if w) + 1
     vs, us = [k1[0]], [k1[1]]
+    times = stage_times(pair, t, h, t_next)
     for i in range(1, n):
-        v, u = f(node_time(t, pair.c[i], h), _combine(x, h, pair.a[i], vs))
+        v, u = f(times[i - 1], _combine(x, h, pair.a[i], vs))
         vs.append(v)
         us.append(u)
     x_new = _combine(x, h, pair.b, vs)
@@ -128,6 +131,11 @@ def embedded_step(pair: EmbeddedPair, f: Field, t: float, x, h: float, k1: tuple
         return x_new, None, de, None
     err = _combine(None, h, pair.e, vs)
     return x_new, err, de, (vs[-1], us[-1]) if pair.fsal else None
+
+
+def stage_times(pair: EmbeddedPair, t: float, h: float, t_next: float | None = None) -> list[float]:
+    """The times of stages 1.. of a step from t (`node_time`; those at c = 1: t_next if given)."""
+    return [t_next if c == 1.0 and t_next is not None else node_time(t, c, h) for c in pair.c[1:]]
 
 
 def fixed_step(pair: EmbeddedPair) -> Callable:
@@ -176,16 +184,6 @@ class StepStats:
     h_max: float = 0.0
 
 
-def _landing_step(t: float, stop: float) -> float:
-    """The step h with t + h == stop in floats (stop - t rounded can miss it by an ulp)."""
-    h = stop - t
-    while t + h < stop:
-        h = float(np.nextafter(h, math.inf))
-    while t + h > stop:
-        h = float(np.nextafter(h, -math.inf))
-    return h
-
-
 OnStep = Callable[[int, float, Any, Any, Any], tuple[Any, Any]]
 
 
@@ -228,7 +226,7 @@ def integrate(pair: EmbeddedPair, f: Field, x0, stops: np.ndarray, *, rtol: floa
             remaining = stop - t
             h = min(h, max_step)
             # land on the stop: the last step ends there, and the one before splits what is left
-            h_try, lands = ((_landing_step(t, stop), True) if h >= remaining
+            h_try, lands = ((remaining, True) if h >= remaining
                             else (min(h, remaining / 2) if 2 * h > remaining else h, False))
             if h_try <= 16 * np.spacing(max(abs(t), abs(stop))):
                 raise NumericalError(f"{label} ({pair.name}) needs steps below the resolution of t at "
@@ -238,16 +236,16 @@ def integrate(pair: EmbeddedPair, f: Field, x0, stops: np.ndarray, *, rtol: floa
                 raise NumericalError(f"{label} ({pair.name}) took {MAX_STEPS} steps and reached only t = "
                                      f"{t:.6g} of {float(stops[-1]):.6g} (the smallest step {stats.h_min:.3g}); "
                                      f"try a larger rollout.eps, or looser rollout.rtol / rollout.atol")
+            t_new = stop if lands else node_time(t, 1.0, h_try)
             if prepare is not None:
-                prepare(np.array([node_time(t, c, h_try) for c in pair.c[1:]]))
-            x_new, err, de, k_end = embedded_step(pair, f, t, x, h_try, k1)
+                prepare(np.array(stage_times(pair, t, h_try, t_new)))
+            x_new, err, de, k_end = embedded_step(pair, f, t, x, h_try, k1, t_next=t_new)
             e = error_norm(err, x, x_new, rtol, atol)
             factor = MAX_FACTOR if e == 0 else SAFETY * e ** -pair.exponent if math.isfinite(e) else MIN_FACTOR
             if not e <= 1.0:
                 stats.rejected += 1
                 h, grow = h_try * min(1.0, max(MIN_FACTOR, factor)), 1.0
                 continue
-            t_new = node_time(t, 1.0, h_try)  # the stop itself where it lands (`_landing_step`)
             stats.accepted += 1
             stats.h_min, stats.h_max = min(stats.h_min, h_try), max(stats.h_max, h_try)
             x_next, changed = on_step(j if lands else -1, t_new, x, x_new, de)

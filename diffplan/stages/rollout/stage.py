@@ -10,11 +10,14 @@ deterministic reverse ODE xdot = g0(x) + G(x) pi(t, x) from t = 0 to T - eps
 docs/theory.md#the-reverse-rollout), with the geometry's reflection at the
 boundary and obstacles.
 
-The ODE scheme (`rollout.integrator`: euler, heun, rk4) and the time grid
-(`rollout.grid`: uniform, dense_end) come from `diffplan.solvers`
-(`solvers.ode`, `solvers.grids`). A controller with a `prepare(times)` method is
-handed every time the scheme will evaluate it (`solvers.ode.evaluation_times`)
-before the rollout, so it can precompute per-time pieces in one batch (the gramian law does).
+The ODE scheme (`rollout.integrator`: euler, heun, rk4 on the time grid
+`rollout.grid`: uniform, dense_end; or dopri5, which chooses its steps by error
+control and lands on the snapshot times) comes from `diffplan.solvers`
+(`solvers.ode`, `solvers.grids`, `solvers.embedded`). A controller with a
+`prepare(times)` method is handed every time the scheme will evaluate it
+(`solvers.ode.evaluation_times`) before the rollout (dopri5: before each step,
+that step's stage times), so it can precompute per-time pieces in one batch (the
+gramian law does).
 """
 from __future__ import annotations
 
