@@ -319,6 +319,14 @@ def status(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_
         table.add_row(r["stage"], f"[{colours[r['state']]}]{r['state']}[/]", r["key"][:12],
                       "; ".join(r["reasons"]))
     _stdout().print(table)
+    auto = [a for r in rows for a in r["auto"]]
+    if auto:
+        chosen = Table(title="options chosen by auto")
+        for col in ("option", "value", "why"):
+            chosen.add_column(col)
+        for a in auto:
+            chosen.add_row(a["option"], str(a["value"]), a["reason"])
+        _stdout().print(chosen)
 
 
 @app.command()

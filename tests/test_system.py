@@ -259,8 +259,15 @@ def _lti_by_hand(x):  # the paper's (A, B), written out again
     return x @ A.T, np.broadcast_to(B, (len(x), 4, 2)), np.zeros((len(x), 2)), np.zeros_like(x)
 
 
+def _oscillator_by_hand(x):  # problems/unstable_oscillator.yaml: eigenvalues 0.1 +- i, force on q
+    A = np.array([[0.1, 1.0], [-1.0, 0.1]])
+    B = np.array([[0.0], [1.0]])
+    return x @ A.T, np.broadcast_to(B, (len(x), 2, 1)), np.zeros((len(x), 1)), np.zeros_like(x)
+
+
 HAND_FIELDS = {"unicycle": _unicycle_by_hand, "unicycle_obstacles": _unicycle_by_hand,
-               "five_d_bilinear": _five_d_by_hand, "lti_bistable": _lti_by_hand}
+               "five_d_bilinear": _five_d_by_hand, "lti_bistable": _lti_by_hand,
+               "unstable_oscillator": _oscillator_by_hand}
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=shipped_ids())

@@ -133,19 +133,22 @@ class Pipeline:
         rows = []
         for stage in STAGES:
             key = self.key(stage)
+            auto = [{"option": k, "value": v, "reason": why} for k, v, why in self.problem.resolved
+                    if k.split(".")[0] == stage]
             art = self.cache.get(stage, key, allow_incomplete=True)
             if art is not None:
                 state = "cached" if art.complete else "incomplete"
                 rows.append({"stage": stage, "state": state, "key": key, "path": str(art.path),
-                             "reasons": [] if art.complete else ["interrupted: --resume continues"]})
+                             "reasons": [] if art.complete else ["interrupted: --resume continues"],
+                             "auto": auto})
                 continue
             prev = runs.get(stage)
             if prev and prev.get("key") != key:
                 reasons = explain_stale(prev.get("material", {}), self.material(stage),
                                         prev.get("upstream", {}), self.upstream_keys(stage))
-                rows.append({"stage": stage, "state": "stale", "key": key, "reasons": reasons})
+                rows.append({"stage": stage, "state": "stale", "key": key, "reasons": reasons, "auto": auto})
             else:
-                rows.append({"stage": stage, "state": "missing", "key": key, "reasons": []})
+                rows.append({"stage": stage, "state": "missing", "key": key, "reasons": [], "auto": auto})
         return rows
 
     def clean(self) -> int:

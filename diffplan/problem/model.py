@@ -121,6 +121,8 @@ class Problem:
     # train.init = score (Algorithm 1 only): the options of the Algorithm 2 fit it starts from,
     # the top-level train options with the `score` block on top; None otherwise
     train_init: TrainOptions | None = None
+    # (option path, value, reason) of each stage option that was `auto` (`diffplan.problem.auto`)
+    resolved: tuple[tuple[str, Any, str], ...] = ()
 
     @property
     def d(self) -> int:

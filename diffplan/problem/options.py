@@ -9,6 +9,10 @@ metadata keys:
   min/max  inclusive numeric bounds; gt: exclusive lower bound
   choices  allowed strings (for str fields, or the string half of `float | str`)
   names    True for a tuple of state names (validated against `states`)
+  integer  True for an `Any` field whose number must be an integer (e.g. `auto` or a count)
+
+A value `auto` is resolved when the problem is read (`diffplan.problem.auto`): the stages, the cache
+keys and `status` see the resolved value, and the problem records the reason.
 """
 from __future__ import annotations
 
@@ -34,7 +38,8 @@ def opt(default: Any, doc: str, **constraints: Any) -> Any:
 @dataclass(frozen=True)
 class ForwardOptions:
     particles: int = opt(2000, "number of forward particles drawn from p_target", min=2)
-    snapshots: int = opt(50, "recorded marginals, t = 0 first and t = T last", min=2)
+    snapshots: Any = opt("auto", "recorded marginals, t = 0 first and t = T last (auto: 50, fewer when "
+                         "horizon / dt * substeps has fewer steps)", choices=("auto",), min=2, integer=True)
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)
     substeps: int = opt(1, "SDE steps per dt (a finer forward simulation; the other stages keep dt)", min=1)
     spacing: str = opt("uniform", "snapshot times: uniform, or dense_start (refined near t = 0, "
@@ -89,10 +94,12 @@ class RolloutOptions:
     particles: int = opt(2000, "fresh particles the feedback is applied to", min=1)
     seed: int = opt(1, "seed of the fresh particles and target samples", min=0)
     integrator: str = opt("rk4", "ODE scheme", choices=ODE_SCHEMES)
-    grid: str = opt("uniform", "time grid: uniform, or dense_end (refined near T)",
-                    choices=("uniform", "dense_end"))
+    grid: str = opt("auto", "time grid: uniform, or dense_end (refined near T); auto: dense_end when "
+                    "eps > 0, else uniform", choices=("auto", "uniform", "dense_end"))
     steps: int = opt(0, "integration steps (0: horizon / dt)", min=0)
-    eps: float = opt(0.0, "stop at T - eps (Dirac targets need eps > 0)", min=0.0)
+    eps: Any = opt("auto", "stop at T - eps (Dirac targets need eps > 0); auto: 0, or for a target with Dirac "
+                   "components the time at which the forward law's spread about them is dirac_radius / 4",
+                   choices=("auto",), min=0.0)
     trajectories: int = opt(32, "trajectories stored for the report", min=0)
     target_samples: int = opt(2000, "fresh target samples the metrics compare against", min=2)
     dirac_radius: float = opt(0.05, "a particle within this of a Dirac counts as on it", gt=0.0)

@@ -19,6 +19,7 @@ import sympy
 from ..geometry.shapes import SHAPES
 from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
 from . import expr as _expr
+from .auto import resolve_auto
 from .canon import section_contents
 from .model import Domain, Dynamics, Problem, closed_form_applies
 from .nodes import NodeReader, close, fmt, fmt_vec, int_or_float, join, names_list
@@ -126,6 +127,8 @@ class ProblemReader(NodeReader):
             raise top["dt"].error("dt", f"must be <= horizon ({fmt(horizon)}), got {top['dt'].text}")
         closed_form = closed_form_applies(dynamics, domain, obstacles)
         stages, train_init = read_stages(self, top, closed_form)
+        stages, resolved = resolve_auto(stages, dynamics=dynamics, target=target, horizon=horizon, dt=dt,
+                                        states=self.states)
         if stages["rollout"].handover > 0 and not noise.has_density:
             fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
             node = self.mapping(top["rollout"], "rollout", fields_, what="option")["handover"]
@@ -137,7 +140,7 @@ class ProblemReader(NodeReader):
             states=self.states, controls=self.controls,
             parameters=tuple((k, float(v)) for k, v in self.params.items()),
             dynamics=dynamics, domain=domain, obstacles=obstacles, target=target, noise=noise,
-            horizon=float(horizon), dt=float(dt), **stages, train_init=train_init,
+            horizon=float(horizon), dt=float(dt), **stages, train_init=train_init, resolved=resolved,
             sections=section_contents(self.states, self.controls, dynamics, domain, obstacles, target,
                                       noise, horizon, dt, stages, train_init),
         )

@@ -118,6 +118,8 @@ def _option(r: ProblemReader, node: Node, path: str, f: dataclasses.Field) -> An
                 raise node.error(path, f"expected a number or one of {names_list(choices)}, "
                                        f"got {node.show()}{close(node.value, choices)}")
             return node.value
+        if md.get("integer"):
+            return r.integer(node, path, **bounds)
         return r.number(node, path, **bounds)
     tup = re.fullmatch(r"tuple\[(\w+), \.\.\.\]", kind)
     if tup is None:

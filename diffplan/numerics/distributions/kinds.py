@@ -47,6 +47,11 @@ def _cov_init(cov) -> Any:
     return [[float(v) for v in row] for row in c]
 
 
+def _singular(cov) -> bool:
+    """A covariance with a zero (or negative round-off) eigenvalue: no density."""
+    return bool(np.linalg.eigvalsh(np.array(cov, dtype=float)).min() <= 0)
+
+
 def _describe_cov(cov, fmt: Callable) -> str:
     c = np.array(cov)
     return (f"covariance diag {fmt(list(np.diag(c)))}" if np.count_nonzero(c - np.diag(np.diag(c))) == 0
@@ -68,6 +73,10 @@ class _TargetKind:
     def outline(self) -> tuple[list, tuple | None]:
         """What the report draws: [(mean, cov)] components (a zero cov is a Dirac), a (lower, upper) box."""
         return [], None
+
+    def atoms(self) -> tuple[tuple[float, ...], ...]:
+        """The points where p_target has a Dirac (or degenerate: singular covariance) component."""
+        return ()
 
 
 @dataclass(frozen=True)
@@ -95,6 +104,9 @@ class GaussianTarget(_TargetKind):
 
     def lti_components(self, max_diracs: int):
         return [1.0], [self.mean], [self.cov]
+
+    def atoms(self) -> tuple[tuple[float, ...], ...]:
+        return (self.mean,) if _singular(self.cov) else ()
 
     def target_set(self, x, member: Membership, dirac_radius: float) -> dict[str, Any]:
         inside, _ = member(self.mean, self.cov)
@@ -143,11 +155,14 @@ class MixtureTarget(_TargetKind):
         return float(np.max(np.abs(np.array(self.means))))
 
     def smoothness(self, domain) -> tuple[bool, str]:
-        dirac = [k for k, c in enumerate(self.covs) if np.linalg.eigvalsh(np.array(c)).min() <= 0]
+        dirac = [k for k, c in enumerate(self.covs) if _singular(c)]
         return not dirac, "Gaussian mixture" if not dirac else "mixture with Dirac (or degenerate) components"
 
     def lti_components(self, max_diracs: int):
         return self.weights, self.means, self.covs
+
+    def atoms(self) -> tuple[tuple[float, ...], ...]:
+        return tuple(m for m, c in zip(self.means, self.covs) if _singular(c))
 
     def target_set(self, x, member: Membership, dirac_radius: float) -> dict[str, Any]:
         """Inside some component's set; with Diracs also the fraction on each and the median

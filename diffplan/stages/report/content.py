@@ -201,6 +201,7 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
                                                             "dt_min", "dt_max", "particles") if k in rmeta},
         "algorithm": algorithm_label(train),
         "mixing": forward_mixing(fmeta.get("mixing"), float(problem.horizon)),
+        "auto_options": [{"option": k, "value": format_value(v), "reason": why} for k, v, why in problem.resolved],
     }
 
 

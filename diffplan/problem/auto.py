@@ -1,0 +1,132 @@
+"""`auto` stage options, resolved from the problem when it is read (docs/problem-format.md#auto-options).
+
+    stages, resolved = resolve_auto(stages, dynamics=..., target=..., horizon=..., dt=..., states=...)
+
+Each rule turns an option whose value is `auto` into a number or a name, and says why, in one
+line. The stages, the cache keys and `diffplan status` see the resolved value: writing the
+value `auto` resolves to in the file changes no key. A rule reads only what defines the
+problem (dynamics, target, horizon, dt) and the other options, never a stage's results, so
+resolving is cheap and the same file always resolves the same way.
+
+The rules (each constant is stated in the docs):
+
+- `forward.snapshots`: `DEFAULT_SNAPSHOTS`, or horizon / dt * substeps + 1 when the forward
+  simulation has fewer steps than that.
+- `rollout.eps`: 0 for a target with a density. For a target with Dirac (singular) components
+  at points x_k, the reverse law is singular at T, so the rollout stops at T - eps. The forward
+  law that the rollout's end mirrors has spread about each Dirac, at small s,
+  sqrt(2 s lambda) (its diffusion is sqrt(2) G(x_k), or sqrt(2) I, lambda the largest of 1 and
+  the eigenvalues of G(x_k) G(x_k)^T). eps makes that spread `dirac_radius / DIRAC_SPREAD`:
+  eps = dirac_radius^2 / (2 DIRAC_SPREAD^2 lambda), at most `MAX_EPS_FRACTION` of the horizon.
+- `rollout.grid`: `dense_end` (steps refined towards T - eps) when eps > 0, else `uniform`:
+  near a Dirac the field grows like 1/(T - t), which a uniform explicit grid does not resolve.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import sympy
+
+__all__ = ["AUTO", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "Resolved", "resolve_auto",
+           "dirac_eps"]
+
+AUTO = "auto"
+DEFAULT_SNAPSHOTS = 50
+DIRAC_SPREAD = 4.0  # the forward spread about a Dirac at s = eps is dirac_radius / DIRAC_SPREAD
+MAX_EPS_FRACTION = 0.01  # eps is at most this share of the horizon
+
+#: (option path, resolved value, reason) of each option that was `auto`
+Resolved = tuple[str, Any, str]
+
+
+def dirac_eps(atoms: Sequence[Sequence[float]], inputs: Sequence[Sequence[sympy.Expr]],
+              states: Sequence[str], dirac_radius: float, horizon: float) -> tuple[float, float]:
+    """The auto `rollout.eps` for Dirac components at `atoms`, and the lambda it used.
+
+    Args:
+        atoms: the Dirac points (state order).
+        inputs: the input vector fields g_i (one tuple of d expressions per control).
+        states: the state names (the symbols of the expressions).
+        dirac_radius: `rollout.dirac_radius`.
+        horizon: T.
+
+    Returns:
+        (eps, lambda): eps = dirac_radius^2 / (2 DIRAC_SPREAD^2 lambda), capped at
+        MAX_EPS_FRACTION * T; lambda = max(1, largest eigenvalue of G G^T over the atoms).
+    """
+    syms = [sympy.Symbol(s, real=True) for s in states]
+    G = sympy.Matrix([list(g) for g in inputs]).T  # (d, m)
+    fn = sympy.lambdify(syms, G, modules="numpy")
+    lam = 1.0
+    for x in atoms:
+        with np.errstate(all="ignore"):
+            g = np.array(fn(*[float(v) for v in x]), dtype=float).reshape(len(states), -1)
+        if np.isfinite(g).all():
+            lam = max(lam, float(np.linalg.eigvalsh(g @ g.T).max()))
+    eps = dirac_radius ** 2 / (2.0 * DIRAC_SPREAD ** 2 * lam)
+    return min(eps, MAX_EPS_FRACTION * horizon), lam
+
+
+def resolve_auto(stages: Mapping[str, Any], *, dynamics: Any, target: Any, horizon: float, dt: float,
+                 states: Sequence[str]) -> tuple[dict[str, Any], tuple[Resolved, ...]]:
+    """Every `auto` option of the stage options, resolved.
+
+    Args:
+        stages: the stage options by section (`forward`, `rollout`, ...), as read.
+        dynamics: the problem's `Dynamics` (its input fields).
+        target: the target spec (its `atoms()`).
+        horizon: T.
+        dt: the base step.
+        states: the state names.
+
+    Returns:
+        The stage options with no `auto` left, and (path, value, reason) for each one resolved.
+    """
+    out = dict(stages)
+    resolved: list[Resolved] = []
+
+    def put(section: str, name: str, value: Any, reason: str) -> None:
+        out[section] = dataclasses.replace(out[section], **{name: value})
+        resolved.append((f"{section}.{name}", value, reason))
+
+    fwd = out["forward"]
+    if fwd.snapshots == AUTO:
+        steps = max(1, int(round(horizon / dt))) * fwd.substeps
+        if steps + 1 >= DEFAULT_SNAPSHOTS:
+            put("forward", "snapshots", DEFAULT_SNAPSHOTS, f"the default {DEFAULT_SNAPSHOTS}")
+        else:
+            put("forward", "snapshots", steps + 1,
+                f"every step: horizon / dt * substeps = {steps} steps, fewer than the default "
+                f"{DEFAULT_SNAPSHOTS}")
+    ro = out["rollout"]
+    if ro.eps == AUTO:
+        atoms = target.atoms()
+        if not atoms:
+            put("rollout", "eps", 0.0, "the target has a density: the rollout runs to T")
+        else:
+            eps, lam = dirac_eps(atoms, dynamics.inputs, states, ro.dirac_radius, horizon)
+            capped = " (capped at 1% of the horizon)" if eps >= MAX_EPS_FRACTION * horizon else ""
+            put("rollout", "eps", _two_digits(eps),
+                f"{len(atoms)} Dirac component(s): the forward spread sqrt(2 eps lambda) about them "
+                f"(lambda = {lam:.3g}) is dirac_radius / {DIRAC_SPREAD:g} = {ro.dirac_radius / DIRAC_SPREAD:.3g}"
+                f"{capped}")
+        ro = out["rollout"]
+    if ro.grid == AUTO:
+        if ro.eps > 0:
+            put("rollout", "grid", "dense_end", f"eps = {ro.eps:g} > 0: steps refined towards T - eps, where "
+                                                "the field of a Dirac target grows like 1 / (T - t)")
+        else:
+            put("rollout", "grid", "uniform", "eps = 0: the field stays bounded up to T")
+    return out, tuple(resolved)
+
+
+def _two_digits(x: float) -> float:
+    """x rounded down to two significant digits, so the value reads as a setting."""
+    if x <= 0:
+        return 0.0
+    step = 10.0 ** (math.floor(math.log10(x)) - 1)
+    return float(f"{math.floor(x / step + 1e-9) * step:.2g}")

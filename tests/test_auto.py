@@ -1,0 +1,134 @@
+"""`auto` stage options: each rule's known answer, the keys they leave alone, where users see them."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from conftest import PROBLEMS, ROOT
+
+from diffplan.problem import auto as A
+from diffplan.problem.loader import load_problem
+
+LTI = """
+states: [p, q]
+controls: [u]
+dynamics: {{A: [[0.1, 1], [-1, 0.1]], B: [[0], [{b}]]}}
+domain: {{unbounded: true}}
+target: {target}
+horizon: {horizon}
+dt: {dt}
+"""
+DIRACS = "{mixture: [{weight: 0.5, mean: [-1, 0], cov: 0}, {weight: 0.5, mean: [1, 0], cov: 0}]}"
+GAUSS = "{gaussian: {mean: [0, 0], cov: 0.1}}"
+
+
+def lti(load_text, target=DIRACS, b=1, horizon=4.0, dt=0.01, overrides=()):
+    return load_text(LTI.format(target=target, b=b, horizon=horizon, dt=dt), overrides)
+
+
+def resolved(problem) -> dict:
+    return {k: (v, why) for k, v, why in problem.resolved}
+
+
+def test_dirac_eps_is_the_time_the_forward_spread_reaches_a_quarter_radius(load_text):
+    p = lti(load_text)
+    # lambda = max(1, |B|^2) = 1: eps = r^2 / (2 * 4^2) = 0.05^2 / 32 = 7.8125e-5, two digits down
+    assert p.rollout.eps == 7.8e-5 and p.rollout.grid == "dense_end"
+    assert "2 Dirac component(s)" in resolved(p)["rollout.eps"][1]
+    # an input field of norm 3 spreads 3x faster: lambda = 9
+    assert lti(load_text, b=3).rollout.eps == pytest.approx(0.05 ** 2 / (32 * 9), rel=0.02)
+    # the radius enters squared
+    assert lti(load_text, overrides=["rollout.dirac_radius=0.1"]).rollout.eps == 3.1e-4
+    # capped at 1% of the horizon
+    assert lti(load_text, horizon=0.001, dt=0.0001).rollout.eps == pytest.approx(1e-5)
+
+
+def test_a_target_with_a_density_runs_to_T_on_a_uniform_grid(load_text):
+    p = lti(load_text, target=GAUSS)
+    assert p.rollout.eps == 0.0 and p.rollout.grid == "uniform"
+    # given values win, and eps > 0 given by hand still refines the grid
+    p = lti(load_text, target=GAUSS, overrides=["rollout.eps=0.01"])
+    assert p.rollout.eps == 0.01 and p.rollout.grid == "dense_end" and "rollout.eps" not in resolved(p)
+    p = lti(load_text, overrides=["rollout.grid=uniform", "rollout.eps=auto"])
+    assert p.rollout.grid == "uniform" and p.rollout.eps == 7.8e-5
+
+
+def test_snapshots_fit_a_short_horizon(load_text):
+    assert lti(load_text, target=GAUSS).forward.snapshots == A.DEFAULT_SNAPSHOTS
+    p = lti(load_text, target=GAUSS, horizon=1.0, dt=0.1)
+    assert p.forward.snapshots == 11 and "10 steps" in resolved(p)["forward.snapshots"][1]
+    assert lti(load_text, target=GAUSS, horizon=1.0, dt=0.1, overrides=["forward.substeps=2"]).forward.snapshots == 21
+
+
+def test_a_short_horizon_runs_its_forward_stage(load_text, tmp_path):
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+
+    p = load_text("""
+states: [x, y]
+controls: [u, v]
+dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
+domain: {box: {x: [-1, 1], y: [-1, 1]}}
+target: {gaussian: {mean: [0, 0], cov: 0.05}}
+horizon: 0.5
+dt: 0.05
+""", ["forward.particles=50"])
+    data = Pipeline(p, cache=Cache(tmp_path / "c")).load("forward")
+    assert p.forward.snapshots == 11 and len(data.times) == 11
+    # the value given by hand is still refused with the reason
+    with pytest.raises(Exception, match="forward.snapshots = 50 needs at least 49 steps"):
+        Pipeline(load_text(p.source.read_text(), ["forward.snapshots=50"]), cache=Cache(tmp_path / "d")).load("forward")
+
+
+def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
+    auto = lti(load_text)
+    written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50"])
+    for section in ("forward", "rollout"):
+        assert auto.fingerprint(section) == written.fingerprint(section)
+    assert written.resolved == ()
+    # the shipped problems' keys did not move: what auto gives is what they had
+    uni = load_problem(PROBLEMS / "unicycle.yaml")
+    assert (uni.rollout.eps, uni.rollout.grid) == (0.0, "uniform")
+
+
+def test_auto_is_accepted_in_the_file_and_rejects_other_words(load_text):
+    p = load_text(LTI.format(target=DIRACS, b=1, horizon=4.0, dt=0.01)
+                  + "rollout: {eps: auto, grid: auto}\nforward: {snapshots: auto}\n")
+    assert p.rollout.eps == 7.8e-5
+    with pytest.raises(Exception, match=r"rollout\.eps.*auto"):
+        lti(load_text, overrides=["rollout.eps=soon"])
+    with pytest.raises(Exception, match=r"forward\.snapshots"):
+        lti(load_text, overrides=["forward.snapshots=2.5"])
+
+
+def test_status_and_report_show_what_auto_chose(tmp_path):
+    from test_cli import diffplan
+
+    src = PROBLEMS / "unstable_oscillator.yaml"
+    out = diffplan("status", str(src), "--json", "--cache-dir", str(tmp_path / "c"), cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    rows = {r["stage"]: r for r in json.loads(out.stdout)}
+    assert [a["option"] for a in rows["rollout"]["auto"]] == ["rollout.eps", "rollout.grid"]
+    assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.snapshots"]
+    text = diffplan("status", str(src), "--cache-dir", str(tmp_path / "c"), cwd=ROOT).stdout
+    assert "options chosen by auto" in text and "dense_end" in text
+
+
+def test_the_unstable_oscillator_lands_on_its_diracs_with_the_defaults(tmp_path):
+    """problems/unstable_oscillator.yaml sets no stage option: before `auto` the rollout stopped with
+    'stop short of T', and with eps alone the uniform grid diverged (energy ratio ~2600)."""
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+
+    p = load_problem(PROBLEMS / "unstable_oscillator.yaml", ["rollout.particles=1000"])
+    pipe = Pipeline(p, cache=Cache(tmp_path / "c"))
+    m = pipe.load("rollout").metrics
+    assert m["in_target"] >= 0.99  # within dirac_radius 0.05 of some Dirac
+    assert np.allclose(m["dirac_fraction"], [0.3, 0.4, 0.3], atol=0.05)
+    assert m["energy_ratio"] < 0.012  # 0.006 measured
+    report = pipe.get("report")
+    html = (report.path / "report.html").read_text()
+    assert "Options chosen by <code>auto</code>" in html and "Dirac component" in html
+    assert math.isfinite(m["effort_mean"])
