@@ -147,3 +147,7 @@ def test_the_cli_warns_on_stderr_and_exits_0(tmp_path):
     assert "warning: forward: p^f_T has not reached p_n" in out.stderr
     assert "raise horizon to about" in out.stderr and "warning" not in out.stdout
     assert math.isfinite(float(out.stderr.split("raise horizon to about ")[1].split()[0]))
+    # the cached artifact warns again: a rerun must not hide why the law may be poor
+    again = runner.invoke(app, ["forward", str(ROOM), "--set", "forward.particles=200",
+                                "--cache-dir", str(tmp_path / "cache")])
+    assert "forward cached" in again.stderr and "warning: forward: p^f_T has not reached p_n" in again.stderr

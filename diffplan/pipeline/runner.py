@@ -102,6 +102,8 @@ class Pipeline:
                                   f"(marked incomplete): rerun with --resume to continue")
         else:
             log(f"diffplan: {stage} cached ({art.path})")
+            for warning in art.meta.get("warnings", ()):  # what the stage warned when it ran, again
+                log(warning)
         self.cache.record_run(problem_id(self.problem), stage, art)
         self._artifacts[stage] = art
         return art

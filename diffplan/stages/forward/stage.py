@@ -308,6 +308,7 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
         "particle_steps_per_s": N * (steps if process != "lti" else K - 1) / max(elapsed, 1e-9),
         "lti": law.to_json() if law is not None else None,
         "mixing": mixing,
+        "warnings": [warning] if warning else [],
     }
     return meta
 
