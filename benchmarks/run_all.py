@@ -4,6 +4,7 @@
     python benchmarks/run_all.py --only unicycle  # runs whose label contains 'unicycle'
     python benchmarks/run_all.py --stages         # also the forward/train stage benchmarks
     python benchmarks/run_all.py --render FILE    # the README's results table from a results file
+    python benchmarks/run_all.py --suite untuned  # problems with no stage options (benchmarks/untuned/)
     python benchmarks/run_all.py --small --threads 1 --out A.json   # every run at toy sizes (minutes)
     python benchmarks/run_all.py --small --threads 1 --compare A.json  # same figures as A, to 1e-6?
 
@@ -55,7 +56,19 @@ RUNS = [
     ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"], "five_d_bilinear, `score`"),
     ("lti_bistable/gramian", "lti_bistable.yaml", [], "lti_bistable, `gramian` (shipped)"),
 ]
-TITLES = {label: title for label, _, _, title in RUNS}
+# Problems nobody tuned (issue 18): files written from docs/problem-format.md alone, with no stage
+# option; what the defaults reach on them, and which warnings they print.
+UNTUNED = [
+    ("untuned/unicycle_plain", "benchmarks/untuned/unicycle_plain.yaml", [], "unicycle, no tuning keys"),
+    ("untuned/car", "benchmarks/untuned/car.yaml", [], "kinematic car with steering (4-D)"),
+    ("untuned/bot_box", "benchmarks/untuned/bot_box.yaml", [], "unicycle around a box, off-centre target"),
+    ("untuned/brockett", "benchmarks/untuned/brockett.yaml", [], "Brockett integrator"),
+    ("untuned/room_passage", "benchmarks/untuned/room_passage.yaml", [], "room with a narrow passage"),
+    ("untuned/unstable_oscillator", "problems/unstable_oscillator.yaml", [],
+     "unstable oscillator, three Diracs (`gramian`)"),
+]
+SUITES = {"shipped": RUNS, "untuned": UNTUNED}
+TITLES = {label: title for suite in SUITES.values() for label, _, _, title in suite}
 
 # toy sizes for --small: a few minutes for all runs on 2 cores
 SMALL = ["forward.particles=1500", "forward.snapshots=12", "train.epochs=12", "train.batch_size=512",
@@ -72,12 +85,13 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
     from diffplan.pipeline.runner import Pipeline
     from diffplan.problem.loader import load_problem
 
-    prob = load_problem(ROOT / "problems" / problem, overrides)
+    prob = load_problem(ROOT / problem if "/" in problem else ROOT / "problems" / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
-    for stage in STAGES:
-        pipe.get(stage)
+    with _WarningsTee() as warned:
+        for stage in STAGES:
+            pipe.get(stage)
     total = time.perf_counter() - t0
     load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     walls = {s: pipe.get(s).manifest.get("wall_s") for s in STAGES}
@@ -85,9 +99,39 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
     return {"label": label, "problem": problem, "overrides": overrides,
             "algorithm": pipe.material("train")["algorithm"], "obstacles": len(prob.obstacles),
             "keys": {s: pipe.key(s) for s in STAGES},
-            "wall_s": walls, "total_s": total, "metrics": metrics,
+            "wall_s": walls, "total_s": total, "metrics": metrics, "warnings": warned.lines,
+            "auto": [[k, v] for k, v, _ in prob.resolved],
             # the 1-minute load average before and after: wall times on a loaded machine are not comparable
             "load_average": [load_before, load_after]}
+
+
+class _WarningsTee:
+    """Pass stderr through, keeping the lines diffplan's stages start with `warning:`."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self._buf = ""
+
+    def __enter__(self):
+        self._err = sys.stderr
+        sys.stderr = self
+        return self
+
+    def __exit__(self, *exc):
+        sys.stderr = self._err
+
+    def write(self, text: str) -> int:
+        self._err.write(text)
+        self._buf += text
+        *done, self._buf = self._buf.split("\n")
+        self.lines += [line for line in done if line.startswith("warning:")]
+        return len(text)
+
+    def flush(self) -> None:
+        self._err.flush()
+
+    def isatty(self) -> bool:
+        return False
 
 
 def machine_info() -> dict:
@@ -153,8 +197,30 @@ TABLE_HEADER = ("| run | energy ratio | energy ratio (plot) | mean error | cov e
                 "| ever into an obstacle | train s | total s |")
 
 
+UNTUNED_HEADER = ("| problem (no stage options) | algorithm | energy ratio | energy ratio (plot) | mean error "
+                  "| cov error | ever into an obstacle | warnings | total s |")
+
+
+def render_untuned(doc: dict) -> str:
+    """The table of the untuned suite: what the defaults reach, and what the tool warned."""
+    lines = [UNTUNED_HEADER, "|" + "---|" * 9]
+    for r in doc["runs"]:
+        m = r["metrics"]
+        dirac = "dirac_fraction" in m
+        warned = sorted({w.split(":")[1].strip() for w in r.get("warnings", [])})
+        cells = [TITLES.get(r["label"], r["label"]), f"`{r['algorithm']}`", _sig(m.get("energy_ratio")),
+                 _sig(m.get("energy_ratio_plot")),
+                 *(["-", "-"] if dirac else [_sig(m.get("mean_error")), _sig(m.get("cov_error"))]),
+                 _percent(m.get("obstacle_crossed_fraction")) if r.get("obstacles") else "-",
+                 ", ".join(warned) or "none", _seconds(r["total_s"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def render_table(doc: dict) -> str:
     """The README's results table: one row per run of a results file."""
+    if doc.get("suite") == "untuned":
+        return render_untuned(doc)
     lines = [TABLE_HEADER, "|" + "---|" * 9]
     for r in doc["runs"]:
         m = r["metrics"]
@@ -197,6 +263,8 @@ def print_wide_table(results: list[dict]) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", default="", help="run only labels containing this text")
+    ap.add_argument("--suite", default="shipped", choices=sorted(SUITES),
+                    help="shipped: the paper's experiments; untuned: problems with no stage options")
     ap.add_argument("--out", default=None,
                     help="where to write the results (default benchmarks/results/<date>-<commit>.json)")
     ap.add_argument("--cache-dir", default=None, help="cache folder (default: a fresh temporary one)")
@@ -220,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
     from diffplan.pipeline.threads import cpu_threads
 
     with cpu_threads(args.threads):
-        for label, problem, overrides, _ in RUNS:
+        for label, problem, overrides, _ in SUITES[args.suite]:
             if args.only and args.only not in label:
                 continue
             print(f"== {label}", file=sys.stderr, flush=True)
@@ -236,8 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     git = git_state()
     doc = {"started": started.isoformat(timespec="seconds"), "git": git, "machine": machine_info(),
            "command": " ".join(["python", "benchmarks/run_all.py", *(argv if argv is not None else sys.argv[1:])]),
-           "runs": results, "stages": stage_figures}
-    out = Path(args.out) if args.out else RESULTS / f"{started:%Y-%m-%d}-{git['commit'][:7] or 'nogit'}.json"
+           "suite": args.suite, "runs": results, "stages": stage_figures}
+    name = f"{started:%Y-%m-%d}-{'' if args.suite == 'shipped' else args.suite + '-'}{git['commit'][:7] or 'nogit'}"
+    out = Path(args.out) if args.out else RESULTS / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     tmp.write_text(json.dumps(doc, indent=1, default=str) + "\n")
