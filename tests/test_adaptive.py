@@ -150,6 +150,10 @@ def test_tolerances_are_validated(load_text):
         load_text(text, ["rollout.rtol=0"])
     p = load_text(text, ["rollout.integrator=dopri5", "rollout.atol=1e-9", "rollout.max_step=0.01"])
     assert INTEGRATORS[p.rollout.integrator].pair is PAIRS["dopri5"] and p.rollout.atol == 1e-9
+    # rollout.grid: auto says that dopri5 has no use for a grid, even for a Dirac target's eps > 0
+    p = load_text(text, ["rollout.integrator=dopri5", "rollout.eps=1e-3"])
+    why = {k: w for k, _, w in p.resolved}["rollout.grid"]
+    assert p.rollout.grid == "uniform" and "dopri5 chooses its own steps" in why
 
 
 @pytest.mark.slow

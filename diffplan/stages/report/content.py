@@ -202,6 +202,7 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
                                                             "max_step", "integrate_s", "particles") if k in rmeta},
         "algorithm": algorithm_label(train),
         "mixing": forward_mixing(fmeta.get("mixing"), float(problem.horizon)),
+        "auto_options": [{"option": k, "value": format_value(v), "reason": why} for k, v, why in problem.resolved],
     }
 
 
