@@ -23,7 +23,7 @@ from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_INVALID, DiffplanError
 
 __all__ = [
     "ProblemArg", "SetOpt", "JsonOpt", "CacheOpt", "DeviceOpt", "ThreadsOpt", "ForceOpt", "check", "forward",
-    "train", "rollout", "report", "run", "status", "clean", "init", "main",
+    "train", "rollout", "report", "run", "export", "status", "clean", "init", "main",
 ]
 
 app = typer.Typer(
@@ -294,6 +294,40 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     if not json_:
         _print_metrics(pipe.get("rollout").meta.get("metrics", {}))
     _finish_report(pipe, art, json_)
+
+
+@app.command()
+@_guard
+def export(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+           fmt: str = typer.Option("onnx", "--format", help="onnx (needs the `export` extra) or torch "
+                                   "(a torch.export .pt2)."),
+           output: Optional[Path] = typer.Option(None, "--output", "-o", help="The file to write "
+                                                 "(default ./PROBLEM.onnx or .pt2); its sidecar is FILE.json."),
+           device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt):
+    """Write the feedback law u = pi(t, x) as a file, with a sidecar, checked against the in-process law.
+
+    Trains first if needed. Exits 1 when the file's parity error exceeds 1e-4 or its rollout's
+    energy ratio is more than 10% from `diffplan rollout`'s (the files are written anyway).
+
+    Example: diffplan export problems/unicycle.yaml -o policy.onnx
+    """
+    from .stages.export.formats import FORMATS
+    from .stages.export.stage import export_law, sidecar_path
+
+    if fmt not in FORMATS:
+        raise DiffplanError(f"--format: expected one of {', '.join(sorted(FORMATS))}, got {fmt!r}")
+    FORMATS[fmt].require()  # before anything is trained
+    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
+    path = output or Path(f"{pipe.problem.name}{FORMATS[fmt].suffix}")
+    sidecar = export_law(pipe, path, fmt=fmt)
+    if json_:
+        _emit(sidecar)
+        return
+    par = sidecar["parity"]
+    _stderr().print(f"export: parity error {par['error']:.3g} on {par['points']} points; energy ratio "
+                    f"{par['rollout']['energy_ratio_file']:.4g} (rollout {par['rollout']['energy_ratio_rollout']:.4g})")
+    print(path)
+    print(sidecar_path(path))
 
 
 @app.command()

@@ -152,6 +152,15 @@ class LTIForwardLaw:
             self._memo[t] = _Pieces(logc0=logw - 0.5 * np.linalg.slogdet(c)[1] - half_log2pi,
                                     means=means[i], prec=np.linalg.inv(c))
 
+    def table(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The per-time pieces stacked over `times` (n,): (logc0 (n, K), means (n, K, d),
+        prec (n, K, d, d)), the same numbers `score` uses; ValueError where there is no density."""
+        ts = [float(t) for t in np.asarray(times, dtype=float).reshape(-1)]
+        self.precompute(ts)
+        pieces = [self._pieces(t) for t in ts]
+        return (np.stack([p.logc0 for p in pieces]), np.stack([p.means for p in pieces]),
+                np.stack([p.prec for p in pieces]))
+
     def _pieces(self, t: float) -> _Pieces:
         t = float(t)
         if t not in self._memo:

@@ -42,7 +42,7 @@ if TYPE_CHECKING:  # annotations only
 
 __all__ = [
     "MAX_STORED_TIMES", "RolloutResult", "closed_loop", "reverse_rollout", "start_particles", "time_resolved",
-    "run_rollout", "RolloutData", "load_rollout",
+    "rollout_grid", "RolloutPlan", "rollout_plan", "run_rollout", "RolloutData", "load_rollout",
 ]
 
 # Stored trajectories are thinned to at most this many times (always keeping t = 0 and the end).
@@ -220,6 +220,45 @@ def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *
     return out
 
 
+def rollout_grid(problem) -> np.ndarray:
+    """The rollout's time grid: `rollout.grid` with `rollout.steps` (default T / dt) from 0 to T - eps."""
+    opt = problem.rollout
+    T = float(problem.horizon)
+    if not opt.eps < T:
+        raise StageError(f"rollout.eps must be below the horizon {T}, got {opt.eps}")
+    steps = opt.steps or max(1, round(T / problem.dt))
+    return GRIDS[opt.grid](T - opt.eps, steps, T)
+
+
+@dataclass
+class RolloutPlan:
+    """What a rollout starts from: its grid, the geometry it reflects at, the seeded start
+    particles (and where they came from) and the seeded target samples it is measured against."""
+
+    times: np.ndarray
+    geometry: Any
+    start: Any  # (N, d) float64 tensor
+    source: str
+    target: Any  # (M, d) float64 tensor
+
+
+def rollout_plan(problem, forward, *, device: str = "cpu") -> RolloutPlan:
+    """The grid, geometry, start particles and target samples of the problem's rollout: the same
+    draws (from `rollout.seed`) every time, so a replay of the law starts where the stage did."""
+    import torch
+
+    from ...geometry.free_set import Geometry
+    from ...numerics.distributions.laws import target_distribution
+
+    opt = problem.rollout
+    times = rollout_grid(problem)
+    geometry = Geometry.from_problem(problem)
+    x0, source = start_particles(problem, forward, opt.particles, opt.seed, geometry)
+    target = target_distribution(problem).sample(opt.target_samples, _generator(opt.seed, 1),
+                                                 dtype=torch.float64)
+    return RolloutPlan(times, geometry, x0.to(device), source, target)
+
+
 def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller, forward: ForwardData, out: Path,
                 *, device: str = "cpu") -> dict[str, Any]:
     """Stage `rollout`: apply the feedback to fresh particles and measure them against the target.
@@ -238,27 +277,14 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     Raises:
         NumericalError: the rollout produced non-finite states.
     """
-    import torch
-
-    from ...geometry.free_set import Geometry
     from ...numerics import metrics as M
-    from ...numerics.distributions.laws import target_distribution
 
     t0 = time.perf_counter()
     out = Path(out)
     opt = problem.rollout
-    T = float(problem.horizon)
-    if not opt.eps < T:
-        raise StageError(f"rollout.eps must be below the horizon {T}, got {opt.eps}")
-    t_end = T - opt.eps
-    steps = opt.steps or max(1, round(T / problem.dt))
-    times = GRIDS[opt.grid](t_end, steps, T)
-
-    geometry = Geometry.from_problem(problem)
-    x0, source = start_particles(problem, forward, opt.particles, opt.seed, geometry)
-    x0 = x0.to(device)
-    target = target_distribution(problem).sample(opt.target_samples, _generator(opt.seed, 1),
-                                                 dtype=torch.float64)
+    plan = rollout_plan(problem, forward, device=device)
+    times, geometry, x0, source, target = plan.times, plan.geometry, plan.start, plan.source, plan.target
+    t_end, steps = float(times[-1]), len(times) - 1
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
     snap_index = np.array([int(np.argmin(np.abs(times - s))) for s in snap_times_wanted])
     prepare = getattr(controller, "prepare", None)

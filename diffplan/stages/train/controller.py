@@ -50,10 +50,12 @@ class ObstacleGuard:
         n[:, dims] = n_ob
         return dist, n
 
-    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    def _corrected(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(u' in float64, (B,) True where some obstacle's bound was violated and corrected)."""
         xd = x.to(torch.float64)
         ud = u.to(torch.float64)
         G = self.system.inputs(xd)  # (B, d, m)
+        active = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
         for ob in self.obstacles:
             dist, n = self._distance_normal(ob, xd)
             v = self.system.velocity(xd, ud)
@@ -62,4 +64,12 @@ class ObstacleGuard:
             q = gn.square().sum(1)
             fix = (need > 0) & (q > 1e-12)
             ud = ud + torch.where(fix, need / q.clamp_min(1e-12), 0.0).unsqueeze(1) * gn
-        return ud.to(u.dtype)
+            active = active | fix
+        return ud, active
+
+    def __call__(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self._corrected(x, u)[0].to(u.dtype)
+
+    def active(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """(B,) bool: where the guard changes u (some obstacle's bound is violated)."""
+        return self._corrected(x, u)[1]

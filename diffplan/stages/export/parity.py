@@ -1,0 +1,170 @@
+"""Does the exported file compute the law the rollout applies? Two checks (docs/export.md#parity).
+
+1. Pointwise: PARITY_TIMES times in [0, T - eps] (half uniform in t, half uniform in log(T - t),
+   where the gramian law's table is finest), PARITY_STATES_PER_TIME states each, seeded by
+   rollout.seed; the states are uniform on the free set (the bounding box of the forward
+   particles on R^d) and, when the law has an obstacle guard, GUARD_SHARE of them in the shell
+   where the guard changes u. The error is max |u_file - u| / max(max |u|, U_FLOOR), u the
+   in-process controller's output.
+2. Closed loop: the exported law rolled out with the rollout's own integrator, grid, reflection
+   and start particles; its energy ratio against `diffplan rollout`'s.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+__all__ = [
+    "PARITY_TIMES", "PARITY_STATES_PER_TIME", "GUARD_SHARE", "U_FLOOR", "PARITY_LIMIT", "ROLLOUT_TOLERANCE",
+    "parity_times", "parity_points", "parity_error", "exported_rollout",
+]
+
+PARITY_TIMES = 100
+PARITY_STATES_PER_TIME = 100  # 10^4 (t, x) pairs in all
+GUARD_SHARE = 0.15  # of the states per time drawn where the guard is active (at least 10% are)
+U_FLOOR = 1e-3  # the error's denominator never falls below this, for a law that is nearly zero
+PARITY_LIMIT = 1e-4  # export exits 1 above this pointwise error
+ROLLOUT_TOLERANCE = 0.10  # ... or when the energy ratios differ by more than this fraction
+
+
+def parity_times(horizon: float, eps: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n controlled times in [0, T - eps], float32-representable: half uniform in t, half
+    uniform in log(T - t) over [max(eps, T 1e-6), T]."""
+    T = float(horizon)
+    lo = max(float(eps), 1e-6 * T)
+    uniform = rng.uniform(0.0, T - eps, n - n // 2)
+    near_end = T - np.exp(rng.uniform(math.log(lo), math.log(T), n // 2))
+    t = np.clip(np.concatenate([uniform, near_end]), 0.0, T - eps).astype(np.float32)
+    above = t.astype(np.float64) > T - eps  # rounded past the end: the float32 just below it
+    t[above] = np.nextafter(t[above], np.float32(-np.inf))
+    return t.astype(np.float64)
+
+
+def _region(problem, forward) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) of the box the states are drawn from."""
+    if problem.domain.bounded:
+        return np.asarray(problem.domain.lower, float), np.asarray(problem.domain.upper, float)
+    pts = np.asarray(forward.particles, dtype=np.float64).reshape(-1, problem.d)
+    return pts.min(0), pts.max(0)
+
+
+def _free_uniform(problem, geometry, lo, hi, n: int, rng) -> torch.Tensor:
+    """n states uniform on the box (lo, hi) minus the obstacles (by rejection), float64."""
+    out, have = [], 0
+    while have < n:
+        x = torch.as_tensor(lo + (hi - lo) * rng.random((4 * n + 16, len(lo))))
+        if geometry is not None:
+            x = x[geometry.contains(x)]
+        out.append(x[: n - have])
+        have += len(out[-1])
+    return torch.cat(out)
+
+
+def _guard_shell(ctrl, geometry, t: float, x: torch.Tensor, rng) -> torch.Tensor:
+    """The states of x moved onto the shell where the guard acts: each pushed along the normal
+    of its nearest obstacle to a distance uniform in [0, 3 margin]; only those the guard
+    changes (at time t) are kept."""
+    guard = ctrl.guard
+    best_d = torch.full((len(x),), math.inf, dtype=torch.float64)
+    best_n, best_m = torch.zeros_like(x), torch.zeros(len(x), dtype=torch.float64)
+    for ob in guard.obstacles:
+        dist, n = guard._distance_normal(ob, x)
+        closer = dist < best_d
+        best_d = torch.where(closer, dist, best_d)
+        best_n = torch.where(closer.unsqueeze(1), n, best_n)
+        best_m = torch.where(closer, torch.full_like(dist, guard.margin[id(ob)]), best_m)
+    s = torch.as_tensor(rng.random(len(x))) * 3 * best_m
+    y = geometry.wrap(x - (best_d - s).unsqueeze(1) * best_n)
+    y = y[geometry.contains(y)]
+    if not len(y):
+        return y
+    with torch.no_grad():
+        return y[guard.active(y, ctrl.evaluate(t, y))]
+
+
+def parity_points(problem, ctrl, forward) -> dict[str, Any]:
+    """The seeded (t, x) pairs and the in-process law there.
+
+    Args:
+        problem: the problem.
+        ctrl: the in-process controller (`load_controller`).
+        forward: the forward stage's data (the region on R^d).
+
+    Returns:
+        {"t": (N,) float32, "x": (N, d) float32, "u": (N, m) float64 the controller's output,
+        "guard_active": fraction of the pairs where the guard changes u (None without a guard)}.
+    """
+    from ...geometry.free_set import Geometry
+
+    rng = np.random.default_rng([int(problem.rollout.seed), 20])
+    geometry = Geometry.from_problem(problem) if problem.domain.bounded or problem.obstacles else None
+    lo, hi = _region(problem, forward)
+    k = PARITY_STATES_PER_TIME
+    n_guard = int(round(GUARD_SHARE * k)) if ctrl.guard is not None else 0
+    ts, xs, us, active = [], [], [], []
+    for t in parity_times(problem.horizon, problem.rollout.eps, PARITY_TIMES, rng):
+        shell = (_guard_shell(ctrl, geometry, float(t), _free_uniform(problem, geometry, lo, hi, 40 * n_guard, rng),
+                              rng)[:n_guard] if n_guard else torch.zeros(0, problem.d, dtype=torch.float64))
+        x = torch.cat([shell, _free_uniform(problem, geometry, lo, hi, k - len(shell), rng)])
+        x = x.to(torch.float32).to(torch.float64)  # the exported file reads float32 states
+        with torch.no_grad():
+            u = ctrl(float(t), x)
+            if ctrl.guard is not None:
+                active.append(ctrl.guard.active(x, ctrl.evaluate(float(t), x)))
+        ts.append(np.full(len(x), t, dtype=np.float32))
+        xs.append(x.numpy().astype(np.float32))
+        us.append(u.double().numpy())
+    return {"t": np.concatenate(ts), "x": np.concatenate(xs), "u": np.concatenate(us),
+            "guard_active": float(torch.cat(active).double().mean()) if active else None}
+
+
+def parity_error(u_file: np.ndarray, u: np.ndarray) -> float:
+    """max |u_file - u| / max(max |u|, U_FLOOR) over all pairs and controls."""
+    u_file, u = np.asarray(u_file, np.float64), np.asarray(u, np.float64)
+    if u_file.shape != u.shape:
+        raise ValueError(f"the exported law returned shape {u_file.shape}, the in-process one {u.shape}")
+    return float(np.abs(u_file - u).max() / max(float(np.abs(u).max()), U_FLOOR))
+
+
+class _FileLaw:
+    """The exported file as a controller: pi(t, x) = run(t repeated over the batch, x)."""
+
+    guard = None
+
+    def __init__(self, run: Callable[[np.ndarray, np.ndarray], np.ndarray]):
+        self.run = run
+
+    def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        xs = x.detach().cpu().numpy().astype(np.float32)
+        u = self.run(np.full(len(xs), t, dtype=np.float32), xs)
+        return torch.as_tensor(np.asarray(u), dtype=x.dtype, device=x.device)
+
+
+def exported_rollout(problem, system, run, forward) -> dict[str, Any]:
+    """The exported law rolled out like `diffplan rollout` (same grid, integrator, reflection,
+    start particles and target samples): its terminal energy ratio.
+
+    Args:
+        problem: the problem.
+        system: its compiled system.
+        run: the file's runner, run(t (B,), x (B, d)) -> u (B, m).
+        forward: the forward stage's data (start particles of `noise: forward`).
+
+    Returns:
+        {"energy_ratio": ..., "particles": N, "steps": ..., "integrator": ...}.
+    """
+    from ...numerics import metrics as M
+    from ..rollout.stage import closed_loop, reverse_rollout, rollout_plan
+
+    plan = rollout_plan(problem, forward)
+    res = reverse_rollout(closed_loop(system, _FileLaw(run)), plan.start, plan.times,
+                          integrator=problem.rollout.integrator, geometry=plan.geometry,
+                          label="export: rollout of the exported file")
+    periodic = M.problem_periodic(problem)
+    end = M.energy_distance(res.terminal.numpy(), plan.target.numpy(), periodic=periodic)
+    base = M.energy_distance(plan.start.numpy(), plan.target.numpy(), periodic=periodic)
+    return {"energy_ratio": M.ratio(end, base), "particles": int(len(plan.start)), "steps": len(plan.times) - 1,
+            "integrator": problem.rollout.integrator}

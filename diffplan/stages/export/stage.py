@@ -1,0 +1,170 @@
+"""`diffplan export`: the feedback law as a file (ONNX or a torch.export `.pt2`) and its sidecar.
+
+    sidecar = export_law(pipe, "policy.onnx", fmt="onnx")   # trains first if needed
+
+The law is traced once (`formats.trace`) into a program with a dynamic batch, written in the
+chosen format, read back by that format's own runtime, and checked against the in-process
+controller twice (`parity`): pointwise, and by a rollout of the file. The sidecar `FILE.json`
+holds what a replay needs besides the law (states, controls, horizon, the integrator and its
+grid, the domain, periodic coordinates, obstacles and how the integrator keeps particles in the
+free set), the cache keys the law came from, the versions, and the parity figures (docs/export.md).
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from ...errors import EXIT_CHECK_FAILED, DiffplanError, StageError
+from ...jsonutil import jsonable
+from ...progress import log
+from .formats import FORMATS, INPUTS, OUTPUT
+from .parity import PARITY_LIMIT, ROLLOUT_TOLERANCE
+
+if TYPE_CHECKING:  # annotations only
+    from ...pipeline.runner import Pipeline
+
+__all__ = ["ParityFailed", "sidecar_path", "export_law"]
+
+
+class ParityFailed(DiffplanError):
+    """The exported file does not compute the in-process law closely enough (exit 1); the file and
+    its sidecar, with the figures, are written anyway."""
+
+    exit_code = EXIT_CHECK_FAILED
+
+
+def sidecar_path(path: Path) -> Path:
+    """FILE.json next to FILE."""
+    path = Path(path)
+    return path.with_name(path.name + ".json")
+
+
+def _versions(fmt) -> dict[str, str]:
+    from importlib import import_module
+
+    import torch
+
+    from ... import __version__
+
+    out = {"diffplan": __version__, "torch": torch.__version__}
+    for mod in fmt.needs:
+        out[mod] = getattr(import_module(mod), "__version__", "unknown")
+    return out
+
+
+def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]:
+    """What a replay needs besides the law: the problem's pieces, in the words of the problem file."""
+    p = pipe.problem
+    ro = p.rollout
+    guard = ctrl.guard
+    return {
+        "problem": p.name,
+        "states": list(p.states),
+        "controls": list(p.controls),
+        "horizon": float(p.horizon),
+        "dt": float(p.dt),
+        "eps": float(ro.eps),
+        "integrator": ro.integrator,
+        "grid": {"kind": ro.grid, "steps": len(times) - 1, "t_end": float(times[-1]),
+                 "times": [float(t) for t in times]},
+        "domain": p.fingerprint("domain"),
+        "periodic": [{"state": p.states[i], "index": i, "period": per} for i, per in p.periods],
+        "obstacles": p.fingerprint("obstacles"),
+        "boundary": ("after each integrator step: a step that crosses a domain wall or enters an obstacle is "
+                     "mirrored back across that surface; periodic coordinates are wrapped into [lower, upper); "
+                     "the law does none of this") if p.domain.bounded or p.obstacles else "none (R^d)",
+        "start": {"noise": p.fingerprint("noise"), "particles": int(ro.particles), "seed": int(ro.seed)},
+        "target": p.fingerprint("target"),
+        "algorithm": train_meta.get("algorithm"),
+        "law": train_meta.get("time_map", {}).get("controller"),
+        "guard": None if guard is None else {"rate": guard.rate, "margin": [guard.margin[id(ob)] for ob in
+                                                                             guard.obstacles]},
+        "cache_keys": {stage: pipe.key(stage) for stage in ("forward", "train", "rollout")},
+    }
+
+
+def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, Any]:
+    """Export the problem's feedback law to `path` (and `path`.json), checking it on the way.
+
+    Args:
+        pipe: the problem's pipeline (its forward, train and rollout stages run if not cached).
+        path: the file to write (its sidecar is `path` + ".json").
+        fmt: a name in `formats.FORMATS` (onnx or torch).
+
+    Returns:
+        The sidecar, as written.
+
+    Raises:
+        StageError: an unknown format, a missing `export` extra, or a law with no exported form (exit 2).
+        ParityFailed: the file and the in-process law differ by more than the limits (exit 1).
+    """
+    from ..rollout.stage import rollout_grid
+    from .formats import trace
+    from .law import exportable_law
+    from .parity import exported_rollout, parity_error, parity_points
+
+    if fmt not in FORMATS:
+        raise StageError(f"export --format: expected one of {sorted(FORMATS)}, got {fmt!r}")
+    form = FORMATS[fmt]
+    form.require()
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise StageError(f"export -o: the folder {path.parent} does not exist; create it first")
+    problem = pipe.problem
+    ctrl = pipe.load("train")
+    law = exportable_law(ctrl, problem)
+    reference = pipe.get("rollout").meta["metrics"]
+    forward = pipe.load("forward")
+
+    log(f"diffplan: export: tracing the {ctrl.algorithm} law")
+    program = trace(law, problem.d)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        form.write(program, tmp)
+        run = form.runner(tmp)
+        log("diffplan: export: parity on 10^4 (t, x) pairs")
+        pts = parity_points(problem, ctrl, forward)
+        u_file = run(pts["t"], pts["x"])
+        err = parity_error(u_file, pts["u"])
+        closed = exported_rollout(problem, pipe.system, run, forward)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    ref_ratio = reference.get("energy_ratio")
+    ratio = closed["energy_ratio"]
+    rel = abs(ratio - ref_ratio) / ref_ratio if ratio is not None and ref_ratio else None
+    sidecar = {
+        "file": path.name,
+        "format": fmt,
+        "contract": {"inputs": {INPUTS[0]: "float32 [B]: controlled time, 0 at the start, T at the end",
+                                INPUTS[1]: f"float32 [B, {problem.d}]: the state, in the order of `states`"},
+                     "output": {OUTPUT: f"float32 [B, {problem.m}]: the input, in the order of `controls`"},
+                     "batch": "dynamic"},
+        **_describe(pipe, ctrl, pipe.get("train").meta, rollout_grid(problem)),
+        "versions": _versions(form),
+        "parity": {"error": err, "limit": PARITY_LIMIT, "points": int(len(pts["t"])),
+                   "times": int(len(set(pts["t"].tolist()))), "max_abs_u": float(abs(pts["u"]).max()),
+                   "guard_active_fraction": pts["guard_active"],
+                   "rollout": {"energy_ratio_file": ratio, "energy_ratio_rollout": ref_ratio,
+                               "relative_difference": rel, "tolerance": ROLLOUT_TOLERANCE,
+                               "particles": closed["particles"], "steps": closed["steps"]}},
+    }
+    table = getattr(getattr(law, "law", None), "table_info", None)
+    if table is not None:
+        sidecar["parity"]["gramian_table"] = table
+    sidecar = jsonable(sidecar)
+    side = sidecar_path(path)
+    tmp_side = side.with_name(f".{side.name}.{os.getpid()}.tmp")
+    tmp_side.write_text(json.dumps(sidecar, indent=2) + "\n")
+    os.replace(tmp_side, side)
+    log(f"diffplan: export: parity error {err:.3g} (limit {PARITY_LIMIT:g}); energy ratio of the file's rollout "
+        f"{ratio:.4g}, of `diffplan rollout` {ref_ratio:.4g}")
+    if err > PARITY_LIMIT:
+        raise ParityFailed(f"export: the exported law differs from the in-process one by {err:.3g} of max |u| "
+                           f"(limit {PARITY_LIMIT:g}); {path} and {side.name} are written with the figures")
+    if rel is None or rel > ROLLOUT_TOLERANCE:
+        raise ParityFailed(f"export: the rollout of {path.name} ends at energy ratio {ratio}, `diffplan rollout` at "
+                           f"{ref_ratio} (more than {ROLLOUT_TOLERANCE:.0%} apart); the files are written")
+    return sidecar
