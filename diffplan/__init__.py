@@ -8,6 +8,8 @@ The public API, for use from Python (the CLI is a thin layer over it)::
     pipe = diffplan.Pipeline(problem, cache=diffplan.Cache(".diffplan"))
     metrics = pipe.get("rollout").meta["metrics"]      # runs check/forward/train/rollout as needed
     law = pipe.load("train")                           # the feedback law pi(t, x) -> (B, m)
+    law = diffplan.controller(problem)                 # the same, trained first if needed
+    diffplan.export(problem, "policy.onnx")            # the law as a file, checked (docs/export.md)
 
 Every name below is imported on first use, so `import diffplan` costs nothing
 (no torch) and `diffplan --help` stays instant. The mathematics is in
@@ -38,6 +40,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ".stages.train.registry": ("ALGORITHMS",),
     ".stages.rollout.stage": ("run_rollout", "load_rollout", "reverse_rollout", "RolloutData"),
     ".stages.report.stage": ("build_report",),
+    ".stages.export.stage": ("export", "controller", "export_law"),
     ".solvers": ("INTEGRATORS",),
     # errors (each carries its exit code)
     ".errors": ("DiffplanError", "ProblemError", "StageError", "SizeError", "NumericalError"),

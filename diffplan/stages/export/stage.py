@@ -23,9 +23,12 @@ from .formats import FORMATS, INPUTS, OUTPUT
 from .parity import PARITY_LIMIT, ROLLOUT_TOLERANCE
 
 if TYPE_CHECKING:  # annotations only
+    from ...pipeline.cache import Cache
     from ...pipeline.runner import Pipeline
+    from ...problem.model import Problem
+    from ..train.controller import Controller
 
-__all__ = ["ParityFailed", "sidecar_path", "export_law"]
+__all__ = ["ParityFailed", "sidecar_path", "export_law", "export", "controller"]
 
 
 class ParityFailed(DiffplanError):
@@ -168,3 +171,37 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
         raise ParityFailed(f"export: the rollout of {path.name} ends at energy ratio {ratio}, `diffplan rollout` at "
                            f"{ref_ratio} (more than {ROLLOUT_TOLERANCE:.0%} apart); the files are written")
     return sidecar
+
+
+def controller(problem: Problem, *, cache: Cache | None = None, device: str = "cpu") -> Controller:
+    """The problem's feedback law as the rollout applies it (trained first if needed).
+
+    Args:
+        problem: a loaded problem (`load_problem`).
+        cache: where artifacts live (default `Cache()`: ./.diffplan or $DIFFPLAN_CACHE_DIR).
+        device: the torch device.
+
+    Returns:
+        A `Controller`: `pi(t, x)` with t a float (controlled time in [0, T]) and x a (B, d)
+        tensor, returning (B, m).
+    """
+    from ...pipeline.runner import Pipeline
+
+    return Pipeline(problem, cache=cache, device=device).load("train")
+
+
+def export(problem: Problem, path: str | Path, *, fmt: str = "onnx", cache: Cache | None = None) -> dict[str, Any]:
+    """`diffplan export` from Python: the law to `path` and its sidecar `path`.json, checked.
+
+    Args:
+        problem: a loaded problem (`load_problem`).
+        path: the file to write.
+        fmt: onnx (needs the `export` extra) or torch (a torch.export .pt2).
+        cache: where artifacts live (default `Cache()`).
+
+    Returns:
+        The sidecar (parity figures under "parity").
+    """
+    from ...pipeline.runner import Pipeline
+
+    return export_law(Pipeline(problem, cache=cache), Path(path), fmt=fmt)

@@ -1,0 +1,216 @@
+"""`diffplan export`: the exported file computes the in-process law (parity on 10^4 seeded pairs,
+guard included), its rollout lands where `diffplan rollout` does, the sidecar says what a replay
+needs, the batch size is dynamic, the `.pt2` loads without diffplan, the replay example runs on
+onnxruntime and numpy alone, and the laws or setups without an exported form are refused (exit 2).
+
+Every problem here is trained in seconds (tiny forward clouds, epochs and networks), so the laws
+are poor; the checks compare the file with the law, not the law with the target.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PROBLEMS = ROOT / "problems"
+REPLAY = ROOT / "examples" / "replay_onnx.py"
+
+TINY_SCORE = ["forward.particles=1000", "forward.snapshots=10", "forward.substeps=1", "train.epochs=30",
+              "train.batch_size=512", "train.extra_queries=100", "train.fit_particles=0", "train.hidden=[32, 32]",
+              "rollout.particles=200", "rollout.steps=50"]
+TINY_OBSTACLES = [*TINY_SCORE, "rollout.handover=0"]
+TINY_KL = ["train.algorithm=kl", "train.kl.epochs=5", "train.kl.particles=100", "train.kl.loss_snapshots=4",
+           "train.kl.hidden=[16]", "forward.particles=1000", "forward.snapshots=10", "rollout.particles=200",
+           "rollout.steps=50"]
+TINY_LTI = ["forward.particles=500", "rollout.particles=300", "rollout.steps=200"]
+
+# Where a run must not see diffplan: the package blocked in sys.modules, and no PYTHONPATH to it.
+NO_DIFFPLAN = "import sys; sys.modules['diffplan'] = None\n"
+
+
+def _sets(overrides):
+    return [a for o in overrides for a in ("--set", o)]
+
+
+def diffplan(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
+    full_env = {**os.environ, "NO_COLOR": "1", "COLUMNS": "200", **(env or {})}
+    full_env.pop("DIFFPLAN_CACHE_DIR", None)
+    return subprocess.run([sys.executable, "-m", "diffplan", *args], cwd=cwd, env=full_env,
+                          capture_output=True, text=True, timeout=900)
+
+
+def without_diffplan(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    return subprocess.run([sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("export")
+
+
+def _export(work: Path, problem: str, overrides, name: str, fmt: str = "onnx") -> tuple[Path, dict]:
+    path = work / name
+    out = diffplan("export", str(PROBLEMS / problem), *_sets(overrides), "--format", fmt, "-o", str(path),
+                   "--cache-dir", str(work / "cache"), cwd=work)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.split() == [str(path), str(path) + ".json"]
+    return path, json.loads(Path(str(path) + ".json").read_text())
+
+
+@pytest.fixture(scope="module")
+def unicycle(work):
+    return _export(work, "unicycle.yaml", TINY_SCORE, "policy.onnx")
+
+
+@pytest.fixture(scope="module")
+def obstacles(work):
+    return _export(work, "unicycle_obstacles.yaml", TINY_OBSTACLES, "obstacles.onnx")
+
+
+def test_score_with_obstacles_matches_the_in_process_law_where_the_guard_acts(obstacles):
+    path, side = obstacles
+    par = side["parity"]
+    assert par["points"] == 10_000
+    assert par["guard_active_fraction"] >= 0.10  # the issue's floor; 0.154 measured
+    assert par["error"] < 1.2e-5  # 6.0e-6 measured (float32 sin of the time embedding, ORT vs torch)
+    assert side["guard"]["rate"] == pytest.approx(0.5 * 50 / 10.0)
+    # the file's own rollout: the same start particles and grid, the same energy ratio
+    ro = par["rollout"]
+    assert ro["particles"] == 200 and ro["steps"] == 50
+    assert ro["relative_difference"] < 1e-6  # 2e-11 measured: float32 states in, float32 u out
+
+
+def test_sidecar_says_what_a_replay_needs(obstacles, unicycle):
+    _, side = obstacles
+    assert side["format"] == "onnx" and side["file"] == "obstacles.onnx"
+    assert side["states"] == ["x", "y", "theta"] and side["controls"] == ["v", "omega"]
+    assert side["horizon"] == 10.0 and side["dt"] == 0.05 and side["eps"] == 0.0
+    assert side["integrator"] == "rk4" and side["grid"]["kind"] == "uniform"
+    assert len(side["grid"]["times"]) == 51 and side["grid"]["times"][-1] == pytest.approx(10.0)
+    assert side["domain"]["periodic"] == ["theta"]
+    assert side["periodic"] == [{"state": "theta", "index": 2, "period": pytest.approx(2 * np.pi)}]
+    assert [ob["radius"] for ob in side["obstacles"]] == [0.6, 0.6]
+    assert "mirrored" in side["boundary"]
+    assert set(side["cache_keys"]) == {"forward", "train", "rollout"}
+    assert all(len(k) == 64 for k in side["cache_keys"].values())
+    assert {"diffplan", "torch", "onnx", "onnxscript", "onnxruntime"} <= set(side["versions"])
+    assert side["contract"]["batch"] == "dynamic"
+    assert unicycle[1]["guard"] is None  # no obstacles, no guard
+    assert unicycle[1]["parity"]["guard_active_fraction"] is None
+
+
+def test_onnx_batch_size_is_dynamic(unicycle):
+    import onnxruntime
+
+    path, _ = unicycle
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    outs = []
+    for batch in (1, 7, 1000):
+        t = rng.uniform(0, 5, batch).astype(np.float32)
+        x = rng.uniform(-3, 3, (batch, 3)).astype(np.float32)
+        u = session.run(["u"], {"t": t, "x": x})[0]
+        assert u.shape == (batch, 2) and u.dtype == np.float32
+        outs.append((t, x, u))
+    # rows do not depend on the batch they come in
+    t, x, u = outs[2]
+    one = session.run(["u"], {"t": t[:1], "x": x[:1]})[0]
+    np.testing.assert_allclose(one, u[:1], rtol=1e-5, atol=1e-6)
+
+
+def test_replay_example_without_diffplan_lands_like_the_rollout(work, unicycle):
+    path, side = unicycle
+    roll = diffplan("rollout", str(PROBLEMS / "unicycle.yaml"), *_sets(TINY_SCORE), "--cache-dir",
+                    str(work / "cache"), cwd=work)
+    assert roll.returncode == 0, roll.stderr[-2000:]
+    art = Path(roll.stdout.split()[-1])
+    code = NO_DIFFPLAN + f"sys.argv = ['replay', {str(path)!r}, '--json', '--start', {str(art / 'start.npy')!r}, " \
+        f"'--target', {str(art / 'target_samples.npy')!r}]\nexec(open({str(REPLAY)!r}).read())"
+    out = without_diffplan(["-c", code], cwd=work)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout)
+    ref = side["parity"]["rollout"]["energy_ratio_rollout"]
+    assert abs(got["energy_ratio"] - ref) <= 0.10 * ref  # the issue's 10%; 1e-4 apart measured
+    assert got["particles"] == 200 and len(got["mean"]) == 3
+    # its own uniform starts and target draws, as a user runs it
+    plain = without_diffplan([str(REPLAY), str(path), "--particles", "300"], cwd=work)
+    assert plain.returncode == 0, plain.stderr[-2000:]
+    assert "energy distance to the target" in plain.stdout
+
+
+def test_torch_format_is_a_pt2_that_loads_without_diffplan(work):
+    path, side = _export(work, "unicycle.yaml", TINY_KL, "kl.pt2", fmt="torch")
+    assert side["algorithm"] == "kl" and side["format"] == "torch"
+    assert side["parity"]["error"] < 1e-6  # 2.0e-7 measured
+    assert side["parity"]["rollout"]["relative_difference"] < 1e-6
+    code = NO_DIFFPLAN + (
+        "import torch\n"
+        f"m = torch.export.load({str(path)!r}).module()\n"
+        "for b in (1, 5, 33):\n"
+        "    u = m(torch.rand(b), torch.rand(b, 3))\n"
+        "    assert u.shape == (b, 2) and u.dtype == torch.float32, u.shape\n"
+        "print('ok')\n")
+    out = without_diffplan(["-c", code], cwd=work)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_gramian_exports_as_a_table_whose_error_is_measured(work):
+    _, side = _export(work, "lti_bistable.yaml", TINY_LTI, "lti.onnx")
+    par = side["parity"]
+    assert side["algorithm"] == "gramian"
+    assert par["gramian_table"]["points"] == 8193 and par["gramian_table"]["tau_min"] == 5e-5
+    assert par["error"] < 7e-7  # 3.4e-7 measured
+    assert par["rollout"]["relative_difference"] < 0.02  # 0.006 measured (the table along the rollout)
+    assert side["grid"]["kind"] == "dense_end" and len(side["grid"]["times"]) == 201
+
+
+def test_handover_and_kde_are_refused_with_exit_2(work, obstacles):
+    out = diffplan("export", str(PROBLEMS / "unicycle_obstacles.yaml"),
+                   *_sets([*TINY_OBSTACLES, "rollout.handover=0.1"]), "-o", str(work / "h.onnx"),
+                   "--cache-dir", str(work / "cache"), cwd=work)
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "handover" in out.stderr and "--set rollout.handover=0" in out.stderr and "Traceback" not in out.stderr
+    assert not (work / "h.onnx").exists()
+    kde = diffplan("export", str(PROBLEMS / "unicycle.yaml"), *_sets([*TINY_SCORE, "train.algorithm=kde"]),
+                   "-o", str(work / "k.onnx"), "--cache-dir", str(work / "cache"), cwd=work)
+    assert kde.returncode == 2, kde.stderr[-2000:]
+    assert "kde law" in kde.stderr and "Traceback" not in kde.stderr
+
+
+def test_bad_format_and_a_missing_extra_exit_2_before_anything_runs(work):
+    bad = diffplan("export", str(PROBLEMS / "unicycle.yaml"), "--format", "tflite", cwd=work)
+    assert bad.returncode == 2 and "onnx, torch" in bad.stderr
+    hidden = work / "hide"
+    (hidden / "onnxruntime").mkdir(parents=True)
+    (hidden / "onnxruntime" / "__init__.py").write_text("raise ImportError('hidden for the test')\n")
+    path = os.pathsep.join([str(hidden), os.environ.get("PYTHONPATH", str(ROOT))])
+    out = diffplan("export", str(PROBLEMS / "unicycle.yaml"), "--cache-dir", str(work / "nothing"), cwd=work,
+                   env={"PYTHONPATH": path})
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "pip install 'diffplan[export]'" in out.stderr and "onnxruntime" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert not (work / "nothing").exists()  # nothing trained, nothing cached
+
+
+def test_a_parity_error_above_the_limit_exits_1_and_keeps_the_files(work, monkeypatch):
+    from diffplan.errors import EXIT_CHECK_FAILED
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.export import stage
+
+    monkeypatch.setattr(stage, "PARITY_LIMIT", 0.0)  # any difference at all now fails
+    pipe = Pipeline(load_problem(PROBLEMS / "unicycle.yaml", TINY_KL), cache=Cache(work / "cache"))
+    path = work / "strict.pt2"
+    with pytest.raises(stage.ParityFailed, match="differs from the in-process one") as err:
+        stage.export_law(pipe, path, fmt="torch")
+    assert err.value.exit_code == EXIT_CHECK_FAILED
+    side = json.loads(stage.sidecar_path(path).read_text())
+    assert path.exists() and side["parity"]["error"] > 0 and side["parity"]["limit"] == 0.0
