@@ -214,3 +214,20 @@ def test_a_parity_error_above_the_limit_exits_1_and_keeps_the_files(work, monkey
     assert err.value.exit_code == EXIT_CHECK_FAILED
     side = json.loads(stage.sidecar_path(path).read_text())
     assert path.exists() and side["parity"]["error"] > 0 and side["parity"]["limit"] == 0.0
+
+
+def test_the_python_api_gives_the_law_the_file_holds(work, unicycle):
+    import onnxruntime
+    import torch
+
+    import diffplan
+
+    problem = diffplan.load_problem(PROBLEMS / "unicycle.yaml", TINY_SCORE)
+    pi = diffplan.controller(problem, cache=diffplan.Cache(work / "cache"))
+    x = torch.tensor([[0.5, -1.0, 0.3], [2.0, 2.0, -3.0]], dtype=torch.float64)
+    u = pi(1.5, x)
+    assert u.shape == (2, 2)
+    session = onnxruntime.InferenceSession(str(unicycle[0]), providers=["CPUExecutionProvider"])
+    u_file = session.run(["u"], {"t": np.full(2, 1.5, np.float32), "x": x.numpy().astype(np.float32)})[0]
+    np.testing.assert_allclose(u_file, u.numpy(), rtol=1e-4, atol=1e-5)
+    assert {"export", "controller"} <= set(diffplan.__all__)
