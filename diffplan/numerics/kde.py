@@ -233,12 +233,30 @@ class GaussianKDE:
 
     def __init__(self, points: torch.Tensor, bandwidth: Bandwidth = "scott",
                  periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0,
-                 scale: float = 1.0):
+                 scale: float = 1.0, kernel_of: GaussianKDE | None = None):
+        """kernel_of: another KDE whose kernel (h, whitening W, periodic coordinates) this one
+        uses as it is, bandwidth and scale aside: a subsample's estimate with the full cloud's
+        kernel (the score fit's noise floor, docs/theory.md#is-the-score-fit-good)."""
         if points.ndim != 2 or points.shape[0] < 2:
             raise ValueError(f"points must be of shape (N >= 2, d), got {tuple(points.shape)}")
         self.points = points
         self.n, self.d = points.shape
         self.memory_mb = float(memory_mb)
+        if kernel_of is not None:
+            self.periodic, self.h = kernel_of.periodic, kernel_of.h
+            self.W = kernel_of.W.to(dtype=points.dtype, device=points.device)
+            self.bandwidth, self.scale = kernel_of.bandwidth, kernel_of.scale
+        else:
+            self._own_kernel(points, bandwidth, periodic, scale)
+        self._per_idx = sorted(self.periodic)
+        self._per_period = (torch.tensor([[self.periodic[i] * float(self.W[i, i]) for i in self._per_idx]],
+                                         dtype=points.dtype, device=points.device)
+                            if self._per_idx else None)
+        self._zp = (points @ self.W.T)[None]
+        self._logdetW = float(torch.log(torch.abs(torch.diagonal(self.W))).sum())
+
+    def _own_kernel(self, points, bandwidth: Bandwidth, periodic, scale: float) -> None:
+        """h and the whitening W from the points: a rule on their covariance, or a number (W = I)."""
         self.periodic = _parse_periodic(periodic, self.d)
         if isinstance(bandwidth, str):
             self.h = bandwidth_factor(bandwidth, self.n, self.d)
@@ -252,12 +270,6 @@ class GaussianKDE:
             raise ValueError(f"bandwidth scale must be a positive number, got {scale!r}")
         self.h *= float(scale)
         self.bandwidth, self.scale = bandwidth, float(scale)
-        self._per_idx = sorted(self.periodic)
-        self._per_period = (torch.tensor([[self.periodic[i] * float(self.W[i, i]) for i in self._per_idx]],
-                                         dtype=points.dtype, device=points.device)
-                            if self._per_idx else None)
-        self._zp = (points @ self.W.T)[None]
-        self._logdetW = float(torch.log(torch.abs(torch.diagonal(self.W))).sum())
 
     def _check(self, x: torch.Tensor, leave_one_out: bool) -> torch.Tensor:
         if x.ndim != 2 or x.shape[1] != self.d:
