@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -15,9 +15,11 @@ from ...errors import StageError
 from ...numerics.kde import kde_kl
 from ...numerics.nets import MLP, NetConfig
 from ...pipeline.fileio import save_torch
+from ...progress import log
 from ...solvers.ode import euler_step
 from .common import CHECKPOINT, WEIGHTS, _generator, _geometry, _net_config, _noise
 from .controller import Controller
+from .fit_quality import convergence_warning, measure_convergence
 from .loop import _resume_epoch, fit
 from .score import _NoiseScore, _ScaleTable, train_score
 
@@ -318,7 +320,8 @@ def _warm_start(problem, system, forward, out: Path, device: str, resume: Path |
     prev = Path(resume) / INIT_DIR if resume is not None else None
     if prev is not None and not (prev / CHECKPOINT).exists():
         prev = None
-    meta = train_score(replace(problem, train=warm), system, forward, init_dir, device, prev)
+    meta = train_score(replace(problem, train=warm), system, forward, init_dir, device, prev,
+                       label="train: the warm start (train.init: score)")
     if not meta.get("_complete", True):
         return None, meta
     net = MLP(NetConfig.from_json(meta["net"])).to(device)
@@ -370,6 +373,10 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
     save_torch(best, out / WEIGHTS)
+    convergence = measure_convergence(state.history, opts, f"train: kl ({opts.loss})")
+    warning = convergence_warning(convergence, asdict(opts))
+    if warning:
+        log(warning)
     s = trainer.setup
     meta = {
         "net": cfg.to_json(),
@@ -381,6 +388,7 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
         "history": state.history, "best_epoch": state.best_epoch, "epochs_run": state.epoch,
         "validation": {"val_loss": state.best, "uncontrolled_loss": uncontrolled,
                        "ratio": state.best / uncontrolled if uncontrolled > 0 else None},
+        "convergence": convergence,
         "timing": {"fit_s": fit_s, "s_per_epoch": fit_s / max(state.epoch - start_epoch, 1)},
         "_complete": complete,
     }
@@ -391,5 +399,5 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
         meta["noise_score"] = init_meta["noise_score"]
         meta["validation"]["init_loss"] = state.history[0]["val"] if state.history else None
         meta["init"] = {"algorithm": "score", "dir": INIT_DIR,
-                        **{k: init_meta[k] for k in ("best_epoch", "epochs_run", "validation", "timing", "data")}}
+                        **{k: init_meta[k] for k in ("best_epoch", "epochs_run", "validation", "fit", "timing", "data")}}
     return meta

@@ -3,6 +3,7 @@ network s_theta(t, x) fitted to them; pi(t, x) = s_theta(T - t, x) - grad_c log 
 from __future__ import annotations
 
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +13,10 @@ from ...numerics.kde import GaussianKDE
 from ...numerics.nets import MLP
 from ...pipeline.fileio import save_npy, save_torch
 from ...pipeline.threads import one_cpu_thread
-from ...progress import progress
+from ...progress import log, progress
 from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
 from .controller import Controller
+from .fit_quality import measure_score_fit, normalised_noise, score_fit_warning
 from .loop import fit
 
 __all__ = ["ScoreNetController", "score_targets", "extra_queries", "train_score"]
@@ -121,7 +123,10 @@ def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarr
     return q.reshape(K, M, d).astype(np.float32)
 
 
-def train_score(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
+def train_score(problem, system, forward, out: Path, device: str, resume: Path | None,
+                label: str = "train") -> dict:
+    """Algorithm 2's artifact; the fit's quality in meta["fit"], a warning on stderr when it is
+    poor (docs/theory.md#is-the-score-fit-good). label: what the warning names."""
     opts = problem.train
     times = np.asarray(forward.times, dtype=np.float64)
     K, N, d = np.shape(forward.particles)
@@ -203,6 +208,14 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         true = Y[idx] * sc[k_of]
         rel = float((pred - true).norm() / true.norm().clamp_min(1e-30))
         rel_norm = float((net(Tm[idx], X[idx]) - Y[idx]).norm() / Y[idx].norm().clamp_min(1e-30))
+    t2 = time.perf_counter()
+    noise = normalised_noise(system, np.asarray(forward.particles), queries, N, n_fit, scale, opts, periodic, device)
+    with one_cpu_thread(device):
+        quality = measure_score_fit(lambda i: net(Tm[i], X[i]), Y, times, N, val_idx, train_idx, noise)
+    quality["elapsed_s"] = time.perf_counter() - t2
+    warning = score_fit_warning(quality, asdict(opts), label)
+    if warning:
+        log(warning)
     return {
         "net": cfg.to_json(),
         "weights": WEIGHTS,
@@ -214,6 +227,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         "history": state.history, "best_epoch": state.best_epoch, "epochs_run": state.epoch,
         "validation": {"relative_error": rel, "relative_error_normalised": rel_norm,
                        "points": int(len(idx)), "val_loss": state.best},
+        "fit": quality,
         "timing": {"targets_s": targets_s, "fit_s": fit_s},
         "data": {"snapshots": K, "particles": N - M, "extra_queries": M, "samples": n_all},
         "_complete": complete,
