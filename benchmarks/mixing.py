@@ -10,9 +10,7 @@ Each run is `diffplan forward` with a fresh cache (the shipped settings; the roo
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,28 +26,22 @@ RUNS = [("unicycle", "problems/unicycle.yaml", []),
 
 def main() -> int:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from run_all import git_state, machine_info
+    from run_all import one_thread_pipelines, write_results
 
-    from diffplan.pipeline.cache import Cache
-    from diffplan.pipeline.runner import Pipeline
-    from diffplan.pipeline.threads import cpu_threads
-    from diffplan.problem.loader import load_problem
     from diffplan.stages.forward.mixing import mixing_warning
 
     started = _dt.datetime.now(_dt.timezone.utc)
     rows = []
-    with tempfile.TemporaryDirectory() as tmp, cpu_threads(1):
-        for label, path, overrides in RUNS:
-            prob = load_problem(ROOT / path, overrides)
-            art = Pipeline(prob, cache=Cache(tmp), overrides=overrides).get("forward")
-            mix = art.meta.get("mixing") or {}
-            coords = mix.get("ratio_per_coordinate") or {}
-            worst = max((v for v in coords.values() if v is not None), default=None)
-            rows.append({"label": label, "problem": path, "overrides": overrides, "mixed": mix.get("mixed"),
-                         "ratio": mix.get("ratio"), "worst_coordinate_ratio": worst,
-                         "threshold": mix.get("threshold"), "suggest": mix.get("suggest"),
-                         "mixing_s": mix.get("elapsed_s"), "forward_s": art.manifest.get("wall_s"),
-                         "warning": mixing_warning(mix, float(prob.horizon))})
+    for (label, path, overrides), prob, pipe in one_thread_pipelines(RUNS):
+        art = pipe.get("forward")
+        mix = art.meta.get("mixing") or {}
+        coords = mix.get("ratio_per_coordinate") or {}
+        worst = max((v for v in coords.values() if v is not None), default=None)
+        rows.append({"label": label, "problem": path, "overrides": overrides, "mixed": mix.get("mixed"),
+                     "ratio": mix.get("ratio"), "worst_coordinate_ratio": worst,
+                     "threshold": mix.get("threshold"), "suggest": mix.get("suggest"),
+                     "mixing_s": mix.get("elapsed_s"), "forward_s": art.manifest.get("wall_s"),
+                     "warning": mixing_warning(mix, float(prob.horizon))})
     print("| run | mixed | ratio at T | worst coordinate | suggested horizon | mixing s | forward s |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
@@ -58,12 +50,7 @@ def main() -> int:
         sug = "-" if not s else ("at least " if s["at_least"] else "") + f"{s['horizon']:g}"
         print(f"| {r['label']} | {r['mixed']} | {f(r['ratio'])} | {f(r['worst_coordinate_ratio'])} | {sug} "
               f"| {f(r['mixing_s'])} | {f(r['forward_s'])} |")
-    git = git_state()
-    out = ROOT / "benchmarks" / "results" / f"{started:%Y-%m-%d}-mixing-{git['commit'][:7]}.json"
-    out.write_text(json.dumps({"started": started.isoformat(timespec="seconds"), "git": git,
-                               "machine": machine_info(), "command": "python benchmarks/mixing.py",
-                               "threads": 1, "runs": rows}, indent=1) + "\n")
-    print(f"wrote {out}", file=sys.stderr)
+    write_results("mixing", started, "python benchmarks/mixing.py", rows, threads=1)
     return 0
 
 

@@ -169,6 +169,32 @@ def git_state() -> dict:
 
 
 # ----------------------------------------------------------------------------- rendering
+def one_thread_pipelines(runs):
+    """For each run (label, problem path from the repository root, overrides, ...): (run, problem,
+    its Pipeline) on one thread, every run with the same fresh cache (removed afterwards)."""
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.pipeline.threads import cpu_threads
+    from diffplan.problem.loader import load_problem
+
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory() as tmp, cpu_threads(1):
+        for run in runs:
+            prob = load_problem(root / run[1], run[2])
+            yield run, prob, Pipeline(prob, cache=Cache(tmp), overrides=run[2])
+
+
+def write_results(kind: str, started, command: str, runs: list[dict], **extra) -> Path:
+    """benchmarks/results/<date>-<kind>-<commit>.json: the runs with the commit, machine and command."""
+    git = git_state()
+    out = Path(__file__).resolve().parent / "results" / f"{started:%Y-%m-%d}-{kind}-{git['commit'][:7]}.json"
+    out.write_text(json.dumps({"started": started.isoformat(timespec="seconds"), "git": git,
+                               "machine": machine_info(), "command": command, **extra, "runs": runs},
+                              indent=1, default=str) + "\n")
+    print(f"wrote {out}", file=sys.stderr)
+    return out
+
+
 def _sig(v, digits: int = 2) -> str:
     """`digits` significant figures, no exponent for the sizes a table holds."""
     if v is None:
