@@ -173,3 +173,13 @@ def test_the_page_shows_the_forward_verdict(problem, tmp_path):
     build_report(problem, inputs, tmp_path, fmt="html")
     html = (tmp_path / "report.html").read_text()
     assert '<p class="verdict none">' in html and "raise horizon to at least 9" in html
+
+
+def test_the_page_shows_the_training_verdict(problem, tmp_path):
+    inputs = _inputs(problem)
+    inputs.train = {"algorithm": "kl", "settings": {"epochs": 30},
+                    "convergence": {"verdict": "still_falling", "tail": 0.2, "tail_share": 0.17,
+                                    "tail_from_epoch": 16, "still_falling": 0.1}}
+    build_report(problem, inputs, tmp_path, fmt="md")
+    md = (tmp_path / "report.md").read_text()
+    assert "## Training\n\n**poor**: The kl loss is still falling" in md and "Raise train.epochs (now 30)" in md

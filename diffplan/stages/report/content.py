@@ -16,7 +16,7 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from .stage import ReportInputs
 
-__all__ = ["forward_mixing", 
+__all__ = ["forward_mixing", "train_fit",
     "format_value", "dynamics_equations", "problem_facts", "describe_target", "describe_noise", "METRIC_DOCS",
     "PAIRED_DOCS", "metric_rows", "plot_limits", "algorithm_label", "report_context",
 ]
@@ -203,6 +203,7 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
         "algorithm": algorithm_label(train),
         "mixing": forward_mixing(fmeta.get("mixing"), float(problem.horizon)),
         "auto_options": [{"option": k, "value": format_value(v), "reason": why} for k, v, why in problem.resolved],
+        "fit": train_fit(train),
     }
 
 
@@ -227,3 +228,53 @@ def forward_mixing(mixing: dict[str, Any] | None, horizon: float) -> dict[str, s
             f"p_target's (threshold {mixing['threshold']:g}, every coordinate too).")}
     text = mixing_warning(mixing, horizon) or ""
     return {"status": "not_mixed", "text": text.removeprefix("warning: forward: ").replace("\n  ", " ")}
+
+
+def train_fit(train: dict[str, Any]) -> dict[str, str]:
+    """How well the learned law was fitted, in words (docs/theory.md#is-the-score-fit-good): the
+    score network's held-out error against its KDE targets, or the kl loss's convergence.
+
+    Args:
+        train: the train meta (an earlier version's has neither `fit` nor `convergence`).
+
+    Returns:
+        {"status": "good" | "poor" | "unknown" | "none", "text": one or two sentences}; "none"
+        for the laws with nothing fitted (gramian, kde).
+    """
+    from ..train.fit_quality import convergence_warning, score_fit_warning
+
+    algo, settings = train.get("algorithm"), train.get("settings") or {}
+    if algo in ("gramian", "kde"):
+        return {"status": "none", "text": f"Nothing fitted: the {algo} law is computed, not learned."}
+    fit = train.get("fit") or (train.get("init") or {}).get("fit")
+    conv = train.get("convergence")
+    texts, poor, known = [], False, False
+    if fit and fit.get("verdict"):
+        known = True
+        warning = score_fit_warning(fit, settings)
+        poor |= warning is not None
+        worst = fit.get("worst_band")
+        texts.append(_one_line(warning) if warning else (
+            f"The score network fits its KDE targets: held-out error {fit['held_out']['overall']:.2g} against "
+            f"the targets' own noise of {fit['floor']['overall']:.2g}"
+            + (f" (excess at most {fit['excess'][worst]:.2g} in any third of the forward time, threshold "
+               f"{fit['threshold']:g})." if worst else ".")))
+    if conv and conv.get("verdict"):
+        known = True
+        warning = convergence_warning(conv, settings)
+        poor |= warning is not None
+        texts.append(_one_line(warning) if warning else (
+            f"The kl loss converged: the epochs from {conv['tail_from_epoch']} on (the last {conv['tail']:.0%} of "
+            f"the learning-rate time) made {conv['tail_share']:.0%} of its improvement (threshold "
+            f"{conv['still_falling']:.0%})."))
+    if not known:
+        reason = ((fit or {}).get("reason") or (conv or {}).get("reason")
+                  or "not measured (a train artifact of an earlier version)")
+        return {"status": "unknown", "text": f"Not measured: {reason}."}
+    return {"status": "poor" if poor else "good", "text": " ".join(texts)}
+
+
+def _one_line(warning: str) -> str:
+    """A stderr warning as sentences of the report."""
+    text = warning.removeprefix("warning: train: ").replace("\n  ", " ")
+    return text[:1].upper() + text[1:]
