@@ -32,12 +32,12 @@ from ...numerics.kde import GaussianKDE
 from .loop import _lr_at
 
 __all__ = ["FIT_THRESHOLD", "OVERFIT_RATIO", "FLOOR_POINTS", "BANDS", "TAIL", "STILL_FALLING", "RISE",
-           "time_bands", "target_noise", "normalised_noise", "measure_score_fit", "score_fit_warning", "lr_time", "measure_convergence",
-           "convergence_warning"]
+           "time_bands", "target_noise", "normalised_noise", "measure_score_fit", "score_fit_warning", "lr_time",
+           "measure_convergence", "convergence_warning"]
 
 FIT_THRESHOLD = 0.25  # held-out error minus noise above this in any band: a poor fit (calibration: docs/theory.md)
 OVERFIT_RATIO = 0.5  # training error below this share of the held-out error: overfitting
-FLOOR_POINTS = 2000  # held-out points where the targets' noise is measured: ~0.1 s at 10000 particles
+FLOOR_POINTS = 2000  # held-out points where the targets' noise is measured (all of it: 1-3% of the train stage)
 BANDS = ("early", "middle", "late")  # thirds of the forward time [0, T]
 TAIL = 0.2  # the last fifth of the learning-rate time (cosine schedule: the last half of the epochs)
 STILL_FALLING = 0.1  # more than this share of the improvement in the tail: not converged
