@@ -246,12 +246,15 @@ def train_fit(train: dict[str, Any]) -> dict[str, str]:
     algo, settings = train.get("algorithm"), train.get("settings") or {}
     if algo in ("gramian", "kde"):
         return {"status": "none", "text": f"Nothing fitted: the {algo} law is computed, not learned."}
-    fit = train.get("fit") or (train.get("init") or {}).get("fit")
+    # kl with train.init: score also has its warm start's fit, whose settings the meta does not keep
+    fit, fit_settings = train.get("fit"), settings
+    if fit is None:
+        fit, fit_settings = (train.get("init") or {}).get("fit"), {}
     conv = train.get("convergence")
     texts, poor, known = [], False, False
     if fit and fit.get("verdict"):
         known = True
-        warning = score_fit_warning(fit, settings)
+        warning = score_fit_warning(fit, fit_settings)
         poor |= warning is not None
         worst = fit.get("worst_band")
         texts.append(_one_line(warning) if warning else (

@@ -233,13 +233,15 @@ def score_fit_warning(fit: dict[str, Any] | None, settings: dict[str, Any], labe
             f"{fit['held_out'][band]:.2g} in the {band} third of the forward time against the targets' own noise of "
             f"{fit['floor'][band]:.2g} (excess {fit['excess'][band]:.2g}, threshold {fit['threshold']:g}; "
             f"training error {fit['train'][band]:.2g}).")
+    def now(key: str) -> str:  # the setting's value, where the caller knows it
+        v = settings.get(key)
+        return "" if v is None else f" (now {list(v) if isinstance(v, (list, tuple)) else v})"
+
     if fit["verdict"] == "overfitting":
-        how = (f"more data: raise forward.particles, train.fit_particles or train.extra_queries (now "
-               f"{settings.get('extra_queries')}), or fewer train.epochs (now {settings.get('epochs')})")
+        how = (f"more data: raise forward.particles, train.fit_particles or train.extra_queries{now('extra_queries')}, "
+               f"or fewer train.epochs{now('epochs')}")
     else:
-        hidden = settings.get("hidden")
-        how = (f"train longer or wider: raise train.epochs (now {settings.get('epochs')}) or widen train.hidden "
-               f"(now {list(hidden) if hidden is not None else None})")
+        how = f"train longer or wider: raise train.epochs{now('epochs')} or widen train.hidden{now('hidden')}"
     return f"warning: {what}\n  To fit better, {how}."
 
 
