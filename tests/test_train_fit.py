@@ -214,7 +214,9 @@ def test_a_short_kl_run_still_falling_warns(square, tmp_path, capsys):
                                              "train.particles=100", "train.loss_snapshots=3", "train.lr=5e-3"])
     meta = run_train(p, system, fwd, tmp_path / "kl")
     assert meta["convergence"]["verdict"] == "still_falling"
-    assert "warning: train: the kl loss is still falling" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "warning: train: the kl loss is still falling" in err
+    assert len(meta["warnings"]) == 1 and meta["warnings"][0] in err  # kept for a cached rerun
 
 
 def test_laws_with_nothing_fitted_say_so():
@@ -231,3 +233,7 @@ def test_the_cli_warns_on_stderr_and_exits_0(tmp_path):
     assert out.exit_code == 0, out.stderr
     assert "warning: train: the score network fits its KDE targets poorly" in out.stderr
     assert "warning" not in out.stdout
+    # the cached artifact warns again: a rerun must not hide why the law may be poor
+    again = runner.invoke(app, ["train", str(path), "--set", "train.epochs=5", "--set", "forward.particles=300",
+                                "--cache-dir", str(tmp_path / "cache")])
+    assert "train cached" in again.stderr and "warning: train: the score network fits" in again.stderr

@@ -389,6 +389,7 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
         "validation": {"val_loss": state.best, "uncontrolled_loss": uncontrolled,
                        "ratio": state.best / uncontrolled if uncontrolled > 0 else None},
         "convergence": convergence,
+        "warnings": [*(init_meta or {}).get("warnings", ()), *([warning] if warning else [])],
         "timing": {"fit_s": fit_s, "s_per_epoch": fit_s / max(state.epoch - start_epoch, 1)},
         "_complete": complete,
     }

@@ -228,6 +228,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         "validation": {"relative_error": rel, "relative_error_normalised": rel_norm,
                        "points": int(len(idx)), "val_loss": state.best},
         "fit": quality,
+        "warnings": [warning] if warning else [],
         "timing": {"targets_s": targets_s, "fit_s": fit_s},
         "data": {"snapshots": K, "particles": N - M, "extra_queries": M, "samples": n_all},
         "_complete": complete,
