@@ -35,7 +35,7 @@ RUNS = [*[(f"integrator2d/epochs={e}", "tests/problems/integrator2d.yaml", [*SQU
 
 def main() -> int:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from run_all import one_thread_pipelines, write_results
+    from run_all import one_thread_pipelines, print_markdown_table, write_results
 
     started = _dt.datetime.now(_dt.timezone.utc)
     rows = []
@@ -49,19 +49,20 @@ def main() -> int:
                      "energy_ratio": metrics.get("energy_ratio"), "cov_error": metrics.get("cov_error"),
                      "train_s": train.manifest.get("wall_s")})
     f = (lambda v: "-" if v is None else f"{v:.2g}")
-    print("| run | verdict | held-out (early, middle, late) | noise | worst excess | energy ratio | cov error |")
-    print("|---|---|---|---|---|---|---|")
+    table = []
     for r in rows:
         fit, conv = r["fit"], r["convergence"] or {}
         bands = ("early", "middle", "late")
         held = ", ".join(f(fit["held_out"][b]) for b in bands) if fit.get("held_out") else "-"
         noise = ", ".join(f(fit["floor"][b]) for b in bands) if fit.get("floor") else "-"
         worst = fit.get("worst_band")
-        verdict = fit.get("verdict") or conv.get("verdict")
+        verdict = str(fit.get("verdict"))
         if conv.get("verdict"):
-            verdict = f"kl {conv['verdict']} (tail share {f(conv.get('tail_share'))})"
-        print(f"| {r['label']} | {verdict} | {held} | {noise} | {f(fit['excess'][worst]) if worst else '-'} "
-              f"| {f(r['energy_ratio'])} | {f(r['cov_error'])} |")
+            verdict += f"; kl {conv['verdict']} (tail share {f(conv.get('tail_share'))})"
+        table.append([r["label"], verdict, held, noise, f(fit["excess"][worst]) if worst else "-",
+                      f(r["energy_ratio"]), f(r["cov_error"])])
+    print_markdown_table(["run", "verdict", "held-out (early, middle, late)", "noise", "worst excess",
+                          "energy ratio", "cov error"], table)
     write_results("fit", started, "python benchmarks/fit_quality.py", rows, threads=1)
     return 0
 

@@ -26,7 +26,7 @@ RUNS = [("unicycle", "problems/unicycle.yaml", []),
 
 def main() -> int:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from run_all import one_thread_pipelines, write_results
+    from run_all import one_thread_pipelines, print_markdown_table, write_results
 
     from diffplan.stages.forward.mixing import mixing_warning
 
@@ -42,14 +42,15 @@ def main() -> int:
                      "threshold": mix.get("threshold"), "suggest": mix.get("suggest"),
                      "mixing_s": mix.get("elapsed_s"), "forward_s": art.manifest.get("wall_s"),
                      "warning": mixing_warning(mix, float(prob.horizon))})
-    print("| run | mixed | ratio at T | worst coordinate | suggested horizon | mixing s | forward s |")
-    print("|---|---|---|---|---|---|---|")
+    f = (lambda v: "-" if v is None else f"{v:.2g}")
+    table = []
     for r in rows:
-        f = (lambda v: "-" if v is None else f"{v:.2g}")
         s = r["suggest"]
         sug = "-" if not s else ("at least " if s["at_least"] else "") + f"{s['horizon']:g}"
-        print(f"| {r['label']} | {r['mixed']} | {f(r['ratio'])} | {f(r['worst_coordinate_ratio'])} | {sug} "
-              f"| {f(r['mixing_s'])} | {f(r['forward_s'])} |")
+        table.append([r["label"], str(r["mixed"]), f(r["ratio"]), f(r["worst_coordinate_ratio"]), sug,
+                      f(r["mixing_s"]), f(r["forward_s"])])
+    print_markdown_table(["run", "mixed", "ratio at T", "worst coordinate", "suggested horizon", "mixing s",
+                          "forward s"], table)
     write_results("mixing", started, "python benchmarks/mixing.py", rows, threads=1)
     return 0
 

@@ -184,6 +184,14 @@ def one_thread_pipelines(runs):
             yield run, prob, Pipeline(prob, cache=Cache(tmp), overrides=run[2])
 
 
+def print_markdown_table(header: list[str], rows: list[list[str]]) -> None:
+    """A Markdown table on stdout: the header, the rule, a line per row."""
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+
+
 def write_results(kind: str, started, command: str, runs: list[dict], **extra) -> Path:
     """benchmarks/results/<date>-<kind>-<commit>.json: the runs with the commit, machine and command."""
     git = git_state()
