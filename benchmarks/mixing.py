@@ -10,7 +10,6 @@ Each run is `diffplan forward` with a fresh cache (the shipped settings; the roo
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import sys
 import tempfile
 from pathlib import Path
@@ -28,7 +27,7 @@ RUNS = [("unicycle", "problems/unicycle.yaml", []),
 
 def main() -> int:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from run_all import git_state, machine_info
+    from run_all import write_results
 
     from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.runner import Pipeline
@@ -58,11 +57,7 @@ def main() -> int:
         sug = "-" if not s else ("at least " if s["at_least"] else "") + f"{s['horizon']:g}"
         print(f"| {r['label']} | {r['mixed']} | {f(r['ratio'])} | {f(r['worst_coordinate_ratio'])} | {sug} "
               f"| {f(r['mixing_s'])} | {f(r['forward_s'])} |")
-    git = git_state()
-    out = ROOT / "benchmarks" / "results" / f"{started:%Y-%m-%d}-mixing-{git['commit'][:7]}.json"
-    out.write_text(json.dumps({"started": started.isoformat(timespec="seconds"), "git": git,
-                               "machine": machine_info(), "command": "python benchmarks/mixing.py",
-                               "threads": 1, "runs": rows}, indent=1) + "\n")
+    out = write_results("mixing", started, "python benchmarks/mixing.py", rows)
     print(f"wrote {out}", file=sys.stderr)
     return 0
 

@@ -124,6 +124,17 @@ def git_state() -> dict:
     return {"commit": git("rev-parse", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
 
 
+def write_results(kind: str, started, command: str, runs: list[dict]) -> Path:
+    """benchmarks/results/<date>-<kind>-<commit>.json: the runs with the machine, the commit and the command
+    (one thread, as the measuring scripts pin it)."""
+    git = git_state()
+    out = RESULTS / f"{started:%Y-%m-%d}-{kind}-{git['commit'][:7]}.json"
+    out.write_text(json.dumps({"started": started.isoformat(timespec="seconds"), "git": git,
+                               "machine": machine_info(), "command": command, "threads": 1, "runs": runs},
+                              indent=1) + "\n")
+    return out
+
+
 # ----------------------------------------------------------------------------- rendering
 def _sig(v, digits: int = 2) -> str:
     """`digits` significant figures, no exponent for the sizes a table holds."""

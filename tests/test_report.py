@@ -173,3 +173,38 @@ def test_the_page_shows_the_forward_verdict(problem, tmp_path):
     build_report(problem, inputs, tmp_path, fmt="html")
     html = (tmp_path / "report.html").read_text()
     assert '<p class="verdict none">' in html and "raise horizon to at least 9" in html
+
+
+def _rollout_diagnostics(jump=None, left=False):
+    effort = {"explosion": {"max_excess": 0.004, "spans": 10.0}, "worst_ratio": 1.6, "median_max_u": 2.5,
+              "threshold": 10.0, "jump": jump, "advice": "more rollout.steps (now 20)"}
+    cloud = {"t": [0.0, 1.0, 2.0], "forward_t": [2.0, 1.0, 0.0], "fraction": [0.02, 0.4 if left else 0.03, None],
+             "quantile": 0.01, "threshold": 0.1, "judged": "path", "worst": 1, "left": left,
+             "advice": "the rollout drifts off the forward law: try more forward.particles"}
+    return {"effort_steps": effort, "forward_cloud": cloud}
+
+
+def test_the_report_gives_the_rollout_checks_verdicts():
+    from diffplan.stages.report.content import rollout_checks
+
+    ok = rollout_checks(_rollout_diagnostics())
+    assert [(c["name"], c["status"]) for c in ok] == [("States", "ok"), ("Control effort", "ok"),
+                                                     ("Forward cloud", "ok")]
+    assert "0.004 spans outside" in ok[0]["text"] and "1.6 times" in ok[1]["text"] and "3.0%" in ok[2]["text"]
+    jump = {"step": 19, "t": 1.9, "t_end": 2.0, "max_u": 4800.0, "ratio": 41.0, "count": 1}
+    bad = rollout_checks(_rollout_diagnostics(jump=jump, left=True))
+    assert [c["status"] for c in bad] == ["ok", "warning", "warning"]
+    assert bad[1]["text"].startswith("the control effort jumps at t = 1.9 (the step to 2)")
+    assert "\n" not in bad[1]["text"]
+    assert "at t = 1, 40% of the rollout particles" in bad[2]["text"]
+    assert {c["status"] for c in rollout_checks({})} == {"unknown"}  # an artifact of an earlier version
+    nothing = rollout_checks({**_rollout_diagnostics(), "forward_cloud": {"left": None, "reason": "no forward stage"}})
+    assert nothing[2] == {"name": "Forward cloud", "status": "unknown", "text": "Not measured: no forward stage."}
+
+
+def test_the_page_shows_the_rollout_checks(problem, tmp_path):
+    inputs = _inputs(problem)
+    inputs.rollout.meta.update(_rollout_diagnostics(left=True))
+    build_report(problem, inputs, tmp_path, fmt="md")
+    md = (tmp_path / "report.md").read_text()
+    assert "## Rollout checks" in md and "- Forward cloud: **warning**: at t = 1, 40% of the rollout" in md

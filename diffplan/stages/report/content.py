@@ -16,7 +16,7 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from .stage import ReportInputs
 
-__all__ = ["forward_mixing", 
+__all__ = ["forward_mixing", "rollout_checks", 
     "format_value", "dynamics_equations", "problem_facts", "describe_target", "describe_noise", "METRIC_DOCS",
     "PAIRED_DOCS", "metric_rows", "plot_limits", "algorithm_label", "report_context",
 ]
@@ -201,6 +201,7 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
                                                             "dt_min", "dt_max", "particles") if k in rmeta},
         "algorithm": algorithm_label(train),
         "mixing": forward_mixing(fmeta.get("mixing"), float(problem.horizon)),
+        "rollout_checks": rollout_checks(rmeta),
         "auto_options": [{"option": k, "value": format_value(v), "reason": why} for k, v, why in problem.resolved],
     }
 
@@ -226,3 +227,46 @@ def forward_mixing(mixing: dict[str, Any] | None, horizon: float) -> dict[str, s
             f"p_target's (threshold {mixing['threshold']:g}, every coordinate too).")}
     text = mixing_warning(mixing, horizon) or ""
     return {"status": "not_mixed", "text": text.removeprefix("warning: forward: ").replace("\n  ", " ")}
+
+
+def rollout_checks(rmeta: dict[str, Any]) -> list[dict[str, str]]:
+    """The rollout's own diagnostics in words (docs/theory.md#rollout-diagnostics).
+
+    Args:
+        rmeta: the rollout meta (its `effort_steps` and `forward_cloud`; absent from an artifact of an
+            earlier version).
+
+    Returns:
+        One {"name", "status": "ok" | "warning" | "unknown", "text"} per check: states, control effort,
+        forward cloud.
+    """
+    from ..rollout.diagnose import effort_warning, forward_cloud_warning
+
+    def plain(warning: str) -> str:
+        return warning.removeprefix("warning: rollout: ").replace("\n  ", " ")
+
+    eff, cloud = rmeta.get("effort_steps"), rmeta.get("forward_cloud")
+    if not eff:
+        old = {"status": "unknown", "text": "Not measured (a rollout artifact of an earlier version)."}
+        return [{"name": name, **old} for name in ("States", "Control effort", "Forward cloud")]
+    box = eff["explosion"]
+    rows = [{"name": "States", "status": "ok", "text": (
+        f"The farthest particle lay {box['max_excess']:.2g} spans outside the box of the start and target "
+        f"clouds (a rollout beyond {box['spans']:g} stops with exit 4).")}]
+    warning = effort_warning(eff)
+    rows.append({"name": "Control effort", "status": "warning", "text": plain(warning)} if warning else {
+        "name": "Control effort", "status": "ok", "text": (
+            f"No jump: the largest step-to-step rise of max |u| is {eff['worst_ratio']:.3g} times the previous "
+            f"step's and the run's median {eff['median_max_u']:.3g} (threshold {eff['threshold']:g}).")})
+    warning = forward_cloud_warning(cloud)
+    if warning:
+        rows.append({"name": "Forward cloud", "status": "warning", "text": plain(warning)})
+    elif not cloud or cloud.get("left") is None:
+        rows.append({"name": "Forward cloud", "status": "unknown",
+                     "text": f"Not measured: {(cloud or {}).get('reason', 'no forward stage')}."})
+    else:
+        where = "at every snapshot time" if cloud["judged"] == "path" else "at the end (the law fits densities)"
+        rows.append({"name": "Forward cloud", "status": "ok", "text": (
+            f"The particles stay in the forward cloud {where}: at most {cloud['fraction'][cloud['worst']]:.1%} "
+            f"lie where p^f_(T-t) has almost no mass (threshold {cloud['threshold']:.0%}).")})
+    return rows

@@ -22,17 +22,19 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from ...errors import NumericalError, StageError
 from ...jsonutil import jsonable
 from ...pipeline.fileio import save_npy, write_json
-from ...progress import progress
+from ...progress import log, progress
 from ...solvers import INTEGRATORS, ODE_SCHEMES
 from ...solvers.grids import GRIDS
 from ...solvers.ode import Field, evaluation_times
+from ..train.registry import algorithm_of
+from .diagnose import RolloutWatch, effort_warning, forward_cloud_warning, leaving_forward_cloud, nearest_snapshot
 
 if TYPE_CHECKING:  # annotations only
     from ...numerics.system import CompiledSystem
@@ -85,7 +87,7 @@ def _check_field(f: Field, x0, m: int) -> None:
 
 def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4", geometry=None,
                     snapshot_index: np.ndarray | None = None, n_traj: int = 0,
-                    label: str = "rollout") -> RolloutResult:
+                    label: str = "rollout", watch: Callable[[int, Any, Any], None] | None = None) -> RolloutResult:
     """Integrate xdot = f(t, x) over the grid `times` from x0, reflecting each step
     (docs/theory.md#the-reverse-rollout).
 
@@ -99,6 +101,8 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
         snapshot_index: grid indices where the whole cloud is recorded.
         n_traj: how many particles' trajectories are recorded (at most MAX_STORED_TIMES times).
         label: the progress bar's name.
+        watch: called after each step k as watch(k, x_new, effort) with the step's end state
+            (reflected) and its effort per particle; it may raise (`diagnose.RolloutWatch`).
 
     Returns:
         `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort.
@@ -145,6 +149,8 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
                 crossings += hit.to(torch.long)
                 reflections += (moved & ~hit).to(torch.long)
                 x_new = x_ref
+            if watch is not None:
+                watch(k, x_new, de)
             effort += de
             x = x_new
             bar.advance(1)
@@ -204,7 +210,7 @@ def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *
     for j, t in enumerate(snap_times):
         ref = None
         if forward is not None:
-            i = int(np.argmin(np.abs(ftimes - (T - t))))
+            i = nearest_snapshot(ftimes, T - t)
             ref = np.asarray(forward.particles[i], dtype=np.float64)
         centres = ({d: M.circular_mean(ref[:, [d]], p) for d, p in periodic}
                    if ref is not None and periodic else None)
@@ -236,7 +242,8 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         The JSON-able meta; `meta["metrics"]` holds the figures (docs/theory.md#metrics).
 
     Raises:
-        NumericalError: the rollout produced non-finite states.
+        NumericalError: the rollout produced non-finite states, or exploded
+            (docs/theory.md#rollout-diagnostics).
     """
     import torch
 
@@ -266,8 +273,9 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         prepare(np.concatenate([[0.0], evaluation_times(times, INTEGRATORS[opt.integrator])]))
     f = closed_loop(system, controller)
     _check_field(f, x0[: min(8, len(x0))], problem.m)
+    watch = RolloutWatch.from_problem(problem, times, x0, target)
     res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,
-                          snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles))
+                          snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles), watch=watch)
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     terminal, start, tgt = as_np(res.terminal), as_np(x0), as_np(target)
@@ -289,6 +297,14 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     if share is not None:
         metrics["handover_share"] = float(share)
     series = time_resolved(problem, snaps, times[snap_index], forward, bandwidth=bandwidth)
+    tic = time.perf_counter()
+    effort_steps = watch.effort()
+    cloud = leaving_forward_cloud(problem, snaps, times[snap_index], forward, bandwidth=bandwidth, seed=opt.seed,
+                                  whole_path=algorithm_of(problem).follows_forward)
+    diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
+    for warning in (effort_warning(effort_steps), forward_cloud_warning(cloud)):
+        if warning:
+            log(warning)
 
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     save_npy(out / "terminal.npy", f32(terminal))
@@ -315,6 +331,9 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "particles": int(opt.particles),
         "plot": [problem.states[i] for i in dims],
         "states": list(problem.states),
+        "effort_steps": jsonable(effort_steps),
+        "forward_cloud": jsonable(cloud),
+        "diagnostics_s": diagnostics_s,
         "wall_s": time.perf_counter() - t0,
     }
     return meta

@@ -31,6 +31,9 @@ class Algorithm:
     handover: bool  # rollout.handover > 0 blends it into the KDE field where p^f is low
     estimate: str | None  # (problem) -> the train stage's `sizes.Estimate` (None: nothing large)
     needs_lti: bool = False  # the closed form: refused for a system that is not LTI
+    # its law reverses the forward path, so p^c_t should stay on p^f_{T-t} at every time (the rollout's
+    # forward-cloud check judges every snapshot); False: it fits densities at its loss's times (only the end judged)
+    follows_forward: bool = True
     warm_start: bool = False  # train.init: score starts it from the score network (and its process)
 
     def train(self, problem, system, forward, out, device: str, resume) -> dict:
@@ -51,7 +54,8 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm("score", "system", "stages.train.score:train_score", "stages.train.stage:load_network",
               guarded=True, handover=True, estimate="pipeline.sizes:kde_targets"),
     Algorithm("kl", "isotropic", "stages.train.kl:train_kl", "stages.train.stage:load_network",
-              guarded=True, handover=True, estimate="pipeline.sizes:backprop_rollout", warm_start=True),
+              guarded=True, handover=True, estimate="pipeline.sizes:backprop_rollout", warm_start=True,
+              follows_forward=False),
     Algorithm("gramian", "lti", "stages.train.gramian:train_gramian", "stages.train.stage:load_gramian",
               guarded=False, handover=False, estimate=None, needs_lti=True),
     Algorithm("kde", "system", "stages.train.kde_control:train_kde", "stages.train.stage:load_kde",

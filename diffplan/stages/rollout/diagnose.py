@@ -1,0 +1,310 @@
+"""Does the rollout stay sane? Its own diagnostics (docs/theory.md#rollout-diagnostics).
+
+    watch = RolloutWatch.from_problem(problem, times, x0, target)   # reverse_rollout(..., watch=watch)
+    watch.effort()                          # the per-step |u| series (thinned), and its jump verdict
+    leaving_forward_cloud(problem, snaps, snap_times, forward)      # the forward-cloud verdict
+
+Three checks, each with a named threshold:
+
+- **Exploding states** (during the integration, every step): a particle more than
+  `EXPLODE_SPANS` spans outside the reference box, the smallest box holding the start particles
+  and the target samples (a span: its width in that coordinate), is a divergence:
+  `NumericalError` (exit 4) naming the time, the particles and the change that fixes it. On a
+  bounded domain whose start cloud fills it the reflection keeps every state within one span,
+  so there a divergence shows as an effort jump instead.
+- **Control-effort jumps** (after it): the per-step |u| of each particle, sqrt(effort / dt) (the
+  scheme's quadrature mean of |u|^2 over the step), gives a mean and max over particles per step.
+  A step whose max exceeds `EFFORT_JUMP` times both the previous step's and the run's median is a
+  jump: a warning with its time and the fix.
+- **Leaving the forward cloud** (after it, with a forward stage): at each snapshot time t, the
+  fraction of rollout particles whose KDE log-density under the forward snapshot at T - t lies
+  below the `OUTSIDE_QUANTILE` quantile of the forward particles' own leave-one-out
+  log-densities (where p^f_{T-t} has almost no mass); above `OUTSIDE_FRACTION` at some time:
+  a warning.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ...errors import NumericalError
+
+__all__ = [
+    "EXPLODE_SPANS", "EFFORT_JUMP", "EFFORT_SERIES_POINTS", "OUTSIDE_QUANTILE", "OUTSIDE_FRACTION",
+    "OUTSIDE_PARTICLES", "RolloutWatch", "nearest_snapshot", "jump_ratios", "effort_jump", "leaving_forward_cloud",
+    "effort_warning", "forward_cloud_warning",
+]
+
+EXPLODE_SPANS = 10.0  # a particle this many spans outside the box of the start and target clouds: diverged
+EFFORT_JUMP = 10.0  # a step's max |u| above this times the previous step's and the run's median: a jump
+EFFORT_SERIES_POINTS = 200  # the stored per-step |u| series: at most this many blocks of steps
+OUTSIDE_QUANTILE = 0.01  # "almost no mass": below this quantile of the forward particles' own LOO log-densities
+OUTSIDE_FRACTION = 0.1  # a snapshot with more rollout particles than this share below it: a warning
+OUTSIDE_PARTICLES = 1000  # seeded subsample of each cloud (forward snapshot, rollout snapshot)
+_STREAM = 0x6F7574  # "out": the subsamples' generator is seeded with (rollout.seed, this, snapshot)
+
+
+# --------------------------------------------------------- during the rollout
+def _advice(grid: str, steps: int, eps: float) -> str:
+    """The settings that give a stiff end of the rollout a finer or a shorter path, in the order to try."""
+    tips = []
+    if grid != "dense_end":
+        tips.append("--set rollout.grid=dense_end" + ("" if eps > 0 else " --set rollout.eps=1e-3"))
+    tips.append(f"more rollout.steps (now {steps})")
+    if eps > 0:
+        tips.append(f"a larger rollout.eps (now {eps:g})")
+    return ", ".join(tips[:-1]) + " or " + tips[-1] if len(tips) > 1 else tips[0]
+
+
+@dataclass
+class RolloutWatch:
+    """What `reverse_rollout` calls after each step: the explosion check and the |u| recorder.
+
+    `lower`, `upper` (d,): the reference box; `times`: the grid; `advice`: the settings to try,
+    for the error message.
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    times: np.ndarray
+    advice: str
+    spans: float = EXPLODE_SPANS
+    _u_mean: list = field(default_factory=list, repr=False)
+    _u_max: list = field(default_factory=list, repr=False)
+    _excess: list = field(default_factory=list, repr=False)
+    elapsed_s: float = 0.0  # the time spent in the calls: the check's cost during the integration
+
+    @classmethod
+    def from_problem(cls, problem, times: np.ndarray, start, target) -> RolloutWatch:
+        """The watch of a rollout of `problem` over `times` from `start`, the target sampled by `target`.
+
+        Args:
+            problem: the problem (its domain; `problem.rollout` for the advice).
+            times: the time grid (steps + 1,).
+            start: the start particles (N, d) tensor.
+            target: target samples (M, d) tensor.
+
+        Returns:
+            `RolloutWatch` with the box of the start and target clouds.
+        """
+        both = np.concatenate([start.detach().cpu().numpy(), target.detach().cpu().numpy()]).astype(np.float64)
+        opt = problem.rollout
+        return cls(lower=both.min(0), upper=both.max(0), times=np.asarray(times, float),
+                   advice=_advice(opt.grid, len(times) - 1, float(problem.horizon - times[-1])))
+
+    def _span(self) -> np.ndarray:
+        width = self.upper - self.lower
+        return np.maximum(width, 1e-9 * max(float(width.max()), 1e-300))  # a flat coordinate: the largest's scale
+
+    def __call__(self, k: int, x_new, de) -> None:
+        """After step k (from times[k] to times[k + 1]): record |u|, and stop if x_new has exploded.
+
+        Args:
+            k: the step's index.
+            x_new: the step's end state, reflected (B, d).
+            de: the step's effort per particle, int |u|^2 dt (B,).
+
+        Raises:
+            NumericalError: some particle lies more than `spans` spans outside the reference box.
+        """
+        import torch
+
+        tic = time.perf_counter()
+        dt = float(self.times[k + 1] - self.times[k])
+        u = torch.sqrt(torch.clamp(de, min=0) / dt)
+        self._u_mean.append(u.mean())
+        self._u_max.append(u.max())
+        lo = torch.as_tensor(self.lower, dtype=x_new.dtype, device=x_new.device)
+        hi = torch.as_tensor(self.upper, dtype=x_new.dtype, device=x_new.device)
+        span = torch.as_tensor(self._span(), dtype=x_new.dtype, device=x_new.device)
+        excess = (torch.clamp(torch.maximum(lo - x_new, x_new - hi), min=0) / span).amax(1)  # (B,) spans outside
+        worst = float(excess.max())
+        self._excess.append(worst)
+        self.elapsed_s += time.perf_counter() - tic
+        if worst > self.spans:
+            n = len(self.times) - 1
+            far = int((excess > self.spans).sum())
+            size = float(x_new.abs().max())
+            raise NumericalError(
+                f"the rollout diverged at t = {self.times[k + 1]:.6g} (step {k + 1} of {n}): {far} of "
+                f"{len(excess)} particles are more than {self.spans:g} spans outside the box of the start and target "
+                f"clouds "
+                f"(the farthest {worst:.3g} spans, |x| up to {size:.3g}); try {self.advice}")
+
+    def max_excess(self) -> float:
+        """The largest distance outside the reference box over the steps so far, in spans."""
+        return float(max(self._excess, default=0.0))
+
+    def effort(self) -> dict[str, Any]:
+        """The rollout meta's `effort`: the per-step |u| series, thinned, and the jump verdict.
+
+        Returns:
+            t (each block's first step start), mean_u (block mean of the per-step means), max_u (block
+            max of the per-step maxima), stride (steps per block), jump (`effort_jump`'s, or None),
+            threshold, definition; and the explosion check's box, spans and max_excess.
+        """
+        import torch
+
+        if not self._u_max:
+            return {"t": [], "mean_u": [], "max_u": [], "stride": 1, "jump": None, "threshold": EFFORT_JUMP}
+        mean = torch.stack(self._u_mean).double().cpu().numpy()
+        mx = torch.stack(self._u_max).double().cpu().numpy()
+        n = len(mx)
+        stride = max(1, math.ceil(n / EFFORT_SERIES_POINTS))
+        starts = np.arange(0, n, stride)
+        return {
+            "t": [float(v) for v in self.times[starts]],
+            "mean_u": [float(v) for v in np.add.reduceat(mean, starts) / np.diff(np.append(starts, n))],
+            "max_u": [float(v) for v in np.maximum.reduceat(mx, starts)],
+            "stride": int(stride),
+            "median_max_u": float(np.median(mx)),
+            "worst_ratio": float(jump_ratios(mx).max()),
+            "jump": effort_jump(mx, self.times),
+            "threshold": EFFORT_JUMP,
+            "advice": self.advice,
+            "definition": ("per step, |u| of each particle is sqrt(effort / dt), the scheme's quadrature mean of "
+                           f"|u|^2 over the step; a jump: a step whose max over particles exceeds {EFFORT_JUMP:g} "
+                           "times both the previous step's and the run's median"),
+            "explosion": {"lower": self.lower.tolist(), "upper": self.upper.tolist(),
+                          "spans": self.spans, "max_excess": self.max_excess()},
+        }
+
+
+def jump_ratios(max_u: np.ndarray) -> np.ndarray:
+    """Each step's max |u| over the larger of the previous step's and the run's median (0 where both are 0)."""
+    m = np.asarray(max_u, dtype=float)
+    base = np.maximum(np.concatenate([[0.0], m[:-1]]), np.median(m))
+    return np.divide(m, base, out=np.zeros_like(m), where=base > 0)
+
+
+def effort_jump(max_u: np.ndarray, times: np.ndarray, threshold: float = EFFORT_JUMP) -> dict[str, Any] | None:
+    """The first step whose max |u| exceeds `threshold` times max(the previous step's, the run's median).
+
+    Args:
+        max_u: the per-step max |u| over particles (n,).
+        times: the grid (n + 1,).
+        threshold: the jump factor.
+
+    Returns:
+        None when no step jumps, else step (0-based), t (its start), t_end, max_u, ratio (to the
+        larger of the previous step's and the median), count (how many steps jump).
+    """
+    m = np.asarray(max_u, dtype=float)
+    if not len(m):
+        return None
+    ratio = jump_ratios(m)
+    over = np.flatnonzero(ratio > threshold)
+    if not len(over):
+        return None
+    k = int(over[0])
+    return {"step": k, "t": float(times[k]), "t_end": float(times[k + 1]), "max_u": float(m[k]),
+            "ratio": float(ratio[k]), "count": int(len(over))}
+
+
+def effort_warning(effort: dict[str, Any] | None) -> str | None:
+    """The two-line warning for a control-effort jump, None when there is none (or nothing measured)."""
+    jump = (effort or {}).get("jump")
+    if not jump:
+        return None
+    more = f", {jump['count']} steps in all" if jump["count"] > 1 else ""
+    return (f"warning: rollout: the control effort jumps at t = {jump['t']:.6g} (the step to {jump['t_end']:.6g}): "
+            f"max |u| {jump['max_u']:.3g}, {jump['ratio']:.3g} times the previous step's and the run's median "
+            f"(threshold {effort['threshold']:g}{more}).\n"
+            f"  The step is too coarse for the field there: try {effort.get('advice', 'more rollout.steps')}.")
+
+
+# ---------------------------------------------------------- after the rollout
+def nearest_snapshot(forward_times, tau: float) -> int:
+    """The index of the forward snapshot nearest in time to tau (the reverse at t meets p^f_{T-t})."""
+    return int(np.argmin(np.abs(np.asarray(forward_times, dtype=float) - tau)))
+
+
+def _subsample(x: np.ndarray, n: int, gen: np.random.Generator) -> np.ndarray:
+    return x if len(x) <= n else x[np.sort(gen.choice(len(x), n, replace=False))]
+
+
+def leaving_forward_cloud(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *,
+                          bandwidth: Any = "scott", seed: int = 0, whole_path: bool = True) -> dict[str, Any]:
+    """The rollout meta's `forward_cloud` (docs/theory.md#rollout-diagnostics).
+
+    Args:
+        problem: the problem (its horizon and periodic coordinates).
+        snaps: the rollout snapshots (S, N, d).
+        snap_times: their times (S,).
+        forward: the forward stage's data (`times`, `particles`), or None.
+        bandwidth: the KDE's bandwidth (train.bandwidth).
+        seed: rollout.seed, for the subsamples.
+        whole_path: judge every snapshot (a law that reverses the forward path), or only the last
+            (Algorithm 1's, which fits densities at its loss's times: `Algorithm.follows_forward`).
+
+    Returns:
+        t, forward_t, fraction (None where the forward snapshot has no density: a Dirac, a line, or
+        repeated points, whose tied log-densities make the quantile meaningless),
+        quantile, threshold, judged ("path" or "end"), worst (the judged index into t with the largest
+        fraction, or None), left (bool; None without a forward stage or a density to compare with,
+        with the reason), advice, particles, definition.
+    """
+    import torch
+
+    from ...numerics.kde import GaussianKDE
+    from ...numerics.metrics import is_degenerate, problem_periodic
+
+    if forward is None:
+        return {"left": None, "reason": "no forward stage to compare with"}
+    periodic = problem_periodic(problem)
+    T = float(problem.horizon)
+    ftimes = np.asarray(forward.times, dtype=float)
+    out: dict[str, Any] = {"t": [float(t) for t in snap_times], "forward_t": [], "fraction": []}
+    for j, t in enumerate(snap_times):
+        i = nearest_snapshot(ftimes, T - float(t))
+        out["forward_t"].append(float(ftimes[i]))
+        gen = np.random.default_rng(np.random.SeedSequence([int(seed), _STREAM, j]))
+        ref = _subsample(np.asarray(forward.particles[i], dtype=np.float64), OUTSIDE_PARTICLES, gen)
+        x = _subsample(np.asarray(snaps[j], dtype=np.float64), OUTSIDE_PARTICLES, gen)
+        if is_degenerate(ref) or len(np.unique(ref, axis=0)) < len(ref):  # no density, or atoms (ties)
+            out["fraction"].append(None)
+            continue
+        kde = GaussianKDE(torch.from_numpy(ref), bandwidth=bandwidth, periodic=periodic)
+        own = kde.log_prob(kde.points, leave_one_out=True).numpy()
+        level = float(np.quantile(own, OUTSIDE_QUANTILE))
+        lp = kde.log_prob(torch.from_numpy(x)).numpy()
+        out["fraction"].append(float(np.mean(~(lp >= level))))  # a NaN log-density counts as outside
+    judged = range(len(snap_times)) if whole_path else range(len(snap_times) - 1, len(snap_times))
+    measured = [(out["fraction"][j], j) for j in judged if out["fraction"][j] is not None]
+    worst = max(measured, key=lambda fj: (fj[0], -fj[1]))[1] if measured else None  # the first of the largest
+    out.update({
+        "quantile": OUTSIDE_QUANTILE, "threshold": OUTSIDE_FRACTION, "judged": "path" if whole_path else "end",
+        "worst": worst,
+        "left": None if worst is None else bool(out["fraction"][worst] > OUTSIDE_FRACTION),
+        "particles": OUTSIDE_PARTICLES,
+        "definition": (f"at each snapshot time t, the share of (at most {OUTSIDE_PARTICLES}) rollout particles whose "
+                       f"KDE log-density under the forward snapshot nearest T - t is below the "
+                       f"{OUTSIDE_QUANTILE:g} quantile of the forward particles' own leave-one-out log-densities; "
+                       f"warned above {OUTSIDE_FRACTION:g}"),
+    })
+    if worst is None:
+        out["reason"] = "the forward snapshots judged have no density to compare with (a Dirac, repeated points)"
+    elif out["t"][worst] == 0.0 and problem.noise.has_density:
+        out["advice"] = ("the start draws of p_n are not where p^f_T is: raise horizon until the forward stage's "
+                         "mixing check passes")
+    else:
+        out["advice"] = ("the rollout drifts off the forward law: try more forward.particles or rollout.steps; a "
+                         "score or kl law, more train.epochs or (with a noise density) the handover to the KDE "
+                         "field, rollout.handover=0.1")
+    return out
+
+
+def forward_cloud_warning(cloud: dict[str, Any] | None) -> str | None:
+    """The two-line warning for rollout particles outside the forward cloud, None when they stay in it."""
+    if not cloud or not cloud.get("left"):
+        return None
+    j = cloud["worst"]
+    frac = cloud["fraction"][j]
+    return (f"warning: rollout: at t = {cloud['t'][j]:.4g}, {frac:.0%} of the rollout particles lie where the forward "
+            f"snapshot at T - t = {cloud['forward_t'][j]:.4g} has almost no mass (below its particles' "
+            f"{cloud['quantile']:g} log-density quantile; threshold {cloud['threshold']:.0%}).\n"
+            f"  The law knows little there: {cloud['advice']}.")
