@@ -202,9 +202,18 @@ def test_the_report_gives_the_rollout_checks_verdicts():
     assert nothing[2] == {"name": "Forward cloud", "status": "unknown", "text": "Not measured: no forward stage."}
 
 
-def test_the_page_shows_the_rollout_checks(problem, tmp_path):
+def test_the_page_shows_the_rollout_checks_and_the_effort(problem, tmp_path):
     inputs = _inputs(problem)
-    inputs.rollout.meta.update(_rollout_diagnostics(left=True))
+    diag = _rollout_diagnostics(left=True)
+    diag["effort_steps"].update({"t": [0.0, 1.0, 1.9], "mean_u": [1.0, 1.2, 40.0], "max_u": [2.0, 2.5, 4800.0],
+                                 "jump": {"step": 19, "t": 1.9, "t_end": 2.0, "max_u": 4800.0, "ratio": 41.0,
+                                          "count": 1}})
+    inputs.rollout.meta.update(diag)
     build_report(problem, inputs, tmp_path, fmt="md")
     md = (tmp_path / "report.md").read_text()
     assert "## Rollout checks" in md and "- Forward cloud: **warning**: at t = 1, 40% of the rollout" in md
+    assert "- Control effort: **warning**: the control effort jumps at t = 1.9" in md
+    assert (tmp_path / "effort.png").is_file() and "effort.png" in md
+    from diffplan.stages.report.figures import figure_effort
+
+    assert figure_effort(None, tmp_path / "none.png") is None  # an artifact of an earlier version

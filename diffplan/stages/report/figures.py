@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # annotations only
 
 __all__ = [
     "MAX_POINTS", "draw_scene", "figure_snapshots", "figure_terminal", "figure_marginals", "figure_kl",
-    "figure_moments", "figure_loss", "figure_trajectories", "make_figures",
+    "figure_moments", "figure_effort", "figure_loss", "figure_trajectories", "make_figures",
 ]
 
 # Scatter plots draw at most this many points per cloud (seeded subsample).
@@ -197,6 +197,30 @@ def figure_kl(series: dict, path: Path) -> Path | None:
     return path
 
 
+def figure_effort(effort: dict | None, path: Path) -> Path | None:
+    """The per-step mean and max |u| over particles (the rollout meta's `effort_steps`), log scale."""
+    if not effort or not effort.get("t"):
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    t = np.asarray(effort["t"])
+    ax.plot(t, effort["max_u"], color=C_CONTROLLED, label="max over particles")
+    ax.plot(t, effort["mean_u"], color="0.4", label="mean over particles")
+    jump = effort.get("jump")
+    if jump:
+        ax.axvline(jump["t"], color="tab:red", linestyle="--", linewidth=1.0, label="effort jump")
+    if max(effort["max_u"]) > 0:
+        ax.set_yscale("log")
+    ax.set_xlabel("controlled time t")
+    ax.set_ylabel("|u| per step")
+    ax.set_title("Control magnitude along the rollout", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def figure_moments(problem, series: dict, path: Path) -> Path | None:
     """Mean +- one standard deviation of each state over t: controlled vs forward at T - t."""
     if not series.get("t") or not series.get("mean"):
@@ -327,5 +351,8 @@ def make_figures(problem: Problem, inputs: ReportInputs, out: Path) -> list[dict
         "reference such as a Dirac target).")
     add(figure_moments(problem, r.series, out / "moments.png"), "Moments over time",
         "Mean ± one standard deviation of each state, controlled vs forward at T - t.")
+    add(figure_effort((r.meta or {}).get("effort_steps"), out / "effort.png"), "Control effort",
+        "Mean and max |u| over the particles per step (blocks of steps when there are many), and the first "
+        "effort jump if there is one (docs/theory.md#rollout-diagnostics).")
     add(figure_loss(inputs.train, out / "loss.png"), "Training loss", "Loss per epoch (train and held-out).")
     return figs

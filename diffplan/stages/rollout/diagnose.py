@@ -77,6 +77,7 @@ class RolloutWatch:
     _u_max: list = field(default_factory=list, repr=False)
     _excess: list = field(default_factory=list, repr=False)
     elapsed_s: float = 0.0  # the time spent in the calls: the check's cost during the integration
+    _box: tuple | None = field(default=None, repr=False)  # (lower, upper, span) as tensors, made at the first call
 
     @classmethod
     def from_problem(cls, problem, times: np.ndarray, start, target) -> RolloutWatch:
@@ -118,9 +119,10 @@ class RolloutWatch:
         u = torch.sqrt(torch.clamp(de, min=0) / dt)
         self._u_mean.append(u.mean())
         self._u_max.append(u.max())
-        lo = torch.as_tensor(self.lower, dtype=x_new.dtype, device=x_new.device)
-        hi = torch.as_tensor(self.upper, dtype=x_new.dtype, device=x_new.device)
-        span = torch.as_tensor(self._span(), dtype=x_new.dtype, device=x_new.device)
+        if self._box is None:
+            self._box = tuple(torch.as_tensor(a, dtype=x_new.dtype, device=x_new.device)
+                              for a in (self.lower, self.upper, self._span()))
+        lo, hi, span = self._box
         excess = (torch.clamp(torch.maximum(lo - x_new, x_new - hi), min=0) / span).amax(1)  # (B,) spans outside
         worst = float(excess.max())
         self._excess.append(worst)
@@ -132,8 +134,7 @@ class RolloutWatch:
             raise NumericalError(
                 f"the rollout diverged at t = {self.times[k + 1]:.6g} (step {k + 1} of {n}): {far} of "
                 f"{len(excess)} particles are more than {self.spans:g} spans outside the box of the start and target "
-                f"clouds "
-                f"(the farthest {worst:.3g} spans, |x| up to {size:.3g}); try {self.advice}")
+                f"clouds (the farthest {worst:.3g} spans, |x| up to {size:.3g}); try {self.advice}")
 
     def max_excess(self) -> float:
         """The largest distance outside the reference box over the steps so far, in spans."""
