@@ -25,6 +25,10 @@ sys.path.insert(0, str(ROOT))
 
 RUNS = [(name, f"problems/{name}.yaml", []) for name in
         ("lti_bistable", "unstable_oscillator", "five_d_bilinear", "unicycle", "unicycle_obstacles")]
+# tests/test_experiments.py's fast unicycle settings
+FAST = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400", "train.extra_queries=1500",
+        "rollout.particles=600", "rollout.target_samples=600"]
+RUNS += [(f"{name} (fast)", f"problems/{name}.yaml", FAST) for name in ("unicycle", "unicycle_obstacles")]
 RUNS += [(f"tests/{name}", f"tests/problems/{name}.yaml", []) for name in ("integrator2d", "room_walls")]
 RUNS += [("tests/unicycle_xdot (fast)", "tests/problems/unicycle_xdot.yaml",
           ["forward.particles=4000", "forward.snapshots=50", "train.epochs=300", "train.extra_queries=1000",

@@ -44,7 +44,7 @@ EFFORT_JUMP = 10.0  # a step's max |u| above this times the previous step's and 
 EFFORT_SERIES_POINTS = 200  # the stored per-step |u| series: at most this many blocks of steps
 OUTSIDE_QUANTILE = 0.01  # "almost no mass": below this quantile of the forward particles' own LOO log-densities
 OUTSIDE_FRACTION = 0.1  # a snapshot with more rollout particles than this share below it: a warning
-OUTSIDE_PARTICLES = 1000  # seeded subsample of each cloud (forward snapshot, rollout snapshot)
+OUTSIDE_PARTICLES = 500  # seeded subsample of each cloud (forward snapshot, rollout snapshot): the cost is quadratic
 _STREAM = 0x6F7574  # "out": the subsamples' generator is seeded with (rollout.seed, this, snapshot)
 
 
