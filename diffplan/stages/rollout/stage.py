@@ -32,11 +32,13 @@ import numpy as np
 from ...errors import NumericalError, StageError
 from ...jsonutil import jsonable
 from ...pipeline.fileio import save_npy, write_json
-from ...progress import progress
+from ...progress import log, progress
 from ...solvers import INTEGRATORS, ODE_SCHEMES
 from ...solvers.embedded import integrate
 from ...solvers.grids import GRIDS
 from ...solvers.ode import Field, evaluation_times
+from ..train.registry import algorithm_of
+from .diagnose import RolloutWatch, effort_warning, forward_cloud_warning, leaving_forward_cloud, nearest_snapshot
 
 if TYPE_CHECKING:  # annotations only
     from ...numerics.system import CompiledSystem
@@ -93,11 +95,11 @@ class _Path:
     """What the rollout keeps of each accepted step: the reflection at walls and obstacles (with its
     counts), the effort, the step's end time, the stored trajectories and the snapshots."""
 
-    def __init__(self, x0, t0: float, geometry, n_traj: int, snap_stops: set[int]):
+    def __init__(self, x0, t0: float, geometry, n_traj: int, snap_stops: set[int], watch=None):
         import torch
 
         B = x0.shape[0]
-        self.geometry, self.n_traj, self.snap_stops = geometry, n_traj, snap_stops
+        self.geometry, self.n_traj, self.snap_stops, self.watch = geometry, n_traj, snap_stops, watch
         self.crossings = torch.zeros(B, dtype=torch.long, device=x0.device)
         self.reflections = torch.zeros(B, dtype=torch.long, device=x0.device)
         self.effort = torch.zeros(B, dtype=x0.dtype, device=x0.device)
@@ -114,6 +116,8 @@ class _Path:
             self.crossings += hit.long()
             self.reflections += (moved & ~hit).long()
             x_new = x_ref
+        if self.watch is not None:
+            self.watch(self.times[-1], float(t_new), x_new, de)
         self.effort += de
         self.times.append(float(t_new))
         self.traj.append(x_new[:self.n_traj].clone())
@@ -138,7 +142,8 @@ class _Path:
 def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4", geometry=None,
                     snapshot_index: np.ndarray | None = None, n_traj: int = 0, label: str = "rollout",
                     rtol: float = 1e-5, atol: float = 1e-6, max_step: float | None = None,
-                    prepare: Callable[[np.ndarray], None] | None = None) -> RolloutResult:
+                    prepare: Callable[[np.ndarray], None] | None = None,
+                    watch: Callable[[float, float, Any, Any], None] | None = None) -> RolloutResult:
     """Integrate xdot = f(t, x) over `times` from x0, reflecting each step
     (docs/theory.md#the-reverse-rollout).
 
@@ -161,6 +166,8 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
         max_step: an adaptive scheme's largest step (None: unbounded).
         prepare: called with the times the field will be evaluated at before it is (a fixed
             scheme: all of them at once; an adaptive one: each step's), e.g. the gramian law's.
+        watch: called after each accepted step as watch(t, t_new, x_new, effort) with the step's end
+            state (reflected) and its effort per particle; it may raise (`diagnose.RolloutWatch`).
 
     Returns:
         `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort, the times
@@ -183,7 +190,7 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
         evaluations[0] += 1
         return f(t, x if geometry is None else geometry.wrap(x))
 
-    path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()))
+    path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()), watch)
     x = x0.clone()
     with torch.no_grad():
         if scheme.pair is None:
@@ -289,7 +296,7 @@ def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *
     for j, t in enumerate(snap_times):
         ref = None
         if forward is not None:
-            i = int(np.argmin(np.abs(ftimes - (T - t))))
+            i = nearest_snapshot(ftimes, T - t)
             ref = np.asarray(forward.particles[i], dtype=np.float64)
         centres = ({d: M.circular_mean(ref[:, [d]], p) for d, p in periodic}
                    if ref is not None and periodic else None)
@@ -360,7 +367,8 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         The JSON-able meta; `meta["metrics"]` holds the figures (docs/theory.md#metrics).
 
     Raises:
-        NumericalError: the rollout produced non-finite states.
+        NumericalError: the rollout produced non-finite states, or exploded
+            (docs/theory.md#rollout-diagnostics).
     """
     from ...numerics import metrics as M
 
@@ -381,11 +389,12 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     prepare = getattr(controller, "prepare", None)  # e.g. the gramian law's per-time pieces
     f = closed_loop(system, controller)
     _check_field(f, x0[: min(8, len(x0))], problem.m)
+    watch = RolloutWatch.from_problem(problem, plan.times, x0, target)
     t_int = time.perf_counter()
     res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,
                           snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles),
                           rtol=opt.rtol, atol=opt.atol, max_step=max_step,
-                          prepare=prepare if callable(prepare) else None)
+                          prepare=prepare if callable(prepare) else None, watch=watch)
     integrate_s = time.perf_counter() - t_int
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
@@ -408,6 +417,14 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     if share is not None:
         metrics["handover_share"] = float(share)
     series = time_resolved(problem, snaps, res.times[res.snapshot_index], forward, bandwidth=bandwidth)
+    tic = time.perf_counter()
+    effort_steps = watch.effort()
+    cloud = leaving_forward_cloud(problem, snaps, res.times[res.snapshot_index], forward, bandwidth=bandwidth,
+                                  seed=opt.seed, whole_path=algorithm_of(problem).follows_forward)
+    diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
+    warnings = [w for w in (effort_warning(effort_steps), forward_cloud_warning(cloud)) if w]
+    for warning in warnings:
+        log(warning)
 
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     save_npy(out / "terminal.npy", f32(terminal))
@@ -439,6 +456,10 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "particles": int(opt.particles),
         "plot": [problem.states[i] for i in dims],
         "states": list(problem.states),
+        "effort_steps": jsonable(effort_steps),
+        "forward_cloud": jsonable(cloud),
+        "diagnostics_s": diagnostics_s,
+        "warnings": warnings,
         "wall_s": time.perf_counter() - t0,
     }
     return meta
