@@ -22,6 +22,15 @@ dt: {dt}
 """
 DIRACS = "{mixture: [{weight: 0.5, mean: [-1, 0], cov: 0}, {weight: 0.5, mean: [1, 0], cov: 0}]}"
 GAUSS = "{gaussian: {mean: [0, 0], cov: 0.1}}"
+DRIFTLESS = """
+states: [x, y]
+controls: [u, v]
+dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
+domain: {box: {x: [-1, 1], y: [-1, 1]}}
+target: {gaussian: {mean: [0, 0], cov: 0.05}}
+horizon: 2.0
+dt: 0.05
+"""
 
 
 def lti(load_text, target=DIRACS, b=1, horizon=4.0, dt=0.01, overrides=()):
@@ -66,26 +75,20 @@ def test_a_short_horizon_runs_its_forward_stage(load_text, tmp_path):
     from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.runner import Pipeline
 
-    p = load_text("""
-states: [x, y]
-controls: [u, v]
-dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
-domain: {box: {x: [-1, 1], y: [-1, 1]}}
-target: {gaussian: {mean: [0, 0], cov: 0.05}}
-horizon: 0.5
-dt: 0.05
-""", ["forward.particles=50"])
+    short = ["horizon=0.5", "forward.particles=50", "forward.substeps=1"]
+    p = load_text(DRIFTLESS, short)
     data = Pipeline(p, cache=Cache(tmp_path / "c")).load("forward")
     assert p.forward.snapshots == 11 and len(data.times) == 11
     # the value given by hand is still refused with the reason
     with pytest.raises(Exception, match="forward.snapshots = 50 needs at least 49 steps"):
-        Pipeline(load_text(p.source.read_text(), ["forward.snapshots=50"]), cache=Cache(tmp_path / "d")).load("forward")
+        Pipeline(load_text(DRIFTLESS, [*short, "forward.snapshots=50"]), cache=Cache(tmp_path / "d")).load("forward")
 
 
 def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
     auto = lti(load_text)
-    written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50"])
-    for section in ("forward", "rollout"):
+    written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50",
+                                        "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0"])
+    for section in ("forward", "train", "rollout"):
         assert auto.fingerprint(section) == written.fingerprint(section)
     assert written.resolved == ()
     # the shipped problems' keys did not move: what auto gives is what they had
@@ -111,7 +114,8 @@ def test_status_and_report_show_what_auto_chose(tmp_path):
     assert out.returncode == 0, out.stderr
     rows = {r["stage"]: r for r in json.loads(out.stdout)}
     assert [a["option"] for a in rows["rollout"]["auto"]] == ["rollout.eps", "rollout.grid"]
-    assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.snapshots"]
+    assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.substeps", "forward.spacing",
+                                                              "forward.snapshots"]
     text = diffplan("status", str(src), "--cache-dir", str(tmp_path / "c"), cwd=ROOT).stdout
     assert "options chosen by auto" in text and "dense_end" in text
 
@@ -132,3 +136,28 @@ def test_the_unstable_oscillator_lands_on_its_diracs_with_the_defaults(tmp_path)
     html = (report.path / "report.html").read_text()
     assert "Options chosen by <code>auto</code>" in html and "Dirac component" in html
     assert math.isfinite(m["effort_mean"])
+
+
+@pytest.mark.parametrize("algorithm, substeps, spacing, extra", [
+    ("score", A.SCORE_SUBSTEPS, "dense_start", A.SCORE_EXTRA_QUERIES),
+    ("kde", A.SCORE_SUBSTEPS, "dense_start", 0),
+    ("kl", 1, "uniform", 0),
+])
+def test_a_law_fitted_to_kde_scores_gets_the_finer_forward_and_the_extra_targets(
+        load_text, algorithm, substeps, spacing, extra):
+    p = load_text(DRIFTLESS, [f"train.algorithm={algorithm}"])
+    assert (p.forward.substeps, p.forward.spacing, p.train.extra_queries) == (substeps, spacing, extra)
+    why = resolved(p)
+    assert f"train.algorithm {algorithm}" in why["forward.substeps"][1]
+    # the rule counts substeps before it caps the snapshots: 40 steps * 4 > 49
+    assert p.forward.snapshots == (50 if substeps == 4 else 41)
+
+
+def test_the_warm_start_of_kl_is_a_score_fit(load_text):
+    p = load_text(DRIFTLESS, ["train.algorithm=kl", "train.init=score"])
+    assert (p.forward.substeps, p.forward.spacing) == (A.SCORE_SUBSTEPS, "dense_start")
+    assert p.train_init.extra_queries == A.SCORE_EXTRA_QUERIES and p.train.extra_queries == 0
+    # given values win, in the kl block too
+    p = load_text(DRIFTLESS + "train: {algorithm: kl, init: score, extra_queries: 7}\n"
+                              "forward: {substeps: 2, spacing: uniform}\n")
+    assert (p.forward.substeps, p.forward.spacing, p.train_init.extra_queries) == (2, "uniform", 7)

@@ -37,7 +37,7 @@ target: {gaussian: {mean: [0.5, 0.5], cov: 0.02}}
 noise: {uniform: {}}
 horizon: %s
 dt: 0.02
-forward: {particles: 500, snapshots: 6}
+forward: {particles: 500, snapshots: 6, substeps: 1, spacing: uniform}
 train: {algorithm: kde}
 """
 

@@ -63,14 +63,14 @@ def _watch(times, lower=0.0, upper=1.0):
     return RolloutWatch(lower=np.array([lower]), upper=np.array([upper]), times=times, advice="more rollout.steps")
 
 
-def test_a_growing_state_is_stopped_when_it_first_lies_ten_spans_outside_the_box():
+def test_a_growing_state_is_stopped_when_it_first_lies_explode_spans_outside_the_box():
     # xdot = x from 1: x(t) = e^t leaves [0, 1] by EXPLODE_SPANS widths at t = log(1 + EXPLODE_SPANS)
-    times = uniform_grid(4.0, 400, 4.0)
+    times = uniform_grid(6.0, 600, 6.0)
     with pytest.raises(NumericalError) as err:
         reverse_rollout(lambda t, x: (x, x), torch.ones(4, 1, dtype=torch.float64), times, watch=_watch(times))
     t_cross = math.log(1 + EXPLODE_SPANS)
     first = times[times > t_cross][0]
-    assert f"diverged at t = {first:.6g} (step {int(round(first / 0.01))} of 400): 4 of 4 particles" in str(err.value)
+    assert f"diverged at t = {first:.6g} (step {int(round(first / 0.01))} of 600): 4 of 4 particles" in str(err.value)
     assert "try more rollout.steps" in str(err.value)
 
 

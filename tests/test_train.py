@@ -48,8 +48,10 @@ def _problem(*, algorithm="score", lti=False, bounded=True, horizon=2.0, noise=N
         parameters=(), dynamics=dyn, domain=dom, obstacles=(),
         target=GaussianTarget(mean=(0.0, 0.0), cov=((TARGET_VAR, 0.0), (0.0, TARGET_VAR))),
         noise=noise if noise is not None else (UniformNoise() if bounded else ForwardNoise()),
-        horizon=horizon, dt=0.05, forward=ForwardOptions(), rollout=RolloutOptions(), report=ReportOptions(),
-        check=CheckOptions(), train=TrainOptions(algorithm=algorithm, **train))
+        # the defaults before `auto` decided them for score laws: these tests were calibrated on them
+        horizon=horizon, dt=0.05, forward=ForwardOptions(substeps=1, spacing="uniform"), rollout=RolloutOptions(),
+        report=ReportOptions(), check=CheckOptions(),
+        train=TrainOptions(algorithm=algorithm, **{"extra_queries": 0, **train}))
 
 
 @dataclass
@@ -437,7 +439,7 @@ def test_fit_particles_keeps_the_kde_of_all_particles(forward, tmp_path):
 
 # ------------------------------------------------------------ train.init: score (Algorithm 1 warm start)
 def _warm_problem(kl_epochs: int, **kl):
-    score = TrainOptions(algorithm="score", epochs=200, hidden=(32, 32), batch_size=1024, lr=3e-3)
+    score = TrainOptions(algorithm="score", epochs=200, hidden=(32, 32), batch_size=1024, lr=3e-3, extra_queries=0)
     p = _problem(algorithm="kl", init="score", epochs=kl_epochs, hidden=(32, 32), particles=300,
                  loss="energy", loss_snapshots=4, **kl)
     return replace(p, train_init=score)

@@ -10,6 +10,12 @@ resolving is cheap and the same file always resolves the same way.
 
 The rules (each constant is stated in the docs):
 
+- `forward.substeps`, `forward.spacing`, `train.extra_queries`: where the law is fitted to KDE
+  scores of the forward snapshots (`score`, `kde`, and `kl`'s warm start from `score`),
+  `SCORE_SUBSTEPS` SDE steps per dt, snapshots refined towards t = 0 (`dense_start`) and
+  `SCORE_EXTRA_QUERIES` extra target points per snapshot (`score` only); otherwise 1, `uniform`
+  and 0, the defaults before `auto`. Measured on problems nobody tuned
+  (docs/results.md#problems-nobody-tuned).
 - `forward.snapshots`: `DEFAULT_SNAPSHOTS`, or horizon / dt * substeps + 1 when the forward
   simulation has fewer steps than that.
 - `rollout.eps`: 0 for a target with a density. For a target with Dirac (singular) components
@@ -34,13 +40,15 @@ import sympy
 
 from ..solvers import INTEGRATORS
 
-__all__ = ["AUTO", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "Resolved", "resolve_auto",
-           "dirac_eps"]
+__all__ = ["AUTO", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES",
+           "Resolved", "resolve_auto", "dirac_eps"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
 DIRAC_SPREAD = 4.0  # the forward spread about a Dirac at s = eps is dirac_radius / DIRAC_SPREAD
 MAX_EPS_FRACTION = 0.01  # eps is at most this share of the horizon
+SCORE_SUBSTEPS = 4  # forward SDE steps per dt where the law is fitted to KDE scores
+SCORE_EXTRA_QUERIES = 2000  # score: points per snapshot drawn from p_n where the KDE score is a target too
 
 #: (option path, resolved value, reason) of each option that was `auto`
 Resolved = tuple[str, Any, str]
@@ -74,21 +82,27 @@ def dirac_eps(atoms: Sequence[Sequence[float]], inputs: Sequence[Sequence[sympy.
     return min(eps, MAX_EPS_FRACTION * horizon), lam
 
 
-def resolve_auto(stages: Mapping[str, Any], *, dynamics: Any, target: Any, horizon: float, dt: float,
-                 states: Sequence[str]) -> tuple[dict[str, Any], tuple[Resolved, ...]]:
+def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
+                 dt: float, states: Sequence[str], closed_form: bool
+                 ) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
     Args:
         stages: the stage options by section (`forward`, `rollout`, ...), as read.
+        train_init: the warm start's `TrainOptions` (train.init = score), or None.
         dynamics: the problem's `Dynamics` (its input fields).
         target: the target spec (its `atoms()`).
         horizon: T.
         dt: the base step.
         states: the state names.
+        closed_form: the LTI closed form applies (for `train.algorithm: auto`).
 
     Returns:
-        The stage options with no `auto` left, and (path, value, reason) for each one resolved.
+        The stage options and the warm start's with no `auto` left, and (path, value, reason)
+        for each one resolved.
     """
+    from ..stages.train.registry import ALGORITHMS, resolve_algorithm  # torch-free
+
     out = dict(stages)
     resolved: list[Resolved] = []
 
@@ -96,6 +110,26 @@ def resolve_auto(stages: Mapping[str, Any], *, dynamics: Any, target: Any, horiz
         out[section] = dataclasses.replace(out[section], **{name: value})
         resolved.append((f"{section}.{name}", value, reason))
 
+    algo = ALGORITHMS[resolve_algorithm(out["train"].algorithm, closed_form)]
+    warm = train_init is not None
+    fitted = algo.score_targets or warm
+    why = (f"train.algorithm {algo.name}" + (" (warm start from score)" if warm else "")
+           + (": its law is fitted to KDE scores of the forward snapshots" if fitted
+              else ": no KDE score targets"))
+    fwd = out["forward"]
+    if fwd.substeps == AUTO:
+        put("forward", "substeps", SCORE_SUBSTEPS if fitted else 1,
+            f"{why}" + (", which a finer forward simulation sharpens" if fitted else ""))
+    if fwd.spacing == AUTO:
+        put("forward", "spacing", "dense_start" if fitted else "uniform",
+            f"{why}" + (", most of whose change is near t = 0" if fitted else ""))
+    if out["train"].extra_queries == AUTO:
+        put("train", "extra_queries", SCORE_EXTRA_QUERIES if algo.name == "score" else 0,
+            f"train.algorithm {algo.name}" + (": targets where few forward particles go, too"
+                                              if algo.name == "score" else ": not a score fit"))
+    if warm and train_init.extra_queries == AUTO:
+        train_init = dataclasses.replace(train_init, extra_queries=SCORE_EXTRA_QUERIES)
+        resolved.append(("train.init.extra_queries", SCORE_EXTRA_QUERIES, "the warm start is a score fit"))
     fwd = out["forward"]
     if fwd.snapshots == AUTO:
         steps = max(1, int(round(horizon / dt))) * fwd.substeps
@@ -127,7 +161,7 @@ def resolve_auto(stages: Mapping[str, Any], *, dynamics: Any, target: Any, horiz
                                                 "the field of a Dirac target grows like 1 / (T - t)")
         else:
             put("rollout", "grid", "uniform", "eps = 0: the field stays bounded up to T")
-    return out, tuple(resolved)
+    return out, train_init, tuple(resolved)
 
 
 def _two_digits(x: float) -> float:

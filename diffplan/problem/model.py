@@ -7,6 +7,7 @@ model is hashable and cannot be mutated by accident.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
@@ -123,6 +124,24 @@ class Problem:
     train_init: TrainOptions | None = None
     # (option path, value, reason) of each stage option that was `auto` (`diffplan.problem.auto`)
     resolved: tuple[tuple[str, Any, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        """A problem built by hand (tests, the API) may still hold `auto` options: resolve them
+        here with the loader's rules (`problem.auto`), so no stage ever sees `auto`."""
+        from .auto import AUTO, resolve_auto
+
+        names = ("forward", "train", "rollout", "report", "check")
+        opts = [getattr(self, n) for n in names] + ([self.train_init] if self.train_init is not None else [])
+        if not any(getattr(o, f.name) == AUTO for o in opts for f in dataclasses.fields(o)):
+            return
+        stages, init, resolved = resolve_auto(
+            {n: getattr(self, n) for n in names}, self.train_init, dynamics=self.dynamics, target=self.target,
+            horizon=self.horizon, dt=self.dt, states=self.states,
+            closed_form=closed_form_applies(self.dynamics, self.domain, self.obstacles))
+        for n in names:
+            object.__setattr__(self, n, stages[n])
+        object.__setattr__(self, "train_init", init)
+        object.__setattr__(self, "resolved", tuple(self.resolved) + tuple(resolved))
 
     @property
     def d(self) -> int:

@@ -41,9 +41,12 @@ class ForwardOptions:
     snapshots: Any = opt("auto", "recorded marginals, t = 0 first and t = T last (auto: 50, fewer when "
                          "horizon / dt * substeps has fewer steps)", choices=("auto",), min=2, integer=True)
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)
-    substeps: int = opt(1, "SDE steps per dt (a finer forward simulation; the other stages keep dt)", min=1)
-    spacing: str = opt("uniform", "snapshot times: uniform, or dense_start (refined near t = 0, "
-                       "where the marginals change fastest)", choices=("uniform", "dense_start"))
+    substeps: Any = opt("auto", "SDE steps per dt (a finer forward simulation; the other stages keep dt); "
+                        "auto: 4 where the law is fitted to KDE scores (score, kde), else 1",
+                        choices=("auto",), min=1, integer=True)
+    spacing: str = opt("auto", "snapshot times: uniform, or dense_start (refined near t = 0, where the "
+                       "marginals change fastest); auto: dense_start where the law is fitted to KDE scores "
+                       "(score, kde), else uniform", choices=("auto", "uniform", "dense_start"))
     process: str = opt("auto", "forward SDE: isotropic (Algorithm 1), system (Algorithm 2), "
                        "auto (from train.algorithm)",
                        choices=("auto", *(name for name, pick in PROCESSES.items() if pick)))
@@ -70,8 +73,9 @@ class TrainOptions:
                                  "controller); below 1, less smoothing bias and more noise", gt=0.0)
     fit_particles: int = opt(0, "Algorithm 2: forward particles per snapshot where the KDE score is a "
                              "target (0: all); the KDE itself uses all of them", min=0)
-    extra_queries: int = opt(0, "Algorithm 2: points per snapshot, drawn from the noise distribution, "
-                             "where the KDE score is a target too (covers where few particles go)", min=0)
+    extra_queries: Any = opt("auto", "Algorithm 2: points per snapshot, drawn from the noise distribution, "
+                             "where the KDE score is a target too (covers where few particles go); auto: 2000 "
+                             "for score, else 0", choices=("auto",), min=0, integer=True)
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
     loss: str = opt("kl", "Algorithm 1 loss: kl (the paper's KDE-KL) | energy (energy distance)",
                     choices=("kl", "energy"))

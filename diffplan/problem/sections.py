@@ -127,8 +127,9 @@ class ProblemReader(NodeReader):
             raise top["dt"].error("dt", f"must be <= horizon ({fmt(horizon)}), got {top['dt'].text}")
         closed_form = closed_form_applies(dynamics, domain, obstacles)
         stages, train_init = read_stages(self, top, closed_form)
-        stages, resolved = resolve_auto(stages, dynamics=dynamics, target=target, horizon=horizon, dt=dt,
-                                        states=self.states)
+        stages, train_init, resolved = resolve_auto(stages, train_init, dynamics=dynamics, target=target,
+                                                    horizon=horizon, dt=dt, states=self.states,
+                                                    closed_form=closed_form)
         if stages["rollout"].handover > 0 and not noise.has_density:
             fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
             node = self.mapping(top["rollout"], "rollout", fields_, what="option")["handover"]

@@ -39,7 +39,7 @@ __all__ = [
     "effort_warning", "forward_cloud_warning",
 ]
 
-EXPLODE_SPANS = 10.0  # a particle this many spans outside the box of the start and target clouds: diverged
+EXPLODE_SPANS = 100.0  # a particle this many spans outside the box of the start and target clouds: diverged
 EFFORT_JUMP = 10.0  # a step's max |u| above this times the previous step's and the run's median: a jump
 EFFORT_SERIES_POINTS = 200  # the stored per-step |u| series: at most this many blocks of steps
 OUTSIDE_QUANTILE = 0.01  # "almost no mass": below this quantile of the forward particles' own LOO log-densities
@@ -82,7 +82,7 @@ class RolloutWatch:
     _box: tuple | None = field(default=None, repr=False)  # (lower, upper, span) as tensors, made at the first call
 
     @classmethod
-    def from_problem(cls, problem, times: np.ndarray, start, target) -> RolloutWatch:
+    def from_problem(cls, problem, times: np.ndarray, start, target, forward=None) -> RolloutWatch:
         """The watch of a rollout of `problem` over `times` from `start`, the target sampled by `target`.
 
         Args:
@@ -90,11 +90,16 @@ class RolloutWatch:
             times: the time grid (steps + 1,).
             start: the start particles (N, d) tensor.
             target: target samples (M, d) tensor.
+            forward: the forward stage's data, or None: the reverse path passes through its
+                marginals, which may spread wider than either end (a system whose own motion grows).
 
         Returns:
-            `RolloutWatch` with the box of the start and target clouds.
+            `RolloutWatch` with the box of the start and target clouds (and of the forward snapshots).
         """
         both = np.concatenate([start.detach().cpu().numpy(), target.detach().cpu().numpy()]).astype(np.float64)
+        if forward is not None and getattr(forward, "particles", None) is not None:
+            parts = np.asarray(forward.particles)
+            both = np.concatenate([both, parts.min(axis=(0, 1))[None], parts.max(axis=(0, 1))[None]])
         opt = problem.rollout
         return cls(lower=both.min(0), upper=both.max(0), times=np.asarray(times, float),
                    advice=_advice(opt.grid, len(times) - 1, float(problem.horizon - times[-1])))

@@ -389,7 +389,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     prepare = getattr(controller, "prepare", None)  # e.g. the gramian law's per-time pieces
     f = closed_loop(system, controller)
     _check_field(f, x0[: min(8, len(x0))], problem.m)
-    watch = RolloutWatch.from_problem(problem, plan.times, x0, target)
+    watch = RolloutWatch.from_problem(problem, plan.times, x0, target, forward)
     t_int = time.perf_counter()
     res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,
                           snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles),

@@ -35,6 +35,7 @@ class Algorithm:
     # forward-cloud check judges every snapshot); False: it fits densities at its loss's times (only the end judged)
     follows_forward: bool = True
     warm_start: bool = False  # train.init: score starts it from the score network (and its process)
+    score_targets: bool = False  # its law comes from KDE scores of the forward snapshots (Algorithm 2)
 
     def train(self, problem, system, forward, out, device: str, resume) -> dict:
         return _function(self.trainer)(problem, system, forward, out, device, resume)
@@ -52,14 +53,14 @@ class Algorithm:
 
 ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
     Algorithm("score", "system", "stages.train.score:train_score", "stages.train.stage:load_network",
-              guarded=True, handover=True, estimate="pipeline.sizes:kde_targets"),
+              guarded=True, handover=True, estimate="pipeline.sizes:kde_targets", score_targets=True),
     Algorithm("kl", "isotropic", "stages.train.kl:train_kl", "stages.train.stage:load_network",
               guarded=True, handover=True, estimate="pipeline.sizes:backprop_rollout", warm_start=True,
               follows_forward=False),
     Algorithm("gramian", "lti", "stages.train.gramian:train_gramian", "stages.train.stage:load_gramian",
               guarded=False, handover=False, estimate=None, needs_lti=True),
     Algorithm("kde", "system", "stages.train.kde_control:train_kde", "stages.train.stage:load_kde",
-              guarded=True, handover=False, estimate="pipeline.sizes:kde_targets"),
+              guarded=True, handover=False, estimate="pipeline.sizes:kde_targets", score_targets=True),
 )}
 
 
