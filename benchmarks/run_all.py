@@ -89,9 +89,8 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
-    with _WarningsTee() as warned:
-        for stage in STAGES:
-            pipe.get(stage)
+    for stage in STAGES:
+        pipe.get(stage)
     total = time.perf_counter() - t0
     load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     walls = {s: pipe.get(s).manifest.get("wall_s") for s in STAGES}
@@ -99,39 +98,12 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
     return {"label": label, "problem": problem, "overrides": overrides,
             "algorithm": pipe.material("train")["algorithm"], "obstacles": len(prob.obstacles),
             "keys": {s: pipe.key(s) for s in STAGES},
-            "wall_s": walls, "total_s": total, "metrics": metrics, "warnings": warned.lines,
+            "wall_s": walls, "total_s": total, "metrics": metrics,
+            # what each stage warned (kept in its artifact's meta, as the runner prints it again)
+            "warnings": [w for s in STAGES for w in pipe.get(s).meta.get("warnings", ())],
             "auto": [[k, v] for k, v, _ in prob.resolved],
             # the 1-minute load average before and after: wall times on a loaded machine are not comparable
             "load_average": [load_before, load_after]}
-
-
-class _WarningsTee:
-    """Pass stderr through, keeping the lines diffplan's stages start with `warning:`."""
-
-    def __init__(self):
-        self.lines: list[str] = []
-        self._buf = ""
-
-    def __enter__(self):
-        self._err = sys.stderr
-        sys.stderr = self
-        return self
-
-    def __exit__(self, *exc):
-        sys.stderr = self._err
-
-    def write(self, text: str) -> int:
-        self._err.write(text)
-        self._buf += text
-        *done, self._buf = self._buf.split("\n")
-        self.lines += [line for line in done if line.startswith("warning:")]
-        return len(text)
-
-    def flush(self) -> None:
-        self._err.flush()
-
-    def isatty(self) -> bool:
-        return False
 
 
 def machine_info() -> dict:
