@@ -36,6 +36,14 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, path: Path) -> Path:
+    """Lay the figure out, write it to `path` (PNG, 110 dpi) and free it."""
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _sub(x: np.ndarray, n: int = MAX_POINTS, seed: int = 0) -> np.ndarray:
     if len(x) <= n:
         return x
@@ -114,10 +122,7 @@ def figure_snapshots(problem, dims, times, clouds, path: Path, *, forward=None, 
     fig.suptitle(f"{problem.name}: reverse (controlled) particles"
                  + (" above, forward diffusion at the matching time below" if forward is not None else ""),
                  fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def figure_terminal(problem, dims, terminal, target, start, path: Path) -> Path:
@@ -133,10 +138,7 @@ def figure_terminal(problem, dims, terminal, target, start, path: Path) -> Path:
         ax.scatter(pts[:, dims[0]], pts[:, dims[1]], s=s, alpha=alpha, color=color, label=label, zorder=2,
                    rasterized=True)
     draw_scene(ax, problem, dims, legend=True)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def _state_panels(plt, d: int):
@@ -168,10 +170,7 @@ def figure_marginals(problem, terminal, target, start, path: Path) -> Path:
         if j == 0:
             ax.legend(fontsize=7)
     fig.suptitle(f"{problem.name}: marginals of each state at the end", fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def figure_kl(series: dict, path: Path) -> Path | None:
@@ -191,10 +190,7 @@ def figure_kl(series: dict, path: Path) -> Path | None:
     ax.set_ylabel("KL estimate (nats)")
     ax.set_title("How closely the controlled density tracks the reversed forward one", fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def figure_effort(effort: dict | None, path: Path) -> Path | None:
@@ -215,10 +211,7 @@ def figure_effort(effort: dict | None, path: Path) -> Path | None:
     ax.set_ylabel("|u| per step")
     ax.set_title("Control magnitude along the rollout", fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def figure_moments(problem, series: dict, path: Path) -> Path | None:
@@ -245,10 +238,7 @@ def figure_moments(problem, series: dict, path: Path) -> Path | None:
         if j == 0:
             ax.legend(fontsize=7)
     fig.suptitle(f"{problem.name}: mean and spread over time", fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def figure_loss(train_meta: dict | None, path: Path) -> Path | None:
@@ -274,10 +264,7 @@ def figure_loss(train_meta: dict | None, path: Path) -> Path | None:
     ax.set_ylabel("loss")
     ax.set_title(f"training loss ({algorithm_label(train_meta or {})})", fontsize=9)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16) -> Path | None:
@@ -307,10 +294,7 @@ def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16)
     ax.scatter(tr[0, :, a], tr[0, :, b], marker="o", s=18, color=C_START, zorder=3, label="start")
     ax.scatter(tr[-1, :, a], tr[-1, :, b], marker="s", s=18, color="k", zorder=3, label="end")
     draw_scene(ax, problem, dims, legend=True)
-    fig.tight_layout()
-    save_figure(fig, path, dpi=110)
-    plt.close(fig)
-    return path
+    return _finish(plt, fig, path)
 
 
 def make_figures(problem: Problem, inputs: ReportInputs, out: Path) -> list[dict[str, str]]:
