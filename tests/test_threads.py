@@ -117,15 +117,37 @@ def test_negative_threads_exit_2_with_a_message(tmp_path, how):
     assert not (tmp_path / "cache").exists()  # refused before anything ran
 
 
-def test_an_explicit_thread_count_wins_over_the_score_default():
-    from diffplan.pipeline.threads import chosen_threads, one_cpu_thread
+def test_an_explicit_thread_count_wins_over_the_measured_default(monkeypatch):
+    from diffplan.pipeline import threads as th
+
+    def no_probe(*a, **k):
+        raise AssertionError("the probe ran although the user chose a count")
 
     before = torch.get_num_threads()
-    with one_cpu_thread("cpu"):  # no user choice: one thread
-        assert torch.get_num_threads() == 1
-    assert torch.get_num_threads() == before
     with cpu_threads(2):
-        assert chosen_threads() == 2
-        with one_cpu_thread("cpu"):
-            assert torch.get_num_threads() == 2
-    assert chosen_threads() == 0 and torch.get_num_threads() == before
+        monkeypatch.setattr(th, "_probe_seconds", no_probe)
+        with th.compute_threads("cpu") as info:
+            assert torch.get_num_threads() == 2 and info == {"threads": 2, "probe_speedup": None}
+    assert th.chosen_threads() == 0 and torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize("one, many, expected", [(1.0, 0.55, 2), (1.0, 0.9, 1), (1.0, 3.0, 1)])
+def test_the_default_count_is_the_one_the_probe_measures_faster(monkeypatch, one, many, expected):
+    # two threads used only when they beat one by PROBE_MARGIN: a busy other core makes them slower
+    from diffplan.pipeline import threads as th
+
+    monkeypatch.setattr(th, "_probe_seconds", lambda n, reps=3: one if n == 1 else many)
+    torch.set_num_threads(2)
+    with th.compute_threads("cpu") as info:
+        assert torch.get_num_threads() == expected == info["threads"]
+        assert info["probe_speedup"] == pytest.approx(one / many, rel=1e-3)
+    assert torch.get_num_threads() == 2
+    with th.compute_threads("cuda") as info:  # a GPU run leaves the CPU count alone
+        assert torch.get_num_threads() == 2 and info["probe_speedup"] is None
+
+
+def test_the_probe_times_a_real_block():
+    from diffplan.pipeline.threads import _probe_seconds, probe_threads
+
+    assert 0 < _probe_seconds(1, reps=1) < 5
+    assert probe_threads(1) == (1, 1.0)  # one core: nothing to measure

@@ -5,7 +5,7 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import Iterator
 
-__all__ = ["chosen_threads", "cpu_threads", "one_cpu_thread"]
+__all__ = ["chosen_threads", "compute_threads", "cpu_threads", "probe_threads", "PROBE_MARGIN"]
 
 _CHOSEN: ContextVar[int] = ContextVar("diffplan_threads", default=0)
 
@@ -42,22 +42,71 @@ def cpu_threads(n: int) -> Iterator[None]:
         _CHOSEN.reset(token)
 
 
-@contextmanager
-def one_cpu_thread(device):
-    """One intra-op thread on a CPU while the block runs (restored after), unless the user
-    chose a count with `--threads`, which then wins.
+# The probe: one KDE-like kernel block (a matmul of augmented coordinates, then exp and a row
+# sum), the hot loop of Algorithm 2's targets; its per-entry cost is also a fair guide to the
+# score fit's minibatch matmuls. ~30 ms on one core.
+_PROBE_ROWS, _PROBE_COLS, _PROBE_K = 256, 8192, 8
+# More threads must beat one by this factor to be used: a tie goes to one thread, which
+# wastes nothing when another process holds the other cores.
+PROBE_MARGIN = 1.2
 
-    The tensors of KDE blocks and minibatch regression are too small to gain from a
-    second thread, and on shared cores OpenMP waits cost 2-30x (measured: unicycle
-    KDE targets 3.7 s on one thread, 122 s on two under load; a score step 32 vs
-    362 ms). Algorithm 1 (`kl`) is not pinned: it runs on torch's default threads.
+
+def _probe_seconds(threads: int, reps: int = 3) -> float:
+    """Best-of-reps time of the probe block on `threads` intra-op threads."""
+    import time
+
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(_PROBE_ROWS, _PROBE_K, generator=gen)
+    b = torch.randn(_PROBE_K, _PROBE_COLS, generator=gen)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        best = float("inf")
+        for _ in range(reps + 1):  # the first warms the thread pool
+            t0 = time.perf_counter()
+            e = (a @ b).sub_(8.0).exp_()
+            float(e.sum())
+            best = min(best, time.perf_counter() - t0)
+        return best
+    finally:
+        torch.set_num_threads(before)
+
+
+def probe_threads(available: int | None = None) -> tuple[int, float]:
+    """(threads, speed-up): torch's default count when the probe block runs at least
+    PROBE_MARGIN times faster on it than on one thread, else 1; and the measured ratio.
+
+    Measured rather than fixed because it depends on what else holds the cores: on an idle
+    2-core machine two threads run the unicycle's KDE blocks 1.75x and its score-fit steps
+    1.8x faster than one (`python benchmarks/threads.py`), while with the other core busy
+    OpenMP's waits make two threads slower than one, several times so for small blocks.
     """
     import torch
 
-    threads = torch.get_num_threads()
+    n = int(available or torch.get_num_threads())
+    if n <= 1:
+        return 1, 1.0
+    ratio = _probe_seconds(1) / max(_probe_seconds(n), 1e-9)
+    return (n if ratio >= PROBE_MARGIN else 1), ratio
+
+
+@contextmanager
+def compute_threads(device) -> Iterator[dict]:
+    """The thread count of Algorithm 2's KDE targets and score fit while the block runs
+    (restored after): the user's `--threads` when given, else on a CPU `probe_threads()`.
+    Yields {"threads": n, "probe_speedup": ratio or None} for the artifact's meta.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    info = {"threads": before, "probe_speedup": None}
     if str(device).startswith("cpu") and chosen_threads() == 0:
-        torch.set_num_threads(1)
+        n, ratio = probe_threads(before)
+        info = {"threads": n, "probe_speedup": round(ratio, 3)}
+        torch.set_num_threads(n)
     try:
-        yield
+        yield info
     finally:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(before)

@@ -48,7 +48,7 @@ _EXPORTS = {
     ".kl": ("KLSetup", "KLTrainer", "PolicyNetController", "_reflector", "closed_loop_velocity", "energy_distance",
             "kl_setup", "train_kl"),
     ".loop": ("LoopState", "fit"),
-    ".score": ("ScoreNetController", "one_cpu_thread", "score_targets", "train_score"),
+    ".score": ("ScoreNetController", "score_targets", "train_score"),
     ".stage": ("load_controller", "run_train"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -12,7 +12,7 @@ import torch
 from ...numerics.kde import GaussianKDE
 from ...numerics.nets import MLP
 from ...pipeline.fileio import save_npy, save_torch
-from ...pipeline.threads import one_cpu_thread
+from ...pipeline.threads import compute_threads
 from ...progress import log, progress
 from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
 from .controller import Controller
@@ -126,7 +126,15 @@ def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarr
 def train_score(problem, system, forward, out: Path, device: str, resume: Path | None,
                 label: str = "train") -> dict:
     """Algorithm 2's artifact; the fit's quality in meta["fit"], a warning on stderr when it is
-    poor (docs/theory.md#is-the-score-fit-good). label: what the warning names."""
+    poor (docs/theory.md#is-the-score-fit-good). label: what the warning names. On a CPU the
+    targets and the fit run on the thread count `compute_threads` measures (or `--threads`)."""
+    with compute_threads(device) as threads:
+        meta = _train_score(problem, system, forward, out, device, resume, label)
+    meta["timing"]["threads"] = threads
+    return meta
+
+
+def _train_score(problem, system, forward, out: Path, device: str, resume: Path | None, label: str) -> dict:
     opts = problem.train
     times = np.asarray(forward.times, dtype=np.float64)
     K, N, d = np.shape(forward.particles)
@@ -146,11 +154,10 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         targets = None
     queries = extra_queries(problem, parts, M, opts.seed) if M else None
     if targets is None:
-        with one_cpu_thread(device):
-            targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit,
-                                    bandwidth=opts.bandwidth, periodic=periodic,
-                                    memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
-                                    queries=queries, bandwidth_scale=opts.bandwidth_scale)
+        targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit,
+                                bandwidth=opts.bandwidth, periodic=periodic,
+                                memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
+                                queries=queries, bandwidth_scale=opts.bandwidth_scale)
     save_npy(out / TARGETS, targets)
     N = n_fit
     if M:
@@ -192,9 +199,8 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
 
     eval_every = max(1, opts.epochs // 100)
     t1 = time.perf_counter()
-    with one_cpu_thread(device):
-        state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
-                                    label="train: score network", resume=resume)
+    state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
+                                label="train: score network", resume=resume)
     fit_s = time.perf_counter() - t1
     net.load_state_dict(best)
     save_torch(best, out / WEIGHTS)
@@ -210,8 +216,7 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
         rel_norm = float((net(Tm[idx], X[idx]) - Y[idx]).norm() / Y[idx].norm().clamp_min(1e-30))
     t2 = time.perf_counter()
     noise = normalised_noise(system, np.asarray(forward.particles), queries, N, n_fit, scale, opts, periodic, device)
-    with one_cpu_thread(device):
-        quality = measure_score_fit(lambda i: net(Tm[i], X[i]), Y, times, N, val_idx, train_idx, noise)
+    quality = measure_score_fit(lambda i: net(Tm[i], X[i]), Y, times, N, val_idx, train_idx, noise)
     quality["elapsed_s"] = time.perf_counter() - t2
     warning = score_fit_warning(quality, asdict(opts), label)
     if warning:
