@@ -6,8 +6,9 @@
 
 Algorithm 1 runs the authors' notebook setting: the 5-D bilinear system, 700
 particles, dt 0.05, 100 steps, 20 loss snapshots, MLP 150-200-20 (ReLU),
-float32; the notebook takes about 1.5 s per epoch on a 2-core CPU. Figures are
-printed per loss (kl, energy) and torch thread count. Algorithm 2 times the
+float32. Figures are printed per loss (kl, energy) and torch thread count. The
+comparison with the notebook's own loop, run in the same process, is
+`benchmarks/notebook_alg1.py`. Algorithm 2 times the
 KDE targets and the network fit on the unicycle for 2,000 and 20,000 particles.
 Timings on a shared machine are noisy: run it on an idle one for numbers to quote.
 """
@@ -71,7 +72,7 @@ def bench_kl(epochs: int, device: str, threads: list[int]) -> None:
                 losses.append(float(val.detach()))
             first, last = statistics.mean(losses[:3]), statistics.mean(losses[-3:])
             print(f"  loss {loss:6s} threads {n_threads}: {statistics.median(times):.3f} s/epoch "
-                  f"(median of {len(times)}; {1.5 / statistics.median(times):.1f}x the notebook's 1.5 s); "
+                  f"(median of {len(times)}); "
                   f"loss {first:.4g} -> {last:.4g} over {len(losses)} epochs")
 
 

@@ -4,9 +4,11 @@
     python benchmarks/threads.py --quick    # smaller blocks
 
 Times, best of --reps, in this one process:
-- one KDE snapshot of the unicycle's score targets: the leave-one-out score at
+- KDE snapshots of the unicycle's score targets (the leave-one-out score at
   `fit` particles and the score at `extra` points, of a KDE of `centres` points
-  in (x, y, periodic theta);
+  in (x, y, periodic theta)), one per core: one after another on one thread;
+  on all intra-op threads; and what `train` does, one snapshot per core, each
+  in a thread of its own on one torch thread (`score_targets(workers=n)`);
 - one score-fit step (forward, backward, Adam) of the default network on a
   minibatch of `batch` samples;
 - `pipeline.threads.probe_threads`, the 0.1 s measurement `train` makes before
@@ -44,16 +46,29 @@ def best_of(fn, reps: int) -> float:
     return best
 
 
-def kde_snapshot(centres: int, fit: int, extra: int):
+def kde_snapshots(centres: int, fit: int, extra: int, n: int, workers: int):
+    """n snapshots' KDE scores; workers > 1: a thread pool, each on one torch thread."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from diffplan.pipeline.threads import intra_op_threads
+
     gen = torch.Generator().manual_seed(0)
-    pts = torch.rand(centres, 3, generator=gen) * torch.tensor([6.0, 6.0, 2 * math.pi]) - torch.tensor(
-        [3.0, 3.0, math.pi])
+    lo, span = torch.tensor([-3.0, -3.0, -math.pi]), torch.tensor([6.0, 6.0, 2 * math.pi])
+    clouds = [torch.rand(centres, 3, generator=gen) * span + lo for _ in range(n)]
     q = torch.rand(extra, 3, generator=gen) * 6 - 3
 
-    def run():
+    def one(pts):
         kde = GaussianKDE(pts, bandwidth="scott", periodic=((2, 2 * math.pi),), scale=0.75)
         kde.score(pts[:fit], leave_one_out=True)
         kde.score(q)
+
+    def run():
+        if workers == 1:
+            for pts in clouds:
+                one(pts)
+            return
+        with intra_op_threads(1), ThreadPoolExecutor(workers) as pool:
+            list(pool.map(one, clouds))
     return run
 
 
@@ -83,16 +98,18 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch {torch.__version__}, {cores} threads by default, load average {load:.2f}", file=sys.stderr)
     rows = []
-    for name, make in [(f"KDE snapshot ({centres} centres, {fit}+{extra} queries)", kde_snapshot(centres, fit, extra)),
-                       (f"score-fit step (batch {batch}, 128x3 MLP)", fit_step(batch))]:
-        times = {}
-        for n in sorted({1, cores}):
-            torch.set_num_threads(n)
-            times[n] = best_of(make, args.reps)
+    snaps = f"{cores} KDE snapshots ({centres} centres, {fit}+{extra} queries)"
+    for name, make, many_mode in [
+            (f"{snaps}, on {cores} intra-op threads", kde_snapshots(centres, fit, extra, cores, 1), "intra"),
+            (f"{snaps}, one per thread (what train does)", kde_snapshots(centres, fit, extra, cores, cores), "pool"),
+            (f"score-fit step (batch {batch}, 128x3 MLP), on {cores} intra-op threads", fit_step(batch), "intra")]:
+        torch.set_num_threads(1)
+        one = best_of(make if many_mode == "intra" else kde_snapshots(centres, fit, extra, cores, 1), args.reps)
         torch.set_num_threads(cores)
-        rows.append((name, times[1], times[cores], times[1] / times[cores]))
+        many = best_of(make, args.reps)
+        rows.append((name, one, many, one / many))
     n, ratio = probe_threads(cores)
-    print(f"| block | 1 thread (s) | {cores} threads (s) | speed-up |")
+    print(f"| work | 1 thread (s) | {cores} cores (s) | speed-up |")
     print("|---|---|---|---|")
     for name, one, many, r in rows:
         print(f"| {name} | {one:.3f} | {many:.3f} | {r:.2f}x |")

@@ -49,8 +49,8 @@ DeviceOpt = typer.Option("cpu", "--device", help="Where tensors are made: cpu or
 ThreadsOpt = typer.Option(0, "--threads", min=0, envvar="DIFFPLAN_THREADS", show_envvar=True, metavar="N",
                           help="CPU threads torch uses while a stage computes (0: torch's default, all "
                                "cores). On a busy machine fewer can be faster. Not part of any cache key. "
-                               "Without it, Algorithm 2's KDE targets and score fit measure whether all cores "
-                               "beat one (a 0.1 s probe) and use the faster.")
+                               "Without it, Algorithm 2's KDE targets run one snapshot per core and its score "
+                               "fit measures whether all cores beat one (a 0.1 s probe).")
 ForceOpt = typer.Option(False, "--force", help="Recompute this stage even if it is cached.")
 
 

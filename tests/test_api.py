@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 import diffplan
 
@@ -78,3 +79,33 @@ def test_every_module_declares_all_and_it_is_its_public_surface(path):
     undeclared = [n for n in public if n not in mod.__all__]
     assert not undeclared, (f"{path.relative_to(ROOT)}: public functions/classes missing from __all__ "
                             f"(add them, or make them private with a leading _): {undeclared}")
+
+
+def _readme_block(marker: str) -> str:
+    text = (ROOT / "README.md").read_text()
+    after = text.split(f"<!-- {marker} -->", 1)[1]
+    return after.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_the_readme_python_example_runs_through_the_public_api(tmp_path, monkeypatch, capsys):
+    # the README's block, as written, from a fresh folder: every call it makes is public
+    import diffplan
+
+    code = _readme_block("api-example").replace('"problems/unicycle.yaml"', repr(str(ROOT / "problems" / "unicycle.yaml")))
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "controllable" in lines[0]
+    ratio = float(lines[1])
+    assert 0 < ratio < 0.5  # the small law already halves the energy distance (measured: see below)
+    report = Path(lines[2])
+    assert report.is_file() and report.suffix == ".html" and tmp_path in report.parents
+    # the same pipeline, by its other names: the artifacts the block made are reused
+    problem = diffplan.load_problem(ROOT / "problems" / "unicycle.yaml", overrides=[
+        "forward.particles=1000", "train.epochs=100", "train.batch_size=2048", "rollout.particles=500"])
+    pipe = diffplan.Pipeline(problem, cache=diffplan.Cache(tmp_path / ".diffplan"))
+    assert pipe.rollout()["energy_ratio"] == ratio
+    assert pipe.forward().particles.shape[1:] == (1000, problem.d)
+    u = diffplan.controller(problem, cache=diffplan.Cache(tmp_path / ".diffplan"))(1.0, torch.zeros(3, problem.d))
+    assert u.shape == (3, problem.m) and torch.isfinite(u).all()
+    assert pipe.ran == []  # nothing recomputed

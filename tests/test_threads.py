@@ -127,7 +127,7 @@ def test_an_explicit_thread_count_wins_over_the_measured_default(monkeypatch):
     with cpu_threads(2):
         monkeypatch.setattr(th, "_probe_seconds", no_probe)
         with th.compute_threads("cpu") as info:
-            assert torch.get_num_threads() == 2 and info == {"threads": 2, "probe_speedup": None}
+            assert torch.get_num_threads() == 2 and info == {"threads": 2, "workers": 2, "probe_speedup": None}
     assert th.chosen_threads() == 0 and torch.get_num_threads() == before
 
 
@@ -141,9 +141,10 @@ def test_the_default_count_is_the_one_the_probe_measures_faster(monkeypatch, one
     with th.compute_threads("cpu") as info:
         assert torch.get_num_threads() == expected == info["threads"]
         assert info["probe_speedup"] == pytest.approx(one / many, rel=1e-3)
+        assert info["workers"] == 2  # the KDE snapshots use every core whatever the probe says
     assert torch.get_num_threads() == 2
     with th.compute_threads("cuda") as info:  # a GPU run leaves the CPU count alone
-        assert torch.get_num_threads() == 2 and info["probe_speedup"] is None
+        assert torch.get_num_threads() == 2 and info["probe_speedup"] is None and info["workers"] == 1
 
 
 def test_the_probe_times_a_real_block():

@@ -505,3 +505,39 @@ def test_kl_warm_start_interrupted_resumes_where_it_stopped(forward, tmp_path, m
     assert done["init"]["epochs_run"] == 200  # continued, not restarted: its history has no second 0
     hist = json.loads((tmp_path / "b" / "init" / "train_state.json").read_text())["history"]
     assert [h["epoch"] for h in hist].count(0) == 1
+
+
+def test_kde_targets_are_bit_for_bit_the_same_for_any_worker_count(forward):
+    # snapshots in parallel threads, each on one torch thread: the same arithmetic as one worker
+    from diffplan.stages.train.score import score_targets
+
+    p = _problem()
+    system = compile_system(p)
+    q = np.random.default_rng(0).uniform(-2, 2, (len(forward.times), 50, 2)).astype(np.float32)
+    kw = dict(bandwidth="scott", periodic=p.periods, memory_mb=1.0, queries=q, deconvolve=True)
+    before = torch.get_num_threads()
+    one = score_targets(system, forward.times, forward.particles, workers=1, **kw)
+    for workers in (2, 3):
+        got = score_targets(system, forward.times, forward.particles, workers=workers, **kw)
+        assert np.array_equal(got, one), workers
+        assert torch.get_num_threads() == before  # the pool's one-thread setting is undone
+    assert np.isfinite(one).all() and np.abs(one).max() > 0
+
+
+def test_an_error_in_one_snapshot_stops_the_parallel_targets(forward, monkeypatch):
+    from diffplan.stages.train import score as score_mod
+
+    p = _problem()
+    calls = []
+
+    class Broken(score_mod.GaussianKDE):
+        def __init__(self, pts, **kw):
+            calls.append(1)
+            if len(calls) == 2:
+                raise RuntimeError("snapshot 2 failed")
+            super().__init__(pts, **kw)
+
+    monkeypatch.setattr(score_mod, "GaussianKDE", Broken)
+    with pytest.raises(RuntimeError, match="snapshot 2 failed"):
+        score_mod.score_targets(compile_system(p), forward.times, forward.particles, bandwidth="scott",
+                                periodic=p.periods, memory_mb=1.0, workers=2)

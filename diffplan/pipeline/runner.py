@@ -33,9 +33,12 @@ def problem_id(problem: Problem) -> str:
 class Pipeline:
     """Runs the stages of one problem through the cache, upstream first.
 
-    `get(stage)` returns the stage's `Artifact` (from the cache, or computed); `load(stage)`
-    what downstream stages use of it (forward: `ForwardData`, train: the `Controller`);
-    `key(stage)` its cache key; `status()` why each stage is cached, stale or missing.
+    `check()`, `forward()`, `train()`, `rollout()`, `report()` and `export(path)` run a stage
+    (upstream first, from the cache where it can) and return what a script wants of it: the
+    verdict, the forward data, the law `pi(t, x)`, the figures, the report's path, the export's
+    sidecar. Underneath, `get(stage)` returns the stage's `Artifact`; `load(stage)` what
+    downstream stages use of it (forward: `ForwardData`, train: the `Controller`); `key(stage)`
+    its cache key; `status()` why each stage is cached, stale or missing.
 
     Args:
         problem: the loaded problem.
@@ -128,6 +131,37 @@ class Pipeline:
         if stage not in self._loaded:
             self._loaded[stage] = STAGES[stage].load(self, self.get(stage))
         return self._loaded[stage]
+
+    # ---- the stages by name: each runs what it needs (from the cache where it can) ----
+    def check(self) -> dict[str, Any]:
+        """The `check` result: `controllability`, `boundary` and the `verdict` (its `status` and
+        `sentence`), as `diffplan check --json` prints them."""
+        return self.get("check").meta
+
+    def forward(self):
+        """The forward marginals, as `ForwardData` (times (K,), particles (K, N, d))."""
+        return self.load("forward")
+
+    def train(self):
+        """The feedback law: a `Controller`, `pi(t, x)` with t a float in [0, T] and x (B, d) -> (B, m)."""
+        return self.load("train")
+
+    def rollout(self) -> dict[str, Any]:
+        """The rollout's figures (`meta["metrics"]`: energy ratio, mean and covariance errors, ...);
+        its arrays are `load("rollout")`."""
+        return self.get("rollout").meta.get("metrics", {})
+
+    def report(self) -> Path:
+        """The path of the report's HTML page (built first if needed)."""
+        art = self.get("report")
+        return art.path / art.meta.get("path", "report.html")
+
+    def export(self, path: str | Path, fmt: str = "onnx") -> dict[str, Any]:
+        """The law to `path` (onnx, or torch: a torch.export .pt2) with its sidecar `path`.json,
+        parity-checked as `diffplan export` does; returns the sidecar (docs/export.md)."""
+        from ..stages.export.stage import export_law
+
+        return export_law(self, Path(path), fmt=fmt)
 
     # ---- status -------------------------------------------------------------------
     def status(self) -> list[dict[str, Any]]:

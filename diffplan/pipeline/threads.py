@@ -5,7 +5,7 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import Iterator
 
-__all__ = ["chosen_threads", "compute_threads", "cpu_threads", "probe_threads", "PROBE_MARGIN"]
+__all__ = ["chosen_threads", "compute_threads", "cpu_threads", "intra_op_threads", "probe_threads", "PROBE_MARGIN"]
 
 _CHOSEN: ContextVar[int] = ContextVar("diffplan_threads", default=0)
 
@@ -42,32 +42,30 @@ def cpu_threads(n: int) -> Iterator[None]:
         _CHOSEN.reset(token)
 
 
-# The probe: one KDE-like kernel block (a matmul of augmented coordinates, then exp and a row
-# sum), the hot loop of Algorithm 2's targets; its per-entry cost is also a fair guide to the
-# score fit's minibatch matmuls. ~30 ms on one core.
-_PROBE_ROWS, _PROBE_COLS, _PROBE_K = 256, 8192, 8
+# The probe: one hidden layer of the score fit, forward (a matmul and a SiLU) on a slice of a
+# minibatch, best of a few: what the fit's intra-op threads are for. ~20 ms in all on one core.
+_PROBE_ROWS, _PROBE_IN, _PROBE_OUT = 4096, 128, 128
 # More threads must beat one by this factor to be used: a tie goes to one thread, which
 # wastes nothing when another process holds the other cores.
 PROBE_MARGIN = 1.2
 
 
-def _probe_seconds(threads: int, reps: int = 3) -> float:
-    """Best-of-reps time of the probe block on `threads` intra-op threads."""
+def _probe_seconds(threads: int, reps: int = 5) -> float:
+    """Best-of-reps time of the probe layer on `threads` intra-op threads."""
     import time
 
     import torch
 
     gen = torch.Generator().manual_seed(0)
-    a = torch.randn(_PROBE_ROWS, _PROBE_K, generator=gen)
-    b = torch.randn(_PROBE_K, _PROBE_COLS, generator=gen)
+    x = torch.randn(_PROBE_ROWS, _PROBE_IN, generator=gen)
+    w = torch.randn(_PROBE_IN, _PROBE_OUT, generator=gen)
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
         best = float("inf")
         for _ in range(reps + 1):  # the first warms the thread pool
             t0 = time.perf_counter()
-            e = (a @ b).sub_(8.0).exp_()
-            float(e.sum())
+            float(torch.nn.functional.silu(x @ w).sum())
             best = min(best, time.perf_counter() - t0)
         return best
     finally:
@@ -75,13 +73,13 @@ def _probe_seconds(threads: int, reps: int = 3) -> float:
 
 
 def probe_threads(available: int | None = None) -> tuple[int, float]:
-    """(threads, speed-up): torch's default count when the probe block runs at least
+    """(threads, speed-up): torch's default count when the probe layer runs at least
     PROBE_MARGIN times faster on it than on one thread, else 1; and the measured ratio.
 
     Measured rather than fixed because it depends on what else holds the cores: on an idle
-    2-core machine two threads run the unicycle's KDE blocks 1.75x and its score-fit steps
-    1.8x faster than one (`python benchmarks/threads.py`), while with the other core busy
-    OpenMP's waits make two threads slower than one, several times so for small blocks.
+    2-core machine two threads ran the unicycle's score-fit step 1.4x to 1.9x faster than one
+    (`python benchmarks/threads.py`), while with the other core busy OpenMP's waits make two
+    threads slower than one, several times so for small tensors.
     """
     import torch
 
@@ -93,19 +91,40 @@ def probe_threads(available: int | None = None) -> tuple[int, float]:
 
 
 @contextmanager
+def intra_op_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to n while the block runs, restored after; unlike
+    `cpu_threads` it records no user choice (a stage's own scheduling)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextmanager
 def compute_threads(device) -> Iterator[dict]:
-    """The thread count of Algorithm 2's KDE targets and score fit while the block runs
-    (restored after): the user's `--threads` when given, else on a CPU `probe_threads()`.
-    Yields {"threads": n, "probe_speedup": ratio or None} for the artifact's meta.
+    """Thread counts for Algorithm 2's train stage while the block runs (restored after).
+
+    Yields {"threads": the intra-op count set for the score fit, "workers": how many KDE
+    snapshots to compute at once, one torch thread each (`score_targets(workers=)`),
+    "probe_speedup": the probe's ratio or None}. With `--threads n`: n and n. Otherwise, on a
+    CPU: workers = all cores (each snapshot's arithmetic is then one thread's, so the targets do
+    not depend on the count, and single-threaded workers lose nothing to OpenMP's waits when
+    other work holds a core), and the fit's intra-op count from `probe_threads()`.
     """
     import torch
 
     before = torch.get_num_threads()
-    info = {"threads": before, "probe_speedup": None}
+    info = {"threads": before, "workers": before, "probe_speedup": None}
     if str(device).startswith("cpu") and chosen_threads() == 0:
         n, ratio = probe_threads(before)
-        info = {"threads": n, "probe_speedup": round(ratio, 3)}
+        info = {"threads": n, "workers": before, "probe_speedup": round(ratio, 3)}
         torch.set_num_threads(n)
+    elif not str(device).startswith("cpu"):
+        info["workers"] = 1
     try:
         yield info
     finally:

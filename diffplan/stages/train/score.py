@@ -3,6 +3,7 @@ network s_theta(t, x) fitted to them; pi(t, x) = s_theta(T - t, x) - grad_c log 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict
 from pathlib import Path
 
@@ -12,7 +13,7 @@ import torch
 from ...numerics.kde import GaussianKDE
 from ...numerics.nets import MLP
 from ...pipeline.fileio import save_npy, save_torch
-from ...pipeline.threads import compute_threads
+from ...pipeline.threads import compute_threads, intra_op_threads
 from ...progress import log, progress
 from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
 from .controller import Controller
@@ -71,12 +72,18 @@ class ScoreNetController(Controller):
 
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
                   label="train: KDE targets", deconvolve: bool = False, queries=None,
-                  bandwidth_scale: float = 1.0, fit: int = 0) -> np.ndarray:
+                  bandwidth_scale: float = 1.0, fit: int = 0, workers: int = 1) -> np.ndarray:
     """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
     with queries (K, M, d), also at those points (no point left out), after the particles':
     (K, N + M, m). fit > 0: the targets only at the first `fit` particles of each snapshot (still
     leave-one-out), the KDE of all of them, (K, fit + M, m): a KDE of many particles costs its
     size times the points where it is evaluated, not its size squared.
+
+    workers > 1 (a CPU): that many snapshots at a time, each on one torch thread in a thread of
+    its own (torch releases the GIL inside its kernels). Each snapshot's arithmetic is then the
+    one-thread arithmetic whatever the count, so the targets are bit for bit those of
+    workers = 1, which several intra-op threads would not give (their reductions split
+    differently); and on 2 cores it is a little faster too (`benchmarks/threads.py`).
 
     deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
     Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
@@ -90,21 +97,37 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     N = min(fit, N_all) if fit else N_all  # targets at the first N particles, KDE of all of them
     M = 0 if queries is None else queries.shape[1]
     out = np.empty((K, N + M, system.m), dtype=np.float32)
+
+    def one(k: int) -> None:
+        pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
+        kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
+                          scale=bandwidth_scale)
+        at = pts[:N]
+        s = kde.score(at, leave_one_out=True).double()
+        if M:
+            q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
+            at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
+        if deconvolve and isinstance(bandwidth, str):
+            s = s * (1.0 + kde.h ** 2)
+        G = system.inputs(at.double())
+        out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
+
+    workers = max(1, min(int(workers), K)) if str(device).startswith("cpu") else 1
     with progress(label, total=K) as bar:
-        for k in range(K):
-            pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
-            kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
-                              scale=bandwidth_scale)
-            at = pts[:N]
-            s = kde.score(at, leave_one_out=True).double()
-            if M:
-                q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
-                at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
-            if deconvolve and isinstance(bandwidth, str):
-                s = s * (1.0 + kde.h ** 2)
-            G = system.inputs(at.double())
-            out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
-            bar.advance(1)
+        if workers == 1:
+            for k in range(K):
+                one(k)
+                bar.advance(1)
+        else:
+            with intra_op_threads(1), ThreadPoolExecutor(workers) as pool:
+                futures = [pool.submit(one, k) for k in range(K)]
+                try:
+                    for f in as_completed(futures):
+                        f.result()
+                        bar.advance(1)
+                finally:  # an error or Ctrl-C: the snapshots not yet started are dropped
+                    for f in futures:
+                        f.cancel()
     return out
 
 
@@ -127,14 +150,16 @@ def train_score(problem, system, forward, out: Path, device: str, resume: Path |
                 label: str = "train") -> dict:
     """Algorithm 2's artifact; the fit's quality in meta["fit"], a warning on stderr when it is
     poor (docs/theory.md#is-the-score-fit-good). label: what the warning names. On a CPU the
-    targets and the fit run on the thread count `compute_threads` measures (or `--threads`)."""
+    targets run one snapshot per core and the fit on the count `compute_threads` measures
+    (both `--threads` when given)."""
     with compute_threads(device) as threads:
-        meta = _train_score(problem, system, forward, out, device, resume, label)
+        meta = _train_score(problem, system, forward, out, device, resume, label, threads["workers"])
     meta["timing"]["threads"] = threads
     return meta
 
 
-def _train_score(problem, system, forward, out: Path, device: str, resume: Path | None, label: str) -> dict:
+def _train_score(problem, system, forward, out: Path, device: str, resume: Path | None, label: str,
+                 workers: int) -> dict:
     opts = problem.train
     times = np.asarray(forward.times, dtype=np.float64)
     K, N, d = np.shape(forward.particles)
@@ -157,7 +182,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
         targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit,
                                 bandwidth=opts.bandwidth, periodic=periodic,
                                 memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
-                                queries=queries, bandwidth_scale=opts.bandwidth_scale)
+                                queries=queries, bandwidth_scale=opts.bandwidth_scale, workers=workers)
     save_npy(out / TARGETS, targets)
     N = n_fit
     if M:
