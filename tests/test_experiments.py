@@ -36,21 +36,22 @@ PROBLEMS = ROOT / "problems"
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-#: What each test's fast settings reach (2026-12-16, 2-core Intel Xeon CI machine, torch 2.13.0+cpu,
+#: What each test's fast settings reach (2026-12-16, 2-core Intel Xeon CI machine, torch 2.13.0+cpu; the
+#: three unicycle_* entries 2026-12-21, 2-core AMD EPYC, after FAST_UNICYCLE took batch 4096,
 #: one thread; printed by the command in the module docstring). Each test asserts every figure
 #: within 2x of these (fractions: within 0.05 of the ideal split).
 MEASURED: dict[str, dict] = {
     "unicycle_score": {
-        "energy_ratio": 0.02572, "energy_ratio_plot": 0.03774, "mean_error": 0.08773,
-        "mean_error_plot": 0.06638, "cov_error": 0.9988, "cov_error_plot": 1.203
+        "energy_ratio": 0.02621, "energy_ratio_plot": 0.04629, "mean_error": 0.08242,
+        "mean_error_plot": 0.06748, "cov_error": 1.372, "cov_error_plot": 1.666
     },
     "unicycle_obstacles_score": {
-        "energy_ratio": 0.01517, "energy_ratio_plot": 0.01957, "mean_error": 0.08784,
-        "mean_error_plot": 0.08531, "cov_error": 0.4206, "cov_error_plot": 0.4308
+        "energy_ratio": 0.01889, "energy_ratio_plot": 0.02095, "mean_error": 0.1183,
+        "mean_error_plot": 0.1082, "cov_error": 0.4338, "cov_error_plot": 0.4024
     },
     "unicycle_obstacles_kl": {
-        "energy_ratio": 0.01285, "energy_ratio_plot": 0.01044, "mean_error": 0.07574,
-        "mean_error_plot": 0.04102, "cov_error": 0.3797, "cov_error_plot": 0.429
+        "energy_ratio": 0.01369, "energy_ratio_plot": 0.01251, "mean_error": 0.08678,
+        "mean_error_plot": 0.0744, "cov_error": 0.4046, "cov_error_plot": 0.4226
     },
     "unicycle_kl": {
         "energy_ratio": 0.1404, "energy_ratio_plot": 0.2471, "mean_error": 0.1908, "mean_error_plot": 0.1814,
@@ -153,6 +154,7 @@ def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
 
 
 FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400", "train.extra_queries=1500",
+                 "train.batch_size=4096",
                  "rollout.particles=600", "rollout.target_samples=600"]
 
 
