@@ -11,8 +11,8 @@ Times, best of --reps, in this one process:
   in a thread of its own on one torch thread (`score_targets(workers=n)`);
 - one score-fit step (forward, backward, Adam) of the default network on a
   minibatch of `batch` samples;
-- `pipeline.threads.probe_threads`, the 0.1 s measurement `train` makes before
-  it chooses (all cores where they beat one by PROBE_MARGIN).
+- `pipeline.threads.probe_threads`, the 0.06 s measurement `train` makes before
+  it chooses the fit's threads (all cores unless they are slower than one).
 The ratios are what `compute_threads` bets on. The 1-minute load average is
 printed with them: with the other cores busy the ratios fall below 1, which is
 what the probe is there to see.
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     print("|---|---|---|---|")
     for name, one, many, r in rows:
         print(f"| {name} | {one:.3f} | {many:.3f} | {r:.2f}x |")
-    print(f"| probe_threads (the 0.1 s check train makes) | | | {ratio:.2f}x -> {n} thread(s) "
+    print(f"| probe_threads (the 0.06 s check train makes) | | | {ratio:.2f}x -> {n} thread(s) "
           f"(margin {PROBE_MARGIN}) |")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average after: {load:.2f}", file=sys.stderr)

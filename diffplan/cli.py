@@ -50,7 +50,7 @@ ThreadsOpt = typer.Option(0, "--threads", min=0, envvar="DIFFPLAN_THREADS", show
                           help="CPU threads torch uses while a stage computes (0: torch's default, all "
                                "cores). On a busy machine fewer can be faster. Not part of any cache key. "
                                "Without it, Algorithm 2's KDE targets run one snapshot per core and its score "
-                               "fit measures whether all cores beat one (a 0.1 s probe).")
+                               "fit uses all cores unless a 0.06 s probe finds them slower than one.")
 ForceOpt = typer.Option(False, "--force", help="Recompute this stage even if it is cached.")
 
 

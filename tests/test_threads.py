@@ -131,9 +131,9 @@ def test_an_explicit_thread_count_wins_over_the_measured_default(monkeypatch):
     assert th.chosen_threads() == 0 and torch.get_num_threads() == before
 
 
-@pytest.mark.parametrize("one, many, expected", [(1.0, 0.55, 2), (1.0, 0.9, 1), (1.0, 3.0, 1)])
+@pytest.mark.parametrize("one, many, expected", [(1.0, 0.55, 2), (1.0, 0.95, 2), (1.0, 1.1, 1), (1.0, 3.0, 1)])
 def test_the_default_count_is_the_one_the_probe_measures_faster(monkeypatch, one, many, expected):
-    # two threads used only when they beat one by PROBE_MARGIN: a busy other core makes them slower
+    # two threads used unless they are slower than one: a busy other core makes them so
     from diffplan.pipeline import threads as th
 
     monkeypatch.setattr(th, "_probe_seconds", lambda n, reps=3: one if n == 1 else many)

@@ -45,9 +45,11 @@ def cpu_threads(n: int) -> Iterator[None]:
 # The probe: one hidden layer of the score fit, forward (a matmul and a SiLU) on a slice of a
 # minibatch, best of a few: what the fit's intra-op threads are for. ~20 ms in all on one core.
 _PROBE_ROWS, _PROBE_IN, _PROBE_OUT = 4096, 128, 128
-# More threads must beat one by this factor to be used: a tie goes to one thread, which
-# wastes nothing when another process holds the other cores.
-PROBE_MARGIN = 1.2
+# More threads are used unless they are slower than one (ratio < PROBE_MARGIN): where other
+# work holds the cores, OpenMP's waits make them several times slower (a clear signal), while
+# on an idle machine this VM measured anything from 1.1x to 1.9x for the same layer (noise
+# that a higher margin would turn into a lost core).
+PROBE_MARGIN = 1.0
 
 
 def _probe_seconds(threads: int, reps: int = 5) -> float:
@@ -73,8 +75,8 @@ def _probe_seconds(threads: int, reps: int = 5) -> float:
 
 
 def probe_threads(available: int | None = None) -> tuple[int, float]:
-    """(threads, speed-up): torch's default count when the probe layer runs at least
-    PROBE_MARGIN times faster on it than on one thread, else 1; and the measured ratio.
+    """(threads, speed-up): torch's default count unless the probe layer runs slower on it
+    than on one thread (ratio below PROBE_MARGIN), else 1; and the measured ratio.
 
     Measured rather than fixed because it depends on what else holds the cores: on an idle
     2-core machine two threads ran the unicycle's score-fit step 1.4x to 1.9x faster than one
@@ -86,7 +88,11 @@ def probe_threads(available: int | None = None) -> tuple[int, float]:
     n = int(available or torch.get_num_threads())
     if n <= 1:
         return 1, 1.0
-    ratio = _probe_seconds(1) / max(_probe_seconds(n), 1e-9)
+    one = many = float("inf")
+    for _ in range(3):  # interleaved, so that a drift in the machine's speed hits both alike
+        one = min(one, _probe_seconds(1, reps=2))
+        many = min(many, _probe_seconds(n, reps=2))
+    ratio = one / max(many, 1e-9)
     return (n if ratio >= PROBE_MARGIN else 1), ratio
 
 
