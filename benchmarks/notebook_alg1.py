@@ -11,8 +11,9 @@ x4' = x3 u1, x5' = x4 u1, box (-4, 4)^5, target N(0, 0.5 I), uniform noise):
 - the policy an MLP 6-150-200-20-2 with ReLU on (x, t);
 - after every step the state clamped to the box with `torch.where`;
 - the loss the mean over 20 snapshot times t_k = k T / 20 (k = 1..20) of a KDE
-  estimate of KL(p^c_{t_k} || p^f_{T - t_k}): Gaussian kernels of bandwidth 0.1
-  (the paper's) from full pairwise distances (`torch.cdist`), leave-one-out for
+  estimate of KL(p^c_{t_k} || p^f_{T - t_k}): Gaussian kernels of Scott's
+  bandwidth per coordinate (each cloud's std times n^(-1/9), held fixed under
+  differentiation) from full pairwise distances (`torch.cdist`), leave-one-out for
   the controlled cloud, the forward cloud at T - t_k from diffplan's forward
   stage (2000 particles, 21 snapshots, the same for both runs);
 - Adam at lr 5e-3, autograd anomaly detection switched on after the first
@@ -43,7 +44,7 @@ from torch import nn
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-BOX, D, M, DT, STEPS, SNAPS, PARTICLES, H = 4.0, 5, 2, 0.05, 100, 20, 700, 0.1
+BOX, D, M, DT, STEPS, SNAPS, PARTICLES = 4.0, 5, 2, 0.05, 100, 20, 700
 
 
 class NotebookPolicy(nn.Module):
@@ -65,13 +66,16 @@ def dynamics(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
 
 def log_kde(q: torch.Tensor, pts: torch.Tensor, loo: bool) -> torch.Tensor:
-    """log phat(q) with Gaussian kernels of bandwidth H, from the full distance matrix."""
-    d2 = torch.cdist(q, pts) ** 2
-    logk = -d2 / (2 * H * H)
+    """log phat(q): Gaussian kernels, Scott's bandwidth per coordinate of `pts` (detached), from
+    the full distance matrix of the rescaled points."""
+    h = (pts.detach().std(0) * len(pts) ** (-1.0 / (D + 4))).clamp_min(1e-6)  # (D,)
+    d2 = torch.cdist(q / h, pts / h) ** 2
+    logk = -0.5 * d2
     if loo:
         logk = logk + torch.diag(torch.full((len(q),), -1e30))
     n = len(pts) - (1 if loo else 0)
-    return torch.logsumexp(logk, 1) - math.log(n) - 0.5 * D * math.log(2 * math.pi * H * H)
+    return (torch.logsumexp(logk, 1) - math.log(n) - 0.5 * D * math.log(2 * math.pi)
+            - torch.log(h).sum())
 
 
 def rollout_loss(policy, z: torch.Tensor, refs: list[torch.Tensor]) -> torch.Tensor:
