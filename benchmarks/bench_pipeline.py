@@ -161,7 +161,8 @@ def main(argv=None) -> int:
 
     with cpu_threads(args.threads):
         pk = peaks(args.device)
-    print(f"# {args.device}, {torch.get_num_threads()} threads: matmul 4096^2 {pk['matmul_gflops']:.1f} GFLOP/s, "
+        pk["threads"] = torch.get_num_threads()
+    print(f"# {args.device}, {pk['threads']} threads: matmul 4096^2 {pk['matmul_gflops']:.1f} GFLOP/s, "
           f"exp {pk['exp_per_s']:.3g} elements/s", flush=True)
     results = []
     for problem in args.only or PROBLEMS:
