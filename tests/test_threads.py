@@ -136,7 +136,7 @@ def test_the_default_count_is_the_one_the_probe_measures_faster(monkeypatch, one
     # two threads used unless they are slower than one: a busy other core makes them so
     from diffplan.pipeline import threads as th
 
-    monkeypatch.setattr(th, "_probe_seconds", lambda n, reps=3: one if n == 1 else many)
+    monkeypatch.setattr(th, "_probe_seconds", lambda n, reps=3, layer=None: one if n == 1 else many)
     torch.set_num_threads(2)
     with th.compute_threads("cpu") as info:
         assert torch.get_num_threads() == expected == info["threads"]

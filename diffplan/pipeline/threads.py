@@ -43,7 +43,7 @@ def cpu_threads(n: int) -> Iterator[None]:
 
 
 # The probe: one hidden layer of the score fit, forward (a matmul and a SiLU) on a slice of a
-# minibatch, best of a few: what the fit's intra-op threads are for. ~20 ms in all on one core.
+# minibatch: what the fit's intra-op threads are for. About 0.06 s in all on 2 cores.
 _PROBE_ROWS, _PROBE_IN, _PROBE_OUT = 4096, 128, 128
 # More threads are used unless they are slower than one (ratio < PROBE_MARGIN): where other
 # work holds the cores, OpenMP's waits make them several times slower (a clear signal), while
@@ -52,26 +52,43 @@ _PROBE_ROWS, _PROBE_IN, _PROBE_OUT = 4096, 128, 128
 PROBE_MARGIN = 1.0
 
 
-def _probe_seconds(threads: int, reps: int = 5) -> float:
-    """Best-of-reps time of the probe layer on `threads` intra-op threads."""
+@contextmanager
+def intra_op_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to n while the block runs, restored after; unlike
+    `cpu_threads` it records no user choice (a stage's own scheduling)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _probe_layer():
+    """The probe's input and weight, seeded: (x (rows, in), w (in, out))."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    return torch.randn(_PROBE_ROWS, _PROBE_IN, generator=gen), torch.randn(_PROBE_IN, _PROBE_OUT, generator=gen)
+
+
+def _probe_seconds(threads: int, reps: int = 5, layer=None) -> float:
+    """Best-of-reps time of the probe layer (`_probe_layer()` when not given) on `threads`
+    intra-op threads."""
     import time
 
     import torch
 
-    gen = torch.Generator().manual_seed(0)
-    x = torch.randn(_PROBE_ROWS, _PROBE_IN, generator=gen)
-    w = torch.randn(_PROBE_IN, _PROBE_OUT, generator=gen)
-    before = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        best = float("inf")
+    x, w = layer if layer is not None else _probe_layer()
+    best = float("inf")
+    with intra_op_threads(threads):
         for _ in range(reps + 1):  # the first warms the thread pool
             t0 = time.perf_counter()
             float(torch.nn.functional.silu(x @ w).sum())
             best = min(best, time.perf_counter() - t0)
-        return best
-    finally:
-        torch.set_num_threads(before)
+    return best
 
 
 def probe_threads(available: int | None = None) -> tuple[int, float]:
@@ -88,26 +105,13 @@ def probe_threads(available: int | None = None) -> tuple[int, float]:
     n = int(available or torch.get_num_threads())
     if n <= 1:
         return 1, 1.0
+    layer = _probe_layer()
     one = many = float("inf")
     for _ in range(3):  # interleaved, so that a drift in the machine's speed hits both alike
-        one = min(one, _probe_seconds(1, reps=2))
-        many = min(many, _probe_seconds(n, reps=2))
+        one = min(one, _probe_seconds(1, reps=2, layer=layer))
+        many = min(many, _probe_seconds(n, reps=2, layer=layer))
     ratio = one / max(many, 1e-9)
     return (n if ratio >= PROBE_MARGIN else 1), ratio
-
-
-@contextmanager
-def intra_op_threads(n: int) -> Iterator[None]:
-    """torch's intra-op thread count set to n while the block runs, restored after; unlike
-    `cpu_threads` it records no user choice (a stage's own scheduling)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 @contextmanager
