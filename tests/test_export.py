@@ -1,7 +1,8 @@
 """`diffplan export`: the exported file computes the in-process law (parity on 10^4 seeded pairs,
 guard included), its rollout lands where `diffplan rollout` does, the sidecar says what a replay
 needs, the batch size is dynamic, the `.pt2` loads without diffplan, the replay example runs on
-onnxruntime and numpy alone, and the laws or setups without an exported form are refused (exit 2).
+onnxruntime and numpy alone, the `kde` law and the handover blend export with the forward KDEs as
+constants, and bad formats or a missing extra are refused (exit 2).
 
 Every problem here is trained in seconds (tiny forward clouds, epochs and networks), so the laws
 are poor; the checks compare the file with the law, not the law with the target.
@@ -79,7 +80,7 @@ def test_score_with_obstacles_matches_the_in_process_law_where_the_guard_acts(ob
     par = side["parity"]
     assert par["points"] == 10_000
     assert par["guard_active_fraction"] >= 0.10  # the issue's floor; 0.154 measured
-    assert par["error"] < 1.2e-5  # 6.0e-6 measured (float32 sin of the time embedding, ORT vs torch)
+    assert par["error"] < 1.2e-5  # 4.3e-6 measured (float32 sin of the time embedding, ORT vs torch)
     assert side["guard"]["rate"] == pytest.approx(0.5 * 50 / 10.0)
     # the file's own rollout: the same start particles and grid, the same energy ratio
     ro = par["rollout"]
@@ -171,17 +172,41 @@ def test_gramian_exports_as_a_table_whose_error_is_measured(work):
     assert side["grid"]["kind"] == "dense_end" and len(side["grid"]["times"]) == 201
 
 
-def test_handover_and_kde_are_refused_with_exit_2(work, obstacles):
-    out = diffplan("export", str(PROBLEMS / "unicycle_obstacles.yaml"),
-                   *_sets([*TINY_OBSTACLES, "rollout.handover=0.1"]), "-o", str(work / "h.onnx"),
-                   "--cache-dir", str(work / "cache"), cwd=work)
-    assert out.returncode == 2, out.stderr[-2000:]
-    assert "handover" in out.stderr and "--set rollout.handover=0" in out.stderr and "Traceback" not in out.stderr
-    assert not (work / "h.onnx").exists()
-    kde = diffplan("export", str(PROBLEMS / "unicycle.yaml"), *_sets([*TINY_SCORE, "train.algorithm=kde"]),
-                   "-o", str(work / "k.onnx"), "--cache-dir", str(work / "cache"), cwd=work)
-    assert kde.returncode == 2, kde.stderr[-2000:]
-    assert "kde law" in kde.stderr and "Traceback" not in kde.stderr
+def test_handover_blend_exports_with_the_forward_kdes_as_constants(work, obstacles):
+    # the obstacles fixture's forward and train artifacts; the blend's KDE at the default kernel:
+    # at the shipped file's narrower one (handover_bandwidth_scale 0.35) the tiny cloud's field
+    # reaches |u| = 700 near T, where float32 kernel sums move by 1e-5 with the batch (parity
+    # 1.1e-5) and the 200-particle rollout is chaotic unless it takes 400 steps
+    over = [o for o in TINY_SCORE if not o.startswith("rollout.steps")] + [
+        "rollout.handover=0.1", "rollout.handover_bandwidth_scale=1.0", "rollout.steps=100"]
+    path, side = _export(work, "unicycle_obstacles.yaml", over, "handover.pt2", fmt="torch")
+    par = side["parity"]
+    assert side["handover"]["level"] == pytest.approx(0.1) and side["handover"]["bandwidth_scale"] == 1.0
+    assert side["handover"]["snapshots"] == 10 and side["handover"]["kernels_per_snapshot"] == 1000
+    assert par["handover_active_fraction"] >= 0.10 and par["guard_active_fraction"] >= 0.10
+    assert par["error"] < 5e-6  # 2.5e-6 measured
+    assert 0 < par["in_process_spread"] < 5e-6  # 1.9e-6 measured: the in-process law against itself
+    assert par["rollout"]["steps"] == 100
+    assert par["rollout"]["relative_difference"] < 1e-3  # 7e-8 measured
+
+
+def test_kde_law_exports_to_onnx_and_rows_at_different_times_share_a_call(work, unicycle):
+    import onnxruntime
+
+    path, side = _export(work, "unicycle.yaml", [*TINY_SCORE, "train.algorithm=kde"], "kde.onnx")
+    par = side["parity"]
+    assert side["algorithm"] == "kde" and side["handover"] is None and side["guard"] is None
+    assert par["error"] < 5e-6  # 2.1e-6 measured
+    assert par["rollout"]["relative_difference"] < 1e-3  # 1.1e-4 measured
+    # each row is summed over the snapshots around its own time: a mixed batch gives row by row
+    # what each row gives alone
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(1)
+    t = rng.uniform(0, 5, 64).astype(np.float32)
+    x = rng.uniform(-3, 3, (64, 3)).astype(np.float32)
+    u = session.run(["u"], {"t": t, "x": x})[0]
+    one = np.concatenate([session.run(["u"], {"t": t[i:i + 1], "x": x[i:i + 1]})[0] for i in range(64)])
+    assert np.abs(u - one).max() <= 1e-5 * np.abs(u).max()
 
 
 def test_bad_format_and_a_missing_extra_exit_2_before_anything_runs(work):

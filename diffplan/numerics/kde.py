@@ -122,45 +122,65 @@ class _Augmented:
         self.per_idx = list(per_idx)
         self.lin = [i for i in range(d) if i not in self.per_idx]
         self.c = (1.0 / (math.sqrt(2.0) * h)).view(S, 1, 1).to(zq.dtype)  # log-kernel = -|c (zq - zp)|^2
-        a, b = zq * self.c, zp * self.c
-        al, bl = a[..., self.lin], b[..., self.lin]
-        colsA = [al, (al * al).sum(-1, keepdim=True), torch.ones_like(al[..., :1])]
+        b = zp * self.c
+        bl = b[..., self.lin]
         colsP = [2 * bl, -torch.ones_like(bl[..., :1]), -(bl * bl).sum(-1, keepdim=True)]
-        self.a, self.bl = a, bl
         self.log_norm = torch.zeros(S, dtype=zq.dtype, device=zq.device)  # periodic dims' log normalisers
+        self.omega = self.kappa = None
         if self.per_idx:
             Ps = per_period.to(zq.dtype) * self.c[:, :, 0]  # periods in the scaled coordinates
             self.omega = (2 * math.pi / Ps).unsqueeze(1)  # (S, 1, p)
             self.kappa = (Ps ** 2 / (2 * math.pi ** 2)).unsqueeze(1)  # chord^2 = kappa (1 - cos(w u))
-            ang_a, ang_b = a[..., self.per_idx] * self.omega, b[..., self.per_idx] * self.omega
-            self.cos_a, self.sin_a = torch.cos(ang_a), torch.sin(ang_a)
+            ang_b = b[..., self.per_idx] * self.omega
             self.cos_b, self.sin_b = torch.cos(ang_b), torch.sin(ang_b)
-            colsA += [self.kappa * self.cos_a, self.kappa * self.sin_a]
             colsP[2] = colsP[2] - self.kappa.sum(-1, keepdim=True).expand_as(colsP[2])
             colsP += [self.cos_b, self.sin_b]
             # int over a period of exp(-kappa (1 - cos(w u))) du = P e^{-kappa} I0(kappa), in zq units
             kap = self.kappa[:, 0].double()
             self.log_norm = (torch.log(Ps.double() / self.c[:, :, 0].double())
                              + torch.log(torch.special.i0e(kap))).sum(-1).to(zq.dtype)
-        self.A, self.P = torch.cat(colsA, -1), torch.cat(colsP, -1)
+        self.a, self.A, self.cos_a, self.sin_a = _query_columns(zq, self.c, self.lin, self.per_idx, self.omega,
+                                                               self.kappa)
+        self.P = torch.cat(colsP, -1)
         # the features the score needs: sum_j w_j [b_lin, sin(w b), cos(w b)]
         self.F = torch.cat([bl] + ([self.sin_b, self.cos_b] if self.per_idx else []), -1)
 
     def mean_to_shift(self, m: torch.Tensor, b0: int, b1: int) -> torch.Tensor:
-        """sum_j w_j F_j (S, B', k) -> 'sum_j w_j (zp_j - zq)' in whitened units: half the
-        gradient of the log-kernel sum in zq, divided by c^2 (exact for the Gaussian part)."""
-        S, Bc, _ = m.shape
-        d = len(self.lin) + len(self.per_idx)
-        out = [None] * d
-        nl = len(self.lin)
-        for k, i in enumerate(self.lin):
-            out[i] = m[..., k] - self.a[:, b0:b1, i]
-        for k, i in enumerate(self.per_idx):
-            S_, C_ = m[..., nl + k], m[..., nl + len(self.per_idx) + k]
-            # half of d/da kappa cos(w (a - b)) = (kappa w / 2) (S cos(w a) - C sin(w a))
-            coef = 0.5 * self.kappa[..., k] * self.omega[..., k]
-            out[i] = coef * (S_ * self.cos_a[:, b0:b1, k] - C_ * self.sin_a[:, b0:b1, k])
-        return torch.stack(out, -1) / self.c
+        """sum_j w_j F_j (S, B', k) -> 'sum_j w_j (zp_j - zq)' in whitened units (`_mean_shift`)."""
+        trig = (self.cos_a[:, b0:b1], self.sin_a[:, b0:b1]) if self.per_idx else (None, None)
+        return _mean_shift(m, self.a[:, b0:b1], *trig, self.c, self.lin, self.per_idx, self.omega, self.kappa)
+
+
+def _query_columns(zq, c, lin, per_idx, omega, kappa):
+    """The query side of the augmented inner product, for whitened queries zq (S, B, d) at
+    c = 1 / (sqrt(2) h) (S, 1, 1): (a = c zq, A (S, B, k), cos(w a_per), sin(w a_per)); the
+    point side is `_Augmented`'s P, and A . P_j is the log-kernel of query b and point j."""
+    a = zq * c
+    al = a[..., lin]
+    cols = [al, (al * al).sum(-1, keepdim=True), torch.ones_like(al[..., :1])]
+    cos_a = sin_a = None
+    if per_idx:
+        ang_a = a[..., per_idx] * omega
+        cos_a, sin_a = torch.cos(ang_a), torch.sin(ang_a)
+        cols += [kappa * cos_a, kappa * sin_a]
+    return a, torch.cat(cols, -1), cos_a, sin_a
+
+
+def _mean_shift(m, a, cos_a, sin_a, c, lin, per_idx, omega, kappa) -> torch.Tensor:
+    """sum_j w_j F_j (S, B, k) -> 'sum_j w_j (zp_j - zq)' in whitened units (S, B, d): half the
+    gradient of the log-kernel sum in zq, divided by c^2 (exact for the Gaussian part); a, cos_a,
+    sin_a the queries' `_query_columns`."""
+    d = len(lin) + len(per_idx)
+    out = [None] * d
+    nl = len(lin)
+    for k, i in enumerate(lin):
+        out[i] = m[..., k] - a[..., i]
+    for k, i in enumerate(per_idx):
+        S_, C_ = m[..., nl + k], m[..., nl + len(per_idx) + k]
+        # half of d/da kappa cos(w (a - b)) = (kappa w / 2) (S cos(w a) - C sin(w a))
+        coef = 0.5 * kappa[..., k] * omega[..., k]
+        out[i] = coef * (S_ * cos_a[..., k] - C_ * sin_a[..., k])
+    return torch.stack(out, -1) / c
 
 
 def _kernel_sums(zq: torch.Tensor, zp: torch.Tensor, h: torch.Tensor, per_idx: Sequence[int],

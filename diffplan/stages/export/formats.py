@@ -48,13 +48,26 @@ def trace(law, d: int):
 
 
 def _write_onnx(program, path: Path) -> None:
+    import logging
+
     import torch
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        onx = torch.onnx.export(program, input_names=list(INPUTS), output_names=[OUTPUT], dynamo=True,
-                                verbose=False, optimize=True)
-    onx.save(str(path))
+    # onnx_ir logs a warning per empty attribute the exporter writes (a data-dependent gather's
+    # row count, for one) and torch's exporter one per torchvision operator it cannot register:
+    # notices about the exporters' internals, not about the law
+    quiet = [logging.getLogger(name) for name in ("onnx_ir", "torch.onnx")]
+    levels = [q.level for q in quiet]
+    for q in quiet:
+        q.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            onx = torch.onnx.export(program, input_names=list(INPUTS), output_names=[OUTPUT], dynamo=True,
+                                    verbose=False, optimize=True)
+        onx.save(str(path))
+    finally:
+        for q, level in zip(quiet, levels):
+            q.setLevel(level)
 
 
 def _run_onnx(path: Path) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

@@ -7,7 +7,9 @@ one time per row and is built from the very same pieces (the network and its con
 target-scale table, grad_c log p_n, the `ObstacleGuard`), so what the export writes is the law the
 rollout applies (docs/export.md, docs/theory.md#exporting-the-law). The `gramian` law's time
 dependence becomes a table over a fine grid in log(T - t), linearly interpolated: ONNX has no
-matrix exponential or inverse.
+matrix exponential or inverse. The `kde` law and the handover blend carry the KDE of every
+forward snapshot as constants (`SnapshotKDE`): each row is summed over the kernels of the two
+snapshots around its own T - t only, so a call costs what the in-process law's does.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import torch
 from torch import nn
 
 from ...errors import StageError
+from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns
 from ..train.controller import Controller
 from ..train.gramian import GramianController
 from ..train.handover import HandoverController
@@ -25,12 +28,18 @@ from ..train.kde_control import KDEController
 from ..train.kl import PolicyNetController
 from ..train.score import ScoreNetController
 
-__all__ = ["GRAMIAN_TABLE_POINTS", "ScoreLaw", "PolicyLaw", "GramianTableLaw", "Float32Law", "GuardedLaw", "exportable_law"]
+__all__ = ["GRAMIAN_TABLE_POINTS", "KDE_BLOCK", "ScoreLaw", "PolicyLaw", "GramianTableLaw", "SnapshotKDE", "KDELaw",
+           "HandoverLaw", "Float32Law", "GuardedLaw", "exportable_law"]
 
 # Nodes of the gramian law's time table, uniform in log(T - t) over [eps, T]: the linear
 # interpolation's relative error is about (9/8) h^2 for h the node spacing in log(T - t)
 # (docs/theory.md#exporting-the-law), 2e-6 for lti_bistable's [5e-5, 5].
 GRAMIAN_TABLE_POINTS = 8193
+
+# Kernel centres per block of a snapshot's KDE in the exported file: a call's kernel matrices
+# hold rows x min(N, KDE_BLOCK) float32 per snapshot (2000 rows of 20000 centres: 160 MB); one
+# block for the shipped clouds, since every block adds operators to the graph
+KDE_BLOCK = 1 << 15
 
 
 def _interval(grid: torch.Tensor, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,6 +118,144 @@ class GramianTableLaw(nn.Module):
         return score @ self.B
 
 
+class SnapshotKDE(nn.Module):
+    """The KDEs of the forward snapshots of a `KDEController` as constants, each row at its own
+    tau: (log phat_tau(x) (B,), grad log phat_tau(x) (B, d)), both linear in tau between the two
+    snapshots around it and clamped to the recorded times, like `KDEController.in_time`; the
+    score carries the KDE controller's deconvolution factor (1 + h^2 for a rule bandwidth).
+
+    The kernels, whitening and augmented point coordinates are those `GaussianKDE` builds from
+    the same float32 particles, so the sums are the in-process ones up to float32 summation order.
+    Each row has one snapshot on its left and one on its right; per snapshot and side, only the
+    rows it serves are gathered (a row count known only at run time, which torch.export and ONNX
+    both carry), and the centres are taken KDE_BLOCK at a time. The per-snapshot part of the
+    graph is kept to the kernel sums alone (about 20 operators): tracing cost grows with it.
+    """
+
+    def __init__(self, ctrl: KDEController, block: int = KDE_BLOCK):
+        super().__init__()
+        kdes = [ctrl._kde(k) for k in range(len(ctrl.times))]
+        first = kdes[0]
+        self.per_idx, self.n, self.block = list(first._per_idx), first.n, int(block)
+        self.lin = [i for i in range(first.d) if i not in self.per_idx]
+        rule = isinstance(ctrl.kw["bandwidth"], str)
+        W, c, Pt, F, omega, kappa, const, factor = [], [], [], [], [], [], [], []
+        for kde in kdes:
+            h = torch.tensor([kde.h], dtype=kde._zp.dtype)
+            aug = _Augmented(kde._zp[:, :1], kde._zp, h, kde._per_idx, kde._per_period)
+            W.append(kde.W)
+            c.append(aug.c[0])
+            Pt.append(aug.P[0].T.contiguous())
+            F.append(aug.F[0])
+            if self.per_idx:
+                omega.append(aug.omega[0])
+                kappa.append(aug.kappa[0])
+            n_lin = kde.d - len(kde._per_idx)  # GaussianKDE.log_prob's constant
+            const.append(-math.log(kde.n) - 0.5 * n_lin * math.log(2 * math.pi * kde.h ** 2) + kde._logdetW
+                         - float(aug.log_norm[0]))
+            factor.append((1.0 + kde.h ** 2 if rule else 1.0) / kde.h ** 2)
+        S = len(kdes)
+        f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+        self.register_buffer("times", f64(np.asarray(ctrl.times, dtype=np.float64)))
+        self.register_buffer("W", torch.stack(W).float())  # (S, d, d)
+        self.register_buffer("c", torch.stack(c).float())  # (S, 1, 1)
+        for k in range(S):  # one buffer each: a slice of a stacked one is two more operators per snapshot
+            self.register_buffer(f"Pt{k}", Pt[k].float())  # (k, N)
+            self.register_buffer(f"F{k}", F[k].float())  # (N, f)
+        self.features = int(F[0].shape[-1])
+        self.register_buffer("omega", torch.stack(omega).float() if omega else torch.zeros(S, 1, 0))  # (S, 1, p)
+        self.register_buffer("kappa", torch.stack(kappa).float() if kappa else torch.zeros(S, 1, 0))
+        self.register_buffer("const", f64(const))  # (S,)
+        self.register_buffer("factor", f64(factor))  # (S,): score = factor W^T shift
+        self.floor = _log_floor(torch.float32)
+
+    def _sums(self, k: int, A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log sum_j K (R,), sum_j w_j F_j / sum_j w_j (R, f)) of snapshot k at the rows' augmented
+        queries A (R, k). The shift by the row's largest logit makes the largest term exp(0) = 1,
+        so the total is at least 1 (no guard against 0 or an infinite shift is needed)."""
+        Pt, F = getattr(self, f"Pt{k}"), getattr(self, f"F{k}")
+        lse = mean = None
+        for n0 in range(0, self.n, self.block):
+            logits = A @ (Pt if self.n <= self.block else Pt[:, n0:n0 + self.block])
+            top = logits.amax(-1, keepdim=True)
+            e = (logits - top).clamp_min(self.floor).exp()
+            total = e.sum(-1, keepdim=True)
+            lse_c = (torch.log(total) + top).squeeze(-1)
+            mean_c = (e @ (F if self.n <= self.block else F[n0:n0 + self.block])) / total
+            if lse is None:
+                lse, mean = lse_c, mean_c
+                continue
+            new = torch.logaddexp(lse, lse_c)
+            mean = mean * torch.exp(lse - new).unsqueeze(-1) + mean_c * torch.exp(lse_c - new).unsqueeze(-1)
+            lse = new
+        return lse, mean
+
+    def forward(self, tau: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        i, w = _interval(self.times, tau.to(torch.float64))
+        B = x.shape[0]
+        rows_all = torch.arange(B, device=x.device)
+        zq = torch.einsum("sij,bj->sbi", self.W, x.to(torch.float32))  # every snapshot's whitening (S, B, d)
+        a, A, cos_a, sin_a = _query_columns(zq, self.c, self.lin, self.per_idx, self.omega, self.kappa)
+        S = self.times.shape[0]
+        lp = score = None
+        # the left snapshot is one of 0 .. S-2, the right one of 1 .. S-1
+        for side, weight, snapshots in ((i - 1, 1 - w, range(S - 1)), (i, w, range(1, S))):
+            lse = torch.zeros(B, dtype=torch.float32, device=x.device)
+            mean = torch.zeros(B, self.features, dtype=torch.float32, device=x.device)
+            for k in snapshots:
+                rows = torch.nonzero(side == k)[:, 0]
+                lse_k, mean_k = self._sums(k, A[k].index_select(0, rows))
+                lse, mean = lse.index_put((rows,), lse_k), mean.index_put((rows,), mean_k)
+            # the query side of each row's snapshot, gathered per row: (B, ...)
+            trig = (cos_a[side, rows_all], sin_a[side, rows_all]) if self.per_idx else (None, None)
+            shift = _mean_shift(mean, a[side, rows_all], *trig, self.c[side, 0], self.lin, self.per_idx,
+                               self.omega[side, 0], self.kappa[side, 0])
+            s = torch.einsum("bd,bde->be", shift, self.W[side]).double() * self.factor[side].unsqueeze(1)
+            lk = lse.double() + self.const[side]
+            lp = weight[:, 0] * lk if lp is None else lp + weight[:, 0] * lk
+            score = weight * s if score is None else score + weight * s
+        return lp, score
+
+
+class KDELaw(nn.Module):
+    """`kde`: u = G(x)^T grad log phat_{T-t}(x) - grad_c log p_n(x), the KDEs as constants."""
+
+    def __init__(self, ctrl: KDEController):
+        super().__init__()
+        self.kde, self.system, self.horizon, self.noise_score = SnapshotKDE(ctrl), ctrl.system, ctrl.horizon, \
+            ctrl.noise_score
+
+    def field(self, tau: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the law u (B, m), log phat_tau(x) (B,)) at x float64."""
+        lp, s = self.kde(tau, x)
+        u = torch.einsum("bdm,bd->bm", self.system.inputs(x), s)
+        return (u - self.noise_score(x) if self.noise_score is not None else u), lp
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return self.field(self.horizon - t.to(torch.float64), x.to(torch.float64))[0]
+
+
+class HandoverLaw(nn.Module):
+    """`rollout.handover`: u = (1 - w) u_learned + w u_kde, w = clamp(log C + log p_n(x) -
+    log phat_{T-t}(x), 0, 1) (0 outside p_n's support), as `HandoverController` computes it."""
+
+    def __init__(self, inner: nn.Module, ctrl: HandoverController):
+        super().__init__()
+        self.inner, self.kde, self.noise, self.log_level = inner, KDELaw(ctrl.kde), ctrl.noise, ctrl.log_level
+        # p_n's normaliser on the free set is a seeded Monte Carlo estimate made at the first call
+        # and kept: made here, the trace sees a constant (a cached rollout never called the law)
+        self.noise.log_prob(torch.zeros(1, ctrl.kde.system.d, dtype=torch.float64))
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        xd = x.to(torch.float64)
+        u = self.inner(t, x).to(torch.float64)
+        u_kde, lp = self.kde.field(self.kde.horizon - t.to(torch.float64), xd)
+        ln = self.noise.log_prob(xd)
+        w = (ln + self.log_level - lp).clamp(0.0, 1.0)
+        w = torch.where(torch.isfinite(ln), w, torch.zeros_like(w)).unsqueeze(1)
+        return torch.where(w > 0, (1 - w) * u + w * u_kde, u)
+
+
 class Float32Law(nn.Module):
     """The export contract's dtypes: float32 in, float32 out (the law computes in its own)."""
 
@@ -131,15 +278,6 @@ class GuardedLaw(nn.Module):
         return self.guard(x, self.law(t, x).to(torch.float64))
 
 
-# why a law has no exported form yet, by its controller class
-_REFUSED = {
-    HandoverController: "the handover blend (rollout.handover > 0) evaluates a KDE of the forward snapshots "
-                        "at every call and is not exportable yet: export with --set rollout.handover=0",
-    KDEController: "the kde law evaluates a KDE of the forward snapshots at every call and is not exportable "
-                   "yet: train a network (train.algorithm=score or kl) and export that",
-}
-
-
 def exportable_law(ctrl: Controller, problem) -> nn.Module:
     """The module of batched (t, x) for an in-process controller, guard included.
 
@@ -151,15 +289,17 @@ def exportable_law(ctrl: Controller, problem) -> nn.Module:
         An `nn.Module` in eval mode: forward(t (B,) float32, x (B, d) float32) -> u (B, m) float32.
 
     Raises:
-        StageError: the law has no exported form (the handover blend, `kde`).
+        StageError: the law has no exported form.
     """
-    builders = {ScoreNetController: ScoreLaw, PolicyNetController: PolicyLaw,
+    builders = {ScoreNetController: ScoreLaw, PolicyNetController: PolicyLaw, KDEController: KDELaw,
                 GramianController: lambda c: GramianTableLaw(c, float(problem.rollout.eps))}
-    build = builders.get(type(ctrl))
+    inner = ctrl.inner if isinstance(ctrl, HandoverController) else ctrl
+    build = builders.get(type(inner))
     if build is None:
-        why = _REFUSED.get(type(ctrl), f"the {ctrl.algorithm or type(ctrl).__name__} law has no exported form")
-        raise StageError(f"export: {why}")
-    law = build(ctrl)
+        raise StageError(f"export: the {ctrl.algorithm or type(inner).__name__} law has no exported form")
+    law = build(inner)
+    if inner is not ctrl:
+        law = HandoverLaw(law, ctrl)
     if ctrl.guard is not None:
         law = GuardedLaw(law, ctrl.guard)
     return Float32Law(law).eval()

@@ -4,8 +4,11 @@
    where the gramian law's table is finest), PARITY_STATES_PER_TIME states each, seeded by
    rollout.seed; the states are uniform on the free set (the bounding box of the forward
    particles on R^d) and, when the law has an obstacle guard, GUARD_SHARE of them in the shell
-   where the guard changes u. The error is max |u_file - u| / max(max |u|, U_FLOOR), u the
-   in-process controller's output.
+   where the guard changes u; with the handover blend, HANDOVER_SHARE of them where its weight
+   is above zero (as many as a draw of candidates finds at that time). The error is max |u_file - u| / max(max |u|, U_FLOOR), u the
+   in-process controller's output. Beside it, the in-process law's own spread: SPREAD_ROWS
+   states per time evaluated again one at a time, against their value in the batch (a float32
+   KDE far from its kernels moves by ~1e-5 with the BLAS kernel a batch size picks).
 2. Closed loop: the exported law rolled out with the rollout's own integrator, grid, reflection
    and start particles; its energy ratio against `diffplan rollout`'s.
 """
@@ -18,13 +21,15 @@ import numpy as np
 import torch
 
 __all__ = [
-    "PARITY_TIMES", "PARITY_STATES_PER_TIME", "GUARD_SHARE", "U_FLOOR", "PARITY_LIMIT", "ROLLOUT_TOLERANCE",
+    "PARITY_TIMES", "PARITY_STATES_PER_TIME", "GUARD_SHARE", "HANDOVER_SHARE", "SPREAD_ROWS", "U_FLOOR", "PARITY_LIMIT", "ROLLOUT_TOLERANCE",
     "parity_times", "parity_points", "parity_error", "exported_rollout",
 ]
 
 PARITY_TIMES = 100
 PARITY_STATES_PER_TIME = 100  # 10^4 (t, x) pairs in all
 GUARD_SHARE = 0.15  # of the states per time drawn where the guard is active (at least 10% are)
+HANDOVER_SHARE = 0.15  # ... and where the handover weight is above zero
+SPREAD_ROWS = 5  # states per time the in-process law evaluates again one at a time
 U_FLOOR = 1e-3  # the error's denominator never falls below this, for a law that is nearly zero
 PARITY_LIMIT = 1e-4  # export exits 1 above this pointwise error
 ROLLOUT_TOLERANCE = 0.10  # ... or when the energy ratios differ by more than this fraction
@@ -85,6 +90,12 @@ def _guard_shell(ctrl, geometry, t: float, x: torch.Tensor, rng) -> torch.Tensor
         return y[guard.active(y, ctrl.evaluate(t, y))]
 
 
+def _handover_states(ctrl, t: float, x: torch.Tensor) -> torch.Tensor:
+    """The states of x where the handover weight at time t is above zero."""
+    with torch.no_grad():
+        return x[ctrl.weight(t, x) > 0]
+
+
 def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     """The seeded (t, x) pairs and the in-process law there.
 
@@ -95,30 +106,46 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
 
     Returns:
         {"t": (N,) float32, "x": (N, d) float32, "u": (N, m) float64 the controller's output,
-        "guard_active": fraction of the pairs where the guard changes u (None without a guard)}.
+        "guard_active": fraction of the pairs where the guard changes u (None without a guard),
+        "handover_active": fraction where the handover weight is above zero (None without it),
+        "exercised": fraction where either is (None with neither), "spread": max |u(one row) -
+        u(in the batch)| / max(max |u|, U_FLOOR) over SPREAD_ROWS states per time}.
     """
     from ...geometry.free_set import Geometry
+    from ..train.handover import HandoverController
 
     rng = np.random.default_rng([int(problem.rollout.seed), 20])
     geometry = Geometry.from_problem(problem) if problem.domain.bounded or problem.obstacles else None
     lo, hi = _region(problem, forward)
     k = PARITY_STATES_PER_TIME
+    handover = isinstance(ctrl, HandoverController)
     n_guard = int(round(GUARD_SHARE * k)) if ctrl.guard is not None else 0
-    ts, xs, us, active = [], [], [], []
+    n_hand = int(round(HANDOVER_SHARE * k)) if handover else 0
+    none = torch.zeros(0, problem.d, dtype=torch.float64)
+    ts, xs, us, active, handed, spread = [], [], [], [], [], 0.0
     for t in parity_times(problem.horizon, problem.rollout.eps, PARITY_TIMES, rng):
         shell = (_guard_shell(ctrl, geometry, float(t), _free_uniform(problem, geometry, lo, hi, 40 * n_guard, rng),
-                              rng)[:n_guard] if n_guard else torch.zeros(0, problem.d, dtype=torch.float64))
-        x = torch.cat([shell, _free_uniform(problem, geometry, lo, hi, k - len(shell), rng)])
+                              rng)[:n_guard] if n_guard else none)
+        low = (_handover_states(ctrl, float(t), _free_uniform(problem, geometry, lo, hi, 10 * n_hand, rng))[:n_hand]
+               if n_hand else none)
+        x = torch.cat([shell, low, _free_uniform(problem, geometry, lo, hi, k - len(shell) - len(low), rng)])
         x = x.to(torch.float32).to(torch.float64)  # the exported file reads float32 states
         with torch.no_grad():
             u = ctrl(float(t), x)
             if ctrl.guard is not None:
                 active.append(ctrl.guard.active(x, ctrl.evaluate(float(t), x)))
+            if handover:
+                handed.append(ctrl.weight(float(t), x) > 0)
+            for i in range(min(SPREAD_ROWS, len(x))):
+                spread = max(spread, float((ctrl(float(t), x[i:i + 1])[0] - u[i]).abs().max()))
         ts.append(np.full(len(x), t, dtype=np.float32))
         xs.append(x.numpy().astype(np.float32))
         us.append(u.double().numpy())
+    fraction = lambda masks: float(torch.cat(masks).double().mean()) if masks else None  # noqa: E731
+    either = [a | h for a, h in zip(active, handed)] if active and handed else active or handed
     return {"t": np.concatenate(ts), "x": np.concatenate(xs), "u": np.concatenate(us),
-            "guard_active": float(torch.cat(active).double().mean()) if active else None}
+            "guard_active": fraction(active), "handover_active": fraction(handed), "exercised": fraction(either),
+            "spread": spread / max(float(np.abs(np.concatenate(us)).max()), U_FLOOR)}
 
 
 def parity_error(u_file: np.ndarray, u: np.ndarray) -> float:

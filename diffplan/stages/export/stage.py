@@ -12,6 +12,7 @@ free set), the cache keys the law came from, the versions, and the parity figure
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -57,6 +58,19 @@ def _versions(fmt) -> dict[str, str]:
     return out
 
 
+def _handover(ctrl) -> dict[str, Any] | None:
+    """The handover blend's description for the sidecar (None without one)."""
+    from ..train.handover import HandoverController
+
+    if not isinstance(ctrl, HandoverController):
+        return None
+    kde = ctrl.kde
+    return {"level": math.exp(ctrl.log_level), "bandwidth": kde.kw["bandwidth"], "bandwidth_scale": kde.kw["scale"],
+            "snapshots": int(len(kde.times)), "kernels_per_snapshot": int(kde.particles.shape[1]),
+            "law": "u = (1 - w) u_learned + w u_kde, w = clamp(log level + log p_n(x) - log phat_{T-t}(x), 0, 1): "
+                   "phat the KDE of the forward snapshots (constants in the file), u_kde its field"}
+
+
 def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]:
     """What a replay needs besides the law: the problem's pieces, in the words of the problem file."""
     p = pipe.problem
@@ -84,6 +98,7 @@ def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]
         "law": train_meta.get("time_map", {}).get("controller"),
         "guard": None if guard is None else {"rate": guard.rate, "margin": [guard.margin[id(ob)] for ob in
                                                                              guard.obstacles]},
+        "handover": _handover(ctrl),
         "cache_keys": {stage: pipe.key(stage) for stage in ("forward", "train", "rollout")},
     }
 
@@ -123,7 +138,7 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
 
     log(f"diffplan: export: tracing the {ctrl.algorithm} law")
     program = trace(law, problem.d)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")  # torch.export.save wants its suffix
     try:
         form.write(program, tmp)
         run = form.runner(tmp)
@@ -147,9 +162,12 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
                      "batch": "dynamic"},
         **_describe(pipe, ctrl, pipe.get("train").meta, rollout_grid(problem)),
         "versions": _versions(form),
-        "parity": {"error": err, "limit": PARITY_LIMIT, "points": int(len(pts["t"])),
+        "parity": {"error": err, "limit": PARITY_LIMIT, "in_process_spread": pts["spread"],
+                   "points": int(len(pts["t"])),
                    "times": int(len(set(pts["t"].tolist()))), "max_abs_u": float(abs(pts["u"]).max()),
                    "guard_active_fraction": pts["guard_active"],
+                   "handover_active_fraction": pts["handover_active"],
+                   "guard_or_handover_fraction": pts["exercised"],
                    "rollout": {"energy_ratio_file": ratio, "energy_ratio_rollout": ref_ratio,
                                "relative_difference": rel, "tolerance": ROLLOUT_TOLERANCE,
                                "particles": closed["particles"], "steps": closed["steps"]}},
@@ -162,7 +180,8 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
     tmp_side = side.with_name(f".{side.name}.{os.getpid()}.tmp")
     tmp_side.write_text(json.dumps(sidecar, indent=2) + "\n")
     os.replace(tmp_side, side)
-    log(f"diffplan: export: parity error {err:.3g} (limit {PARITY_LIMIT:g}); energy ratio of the file's rollout "
+    log(f"diffplan: export: parity error {err:.3g} (limit {PARITY_LIMIT:g}; the in-process law's own spread "
+        f"{pts['spread']:.2g}); energy ratio of the file's rollout "
         f"{ratio:.4g}, of `diffplan rollout` {ref_ratio:.4g}")
     if err > PARITY_LIMIT:
         raise ParityFailed(f"export: the exported law differs from the in-process one by {err:.3g} of max |u| "
