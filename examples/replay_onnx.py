@@ -2,13 +2,17 @@
 
     diffplan export problems/unicycle.yaml -o policy.onnx
     python examples/replay_onnx.py policy.onnx
+    diffplan export problems/unicycle_obstacles.yaml -o obstacles.onnx    # the discs and the handover
+    python examples/replay_onnx.py obstacles.onnx
 
 Reads policy.onnx and its sidecar policy.onnx.json, integrates the unicycle
 xdot = v cos(theta), ydot = v sin(theta), thetadot = omega under u = pi(t, x) from uniform starts
-on the domain box with the sidecar's integrator and time grid, folding the position back at the
-walls and wrapping the heading (what the sidecar's `boundary` says the integrator does), and
-prints where the particles end: mean, covariance, and the energy distance to target samples
-(and its ratio to the start's). --start / --target take .npy clouds instead of the draws, e.g. a
+on the domain box (minus the obstacles) with the sidecar's integrator and time grid, folding the
+position back at the walls, mirroring a step that ends inside a disc back out across its surface
+(along the radius: the mirror in the tangent plane at the nearest surface point) and wrapping the
+heading (what the sidecar's `boundary` says the integrator does), and prints where the particles
+end: mean, covariance, the energy distance to target samples (and its ratio to the start's), and
+how many steps had to be mirrored out of an obstacle. --start / --target take .npy clouds instead of the draws, e.g. a
 `diffplan rollout` artifact's start.npy and target_samples.npy, to compare with its energy ratio.
 """
 from __future__ import annotations
@@ -32,6 +36,43 @@ def put_back(x: np.ndarray, lower: np.ndarray, upper: np.ndarray, periodic: np.n
     wrapped = lower + np.mod(x - lower, span)
     folded = lower + span - np.abs(np.mod(x - lower, 2 * span) - span)
     return np.where(periodic, wrapped, folded)
+
+
+def balls_of(side: dict) -> list[tuple[list[int], np.ndarray, float]]:
+    """The sidecar's obstacles as (coordinates, centre, radius); only discs/balls are replayed here."""
+    out = []
+    for ob in side["obstacles"] or ():
+        if ob.get("kind") != "ball":
+            raise SystemExit(f"this example mirrors particles out of balls only, not a {ob.get('kind')!r} obstacle")
+        out.append(([int(i) for i in ob["dims"]], np.array(ob["center"], float), float(ob["radius"])))
+    return out
+
+
+def out_of_balls(x: np.ndarray, balls) -> tuple[np.ndarray, int]:
+    """Points inside a ball mirrored back out across its surface along the radius; and how many."""
+    moved = 0
+    for dims, centre, radius in balls:
+        p = x[:, dims] - centre
+        dist = np.linalg.norm(p, axis=1)
+        inside = dist < radius
+        if inside.any():
+            scale = np.where(inside, (2 * radius - dist) / np.maximum(dist, 1e-12), 1.0)
+            x[:, dims] = centre + p * scale[:, None]
+            moved += int(inside.sum())
+    return x, moved
+
+
+def free_uniform(rng, lower, upper, balls, n: int) -> np.ndarray:
+    """n points uniform on the box minus the balls (by rejection)."""
+    parts, have = [], 0
+    while have < n:
+        x = lower + (upper - lower) * rng.random((2 * n, len(lower)))
+        keep = np.ones(len(x), bool)
+        for dims, centre, radius in balls:
+            keep &= np.linalg.norm(x[:, dims] - centre, axis=1) >= radius
+        parts.append(x[keep][: n - have])
+        have += len(parts[-1])
+    return np.concatenate(parts)
 
 
 STEPS = {  # one step of xdot = f(t, x) from t to t + h
@@ -72,8 +113,9 @@ def main() -> None:
     args = ap.parse_args()
 
     side = json.loads(args.policy.with_name(args.policy.name + ".json").read_text())
-    if side["states"] != ["x", "y", "theta"] or side["obstacles"]:
-        raise SystemExit("this example replays the unicycle (states x, y, theta) without obstacles")
+    if side["states"] != ["x", "y", "theta"]:
+        raise SystemExit("this example replays the unicycle (states x, y, theta)")
+    balls = balls_of(side)
     session = onnxruntime.InferenceSession(str(args.policy), providers=["CPUExecutionProvider"])
     dom = side["domain"]
     lower, upper = np.array(dom["lower"]), np.array(dom["upper"])
@@ -81,7 +123,7 @@ def main() -> None:
     periods = np.where(periodic, upper - lower, 0.0)
     rng = np.random.default_rng(args.seed)
     start = (np.load(args.start).astype(np.float64) if args.start
-             else lower + (upper - lower) * rng.random((args.particles, 3)))
+             else free_uniform(rng, lower, upper, balls, args.particles))
     target = side["target"]
     targets = (np.load(args.target).astype(np.float64) if args.target
                else rng.multivariate_normal(target["mean"], target["cov"], size=2000))
@@ -94,8 +136,10 @@ def main() -> None:
     step = STEPS[side["integrator"]]
     times = side["grid"]["times"]
     x = start.copy()
+    mirrored = 0
     for t0, t1 in zip(times[:-1], times[1:]):
-        x = put_back(step(f, t0, x, t1 - t0), lower, upper, periodic)
+        x, moved = out_of_balls(put_back(step(f, t0, x, t1 - t0), lower, upper, periodic), balls)
+        mirrored += moved
 
     # the heading's mean and covariance unrolled around the target's mean heading
     centre = np.array(target.get("mean", [0.0, 0.0, 0.0]))
@@ -103,7 +147,8 @@ def main() -> None:
                         - periods / 2, x)
     end, begin = energy_distance(x, targets, periods), energy_distance(start, targets, periods)
     out = {"particles": len(x), "mean": unrolled.mean(0).tolist(), "cov": np.cov(unrolled, rowvar=False).tolist(),
-           "energy_distance": end, "energy_distance_start": begin, "energy_ratio": end / begin}
+           "energy_distance": end, "energy_distance_start": begin, "energy_ratio": end / begin,
+           "mirrored_out_of_obstacles": mirrored}
     if args.json:
         print(json.dumps(out))
         return
@@ -111,6 +156,8 @@ def main() -> None:
     print("mean      ", np.round(out["mean"], 4))
     print("covariance\n", np.round(np.array(out["cov"]), 4))
     print(f"energy distance to the target {end:.4g} (start {begin:.4g}, ratio {end / begin:.4g})")
+    if balls:
+        print(f"steps mirrored out of an obstacle: {mirrored} (of {len(x)} particles x {len(times) - 1} steps)")
 
 
 if __name__ == "__main__":

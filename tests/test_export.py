@@ -146,6 +146,23 @@ def test_replay_example_without_diffplan_lands_like_the_rollout(work, unicycle):
     assert "energy distance to the target" in plain.stdout
 
 
+def test_replay_example_mirrors_out_of_the_discs_and_lands_like_the_rollout(work, obstacles):
+    path, side = obstacles
+    art = work / "cache" / "rollout" / side["cache_keys"]["rollout"]  # the fixture's own rollout
+    code = NO_DIFFPLAN + f"sys.argv = ['replay', {str(path)!r}, '--json', '--start', {str(art / 'start.npy')!r}, " \
+        f"'--target', {str(art / 'target_samples.npy')!r}]\nexec(open({str(REPLAY)!r}).read())"
+    out = without_diffplan(["-c", code], cwd=work)
+    assert out.returncode == 0, out.stderr[-2000:]
+    got = json.loads(out.stdout)
+    ref = side["parity"]["rollout"]["energy_ratio_rollout"]
+    assert abs(got["energy_ratio"] - ref) <= 1e-3 * ref  # 4e-6 apart measured
+    assert got["mirrored_out_of_obstacles"] == 0  # the guard keeps the particles out, as in the rollout
+    # its own starts, uniform on the box minus the discs
+    plain = without_diffplan([str(REPLAY), str(path), "--particles", "300"], cwd=work)
+    assert plain.returncode == 0, plain.stderr[-2000:]
+    assert "steps mirrored out of an obstacle" in plain.stdout
+
+
 def test_torch_format_is_a_pt2_that_loads_without_diffplan(work):
     path, side = _export(work, "unicycle.yaml", TINY_KL, "kl.pt2", fmt="torch")
     assert side["algorithm"] == "kl" and side["format"] == "torch"
