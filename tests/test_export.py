@@ -126,17 +126,23 @@ def test_onnx_batch_size_is_dynamic(unicycle):
     np.testing.assert_allclose(one, u[:1], rtol=1e-5, atol=1e-6)
 
 
+def _replay_from(path: Path, art: Path, work: Path) -> dict:
+    """The replay example's --json figures, without diffplan, from a rollout artifact's own
+    start particles and target samples."""
+    code = NO_DIFFPLAN + f"sys.argv = ['replay', {str(path)!r}, '--json', '--start', {str(art / 'start.npy')!r}, " \
+        f"'--target', {str(art / 'target_samples.npy')!r}]\nexec(open({str(REPLAY)!r}).read())"
+    out = without_diffplan(["-c", code], cwd=work)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout)
+
+
 def test_replay_example_without_diffplan_lands_like_the_rollout(work, unicycle):
     path, side = unicycle
     roll = diffplan("rollout", str(PROBLEMS / "unicycle.yaml"), *_sets(TINY_SCORE), "--cache-dir",
                     str(work / "cache"), cwd=work)
     assert roll.returncode == 0, roll.stderr[-2000:]
     art = Path(roll.stdout.split()[-1])
-    code = NO_DIFFPLAN + f"sys.argv = ['replay', {str(path)!r}, '--json', '--start', {str(art / 'start.npy')!r}, " \
-        f"'--target', {str(art / 'target_samples.npy')!r}]\nexec(open({str(REPLAY)!r}).read())"
-    out = without_diffplan(["-c", code], cwd=work)
-    assert out.returncode == 0, out.stderr[-2000:]
-    got = json.loads(out.stdout)
+    got = _replay_from(path, art, work)
     ref = side["parity"]["rollout"]["energy_ratio_rollout"]
     assert abs(got["energy_ratio"] - ref) <= 0.10 * ref  # the issue's 10%; 1e-4 apart measured
     assert got["particles"] == 200 and len(got["mean"]) == 3
@@ -149,11 +155,7 @@ def test_replay_example_without_diffplan_lands_like_the_rollout(work, unicycle):
 def test_replay_example_mirrors_out_of_the_discs_and_lands_like_the_rollout(work, obstacles):
     path, side = obstacles
     art = work / "cache" / "rollout" / side["cache_keys"]["rollout"]  # the fixture's own rollout
-    code = NO_DIFFPLAN + f"sys.argv = ['replay', {str(path)!r}, '--json', '--start', {str(art / 'start.npy')!r}, " \
-        f"'--target', {str(art / 'target_samples.npy')!r}]\nexec(open({str(REPLAY)!r}).read())"
-    out = without_diffplan(["-c", code], cwd=work)
-    assert out.returncode == 0, out.stderr[-2000:]
-    got = json.loads(out.stdout)
+    got = _replay_from(path, art, work)
     ref = side["parity"]["rollout"]["energy_ratio_rollout"]
     assert abs(got["energy_ratio"] - ref) <= 1e-3 * ref  # 4e-6 apart measured
     assert got["mirrored_out_of_obstacles"] == 0  # the guard keeps the particles out, as in the rollout
