@@ -275,3 +275,24 @@ def test_the_python_api_gives_the_law_the_file_holds(work, unicycle):
     u_file = session.run(["u"], {"t": np.full(2, 1.5, np.float32), "x": x.numpy().astype(np.float32)})[0]
     np.testing.assert_allclose(u_file, u.numpy(), rtol=1e-4, atol=1e-5)
     assert {"export", "controller"} <= set(diffplan.__all__)
+
+
+def test_gramian_table_interval_by_arithmetic_interpolates_like_the_comparison_with_every_node():
+    import math
+    from types import SimpleNamespace
+
+    import torch
+
+    from diffplan.stages.export.law import GRAMIAN_TABLE_POINTS, GramianTableLaw, _interval
+
+    taus = np.exp(np.linspace(math.log(5e-5), math.log(5.0), GRAMIAN_TABLE_POINTS))  # as the law builds it
+    grid = torch.as_tensor(np.log(taus))
+    gen = torch.Generator().manual_seed(0)
+    s = torch.cat([torch.rand(20000, generator=gen, dtype=torch.float64) * 16 - 12,  # beyond both ends too
+                   grid, grid[:-1] + 0.5 * (grid[1:] - grid[:-1])])  # on every node and between each pair
+    f = torch.sin(3 * grid) + grid ** 2  # a tabulated function
+    value = lambda i, w: (1 - w[:, 0]) * f[i - 1] + w[:, 0] * f[i]  # noqa: E731
+    i_cmp, w_cmp = _interval(grid, s)
+    i_ar, w_ar = GramianTableLaw._interval(SimpleNamespace(log_tau=grid), s)
+    assert (i_ar >= 1).all() and (i_ar <= len(grid) - 1).all()
+    torch.testing.assert_close(value(i_ar, w_ar), value(i_cmp, w_cmp), rtol=0, atol=1e-12)

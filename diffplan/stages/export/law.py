@@ -104,9 +104,19 @@ class GramianTableLaw(nn.Module):
         self.register_buffer("prec", f64(prec))  # (n, K, d, d)
         self.register_buffer("B", ctrl.B.clone())
 
+    def _interval(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`_interval` on the table's nodes, which are uniform in log tau: the index by arithmetic
+        (one floor per row, not a comparison with every node; the weight from the nodes themselves)."""
+        n = self.log_tau.shape[0]
+        s = s.clamp(self.log_tau[0], self.log_tau[-1])
+        step = (self.log_tau[-1] - self.log_tau[0]) / (n - 1)
+        i = (torch.floor((s - self.log_tau[0]) / step).to(torch.int64) + 1).clamp(1, n - 1)
+        g0, g1 = self.log_tau[i - 1], self.log_tau[i]
+        return i, ((s - g0) / (g1 - g0)).unsqueeze(-1)
+
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         s = torch.log((self.horizon - t.to(torch.float64)).clamp_min(1e-300))
-        i, w = _interval(self.log_tau, s)
+        i, w = self._interval(s)
         w3, w4 = w.unsqueeze(-1), w.unsqueeze(-1).unsqueeze(-1)
         logc0 = (1 - w) * self.logc0[i - 1] + w * self.logc0[i]  # (B, K)
         mu = (1 - w3) * self.means[i - 1] + w3 * self.means[i]  # (B, K, d)
