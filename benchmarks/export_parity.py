@@ -124,7 +124,8 @@ def main() -> None:
             row.pop("file", None)
             rows.append(row)
             if "parity_error" in row:
-                print(f"{row['problem']:28s} {row['algorithm']:8s} exit {row['exit']}  parity {row['parity_error']:.2g} "
+                print(f"{row['problem']:28s} {row['algorithm']:8s} exit {row['exit']}  "
+                      f"parity {row['parity_error']:.2g} "
                       f"(in-process spread {row['in_process_spread']:.2g})  energy ratio file "
                       f"{row['energy_ratio_file']:.4g} / rollout {row['energy_ratio_rollout']:.4g}  "
                       f"{row['bytes'] / 1e6:.1f} MB  {row['wall_s']:.0f} s"

@@ -308,10 +308,14 @@ class GaussianKDE:
     def log_prob(self, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
         """log phat(x): (B,)."""
         lse, _, log_norm = self._sums(x, leave_one_out, False)
+        return lse[0] + self.log_constant(leave_one_out) - log_norm[0]
+
+    def log_constant(self, leave_one_out: bool = False) -> float:
+        """log phat(x) - log sum_j K(x, x_j), the periodic dimensions' normalisers aside:
+        -log n - (d_lin / 2) log(2 pi h^2) + log |det W|."""
         n_eff = self.n - 1 if leave_one_out else self.n
         n_lin = self.d - len(self._per_idx)
-        const = -math.log(n_eff) - 0.5 * n_lin * math.log(2 * math.pi * self.h ** 2) + self._logdetW
-        return lse[0] + const - log_norm[0]
+        return -math.log(n_eff) - 0.5 * n_lin * math.log(2 * math.pi * self.h ** 2) + self._logdetW
 
     def score(self, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
         """grad log phat(x) = W^T sum_j w_j (z_j - z) / h^2 (Gaussian part): (B, d)."""

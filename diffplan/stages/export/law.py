@@ -148,7 +148,6 @@ class SnapshotKDE(nn.Module):
         first = kdes[0]
         self.per_idx, self.n, self.block = list(first._per_idx), first.n, int(block)
         self.lin = [i for i in range(first.d) if i not in self.per_idx]
-        rule = isinstance(ctrl.kw["bandwidth"], str)
         W, c, Pt, F, omega, kappa, const, factor = [], [], [], [], [], [], [], []
         for kde in kdes:
             h = torch.tensor([kde.h], dtype=kde._zp.dtype)
@@ -160,10 +159,8 @@ class SnapshotKDE(nn.Module):
             if self.per_idx:
                 omega.append(aug.omega[0])
                 kappa.append(aug.kappa[0])
-            n_lin = kde.d - len(kde._per_idx)  # GaussianKDE.log_prob's constant
-            const.append(-math.log(kde.n) - 0.5 * n_lin * math.log(2 * math.pi * kde.h ** 2) + kde._logdetW
-                         - float(aug.log_norm[0]))
-            factor.append((1.0 + kde.h ** 2 if rule else 1.0) / kde.h ** 2)
+            const.append(kde.log_constant() - float(aug.log_norm[0]))  # GaussianKDE.log_prob's
+            factor.append(ctrl.score_factor(kde) / kde.h ** 2)  # GaussianKDE.score's 1 / h^2 too
         S = len(kdes)
         f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
         self.register_buffer("times", f64(np.asarray(ctrl.times, dtype=np.float64)))
@@ -232,8 +229,8 @@ class KDELaw(nn.Module):
 
     def __init__(self, ctrl: KDEController):
         super().__init__()
-        self.kde, self.system, self.horizon, self.noise_score = SnapshotKDE(ctrl), ctrl.system, ctrl.horizon, \
-            ctrl.noise_score
+        self.kde = SnapshotKDE(ctrl)
+        self.system, self.horizon, self.noise_score = ctrl.system, ctrl.horizon, ctrl.noise_score
 
     def field(self, tau: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the law u (B, m), log phat_tau(x) (B,)) at x float64."""

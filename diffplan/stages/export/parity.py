@@ -5,10 +5,11 @@
    rollout.seed; the states are uniform on the free set (the bounding box of the forward
    particles on R^d) and, when the law has an obstacle guard, GUARD_SHARE of them in the shell
    where the guard changes u; with the handover blend, HANDOVER_SHARE of them where its weight
-   is above zero (as many as a draw of candidates finds at that time). The error is max |u_file - u| / max(max |u|, U_FLOOR), u the
-   in-process controller's output. Beside it, the in-process law's own spread: SPREAD_ROWS
-   states per time evaluated again one at a time, against their value in the batch (a float32
-   KDE far from its kernels moves by ~1e-5 with the BLAS kernel a batch size picks).
+   is above zero (as many as a draw of candidates finds at that time). The error is
+   max |u_file - u| / max(max |u|, U_FLOOR), u the in-process controller's output. Beside it,
+   the in-process law's own spread: SPREAD_ROWS states per time evaluated again one at a time,
+   against their value in the batch (a float32 KDE far from its kernels moves by ~1e-5 with
+   the BLAS kernel a batch size picks).
 2. Closed loop: the exported law rolled out with the rollout's own integrator, grid, reflection
    and start particles; its energy ratio against `diffplan rollout`'s.
 """
@@ -21,7 +22,8 @@ import numpy as np
 import torch
 
 __all__ = [
-    "PARITY_TIMES", "PARITY_STATES_PER_TIME", "GUARD_SHARE", "HANDOVER_SHARE", "SPREAD_ROWS", "U_FLOOR", "PARITY_LIMIT", "ROLLOUT_TOLERANCE",
+    "PARITY_TIMES", "PARITY_STATES_PER_TIME", "GUARD_SHARE", "HANDOVER_SHARE", "SPREAD_ROWS", "U_FLOOR",
+    "PARITY_LIMIT", "ROLLOUT_TOLERANCE",
     "parity_times", "parity_points", "parity_error", "exported_rollout",
 ]
 

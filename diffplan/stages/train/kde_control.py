@@ -37,11 +37,14 @@ class KDEController(Controller):
 
     def _at(self, k: int, x: torch.Tensor) -> torch.Tensor:
         kde = self._kde(k)
-        s = kde.score(x.to(device=self.device, dtype=torch.float32)).to(torch.float64)
-        if isinstance(self.kw["bandwidth"], str):  # the deconvolution of score_targets
-            s = s * (1.0 + kde.h ** 2)
+        s = kde.score(x.to(device=self.device, dtype=torch.float32)).to(torch.float64) * self.score_factor(kde)
         G = self.system.inputs(x.to(device=self.device, dtype=torch.float64))
         return torch.einsum("bdm,bd->bm", G, s)
+
+    def score_factor(self, kde: GaussianKDE) -> float:
+        """What the KDE score is multiplied by: 1 + h^2 for a rule bandwidth (the deconvolution of
+        score_targets), else 1."""
+        return 1.0 + kde.h ** 2 if isinstance(self.kw["bandwidth"], str) else 1.0
 
     def in_time(self, t: float, at):
         """at(k) of the two snapshots around tau = T - t, linear in tau between them (clamped
