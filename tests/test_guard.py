@@ -328,3 +328,26 @@ def test_periodic_box_is_guarded_through_its_image():
     depth = 3.5 - (-3.0 + 2 * math.pi)
     got = guard(T([0.0, -3.0]), T([0.0, 0.0]))[0].tolist()
     assert got == pytest.approx([0.0, 2.0 * (depth + 0.006)], abs=1e-12)
+
+
+@pytest.mark.parametrize("obstacle", ["{ball: {center: {x: 0, y: 0}, radius: 0.5}}",
+                                      "{box: {lower: {x: -0.5, y: -0.5}, upper: {x: 0.5, y: 0.5}}}"])
+def test_the_guard_traces_with_a_dynamic_batch_for_export(obstacle):
+    # `diffplan export` traces the guard once and runs it at any batch size; a box's normal once
+    # came from an index assignment over arange(len(x)), which pinned the batch to the trace's 3
+    from diffplan.stages.export.formats import trace
+    from diffplan.stages.export.law import GuardedLaw
+
+    guard = guard_of(integrator(f"[{obstacle}]"), rate=2.0)
+
+    class Towards(torch.nn.Module):  # u = -x: straight at the obstacle from every side
+        def forward(self, t, x):
+            return -x.to(torch.float64)
+
+    program = trace(GuardedLaw(Towards(), guard), d=2)
+    gen = torch.Generator().manual_seed(0)
+    for batch in (1, 7, 50):
+        x = (torch.rand(batch, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 1.5
+        t = torch.zeros(batch, dtype=torch.float32)
+        u = program.module()(t, x.float())
+        torch.testing.assert_close(u, guard(x.float().double(), -x.float().double()), rtol=1e-12, atol=1e-12)

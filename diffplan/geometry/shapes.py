@@ -238,9 +238,9 @@ class Box(Shape):
         gaps = torch.cat([_const(self.lower, xs) - xs, xs - _const(self.upper, xs)], 1)  # > 0: outside that face
         g, face = gaps.max(1)
         k = len(self.dims)
-        n = torch.zeros_like(xs)
-        n[torch.arange(len(xs), device=xs.device), face % k] = torch.where(face < k, -1.0, 1.0).to(xs.dtype)
-        return g, n
+        # one-hot, not an index assignment over arange(len(xs)): a traced export keeps its batch dynamic
+        sign = torch.where(face < k, -1.0, 1.0).to(xs.dtype)
+        return g, torch.nn.functional.one_hot(face % k, k).to(xs.dtype) * sign.unsqueeze(1)
 
     def entry(self, a: torch.Tensor, d: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS):
         """(s, extra): s (N,) in (0, 1] where a + s d first enters the open box (+inf if it does not);
