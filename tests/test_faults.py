@@ -183,8 +183,10 @@ def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, del
 def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path, stage):
     n = torch.get_num_threads()
     try:
-        # how long the stage takes in a child, start to exit
-        _, duration = _kill_and_recover(server, reference, stage, tmp_path / "timing", delay=None)
+        # how long the stage takes in a child, start to exit: the faster of two runs, since the
+        # first can be slowed by a cold start and would spread the kill instants past the work
+        duration = min(_kill_and_recover(server, reference, stage, tmp_path / f"timing{i}", delay=None)[1]
+                       for i in range(2))
         rng = random.Random(f"{SEED}-{stage}")
         delays = sorted(rng.uniform(0.0, 1.1 * duration) for _ in range(INSTANTS))
         killed = [_kill_and_recover(server, reference, stage, tmp_path / f"t{i}", delay=delay)[0]
