@@ -185,6 +185,23 @@ def test_an_untagged_cache_of_diffplan_layout_is_adopted(tmp_path):
     assert cache.clear() == 2
 
 
+def test_a_folder_another_process_is_tagging_this_instant_is_not_refused(tmp_path):
+    # a concurrent writer's tag, written but not yet renamed into place, is diffplan's own (the
+    # race test_concurrent_writers_do_not_corrupt once lost); a file of that name pattern with
+    # another tag's name, or another suffix, is still the user's
+    root = tmp_path / "c"
+    root.mkdir()
+    (root / f".{TAG_FILE}.0123abcd.tmp").write_text("Signature: ...")
+    cache = Cache(root)
+    assert cache.foreign_content() is None
+    cache.put("forward", KEY, {}, {}, _write_array)
+    assert cache.is_tagged()
+    other = tmp_path / "d"
+    other.mkdir()
+    (other / ".OTHER.TAG.0123abcd.tmp").write_text("x")
+    assert Cache(other).foreign_content() == ".OTHER.TAG.0123abcd.tmp"
+
+
 def test_a_cache_root_that_is_a_file_is_refused(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(CacheError, match="is a file"):

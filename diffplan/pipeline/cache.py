@@ -59,6 +59,8 @@ TAG_TEXT = ("Signature: 8a477f597d28d172789f06886806bc55\n"
 #: A temporary or discarded entry: `.tmp-<key16>-<host>-<pid>-<rand>` / `.trash-...`.
 _SCRATCH = re.compile(r"^\.(tmp|trash)-[0-9A-Za-z_-]*?-(?P<host>[0-9a-f]{8})-(?P<pid>\d+)-[0-9a-f]{8}$")
 _KEY = re.compile(r"^[0-9a-f]{64}$")  # a stage key, as the pipeline makes them
+# the temporary file `_write_tag` writes a tag through before renaming it into place
+_TAG_TMP = re.compile(r"^\.(%s|%s)\.[0-9a-f]{8}\.tmp$" % (re.escape(TAG_FILE), re.escape(MARKER_FILE)))
 #: A scratch folder of another machine (or an unparsable one) is reclaimed after this long.
 STALE_AFTER_S = 24 * 3600
 _HOST = hashlib.sha256(socket.gethostname().encode()).hexdigest()[:8]
@@ -163,6 +165,8 @@ class Cache:
                 if name == TAG_FILE and not self._is_our_tag(path):
                     return f"{name} (another program's cache tag)"
                 continue
+            if _TAG_TMP.match(name) and path.is_file() and not path.is_symlink():
+                continue  # another diffplan process tagging the folder this instant (`_write_tag`)
             if name not in (*STAGES, RUNS_DIR) or path.is_symlink() or not path.is_dir():
                 return name
             for child in sorted(os.listdir(path)):
