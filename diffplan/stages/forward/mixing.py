@@ -55,7 +55,7 @@ def suggest_horizon(times, ratios, threshold: float = MIXING_THRESHOLD) -> dict[
     if len(t) >= 2 and (r > 0).all():
         rate, intercept = np.polyfit(t, np.log(r), 1)
         rate = -rate
-        if rate > 0:
+        if rate * T > 1e-6:  # a flat ratio fits a slope of round-off, of either sign
             horizon = (intercept - math.log(threshold / 2)) / rate
             return {"horizon": _round_up(max(horizon, 1.25 * T)), "at_least": False, "rate": float(rate),
                     "fit_times": [float(t[0]), T]}
