@@ -193,9 +193,9 @@ def test_gramian_exports_as_a_table_whose_error_is_measured(work):
 
 def test_handover_blend_exports_with_the_forward_kdes_as_constants(work, obstacles):
     # the obstacles fixture's forward and train artifacts; the blend's KDE at the default kernel:
-    # at the shipped file's narrower one (handover_bandwidth_scale 0.35) the tiny cloud's field
-    # reaches |u| = 700 near T, where float32 kernel sums move by 1e-5 with the batch (parity
-    # 1.1e-5) and the 200-particle rollout is chaotic unless it takes 400 steps
+    # at the shipped file's narrower one (handover_bandwidth_scale 0.35) the tiny cloud's
+    # 200-particle rollout is chaotic unless it takes 400 steps. The blend's sums are float64, so
+    # the file is as far from the law as the float32 network is (a float32 blend: 2.5e-6)
     over = [o for o in TINY_SCORE if not o.startswith("rollout.steps")] + [
         "rollout.handover=0.1", "rollout.handover_bandwidth_scale=1.0", "rollout.steps=100"]
     path, side = _export(work, "unicycle_obstacles.yaml", over, "handover.pt2", fmt="torch")
@@ -203,10 +203,10 @@ def test_handover_blend_exports_with_the_forward_kdes_as_constants(work, obstacl
     assert side["handover"]["level"] == pytest.approx(0.1) and side["handover"]["bandwidth_scale"] == 1.0
     assert side["handover"]["snapshots"] == 10 and side["handover"]["kernels_per_snapshot"] == 1000
     assert par["handover_active_fraction"] >= 0.10 and par["guard_active_fraction"] >= 0.10
-    assert par["error"] < 5e-6  # 2.5e-6 measured
-    assert 0 < par["in_process_spread"] < 5e-6  # 1.9e-6 measured: the in-process law against itself
+    assert par["error"] < 1e-7  # 4.2e-8 measured
+    assert 0 < par["in_process_spread"] < 2e-8  # 7.2e-9 measured: the in-process law against itself
     assert par["rollout"]["steps"] == 100
-    assert par["rollout"]["relative_difference"] < 1e-3  # 7e-8 measured
+    assert par["rollout"]["relative_difference"] < 1e-6  # 9e-8 measured
 
 
 def test_kde_law_exports_to_onnx_and_rows_at_different_times_share_a_call(work, unicycle):

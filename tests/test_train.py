@@ -235,19 +235,35 @@ def test_handover_blends_into_the_kde_field_where_the_forward_density_is_low(for
     kde_law = KDEController(sysm, forward.times, forward.particles, p.horizon, bandwidth="scott",
                             periodic=(), memory_mb=64, bandwidth_scale=scale)
     t = p.horizon - 0.12  # tau = 0.12: 0.8 of snapshot 1 (tau = 0.1) and 0.2 of snapshot 2 (0.2)
-    kdes = [GaussianKDE(torch.as_tensor(forward.particles[k]), bandwidth="scott", scale=scale) for k in (1, 2)]
+    kdes = [GaussianKDE(torch.as_tensor(forward.particles[k], dtype=torch.float64), bandwidth="scott", scale=scale)
+            for k in (1, 2)]
     x = torch.tensor([[0.0, 0.0], [0.05, -0.1], [1.9, 1.9], [-1.9, 0.3]]
                      + [[0.01 * k, 0.01 * k] for k in range(60, 120)], dtype=torch.float64)
-    log_phat = 0.8 * kdes[0].log_prob(x.float()).double() + 0.2 * kdes[1].log_prob(x.float()).double()
+    log_phat = 0.8 * kdes[0].log_prob(x) + 0.2 * kdes[1].log_prob(x)
     w = (math.log(C / 16.0) - log_phat).clamp(0, 1)  # p_n = 1 / 16 on the box
     assert w[0] == 0 and w[1] == 0 and w[2] == 1 and w[3] == 1, w  # the bulk and two far corners
     assert ((w > 0.05) & (w < 0.95)).any(), w  # the test covers the blend too
-    want = (1 - w[:, None]) * plain(t, x) + w[:, None] * kde_law(t, x)
+    # the KDE field (G = I here), from the same float64 KDEs, with the score's (1 + h^2)
+    field = sum(c * k.score(x) * (1 + k.h ** 2) for c, k in zip((0.8, 0.2), kdes))
+    assert (kde_law(t, x) - field).abs().max() < 1e-5 * field.abs().max()  # the float32 `kde` law, to its precision
+    want = (1 - w[:, None]) * plain(t, x) + w[:, None] * field
     got = ctrl(t, x)
-    assert torch.allclose(got, want, rtol=1e-5, atol=1e-6), (got - want).abs().max()
+    assert torch.allclose(got, want, rtol=1e-9, atol=1e-12), (got - want).abs().max()
     assert torch.equal(got[:2], plain(t, x)[:2])  # untouched where the forward density is high
     assert not torch.allclose(got[2:4], plain(t, x)[2:4], rtol=0.1)  # the two fields differ there
     assert ctrl.share == pytest.approx(float(w.mean()), rel=1e-6)
+    # w is the float64 one at every row, the float32 screen's included: a fresh draw of 4000
+    # states, a third of them blended, gives it exactly, and each row alone gives its batch value
+    y = torch.as_tensor(np.random.default_rng(3).uniform(-2, 2, (4000, 2)))
+    ly = 0.8 * kdes[0].log_prob(y) + 0.2 * kdes[1].log_prob(y)
+    wy = (math.log(C / 16.0) - ly).clamp(0, 1)
+    assert 0.2 < float((wy > 0).double().mean()) < 0.8 and ((wy > 0) & (wy < 0.05)).sum() > 10
+    assert torch.allclose(ctrl.weight(t, y), wy, rtol=0, atol=1e-12)
+    band = [int(i) for i in torch.nonzero((wy > 0) & (wy < 1))[:20, 0]]
+    assert torch.allclose(torch.cat([ctrl.weight(t, y[i:i + 1]) for i in band]), wy[band], rtol=0, atol=1e-12)
+    uy, kde_only = ctrl(t, y), [int(i) for i in torch.nonzero(wy == 1)[:20, 0]]  # u is the float64 field there
+    one = torch.cat([ctrl(t, y[i:i + 1]) for i in kde_only])
+    assert torch.allclose(one, uy[kde_only], rtol=0, atol=1e-12 * float(uy.abs().max()))
     # the kde law is the KDE field already: nothing to hand over to
     kq = replace(q, train=TrainOptions(algorithm="kde"))
     kmeta = run_train(kq, sysm, forward, tmp_path / "kde")

@@ -3,6 +3,7 @@
     kde = GaussianKDE(points, bandwidth="scott", periodic=((2, 2 * pi),), memory_mb=256)
     kde.log_prob(x)                       # (B,)    log phat(x)
     kde.score(x)                          # (B, d)  grad log phat(x)
+    kde.log_prob_and_score(x)             # both, from one pass over the kernels
     nonholonomic_score(kde, system, x)    # (B, m)  G(x)^T grad log phat(x)
     kde_kl(q, r)                          # KL(Q || R) from two clouds (Algorithm 1)
 
@@ -321,6 +322,11 @@ class GaussianKDE:
         """grad log phat(x) = W^T sum_j w_j (z_j - z) / h^2 (Gaussian part): (B, d)."""
         _, mean, _ = self._sums(x, leave_one_out, True)
         return (mean[0] @ self.W) / self.h ** 2
+
+    def log_prob_and_score(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log phat(x) (B,), grad log phat(x) (B, d)) from one pass over the kernels."""
+        lse, mean, log_norm = self._sums(x, False, True)
+        return lse[0] + self.log_constant() - log_norm[0], (mean[0] @ self.W) / self.h ** 2
 
 
 def nonholonomic_score(kde: GaussianKDE, system, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:

@@ -48,7 +48,10 @@ def _algorithm(problem) -> dict[str, Any]:
 
 
 def _algorithm_and_plot(problem) -> dict[str, Any]:
-    return {**_algorithm(problem), "plot": list(problem.plot_coords())}
+    out = {**_algorithm(problem), "plot": list(problem.plot_coords())}
+    if problem.rollout.handover > 0:  # the blend's sums: float32 until 0.1.0's float64 pass
+        out["handover_sums"] = "float32 screen, float64 blend"
+    return out
 
 
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:

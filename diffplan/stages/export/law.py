@@ -23,7 +23,7 @@ from ...errors import StageError
 from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns
 from ..train.controller import Controller
 from ..train.gramian import GramianController
-from ..train.handover import HandoverController
+from ..train.handover import SCREEN, HandoverController
 from ..train.kde_control import KDEController
 from ..train.kl import PolicyNetController
 from ..train.score import ScoreNetController
@@ -37,7 +37,7 @@ __all__ = ["GRAMIAN_TABLE_POINTS", "KDE_BLOCK", "ScoreLaw", "PolicyLaw", "Gramia
 GRAMIAN_TABLE_POINTS = 8193
 
 # Kernel centres per block of a snapshot's KDE in the exported file: a call's kernel matrices
-# hold rows x min(N, KDE_BLOCK) float32 per snapshot (2000 rows of 20000 centres: 160 MB); one
+# hold rows x min(N, KDE_BLOCK) float64 per snapshot (2000 rows of 20000 centres: 320 MB); one
 # block for the shipped clouds, since every block adds operators to the graph
 KDE_BLOCK = 1 << 15
 
@@ -135,17 +135,20 @@ class SnapshotKDE(nn.Module):
     score carries the KDE controller's deconvolution factor (1 + h^2 for a rule bandwidth).
 
     The kernels, whitening and augmented point coordinates are those `GaussianKDE` builds from
-    the same float32 particles, so the sums are the in-process ones up to float32 summation order.
+    the same particles in the same dtype (float32 for the `kde` law and the handover's screen,
+    float64 for the blend), so the sums are the in-process ones up to summation order.
     Each row has one snapshot on its left and one on its right; per snapshot and side, only the
     rows it serves are gathered (a row count known only at run time, which torch.export and ONNX
     both carry), and the centres are taken KDE_BLOCK at a time. The per-snapshot part of the
     graph is kept to the kernel sums alone (about 20 operators): tracing cost grows with it.
     """
 
-    def __init__(self, ctrl: KDEController, block: int = KDE_BLOCK):
+    def __init__(self, ctrl: KDEController, dtype: torch.dtype = torch.float32, score: bool = True,
+                 block: int = KDE_BLOCK):
         super().__init__()
-        kdes = [ctrl._kde(k) for k in range(len(ctrl.times))]
+        kdes = [ctrl._kde(k, dtype) for k in range(len(ctrl.times))]
         first = kdes[0]
+        self.dtype, self.with_score = dtype, bool(score)
         self.per_idx, self.n, self.block = list(first._per_idx), first.n, int(block)
         self.lin = [i for i in range(first.d) if i not in self.per_idx]
         W, c, Pt, F, omega, kappa, const, factor = [], [], [], [], [], [], [], []
@@ -164,23 +167,27 @@ class SnapshotKDE(nn.Module):
         S = len(kdes)
         f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
         self.register_buffer("times", f64(np.asarray(ctrl.times, dtype=np.float64)))
-        self.register_buffer("W", torch.stack(W).float())  # (S, d, d)
-        self.register_buffer("c", torch.stack(c).float())  # (S, 1, 1)
+        dt = self.dtype
+        self.register_buffer("W", torch.stack(W).to(dt))  # (S, d, d)
+        self.register_buffer("c", torch.stack(c).to(dt))  # (S, 1, 1)
         for k in range(S):  # one buffer each: a slice of a stacked one is two more operators per snapshot
-            self.register_buffer(f"Pt{k}", Pt[k].float())  # (k, N)
-            self.register_buffer(f"F{k}", F[k].float())  # (N, f)
+            self.register_buffer(f"Pt{k}", Pt[k].to(dt))  # (k, N)
+            if self.with_score:
+                self.register_buffer(f"F{k}", F[k].to(dt))  # (N, f)
         self.features = int(F[0].shape[-1])
-        self.register_buffer("omega", torch.stack(omega).float() if omega else torch.zeros(S, 1, 0))  # (S, 1, p)
-        self.register_buffer("kappa", torch.stack(kappa).float() if kappa else torch.zeros(S, 1, 0))
+        none = torch.zeros(S, 1, 0, dtype=dt)
+        self.register_buffer("omega", torch.stack(omega).to(dt) if omega else none)  # (S, 1, p)
+        self.register_buffer("kappa", torch.stack(kappa).to(dt) if kappa else none)
         self.register_buffer("const", f64(const))  # (S,)
         self.register_buffer("factor", f64(factor))  # (S,): score = factor W^T shift
-        self.floor = _log_floor(torch.float32)
+        self.floor = _log_floor(dt)
 
-    def _sums(self, k: int, A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(log sum_j K (R,), sum_j w_j F_j / sum_j w_j (R, f)) of snapshot k at the rows' augmented
-        queries A (R, k). The shift by the row's largest logit makes the largest term exp(0) = 1,
-        so the total is at least 1 (no guard against 0 or an infinite shift is needed)."""
-        Pt, F = getattr(self, f"Pt{k}"), getattr(self, f"F{k}")
+    def _sums(self, k: int, A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(log sum_j K (R,), sum_j w_j F_j / sum_j w_j (R, f), None without the score) of snapshot
+        k at the rows' augmented queries A (R, k). The shift by the row's largest logit makes the
+        largest term exp(0) = 1, so the total is at least 1 (no guard against 0 or an infinite
+        shift is needed)."""
+        Pt, F = getattr(self, f"Pt{k}"), getattr(self, f"F{k}", None)
         lse = mean = None
         for n0 in range(0, self.n, self.block):
             logits = A @ (Pt if self.n <= self.block else Pt[:, n0:n0 + self.block])
@@ -188,38 +195,43 @@ class SnapshotKDE(nn.Module):
             e = (logits - top).clamp_min(self.floor).exp()
             total = e.sum(-1, keepdim=True)
             lse_c = (torch.log(total) + top).squeeze(-1)
-            mean_c = (e @ (F if self.n <= self.block else F[n0:n0 + self.block])) / total
+            mean_c = (e @ (F if self.n <= self.block else F[n0:n0 + self.block])) / total if F is not None else None
             if lse is None:
                 lse, mean = lse_c, mean_c
                 continue
             new = torch.logaddexp(lse, lse_c)
-            mean = mean * torch.exp(lse - new).unsqueeze(-1) + mean_c * torch.exp(lse_c - new).unsqueeze(-1)
+            if F is not None:
+                mean = mean * torch.exp(lse - new).unsqueeze(-1) + mean_c * torch.exp(lse_c - new).unsqueeze(-1)
             lse = new
         return lse, mean
 
-    def forward(self, tau: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, tau: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         i, w = _interval(self.times, tau.to(torch.float64))
         B = x.shape[0]
         rows_all = torch.arange(B, device=x.device)
-        zq = torch.einsum("sij,bj->sbi", self.W, x.to(torch.float32))  # every snapshot's whitening (S, B, d)
+        zq = torch.einsum("sij,bj->sbi", self.W, x.to(self.dtype))  # every snapshot's whitening (S, B, d)
         a, A, cos_a, sin_a = _query_columns(zq, self.c, self.lin, self.per_idx, self.omega, self.kappa)
         S = self.times.shape[0]
         lp = score = None
         # the left snapshot is one of 0 .. S-2, the right one of 1 .. S-1
         for side, weight, snapshots in ((i - 1, 1 - w, range(S - 1)), (i, w, range(1, S))):
-            lse = torch.zeros(B, dtype=torch.float32, device=x.device)
-            mean = torch.zeros(B, self.features, dtype=torch.float32, device=x.device)
+            lse = torch.zeros(B, dtype=self.dtype, device=x.device)
+            mean = torch.zeros(B, self.features, dtype=self.dtype, device=x.device)
             for k in snapshots:
                 rows = torch.nonzero(side == k)[:, 0]
                 lse_k, mean_k = self._sums(k, A[k].index_select(0, rows))
-                lse, mean = lse.index_put((rows,), lse_k), mean.index_put((rows,), mean_k)
+                lse = lse.index_put((rows,), lse_k)
+                if self.with_score:
+                    mean = mean.index_put((rows,), mean_k)
+            lk = lse.double() + self.const[side]
+            lp = weight[:, 0] * lk if lp is None else lp + weight[:, 0] * lk
+            if not self.with_score:
+                continue
             # the query side of each row's snapshot, gathered per row: (B, ...)
             trig = (cos_a[side, rows_all], sin_a[side, rows_all]) if self.per_idx else (None, None)
             shift = _mean_shift(mean, a[side, rows_all], *trig, self.c[side, 0], self.lin, self.per_idx,
                                self.omega[side, 0], self.kappa[side, 0])
             s = torch.einsum("bd,bde->be", shift, self.W[side]).double() * self.factor[side].unsqueeze(1)
-            lk = lse.double() + self.const[side]
-            lp = weight[:, 0] * lk if lp is None else lp + weight[:, 0] * lk
             score = weight * s if score is None else score + weight * s
         return lp, score
 
@@ -227,9 +239,9 @@ class SnapshotKDE(nn.Module):
 class KDELaw(nn.Module):
     """`kde`: u = G(x)^T grad log phat_{T-t}(x) - grad_c log p_n(x), the KDEs as constants."""
 
-    def __init__(self, ctrl: KDEController):
+    def __init__(self, ctrl: KDEController, dtype: torch.dtype = torch.float32):
         super().__init__()
-        self.kde = SnapshotKDE(ctrl)
+        self.kde = SnapshotKDE(ctrl, dtype)
         self.system, self.horizon, self.noise_score = ctrl.system, ctrl.horizon, ctrl.noise_score
 
     def field(self, tau: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -244,23 +256,29 @@ class KDELaw(nn.Module):
 
 class HandoverLaw(nn.Module):
     """`rollout.handover`: u = (1 - w) u_learned + w u_kde, w = clamp(log C + log p_n(x) -
-    log phat_{T-t}(x), 0, 1) (0 outside p_n's support), as `HandoverController` computes it."""
+    log phat_{T-t}(x), 0, 1) (0 outside p_n's support), as `HandoverController` computes it: a
+    float32 log phat at every row screens out those where w = 0 for certain, and log phat and
+    the field come from float64 sums at the others (the file carries both sets of constants)."""
 
     def __init__(self, inner: nn.Module, ctrl: HandoverController):
         super().__init__()
-        self.inner, self.kde, self.noise, self.log_level = inner, KDELaw(ctrl.kde), ctrl.noise, ctrl.log_level
+        self.inner, self.noise, self.log_level = inner, ctrl.noise, ctrl.log_level
+        self.screen = SnapshotKDE(ctrl.kde, torch.float32, score=False)
+        self.kde = KDELaw(ctrl.kde, torch.float64)
         # p_n's normaliser on the free set is a seeded Monte Carlo estimate made at the first call
         # and kept: made here, the trace sees a constant (a cached rollout never called the law)
         self.noise.log_prob(torch.zeros(1, ctrl.kde.system.d, dtype=torch.float64))
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        xd = x.to(torch.float64)
+        xd, tau = x.to(torch.float64), self.kde.horizon - t.to(torch.float64)
         u = self.inner(t, x).to(torch.float64)
-        u_kde, lp = self.kde.field(self.kde.horizon - t.to(torch.float64), xd)
         ln = self.noise.log_prob(xd)
-        w = (ln + self.log_level - lp).clamp(0.0, 1.0)
-        w = torch.where(torch.isfinite(ln), w, torch.zeros_like(w)).unsqueeze(1)
-        return torch.where(w > 0, (1 - w) * u + w * u_kde, u)
+        lp32 = self.screen(tau, x)[0]
+        rows = torch.nonzero(torch.isfinite(ln) & (ln + self.log_level - lp32 > -SCREEN))[:, 0]
+        u_kde, lp = self.kde.field(tau.index_select(0, rows), xd.index_select(0, rows))
+        w = (ln.index_select(0, rows) + self.log_level - lp).clamp(0.0, 1.0).unsqueeze(1)
+        ur = u.index_select(0, rows)
+        return u.index_put((rows,), torch.where(w > 0, (1 - w) * ur + w * u_kde, ur))
 
 
 class Float32Law(nn.Module):

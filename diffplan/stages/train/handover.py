@@ -18,8 +18,14 @@ target. The KDE field there is the mixture of kernels around the nearest forward
 which points the way they came. Where the forward density is high the network is kept: it is
 smoother than the KDE field and free of its bandwidth bias.
 
-The KDE field is evaluated only at the particles with w > 0; the density, at all of them,
-once per evaluation and snapshot (a kernel sum over the snapshot's particles).
+Precision: far from its kernels a log-kernel is a difference of large numbers, and a float32
+log phat there is good to ~3e-4 (measured on the shipped obstacle unicycle), which moves w by
+as much and u by that times |u_kde - u_learned|. So log phat is summed in float32 at every
+particle only to screen them: where log C + log p_n - log phat is below -SCREEN, w = 0 for
+certain, and the learned law is kept; at the others (those with w > 0 and a thin band beyond),
+log phat and the KDE field come from one float64 pass over each snapshot's kernels, and w from
+that. The blend then moves with the batch BLAS sees by float64 round-off alone
+(docs/export.md#parity), and the float32 sums at every particle cost what they did.
 """
 from __future__ import annotations
 
@@ -30,7 +36,13 @@ import torch
 from .controller import Controller
 from .kde_control import KDEController
 
-__all__ = ["HandoverController"]
+__all__ = ["SCREEN", "HandoverController"]
+
+# The float32 screen's margin, in log-density units: a float32 log phat was within 3e-4 of the
+# float64 one wherever w is near 0 (shipped obstacle unicycle, every snapshot), so a particle
+# below -SCREEN in float32 is below 0 in float64, and w = 0 there. Its size sets only how many
+# particles take the float64 pass, not the law
+SCREEN = 0.1
 
 
 class HandoverController(Controller):
@@ -45,30 +57,35 @@ class HandoverController(Controller):
         self.weight_sum = 0.0  # sum of w over the particles of every evaluation
         self.evaluations = 0  # particle evaluations counted in weight_sum
 
+    def _blend(self, t: float, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(rows (R,) where w may be above 0, w (R,) there, the KDE field there (R, m)): the float32
+        screen at every row, then float64 log phat and field at the rows it keeps."""
+        ln = self.noise.log_prob(x.to(torch.float64))
+        xk = x.to(device=self.kde.device, dtype=torch.float32)
+        lp32 = self.kde.in_time(t, lambda k: self.kde._kde(k).log_prob(xk).double()).to(x.device)
+        # outside p_n's support (ln = -inf) nothing is handed over
+        rows = (torch.isfinite(ln) & (ln + self.log_level - lp32 > -SCREEN)).nonzero()[:, 0]
+        if len(rows) == 0:
+            none = torch.zeros(0, dtype=torch.float64, device=x.device)
+            return rows, none, none.reshape(0, self.kde.system.m)
+        u_kde, lp = self.kde.precise(t, x[rows])
+        return rows, (ln[rows] + self.log_level - lp).clamp(0.0, 1.0), u_kde
+
     def weight(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """w(t, x) in [0, 1]: (B,) float64."""
-        xd = x.to(torch.float64)
-        xk = x.to(device=self.kde.device, dtype=torch.float32)
-        # the log density linear in tau between the two snapshots around it, like the KDE field:
-        # w is then continuous in t (a jump at a snapshot switch is a jump in the field, which an
-        # rk4 step and the obstacle guard both assume away)
-        lp = self.kde.in_time(t, lambda k: self.kde._kde(k).log_prob(xk).double()).to(x.device)
-        ln = self.noise.log_prob(xd)
-        w = (ln + self.log_level - lp).clamp(0.0, 1.0)
-        # outside p_n's support (ln = -inf) nothing is handed over
-        return torch.where(torch.isfinite(ln), w, torch.zeros_like(w))
+        rows, w, _ = self._blend(t, x)
+        return torch.zeros(len(x), dtype=torch.float64, device=x.device).index_put((rows,), w)
 
     def evaluate(self, t, x):
         u = self.inner.evaluate(t, x)
-        w = self.weight(t, x)
+        rows, w, u_kde = self._blend(t, x)
         self.weight_sum += float(w.sum())
-        self.evaluations += int(w.numel())
-        sel = (w > 0).nonzero()[:, 0]
-        if len(sel) == 0:
+        self.evaluations += len(x)
+        if len(rows) == 0:
             return u
-        ws = w[sel].unsqueeze(1).to(u.dtype)
+        ws = w.unsqueeze(1).to(u.dtype)
         u = u.clone()
-        u[sel] = (1 - ws) * u[sel] + ws * self.kde.evaluate(t, x[sel]).to(u.dtype)
+        u[rows] = torch.where(ws > 0, (1 - ws) * u[rows] + ws * u_kde.to(u.dtype), u[rows])
         return u
 
     @property

@@ -27,13 +27,14 @@ class KDEController(Controller):
         self.particles = particles
         self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
         self.device = device
-        self._kdes: dict[int, GaussianKDE] = {}
+        self._kdes: dict[tuple[int, torch.dtype], GaussianKDE] = {}
 
-    def _kde(self, k: int) -> GaussianKDE:
-        if k not in self._kdes:
-            pts = torch.as_tensor(np.array(self.particles[k]), dtype=torch.float32, device=self.device)
-            self._kdes[k] = GaussianKDE(pts, **self.kw)
-        return self._kdes[k]
+    def _kde(self, k: int, dtype: torch.dtype = torch.float32) -> GaussianKDE:
+        """Snapshot k's KDE, its sums in dtype (float32 for the law itself)."""
+        if (k, dtype) not in self._kdes:
+            pts = torch.as_tensor(np.array(self.particles[k]), dtype=dtype, device=self.device)
+            self._kdes[k, dtype] = GaussianKDE(pts, **self.kw)
+        return self._kdes[k, dtype]
 
     def _at(self, k: int, x: torch.Tensor) -> torch.Tensor:
         kde = self._kde(k)
@@ -58,6 +59,21 @@ class KDEController(Controller):
     def evaluate(self, t, x):
         u = self.in_time(t, lambda k: self._at(k, x)).to(device=x.device, dtype=x.dtype)
         return u - self.noise_score(x) if self.noise_score is not None else u
+
+    def precise(self, t: float, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the law u (B, m), log phat_{T-t}(x) (B,)), both float64 and from float64 kernel sums
+        (one pass per snapshot), both linear in T - t between the snapshots like `evaluate`."""
+        xk = x.to(device=self.device, dtype=torch.float64)
+        G = self.system.inputs(xk)
+
+        def at(k):
+            kde = self._kde(k, torch.float64)
+            lp, s = kde.log_prob_and_score(xk)
+            return torch.cat([torch.einsum("bdm,bd->bm", G, s * self.score_factor(kde)), lp.unsqueeze(1)], 1)
+
+        out = self.in_time(t, at).to(x.device)
+        u, lp = out[:, :-1], out[:, -1]
+        return (u - self.noise_score(x.to(torch.float64)) if self.noise_score is not None else u), lp
 
 
 def train_kde(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
