@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("problem", nargs="?", type=Path, default=ROOT / "problems" / "unicycle_obstacles.yaml")
-    ap.add_argument("--cache-dir", type=Path, default=Path(".diffplan"))
+    ap.add_argument("--cache-dir", type=Path, help="the cache (default: ./.diffplan or $DIFFPLAN_CACHE_DIR)")
     ap.add_argument("--states", type=int, default=3000)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -39,10 +39,11 @@ def main() -> None:
 
     import diffplan
     from diffplan.numerics.kde import GaussianKDE
+    from diffplan.pipeline.cache import default_root
     from diffplan.stages.train.handover import SCREEN, HandoverController
 
     problem = diffplan.load_problem(args.problem)
-    ctrl = diffplan.Pipeline(problem, cache=diffplan.Cache(args.cache_dir)).load("train")
+    ctrl = diffplan.Pipeline(problem, cache=diffplan.Cache(args.cache_dir or default_root())).load("train")
     if not isinstance(ctrl, HandoverController):
         raise SystemExit(f"{args.problem}: the law has no handover (rollout.handover is 0)")
     kc = ctrl.kde

@@ -62,6 +62,9 @@ class HandoverController(Controller):
         screen at every row, then float64 log phat and field at the rows it keeps."""
         ln = self.noise.log_prob(x.to(torch.float64))
         xk = x.to(device=self.kde.device, dtype=torch.float32)
+        # the log density linear in tau between the two snapshots around it, like the KDE field:
+        # w is then continuous in t (a jump at a snapshot switch is a jump in the field, which an
+        # rk4 step and the obstacle guard both assume away)
         lp32 = self.kde.in_time(t, lambda k: self.kde._kde(k).log_prob(xk).double()).to(x.device)
         # outside p_n's support (ln = -inf) nothing is handed over
         rows = (torch.isfinite(ln) & (ln + self.log_level - lp32 > -SCREEN)).nonzero()[:, 0]
