@@ -181,14 +181,64 @@ def test_torch_format_is_a_pt2_that_loads_without_diffplan(work):
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
 
 
+def _in_process(work: Path, problem: str, overrides):
+    import diffplan
+
+    prob = diffplan.load_problem(PROBLEMS / problem, overrides=overrides)
+    return prob, diffplan.controller(prob, cache=diffplan.Cache(work / "cache"))
+
+
+def _rows(ctrl, t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The in-process law one row at a time (each row its own time)."""
+    import torch
+
+    return np.concatenate([ctrl(float(ti), torch.as_tensor(xi[None], dtype=torch.float64)).numpy()
+                           for ti, xi in zip(t, x)])
+
+
+def test_outside_its_design_the_file_holds_clamps_and_projects_like_the_law(work, unicycle):
+    # the unicycle is driftless: past T, u = 0 holds every state; before 0 the law at 0; a state
+    # outside the box is the one projected onto it (x, y clamped, theta wrapped)
+    import onnxruntime
+
+    path, side = unicycle
+    assert side["outside"]["after_end"].startswith("t > horizon: u = 0") and side["outside"]["t_end"] == 5.0
+    prob, ctrl = _in_process(work, "unicycle.yaml", TINY_SCORE)
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    t = np.array([-1.0, 0.0, 5.001, 9.0, 2.0, 2.0, 2.0], np.float32)
+    x = np.array([[0.2, 0.1, 0.3]] * 4 + [[5.0, -4.0, 0.3], [3.0, -3.0, 0.3], [0.2, 0.1, 0.3 - 4 * np.pi]], np.float32)
+    u = session.run(["u"], {"t": t, "x": x})[0]
+    ref = _rows(ctrl, t, x)
+    scale = np.abs(ref).max()
+    assert scale > 0 and np.abs(u - ref).max() <= 1e-5 * scale
+    assert np.array_equal(ref[0], ref[1]) and (ref[2:4] == 0).all() and (u[2:4] == 0).all()
+    assert np.array_equal(ref[4], ref[5])  # (5, -4) is (3, -3) on the box
+    # theta - 4 pi is theta, up to the float32 rounding of theta - 4 pi itself
+    assert np.abs(ref[6] - _rows(ctrl, t[:1] * 0 + 2, x[:1])[0]).max() <= 1e-5 * scale
+
+
 def test_gramian_exports_as_a_table_whose_error_is_measured(work):
-    _, side = _export(work, "lti_bistable.yaml", TINY_LTI, "lti.onnx")
+    path, side = _export(work, "lti_bistable.yaml", TINY_LTI, "lti.onnx")
     par = side["parity"]
     assert side["algorithm"] == "gramian"
     assert par["gramian_table"]["points"] == 8193 and par["gramian_table"]["tau_min"] == 5e-5
     assert par["error"] < 7e-7  # 3.4e-7 measured
     assert par["rollout"]["relative_difference"] < 0.02  # 0.006 measured (the table along the rollout)
     assert side["grid"]["kind"] == "dense_end" and len(side["grid"]["times"]) == 201
+    # with drift, past T the law at t_end = T - eps goes on (u = 0 would let the drift move the
+    # states); the file does the same
+    import onnxruntime
+
+    assert side["outside"]["after_end"].startswith("t > horizon: the law at t_end")
+    _, ctrl = _in_process(work, "lti_bistable.yaml", TINY_LTI)
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    t_end, T = side["outside"]["t_end"], side["horizon"]
+    t = np.array([T, T + 1.0], np.float32)
+    x = np.tile(np.array([[0.3, -0.2, 0.1, 0.0]], np.float32), (2, 1))
+    ref, u = _rows(ctrl, t, x), session.run(["u"], {"t": t, "x": x})[0]
+    at_end = _rows(ctrl, [t_end], x[:1])[0]  # t_end in float64 (float32 would be another tau)
+    assert np.abs(at_end).max() > 0 and np.array_equal(ref[0], at_end) and np.array_equal(ref[1], at_end)
+    assert np.abs(u - ref).max() <= 1e-5 * np.abs(ref).max()
 
 
 def test_handover_blend_exports_with_the_forward_kdes_as_constants(work, obstacles):

@@ -51,6 +51,8 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
     out = {**_algorithm(problem), "plot": list(problem.plot_coords())}
     if problem.rollout.handover > 0:  # the blend's sums: float32 until 0.1.0's float64 pass
         out["handover_sums"] = "float32 screen, float64 blend"
+    if problem.domain.bounded:  # an integrator's stage outside the box: the law at its projection
+        out["outside_domain"] = "projected"
     return out
 
 

@@ -29,7 +29,7 @@ from ..train.kl import PolicyNetController
 from ..train.score import ScoreNetController
 
 __all__ = ["GRAMIAN_TABLE_POINTS", "KDE_BLOCK", "ScoreLaw", "PolicyLaw", "GramianTableLaw", "SnapshotKDE", "KDELaw",
-           "HandoverLaw", "Float32Law", "GuardedLaw", "exportable_law"]
+           "HandoverLaw", "DesignedLaw", "Float32Law", "GuardedLaw", "exportable_law"]
 
 # Nodes of the gramian law's time table, uniform in log(T - t) over [eps, T]: the linear
 # interpolation's relative error is about (9/8) h^2 for h the node spacing in log(T - t)
@@ -281,6 +281,25 @@ class HandoverLaw(nn.Module):
         return u.index_put((rows,), torch.where(w > 0, (1 - w) * ur + w * u_kde, ur))
 
 
+class DesignedLaw(nn.Module):
+    """The `DesignRange` policy per row: t clamped to [0, t_end], x projected onto the domain box,
+    and u = 0 past T on a driftless system, as `Controller.__call__` does for a shared t."""
+
+    def __init__(self, law: nn.Module, design):
+        super().__init__()
+        self.law, self.hold, self.design = law, design.hold, design
+        # a float64 buffer: a Python float in a clamp reaches ONNX as a float32 constant
+        self.register_buffer("t_range", torch.tensor([0.0, design.t_end, design.horizon], dtype=torch.float64))
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        td = t.to(torch.float64)
+        # the clamped time in float64: t_end itself, as the in-process call gets it (float32 t_end
+        # is another tau, and near a Dirac target the law moves fast with tau); each law casts t
+        tc = torch.minimum(torch.maximum(td, self.t_range[0]), self.t_range[1])
+        u = self.law(tc, self.design.project(x)).to(torch.float64)
+        return torch.where((td > self.t_range[2]).unsqueeze(1), torch.zeros_like(u), u) if self.hold else u
+
+
 class Float32Law(nn.Module):
     """The export contract's dtypes: float32 in, float32 out (the law computes in its own)."""
 
@@ -327,4 +346,6 @@ def exportable_law(ctrl: Controller, problem) -> nn.Module:
         law = HandoverLaw(law, ctrl)
     if ctrl.guard is not None:
         law = GuardedLaw(law, ctrl.guard)
+    if ctrl.design is not None:
+        law = DesignedLaw(law, ctrl.design)
     return Float32Law(law).eval()

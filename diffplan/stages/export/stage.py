@@ -71,6 +71,19 @@ def _handover(ctrl) -> dict[str, Any] | None:
                    "phat the KDE of the forward snapshots (constants in the file), u_kde its field"}
 
 
+def _outside(design) -> dict[str, Any] | None:
+    """What the law does outside the times and states it was made for (`DesignRange`)."""
+    if design is None:
+        return None
+    return {"t_end": design.t_end,
+            "before_start": "t < 0: the law at t = 0",
+            "near_end": "t_end < t <= horizon: the law at t_end",
+            "after_end": ("t > horizon: u = 0 (a driftless system: every state is held)" if design.hold else
+                          "t > horizon: the law at t_end (the system has drift: u = 0 would not hold it)"),
+            "states": ("outside the domain box: the law at the state projected onto it (clamped, periodic "
+                       "coordinates wrapped)" if design.box is not None else "R^d: every state is in the domain")}
+
+
 def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]:
     """What a replay needs besides the law: the problem's pieces, in the words of the problem file."""
     p = pipe.problem
@@ -99,6 +112,7 @@ def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]
         "guard": None if guard is None else {"rate": guard.rate, "margin": [guard.margin[id(ob)] for ob in
                                                                              guard.obstacles]},
         "handover": _handover(ctrl),
+        "outside": _outside(ctrl.design),
         "cache_keys": {stage: pipe.key(stage) for stage in ("forward", "train", "rollout")},
     }
 
@@ -172,7 +186,7 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
                                "relative_difference": rel, "tolerance": ROLLOUT_TOLERANCE,
                                "particles": closed["particles"], "steps": closed["steps"]}},
     }
-    table = getattr(getattr(law, "law", None), "table_info", None)
+    table = next((m.table_info for m in law.modules() if hasattr(m, "table_info")), None)  # the gramian's
     if table is not None:
         sidecar["parity"]["gramian_table"] = table
     sidecar = jsonable(sidecar)

@@ -1,9 +1,57 @@
-"""The controller interface pi(t, x) and the obstacle guard wrapped around learned laws."""
+"""The controller interface pi(t, x), the range it was designed for, and the obstacle guard
+wrapped around learned laws."""
 from __future__ import annotations
 
 import torch
 
-__all__ = ["Controller", "ObstacleGuard"]
+__all__ = ["Controller", "DesignRange", "ObstacleGuard"]
+
+
+class DesignRange:
+    """Where a law was made for, and what it does outside (docs/theory.md#outside-the-design).
+
+    - t in [0, t_end], t_end = T - rollout.eps the rollout's last time: the law itself. Before 0
+      it is the law at 0; between t_end and T the law at t_end (the score of a Dirac target does
+      not exist at T).
+    - t > T: a driftless system holds every state, hence the reached distribution, with u = 0;
+      a system with drift gets the law at t_end (it pulls towards the target's modes against
+      the drift; it does not hold a target with a spread exactly).
+    - x outside the domain box: the law at its projection (coordinates clamped into the box,
+      periodic ones wrapped); the forward process never went there, so the law is not known.
+      The obstacle guard acts at the projected state too. On R^d nothing is projected.
+    """
+
+    def __init__(self, problem, system):
+        self.horizon = float(problem.horizon)
+        self.t_end = self.horizon - float(problem.rollout.eps)
+        self.hold = bool(system.is_driftless)
+        dom = problem.domain
+        self.box = None
+        if dom.bounded:
+            self.box = (torch.tensor(dom.lower, dtype=torch.float64), torch.tensor(dom.upper, dtype=torch.float64))
+        self.periodic = torch.zeros(problem.d, dtype=torch.bool)
+        self.periodic[list(dom.periodic) if dom.bounded else []] = True
+        self.any_periodic = bool(self.periodic.any())  # a Python bool: a traced law cannot branch on a tensor
+        self.m = system.m
+
+    def time(self, t: float) -> float:
+        """The time at which the law is evaluated for t (t > T with `hold`: see `holds`)."""
+        return min(max(float(t), 0.0), self.t_end)
+
+    def holds(self, t: float) -> bool:
+        """u = 0 at t: past the horizon, on a driftless system."""
+        return self.hold and float(t) > self.horizon
+
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, d) onto the domain box: clamped, periodic coordinates wrapped into [lower, upper)."""
+        if self.box is None:
+            return x
+        lo, hi = (b.to(device=x.device, dtype=x.dtype) for b in self.box)
+        y = torch.minimum(torch.maximum(x, lo), hi)
+        if self.any_periodic:  # wrapped only where outside: inside, x itself (a wrap rounds)
+            out = self.periodic.to(x.device) & ((x < lo) | (x >= hi))
+            y = torch.where(out, lo + torch.remainder(x - lo, hi - lo), y)
+        return y
 
 
 class Controller:
@@ -11,9 +59,15 @@ class Controller:
 
     algorithm: str = ""
     guard: "ObstacleGuard | None" = None  # set by load_controller when the problem has obstacles
+    design: DesignRange | None = None  # set by load_controller: what the law does outside its range
 
     def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
+            d = self.design
+            if d is not None:
+                if d.holds(t):
+                    return torch.zeros(x.shape[0], d.m, dtype=x.dtype, device=x.device)
+                t, x = d.time(t), d.project(x)
             u = self.evaluate(float(t), x)
             return self.guard(x, u) if self.guard is not None else u
 

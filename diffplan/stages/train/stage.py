@@ -18,7 +18,7 @@ from ...jsonutil import jsonable
 from ...numerics.nets import MLP, NetConfig
 from ...pipeline.fileio import write_text
 from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise
-from .controller import Controller, ObstacleGuard
+from .controller import Controller, DesignRange, ObstacleGuard
 from .gramian import GramianController
 from .handover import HandoverController
 from .kde_control import KDEController
@@ -97,7 +97,8 @@ def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: C
         device: the torch device.
 
     Returns:
-        A `Controller`: `ctrl(t, x)` with t the controlled time in [0, T], x (B, d) -> (B, m).
+        A `Controller`: `ctrl(t, x)` with t the controlled time in [0, T], x (B, d) -> (B, m);
+        outside that range and the domain, what its `DesignRange` says.
     """
     algo = ALGORITHMS.get(meta.get("algorithm"))
     if algo is None:
@@ -109,6 +110,7 @@ def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: C
     if problem.obstacles and algo.guarded:
         steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
         ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
+    ctrl.design = DesignRange(problem, system)
     return ctrl
 
 
