@@ -202,7 +202,7 @@ def test_outside_its_design_the_file_holds_clamps_and_projects_like_the_law(work
     import onnxruntime
 
     path, side = unicycle
-    assert side["outside"]["after_end"].startswith("t > horizon: u = 0") and side["outside"]["t_end"] == 5.0
+    assert side["outside"]["after_end"].startswith("t > t_end: u = 0 (a driftless") and side["outside"]["t_end"] == 5.0
     prob, ctrl = _in_process(work, "unicycle.yaml", TINY_SCORE)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     t = np.array([-1.0, 0.0, 5.001, 9.0, 2.0, 2.0, 2.0], np.float32)
@@ -225,20 +225,19 @@ def test_gramian_exports_as_a_table_whose_error_is_measured(work):
     assert par["error"] < 7e-7  # 3.4e-7 measured
     assert par["rollout"]["relative_difference"] < 0.02  # 0.006 measured (the table along the rollout)
     assert side["grid"]["kind"] == "dense_end" and len(side["grid"]["times"]) == 201
-    # with drift, past T the law at t_end = T - eps goes on (u = 0 would let the drift move the
-    # states); the file does the same
+    # past t_end = T - eps (the law's last time: a Dirac's score does not exist at T) u = 0, and
+    # the sidecar says the drift then moves the states; the file does the same
     import onnxruntime
 
-    assert side["outside"]["after_end"].startswith("t > horizon: the law at t_end")
+    assert "drift" in side["outside"]["after_end"] and side["outside"]["after_end"].startswith("t > t_end: u = 0")
     _, ctrl = _in_process(work, "lti_bistable.yaml", TINY_LTI)
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     t_end, T = side["outside"]["t_end"], side["horizon"]
     t = np.array([T, T + 1.0], np.float32)
     x = np.tile(np.array([[0.3, -0.2, 0.1, 0.0]], np.float32), (2, 1))
     ref, u = _rows(ctrl, t, x), session.run(["u"], {"t": t, "x": x})[0]
-    at_end = _rows(ctrl, [t_end], x[:1])[0]  # t_end in float64 (float32 would be another tau)
-    assert np.abs(at_end).max() > 0 and np.array_equal(ref[0], at_end) and np.array_equal(ref[1], at_end)
-    assert np.abs(u - ref).max() <= 1e-5 * np.abs(ref).max()
+    at_end = _rows(ctrl, [t_end], x[:1])[0]  # the law at its last time, t_end in float64
+    assert np.abs(at_end).max() > 1e6 and (ref == 0).all() and (u == 0).all()
 
 
 def test_handover_blend_exports_with_the_forward_kdes_as_constants(work, obstacles):

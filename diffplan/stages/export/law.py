@@ -282,22 +282,22 @@ class HandoverLaw(nn.Module):
 
 
 class DesignedLaw(nn.Module):
-    """The `DesignRange` policy per row: t clamped to [0, t_end], x projected onto the domain box,
-    and u = 0 past T on a driftless system, as `Controller.__call__` does for a shared t."""
+    """The `DesignRange` policy per row: the law at max(t, 0) and at x projected onto the domain
+    box, and u = 0 past t_end, as `Controller.__call__` does for a shared t."""
 
     def __init__(self, law: nn.Module, design):
         super().__init__()
-        self.law, self.hold, self.design = law, design.hold, design
+        self.law, self.design = law, design
         # a float64 buffer: a Python float in a clamp reaches ONNX as a float32 constant
-        self.register_buffer("t_range", torch.tensor([0.0, design.t_end, design.horizon], dtype=torch.float64))
+        self.register_buffer("t_range", torch.tensor([0.0, design.t_end, design.t_stop], dtype=torch.float64))
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         td = t.to(torch.float64)
-        # the clamped time in float64: t_end itself, as the in-process call gets it (float32 t_end
-        # is another tau, and near a Dirac target the law moves fast with tau); each law casts t
+        # in float64, like the in-process call's time (float32 t_end is another tau, and near a
+        # Dirac target the law moves fast with tau); each law casts t as it needs
         tc = torch.minimum(torch.maximum(td, self.t_range[0]), self.t_range[1])
         u = self.law(tc, self.design.project(x)).to(torch.float64)
-        return torch.where((td > self.t_range[2]).unsqueeze(1), torch.zeros_like(u), u) if self.hold else u
+        return torch.where((td > self.t_range[2]).unsqueeze(1), torch.zeros_like(u), u)
 
 
 class Float32Law(nn.Module):

@@ -77,9 +77,9 @@ def _outside(design) -> dict[str, Any] | None:
         return None
     return {"t_end": design.t_end,
             "before_start": "t < 0: the law at t = 0",
-            "near_end": "t_end < t <= horizon: the law at t_end",
-            "after_end": ("t > horizon: u = 0 (a driftless system: every state is held)" if design.hold else
-                          "t > horizon: the law at t_end (the system has drift: u = 0 would not hold it)"),
+            "after_end": ("t > t_end: u = 0 (a driftless system: every state is held)" if design.holds_states else
+                          "t > t_end: u = 0 (the system has drift, which then moves the states: nothing holds "
+                          "them)"),
             "states": ("outside the domain box: the law at the state projected onto it (clamped, periodic "
                        "coordinates wrapped)" if design.box is not None else "R^d: every state is in the domain")}
 

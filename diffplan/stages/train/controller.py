@@ -11,11 +11,12 @@ class DesignRange:
     """Where a law was made for, and what it does outside (docs/theory.md#outside-the-design).
 
     - t in [0, t_end], t_end = T - rollout.eps the rollout's last time: the law itself. Before 0
-      it is the law at 0; between t_end and T the law at t_end (the score of a Dirac target does
-      not exist at T).
-    - t > T: a driftless system holds every state, hence the reached distribution, with u = 0;
-      a system with drift gets the law at t_end (it pulls towards the target's modes against
-      the drift; it does not hold a target with a spread exactly).
+      it is the law at 0.
+    - t > t_end: u = 0. A driftless system then holds every state, hence the reached
+      distribution; on a system with drift the drift moves them, and nothing here holds them.
+      The law at t_end is no holding law: near a Dirac target its gain grows without bound as
+      eps -> 0, and an rk4 rollout of lti_bistable past T with it diverged within 16 steps of
+      0.025 (benchmarks/hold_past_horizon.py).
     - x outside the domain box: the law at its projection (coordinates clamped into the box,
       periodic ones wrapped); the forward process never went there, so the law is not known.
       The obstacle guard acts at the projected state too. On R^d nothing is projected.
@@ -24,7 +25,9 @@ class DesignRange:
     def __init__(self, problem, system):
         self.horizon = float(problem.horizon)
         self.t_end = self.horizon - float(problem.rollout.eps)
-        self.hold = bool(system.is_driftless)
+        # u = 0 only past this: an integrator's last stage time t0 + (t1 - t0) can round past t_end
+        self.t_stop = self.t_end + 1e-9 * self.horizon
+        self.holds_states = bool(system.is_driftless)  # u = 0 past T holds every state
         dom = problem.domain
         self.box = None
         if dom.bounded:
@@ -35,12 +38,12 @@ class DesignRange:
         self.m = system.m
 
     def time(self, t: float) -> float:
-        """The time at which the law is evaluated for t (t > T with `hold`: see `holds`)."""
+        """The time at which the law is evaluated for t <= t_end."""
         return min(max(float(t), 0.0), self.t_end)
 
-    def holds(self, t: float) -> bool:
-        """u = 0 at t: past the horizon, on a driftless system."""
-        return self.hold and float(t) > self.horizon
+    def past(self, t: float) -> bool:
+        """t is past the law's last time (beyond rounding): u = 0."""
+        return float(t) > self.t_stop
 
     def project(self, x: torch.Tensor) -> torch.Tensor:
         """x (B, d) onto the domain box: clamped, periodic coordinates wrapped into [lower, upper)."""
@@ -65,7 +68,7 @@ class Controller:
         with torch.no_grad():
             d = self.design
             if d is not None:
-                if d.holds(t):
+                if d.past(t):
                     return torch.zeros(x.shape[0], d.m, dtype=x.dtype, device=x.device)
                 t, x = d.time(t), d.project(x)
             u = self.evaluate(float(t), x)
