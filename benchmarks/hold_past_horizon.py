@@ -53,7 +53,8 @@ def main() -> None:
     T = float(problem.horizon)
     steps = len(plan.times) - 1
     times = np.linspace(T, (1 + args.extra) * T, steps + 1)
-    times[0] = np.nextafter(T, np.inf)  # past T from the first stage on (at T itself the law applies)
+    # past the law's last time (and its rounding allowance) from the first stage on
+    times[0] = np.nextafter(max(T, ctrl.design.t_stop), np.inf)
     x_T = torch.as_tensor(np.asarray(ro.terminal), dtype=torch.float64)
     periodic = M.problem_periodic(problem)
     target = ro.target
