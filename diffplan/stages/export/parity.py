@@ -8,8 +8,8 @@
    is above zero (as many as a draw of candidates finds at that time). The error is
    max |u_file - u| / max(max |u|, U_FLOOR), u the in-process controller's output. Beside it,
    the in-process law's own spread: SPREAD_ROWS states per time evaluated again one at a time,
-   against their value in the batch (a float32 KDE far from its kernels moves by ~1e-5 with
-   the BLAS kernel a batch size picks).
+   against their value in the batch (a float32 network moves by ~1e-7 with the BLAS kernel a
+   batch size picks; the float32 `kde` law far from its kernels by ~1e-5 or more).
 2. Closed loop: the exported law rolled out with the rollout's own integrator, grid, reflection
    and start particles; its energy ratio against `diffplan rollout`'s.
 """

@@ -36,12 +36,6 @@ class KDEController(Controller):
             self._kdes[k, dtype] = GaussianKDE(pts, **self.kw)
         return self._kdes[k, dtype]
 
-    def _at(self, k: int, x: torch.Tensor) -> torch.Tensor:
-        kde = self._kde(k)
-        s = kde.score(x.to(device=self.device, dtype=torch.float32)).to(torch.float64) * self.score_factor(kde)
-        G = self.system.inputs(x.to(device=self.device, dtype=torch.float64))
-        return torch.einsum("bdm,bd->bm", G, s)
-
     def score_factor(self, kde: GaussianKDE) -> float:
         """What the KDE score is multiplied by: 1 + h^2 for a rule bandwidth (the deconvolution of
         score_targets), else 1."""
@@ -56,25 +50,30 @@ class KDEController(Controller):
         w = (tau - t0) / (t1 - t0) if t1 > t0 else 0.0
         return at(i - 1) if w < 1e-9 else at(i) if w > 1 - 1e-9 else (1 - w) * at(i - 1) + w * at(i)
 
+    def _law(self, s: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """u = G(x)^T s - grad_c log p_n(x) for the KDE score s (B, d), in float64."""
+        xd = x.to(device=s.device, dtype=torch.float64)
+        u = torch.einsum("bdm,bd->bm", self.system.inputs(xd), s).to(x.device)
+        return u - self.noise_score(x.to(torch.float64)) if self.noise_score is not None else u
+
     def evaluate(self, t, x):
-        u = self.in_time(t, lambda k: self._at(k, x)).to(device=x.device, dtype=x.dtype)
-        return u - self.noise_score(x) if self.noise_score is not None else u
+        xk = x.to(device=self.device, dtype=torch.float32)
+        # the score linear in tau between the snapshots, then G^T once (as the exported file does)
+        s = self.in_time(t, lambda k: self._kde(k).score(xk).double() * self.score_factor(self._kde(k)))
+        return self._law(s, x).to(x.dtype)
 
     def precise(self, t: float, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the law u (B, m), log phat_{T-t}(x) (B,)), both float64 and from float64 kernel sums
         (one pass per snapshot), both linear in T - t between the snapshots like `evaluate`."""
         xk = x.to(device=self.device, dtype=torch.float64)
-        G = self.system.inputs(xk)
 
         def at(k):
             kde = self._kde(k, torch.float64)
             lp, s = kde.log_prob_and_score(xk)
-            return torch.cat([torch.einsum("bdm,bd->bm", G, s * self.score_factor(kde)), lp.unsqueeze(1)], 1)
+            return torch.cat([s * self.score_factor(kde), lp.unsqueeze(1)], 1)
 
-        out = self.in_time(t, at).to(x.device)
-        u, lp = out[:, :-1], out[:, -1]
-        return (u - self.noise_score(x.to(torch.float64)) if self.noise_score is not None else u), lp
-
+        out = self.in_time(t, at)
+        return self._law(out[:, :-1], x), out[:, -1].to(x.device)
 
 def train_kde(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
     return {"time_map": {"horizon": float(problem.horizon),
