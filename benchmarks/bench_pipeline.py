@@ -100,7 +100,6 @@ def work(prob, pipe) -> dict:
 
 def run_problem(problem: str, overrides: list[str], device: str, threads: int) -> dict:
     from diffplan.pipeline.cache import Cache
-    from diffplan.pipeline.registry import STAGES
     from diffplan.pipeline.runner import Pipeline
     from diffplan.problem.loader import load_problem
 
@@ -109,10 +108,10 @@ def run_problem(problem: str, overrides: list[str], device: str, threads: int) -
     with tempfile.TemporaryDirectory() as d:
         pipe = Pipeline(prob, cache=Cache(Path(d)), overrides=overrides, device=device, threads=threads)
         t0 = time.perf_counter()
-        for s in STAGES:
+        for s in pipe.needed("report"):
             pipe.get(s)
         total = time.perf_counter() - t0
-        walls = {s: pipe.get(s).manifest.get("wall_s") for s in STAGES}
+        walls = {s: pipe.get(s).manifest.get("wall_s") for s in pipe.needed("report")}
         timing = pipe.get("train").meta.get("timing", {})
         return {"problem": problem, "overrides": overrides, "total_s": total, "wall_s": walls,
                 "train_timing": timing, "work": work(prob, pipe),

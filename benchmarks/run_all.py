@@ -81,7 +81,6 @@ COLUMNS = ["energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "cov_
 
 def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) -> dict:
     from diffplan.pipeline.cache import Cache
-    from diffplan.pipeline.registry import STAGES
     from diffplan.pipeline.runner import Pipeline
     from diffplan.problem.loader import load_problem
 
@@ -89,18 +88,18 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
     pipe = Pipeline(prob, cache=Cache(cache_root), overrides=overrides)
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     t0 = time.perf_counter()
-    for stage in STAGES:
+    for stage in pipe.needed("report"):
         pipe.get(stage)
     total = time.perf_counter() - t0
     load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    walls = {s: pipe.get(s).manifest.get("wall_s") for s in STAGES}
+    walls = {s: pipe.get(s).manifest.get("wall_s") for s in pipe.needed("report")}
     metrics = pipe.get("rollout").meta.get("metrics", {})
     return {"label": label, "problem": problem, "overrides": overrides,
             "algorithm": pipe.material("train")["algorithm"], "obstacles": len(prob.obstacles),
-            "keys": {s: pipe.key(s) for s in STAGES},
+            "keys": {s: pipe.key(s) for s in pipe.needed("report")},
             "wall_s": walls, "total_s": total, "metrics": metrics,
             # what each stage warned (kept in its artifact's meta, as the runner prints it again)
-            "warnings": [w for s in STAGES for w in pipe.get(s).meta.get("warnings", ())],
+            "warnings": [w for s in pipe.needed("report") for w in pipe.get(s).meta.get("warnings", ())],
             "auto": [[k, v] for k, v, _ in prob.resolved],
             # the 1-minute load average before and after: wall times on a loaded machine are not comparable
             "load_average": [load_before, load_after]}

@@ -10,6 +10,7 @@ The public API, for use from Python (the CLI is a thin layer over it)::
     law = pipe.load("train")                           # the feedback law pi(t, x) -> (B, m)
     law = diffplan.controller(problem)                 # the same, trained first if needed
     diffplan.export(problem, "policy.onnx")            # the law as a file, checked (docs/export.md)
+    sweep = pipe.robustness()                          # the law on perturbed plants (docs/theory.md#robustness)
 
 Every name below is imported on first use, so `import diffplan` costs nothing
 (no torch) and `diffplan --help` stays instant. The mathematics is in
@@ -39,6 +40,8 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ".stages.train.controller": ("Controller",),
     ".stages.train.registry": ("ALGORITHMS",),
     ".stages.rollout.stage": ("run_rollout", "load_rollout", "reverse_rollout", "RolloutData"),
+    ".stages.robustness.stage": ("run_robustness",),
+    ".stages.robustness.perturb": ("Perturbation", "perturbed_rollout"),
     ".stages.report.stage": ("build_report",),
     ".stages.export.stage": ("export", "controller", "export_law"),
     ".solvers": ("INTEGRATORS",),

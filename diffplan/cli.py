@@ -23,7 +23,7 @@ from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_INVALID, DiffplanError
 
 __all__ = [
     "ProblemArg", "SetOpt", "JsonOpt", "CacheOpt", "DeviceOpt", "ThreadsOpt", "ForceOpt", "check", "forward",
-    "train", "rollout", "report", "run", "export", "status", "clean", "init", "main",
+    "train", "rollout", "robustness", "report", "run", "export", "status", "clean", "init", "main",
 ]
 
 app = typer.Typer(
@@ -239,6 +239,34 @@ def rollout(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json
 
 @app.command()
 @_guard
+def robustness(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+               device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
+               force: bool = ForceOpt):
+    """Roll the law out on perturbed plants: a control rate with zero-order hold, process and sensor
+    noise, gain and parameter errors, each from none to where it breaks (the `robustness:` options).
+
+    Trains first if needed. The table goes to stderr, the artifact's path (or with --json the rows,
+    series and the recommended control rate) to stdout.
+
+    Example: diffplan robustness problems/unicycle.yaml --set 'robustness.combined=[control_rate=10]'
+    """
+    from .stages.robustness.stage import robustness_table
+
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("robustness",) if force else (), threads=threads)
+    art = pipe.get("robustness")
+    if json_:
+        _emit({k: art.meta.get(k) for k in ("rows", "series", "combined", "recommended_rate", "tolerance",
+                                             "breaks", "particles")})
+        return
+    _stderr().print(robustness_table(art.meta))
+    rate = art.meta.get("recommended_rate")
+    _stderr().print("recommended control rate: " + (f"{rate:g} Hz (the lowest within the tolerance)" if rate
+                                                    else "none of the rates tried is within the tolerance"))
+    print(art.path)
+
+
+@app.command()
+@_guard
 def report(problem: Optional[Path] = typer.Argument(None, help="The problem file; default: the most "
                                                      "recent rollout in the cache."),
            set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
@@ -281,7 +309,6 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     Example: diffplan run problems/unicycle.yaml
     """
     from .errors import CheckFailed
-    from .pipeline.registry import STAGES
     from .stages.check.render import check_summary
     from .stages.check.stage import check_exit_code
 
@@ -290,7 +317,7 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     _stderr().print(f"check: {check_summary(result)}")
     if check_exit_code(result, strict=strict) != 0 and not no_check:
         raise CheckFailed("check failed (see `diffplan check` for details); --no-check runs anyway")
-    for stage in STAGES:  # in pipeline order, report last
+    for stage in pipe.needed("report"):  # in pipeline order, report last
         art = pipe.get(stage)
     if not json_:
         _print_metrics(pipe.get("rollout").meta.get("metrics", {}))

@@ -30,7 +30,8 @@ def test_help_is_fast_and_imports_no_torch():
 
 
 def test_every_command_has_help(tmp_path):
-    for cmd in ("check", "forward", "train", "rollout", "report", "run", "export", "status", "clean", "init"):
+    for cmd in ("check", "forward", "train", "rollout", "report", "run", "export", "robustness", "status",
+                "clean", "init"):
         out = diffplan(cmd, "--help", cwd=tmp_path)
         assert out.returncode == 0, out.stderr
         assert "Example:" in out.stdout

@@ -456,6 +456,8 @@ def test_status_table_text(built, tmp_path):
     for stage in STAGES:
         line = next(l for l in text.splitlines() if re.search(rf"\b{stage}\b", l) and "cache " not in l)
         assert "cached" in line, line
+    line = next(l for l in text.splitlines() if re.search(r"\brobustness\b", l))  # not run by `run`
+    assert "missing" in line, line
     for col in ("stage", "state", "key", "why"):
         assert col in text
 
@@ -469,7 +471,7 @@ def test_status_table_text(built, tmp_path):
     assert any(re.search(r"\bforward\b", l) and "cached" in l for l in lines)
 
     empty = cli("status", TINY, "--cache-dir", tmp_path / "none")
-    assert empty.exit_code == 0 and empty.stdout.count("missing") == len(STAGES)
+    assert empty.exit_code == 0 and empty.stdout.count("missing") == len(STAGES) + 1  # and robustness
     assert not (tmp_path / "none").exists()  # status writes nothing
 
 

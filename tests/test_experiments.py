@@ -24,7 +24,6 @@ import pytest
 import torch
 
 from diffplan.pipeline.cache import Cache
-from diffplan.pipeline.registry import STAGES
 from diffplan.pipeline.runner import Pipeline
 from diffplan.problem.loader import load_problem
 
@@ -72,7 +71,7 @@ MEASURED: dict[str, dict] = {
 def run(problem: str, overrides: list[str], cache_dir: Path, name: str) -> tuple[dict, Pipeline]:
     prob = load_problem(PROBLEMS / problem, overrides)
     pipe = Pipeline(prob, cache=Cache(cache_dir), overrides=overrides)
-    for stage in STAGES:
+    for stage in pipe.needed("report"):
         pipe.get(stage)
     report = pipe.get("report")
     assert (report.path / report.meta["path"]).is_file()

@@ -95,7 +95,7 @@ def reference(tmp_path_factory):
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("reference")
     pipe = _pipe(root)
-    for stage in STAGES:
+    for stage in pipe.needed("report"):
         pipe.get(stage)
     torch.set_num_threads(n)
     return root
@@ -179,7 +179,7 @@ def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, del
     return proc.exitcode == -signal.SIGKILL, ran
 
 
-@pytest.mark.parametrize("stage", list(STAGES))
+@pytest.mark.parametrize("stage", [s for s in STAGES if s != "robustness"])  # robustness: a meta, like check
 def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path, stage):
     n = torch.get_num_threads()
     try:

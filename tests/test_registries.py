@@ -63,7 +63,7 @@ def test_registry_imports_without_torch():
 
 
 def test_stage_registry_orders_the_pipeline_and_names_the_cache_folders(tmp_path):
-    assert list(STAGES) == ["check", "forward", "train", "rollout", "report"]
+    assert list(STAGES) == ["check", "forward", "train", "rollout", "robustness", "report"]
     for name, st in STAGES.items():  # upstream stages come earlier
         assert all(list(STAGES).index(up) < list(STAGES).index(name) for up in st.upstream)
     pipe = Pipeline(load_problem(PROBLEMS / "integrator2d.yaml"), cache=Cache(tmp_path))

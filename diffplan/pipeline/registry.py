@@ -29,6 +29,12 @@ class Stage:
     resolved: Callable[["Problem"], dict[str, Any]]  # choices resolved from them, key material too
     run: Callable[["Pipeline", Path], dict[str, Any]]  # computes the artifact into out; its meta
     load: Callable[["Pipeline", "Artifact"], Any]  # what the stages downstream use of the artifact
+    # upstream stages only some problems ask for (the report's robustness sweep: report.robustness)
+    wants: Callable[["Problem"], tuple[str, ...]] = lambda problem: ()
+
+    def upstream_of(self, problem: "Problem") -> tuple[str, ...]:
+        """The stages whose artifacts it reads for this problem: `upstream`, then what it `wants`."""
+        return self.upstream + self.wants(problem)
 
 
 def _nothing(problem) -> dict[str, Any]:
@@ -41,14 +47,22 @@ def _process(problem) -> dict[str, Any]:
     return {"process": resolve_process(problem)}
 
 
+def _bounds(problem) -> dict[str, Any]:
+    """The controls' bounds, key material only where there are some (unbounded keys stay as they were)."""
+    return {} if problem.bounds is None else {"bounds": problem.fingerprint("bounds")}
+
+
 def _algorithm(problem) -> dict[str, Any]:
     from ..stages.train.registry import algorithm_of
 
-    return {"algorithm": algorithm_of(problem).name}
+    algo = algorithm_of(problem)
+    return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {})}  # kl trains through them
 
 
 def _algorithm_and_plot(problem) -> dict[str, Any]:
-    out = {**_algorithm(problem), "plot": list(problem.plot_coords())}
+    from ..stages.train.registry import algorithm_of
+
+    out = {"algorithm": algorithm_of(problem).name, **_bounds(problem), "plot": list(problem.plot_coords())}
     if problem.rollout.handover > 0:  # the blend's sums: float32 until 0.1.0's float64 pass
         out["handover_sums"] = "float32 screen, float64 blend"
     if problem.domain.bounded:  # an integrator's stage outside the box: the law at its projection
@@ -104,6 +118,17 @@ def _run_rollout(pipe: "Pipeline", out: Path) -> dict[str, Any]:
                        device=pipe.device)
 
 
+def _run_robustness(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.robustness.stage import run_robustness
+
+    return run_robustness(pipe.problem, pipe.system, pipe.load("train"), pipe.load("forward"), out,
+                          device=pipe.device)
+
+
+def _report_wants(problem) -> tuple[str, ...]:
+    return ("robustness",) if problem.report.robustness else ()
+
+
 def _load_rollout(pipe: "Pipeline", art: "Artifact"):
     from ..stages.rollout.stage import load_rollout
 
@@ -119,7 +144,8 @@ def _run_report(pipe: "Pipeline", out: Path) -> dict[str, Any]:
         forward=pipe.load("forward"),
         train=pipe.get("train").meta,
         rollout=pipe.load("rollout"),
-        wall_times={s: pipe.get(s).manifest.get("wall_s") for s in STAGES if s != "report"},
+        robustness=pipe.get("robustness").meta if p.report.robustness else None,
+        wall_times={s: pipe.get(s).manifest.get("wall_s") for s in pipe.needed("report") if s != "report"},
         cache_keys={s: pipe.key(s) for s in STAGES},
         settings={name: p.fingerprint(name) for name, _ in p.sections},
     )
@@ -137,5 +163,9 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
           _run_train, _load_train),
     Stage("rollout", ("forward", "train"), _SYSTEM + ("target", "noise", "horizon", "dt", "rollout"),
           _algorithm_and_plot, _run_rollout, _load_rollout),
-    Stage("report", ("check", "forward", "train", "rollout"), ("report",), _nothing, _run_report, _meta),
+    Stage("robustness", ("forward", "train"),
+          _SYSTEM + ("target", "noise", "horizon", "dt", "rollout", "robustness"), _algorithm_and_plot,
+          _run_robustness, _meta),
+    Stage("report", ("check", "forward", "train", "rollout"), ("report",), _nothing, _run_report, _meta,
+          wants=_report_wants),
 )}

@@ -78,7 +78,15 @@ class Pipeline:
         return {**{name: p.fingerprint(name) for name in st.sections}, **st.resolved(p)}
 
     def upstream_keys(self, stage: str) -> dict[str, str]:
-        return {up: self.key(up) for up in STAGES[stage].upstream}
+        return {up: self.key(up) for up in STAGES[stage].upstream_of(self.problem)}
+
+    def needed(self, stage: str) -> list[str]:
+        """The stages `stage` reads, transitively, and itself, in pipeline order."""
+        want = {stage}
+        for name in reversed(list(STAGES)):
+            if name in want:
+                want.update(STAGES[name].upstream_of(self.problem))
+        return [name for name in STAGES if name in want]
 
     def key(self, stage: str) -> str:
         return stage_key(stage, self.material(stage), self.upstream_keys(stage))
@@ -91,7 +99,7 @@ class Pipeline:
         key = self.key(stage)
         art = None if stage in self.force else self.cache.get(stage, key)
         if art is None:
-            for up in STAGES[stage].upstream:
+            for up in STAGES[stage].upstream_of(self.problem):
                 self.get(up)
             self.preflight(stage)
             log(f"diffplan: running {stage} ({self.problem.name})")
@@ -150,6 +158,10 @@ class Pipeline:
         """The rollout's figures (`meta["metrics"]`: energy ratio, mean and covariance errors, ...);
         its arrays are `load("rollout")`."""
         return self.get("rollout").meta.get("metrics", {})
+
+    def robustness(self) -> dict[str, Any]:
+        """The robustness sweep (`rows`, `series`, `recommended_rate`; docs/theory.md#robustness)."""
+        return self.get("robustness").meta
 
     def report(self) -> Path:
         """The path of the report's HTML page (built first if needed)."""

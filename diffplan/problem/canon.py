@@ -1,7 +1,7 @@
 """The canonical content of each problem section: what `Problem.fingerprint` returns and cache keys hash.
 
     sections = section_contents(states, controls, dynamics, domain, obstacles, target, noise,
-                                horizon, dt, stages, train_init)
+                                horizon, dt, stages, train_init, bounds)
 
 The content is plain JSON-able data (lists, dicts, floats for problem numbers,
 sympy `srepr` for expressions), defaults filled in, so writing a default
@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 import sympy
 
-from .model import Domain, Dynamics
-from .options import STAGE_OPTIONS
+from .model import ControlBounds, Domain, Dynamics
+from .options import KEYLESS_DEFAULTS, STAGE_OPTIONS
 
 __all__ = ["SECTIONS", "section_contents"]
 
-SECTIONS = ("states", "controls", "dynamics", "domain", "obstacles", "target", "noise",
+SECTIONS = ("states", "controls", "bounds", "dynamics", "domain", "obstacles", "target", "noise",
             "horizon", "dt", *STAGE_OPTIONS)
 
 
@@ -42,7 +42,8 @@ def _canon(value: Any, floats: bool) -> Any:
 
 def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamics: Dynamics,
                      domain: Domain, obstacles: Sequence, target: Any, noise: Any, horizon: float,
-                     dt: float, stages: Mapping[str, Any], train_init: Any) -> tuple[tuple[str, Any], ...]:
+                     dt: float, stages: Mapping[str, Any], train_init: Any,
+                     bounds: ControlBounds | None = None) -> tuple[tuple[str, Any], ...]:
     """The (section, content) pairs of a problem, in `SECTIONS` order.
 
     Args:
@@ -57,6 +58,9 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
         dt: the time step.
         stages: the stage options by section (`forward`, `train`, ...).
         train_init: the options of the warm start's score fit, or None.
+        bounds: the controls' bounds, or None (unbounded). No stage's key lists this section: the
+            ones that read bounds add them to their resolved material only when there are bounds,
+            so an unbounded problem keeps its keys.
 
     Returns:
         One (name, JSON-able content) pair per section.
@@ -64,6 +68,7 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
     sections: dict[str, Any] = {
         "states": list(states),
         "controls": list(controls),
+        "bounds": None if bounds is None else bounds.content(controls),
         "dynamics": {"drift": [sympy.srepr(e) for e in dynamics.drift],
                      "inputs": [[sympy.srepr(e) for e in g] for g in dynamics.inputs]},
         "domain": {"bounded": domain.bounded,
@@ -77,6 +82,9 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
     }
     for sec, opts in stages.items():
         sections[sec] = _canon(opts, False)
+        for (where, name), default in KEYLESS_DEFAULTS.items():
+            if where == sec and sections[sec].get(name) == default:
+                del sections[sec][name]
     if train_init is not None:  # the warm start's options are part of what train reads
         sections["train"]["init_options"] = _canon(train_init, False)
     return tuple((k, sections[k]) for k in SECTIONS)

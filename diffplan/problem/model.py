@@ -17,10 +17,11 @@ import sympy
 
 from ..geometry.shapes import Ball, Box
 from ..numerics.distributions.kinds import Noise, Target  # each kind's spec with its contract
-from .options import CheckOptions, ForwardOptions, ReportOptions, RolloutOptions, TrainOptions
+from .options import CheckOptions, ForwardOptions, ReportOptions, RobustnessOptions, RolloutOptions, TrainOptions
 
 __all__ = [
-    "Vector", "Matrix", "Dynamics", "Domain", "Obstacle", "default_plot", "closed_form_applies", "Problem",
+    "Vector", "Matrix", "Dynamics", "ControlBounds", "Domain", "Obstacle", "default_plot", "closed_form_applies",
+    "Problem",
 ]
 
 Vector = tuple[float, ...]
@@ -50,6 +51,39 @@ class Dynamics:
     @property
     def is_driftless(self) -> bool:
         return all(sympy.simplify(e) == 0 for e in self.drift)
+
+
+# ------------------------------------------------------------------ control bounds
+@dataclass(frozen=True)
+class ControlBounds:
+    """What the actuators can do: an interval per control (-inf / inf where a side is free) and an
+    optional bound on the Euclidean norm of u (docs/theory.md#bounded-controls).
+
+    A law's u is saturated by clamping each control into its interval, then scaling u down onto
+    the norm ball if it lies outside.
+    """
+
+    lower: Vector  # (m,)
+    upper: Vector
+    norm: float | None = None
+
+    def content(self, controls: tuple[str, ...]) -> dict[str, Any]:
+        """The JSON-able form (problem file order; None for a free side): cache keys, sidecars, reports."""
+        side = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731
+        return {"controls": {u: [side(lo), side(hi)] for u, lo, hi in zip(controls, self.lower, self.upper)},
+                "norm": None if self.norm is None else float(self.norm)}
+
+    def describe(self, controls: tuple[str, ...]) -> str:
+        """The bounds in words: `|v| <= 2, omega in [-1, 3], |u| <= 4`."""
+        parts = []
+        for u, lo, hi in zip(controls, self.lower, self.upper):
+            if np.isfinite(lo) and np.isfinite(hi) and lo == -hi:
+                parts.append(f"|{u}| <= {hi:g}")
+            elif np.isfinite(lo) or np.isfinite(hi):
+                parts.append(f"{u} in [{lo:g}, {hi:g}]")
+        if self.norm is not None:
+            parts.append(f"|u| <= {self.norm:g}")
+        return ", ".join(parts)
 
 
 # ----------------------------------------------------------------------- domain
@@ -124,6 +158,12 @@ class Problem:
     train_init: TrainOptions | None = None
     # (option path, value, reason) of each stage option that was `auto` (`diffplan.problem.auto`)
     resolved: tuple[tuple[str, Any, str], ...] = ()
+    # the controls' bounds (`controls: {v: [-2, 2]}`, `control_norm: 3`); None: unbounded
+    bounds: ControlBounds | None = None
+    # the dynamics with the parameters kept as symbols (a perturbed plant substitutes other values);
+    # None when there are no parameters
+    parametric: Dynamics | None = None
+    robustness: RobustnessOptions = dataclasses.field(default_factory=RobustnessOptions)
 
     def __post_init__(self) -> None:
         """A problem built by hand (tests, the API) may still hold `auto` options: resolve them

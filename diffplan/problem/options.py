@@ -25,7 +25,7 @@ from ..stages.train.registry import ALGORITHMS
 
 __all__ = [
     "opt", "ForwardOptions", "TrainOptions", "WARM_START_OPTIONS", "RolloutOptions", "ReportOptions",
-    "CheckOptions", "STAGE_OPTIONS",
+    "CheckOptions", "RobustnessOptions", "KEYLESS_DEFAULTS", "STAGE_OPTIONS",
 ]
 
 
@@ -119,6 +119,8 @@ class RolloutOptions:
                           "(all of it below 1/e of that); 0: off", min=0.0)
     handover_bandwidth_scale: float = opt(0.0, "the handover KDE's bandwidth: train.bandwidth times this "
                                           "(0: train.bandwidth_scale)", min=0.0)
+    stretch: float = opt(1.0, "driftless systems: the law run s times slower over s (T - eps), inputs divided by s "
+                              "(the same paths: what bounded controls need to restore the target)", gt=0.0)
 
 
 @dataclass(frozen=True)
@@ -127,6 +129,30 @@ class ReportOptions:
                                 "(default: the first two states)", names=True)
     snapshots: int = opt(6, "panels in the snapshot strip", min=2)
     format: str = opt("html", "report format", choices=("html", "md"))
+    robustness: bool = opt(False, "include the robustness sweep (`diffplan robustness`): `run` then computes it")
+
+
+@dataclass(frozen=True)
+class RobustnessOptions:
+    particles: int = opt(500, "particles of each perturbed rollout (the first of the rollout's seeded start draws)",
+                         min=2)
+    control_rates: tuple[float, ...] = opt((), "zero-order-hold rates tried, per unit time (Hz); empty: 2/dt "
+                                           "halved five times", gt=0.0)
+    process_noise: tuple[float, ...] = opt((), "standard deviations per square root of unit time of the noise "
+                                           "added to every state; empty: L x (0.01, 0.02, 0.05, 0.1, 0.2, 0.5), L "
+                                           "the start cloud's rms spread", gt=0.0)
+    sensor_noise: tuple[float, ...] = opt((), "standard deviations of the noise on the state the law sees; "
+                                          "empty: as process_noise", gt=0.0)
+    gain_error: tuple[float, ...] = opt((-0.4, -0.2, -0.1, -0.05, 0.05, 0.1, 0.2, 0.4), "relative errors e tried on "
+                                        "each control's gain (u -> (1 + e) u) and each parameter (p -> (1 + e) p); "
+                                        "the negative and the positive ones are a series each", gt=-1.0)
+    combined: tuple[str, ...] = opt((), "one more row, every perturbation at once: kind=size entries, e.g. "
+                                    "[control_rate=10, process_noise=0.05, gain.v=0.1]")
+    tolerance: float = opt(1.5, "a size is tolerated while the energy ratio stays within this factor of the "
+                                "unperturbed one (the recommended control rate: the lowest tolerated)", gt=1.0)
+    breaks: float = opt(0.5, "the energy ratio at which the law counts as broken", gt=0.0)
+    extend: int = opt(3, "sizes added beyond the largest (doubled; rates halved) until the law breaks", min=0)
+    seed: int = opt(0, "seed of the noise draws", min=0)
 
 
 @dataclass(frozen=True)
@@ -139,11 +165,16 @@ class CheckOptions:
     tol: float = opt(1e-8, "rank and |n . g| tolerance", gt=0.0)
 
 
+# options added after their section was keyed, with the default at which they leave its key as it was
+# (`canon.section_contents` drops them there): a new option does not invalidate every cached artifact
+KEYLESS_DEFAULTS: dict[tuple[str, str], Any] = {("rollout", "stretch"): 1.0, ("report", "robustness"): False}
+
 STAGE_OPTIONS: dict[str, type] = {
     "forward": ForwardOptions,
     "train": TrainOptions,
     "rollout": RolloutOptions,
     "report": ReportOptions,
     "check": CheckOptions,
+    "robustness": RobustnessOptions,
 }
 

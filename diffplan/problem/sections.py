@@ -21,7 +21,7 @@ from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
 from . import expr as _expr
 from .auto import resolve_auto
 from .canon import section_contents
-from .model import Domain, Dynamics, Problem, closed_form_applies
+from .model import ControlBounds, Domain, Dynamics, Problem, closed_form_applies
 from .nodes import NodeReader, close, fmt, fmt_vec, int_or_float, join, names_list
 from .options import STAGE_OPTIONS
 from .stage_options import read_stages
@@ -29,7 +29,7 @@ from .yamlpos import Node
 
 __all__ = ["TOP_KEYS", "REQUIRED_KEYS", "ProblemReader"]
 
-TOP_KEYS = ("name", "description", "states", "controls", "parameters", "dynamics", "domain",
+TOP_KEYS = ("name", "description", "states", "controls", "control_norm", "parameters", "dynamics", "domain",
             "obstacles", "target", "noise", "horizon", "dt", *STAGE_OPTIONS)
 REQUIRED_KEYS = ("states", "controls", "dynamics", "domain", "target", "horizon", "dt")
 _SYMMETRY_TOL = 1e-9
@@ -46,6 +46,7 @@ class ProblemReader(NodeReader):
         self.stem = stem
         self.states: tuple[str, ...] = ()
         self.controls: tuple[str, ...] = ()
+        self.limits: ControlBounds | None = None
         self.params: dict[str, sympy.Expr] = {}
         self.domain: Domain | None = None
 
@@ -117,6 +118,13 @@ class ProblemReader(NodeReader):
             description = self.string(top["description"], "description").strip()
         self.declare(top)
         dynamics = self.dynamics(top["dynamics"], "dynamics")
+        parametric = None
+        if self.params:  # again with each parameter a symbol: what a perturbed plant substitutes into
+            values, self.params = self.params, {k: sympy.Symbol(k, real=True) for k in self.params}
+            try:
+                parametric = self.dynamics(top["dynamics"], "dynamics")
+            finally:
+                self.params = values
         self.domain = domain = self.parse_domain(top["domain"], "domain")
         obstacles = self.obstacles(top["obstacles"], "obstacles") if "obstacles" in top else ()
         target = self.target(top["target"], "target", obstacles)
@@ -130,6 +138,14 @@ class ProblemReader(NodeReader):
         stages, train_init, resolved = resolve_auto(stages, train_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
                                                     closed_form=closed_form)
+        if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
+            fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
+            node = self.mapping(top["rollout"], "rollout", fields_, what="option")["stretch"]
+            raise node.error("rollout.stretch", "slows the law down along the same paths, which only a driftless "
+                                                "system does (the drift does not slow down); use 1, or a longer "
+                                                "horizon and train again")
+        if stages["robustness"].combined:
+            self.combined(top, stages["robustness"].combined)
         if stages["rollout"].handover > 0 and not noise.has_density:
             fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
             node = self.mapping(top["rollout"], "rollout", fields_, what="option")["handover"]
@@ -142,28 +158,47 @@ class ProblemReader(NodeReader):
             parameters=tuple((k, float(v)) for k, v in self.params.items()),
             dynamics=dynamics, domain=domain, obstacles=obstacles, target=target, noise=noise,
             horizon=float(horizon), dt=float(dt), **stages, train_init=train_init, resolved=resolved,
+            bounds=self.limits, parametric=parametric,
             sections=section_contents(self.states, self.controls, dynamics, domain, obstacles, target,
-                                      noise, horizon, dt, stages, train_init),
+                                      noise, horizon, dt, stages, train_init, self.limits),
         )
+
+    def combined(self, top: dict[str, Node], entries: tuple[str, ...]) -> None:
+        """`robustness.combined`'s entries name real controls and parameters (a located error otherwise)."""
+        from ..stages.robustness.perturb import parse_combined
+
+        try:
+            parse_combined(entries, self.controls, tuple(self.params))
+        except ValueError as exc:
+            i, message = exc.args
+            fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["robustness"])]
+            node = self.mapping(top["robustness"], "robustness", fields_, what="option")["combined"]
+            raise node.items[i].error(f"robustness.combined[{i}]", message) from None
 
     def declare(self, top: dict[str, Node]) -> None:
         seen: dict[str, str] = {}
 
-        def names(key: str, kind: str) -> tuple[str, ...]:
-            items = self.seq(top[key], key, what="names")
+        def names(key: str, kind: str, items: list[Node] | None = None) -> tuple[str, ...]:
+            items = self.seq(top[key], key, what="names") if items is None else items
             if not items:
                 raise top[key].error(key, f"declare at least one {kind}")
             out = []
             for i, n in enumerate(items):
-                name = self.ident(n, f"{key}[{i}]")
+                where = f"{key}[{i}]" if top[key].kind == "seq" else key
+                name = self.ident(n, where)
                 if name in seen:
-                    raise n.error(f"{key}[{i}]", f"`{name}` is already declared as a {seen[name]}")
+                    raise n.error(where, f"`{name}` is already declared as a {seen[name]}")
                 seen[name] = kind
                 out.append(name)
             return tuple(out)
 
         self.states = names("states", "state")
-        self.controls = names("controls", "control")
+        cnode = top["controls"]
+        if cnode.kind == "map":  # controls: {v: [-2, 2], omega: 4, w: null}: names with their bounds
+            self.controls = names("controls", "control", [k for k, _ in cnode.items])
+        else:
+            self.controls = names("controls", "control")
+        self.limits = self.control_bounds(cnode, top.get("control_norm"))
         pnode = top.get("parameters")
         if pnode is None or (pnode.kind == "scalar" and pnode.tag == "null"):
             return
@@ -183,6 +218,35 @@ class ProblemReader(NodeReader):
             if e.is_Float and float(e).is_integer():  # 2*r with r = 0.5 is 1, not 1.0
                 e = sympy.Integer(int(e))
             self.params[name] = e
+
+    def control_bounds(self, cnode: Node, nnode: Node | None) -> ControlBounds | None:
+        """`controls: {u: [lo, hi] | b (for [-b, b]) | null}` and `control_norm: b` -> the bounds,
+        or None when nothing is bounded."""
+        m = len(self.controls)
+        lower, upper = [-np.inf] * m, [np.inf] * m
+        if cnode.kind == "map":
+            for j, (key, value) in enumerate(cnode.items):
+                path = join("controls", key.text)
+                if value.kind == "scalar" and value.tag == "null":
+                    continue
+                if value.kind == "seq":
+                    lo, hi = self.interval(value, path)
+                    if not lo <= 0 <= hi:  # u = 0 (a driftless system's rest) must be admissible
+                        raise value.error(path, f"the interval must contain 0, got [{value.items[0].text}, "
+                                                f"{value.items[1].text}]")
+                elif value.kind == "scalar" and value.tag in ("int", "float", "str"):
+                    hi = self.number(value, path, gt=0.0)  # b: the interval [-b, b]
+                    lo = -hi
+                else:
+                    raise value.error(path, "expected [lower, upper] (containing 0), a bound b > 0 for "
+                                            f"[-b, b], or null (unbounded), got {value.show()}")
+                lower[j], upper[j] = lo, hi
+        norm = None
+        if nnode is not None and not (nnode.kind == "scalar" and nnode.tag == "null"):
+            norm = self.number(nnode, "control_norm", gt=0.0)
+        if norm is None and all(np.isinf(lower)) and all(np.isinf(upper)):
+            return None
+        return ControlBounds(tuple(float(v) for v in lower), tuple(float(v) for v in upper), norm)
 
     def dynamics(self, node: Node, path: str) -> Dynamics:
         entries = self.mapping(node, path, ("drift", "inputs", "xdot", "A", "B"))

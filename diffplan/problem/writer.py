@@ -45,6 +45,8 @@ train: {algorithm: score}
 
 def _yaml(value: Any) -> str:
     """A value as YAML flow text that the loader reads back to the same value."""
+    if value is None:
+        return "null"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, int):
@@ -102,7 +104,10 @@ def render_init(name: str, like: Problem | None = None) -> str:
         "name": _yaml(name),
         "description": _yaml(problem.description or f"{name}: describe the problem here."),
         "states": _yaml(list(states)),
-        "controls": _yaml(list(problem.controls)),
+        "controls": _yaml(list(problem.controls) if problem.bounds is None else
+                          {u: b if b[0] is not None else None
+                           for u, b in problem.bounds.content(problem.controls)["controls"].items()}),
+        "control_norm": None if problem.bounds is None or problem.bounds.norm is None else _yaml(problem.bounds.norm),
         "lti": dyn.is_lti,
         "A": [_yaml([int_or_float(v) for v in row]) for row in dyn.A] if dyn.is_lti else [],
         "B": [_yaml([int_or_float(v) for v in row]) for row in dyn.B] if dyn.is_lti else [],

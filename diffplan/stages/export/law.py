@@ -29,7 +29,7 @@ from ..train.kl import PolicyNetController
 from ..train.score import ScoreNetController
 
 __all__ = ["GRAMIAN_TABLE_POINTS", "KDE_BLOCK", "ScoreLaw", "PolicyLaw", "GramianTableLaw", "SnapshotKDE", "KDELaw",
-           "HandoverLaw", "DesignedLaw", "Float32Law", "GuardedLaw", "exportable_law"]
+           "HandoverLaw", "DesignedLaw", "SaturatedLaw", "SlowedLaw", "Float32Law", "GuardedLaw", "exportable_law"]
 
 # Nodes of the gramian law's time table, uniform in log(T - t) over [eps, T]: the linear
 # interpolation's relative error is about (9/8) h^2 for h the node spacing in log(T - t)
@@ -289,15 +289,52 @@ class DesignedLaw(nn.Module):
         super().__init__()
         self.law, self.design = law, design
         # a float64 buffer: a Python float in a clamp reaches ONNX as a float32 constant
-        self.register_buffer("t_range", torch.tensor([0.0, design.t_end, design.t_stop], dtype=torch.float64))
+        # u = 0 past t_stop, and never inside the float32 ulp above t_end: the file reads float32
+        # times, and a replay's last stage at t_end (a float64 grid time) may round up to it
+        stop = max(design.t_stop, float(np.nextafter(np.float32(design.t_end), np.float32(np.inf))))
+        self.register_buffer("t_range", torch.tensor([0.0, design.t_end, stop], dtype=torch.float64))
+        self.register_buffer("stretch", torch.tensor(design.stretch, dtype=torch.float64))
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         td = t.to(torch.float64)
         # in float64, like the in-process call's time (float32 t_end is another tau, and near a
         # Dirac target the law moves fast with tau); each law casts t as it needs
         tc = torch.minimum(torch.maximum(td, self.t_range[0]), self.t_range[1])
+        if self.design.stretch != 1.0:  # rollout.stretch: the law at t / s, divided by s
+            tc = torch.minimum(tc / self.stretch, self.t_range[1] / self.stretch)
         u = self.law(tc, self.design.project(x)).to(torch.float64)
         return torch.where((td > self.t_range[2]).unsqueeze(1), torch.zeros_like(u), u)
+
+
+class SaturatedLaw(nn.Module):
+    """The actuators' bounds: u clamped into each control's interval, then onto the norm ball
+    (`controller.Saturation`, in float64)."""
+
+    def __init__(self, law: nn.Module, saturation):
+        super().__init__()
+        self.law, self.saturation = law, saturation
+        self.register_buffer("lower", saturation.lower.clone())
+        self.register_buffer("upper", saturation.upper.clone())
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        u = torch.minimum(torch.maximum(self.law(t, x).to(torch.float64), self.lower), self.upper)
+        if self.saturation.norm is not None:
+            r = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
+            u = u * (self.saturation.norm / r.clamp_min(self.saturation.norm))
+        return u
+
+
+class SlowedLaw(nn.Module):
+    """`rollout.stretch` s: the law's inputs divided by s (before the guard, as in-process; the
+    time is mapped by `DesignedLaw`)."""
+
+    def __init__(self, law: nn.Module, stretch: float):
+        super().__init__()
+        self.law = law
+        self.register_buffer("stretch", torch.tensor(float(stretch), dtype=torch.float64))
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return self.law(t, x).to(torch.float64) / self.stretch
 
 
 class Float32Law(nn.Module):
@@ -344,8 +381,12 @@ def exportable_law(ctrl: Controller, problem) -> nn.Module:
     law = build(inner)
     if inner is not ctrl:
         law = HandoverLaw(law, ctrl)
+    if ctrl.design is not None and ctrl.design.stretch != 1.0:
+        law = SlowedLaw(law, ctrl.design.stretch)
     if ctrl.guard is not None:
         law = GuardedLaw(law, ctrl.guard)
     if ctrl.design is not None:
         law = DesignedLaw(law, ctrl.design)
+    if ctrl.saturation is not None:
+        law = SaturatedLaw(law, ctrl.saturation)
     return Float32Law(law).eval()

@@ -110,8 +110,9 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
         {"t": (N,) float32, "x": (N, d) float32, "u": (N, m) float64 the controller's output,
         "guard_active": fraction of the pairs where the guard changes u (None without a guard),
         "handover_active": fraction where the handover weight is above zero (None without it),
-        "exercised": fraction where either is (None with neither), "spread": max |u(one row) -
-        u(in the batch)| / max(max |u|, U_FLOOR) over SPREAD_ROWS states per time}.
+        "exercised": fraction where either is (None with neither), "scale": the largest input the law
+        asks for before its saturation (0 without bounds), "spread": max |u(one row) - u(in the
+        batch)| / max(max |u|, scale, U_FLOOR) over SPREAD_ROWS states per time}.
     """
     from ...geometry.free_set import Geometry
     from ..train.handover import HandoverController
@@ -124,8 +125,9 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     n_guard = int(round(GUARD_SHARE * k)) if ctrl.guard is not None else 0
     n_hand = int(round(HANDOVER_SHARE * k)) if handover else 0
     none = torch.zeros(0, problem.d, dtype=torch.float64)
-    ts, xs, us, active, handed, spread = [], [], [], [], [], 0.0
-    for t in parity_times(problem.horizon, problem.rollout.eps, PARITY_TIMES, rng):
+    ts, xs, us, active, handed, spread, scale = [], [], [], [], [], 0.0, 0.0
+    stretch = float(problem.rollout.stretch)  # the controlled times span s (T - eps)
+    for t in parity_times(stretch * problem.horizon, stretch * problem.rollout.eps, PARITY_TIMES, rng):
         shell = (_guard_shell(ctrl, geometry, float(t), _free_uniform(problem, geometry, lo, hi, 40 * n_guard, rng),
                               rng)[:n_guard] if n_guard else none)
         low = (_handover_states(ctrl, float(t), _free_uniform(problem, geometry, lo, hi, 10 * n_hand, rng))[:n_hand]
@@ -134,6 +136,8 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
         x = x.to(torch.float32).to(torch.float64)  # the exported file reads float32 states
         with torch.no_grad():
             u = ctrl(float(t), x)
+            if ctrl.saturation is not None:  # what the law asks for: the scale of its error
+                scale = max(scale, float(ctrl.unsaturated(float(t), x).abs().max()))
             if ctrl.guard is not None:
                 active.append(ctrl.guard.active(x, ctrl.evaluate(float(t), x)))
             if handover:
@@ -147,15 +151,18 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     either = [a | h for a, h in zip(active, handed)] if active and handed else active or handed
     return {"t": np.concatenate(ts), "x": np.concatenate(xs), "u": np.concatenate(us),
             "guard_active": fraction(active), "handover_active": fraction(handed), "exercised": fraction(either),
-            "spread": spread / max(float(np.abs(np.concatenate(us)).max()), U_FLOOR)}
+            "scale": scale, "spread": spread / max(float(np.abs(np.concatenate(us)).max()), scale, U_FLOOR)}
 
 
-def parity_error(u_file: np.ndarray, u: np.ndarray) -> float:
-    """max |u_file - u| / max(max |u|, U_FLOOR) over all pairs and controls."""
+def parity_error(u_file: np.ndarray, u: np.ndarray, scale: float = 0.0) -> float:
+    """max |u_file - u| / max(max |u|, scale, U_FLOOR) over all pairs and controls.
+
+    `scale`: the largest input the law asks for before a saturation (`parity_points`' "scale"):
+    the saturation is 1-Lipschitz, so the law's float32 error is on that scale, not the bounds'."""
     u_file, u = np.asarray(u_file, np.float64), np.asarray(u, np.float64)
     if u_file.shape != u.shape:
         raise ValueError(f"the exported law returned shape {u_file.shape}, the in-process one {u.shape}")
-    return float(np.abs(u_file - u).max() / max(float(np.abs(u).max()), U_FLOOR))
+    return float(np.abs(u_file - u).max() / max(float(np.abs(u).max()), float(scale), U_FLOOR))
 
 
 class _FileLaw:

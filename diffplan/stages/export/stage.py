@@ -84,6 +84,19 @@ def _outside(design) -> dict[str, Any] | None:
                        "coordinates wrapped)" if design.box is not None else "R^d: every state is in the domain")}
 
 
+def _control_rate(pipe: "Pipeline") -> dict[str, Any]:
+    """The recommended control rate of a zero-order-hold loop, from the robustness sweep if it is
+    cached for this law (it is not run here: `diffplan robustness` does)."""
+    art = pipe.cache.get("robustness", pipe.key("robustness"))
+    if art is None:
+        return {"recommended_hz": None, "source": "no robustness sweep cached for this law: `diffplan robustness` "
+                                                  "measures it"}
+    meta = art.meta
+    return {"recommended_hz": meta.get("recommended_rate"), "tolerance": meta.get("tolerance"),
+            "source": "the lowest zero-order-hold rate the robustness sweep tried whose energy ratio stays within "
+                      "`tolerance` times the continuous law's (docs/theory.md#robustness)"}
+
+
 def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]:
     """What a replay needs besides the law: the problem's pieces, in the words of the problem file."""
     p = pipe.problem
@@ -96,6 +109,7 @@ def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]
         "horizon": float(p.horizon),
         "dt": float(p.dt),
         "eps": float(ro.eps),
+        "stretch": float(ro.stretch),
         "integrator": ro.integrator,
         "grid": {"kind": ro.grid, "steps": len(times) - 1, "t_end": float(times[-1]),
                  "times": [float(t) for t in times]},
@@ -113,6 +127,8 @@ def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]
                                                                              guard.obstacles]},
         "handover": _handover(ctrl),
         "outside": _outside(ctrl.design),
+        "bounds": p.fingerprint("bounds"),
+        "control_rate": _control_rate(pipe),
         "cache_keys": {stage: pipe.key(stage) for stage in ("forward", "train", "rollout")},
     }
 
@@ -159,7 +175,7 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
         log("diffplan: export: parity on 10^4 (t, x) pairs")
         pts = parity_points(problem, ctrl, forward)
         u_file = run(pts["t"], pts["x"])
-        err = parity_error(u_file, pts["u"])
+        err = parity_error(u_file, pts["u"], pts["scale"])
         closed = exported_rollout(problem, pipe.system, run, forward)
         os.replace(tmp, path)
     finally:

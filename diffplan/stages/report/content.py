@@ -16,7 +16,7 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from .stage import ReportInputs
 
-__all__ = ["forward_mixing", "train_fit", "rollout_checks",
+__all__ = ["forward_mixing", "train_fit", "rollout_checks", "robustness_summary",
     "format_value", "dynamics_equations", "problem_facts", "describe_target", "describe_noise", "METRIC_DOCS",
     "PAIRED_DOCS", "metric_rows", "plot_limits", "algorithm_label", "report_context",
 ]
@@ -83,6 +83,7 @@ def problem_facts(problem) -> dict[str, Any]:
     return {
         "name": problem.name, "description": problem.description, "states": list(problem.states),
         "controls": list(problem.controls),
+        "bounds": problem.bounds.describe(problem.controls) if problem.bounds is not None else "",
         "parameters": ", ".join(f"{k} = {format_value(float(v))}" for k, v in problem.parameters),
         "domain": domain, "obstacles": obstacles, "target": describe_target(problem),
         "noise": describe_noise(problem), "horizon": format_value(float(problem.horizon)),
@@ -205,7 +206,23 @@ def report_context(problem: Problem, inputs: ReportInputs, figs: list[dict[str, 
         "rollout_checks": rollout_checks(rmeta),
         "auto_options": [{"option": k, "value": format_value(v), "reason": why} for k, v, why in problem.resolved],
         "fit": train_fit(train),
+        "robustness": robustness_summary(inputs.robustness),
     }
+
+
+def robustness_summary(meta: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The robustness stage's table and verdicts for the page (None without the sweep)."""
+    if not meta or not meta.get("rows"):
+        return None
+    from ..robustness.stage import COLUMNS, robustness_rows, series_line
+
+    base = meta["baseline"]["energy_ratio"]
+    rate = meta.get("recommended_rate")
+    return {"rows": robustness_rows(meta), "columns": list(COLUMNS), "particles": meta.get("particles"),
+            "tolerance": format_value(meta.get("tolerance")), "breaks": format_value(meta.get("breaks")),
+            "lines": [series_line(s, base) for s in meta.get("series", [])],
+            "rate": (f"Recommended control rate: {rate:g} Hz, the lowest tried within the tolerance." if rate else
+                     "No control rate tried is within the tolerance: the law needs a faster loop than any tried.")}
 
 
 def forward_mixing(mixing: dict[str, Any] | None, horizon: float) -> dict[str, str]:
@@ -324,4 +341,21 @@ def rollout_checks(rmeta: dict[str, Any]) -> list[dict[str, str]]:
         rows.append({"name": "Forward cloud", "status": "ok", "text": (
             f"The particles stay in the forward cloud {where}: at most {cloud['fraction'][cloud['worst']]:.1%} "
             f"lie where p^f_(T-t) has almost no mass (threshold {cloud['threshold']:.0%}).")})
+    if rmeta.get("bounds") is not None:
+        rows.append(_bounds_check(rmeta, plain))
     return rows
+
+
+def _bounds_check(rmeta: dict[str, Any], plain) -> dict[str, str]:
+    """The control bounds' row: how often they cut the law, and what that cost (docs/theory.md#bounded-controls)."""
+    metrics, free = rmeta.get("metrics") or {}, rmeta.get("unbounded")
+    cut = (f"The bounds cut the law's request at {metrics.get('saturated_share', 0.0):.1%} of the particle "
+           f"evaluations; it asks up to {metrics.get('control_load_q99') or 0.0:.3g} times them (99% of its inputs). ")
+    if rmeta.get("bounds_warning"):
+        return {"name": "Control bounds", "status": "warning", "text": cut + plain(rmeta["bounds_warning"])}
+    if free is None:
+        return {"name": "Control bounds", "status": "ok",
+                "text": cut + "The law was trained through the saturation (kl): there is no unbounded run to compare."}
+    return {"name": "Control bounds", "status": "ok", "text": cut + (
+        f"Energy ratio {metrics.get('energy_ratio', float('nan')):.3g} with them, {free['energy_ratio']:.3g} with "
+        "the same law unbounded.")}

@@ -19,7 +19,8 @@ if TYPE_CHECKING:  # annotations only
 
 __all__ = [
     "MAX_POINTS", "draw_scene", "figure_snapshots", "figure_terminal", "figure_marginals", "figure_kl",
-    "figure_moments", "figure_effort", "figure_loss", "figure_trajectories", "make_figures",
+    "figure_moments", "figure_effort", "figure_controls", "figure_robustness", "figure_loss", "figure_trajectories",
+    "make_figures",
 ]
 
 # Scatter plots draw at most this many points per cloud (seeded subsample).
@@ -214,6 +215,83 @@ def figure_effort(effort: dict | None, path: Path) -> Path | None:
     return _finish(plt, fig, path)
 
 
+def figure_controls(problem, controls: dict | None, bounds: dict | None, path: Path) -> Path | None:
+    """Each control over time as the law asks for it: the 5-95 % band over particles, the median and
+    the largest |u_i|, against the bounds (the rollout meta's `controls` and `bounds`)."""
+    if not controls or not controls.get("t"):
+        return None
+    plt = _plt()
+    t = np.asarray(controls["t"])
+    q = np.asarray(controls["quantiles"])  # (T, 3, m)
+    peak = np.asarray(controls["max_abs"])  # (T, m)
+    m = q.shape[2]
+    fig, axes = plt.subplots(1, m, figsize=(min(4.2 * m, 12.6), 3.4), squeeze=False)
+    sides = (bounds or {}).get("controls") or {}
+    for j, ax in enumerate(axes[0]):
+        name = problem.controls[j]
+        ax.fill_between(t, q[:, 0, j], q[:, 2, j], color=C_CONTROLLED, alpha=0.25, label="5-95 % of particles")
+        ax.plot(t, q[:, 1, j], color=C_CONTROLLED, label="median")
+        ax.plot(t, peak[:, j], color="0.4", linewidth=0.8, label="max |u|")
+        ax.plot(t, -peak[:, j], color="0.4", linewidth=0.8)
+        limits = [v for v in sides.get(name) or [] if v is not None]
+        for side in limits:
+            ax.axhline(side, color="tab:red", linestyle="--", linewidth=1.0)
+        scale = max([abs(v) for v in limits] + [float(np.median(np.abs(q[:, :, j]))) or 1e-12])
+        if peak[:, j].max() > 20 * scale:  # a law that peaks far beyond its usual size: log beyond the bounds
+            ax.set_yscale("symlog", linthresh=scale)
+        ax.set_xlabel("controlled time t")
+        ax.set_ylabel(f"{name} (asked, before saturation)")
+        if j == 0:
+            ax.legend(fontsize=7)
+    norm = (bounds or {}).get("norm")
+    fig.suptitle(f"{problem.name}: the inputs the law asks for" + (f" (|u| <= {norm:g} too)" if norm else ""),
+                 fontsize=10)
+    return _finish(plt, fig, path)
+
+
+def figure_robustness(robustness: dict | None, path: Path) -> Path | None:
+    """The energy ratio and the put-back fraction against each perturbation's size, one panel per
+    series (the robustness stage's rows), with the tolerance and the break level."""
+    rows = (robustness or {}).get("rows") or []
+    keys = list(dict.fromkeys((r["kind"], r["name"]) for r in rows if r["kind"] not in ("none", "combined")))
+    if not keys:
+        return None
+    from ..robustness.stage import series_label
+
+    plt = _plt()
+    base = next(r for r in rows if r["kind"] == "none")
+    cols = min(3, len(keys))
+    nrows = math.ceil(len(keys) / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.0 * cols, 3.0 * nrows), squeeze=False)
+    for ax in axes.flat[len(keys):]:
+        ax.set_visible(False)
+    for ax, (kind, name) in zip(axes.flat, keys):
+        pts = [r for r in rows if (r["kind"], r["name"]) == (kind, name)]
+        rate = kind == "control_rate"
+        # a rate as its hold period; both directions of a gain or parameter error in one panel, none between
+        pts = sorted([{**base, "size": 0.0}] + pts, key=lambda r: 0.0 if r["kind"] == "none" else
+                     (1.0 / r["size"] if rate else r["size"]))
+        x = [0.0 if r["kind"] == "none" else (1.0 / r["size"] if rate else r["size"]) for r in pts]
+        e = [r["energy_ratio"] for r in pts]
+        pb = [r["put_back"] for r in pts]
+        ax.plot(x, e, marker="o", color=C_CONTROLLED, label="energy ratio")
+        ax.axhline(robustness["tolerance"] * base["energy_ratio"], color="0.5", linestyle=":", linewidth=1.0,
+                   label=f"{robustness['tolerance']:g} x unperturbed")
+        ax.axhline(robustness["breaks"], color="tab:red", linestyle="--", linewidth=1.0, label="breaks")
+        if min(e) > 0:
+            ax.set_yscale("log")
+        ax.set_xlabel("hold period 1 / rate" if rate else "size")
+        ax.set_title(series_label(kind, name), fontsize=9)
+        if max(pb) > 0:
+            ax2 = ax.twinx()
+            ax2.plot(x, pb, marker="s", color=C_FORWARD, linewidth=0.8, label="put back")
+            ax2.set_ylabel("put-back fraction", fontsize=8)
+        if ax is axes.flat[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle("Robustness: the energy ratio against each perturbation", fontsize=10)
+    return _finish(plt, fig, path)
+
+
 def figure_moments(problem, series: dict, path: Path) -> Path | None:
     """Mean +- one standard deviation of each state over t: controlled vs forward at T - t."""
     if not series.get("t") or not series.get("mean"):
@@ -338,5 +416,15 @@ def make_figures(problem: Problem, inputs: ReportInputs, out: Path) -> list[dict
     add(figure_effort((r.meta or {}).get("effort_steps"), out / "effort.png"), "Control effort",
         "Mean and max |u| over the particles per step (blocks of steps when there are many), and the first "
         "effort jump if there is one (docs/theory.md#rollout-diagnostics).")
+    rmeta = r.meta or {}
+    add(figure_controls(problem, rmeta.get("controls"), rmeta.get("bounds"), out / "controls.png"),
+        "Controls over time",
+        "Each control as the law asks for it, over the particles (band 5-95 %, median, the largest |u_i|)"
+        + (", against the bounds (red): the rollout delivers the saturated inputs "
+           "(docs/theory.md#bounded-controls)." if rmeta.get("bounds") else "."))
+    add(figure_robustness(inputs.robustness, out / "robustness.png"), "Robustness",
+        "The energy ratio (and, with obstacles, the fraction of particles put back from one) of perturbed "
+        "rollouts against each perturbation's size, from none (the first point) to where the law breaks "
+        "(docs/theory.md#robustness).")
     add(figure_loss(inputs.train, out / "loss.png"), "Training loss", "Loss per epoch (train and held-out).")
     return figs

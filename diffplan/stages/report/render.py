@@ -54,7 +54,8 @@ def summary_table(metrics: dict[str, Any]):
                       format_value(metrics.get("dirac_fraction_start")), "")
         table.add_row("dirac_distance_median", format_value(metrics.get("dirac_distance_median")),
                       format_value(metrics.get("dirac_distance_median_start")), "")
-    for name in ("obstacle_crossed_fraction", "in_obstacle_final", "effort_mean", "handover_share"):
+    for name in ("obstacle_crossed_fraction", "in_obstacle_final", "effort_mean", "handover_share",
+                 "saturated_share", "energy_ratio_unbounded"):
         if name in metrics:
             table.add_row(name, format_value(metrics.get(name)), "", "")
     return table

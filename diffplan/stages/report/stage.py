@@ -36,6 +36,7 @@ class ReportInputs:
     wall_times: dict[str, float | None] = field(default_factory=dict)
     cache_keys: dict[str, str] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)  # {section: problem.fingerprint(section)}
+    robustness: dict | None = None  # the robustness stage's meta (report.robustness), or None
 
 
 def build_report(problem: Problem, inputs: ReportInputs, out: Path, *, fmt: str = "html") -> dict[str, Any]:

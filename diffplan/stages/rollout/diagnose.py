@@ -102,7 +102,7 @@ class RolloutWatch:
             both = np.concatenate([both, parts.min(axis=(0, 1))[None], parts.max(axis=(0, 1))[None]])
         opt = problem.rollout
         return cls(lower=both.min(0), upper=both.max(0), times=np.asarray(times, float),
-                   advice=_advice(opt.grid, len(times) - 1, float(problem.horizon - times[-1])))
+                   advice=_advice(opt.grid, len(times) - 1, float(opt.eps)))
 
     def _span(self) -> np.ndarray:
         width = self.upper - self.lower

@@ -38,6 +38,7 @@ from ...solvers.embedded import integrate
 from ...solvers.grids import GRIDS
 from ...solvers.ode import Field, evaluation_times
 from ..train.registry import algorithm_of
+from .controls import ControlRecord, bounds_warning
 from .diagnose import RolloutWatch, effort_warning, forward_cloud_warning, leaving_forward_cloud, nearest_snapshot
 
 if TYPE_CHECKING:  # annotations only
@@ -70,11 +71,23 @@ class RolloutResult:
     steps: dict[str, Any] = field(default_factory=dict)  # accepted, rejected, h_min, h_max, evaluations
 
 
-def closed_loop(system, controller) -> Field:
-    """f(t, x) = (g0(x) + G(x) pi(t, x), pi(t, x)), with u computed in the controller's dtype."""
+def closed_loop(system, controller, record: Callable[[float, Any], None] | None = None) -> Field:
+    """f(t, x) = (g0(x) + G(x) pi(t, x), pi(t, x)), with u computed in the controller's dtype.
+
+    record(t, u) is called with what the law asks for before its saturation (a `Controller`'s
+    `unsaturated`), e.g. a `controls.ControlRecord`."""
+    ask = getattr(controller, "unsaturated", None) if record is not None else None
+    saturation = getattr(controller, "saturation", None)
 
     def f(t: float, x):
-        u = controller(float(t), x).to(x.dtype)
+        if ask is None:
+            u = controller(float(t), x)
+        else:
+            u = ask(float(t), x)
+            record(float(t), u)
+            if saturation is not None:
+                u = saturation(u)
+        u = u.to(x.dtype)
         return system.velocity(x, u), u
 
     return f
@@ -313,13 +326,15 @@ def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *
 
 
 def rollout_grid(problem) -> np.ndarray:
-    """The rollout's time grid: `rollout.grid` with `rollout.steps` (default T / dt) from 0 to T - eps."""
+    """The rollout's time grid: `rollout.grid` with `rollout.steps` (default T / dt) from 0 to T - eps,
+    times `rollout.stretch` (the law slowed down: docs/theory.md#bounded-controls)."""
     opt = problem.rollout
     T = float(problem.horizon)
     if not opt.eps < T:
         raise StageError(f"rollout.eps must be below the horizon {T}, got {opt.eps}")
     steps = opt.steps or max(1, round(T / problem.dt))
-    return GRIDS[opt.grid](T - opt.eps, steps, T)
+    times = GRIDS[opt.grid](T - opt.eps, steps, T)
+    return times if opt.stretch == 1.0 else times * float(opt.stretch)
 
 
 @dataclass
@@ -375,7 +390,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     t0 = time.perf_counter()
     out = Path(out)
     opt = problem.rollout
-    T = float(problem.horizon)
+    T = float(problem.horizon) * float(opt.stretch)  # the span of the rollout
     plan = rollout_plan(problem, forward, device=device)
     times, geometry, x0, source, target = plan.times, plan.geometry, plan.start, plan.source, plan.target
     t_end, steps = float(times[-1]), len(times) - 1
@@ -387,14 +402,15 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     # the obstacle guard's rate and the wall reflection assume steps of at most horizon / steps
     max_step = opt.max_step or (T / steps if geometry.has_boundary else None)
     prepare = getattr(controller, "prepare", None)  # e.g. the gramian law's per-time pieces
-    f = closed_loop(system, controller)
-    _check_field(f, x0[: min(8, len(x0))], problem.m)
+    prepare = prepare if callable(prepare) else None
+    _check_field(closed_loop(system, controller), x0[: min(8, len(x0))], problem.m)
+    record = ControlRecord(getattr(controller, "saturation", None))
     watch = RolloutWatch.from_problem(problem, plan.times, x0, target, forward)
     t_int = time.perf_counter()
-    res = reverse_rollout(f, x0, times, integrator=opt.integrator, geometry=geometry,
-                          snapshot_index=snap_index, n_traj=min(opt.trajectories, opt.particles),
-                          rtol=opt.rtol, atol=opt.atol, max_step=max_step,
-                          prepare=prepare if callable(prepare) else None, watch=watch)
+    res = reverse_rollout(closed_loop(system, controller, record), x0, times, integrator=opt.integrator,
+                          geometry=geometry, snapshot_index=snap_index,
+                          n_traj=min(opt.trajectories, opt.particles), rtol=opt.rtol, atol=opt.atol,
+                          max_step=max_step, prepare=prepare, watch=watch)
     integrate_s = time.perf_counter() - t_int
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
@@ -416,13 +432,25 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     share = getattr(controller, "share", None)  # rollout.handover: the mean weight of the KDE field
     if share is not None:
         metrics["handover_share"] = float(share)
-    series = time_resolved(problem, snaps, res.times[res.snapshot_index], forward, bandwidth=bandwidth)
+    controls = record.series()
+    unbounded = None
+    if record.saturation is not None:
+        metrics["saturated_share"] = controls["saturated_share"]
+        metrics["control_load_q99"] = controls["load_q99"]
+        if not algorithm_of(problem).trains_bounded:  # what the bounds cost: the same law unsaturated
+            unbounded = _unbounded(problem, system, controller, plan, times, snap_index, max_step, prepare,
+                                   dims=dims, tgt=tgt, start=start)
+            metrics["energy_ratio_unbounded"] = unbounded["energy_ratio"]
+    bounds_note = bounds_warning(problem, metrics, unbounded, unbounded and unbounded["control_load_q99"])
+    law_times = res.times[res.snapshot_index] / float(opt.stretch)  # the law's own times: p^f_{T - t} at t
+    series = time_resolved(problem, snaps, law_times, forward, bandwidth=bandwidth)
+    series["t"] = res.times[res.snapshot_index].tolist()
     tic = time.perf_counter()
     effort_steps = watch.effort()
-    cloud = leaving_forward_cloud(problem, snaps, res.times[res.snapshot_index], forward, bandwidth=bandwidth,
+    cloud = leaving_forward_cloud(problem, snaps, law_times, forward, bandwidth=bandwidth,
                                   seed=opt.seed, whole_path=algorithm_of(problem).follows_forward)
     diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
-    warnings = [w for w in (effort_warning(effort_steps), forward_cloud_warning(cloud)) if w]
+    warnings = [w for w in (effort_warning(effort_steps), forward_cloud_warning(cloud), bounds_note) if w]
     for warning in warnings:
         log(warning)
 
@@ -457,12 +485,44 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "plot": [problem.states[i] for i in dims],
         "states": list(problem.states),
         "effort_steps": jsonable(effort_steps),
+        "controls": jsonable(controls),
+        **({"bounds": problem.fingerprint("bounds"), "unbounded": jsonable(unbounded), "bounds_warning": bounds_note}
+           if problem.bounds is not None else {}),
         "forward_cloud": jsonable(cloud),
         "diagnostics_s": diagnostics_s,
         "warnings": warnings,
         "wall_s": time.perf_counter() - t0,
     }
     return meta
+
+
+# the metrics kept of the unsaturated comparison rollout
+UNBOUNDED_METRICS = ("energy_ratio", "energy_ratio_plot", "mean_error", "cov_error", "in_target",
+                     "obstacle_crossed_fraction")
+
+
+def _unbounded(problem, system, controller, plan: RolloutPlan, times, snap_index, max_step, prepare, *,
+               dims, tgt, start) -> dict[str, Any]:
+    """The same law and start particles with the saturation off: its figures, and how far beyond the
+    bounds its inputs go (`control_load_q99`); what the bounds cost is the difference."""
+    import copy
+
+    from ...numerics import metrics as M
+
+    free = copy.copy(controller)
+    free.saturation = None
+    record = ControlRecord(controller.saturation)  # measures the load; saturates nothing
+    tic = time.perf_counter()
+    res = reverse_rollout(closed_loop(system, free, record), plan.start, times, integrator=problem.rollout.integrator,
+                          geometry=plan.geometry, snapshot_index=snap_index, rtol=problem.rollout.rtol,
+                          atol=problem.rollout.atol, max_step=max_step, prepare=prepare, label="unbounded")
+    terminal = res.terminal.detach().cpu().numpy().astype(np.float64)
+    m = M.compare_to_target(problem, terminal, start, tgt, plot_dims=dims, dirac_radius=problem.rollout.dirac_radius,
+                            seed=problem.rollout.seed, bandwidth=problem.train.bandwidth)
+    m["obstacle_crossed_fraction"] = float((res.crossings.cpu().numpy() > 0).mean())
+    out = {k: m[k] for k in UNBOUNDED_METRICS if k in m}
+    out.update({"control_load_q99": record.load_quantile(), "wall_s": time.perf_counter() - tic})
+    return out
 
 
 # ------------------------------------------------------------------- loading

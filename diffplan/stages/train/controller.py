@@ -1,10 +1,41 @@
-"""The controller interface pi(t, x), the range it was designed for, and the obstacle guard
-wrapped around learned laws."""
+"""The controller interface pi(t, x), the range it was designed for, the actuators' saturation and
+the obstacle guard wrapped around learned laws."""
 from __future__ import annotations
 
 import torch
 
-__all__ = ["Controller", "DesignRange", "ObstacleGuard"]
+__all__ = ["Controller", "DesignRange", "Saturation", "ObstacleGuard"]
+
+
+class Saturation:
+    """u -> u clamped into the controls' intervals, then scaled onto the norm ball if outside it
+    (`ControlBounds`; docs/theory.md#bounded-controls). Differentiable where no bound is active,
+    so a law trained through it (`kl`) learns only from the inputs the actuators deliver."""
+
+    def __init__(self, bounds):
+        self.bounds = bounds
+        self.lower = torch.tensor(bounds.lower, dtype=torch.float64)
+        self.upper = torch.tensor(bounds.upper, dtype=torch.float64)
+        self.norm = bounds.norm
+
+    def __call__(self, u: torch.Tensor) -> torch.Tensor:
+        lo, hi = (b.to(device=u.device, dtype=u.dtype) for b in (self.lower, self.upper))
+        u = torch.minimum(torch.maximum(u, lo), hi)
+        if self.norm is not None:
+            r = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
+            u = u * (self.norm / r.clamp_min(self.norm))
+        return u
+
+    def load(self, u: torch.Tensor) -> torch.Tensor:
+        """(B,) how far u asks beyond what the actuators give: max_i |u_i| / bound_i over the bounded
+        sides, and |u| / norm (<= 1: within the bounds). A driftless system follows the same paths
+        at 1/load of the speed, with inputs divided by load."""
+        lo, hi = (b.to(device=u.device, dtype=u.dtype) for b in (self.lower, self.upper))
+        ratio = torch.where(u > 0, u / hi, torch.where(u < 0, u / lo, torch.zeros_like(u)))  # inf bound -> 0
+        load = ratio.amax(-1) if u.shape[-1] else u.new_zeros(u.shape[:-1])
+        if self.norm is not None:
+            load = torch.maximum(load, torch.linalg.vector_norm(u, dim=-1) / self.norm)
+        return load
 
 
 class DesignRange:
@@ -20,13 +51,18 @@ class DesignRange:
     - x outside the domain box: the law at its projection (coordinates clamped into the box,
       periodic ones wrapped); the forward process never went there, so the law is not known.
       The obstacle guard acts at the projected state too. On R^d nothing is projected.
+
+    With `rollout.stretch` s (driftless systems) the law runs s times slower: at t it is the law at
+    t / s divided by s, t_end = s (T - eps) (docs/theory.md#bounded-controls).
     """
 
     def __init__(self, problem, system):
         self.horizon = float(problem.horizon)
-        self.t_end = self.horizon - float(problem.rollout.eps)
+        self.stretch = float(problem.rollout.stretch)
+        self.law_end = self.horizon - float(problem.rollout.eps)  # the law's own last time
+        self.t_end = self.stretch * self.law_end
         # u = 0 only past this: an integrator's last stage time t0 + (t1 - t0) can round past t_end
-        self.t_stop = self.t_end + 1e-9 * self.horizon
+        self.t_stop = self.t_end + 1e-9 * self.stretch * self.horizon
         self.holds_states = bool(system.is_driftless)  # u = 0 past T holds every state
         dom = problem.domain
         self.box = None
@@ -39,7 +75,8 @@ class DesignRange:
 
     def time(self, t: float) -> float:
         """The time at which the law is evaluated for t <= t_end."""
-        return min(max(float(t), 0.0), self.t_end)
+        t = min(max(float(t), 0.0), self.t_end)
+        return t if self.stretch == 1.0 else min(t / self.stretch, self.law_end)
 
     def past(self, t: float) -> bool:
         """t is past the law's last time (beyond rounding): u = 0."""
@@ -63,8 +100,15 @@ class Controller:
     algorithm: str = ""
     guard: "ObstacleGuard | None" = None  # set by load_controller when the problem has obstacles
     design: DesignRange | None = None  # set by load_controller: what the law does outside its range
+    saturation: Saturation | None = None  # set by load_controller when the problem bounds the controls
 
     def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """The inputs the actuators deliver: the law, guarded, then saturated."""
+        u = self.unsaturated(t, x)
+        return self.saturation(u) if self.saturation is not None else u
+
+    def unsaturated(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        """The inputs the law asks for (guarded, outside its range what `design` says), unsaturated."""
         with torch.no_grad():
             d = self.design
             if d is not None:
@@ -72,6 +116,8 @@ class Controller:
                     return torch.zeros(x.shape[0], d.m, dtype=x.dtype, device=x.device)
                 t, x = d.time(t), d.project(x)
             u = self.evaluate(float(t), x)
+            if d is not None and d.stretch != 1.0:
+                u = u / d.stretch
             return self.guard(x, u) if self.guard is not None else u
 
     def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:

@@ -30,7 +30,10 @@ class GramianController(Controller):
 
     def prepare(self, times) -> None:
         """Precompute the law's pieces at tau = T - t for every controlled time t in `times`."""
-        taus = [self.horizon - float(t) for t in np.asarray(times, dtype=np.float64).reshape(-1)]
+        ts = np.asarray(times, dtype=np.float64).reshape(-1)
+        if self.design is not None and self.design.stretch != 1.0:  # the law's own times
+            ts = np.array([self.design.time(t) for t in ts])
+        taus = [self.horizon - float(t) for t in ts]
         self.law.precompute([tau for tau in taus if tau > 0])  # tau <= 0 raises when evaluated
 
     def evaluate(self, t, x):

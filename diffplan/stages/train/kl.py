@@ -18,7 +18,7 @@ from ...pipeline.fileio import save_torch
 from ...progress import log
 from ...solvers.ode import euler_step
 from .common import CHECKPOINT, WEIGHTS, _generator, _geometry, _net_config, _noise
-from .controller import Controller
+from .controller import Controller, Saturation
 from .fit_quality import convergence_warning, measure_convergence
 from .loop import _resume_epoch, fit
 from .score import _NoiseScore, _ScaleTable, train_score
@@ -214,7 +214,8 @@ def closed_loop_velocity(system) -> Callable:
 
 class KLTrainer:
     """Backpropagation through the reverse rollout Z_{k+1} = Z_k + dt (g0 + G pi_theta(t_k, Z_k)),
-    the registry's Euler step (`solvers.ode.euler_step`) with the differentiable reflection."""
+    the registry's Euler step (`solvers.ode.euler_step`) with the differentiable reflection; with
+    bounded controls, pi_theta saturated (`controller.Saturation`)."""
 
     def __init__(self, problem, system, forward, net: MLP, *, device="cpu", dtype=torch.float32):
         self.problem, self.system, self.net = problem, system, net
@@ -234,6 +235,8 @@ class KLTrainer:
         self.weights = self.setup.weights.to(device=device, dtype=dtype)
         # () -> policy(k, z) for one rollout; None: the network itself, pi(t_k, z) = net(t_k, z)
         self.policy_factory: Callable[[], Callable] | None = None
+        # bounded controls: the rollout the loss sees is driven by the saturated inputs
+        self.saturation = Saturation(problem.bounds) if problem.bounds is not None else None
 
     def start(self, n: int, gen: torch.Generator) -> torch.Tensor:
         if self.noise is not None:
@@ -266,6 +269,8 @@ class KLTrainer:
         for k in range(self.setup.steps):
             def f(t, z, k=k):  # the policy is indexed by the step, t_k = k dt
                 u = policy(k, z)
+                if self.saturation is not None:
+                    u = self.saturation(u)
                 return self.velocity(z, u), u
 
             z = self.put_back(z, euler_step(f, k * dt, z, dt)[0])

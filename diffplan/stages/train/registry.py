@@ -36,6 +36,7 @@ class Algorithm:
     follows_forward: bool = True
     warm_start: bool = False  # train.init: score starts it from the score network (and its process)
     score_targets: bool = False  # its law comes from KDE scores of the forward snapshots (Algorithm 2)
+    trains_bounded: bool = False  # its training sees the saturated inputs (bounded controls are key material)
 
     def train(self, problem, system, forward, out, device: str, resume) -> dict:
         return _function(self.trainer)(problem, system, forward, out, device, resume)
@@ -56,7 +57,7 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
               guarded=True, handover=True, estimate="pipeline.sizes:kde_targets", score_targets=True),
     Algorithm("kl", "isotropic", "stages.train.kl:train_kl", "stages.train.stage:load_network",
               guarded=True, handover=True, estimate="pipeline.sizes:backprop_rollout", warm_start=True,
-              follows_forward=False),
+              follows_forward=False, trains_bounded=True),
     Algorithm("gramian", "lti", "stages.train.gramian:train_gramian", "stages.train.stage:load_gramian",
               guarded=False, handover=False, estimate=None, needs_lti=True),
     Algorithm("kde", "system", "stages.train.kde_control:train_kde", "stages.train.stage:load_kde",

@@ -18,7 +18,7 @@ from ...jsonutil import jsonable
 from ...numerics.nets import MLP, NetConfig
 from ...pipeline.fileio import write_text
 from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise
-from .controller import Controller, DesignRange, ObstacleGuard
+from .controller import Controller, DesignRange, ObstacleGuard, Saturation
 from .gramian import GramianController
 from .handover import HandoverController
 from .kde_control import KDEController
@@ -98,7 +98,8 @@ def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: C
 
     Returns:
         A `Controller`: `ctrl(t, x)` with t the controlled time in [0, T], x (B, d) -> (B, m);
-        outside that range and the domain, what its `DesignRange` says.
+        outside that range and the domain, what its `DesignRange` says; saturated when the
+        problem bounds the controls (`ctrl.unsaturated(t, x)`: what the law asks for).
     """
     algo = ALGORITHMS.get(meta.get("algorithm"))
     if algo is None:
@@ -109,8 +110,11 @@ def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: C
         ctrl = _handover(ctrl, problem, system, forward, device)
     if problem.obstacles and algo.guarded:
         steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
-        ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / float(problem.horizon))
+        span = float(problem.horizon) * float(problem.rollout.stretch)  # the rollout's, stretched
+        ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / span)
     ctrl.design = DesignRange(problem, system)
+    if problem.bounds is not None:
+        ctrl.saturation = Saturation(problem.bounds)
     return ctrl
 
 

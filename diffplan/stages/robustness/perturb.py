@@ -1,0 +1,219 @@
+"""One rollout of the law on a perturbed plant (docs/theory.md#robustness).
+
+    pert = Perturbation(control_rate=10.0, process_noise=0.05, gains={"v": 0.1})
+    res = perturbed_rollout(problem, system, controller, x0, times, pert, seed=0)   # res.terminal, ...
+
+What a deployed law meets and the ideal model leaves out, each a size that is zero for none:
+
+- `control_rate` (Hz, per unit of time): a sampled-data controller. The law is evaluated at the
+  ticks k / rate only, on the state then measured, and its output held until the next tick
+  (zero-order hold); the plant is integrated between with that constant input.
+- `process_noise` sigma: additive Brownian noise on every state, dx += sigma dW (a standard
+  deviation of sigma per square root of unit time), after each integrator step.
+- `sensor_noise` sigma: the law sees x + sigma N(0, I), drawn afresh at each tick (without a hold,
+  at each integrator step: the step is then the sampling period).
+- `gains` {control: e}: the actuator delivers (1 + e) u_i of the saturated u_i.
+- `parameters` {name: e}: the plant's parameter p is (1 + e) p; the law is the nominal one.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ...errors import NumericalError, StageError
+
+if TYPE_CHECKING:  # annotations only
+    from ...numerics.system import CompiledSystem
+    from ...problem.model import Problem
+    from ..train.controller import Controller
+
+__all__ = ["KINDS", "Perturbation", "parse_combined", "PerturbedResult", "perturbed_plant", "perturbed_rollout"]
+
+KINDS = ("control_rate", "process_noise", "sensor_noise", "gain", "parameter")
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    control_rate: float = 0.0  # Hz; 0: continuous feedback (the law at every integrator stage)
+    process_noise: float = 0.0
+    sensor_noise: float = 0.0
+    gains: tuple[tuple[str, float], ...] = ()  # (control, relative error)
+    parameters: tuple[tuple[str, float], ...] = ()  # (parameter, relative error)
+
+    def describe(self) -> str:
+        parts = []
+        if self.control_rate:
+            parts.append(f"{self.control_rate:g} Hz hold")
+        if self.process_noise:
+            parts.append(f"process noise {self.process_noise:g}")
+        if self.sensor_noise:
+            parts.append(f"sensor noise {self.sensor_noise:g}")
+        parts += [f"gain {u} {e:+.0%}" for u, e in self.gains]
+        parts += [f"parameter {p} {e:+.0%}" for p, e in self.parameters]
+        return ", ".join(parts) or "none"
+
+
+def parse_combined(entries, controls, parameters) -> Perturbation:
+    """`robustness.combined` ["control_rate=10", "process_noise=0.05", "gain.v=0.1", "parameter.r=-0.05"]
+    -> the `Perturbation`; ValueError (index, message) naming the entry that is wrong."""
+    fields_: dict[str, Any] = {"gains": [], "parameters": []}
+    for i, entry in enumerate(entries):
+        kind, sep, text = entry.partition("=")
+        kind, _, name = kind.strip().partition(".")
+        try:
+            size = float(text)
+        except ValueError:
+            size = float("nan")
+        if not sep or kind not in KINDS or not np.isfinite(size):
+            raise ValueError(i, f"expected kind=size with kind one of {', '.join(KINDS)} (gain.<control>, "
+                                f"parameter.<name>) and a number, got {entry!r}")
+        if kind in ("gain", "parameter"):
+            names = controls if kind == "gain" else parameters
+            if name not in names:
+                raise ValueError(i, f"`{kind}.{name}`: expected {kind}.<name> with a name among "
+                                    f"{', '.join(names) or 'none (no parameters declared)'}")
+            if not size > -1:
+                raise ValueError(i, f"a relative error must be > -1, got {size:g}")
+            fields_["gains" if kind == "gain" else "parameters"].append((name, size))
+        elif name or not size >= 0:
+            raise ValueError(i, f"`{kind}` takes a size >= 0 and no name, got {entry!r}")
+        else:
+            fields_[kind] = size
+    return Perturbation(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields_.items()})
+
+
+@dataclass
+class PerturbedResult:
+    terminal: Any  # (N, d) float64 tensor
+    crossings: Any  # (N,) int: steps that entered an obstacle and were put back
+    steps: int
+    evaluations: int  # calls of the law
+
+
+def perturbed_plant(problem, system, pert: Perturbation):
+    """The compiled system with the parameters off by the perturbation's relative errors (the
+    nominal `system` when none are)."""
+    if not pert.parameters:
+        return system
+    from ...numerics.system import compile_system
+
+    if problem.parametric is None:
+        raise StageError("a parameter error needs the problem's parameters; this problem declares none")
+    declared = dict(problem.parameters)
+    values = {}
+    for name, err in pert.parameters:
+        if name not in declared:
+            raise StageError(f"unknown parameter `{name}`; parameters: {', '.join(declared) or 'none'}")
+    import sympy
+
+    for name, value in declared.items():
+        values[sympy.Symbol(name, real=True)] = value * (1.0 + dict(pert.parameters).get(name, 0.0))
+    dyn = problem.parametric
+    perturbed = dataclasses.replace(
+        dyn, drift=tuple(sympy.sympify(e).subs(values) for e in dyn.drift),
+        inputs=tuple(tuple(sympy.sympify(e).subs(values) for e in g) for g in dyn.inputs), A=None, B=None)
+    return compile_system(dataclasses.replace(problem, dynamics=perturbed))
+
+
+def _ticks(times: np.ndarray, rate: float) -> np.ndarray:
+    """The hold's ticks k / rate within [times[0], times[-1])."""
+    t0, t1 = float(times[0]), float(times[-1])
+    k = np.arange(int(np.ceil(t0 * rate - 1e-9)), int(np.ceil(t1 * rate - 1e-9)))
+    return k / rate
+
+
+def _merged(times: np.ndarray, ticks: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The grid with the ticks in it (a grid time within 1e-9 of the span of a tick is that tick),
+    and which of its times are ticks."""
+    if ticks is None:
+        return times, np.zeros(len(times), dtype=bool)
+    close = 1e-9 * max(float(times[-1] - times[0]), 1e-300)
+    near = np.abs(times[:, None] - ticks[None, :]).min(1) <= close if len(ticks) else np.zeros(len(times), bool)
+    grid = np.concatenate([ticks, times[~near]])
+    order = np.argsort(grid, kind="stable")
+    is_tick = np.concatenate([np.ones(len(ticks), bool), np.zeros(int((~near).sum()), bool)])[order]
+    return grid[order], is_tick
+
+
+def perturbed_rollout(problem: Problem, system: CompiledSystem, controller: Controller, x0: Any, times: np.ndarray,
+                      pert: Perturbation, *, seed: int, geometry: Any = None,
+                      integrator: str = "rk4") -> PerturbedResult:
+    """The closed loop of `controller` (the nominal law, saturated as it is) on the perturbed plant.
+
+    Args:
+        problem: the problem (its controls name the gains).
+        system: the nominal compiled system.
+        controller: the law, pi(t, x) -> (B, m).
+        x0: the start particles (N, d), float64.
+        times: the fixed step grid (the rollout's); a hold adds its ticks to it.
+        pert: the perturbation.
+        seed: the seed of the noise draws.
+        geometry: reflects each step at walls and obstacles (None: R^d).
+        integrator: a fixed-step ODE scheme (euler, heun, rk4) for the plant between noise kicks.
+
+    Returns:
+        `PerturbedResult`: the terminal cloud and the obstacle put-backs per particle.
+
+    Raises:
+        NumericalError: the particles left the finite numbers.
+    """
+    import torch
+
+    from ...solvers import INTEGRATORS
+    from ...solvers.ode import evaluation_times
+
+    scheme = INTEGRATORS[integrator]
+    if scheme.pair is not None:  # an adaptive scheme does not step a noisy or held plant: its fixed step
+        scheme = INTEGRATORS["rk4"]
+    plant = perturbed_plant(problem, system, pert)
+    gen = torch.Generator().manual_seed(int(seed))
+    gain = torch.ones(problem.m, dtype=torch.float64)
+    for name, err in pert.gains:
+        if name not in problem.controls:
+            raise StageError(f"unknown control `{name}`; controls: {', '.join(problem.controls)}")
+        gain[problem.controls.index(name)] = 1.0 + err
+    gain = gain.to(x0.device)
+    ticks = _ticks(times, pert.control_rate) if pert.control_rate else None
+    grid, is_tick = _merged(np.asarray(times, dtype=np.float64), ticks)
+    prepare = getattr(controller, "prepare", None)
+    if callable(prepare):
+        prepare(ticks if ticks is not None else evaluation_times(grid, scheme))
+    calls = [0]
+
+    def law(t: float, y):
+        calls[0] += 1
+        return controller(float(t), y).to(torch.float64) * gain
+
+    def noisy(x, sigma: float):
+        return x + sigma * torch.randn(x.shape, generator=gen, dtype=torch.float64).to(x.device) if sigma else x
+
+    x = x0.clone().to(torch.float64)
+    crossings = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+    held = None
+    with torch.no_grad():
+        for k in range(len(grid) - 1):
+            t, h = float(grid[k]), float(grid[k + 1] - grid[k])
+            if ticks is not None:
+                if held is None or is_tick[k]:
+                    held = law(t, noisy(x, pert.sensor_noise))
+                u = held
+                f = lambda s, z: (plant.velocity(z, u), u)  # noqa: E731
+            else:
+                kick = noisy(torch.zeros_like(x), pert.sensor_noise)  # one measurement error per step
+
+                def f(s, z):
+                    u = law(s, z + kick)
+                    return plant.velocity(z, u), u
+            x_new = noisy(scheme.step(f, t, x, h)[0], pert.process_noise * h ** 0.5)
+            if not bool(torch.isfinite(x_new).all()):
+                bad = int((~torch.isfinite(x_new).all(1)).sum())
+                raise NumericalError(f"the perturbed rollout ({pert.describe()}) diverged: {bad} particles are not "
+                                     f"finite at t = {grid[k + 1]:.6g}")
+            if geometry is not None:
+                x_new, hit = geometry.reflect(x, x_new)
+                crossings += hit.long()
+            x = x_new
+    return PerturbedResult(terminal=x, crossings=crossings, steps=len(grid) - 1, evaluations=calls[0])
