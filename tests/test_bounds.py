@@ -162,8 +162,20 @@ def test_the_stretched_law_follows_the_unbounded_paths_within_the_bounds(bounded
     assert m["energy_ratio"] == pytest.approx(free.rollout()["energy_ratio"], rel=1e-5)
     assert np.abs(slow.load("rollout").terminal - free.load("rollout").terminal).max() < 1e-5
     assert slow.load("rollout").times[-1] == pytest.approx(s * 1.0)
-    side = slow.export(tmp_path / "slow.onnx")  # the file maps t -> t / s and divides by s too
+    # the file maps t -> t / s, divides by s and saturates too
+    import onnxruntime as ort
+
+    side = slow.export(tmp_path / "slow.onnx")
     assert side["stretch"] == s and side["parity"]["error"] < 1e-4
+    assert side["bounds"] == {"controls": {"ux": [-B, B], "uy": [-B, B]}, "norm": None}
+    assert json.loads((tmp_path / "slow.onnx.json").read_text())["bounds"] == side["bounds"]
+    gen = np.random.default_rng(0)
+    x = gen.uniform(-1, 1, (500, 2)).astype(np.float32)
+    t = gen.uniform(0, s, 500).astype(np.float32)
+    u = ort.InferenceSession(str(tmp_path / "slow.onnx")).run(None, {"t": t, "x": x})[0]
+    assert np.abs(u).max() <= B + 1e-6
+    t[:] = np.float32(0.999 * s)  # near the end the law asks more than s B: cut to the bounds
+    assert np.abs(ort.InferenceSession(str(tmp_path / "slow.onnx")).run(None, {"t": t, "x": x})[0]).max() > 0.99 * B
 
 
 def test_stretch_needs_a_driftless_system(load_text):
@@ -173,23 +185,12 @@ def test_stretch_needs_a_driftless_system(load_text):
     assert "stretch" not in load_text(UNICYCLE.format(controls="[v, omega]")).fingerprint("rollout")
 
 
-def test_report_and_export_carry_the_bounds(bounded, tmp_path):
-    import onnxruntime as ort
-
+def test_the_report_carries_the_bounds(bounded):
     pipe, _ = bounded
     report = pipe.report()
     html = report.read_text()
     assert "control bounds" in html and f"|ux| &lt;= {B:g}" in html and "Control bounds" in html
     assert (report.parent / "controls.png").exists()
-    side = pipe.export(tmp_path / "law.onnx")
-    assert side["bounds"] == {"controls": {"ux": [-B, B], "uy": [-B, B]}, "norm": None}
-    sess = ort.InferenceSession(str(tmp_path / "law.onnx"))
-    gen = np.random.default_rng(0)
-    x = gen.uniform(-1, 1, (500, 2)).astype(np.float32)
-    t = gen.uniform(0, 1, 500).astype(np.float32)
-    u = sess.run(None, {"t": t, "x": x})[0]
-    assert np.abs(u).max() <= B + 1e-6 and np.abs(u).max() > 0.99 * B
-    assert json.loads((tmp_path / "law.onnx.json").read_text())["bounds"] == side["bounds"]
 
 
 def test_kl_trains_through_the_saturation(tmp_path):

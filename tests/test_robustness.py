@@ -181,12 +181,10 @@ def test_every_series_runs_from_none_to_where_it_breaks(sweep):
     assert all(r["put_back"] == 0 for r in rows)  # no obstacles
 
 
-def test_the_sweep_is_seeded_and_cached(sweep):
-    work, sets, out = sweep
-    again = _diffplan("robustness", str(INTEGRATOR), *sets, "--json", "--cache-dir", str(work / "cache"), cwd=work)
-    assert json.loads(again.stdout)["rows"] == out["rows"]
-    assert "robustness cached" in again.stderr
+def test_the_sweep_is_cached_and_its_table_printed(sweep):
+    work, sets, _ = sweep
     table = _diffplan("robustness", str(INTEGRATOR), *sets, "--cache-dir", str(work / "cache"), cwd=work)
+    assert "robustness cached" in table.stderr  # the draws are seeded: test_process_noise_is_brownian
     assert "recommended control rate" in table.stderr and "gain error ux (-)" in table.stderr
     assert table.stdout.strip().endswith(table.stdout.strip().split("/")[-1])  # the artifact's path on stdout
 
