@@ -4,8 +4,9 @@
         --seeds 0 1 2 --out benchmarks/results/DATE-robustness-unicycle.json [--figure docs/images/X.png]
 
 Prints and writes:
-- the rollout as shipped, with the bounds, and with the bounds and `rollout.stretch` set to the load
-  the bounded rollout reports (the time-rescaled law of docs/theory.md#bounded-controls);
+- the rollout as shipped, with the bounds, and with the bounds and `rollout.stretch` set to the
+  unbounded law's load, as the bounds warning suggests (the time-rescaled law of
+  docs/theory.md#bounded-controls);
 - the robustness sweep (`diffplan robustness`) at each `robustness.seed`, with the combined row
   (a 10 Hz hold, process noise 0.05 and a 10% speed-gain error, both signs), and per row the
   mean, min and max of the energy ratio over the seeds.
@@ -37,7 +38,9 @@ def rollout(problem: Path, cache: Cache, sets: list[str]) -> dict:
     pipe = Pipeline(load_problem(problem, sets), cache=cache)
     tic = time.perf_counter()
     art = pipe.get("rollout")
+    unbounded = art.meta.get("unbounded") or {}  # the same law unsaturated: its load is the slow-down to try
     return {"set": sets, **{k: art.meta["metrics"].get(k) for k in KEEP}, "warnings": art.meta.get("warnings"),
+            "unbounded_load_q99": unbounded.get("control_load_q99"),
             "integrate_s": art.meta.get("integrate_s"), "wall_s": time.perf_counter() - tic}
 
 
@@ -56,7 +59,7 @@ def main() -> None:
 
     out["shipped"] = rollout(args.problem, cache, [])
     out["bounded"] = rollout(args.problem, cache, [f"controls={args.bounds}"])
-    s = out["bounded"]["control_load_q99"]
+    s = out["bounded"]["unbounded_load_q99"]  # what the bounds warning suggests
     out["bounded_stretched"] = rollout(args.problem, cache, [f"controls={args.bounds}", f"rollout.stretch={s:.4g}"])
     for key in ("shipped", "bounded", "bounded_stretched"):
         r = out[key]

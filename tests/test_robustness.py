@@ -169,7 +169,8 @@ def test_every_series_runs_from_none_to_where_it_breaks(sweep):
         first_break = next((r["size"] for r in these if r["energy_ratio"] >= breaks), None)
         assert s["breaks_at"] == first_break
         within = [r["size"] for r in these]
-        ok = next((i for i, r in enumerate(these) if not r["energy_ratio"] <= tol), len(these))
+        ok = next((i for i, r in enumerate(these) if not (r["energy_ratio"] <= tol and r["put_back"] <= 0.01)),
+                  len(these))
         assert s["tolerated"] == (within[ok - 1] if ok else None)
     sizes = [r["size"] for r in rows if r["kind"] == "process_noise"]
     assert sizes[:3] == [0.05, 0.2, 0.4]  # listed, then doubled

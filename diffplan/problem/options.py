@@ -149,7 +149,8 @@ class RobustnessOptions:
     combined: tuple[str, ...] = opt((), "one more row, every perturbation at once: kind=size entries, e.g. "
                                     "[control_rate=10, process_noise=0.05, gain.v=0.1]")
     tolerance: float = opt(1.5, "a size is tolerated while the energy ratio stays within this factor of the "
-                                "unperturbed one (the recommended control rate: the lowest tolerated)", gt=1.0)
+                                "unperturbed one and at most 1% more particles are put back from an obstacle (the "
+                                "recommended control rate: the lowest tolerated)", gt=1.0)
     breaks: float = opt(0.5, "the energy ratio at which the law counts as broken", gt=0.0)
     extend: int = opt(3, "sizes added beyond the largest (doubled; rates halved) until the law breaks", min=0)
     seed: int = opt(0, "seed of the noise draws", min=0)

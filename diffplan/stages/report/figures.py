@@ -236,7 +236,9 @@ def figure_controls(problem, controls: dict | None, bounds: dict | None, path: P
         limits = [v for v in sides.get(name) or [] if v is not None]
         for side in limits:
             ax.axhline(side, color="tab:red", linestyle="--", linewidth=1.0)
-        scale = max([abs(v) for v in limits] + [float(np.median(np.abs(q[:, :, j]))) or 1e-12])
+        # the bounds, or the law's typical size (the median over time of its 5 and 95 % quantiles)
+        typical = float(np.median(np.maximum(np.abs(q[:, 0, j]), np.abs(q[:, 2, j])))) or 1e-12
+        scale = max(abs(v) for v in limits) if limits else typical
         if peak[:, j].max() > 20 * scale:  # a law that peaks far beyond its usual size: log beyond the bounds
             ax.set_yscale("symlog", linthresh=scale)
         ax.set_xlabel("controlled time t")

@@ -8,8 +8,9 @@ noise, sensor noise, the gain of each control, each parameter; every row is one 
 rollout of `robustness.particles` of the rollout's start particles, measured against the
 rollout's target samples. A series goes on past its listed sizes (sizes doubled, rates halved, at
 most `robustness.extend` more) until the energy ratio reaches `robustness.breaks`. A size is
-tolerated while the energy ratio stays within `robustness.tolerance` times the unperturbed row's;
-the recommended control rate is the lowest tolerated one.
+tolerated while the energy ratio stays within `robustness.tolerance` times the unperturbed row's
+and no more than `PUT_BACK_SLACK` more of the particles are put back from an obstacle; the
+recommended control rate is the lowest tolerated one.
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ __all__ = ["RELATIVE_NOISE", "sweep_plan", "run_robustness", "series_label", "se
 
 RELATIVE_NOISE = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5)  # default noise sizes, times the start cloud's rms spread
 RATE_HALVINGS = 6  # default hold rates: 2 / dt halved this many times less one
+PUT_BACK_SLACK = 0.01  # a tolerated size puts back from an obstacle at most this share more than none does
 
 
 def _series_sizes(problem, spread: float) -> list[tuple[str, str, list[float]]]:
@@ -144,7 +146,7 @@ def run_robustness(problem: Problem, system: CompiledSystem, controller: Control
                 if not queue and not broken and extra < opt.extend:
                     queue.append(_next_size(kind, size))
                     extra += 1
-            series.append(_verdict(kind, name, these, tol, opt.breaks))
+            series.append(_verdict(kind, name, these, tol, opt.breaks, base["put_back"]))
             log(f"robustness: {series_line(series[-1], base['energy_ratio'])}")
         combined = None
         if opt.combined:
@@ -168,11 +170,12 @@ def _seed(seed: int, stream: int) -> int:
     return int(state[0]) << 32 | int(state[1])
 
 
-def _verdict(kind: str, name: str, rows: list[dict], tol: float, breaks: float) -> dict[str, Any]:
-    """The largest size tolerated (every size up to it within tol) and the first that breaks."""
+def _verdict(kind: str, name: str, rows: list[dict], tol: float, breaks: float, put_back: float) -> dict[str, Any]:
+    """The largest size tolerated (every size up to it within tol, and putting back from an obstacle at
+    most `PUT_BACK_SLACK` more of the particles than the unperturbed `put_back`) and the first that breaks."""
     tolerated = None
     for r in rows:
-        if not r["energy_ratio"] <= tol:
+        if not (r["energy_ratio"] <= tol and r["put_back"] <= put_back + PUT_BACK_SLACK):
             break
         tolerated = r["size"]
     broken = next((r["size"] for r in rows if r["energy_ratio"] >= breaks), None)
@@ -188,9 +191,12 @@ def series_label(kind: str, name: str, size: float | None = None) -> str:
 
 
 def series_line(s: dict[str, Any], base: float) -> str:
-    tol = "none tolerated" if s["tolerated"] is None else f"tolerated up to {s['tolerated']:.3g}"
-    brk = (f"breaks at {s['breaks_at']:.3g}" if s["breaks_at"] is not None
-           else f"not broken at {s['largest_tried']:.3g}")
+    """One series' verdict in words: how far it is tolerated, where it breaks."""
+    rate = s["kind"] == "control_rate"  # a rate is the worse the lower
+    unit, way = (" Hz", "down to") if rate else ("", "up to")
+    tol = "none tolerated" if s["tolerated"] is None else f"tolerated {way} {s['tolerated']:.3g}{unit}"
+    brk = (f"breaks at {s['breaks_at']:.3g}{unit}" if s["breaks_at"] is not None
+           else f"not broken at {s['largest_tried']:.3g}{unit}")
     label = series_label(s["kind"], s["name"], s["largest_tried"])
     return f"{label}: {tol}, {brk} (unperturbed energy ratio {base:.3g})"
 
