@@ -139,19 +139,15 @@ class ProblemReader(NodeReader):
                                                     horizon=horizon, dt=dt, states=self.states,
                                                     closed_form=closed_form)
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
-            fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
-            node = self.mapping(top["rollout"], "rollout", fields_, what="option")["stretch"]
-            raise node.error("rollout.stretch", "slows the law down along the same paths, which only a driftless "
-                                                "system does (the drift does not slow down); use 1, or a longer "
-                                                "horizon and train again")
+            raise self.option_node(top, "rollout", "stretch").error(
+                "rollout.stretch", "slows the law down along the same paths, which only a driftless system does "
+                                   "(the drift does not slow down); use 1, or a longer horizon and train again")
         if stages["robustness"].combined:
             self.combined(top, stages["robustness"].combined)
         if stages["rollout"].handover > 0 and not noise.has_density:
-            fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["rollout"])]
-            node = self.mapping(top["rollout"], "rollout", fields_, what="option")["handover"]
-            raise node.error("rollout.handover", "needs a noise density p_n to compare the forward density "
-                                                 "with; `noise: forward` has none: use noise: uniform or "
-                                                 "gaussian, or handover: 0")
+            raise self.option_node(top, "rollout", "handover").error(
+                "rollout.handover", "needs a noise density p_n to compare the forward density with; `noise: forward` "
+                                    "has none: use noise: uniform or gaussian, or handover: 0")
         return Problem(
             name=name, description=description, source=self.source,
             states=self.states, controls=self.controls,
@@ -163,6 +159,11 @@ class ProblemReader(NodeReader):
                                       noise, horizon, dt, stages, train_init, self.limits),
         )
 
+    def option_node(self, top: dict[str, Node], section: str, name: str) -> Node:
+        """The node of a stage option that was read (from the file or `--set`), for a located error."""
+        fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS[section])]
+        return self.mapping(top[section], section, fields_, what="option")[name]
+
     def combined(self, top: dict[str, Node], entries: tuple[str, ...]) -> None:
         """`robustness.combined`'s entries name real controls and parameters (a located error otherwise)."""
         from ..stages.robustness.perturb import parse_combined
@@ -171,9 +172,8 @@ class ProblemReader(NodeReader):
             parse_combined(entries, self.controls, tuple(self.params))
         except ValueError as exc:
             i, message = exc.args
-            fields_ = [f.name for f in dataclasses.fields(STAGE_OPTIONS["robustness"])]
-            node = self.mapping(top["robustness"], "robustness", fields_, what="option")["combined"]
-            raise node.items[i].error(f"robustness.combined[{i}]", message) from None
+            entry = self.option_node(top, "robustness", "combined").items[i]
+            raise entry.error(f"robustness.combined[{i}]", message) from None
 
     def declare(self, top: dict[str, Node]) -> None:
         seen: dict[str, str] = {}

@@ -313,15 +313,9 @@ class SaturatedLaw(nn.Module):
     def __init__(self, law: nn.Module, saturation):
         super().__init__()
         self.law, self.saturation = law, saturation
-        self.register_buffer("lower", saturation.lower.clone())
-        self.register_buffer("upper", saturation.upper.clone())
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        u = torch.minimum(torch.maximum(self.law(t, x).to(torch.float64), self.lower), self.upper)
-        if self.saturation.norm is not None:
-            r = torch.linalg.vector_norm(u, dim=-1, keepdim=True)
-            u = u * (self.saturation.norm / r.clamp_min(self.saturation.norm))
-        return u
+        return self.saturation(self.law(t, x).to(torch.float64))
 
 
 class SlowedLaw(nn.Module):

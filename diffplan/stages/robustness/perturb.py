@@ -98,19 +98,18 @@ def perturbed_plant(problem, system, pert: Perturbation):
     nominal `system` when none are)."""
     if not pert.parameters:
         return system
+    import sympy
+
     from ...numerics.system import compile_system
 
     if problem.parametric is None:
         raise StageError("a parameter error needs the problem's parameters; this problem declares none")
-    declared = dict(problem.parameters)
-    values = {}
-    for name, err in pert.parameters:
-        if name not in declared:
-            raise StageError(f"unknown parameter `{name}`; parameters: {', '.join(declared) or 'none'}")
-    import sympy
-
-    for name, value in declared.items():
-        values[sympy.Symbol(name, real=True)] = value * (1.0 + dict(pert.parameters).get(name, 0.0))
+    declared, errors = dict(problem.parameters), dict(pert.parameters)
+    unknown = sorted(set(errors) - set(declared))
+    if unknown:
+        raise StageError(f"unknown parameter `{unknown[0]}`; parameters: {', '.join(declared)}")
+    values = {sympy.Symbol(name, real=True): value * (1.0 + errors.get(name, 0.0))
+              for name, value in declared.items()}
     dyn = problem.parametric
     perturbed = dataclasses.replace(
         dyn, drift=tuple(sympy.sympify(e).subs(values) for e in dyn.drift),

@@ -38,23 +38,6 @@ RATE_HALVINGS = 6  # default hold rates: 2 / dt halved this many times less one
 PUT_BACK_SLACK = 0.01  # a tolerated size puts back from an obstacle at most this share more than none does
 
 
-def _series_sizes(problem, spread: float) -> list[tuple[str, str, list[float]]]:
-    """(kind, name, sizes) of every series, in table order."""
-    opt = problem.robustness
-    rates = list(opt.control_rates) or [2.0 / problem.dt / 2 ** k for k in range(RATE_HALVINGS)]
-    noise = list(opt.process_noise) or [spread * s for s in RELATIVE_NOISE]
-    sensor = list(opt.sensor_noise) or [spread * s for s in RELATIVE_NOISE]
-    out = [("control_rate", "", sorted(rates, reverse=True)), ("process_noise", "", sorted(noise)),
-           ("sensor_noise", "", sorted(sensor))]
-    for kind, names in (("gain", problem.controls), ("parameter", [p for p, _ in problem.parameters])):
-        for name in names:  # a series per direction: the actuator or parameter too weak, too strong
-            for sign in (-1, 1):
-                sizes = sorted((e for e in opt.gain_error if sign * e > 0), key=abs)
-                if sizes:
-                    out.append((kind, name, sizes))
-    return out
-
-
 def _perturbation(kind: str, name: str, size: float) -> Perturbation:
     if kind == "gain":
         return Perturbation(gains=((name, size),))
@@ -74,11 +57,23 @@ def _next_size(kind: str, size: float) -> float:
 
 
 def sweep_plan(problem, start) -> list[tuple[str, str, list[float]]]:
-    """The series the sweep runs (before any extension): (kind, name, sizes). `start` the start
-    particles (N, d): the default noise sizes scale with their rms spread."""
+    """The series the sweep runs (before any extension), in table order: (kind, name, sizes).
+    `start` the start particles (N, d): the default noise sizes scale with their rms spread."""
     x = np.asarray(start, dtype=np.float64)
-    spread = float(np.sqrt(x.var(0).mean())) if len(x) > 1 else 1.0
-    return _series_sizes(problem, spread if spread > 0 else 1.0)
+    spread = (float(np.sqrt(x.var(0).mean())) if len(x) > 1 else 0.0) or 1.0
+    opt = problem.robustness
+    rates = list(opt.control_rates) or [2.0 / problem.dt / 2 ** k for k in range(RATE_HALVINGS)]
+    noise = list(opt.process_noise) or [spread * s for s in RELATIVE_NOISE]
+    sensor = list(opt.sensor_noise) or [spread * s for s in RELATIVE_NOISE]
+    out = [("control_rate", "", sorted(rates, reverse=True)), ("process_noise", "", sorted(noise)),
+           ("sensor_noise", "", sorted(sensor))]
+    for kind, names in (("gain", problem.controls), ("parameter", [p for p, _ in problem.parameters])):
+        for name in names:  # a series per direction: the actuator or parameter too weak, too strong
+            for sign in (-1, 1):
+                sizes = sorted((e for e in opt.gain_error if sign * e > 0), key=abs)
+                if sizes:
+                    out.append((kind, name, sizes))
+    return out
 
 
 def run_robustness(problem: Problem, system: CompiledSystem, controller: Controller, forward: ForwardData, out: Path,

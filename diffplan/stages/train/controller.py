@@ -31,8 +31,7 @@ class Saturation:
         sides, and |u| / norm (<= 1: within the bounds). A driftless system follows the same paths
         at 1/load of the speed, with inputs divided by load."""
         lo, hi = (b.to(device=u.device, dtype=u.dtype) for b in (self.lower, self.upper))
-        ratio = torch.where(u > 0, u / hi, torch.where(u < 0, u / lo, torch.zeros_like(u)))  # inf bound -> 0
-        load = ratio.amax(-1) if u.shape[-1] else u.new_zeros(u.shape[:-1])
+        load = torch.where(u > 0, u / hi, u / lo).amax(-1)  # a free side: u / inf = 0; u = 0: 0 / lo = 0
         if self.norm is not None:
             load = torch.maximum(load, torch.linalg.vector_norm(u, dim=-1) / self.norm)
         return load
