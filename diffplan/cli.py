@@ -194,12 +194,16 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
             device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
             force: bool = ForceOpt):
-    """Simulate the forward diffusion from the target and record its marginals.
+    """Simulate the forward diffusion from the target and record its marginals (with a `start`,
+    from p_start too; its artifact's path goes to stderr).
 
     Example: diffplan forward problems/unicycle.yaml --set forward.particles=20000
     """
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("forward",) if force else (), threads=threads)
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("forward", "start_forward") if force else (),
+                     threads=threads)
     art = pipe.get("forward")
+    if pipe.problem.start is not None:
+        pipe.get("start_forward")
     _finish_stage(art, json_)
 
 
@@ -208,13 +212,16 @@ def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json
 def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
           device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
           force: bool = ForceOpt, resume: bool = typer.Option(False, "--resume", help="Continue an interrupted training.")):
-    """Learn the feedback law (runs forward first if needed).
+    """Learn the feedback law (runs forward first if needed; with a `start`, the first leg's law too,
+    whose artifact's path goes to stderr).
 
     Example: diffplan train problems/unicycle.yaml --set train.epochs=500
     """
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("train",) if force else (), resume=resume,
-                     threads=threads)
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("train", "start_train") if force else (),
+                     resume=resume, threads=threads)
     art = pipe.get("train")
+    if pipe.problem.start is not None:
+        pipe.get("start_train")
     _finish_stage(art, json_)
 
 
@@ -271,6 +278,8 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
                                                      "recent rollout in the cache."),
            set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
            fmt: Optional[str] = typer.Option(None, "--format", help="html (default) or md."),
+           animate: Optional[bool] = typer.Option(None, "--animate/--no-animate", help="The swarm's animation at "
+                                                  "the top (default: report.animate, on)."),
            device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
            force: bool = ForceOpt):
     """Write the HTML (or Markdown) report with figures and metrics; print its path.
@@ -292,6 +301,8 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
         if fmt not in ("html", "md"):
             raise DiffplanError(f"--format: expected html or md, got {fmt!r}")
         overrides.append(f"report.format={fmt}")
+    if animate is not None:
+        overrides.append(f"report.animate={str(animate).lower()}")
     pipe = _pipeline(problem, overrides, cache_dir, device, force=("report",) if force else (),
                      threads=threads)
     art = pipe.get("report")

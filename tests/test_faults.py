@@ -179,7 +179,8 @@ def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, del
     return proc.exitcode == -signal.SIGKILL, ran
 
 
-@pytest.mark.parametrize("stage", [s for s in STAGES if s != "robustness"])  # robustness: a meta, like check
+# robustness: a meta, like check; start_forward, start_train: the forward and train stages of a start's problem
+@pytest.mark.parametrize("stage", [s for s in STAGES if s not in ("robustness", "start_forward", "start_train")])
 def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path, stage):
     n = torch.get_num_threads()
     try:

@@ -157,6 +157,24 @@ def test_kde_kl_separates_clouds_and_is_differentiable():
     assert stack.shape == (2,) and torch.allclose(stack, torch.tensor([same, apart], dtype=F64))
 
 
+def test_the_nonnegative_kl_estimate_never_goes_below_zero_and_tracks_the_kl():
+    """The time-resolved series' estimate, mean of w - 1 - log w: for two draws of one law the
+    paper's estimate goes negative on some seeds; this one is >= 0 on every seed, by construction."""
+    plain, nonneg = [], []
+    for seed in range(12):
+        g = torch.Generator().manual_seed(100 + seed)
+        a, b = (torch.randn(300, 2, dtype=F64, generator=g) for _ in range(2))
+        plain.append(float(kde_kl(a, b)))
+        nonneg.append(float(kde_kl(a, b, nonnegative=True)))
+    # measured: plain -0.017 to 0.012, this one 0.027 to 0.175 (biased up by mean(w) - 1 at 300 points)
+    assert min(plain) < 0 < min(nonneg) and max(nonneg) < 0.35
+    # N(0, I) against N(1.5 e1, I): KL = 1.125; measured 1.13 plain, 1.47 this one
+    g = torch.Generator().manual_seed(7)
+    a = torch.randn(2000, 2, dtype=F64, generator=g)
+    b = torch.randn(2000, 2, dtype=F64, generator=g) + torch.tensor([1.5, 0.0], dtype=F64)
+    assert 0.9 < float(kde_kl(a, b, nonnegative=True)) < 2.0 and 0.8 < float(kde_kl(a, b)) < 1.5
+
+
 def test_bandwidth_rules():
     assert bandwidth_factor("scott", 10_000, 2) == pytest.approx(10_000 ** (-1 / 6))
     assert bandwidth_factor("silverman", 100, 1) == pytest.approx((4 / 300) ** 0.2)

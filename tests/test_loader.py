@@ -66,7 +66,7 @@ def test_shipped_problem_loads(path):
     assert p.name == path.stem and p.description
     assert p.source == path.resolve()
     assert [k for k, _ in p.sections] == ["states", "controls", "bounds", "dynamics", "domain", "obstacles",
-                                          "target", "noise", "horizon", "dt", *STAGE_OPTIONS]
+                                          "target", "start", "noise", "horizon", "dt", *STAGE_OPTIONS]
     assert 0 < p.dt <= p.horizon
 
 

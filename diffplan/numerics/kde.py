@@ -398,9 +398,13 @@ def _batched_log_kde(queries: torch.Tensor, points: torch.Tensor, bandwidth: Ban
 
 
 def kde_kl(q_points: torch.Tensor, r_points: torch.Tensor, bandwidth: Bandwidth = "scott",
-           periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0) -> torch.Tensor:
+           periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0,
+           nonnegative: bool = False) -> torch.Tensor:
     """KL(Q || R) ~ (1/N) sum_i [log qhat_loo(z_i) - log rhat(z_i)], z_i the points of Q.
 
+    With `nonnegative`, (1/N) sum_i [w_i - 1 - log w_i], w_i = rhat(z_i) / qhat_loo(z_i): each term
+    is >= 0 (w - 1 >= log w), and for exact densities its mean is KL (E_Q[R/Q] = 1), so the estimate
+    cannot go below zero where the plain one can (docs/theory.md#metrics).
     Clouds (N, d) give a scalar; stacks (S, N, d) and (S, M, d) give (S,), one per snapshot.
     Each cloud gets its own bandwidth (rule or number), held fixed under differentiation.
     """
@@ -414,5 +418,9 @@ def kde_kl(q_points: torch.Tensor, r_points: torch.Tensor, bandwidth: Bandwidth 
     r = r.to(q.dtype)
     log_q = _batched_log_kde(q, q, bandwidth, per, True, memory_mb)
     log_r = _batched_log_kde(q, r, bandwidth, per, False, memory_mb)
-    kl = (log_q - log_r).mean(-1)
+    if nonnegative:
+        log_w = log_r - log_q
+        kl = (torch.expm1(log_w) - log_w).mean(-1)
+    else:
+        kl = (log_q - log_r).mean(-1)
     return kl if batched else kl[0]

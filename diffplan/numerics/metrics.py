@@ -176,8 +176,9 @@ def is_degenerate(y: Any) -> bool:
 
 
 def kde_kl_estimate(q: Any, r: Any, *, periodic: Periodic = (),
-                    bandwidth: Any = "scott") -> float | None:
-    """The paper's KL(Q || R) estimate (1/N) sum_i log qhat_loo(z_i) - log rhat(z_i).
+                    bandwidth: Any = "scott", nonnegative: bool = False) -> float | None:
+    """The paper's KL(Q || R) estimate (1/N) sum_i log qhat_loo(z_i) - log rhat(z_i); with
+    `nonnegative`, the mean of w - 1 - log w, w = rhat / qhat_loo (`kde.kde_kl`), never below 0.
 
     None when either cloud is degenerate (e.g. Dirac targets): the KL is then
     infinite or undefined, and a KDE of it would only measure the bandwidth.
@@ -189,7 +190,7 @@ def kde_kl_estimate(q: Any, r: Any, *, periodic: Periodic = (),
     q, r = _as_np(q), _as_np(r)
     if is_degenerate(q) or is_degenerate(r):
         return None
-    kw: dict[str, Any] = {"bandwidth": bandwidth}
+    kw: dict[str, Any] = {"bandwidth": bandwidth, "nonnegative": nonnegative}
     if periodic:
         kw["periodic"] = tuple(periodic)
     value = float(kde_kl(torch.from_numpy(q), torch.from_numpy(r), **kw))

@@ -31,6 +31,9 @@ class Stage:
     load: Callable[["Pipeline", "Artifact"], Any]  # what the stages downstream use of the artifact
     # upstream stages only some problems ask for (the report's robustness sweep: report.robustness)
     wants: Callable[["Problem"], tuple[str, ...]] = lambda problem: ()
+    # the problem whose sections and choices it reads: the problem itself, or for the first leg's
+    # stages of a `start` the start problem (None: the stage does not apply to this problem)
+    of: Callable[["Problem"], "Problem | None"] = lambda problem: problem
 
     def upstream_of(self, problem: "Problem") -> tuple[str, ...]:
         """The stages whose artifacts it reads for this problem: `upstream`, then what it `wants`."""
@@ -68,6 +71,16 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
     if problem.domain.bounded:  # an integrator's stage outside the box: the law at its projection
         out["outside_domain"] = "projected"
     return out
+
+
+def _start_problem(problem) -> "Problem | None":
+    return problem.start_problem
+
+
+def _rollout_resolved(problem) -> dict[str, Any]:
+    start = {} if problem.start is None else {"start": problem.fingerprint("start")}
+    # the time-resolved KL: the estimate that cannot go below zero (the paper's before 2026-12-22)
+    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", **start}
 
 
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:
@@ -111,11 +124,37 @@ def _load_train(pipe: "Pipeline", art: "Artifact"):
                            device=pipe.device)
 
 
-def _run_rollout(pipe: "Pipeline", out: Path) -> dict[str, Any]:
-    from ..stages.rollout.stage import run_rollout
+def _run_start_forward(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.forward.stage import run_forward
 
+    return run_forward(pipe.problem.start_problem, pipe.system, out, device=pipe.device)
+
+
+def _run_start_train(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.train import run_train
+
+    return run_train(pipe.problem.start_problem, pipe.system, pipe.load("start_forward"), out, device=pipe.device)
+
+
+def _load_start_train(pipe: "Pipeline", art: "Artifact"):
+    from ..stages.train import load_controller
+
+    return load_controller(art.path, art.meta, pipe.problem.start_problem, pipe.system, pipe.load("start_forward"),
+                           device=pipe.device)
+
+
+def _rollout_wants(problem) -> tuple[str, ...]:
+    return ("start_forward", "start_train") if problem.start is not None else ()
+
+
+def _run_rollout(pipe: "Pipeline", out: Path) -> dict[str, Any]:
+    from ..stages.rollout.stage import StartLeg, run_rollout
+
+    leg = None
+    if pipe.problem.start is not None:
+        leg = StartLeg(pipe.problem.start_problem, pipe.load("start_train"), pipe.load("start_forward"))
     return run_rollout(pipe.problem, pipe.system, pipe.load("train"), pipe.load("forward"), out,
-                       device=pipe.device)
+                       device=pipe.device, start_leg=leg)
 
 
 def _run_robustness(pipe: "Pipeline", out: Path) -> dict[str, Any]:
@@ -146,7 +185,7 @@ def _run_report(pipe: "Pipeline", out: Path) -> dict[str, Any]:
         rollout=pipe.load("rollout"),
         robustness=pipe.get("robustness").meta if p.report.robustness else None,
         wall_times={s: pipe.get(s).manifest.get("wall_s") for s in pipe.needed("report") if s != "report"},
-        cache_keys={s: pipe.key(s) for s in STAGES},
+        cache_keys={s: pipe.key(s) for s in pipe.stages()},
         settings={name: p.fingerprint(name) for name, _ in p.sections},
     )
     return build_report(p, inputs, out, fmt=p.report.format)
@@ -161,8 +200,13 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
           _run_forward, _load_forward),
     Stage("train", ("forward",), _SYSTEM + ("target", "noise", "horizon", "dt", "train"), _algorithm,
           _run_train, _load_train),
+    # the first leg of a `start` (docs/theory.md#start-distributions): the start problem's forward and law
+    Stage("start_forward", (), _SYSTEM + ("target", "noise", "horizon", "dt", "forward"), _process,
+          _run_start_forward, _load_forward, of=_start_problem),
+    Stage("start_train", ("start_forward",), _SYSTEM + ("target", "noise", "horizon", "dt", "train"), _algorithm,
+          _run_start_train, _load_start_train, of=_start_problem),
     Stage("rollout", ("forward", "train"), _SYSTEM + ("target", "noise", "horizon", "dt", "rollout"),
-          _algorithm_and_plot, _run_rollout, _load_rollout),
+          _rollout_resolved, _run_rollout, _load_rollout, wants=_rollout_wants),
     Stage("robustness", ("forward", "train"),
           _SYSTEM + ("target", "noise", "horizon", "dt", "rollout", "robustness"), _algorithm_and_plot,
           _run_robustness, _meta),

@@ -74,8 +74,15 @@ class Pipeline:
         return compile_system(self.problem)
 
     def material(self, stage: str) -> dict[str, Any]:
-        p, st = self.problem, STAGES[stage]
+        st = STAGES[stage]
+        p = st.of(self.problem)
+        if p is None:
+            raise KeyError(f"stage {stage!r} does not apply to problem {self.problem.name!r}")
         return {**{name: p.fingerprint(name) for name in st.sections}, **st.resolved(p)}
+
+    def stages(self) -> list[str]:
+        """The stages that apply to this problem, in pipeline order (the first leg's only with a `start`)."""
+        return [name for name, st in STAGES.items() if st.of(self.problem) is not None]
 
     def upstream_keys(self, stage: str) -> dict[str, str]:
         return {up: self.key(up) for up in STAGES[stage].upstream_of(self.problem)}
@@ -123,7 +130,7 @@ class Pipeline:
         """Refuse (exit 2) a stage whose arrays cannot fit in this machine's memory or the cache's disk."""
         from .sizes import preflight
 
-        preflight(stage, self.problem, self.cache.root)
+        preflight(stage.removeprefix("start_"), STAGES[stage].of(self.problem), self.cache.root)
 
     def _problem_ref(self) -> dict[str, Any]:
         src = str(self.problem.source.resolve()) if self.problem.source else None
@@ -179,10 +186,10 @@ class Pipeline:
     def status(self) -> list[dict[str, Any]]:
         runs = self.cache.runs(problem_id(self.problem))
         rows = []
-        for stage in STAGES:
+        for stage in self.stages():
             key = self.key(stage)
-            auto = [{"option": k, "value": v, "reason": why} for k, v, why in self.problem.resolved
-                    if k.split(".")[0] == stage]
+            auto = [{"option": k, "value": v, "reason": why} for k, v, why in STAGES[stage].of(self.problem).resolved
+                    if k.split(".")[0] == stage.removeprefix("start_")]
             art = self.cache.get(stage, key, allow_incomplete=True)
             if art is not None:
                 state = "cached" if art.complete else "incomplete"
@@ -204,7 +211,7 @@ class Pipeline:
         self.cache.require_owned("clean")
         n = 0
         runs = self.cache.runs(problem_id(self.problem))
-        for stage in STAGES:
+        for stage in self.stages():
             keys = {self.key(stage)}
             if stage in runs:
                 keys.add(runs[stage]["key"])

@@ -21,7 +21,7 @@ from .options import KEYLESS_DEFAULTS, STAGE_OPTIONS
 
 __all__ = ["SECTIONS", "section_contents"]
 
-SECTIONS = ("states", "controls", "bounds", "dynamics", "domain", "obstacles", "target", "noise",
+SECTIONS = ("states", "controls", "bounds", "dynamics", "domain", "obstacles", "target", "start", "noise",
             "horizon", "dt", *STAGE_OPTIONS)
 
 
@@ -43,7 +43,7 @@ def _canon(value: Any, floats: bool) -> Any:
 def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamics: Dynamics,
                      domain: Domain, obstacles: Sequence, target: Any, noise: Any, horizon: float,
                      dt: float, stages: Mapping[str, Any], train_init: Any,
-                     bounds: ControlBounds | None = None) -> tuple[tuple[str, Any], ...]:
+                     bounds: ControlBounds | None = None, start: Any = None) -> tuple[tuple[str, Any], ...]:
     """The (section, content) pairs of a problem, in `SECTIONS` order.
 
     Args:
@@ -61,6 +61,8 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
         bounds: the controls' bounds, or None (unbounded). No stage's key lists this section: the
             ones that read bounds add them to their resolved material only when there are bounds,
             so an unbounded problem keeps its keys.
+        start: the `model.Start`, or None. Like `bounds`, read only through resolved material (the
+            rollout's, with a start), so a problem without one keeps its keys.
 
     Returns:
         One (name, JSON-able content) pair per section.
@@ -76,6 +78,7 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
                    "periodic": [states[i] for i in domain.periodic]},
         "obstacles": _canon(list(obstacles), True),
         "target": _canon(target.cache_content(), True),
+        "start": None if start is None else start.content(),
         "noise": _canon(noise, True),
         "horizon": float(horizon),
         "dt": float(dt),

@@ -20,8 +20,8 @@ from ..numerics.distributions.kinds import Noise, Target  # each kind's spec wit
 from .options import CheckOptions, ForwardOptions, ReportOptions, RobustnessOptions, RolloutOptions, TrainOptions
 
 __all__ = [
-    "Vector", "Matrix", "Dynamics", "ControlBounds", "Domain", "Obstacle", "default_plot", "closed_form_applies",
-    "Problem",
+    "Vector", "Matrix", "Dynamics", "ControlBounds", "Start", "Domain", "Obstacle", "default_plot",
+    "closed_form_applies", "Problem",
 ]
 
 Vector = tuple[float, ...]
@@ -87,6 +87,25 @@ class ControlBounds:
 
 
 # ----------------------------------------------------------------------- domain
+@dataclass(frozen=True)
+class Start:
+    """`start:`: where the rollout starts, p_start, and its first leg (docs/theory.md#start-distributions).
+
+    `law` is the declared law smoothed where it has no density (Dirac components and samples
+    convolved with N(0, smoothing^2 I)); `horizon` the first leg's T_1.
+    """
+
+    law: Target
+    horizon: float
+    smoothing: float
+
+    def content(self) -> dict[str, Any]:
+        from .canon import _canon
+
+        return {"law": _canon(self.law.cache_content(), True), "horizon": float(self.horizon),
+                "smoothing": float(self.smoothing)}
+
+
 @dataclass(frozen=True)
 class Domain:
     """A box (every state bounded) with optional periodic coordinates, or R^d."""
@@ -164,6 +183,12 @@ class Problem:
     # None when there are no parameters
     parametric: Dynamics | None = None
     robustness: RobustnessOptions = dataclasses.field(default_factory=RobustnessOptions)
+    # `start:` (None: the rollout starts from p_n), and the problem of its first leg: this one with
+    # the start law as its target and the start's horizon, whose forward and train stages give
+    # the law that the first leg runs backwards
+    start: Start | None = None
+    start_problem: "Problem | None" = None
+    leg: str = ""  # "start" for a start problem (its warnings name start.horizon)
 
     def __post_init__(self) -> None:
         """A problem built by hand (tests, the API) may still hold `auto` options: resolve them

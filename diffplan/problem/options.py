@@ -111,6 +111,8 @@ class RolloutOptions:
                    "components the time at which the forward law's spread about them is dirac_radius / 4",
                    choices=("auto",), min=0.0)
     trajectories: int = opt(32, "trajectories stored for the report", min=0)
+    frames: int = opt(60, "times at which the swarm (up to 1000 particles) is stored for the report's animation "
+                          "(0: none)", min=0)
     target_samples: int = opt(2000, "fresh target samples the metrics compare against", min=2)
     dirac_radius: float = opt(0.05, "a particle within this of a Dirac counts as on it", gt=0.0)
     snapshots: int = opt(11, "times at which the time-resolved metrics are taken", min=2)
@@ -130,6 +132,8 @@ class ReportOptions:
     snapshots: int = opt(6, "panels in the snapshot strip", min=2)
     format: str = opt("html", "report format", choices=("html", "md"))
     robustness: bool = opt(False, "include the robustness sweep (`diffplan robustness`): `run` then computes it")
+    animate: bool = opt(True, "an animation of the swarm over the whole horizon at the top of the report (a GIF; "
+                              "an MP4 too when ffmpeg is on the machine); needs rollout.frames")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
 from . import expr as _expr
 from .auto import resolve_auto
 from .canon import section_contents
-from .model import ControlBounds, Domain, Dynamics, Problem, closed_form_applies
+from .model import ControlBounds, Domain, Dynamics, Problem, Start, closed_form_applies
 from .nodes import NodeReader, close, fmt, fmt_vec, int_or_float, join, names_list
 from .options import STAGE_OPTIONS
 from .stage_options import read_stages
@@ -30,9 +30,12 @@ from .yamlpos import Node
 __all__ = ["TOP_KEYS", "REQUIRED_KEYS", "ProblemReader"]
 
 TOP_KEYS = ("name", "description", "states", "controls", "control_norm", "parameters", "dynamics", "domain",
-            "obstacles", "target", "noise", "horizon", "dt", *STAGE_OPTIONS)
+            "obstacles", "target", "start", "noise", "horizon", "dt", *STAGE_OPTIONS)
 REQUIRED_KEYS = ("states", "controls", "dynamics", "domain", "target", "horizon", "dt")
 _SYMMETRY_TOL = 1e-9
+START_QUERIES_REASON = ("the first leg's law is fitted at the forward particles only: at small tau the KDE score "
+                        "at far query points is about distance / h^2 and sets the fit's scale, so the law is worst "
+                        "where the first leg begins (docs/theory.md#start-distributions)")
 _PSD_TOL = 1e-10
 
 
@@ -134,8 +137,9 @@ class ProblemReader(NodeReader):
         if dt > horizon:
             raise top["dt"].error("dt", f"must be <= horizon ({fmt(horizon)}), got {top['dt'].text}")
         closed_form = closed_form_applies(dynamics, domain, obstacles)
-        stages, train_init = read_stages(self, top, closed_form)
-        stages, train_init, resolved = resolve_auto(stages, train_init, dynamics=dynamics, target=target,
+        start = self.start(top["start"], "start", obstacles, dynamics, noise, horizon) if "start" in top else None
+        declared, declared_init = read_stages(self, top, closed_form)
+        stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
                                                     closed_form=closed_form)
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
@@ -148,16 +152,61 @@ class ProblemReader(NodeReader):
             raise self.option_node(top, "rollout", "handover").error(
                 "rollout.handover", "needs a noise density p_n to compare the forward density with; `noise: forward` "
                                     "has none: use noise: uniform or gaussian, or handover: 0")
+        common = dict(description=description, source=self.source, states=self.states, controls=self.controls,
+                      parameters=tuple((k, float(v)) for k, v in self.params.items()), dynamics=dynamics,
+                      domain=domain, obstacles=obstacles, noise=noise, dt=float(dt), bounds=self.limits,
+                      parametric=parametric)
+        start_problem = None
+        if start is not None:  # the first leg's problem: the start law as its target, over the start's horizon
+            s_stages, s_init, s_resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=start.law,
+                                                        horizon=start.horizon, dt=dt, states=self.states,
+                                                        closed_form=closed_form)
+            if s_stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
+                s_stages["train"] = dataclasses.replace(s_stages["train"], extra_queries=0)
+                s_resolved = (*s_resolved, ("train.extra_queries", 0, START_QUERIES_REASON))
+            start_problem = Problem(
+                name=f"{name}.start", leg="start", target=start.law, horizon=float(start.horizon), **common, **s_stages,
+                train_init=s_init, resolved=s_resolved,
+                sections=section_contents(self.states, self.controls, dynamics, domain, obstacles, start.law,
+                                          noise, start.horizon, dt, s_stages, s_init, self.limits))
+            self.start_process(top["start"], start_problem)
         return Problem(
-            name=name, description=description, source=self.source,
-            states=self.states, controls=self.controls,
-            parameters=tuple((k, float(v)) for k, v in self.params.items()),
-            dynamics=dynamics, domain=domain, obstacles=obstacles, target=target, noise=noise,
-            horizon=float(horizon), dt=float(dt), **stages, train_init=train_init, resolved=resolved,
-            bounds=self.limits, parametric=parametric,
+            name=name, target=target, horizon=float(horizon), **common, **stages, train_init=train_init,
+            resolved=resolved, start=start, start_problem=start_problem,
             sections=section_contents(self.states, self.controls, dynamics, domain, obstacles, target,
-                                      noise, horizon, dt, stages, train_init, self.limits),
+                                      noise, horizon, dt, stages, train_init, self.limits, start),
         )
+
+    def start(self, node: Node, path: str, obstacles: Sequence, dynamics: Dynamics, noise, horizon: float) -> Start:
+        """`start: {<law>: ..., horizon: T1, smoothing: s}`: the law in the target's forms, the first
+        leg's horizon (default the problem's), the smoothing of a law without a density (default 0.05)."""
+        if node.kind != "map":
+            raise node.error(path, f"expected a mapping: a law ({names_list(tuple(TARGETS))}) with optional "
+                                   f"horizon and smoothing, got {node.show()}")
+        if not dynamics.is_driftless:
+            raise node.error(path, "needs a driftless system: the first leg runs a law backwards (u -> -u), and "
+                                   "with a drift the reversed path is not a path of the system; remove `start` "
+                                   "(the rollout then starts from p_n)")
+        if not noise.has_density:
+            raise node.error(path, "needs a noise law p_n, where the two legs meet (the first ends at p_n, the second "
+                                   "starts there); `noise: forward` has none: use noise: uniform (a bounded domain) "
+                                   "or noise: {gaussian: ...}")
+        entries = self.mapping(node, path, (*TARGETS, "horizon", "smoothing"))
+        law_node = Node("map", node.where, items=[(k, v) for k, v in node.items if k.text in TARGETS])
+        spec = self.target(law_node, path, obstacles)
+        t1 = self.number(entries["horizon"], join(path, "horizon"), gt=0.0) if "horizon" in entries else horizon
+        sigma = self.number(entries["smoothing"], join(path, "smoothing"), gt=0.0) if "smoothing" in entries else 0.05
+        return Start(spec.smoothed(sigma), float(t1), float(sigma))
+
+    def start_process(self, node: Node, start_problem: Problem) -> None:
+        """The first leg must carry p_start to p_n: refuse a forward process that does not drift to p_n."""
+        from ..stages.forward.stage import resolve_process
+
+        process = resolve_process(start_problem)
+        if process == "lti":
+            raise node.error("start", "the LTI closed form (train.algorithm gramian or auto on an LTI system) spreads "
+                                      "p_start without drifting to p_n, so the legs would not meet; use "
+                                      "train.algorithm: score with noise: {gaussian: ...}, or remove `start`")
 
     def option_node(self, top: dict[str, Node], section: str, name: str) -> Node:
         """The node of a stage option that was read (from the file or `--set`), for a located error."""

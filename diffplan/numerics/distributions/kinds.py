@@ -52,6 +52,12 @@ def _singular(cov) -> bool:
     return bool(np.linalg.eigvalsh(np.array(cov, dtype=float)).min() <= 0)
 
 
+def _widened(cov, sigma: float) -> tuple[tuple[float, ...], ...]:
+    """cov + sigma^2 I: a degenerate component smoothed into a density."""
+    c = np.array(cov, dtype=float) + float(sigma) ** 2 * np.eye(len(cov))
+    return tuple(tuple(float(v) for v in row) for row in c)
+
+
 def _describe_cov(cov, fmt: Callable) -> str:
     c = np.array(cov)
     return (f"covariance diag {fmt(list(np.diag(c)))}" if np.count_nonzero(c - np.diag(np.diag(c))) == 0
@@ -77,6 +83,11 @@ class _TargetKind:
     def atoms(self) -> tuple[tuple[float, ...], ...]:
         """The points where p_target has a Dirac (or degenerate: singular covariance) component."""
         return ()
+
+    def smoothed(self, sigma: float):
+        """The law convolved with N(0, sigma^2 I) where it has no density (a `start`: its first leg's
+        flow needs a score at s = 0; docs/theory.md#start-distributions); a law with a density as it is."""
+        return self
 
 
 @dataclass(frozen=True)
@@ -107,6 +118,9 @@ class GaussianTarget(_TargetKind):
 
     def atoms(self) -> tuple[tuple[float, ...], ...]:
         return (self.mean,) if _singular(self.cov) else ()
+
+    def smoothed(self, sigma: float) -> GaussianTarget:
+        return self if not _singular(self.cov) else GaussianTarget(self.mean, _widened(self.cov, sigma))
 
     def target_set(self, x, member: Membership, dirac_radius: float) -> dict[str, Any]:
         inside, _ = member(self.mean, self.cov)
@@ -163,6 +177,12 @@ class MixtureTarget(_TargetKind):
 
     def atoms(self) -> tuple[tuple[float, ...], ...]:
         return tuple(m for m, c in zip(self.means, self.covs) if _singular(c))
+
+    def smoothed(self, sigma: float) -> MixtureTarget:
+        if not self.atoms():
+            return self
+        covs = tuple(_widened(c, sigma) if _singular(c) else c for c in self.covs)
+        return MixtureTarget(self.weights, self.means, covs)
 
     def target_set(self, x, member: Membership, dirac_radius: float) -> dict[str, Any]:
         """Inside some component's set; with Diracs also the fraction on each and the median
@@ -254,27 +274,36 @@ class UniformTarget(_TargetKind):
 
 @dataclass(frozen=True, eq=False)
 class SamplesTarget(_TargetKind):
-    """An empirical target: the rows of an (n, d) `.npy` file."""
+    """An empirical law: the rows of an (n, d) `.npy` file, or of a `.csv` file (one state per
+    column, an optional header row of the state names). With `jitter` > 0 (a smoothed `start`),
+    each draw is a row plus N(0, jitter^2 I)."""
 
     path: str  # absolute path of the file
     sha256: str  # of the file's bytes; this is what cache keys use
     samples: np.ndarray = field(repr=False)  # (n, d) float64, read-only
+    jitter: float = 0.0
     kind: str = "samples"
 
     @classmethod
     def read(cls, r, body, path: str, obstacles: Sequence) -> SamplesTarget:
         rel = r.string(body, path)
         file = (r.base_dir / rel).resolve()
-        if file.suffix != ".npy":
-            raise body.error(path, f"expected a .npy file, got {rel!r}")
+        if file.suffix not in (".npy", ".csv"):
+            raise body.error(path, f"expected a .npy or .csv file, got {rel!r}")
         try:
             raw = file.read_bytes()
         except OSError:
             raise body.error(path, f"cannot read {rel!r} (looked for {file})") from None
-        try:
-            arr = np.load(io.BytesIO(raw), allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise body.error(path, f"{rel!r} is not a readable .npy array: {exc}") from None
+        if file.suffix == ".csv":
+            try:
+                arr = _read_csv(raw, r.states)
+            except ValueError as exc:
+                raise body.error(path, f"{rel!r}: {exc}") from None
+        else:
+            try:
+                arr = np.load(io.BytesIO(raw), allow_pickle=False)
+            except (ValueError, OSError) as exc:
+                raise body.error(path, f"{rel!r} is not a readable .npy array: {exc}") from None
         d = len(r.states)
         if arr.ndim != 2 or arr.shape[1] != d or arr.shape[0] < 1:
             raise body.error(path, f"{rel!r} must hold an array of shape (n, {d}), "
@@ -294,19 +323,24 @@ class SamplesTarget(_TargetKind):
         arr.setflags(write=False)
         return cls(str(file), hashlib.sha256(raw).hexdigest(), arr)
 
+    def smoothed(self, sigma: float) -> SamplesTarget:
+        return SamplesTarget(self.path, self.sha256, self.samples, float(sigma))
+
     def cache_content(self) -> Any:
         """The file's hash, not its path: moving the file invalidates nothing."""
-        return {"kind": self.kind, "sha256": self.sha256}
+        return {"kind": self.kind, "sha256": self.sha256, **({"jitter": self.jitter} if self.jitter else {})}
 
     def law(self, support):
         from .laws import Empirical  # torch only once a law is built
 
-        return Empirical(self.samples, support, f"target (samples {self.path})")
+        return Empirical(self.samples, support, f"target (samples {self.path})", jitter=self.jitter)
 
     def scale(self) -> float:
         return float(np.max(np.abs(self.samples)))
 
     def smoothness(self, domain) -> tuple[bool, str]:
+        if self.jitter:
+            return True, f"empirical samples smoothed by N(0, {self.jitter:g}^2 I)"
         return False, "empirical samples (no density)"
 
     def lti_components(self, max_diracs: int):
@@ -315,7 +349,7 @@ class SamplesTarget(_TargetKind):
         if n > max_diracs:
             return None
         d = self.samples.shape[1]
-        return np.full(n, 1.0 / n), self.samples, np.zeros((n, d, d))
+        return np.full(n, 1.0 / n), self.samples, np.tile(self.jitter ** 2 * np.eye(d), (n, 1, 1))
 
     def target_set(self, x, member: Membership, dirac_radius: float) -> dict[str, Any]:
         return {"in_target": None}
@@ -325,6 +359,31 @@ class SamplesTarget(_TargetKind):
 
     def init_value(self, states) -> Any:
         return {"samples": self.path}
+
+
+def _read_csv(raw: bytes, states: Sequence[str]) -> np.ndarray:
+    """The rows of a CSV file of states (parsed as numbers, never evaluated); a first row of the
+    state names, in order, is a header."""
+    import csv
+
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 text (byte {exc.start})") from None
+    rows = [row for row in csv.reader(io.StringIO(text)) if row and any(c.strip() for c in row)]
+    if rows and [c.strip() for c in rows[0]] == list(states):
+        rows = rows[1:]
+    out = []
+    for i, row in enumerate(rows, 1):
+        if len(row) != len(states):
+            raise ValueError(f"row {i} has {len(row)} columns; expected {len(states)} (the states "
+                             f"{', '.join(states)})")
+        try:
+            out.append([float(c) for c in row])
+        except ValueError:
+            raise ValueError(f"row {i} is not numbers: {','.join(row)!r} (a header must name the states "
+                             f"in order: {','.join(states)})") from None
+    return np.array(out, dtype=np.float64).reshape(len(out), len(states))
 
 
 Target = Union[GaussianTarget, MixtureTarget, UniformTarget, SamplesTarget]

@@ -164,8 +164,10 @@ class UniformBox(Distribution):
 class Empirical(Distribution):
     """Resampling (with replacement) of given rows; no density."""
 
-    def __init__(self, samples: np.ndarray, support: Geometry | None = None, name: str = "samples"):
+    def __init__(self, samples: np.ndarray, support: Geometry | None = None, name: str = "samples",
+                 jitter: float = 0.0):
         self.samples = np.array(samples, dtype=float)  # a writable copy
+        self.jitter = float(jitter)  # each draw a row plus N(0, jitter^2 I)
         self.d, self.support, self.name = self.samples.shape[1], support, name
         if support is not None and support.has_boundary:
             inside = support.contains(torch.as_tensor(self.samples)).numpy()
@@ -175,7 +177,10 @@ class Empirical(Distribution):
 
     def _draw(self, n, generator, dtype, device):
         i = torch.randint(self.samples.shape[0], (n,), generator=generator)
-        return torch.as_tensor(self.samples)[i].to(dtype=dtype, device=device)
+        x = torch.as_tensor(self.samples)[i]
+        if self.jitter:
+            x = x + self.jitter * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+        return x.to(dtype=dtype, device=device)
 
     def _log_prob_unrestricted(self, x):
         raise ValueError(f"{self.name}: an empirical target has no density (use a KDE of its samples)")

@@ -161,6 +161,9 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
     if not path.parent.is_dir():
         raise StageError(f"export -o: the folder {path.parent} does not exist; create it first")
     problem = pipe.problem
+    if problem.start is not None:
+        raise StageError("export: a problem with a `start` has a two-leg law, which export does not write yet; "
+                         "export the problem without `start` (its second leg, from p_n: the same trained law)")
     ctrl = pipe.load("train")
     law = exportable_law(ctrl, problem)
     reference = pipe.get("rollout").meta["metrics"]

@@ -135,8 +135,9 @@ def _ratios(energy: list[float]) -> np.ndarray:
     return e / e[0] if e[0] > 0 else np.zeros(len(e))
 
 
-def mixing_warning(mixing: dict[str, Any], horizon: float) -> str | None:
-    """The one- or two-line warning for an unmixed forward law, None when mixed or unknown."""
+def mixing_warning(mixing: dict[str, Any], horizon: float, leg: str = "") -> str | None:
+    """The one- or two-line warning for an unmixed forward law, None when mixed or unknown (leg "start":
+    the forward law of a `start`, whose first leg must end at p_n: the fix is start.horizon)."""
     if not mixing or mixing.get("mixed") is not False:
         return None
     worst = mixing.get("worst_coordinate")
@@ -145,6 +146,10 @@ def mixing_warning(mixing: dict[str, Any], horizon: float) -> str | None:
     how = (f"at least {s['horizon']:g} (the ratio does not decay over the later snapshots)" if s["at_least"]
            else f"about {s['horizon']:g} (log ratio fitted over t in [{s['fit_times'][0]:.3g}, "
                 f"{s['fit_times'][1]:.3g}])")
+    if leg == "start":
+        return (f"warning: forward (start): the forward law of p_start has not reached p_n: energy distance to p_n "
+                f"at T1 = {horizon:g} is {mixing['ratio']:.2g} of p_start's{coord} (threshold "
+                f"{mixing['threshold']:g}).\n  The first leg must end at p_n: raise start.horizon to {how}.")
     return (f"warning: forward: p^f_T has not reached p_n: energy distance to p_n at T = {horizon:g} is "
             f"{mixing['ratio']:.2g} of p_target's{coord} (threshold {mixing['threshold']:g}).\n"
             f"  The reverse starts from p_n: raise horizon to {how}.")

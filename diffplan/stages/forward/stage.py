@@ -289,7 +289,7 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
     recorded = np.load(path, mmap_mode="r")
     mixing = measure_mixing(problem, geo, times, recorded.__getitem__)
     del recorded
-    warning = mixing_warning(mixing, problem.horizon)
+    warning = mixing_warning(mixing, problem.horizon, problem.leg)
     if warning:
         log(warning)
     meta: dict[str, Any] = {

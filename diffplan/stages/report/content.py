@@ -87,6 +87,10 @@ def problem_facts(problem) -> dict[str, Any]:
         "parameters": ", ".join(f"{k} = {format_value(float(v))}" for k, v in problem.parameters),
         "domain": domain, "obstacles": obstacles, "target": describe_target(problem),
         "noise": describe_noise(problem), "horizon": format_value(float(problem.horizon)),
+        "start": "" if problem.start is None else (
+            problem.start.law.describe(format_value, lambda v: _vec(problem, v))
+            + f"; first leg over {format_value(float(problem.start.horizon))} (to p_n), then the horizon to the "
+              "target"),
         "dt": format_value(float(problem.dt)),
         "matrices": ([_matrix_text("A", problem.dynamics.A), _matrix_text("B", problem.dynamics.B)]
                      if problem.dynamics.is_lti else []),
@@ -109,6 +113,14 @@ METRIC_DOCS = {
     "kl": "KDE estimate of KL(particles || target) (the paper's estimator)",
     "mean_error": "|mean - target mean|",
     "cov_error": "||Cov - target Cov||_F / ||target Cov||_F",
+}
+
+
+OTHER_DOCS = {  # metrics of a `start` (docs/theory.md#start-distributions)
+    "first_leg_energy_distance": "energy distance of the first leg's end to fresh p_n samples",
+    "first_leg_energy_distance_start": "energy distance of p_start to fresh p_n samples",
+    "first_leg_energy_ratio": "the first leg's end against p_n: its energy distance over p_start's",
+    "energy_ratio_noise": "the end's energy distance to the target over that of fresh p_n samples",
 }
 
 
@@ -138,7 +150,8 @@ def metric_rows(metrics: dict[str, Any]) -> tuple[list[dict], list[dict]]:
             paired.append({"name": name, "doc": doc, "value": format_value(metrics.get(name)),
                            "start": format_value(metrics.get(f"{name}_start")), "ratio": ""})
             shown |= {name, f"{name}_start"}
-    other = [{"name": k, "value": format_value(v)} for k, v in metrics.items() if k not in shown]
+    other = [{"name": k, "value": format_value(v), "doc": OTHER_DOCS.get(k, "")}
+             for k, v in metrics.items() if k not in shown]
     return paired, other
 
 
@@ -343,7 +356,30 @@ def rollout_checks(rmeta: dict[str, Any]) -> list[dict[str, str]]:
             f"lie where p^f_(T-t) has almost no mass (threshold {cloud['threshold']:.0%}).")})
     if rmeta.get("bounds") is not None:
         rows.append(_bounds_check(rmeta, plain))
+    if rmeta.get("split") is not None:
+        rows.append(_first_leg_check(rmeta, plain))
     return rows
+
+
+FIRST_LEG_RATIO = 0.1  # the first leg's end against p_n: its energy distance over p_start's, at most this
+
+
+def _first_leg_check(rmeta: dict[str, Any], plain) -> dict[str, str]:
+    """A `start`'s row: did the first leg reach p_n (docs/theory.md#start-distributions)?"""
+    from ..rollout.diagnose import forward_cloud_warning
+
+    metrics = rmeta.get("metrics") or {}
+    ratio = metrics.get("first_leg_energy_ratio")
+    text = (f"At t = {rmeta['split']:.3g} the energy distance to p_n is {ratio:.3g} of p_start's (threshold "
+            f"{FIRST_LEG_RATIO:g}).")
+    cloud = forward_cloud_warning(rmeta.get("start_cloud"))
+    if ratio is not None and ratio > FIRST_LEG_RATIO:
+        return {"name": "First leg", "status": "warning",
+                "text": text + " The second leg starts away from p_n: raise start.horizon (the start's forward "
+                               "stage says to what when its law has not mixed)."}
+    if cloud:
+        return {"name": "First leg", "status": "warning", "text": text + " " + plain(cloud)}
+    return {"name": "First leg", "status": "ok", "text": text}
 
 
 def _bounds_check(rmeta: dict[str, Any], plain) -> dict[str, str]:

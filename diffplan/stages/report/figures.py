@@ -37,6 +37,12 @@ def _plt():
     return plt
 
 
+def _mark_split(ax, split: float | None) -> None:
+    """A `start`'s two legs: a line where the first (p_start -> p_n) hands over to the second."""
+    if split is not None:
+        ax.axvline(split, color="0.35", linestyle="-.", linewidth=0.9, label="p_n reached: second leg")
+
+
 def _finish(plt, fig, path: Path) -> Path:
     """Lay the figure out, write it to `path` (PNG, 110 dpi) and free it."""
     fig.tight_layout()
@@ -183,8 +189,10 @@ def figure_kl(series: dict, path: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(5.2, 3.4))
     tt = np.array([a for a, v in zip(t, kl) if v is not None])
     kk = np.array([v for v in kl if v is not None])
-    ax.plot(tt, kk, marker="o", color=C_CONTROLLED, label=r"KDE $\mathrm{KL}(p^c_t \,\|\, p^f_{T-t})$")
+    ax.plot(tt, kk, marker="o", color=C_CONTROLLED,
+            label=r"KDE $\mathrm{KL}(p^c_t \,\|\, p^f_{T-t})$, mean of $w - 1 - \log w \geq 0$")
     ax.axhline(0.0, color="0.6", linewidth=0.8)
+    _mark_split(ax, series.get("split"))
     if kk.max() > 10:  # linear below 1 nat, logarithmic above: a late blow-up keeps the rest visible
         ax.set_yscale("symlog", linthresh=1.0)
     ax.set_xlabel("controlled time t")
@@ -313,6 +321,7 @@ def figure_moments(problem, series: dict, path: Path) -> Path | None:
             fsd = np.sqrt(np.maximum(fcov[:, j, j], 0))
             ax.plot(t, fmu[:, j], color=C_FORWARD, linestyle="--", label="forward at T - t")
             ax.fill_between(t, fmu[:, j] - fsd, fmu[:, j] + fsd, color=C_FORWARD, alpha=0.15)
+        _mark_split(ax, series.get("split"))
         ax.set_xlabel("controlled time t")
         ax.set_ylabel(f"{problem.states[j]}: mean ± sd")
         if j == 0:
@@ -347,6 +356,75 @@ def figure_loss(train_meta: dict | None, path: Path) -> Path | None:
     return _finish(plt, fig, path)
 
 
+def _broken_path(xa, xb, period_a: float | None, period_b: float | None):
+    """A path in the plot plane with NaN inserted where a periodic coordinate wraps (no line across
+    the plot); also where each original point went (an index into the returned arrays)."""
+    xa, xb = np.asarray(xa, dtype=float), np.asarray(xb, dtype=float)
+    jump = np.zeros(max(len(xa) - 1, 0), dtype=bool)
+    for period, arr in ((period_a, xa), (period_b, xb)):
+        if period is not None:
+            jump |= np.abs(np.diff(arr)) > period / 2
+    cut = np.nonzero(jump)[0] + 1
+    where = np.arange(len(xa)) + np.searchsorted(cut, np.arange(len(xa)), side="right")
+    return np.insert(xa, cut, np.nan), np.insert(xb, cut, np.nan), where
+
+
+ANIMATION_FPS = 12
+TRAILS = 6  # particles whose paths the animation draws behind them
+
+
+def animate_swarm(problem, dims, frames, frame_times, trajectories, traj_times, path: Path, *,
+                  split: float | None = None) -> list[Path]:
+    """The swarm over the whole horizon (the rollout's frames), over obstacles and the target's 2-sigma
+    set, with the trails of a few particles: a GIF (matplotlib's Pillow writer), and an MP4 beside
+    it when ffmpeg is on the machine. Returns the files written (none without frames)."""
+    if frames is None or len(frames) < 2 or len(dims) < 2:
+        return []
+    plt = _plt()
+    from matplotlib import animation
+
+    frames, frame_times = np.asarray(frames), np.asarray(frame_times, dtype=float)
+    tr, tt = np.asarray(trajectories)[:, :TRAILS], np.asarray(traj_times, dtype=float)
+    a, b = dims
+    per = ({j: float(problem.domain.upper[j] - problem.domain.lower[j]) for j in problem.domain.periodic}
+           if problem.domain.bounded else {})
+    fig, ax = plt.subplots(figsize=(4.8, 4.6), dpi=80)
+    lims = plot_limits(problem, dims, [frames[0], frames[-1]])
+    _axes_setup(ax, problem, dims, lims, problem.name)
+    draw_scene(ax, problem, dims)
+    trails = []
+    for k in range(tr.shape[1]):
+        xa, xb, where = _broken_path(tr[:, k, a], tr[:, k, b], per.get(a), per.get(b))
+        (line,) = ax.plot([], [], color=C_START, linewidth=0.9, alpha=0.8, zorder=4)
+        trails.append((line, xa, xb, where))
+    dots = ax.scatter(frames[0][:, a], frames[0][:, b], s=3, alpha=0.6, color=C_CONTROLLED, zorder=3,
+                      rasterized=True)
+    title = ax.set_title("", fontsize=9)
+
+    def draw(i: int):
+        t = frame_times[i]
+        dots.set_offsets(frames[i][:, [a, b]])
+        n = int(np.searchsorted(tt, t, side="right"))
+        for line, xa, xb, where in trails:
+            end = where[n - 1] + 1 if n else 0
+            line.set_data(xa[:end], xb[:end])
+        leg = "" if split is None else (" (first leg: to p_n)" if t < split else " (second leg: to the target)")
+        title.set_text(f"{problem.name}: t = {t:.2f}{leg}")
+        return [dots, title, *(line for line, *_ in trails)]
+
+    fig.tight_layout()
+    anim = animation.FuncAnimation(fig, draw, frames=len(frames), blit=False)
+    path = Path(path)
+    written = [path]
+    anim.save(path, writer=animation.PillowWriter(fps=ANIMATION_FPS))
+    if animation.writers.is_available("ffmpeg"):
+        mp4 = path.with_suffix(".mp4")
+        anim.save(mp4, writer=animation.FFMpegWriter(fps=ANIMATION_FPS))
+        written.append(mp4)
+    plt.close(fig)
+    return written
+
+
 def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16) -> Path | None:
     """A few particle paths from start (circle) to end (square) over the scene."""
     trajectories = np.asarray(trajectories)
@@ -361,14 +439,7 @@ def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16)
     per = {j: float(problem.domain.upper[j] - problem.domain.lower[j]) for j in problem.domain.periodic} \
         if problem.domain.bounded else {}
     for k in range(tr.shape[1]):
-        xa, xb = tr[:, k, a].astype(float), tr[:, k, b].astype(float)
-        # break the line where a periodic coordinate wraps, rather than drawing across the plot
-        jump = np.zeros(len(xa) - 1, dtype=bool)
-        for j, arr in ((a, xa), (b, xb)):
-            if j in per:
-                jump |= np.abs(np.diff(arr)) > per[j] / 2
-        xa, xb = xa.copy(), xb.copy()
-        xa_p, xb_p = np.insert(xa, np.nonzero(jump)[0] + 1, np.nan), np.insert(xb, np.nonzero(jump)[0] + 1, np.nan)
+        xa_p, xb_p, _ = _broken_path(tr[:, k, a], tr[:, k, b], per.get(a), per.get(b))
         ax.plot(xa_p, xb_p, color=C_CONTROLLED, linewidth=0.9, alpha=0.8, zorder=2,
                 label="trajectory" if k == 0 else None)
     ax.scatter(tr[0, :, a], tr[0, :, b], marker="o", s=18, color=C_START, zorder=3, label="start")
@@ -396,14 +467,17 @@ def make_figures(problem: Problem, inputs: ReportInputs, out: Path) -> list[dict
         if path is not None:
             figs.append({"file": Path(path).name, "title": title, "caption": caption})
 
+    split = (r.meta or {}).get("split")  # a `start`: the first leg ends here
     if len(dims) >= 2:
         fwd = None
-        if inputs.forward is not None:
+        if inputs.forward is not None and split is None:
             fwd = (np.asarray(inputs.forward.times), inputs.forward.particles)
         add(figure_snapshots(problem, dims, np.asarray(r.snapshot_times), r.snapshots, out / "snapshots.png",
                              forward=fwd, panels=problem.report.snapshots),
             "Snapshots", "Particles under the learned feedback at increasing controlled time t (top) and, "
-            "below, the forward diffusion at the matching time T - t that they should reproduce.")
+            "below, the forward diffusion at the matching time T - t that they should reproduce."
+            if split is None else f"Particles under the learned feedback at increasing time t: from p_start to "
+            f"p_n until t = {split:.3g} (the first leg), then to the target.")
         add(figure_terminal(problem, dims, r.terminal, r.target, r.start, out / "terminal.png"),
             "End vs target", "Particles at the end of the rollout against fresh samples of p_target.")
         add(figure_trajectories(problem, dims, r.trajectories, out / "trajectories.png"),
@@ -411,8 +485,9 @@ def make_figures(problem: Problem, inputs: ReportInputs, out: Path) -> list[dict
     add(figure_marginals(problem, r.terminal, r.target, r.start, out / "marginals.png"),
         "Marginals", "Histogram of every state at the end, against the target and the start.")
     add(figure_kl(r.series, out / "kl.png"), "Time-resolved KL",
-        "KDE estimate of KL(p^c_t || p^f_{T-t}) at the snapshot times (missing points: a degenerate "
-        "reference such as a Dirac target).")
+        "KDE estimate of KL(p^c_t || p^f_{T-t}) at the snapshot times: the mean over the particles of "
+        "w - 1 - log w, w the ratio of the forward KDE density to the particles' own (leave-one-out), each term "
+        "at least 0 (docs/theory.md#metrics). Missing points: a degenerate reference such as a Dirac target.")
     add(figure_moments(problem, r.series, out / "moments.png"), "Moments over time",
         "Mean ± one standard deviation of each state, controlled vs forward at T - t.")
     add(figure_effort((r.meta or {}).get("effort_steps"), out / "effort.png"), "Control effort",

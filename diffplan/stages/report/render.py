@@ -54,8 +54,12 @@ def summary_table(metrics: dict[str, Any]):
                       format_value(metrics.get("dirac_fraction_start")), "")
         table.add_row("dirac_distance_median", format_value(metrics.get("dirac_distance_median")),
                       format_value(metrics.get("dirac_distance_median_start")), "")
+    if "first_leg_energy_distance" in metrics:  # a `start`: the first leg's end against p_n
+        table.add_row("first leg vs p_n (energy)", format_value(metrics["first_leg_energy_distance"]),
+                      format_value(metrics.get("first_leg_energy_distance_start")),
+                      format_value(metrics.get("first_leg_energy_ratio")))
     for name in ("obstacle_crossed_fraction", "in_obstacle_final", "effort_mean", "handover_share",
-                 "saturated_share", "energy_ratio_unbounded"):
+                 "saturated_share", "energy_ratio_unbounded", "energy_ratio_noise"):
         if name in metrics:
             table.add_row(name, format_value(metrics.get(name)), "", "")
     return table

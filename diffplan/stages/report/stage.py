@@ -56,7 +56,21 @@ def build_report(problem: Problem, inputs: ReportInputs, out: Path, *, fmt: str 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     figs = make_figures(problem, inputs, out)
+    movie = animation(problem, inputs.rollout, out) if problem.report.animate else []
     name = "report.html" if fmt == "html" else "report.md"
-    write_text(out / name, render_page(name, report_context(problem, inputs, figs)))
+    context = report_context(problem, inputs, figs)
+    context["animation"] = [p.name for p in movie]
+    write_text(out / name, render_page(name, context))
     write_json(out / "metrics.json", inputs.rollout.metrics, indent=2)
-    return {"path": name, "format": fmt, "figures": [f["file"] for f in figs]}
+    return {"path": name, "format": fmt, "figures": [f["file"] for f in figs], "animation": [p.name for p in movie]}
+
+
+def animation(problem: Problem, rollout, out: Path) -> list[Path]:
+    """The swarm's animation (`figures.animate_swarm`) into `out`: swarm.gif (and swarm.mp4 with
+    ffmpeg); none for a rollout without frames (rollout.frames = 0, or an earlier version's artifact)."""
+    from .figures import animate_swarm
+
+    meta = rollout.meta or {}
+    times = rollout.times
+    return animate_swarm(problem, problem.plot_dims(), rollout.frames, rollout.frame_times, rollout.trajectories,
+                         times, out / "swarm.gif", split=meta.get("split"))

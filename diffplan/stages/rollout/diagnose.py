@@ -190,9 +190,11 @@ class RolloutWatch:
 
 
 def jump_ratios(max_u: np.ndarray) -> np.ndarray:
-    """Each step's max |u| over the larger of the previous step's and the run's median (0 where both are 0)."""
+    """Each step's max |u| over the larger of the previous step's (the first step: the next one's) and
+    the run's median (0 where both are 0). A law may rightly start at its largest inputs (a `start`'s
+    first leg spreads a concentrated p_start), and then falls steadily."""
     m = np.asarray(max_u, dtype=float)
-    base = np.maximum(np.concatenate([[0.0], m[:-1]]), np.median(m))
+    base = np.maximum(np.concatenate([m[1:2] if len(m) > 1 else [0.0], m[:-1]]), np.median(m))
     return np.divide(m, base, out=np.zeros_like(m), where=base > 0)
 
 

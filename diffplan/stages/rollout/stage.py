@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -49,11 +49,12 @@ if TYPE_CHECKING:  # annotations only
 
 __all__ = [
     "MAX_STORED_TIMES", "RolloutResult", "closed_loop", "reverse_rollout", "start_particles", "time_resolved",
-    "rollout_grid", "RolloutPlan", "rollout_plan", "run_rollout", "RolloutData", "load_rollout",
+    "rollout_grid", "RolloutPlan", "rollout_plan", "StartLeg", "run_rollout", "RolloutData", "load_rollout",
 ]
 
 # Stored trajectories are thinned to at most this many times (always keeping t = 0 and the end).
 MAX_STORED_TIMES = 1001
+FRAME_PARTICLES = 1000  # the swarm in the animation's frames: the first this many particles
 
 
 # ------------------------------------------------------------------- the ODE
@@ -294,7 +295,8 @@ def start_particles(problem, forward, n: int, seed: int, geometry) -> tuple[Any,
 
 def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *,
                   bandwidth: Any = "scott") -> dict[str, Any]:
-    """KL(p^c_t || p^f_{T-t}), mean and covariance over the snapshot times.
+    """KL(p^c_t || p^f_{T-t}) (the estimate that cannot go below zero), mean and covariance over the
+    snapshot times.
 
     p^f_{T-t} is the forward snapshot nearest in time to T - t.
     """
@@ -318,7 +320,8 @@ def time_resolved(problem, snaps: np.ndarray, snap_times: np.ndarray, forward, *
         out["cov"].append(cov.tolist())
         if ref is not None:
             out["forward_t"].append(float(ftimes[i]))
-            out["kl"].append(M.kde_kl_estimate(snaps[j], ref, periodic=periodic, bandwidth=bandwidth))
+            out["kl"].append(M.kde_kl_estimate(snaps[j], ref, periodic=periodic, bandwidth=bandwidth,
+                                               nonnegative=True))
             fmu, fcov = M.moments(ref, periodic=periodic, centres=centres)
             out["forward_mean"].append(fmu.tolist())
             out["forward_cov"].append(fcov.tolist())
@@ -366,8 +369,61 @@ def rollout_plan(problem, forward, *, device: str = "cpu") -> RolloutPlan:
     return RolloutPlan(times, geometry, x0.to(device), source, target)
 
 
+@dataclass
+class StartLeg:
+    """The first leg of a `start` (docs/theory.md#start-distributions): the start problem
+    (`Problem.start_problem`), its law and its forward marginals."""
+
+    problem: Any
+    controller: Any
+    forward: Any
+
+
+def _two_legs(problem, leg: StartLeg, controller, plan: RolloutPlan, device: str):
+    """The whole law (`TwoLegs`), its grid (the start problem's grid run backwards, then the
+    target's after it), the start particles (seeded draws of p_start) and L1."""
+    import torch
+
+    from ...numerics.distributions.laws import target_distribution
+    from ..train.controller import TwoLegs
+
+    law = TwoLegs(leg.controller, controller)
+    first = rollout_grid(leg.problem)
+    times = np.concatenate([law.split - first[::-1], law.split + plan.times[1:]])
+    times[0] = 0.0
+    x0 = target_distribution(leg.problem, plan.geometry).sample(problem.rollout.particles,
+                                                                _generator(problem.rollout.seed, 2),
+                                                                dtype=torch.float64)
+    return law, times, x0.to(device), law.split
+
+
+def _leg_figures(problem, leg: StartLeg | None, snaps, snap_t, split, forward, *, bandwidth, seed, whole_path):
+    """The time-resolved series and the forward-cloud check, leg by leg: a snapshot of the first
+    leg at t is compared with the start's forward marginal at T1 - (L1 - t)."""
+    stretch = float(problem.rollout.stretch)
+    if leg is None:
+        law_t = snap_t / stretch  # the law's own times: p^f_{T - t} at t
+        series = time_resolved(problem, snaps, law_t, forward, bandwidth=bandwidth)
+        cloud = leaving_forward_cloud(problem, snaps, law_t, forward, bandwidth=bandwidth, seed=seed,
+                                      whole_path=whole_path)
+        return series, [cloud]
+    first = snap_t <= split
+    parts = [(leg.problem, first, (split - snap_t) / stretch, leg.forward),
+             (problem, ~first, (snap_t - split) / stretch, forward)]
+    series: dict[str, Any] = {}
+    clouds = []
+    for prob, pick, law_t, fwd in parts:
+        part = time_resolved(prob, snaps[pick], law_t[pick], fwd, bandwidth=bandwidth)
+        for key, values in part.items():
+            series.setdefault(key, []).extend(values)
+        clouds.append(leaving_forward_cloud(prob, snaps[pick], law_t[pick], fwd, bandwidth=bandwidth, seed=seed,
+                                            whole_path=whole_path))
+    series["split"] = float(split)
+    return series, clouds
+
+
 def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller, forward: ForwardData, out: Path,
-                *, device: str = "cpu") -> dict[str, Any]:
+                *, device: str = "cpu", start_leg: StartLeg | None = None) -> dict[str, Any]:
     """Stage `rollout`: apply the feedback to fresh particles and measure them against the target.
 
     Args:
@@ -377,6 +433,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         forward: the forward stage's `ForwardData` (the start draws of `noise: forward`).
         out: the empty folder the artifact is written into.
         device: the torch device.
+        start_leg: with a `start`, its first leg: the rollout then runs from p_start over [0, L1 + T].
 
     Returns:
         The JSON-able meta; `meta["metrics"]` holds the figures (docs/theory.md#metrics).
@@ -393,29 +450,39 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     T = float(problem.horizon) * float(opt.stretch)  # the span of the rollout
     plan = rollout_plan(problem, forward, device=device)
     times, geometry, x0, source, target = plan.times, plan.geometry, plan.start, plan.source, plan.target
+    split = None
+    if start_leg is not None:  # p_start -> p_n -> p_target
+        controller, times, x0, split = _two_legs(problem, start_leg, controller, plan, device)
+        T, source = T + split, "start"
     t_end, steps = float(times[-1]), len(times) - 1
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
+    if split is not None:  # the first leg's end is a snapshot
+        snap_times_wanted = np.unique(np.append(snap_times_wanted, split))
+    frame_times_wanted = np.linspace(0.0, t_end, opt.frames)  # the report's animation
     adaptive = INTEGRATORS[opt.integrator].pair is not None
-    if adaptive:  # it lands on the snapshot times exactly
-        times = np.unique(np.append(snap_times_wanted, t_end))
+    if adaptive:  # it lands on the snapshot and frame times exactly
+        times = np.unique(np.concatenate([snap_times_wanted, frame_times_wanted, [t_end]]))
     snap_index = np.array([int(np.argmin(np.abs(times - s))) for s in snap_times_wanted])
+    frame_index = np.array([int(np.argmin(np.abs(times - s))) for s in frame_times_wanted], dtype=int)
     # the obstacle guard's rate and the wall reflection assume steps of at most horizon / steps
     max_step = opt.max_step or (T / steps if geometry.has_boundary else None)
     prepare = getattr(controller, "prepare", None)  # e.g. the gramian law's per-time pieces
     prepare = prepare if callable(prepare) else None
     _check_field(closed_loop(system, controller), x0[: min(8, len(x0))], problem.m)
     record = ControlRecord(getattr(controller, "saturation", None))
-    watch = RolloutWatch.from_problem(problem, plan.times, x0, target, forward)
+    watch = RolloutWatch.from_problem(problem, times, x0, target, forward)
     t_int = time.perf_counter()
     res = reverse_rollout(closed_loop(system, controller, record), x0, times, integrator=opt.integrator,
-                          geometry=geometry, snapshot_index=snap_index,
+                          geometry=geometry, snapshot_index=np.concatenate([snap_index, frame_index]),
                           n_traj=min(opt.trajectories, opt.particles), rtol=opt.rtol, atol=opt.atol,
                           max_step=max_step, prepare=prepare, watch=watch)
     integrate_s = time.perf_counter() - t_int
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
     terminal, start, tgt = as_np(res.terminal), as_np(x0), as_np(target)
-    snaps = as_np(res.snapshots)
+    S = len(snap_index)  # the snapshots, then the frames (at most FRAME_PARTICLES of the swarm)
+    snaps, frames = as_np(res.snapshots[:S]), as_np(res.snapshots[S:, :FRAME_PARTICLES])
+    snap_pos, frame_pos = res.snapshot_index[:S], res.snapshot_index[S:]
     dims = problem.plot_dims()
     bandwidth = problem.train.bandwidth
     metrics = M.compare_to_target(problem, terminal, start, tgt, plot_dims=dims,
@@ -438,19 +505,22 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         metrics["saturated_share"] = controls["saturated_share"]
         metrics["control_load_q99"] = controls["load_q99"]
         if not algorithm_of(problem).trains_bounded:  # what the bounds cost: the same law unsaturated
-            unbounded = _unbounded(problem, system, controller, plan, times, snap_index, max_step, prepare,
-                                   dims=dims, tgt=tgt, start=start)
+            unbounded = _unbounded(problem, system, controller, replace(plan, start=x0), times, snap_index, max_step,
+                                   prepare, dims=dims, tgt=tgt, start=start)
             metrics["energy_ratio_unbounded"] = unbounded["energy_ratio"]
     bounds_note = bounds_warning(problem, metrics, unbounded, unbounded and unbounded["control_load_q99"])
-    law_times = res.times[res.snapshot_index] / float(opt.stretch)  # the law's own times: p^f_{T - t} at t
-    series = time_resolved(problem, snaps, law_times, forward, bandwidth=bandwidth)
-    series["t"] = res.times[res.snapshot_index].tolist()
+    snap_t = res.times[snap_pos]
+    if split is not None:
+        metrics.update(_first_leg_metrics(problem, geometry, snaps[int(np.argmin(np.abs(snap_t - split)))],
+                                          start, terminal, tgt))
     tic = time.perf_counter()
-    effort_steps = watch.effort()
-    cloud = leaving_forward_cloud(problem, snaps, law_times, forward, bandwidth=bandwidth,
+    series, clouds = _leg_figures(problem, start_leg, snaps, snap_t, split, forward, bandwidth=bandwidth,
                                   seed=opt.seed, whole_path=algorithm_of(problem).follows_forward)
+    series["t"] = snap_t.tolist()
+    effort_steps = watch.effort()
+    cloud = clouds[-1]
     diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
-    warnings = [w for w in (effort_warning(effort_steps), forward_cloud_warning(cloud), bounds_note) if w]
+    warnings = [w for w in (effort_warning(effort_steps), *map(forward_cloud_warning, clouds), bounds_note) if w]
     for warning in warnings:
         log(warning)
 
@@ -461,7 +531,9 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     save_npy(out / "trajectories.npy", f32(as_np(res.trajectories)))
     save_npy(out / "times.npy", res.times[res.stored_index])
     save_npy(out / "snapshots.npy", f32(snaps))
-    save_npy(out / "snapshot_times.npy", res.times[res.snapshot_index])
+    save_npy(out / "snapshot_times.npy", snap_t)
+    save_npy(out / "frames.npy", f32(frames))
+    save_npy(out / "frame_times.npy", res.times[frame_pos])
     save_npy(out / "effort.npy", f32(effort))
     save_npy(out / "crossings.npy", crossings.astype(np.int64))
     metrics = jsonable(metrics)
@@ -489,11 +561,32 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         **({"bounds": problem.fingerprint("bounds"), "unbounded": jsonable(unbounded), "bounds_warning": bounds_note}
            if problem.bounds is not None else {}),
         "forward_cloud": jsonable(cloud),
+        **({"split": float(split), "start_cloud": jsonable(clouds[0])} if split is not None else {}),
         "diagnostics_s": diagnostics_s,
         "warnings": warnings,
         "wall_s": time.perf_counter() - t0,
     }
     return meta
+
+
+def _first_leg_metrics(problem, geometry, mid, start, terminal, tgt) -> dict[str, Any]:
+    """Where the first leg ends against p_n (its energy distance, and that over the distance p_start
+    starts at), and the end's energy distance to the target over that of p_n (the ratio a rollout
+    from p_n would be judged by)."""
+    import torch
+
+    from ...numerics import metrics as M
+    from ...numerics.distributions.laws import noise_distribution
+
+    opt = problem.rollout
+    noise = noise_distribution(problem, geometry).sample(opt.target_samples, _generator(opt.seed, 3),
+                                                         dtype=torch.float64).numpy()
+    per = M.problem_periodic(problem)
+    ed = lambda a, b: M.energy_distance(a, b, periodic=per)  # noqa: E731
+    first, first_start = ed(mid, noise), ed(start, noise)
+    return {"first_leg_energy_distance": first, "first_leg_energy_distance_start": first_start,
+            "first_leg_energy_ratio": M.ratio(first, first_start),
+            "energy_ratio_noise": M.ratio(ed(terminal, tgt), ed(noise, tgt))}
 
 
 # the metrics kept of the unsaturated comparison rollout
@@ -538,6 +631,8 @@ class RolloutData:
     snapshots: np.ndarray  # (S, N, d)
     snapshot_times: np.ndarray  # (S,)
     effort: np.ndarray  # (N,)
+    frames: np.ndarray | None = None  # (F, n, d): the swarm at frame_times (None: an earlier version's artifact)
+    frame_times: np.ndarray | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
     series: dict[str, Any] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
@@ -565,4 +660,6 @@ def load_rollout(dir: Path, meta: dict[str, Any]) -> RolloutData:
         terminal=load("terminal.npy"), start=load("start.npy"), target=load("target_samples.npy"),
         trajectories=load("trajectories.npy"), times=load("times.npy"), snapshots=load("snapshots.npy"),
         snapshot_times=load("snapshot_times.npy"), effort=load("effort.npy"),
+        frames=load("frames.npy") if (d / "frames.npy").exists() else None,
+        frame_times=load("frame_times.npy") if (d / "frame_times.npy").exists() else None,
         metrics=dict(meta.get("metrics", {})), series=dict(meta.get("series", {})), meta=dict(meta))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["Controller", "DesignRange", "Saturation", "ObstacleGuard"]
+__all__ = ["Controller", "DesignRange", "Saturation", "ObstacleGuard", "TwoLegs"]
 
 
 class Saturation:
@@ -106,8 +106,9 @@ class Controller:
         u = self.unsaturated(t, x)
         return self.saturation(u) if self.saturation is not None else u
 
-    def unsaturated(self, t: float, x: torch.Tensor) -> torch.Tensor:
-        """The inputs the law asks for (guarded, outside its range what `design` says), unsaturated."""
+    def unsaturated(self, t: float, x: torch.Tensor, reverse: bool = False) -> torch.Tensor:
+        """The inputs the law asks for (guarded, outside its range what `design` says), unsaturated.
+        With `reverse`, -pi(t, x) before the guard: the law run backwards (a `start`'s first leg)."""
         with torch.no_grad():
             d = self.design
             if d is not None:
@@ -117,6 +118,8 @@ class Controller:
             u = self.evaluate(float(t), x)
             if d is not None and d.stretch != 1.0:
                 u = u / d.stretch
+            if reverse:
+                u = -u
             return self.guard(x, u) if self.guard is not None else u
 
     def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:
@@ -175,3 +178,42 @@ class ObstacleGuard:
     def active(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """(B,) bool: where the guard changes u (some obstacle's bound is violated)."""
         return self._corrected(x, u)[1]
+
+
+class TwoLegs(Controller):
+    """The law of a `start` over [0, L1 + L2] (docs/theory.md#start-distributions).
+
+    First leg, t < L1 (L1 = the start law's last time t_end): the start law run backwards,
+    u = -pi_start(L1 - t, x), guarded after the sign change. Its flow is the inverse of the start
+    law's own: it carries p_start to p_n. Second leg: the target's law at t - L1. Both saturated
+    by the target law's bounds. `prepare(times)` hands each leg its own times.
+    """
+
+    def __init__(self, first: Controller, second: Controller):
+        if first.design is None or second.design is None:
+            raise ValueError("TwoLegs needs loaded laws (with their design ranges)")
+        self.first, self.second = first, second
+        self.split = float(first.design.t_end)
+        self.algorithm = second.algorithm
+        self.saturation = second.saturation
+        self.guard = None  # each leg guards its own inputs
+
+    def unsaturated(self, t: float, x: torch.Tensor, reverse: bool = False) -> torch.Tensor:
+        if float(t) < self.split:
+            return self.first.unsaturated(self.split - float(t), x, reverse=not reverse)
+        return self.second.unsaturated(float(t) - self.split, x, reverse=reverse)
+
+    def prepare(self, times) -> None:
+        import numpy as np
+
+        times = np.asarray(times, dtype=float)
+        for law, own in ((self.first, self.split - times[times < self.split]),
+                         (self.second, times[times >= self.split] - self.split)):
+            prepare = getattr(law, "prepare", None)
+            if callable(prepare) and len(own):
+                prepare(np.sort(own))
+
+    @property
+    def share(self):
+        """The handover's mean KDE weight, of the second leg (None without a handover)."""
+        return getattr(self.second, "share", None)

@@ -1,0 +1,70 @@
+# The shipped unicycle with a start: a swarm parked in one corner of the arena, headings
+# around east, steered to the Gaussian at the origin. The first leg spreads the corner
+# blob to uniform noise (the start law run backwards), the second is problems/unicycle.yaml's
+# own law (same keys, so its trained law is shared). Not yet measured end to end: with
+# the shipped unicycle's settings both laws train, about twice the shipped run's time.
+#   diffplan run examples/unicycle_start.yaml
+description: >-
+  Unicycle carried from a blob in the corner (-2, -2) to N(0, 0.2 I) at the origin:
+  p_start -> uniform noise -> p_target, each leg an Algorithm 2 law.
+
+states: [x, y, theta]
+controls: [v, omega]
+
+# Driftless: xdot = v (cos theta, sin theta, 0) + omega (0, 0, 1).
+# [g_v, g_omega] = (sin theta, -cos theta, 0): controllable at bracket depth 2.
+dynamics:
+  inputs:
+    v: [cos(theta), sin(theta), 0]
+    omega: [0, 0, 1]
+
+domain:
+  box: {x: [-3, 3], y: [-3, 3], theta: [-pi, pi]}
+  periodic: [theta]             # the heading wraps around
+
+target:
+  gaussian: {mean: [0, 0, 0], cov: 0.2}
+
+# 2.8 from the target's mean; the first leg's horizon is longer than the problem's: from
+# a corner the forward law needs longer to spread over the arena (the start's forward
+# stage measures it, docs/theory.md#does-the-forward-law-reach-p_n)
+start:
+  gaussian: {mean: [-2, -2, 0], cov: [0.1, 0.1, 0.2]}
+  horizon: 12.0
+
+noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
+
+horizon: 5.0
+dt: 0.05
+
+# 4 SDE steps per dt and 200 snapshots, dense near t = 0: the score changes fast there, where
+# the reverse flow must undo the sideways spread (uniform snapshots: covariance error
+# 0.41 -> 0.29 with the substeps; dense_start: mean error 0.045 -> 0.023, and 0.066 -> 0.042
+# with train.seed 1). 40000 particles rather than 5000, with the narrower KDE and the targets
+# at 10000 of them below: energy ratio 0.0067 -> 0.0023, covariance error 0.34 -> 0.19, mean
+# error 0.023 -> 0.029 (train.seed 1: 0.0076 -> 0.0034, 0.35 -> 0.19, 0.042 -> 0.012)
+forward: {particles: 40000, snapshots: 200, substeps: 4, spacing: dense_start}
+train:
+  algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
+  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets
+  # included, takes about 8 min
+  epochs: 1500
+  batch_size: 16384
+  lr: 3.0e-3
+  # KDE-score targets also at 5000 uniform points per snapshot, not only at the particles:
+  # the network then knows the field where lagging particles are (with 1500 epochs instead
+  # of 400: covariance error 1.17 -> 0.41)
+  extra_queries: 5000
+  # the score targets at the first 10000 particles of each snapshot, but of the KDE of all
+  # 40000: a finer density estimate for the cost of 4 x 10000 particles' targets, not 16 x
+  # (with 10000 particles, targets at all of them: covariance error 0.34, 0.21 with seed 1)
+  fit_particles: 10000
+  # the KDE bandwidth of the score targets times 0.75: less smoothing bias, and with many
+  # particles not too noisy (0.6 with 10000 particles: mean error 0.077 with train.seed 1)
+  bandwidth_scale: 0.75
+  loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
+  # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
+  # 400 of them keep the run inside 10 minutes
+  kl: {epochs: 400}
+rollout: {particles: 2000}
+report: {plot: [x, y]}

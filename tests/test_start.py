@@ -1,0 +1,152 @@
+"""`start:` (docs/theory.md#start-distributions): validated like the target, refused where the
+first leg cannot be built (a drift, no noise density), and run as two legs whose marginals are
+the forward marginals of p_start, then those of the target reversed.
+
+The law of the flow is checked in closed form: a fully actuated plane with Gaussian noise
+N(0, I) has the system forward process dX = -X ds + sqrt(2) dW, whose marginals from
+N(m, a I) are N(m e^-s, (1 + (a - 1) e^-2s) I). With those exact scores the first leg must carry
+p_start through exactly these marginals, and the second leg must end on the target.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from diffplan.errors import ProblemError
+from diffplan.numerics.system import compile_system
+from diffplan.problem.loader import load_problem_text
+from diffplan.stages.rollout.stage import StartLeg, load_rollout, run_rollout
+from diffplan.stages.train.controller import Controller, DesignRange
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+PLANE = """
+states: [x, y]
+controls: [u1, u2]
+dynamics:
+  inputs: {{u1: [1, 0], u2: [0, 1]}}
+domain: {{unbounded: true}}
+target: {{gaussian: {{mean: [1.5, 0], cov: 0.25}}}}
+start: {start}
+noise: {{gaussian: {{mean: [0, 0], cov: 1}}}}
+horizon: 4.0
+dt: 0.02
+train: {{algorithm: score}}
+rollout: {{particles: 4000, snapshots: 41, target_samples: 2000}}
+"""
+START = "{gaussian: {mean: [-2, 1], cov: 0.09}, horizon: 6.0}"
+
+
+def _marginal(mean0, var0, s):
+    """The forward marginal N(mu, v I) at forward time s from N(mean0, var0 I)."""
+    return np.asarray(mean0) * math.exp(-s), 1.0 + (var0 - 1.0) * math.exp(-2.0 * s)
+
+
+class _ExactLaw(Controller):
+    """pi(t, x) = grad log p^f_{T-t}(x) - grad log p_n(x) for the plane's Gaussian marginals."""
+
+    def __init__(self, problem, system, mean0, var0):
+        self.design, self.horizon, self.mean0, self.var0 = DesignRange(problem, system), problem.horizon, mean0, var0
+
+    def evaluate(self, t, x):
+        mu, v = _marginal(self.mean0, self.var0, self.horizon - t)
+        return -(x - torch.as_tensor(mu, dtype=x.dtype)) / v + x
+
+
+def _plane(start=START, **fmt):
+    return load_problem_text(PLANE.format(start=start, **fmt))
+
+
+def test_the_first_leg_follows_the_forward_marginals_of_p_start_and_the_second_ends_on_the_target(tmp_path):
+    p = _plane()
+    system = compile_system(p)
+    first = _ExactLaw(p.start_problem, system, (-2.0, 1.0), 0.09)
+    second = _ExactLaw(p, system, (1.5, 0.0), 0.25)
+    meta = run_rollout(p, system, second, None, tmp_path, start_leg=StartLeg(p.start_problem, first, None))
+    data = load_rollout(tmp_path, meta)
+    assert meta["split"] == pytest.approx(6.0) and meta["start"] == "start"
+    times, snaps = data.snapshot_times, data.snapshots.astype(np.float64)
+    checked = 0
+    for t, cloud in zip(times, snaps):
+        if t <= 6.0:  # the first leg at t: the forward marginal of p_start at s = t
+            mu, v = _marginal((-2.0, 1.0), 0.09, t)
+        else:  # the second: the target's forward marginal at s = T - (t - L1)
+            mu, v = _marginal((1.5, 0.0), 0.25, 4.0 - (t - 6.0))
+        assert np.abs(cloud.mean(0) - mu).max() < 0.05, t
+        assert np.abs(cloud.var(0) / v - 1).max() < 0.08, t
+        checked += 1
+    assert checked == len(times) >= 40
+    m = meta["metrics"]
+    # the first leg ends at N((-2, 1) e^-6, 1 - 0.91 e^-12), at p_n = N(0, I) up to sampling; the end on the target
+    assert m["first_leg_energy_ratio"] < 0.01
+    assert m["energy_ratio"] < 0.005 and m["energy_ratio_noise"] < 0.02
+    # a broken leg (the first leg not reversed: the start law run forwards from p_start) misses p_n
+    class _Forwards(_ExactLaw):
+        def unsaturated(self, t, x, reverse=False):
+            return super().unsaturated(t, x, reverse=not reverse)
+    (tmp_path / "bad").mkdir()
+    bad = run_rollout(p, system, second, None, tmp_path / "bad",
+                      start_leg=StartLeg(p.start_problem, _Forwards(p.start_problem, system, (-2.0, 1.0), 0.09), None))
+    assert bad["metrics"]["first_leg_energy_ratio"] > 0.2
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{gaussian: {mean: [9, 0], cov: 0.1}}", None),  # unbounded: any mean is inside
+    ("{gaussian: {mean: [0, 0], cov: [[1, 2], [2, 1]]}}", "positive semi-definite"),
+    ("{horizon: 2}", "expected exactly one of"),
+    ("{gaussian: {mean: [0, 0], cov: 0.1}, horizon: -1}", "start.horizon"),
+    ("{gaussian: {mean: [0, 0], cov: 0.1}, smoothing: 0}", "start.smoothing"),
+    ("{gaussian: {mean: [0, 0], cov: 0.1}, speed: 2}", "speed"),
+    ("[1, 2]", "expected a mapping"),
+])
+def test_start_is_validated_like_the_target_with_located_errors(text, message):
+    if message is None:
+        assert _plane(text).start.horizon == 4.0  # the problem's horizon by default
+        return
+    with pytest.raises(ProblemError) as err:
+        _plane(text)
+    assert message in str(err.value) and "start" in str(err.value)
+    assert ":" in str(err.value).split("start")[0] or err.value.location is not None
+
+
+def test_start_is_refused_with_a_drift_or_without_a_noise_density():
+    drift = PLANE.replace("inputs: {{u1: [1, 0], u2: [0, 1]}}",
+                          "drift: [y, 0]\n  inputs: {{u1: [1, 0], u2: [0, 1]}}")
+    with pytest.raises(ProblemError, match="driftless"):
+        load_problem_text(drift.format(start=START))
+    with pytest.raises(ProblemError, match="noise law p_n"):
+        load_problem_text(PLANE.format(start=START).replace("noise: {gaussian: {mean: [0, 0], cov: 1}}",
+                                                            "noise: forward"))
+    lti = PLANE.format(start=START).replace("train: {algorithm: score}", "train: {algorithm: gramian}")
+    with pytest.raises(ProblemError, match="closed form"):
+        load_problem_text(lti)
+
+
+def test_a_dirac_or_sample_start_is_smoothed_and_keys_move_only_with_a_start(tmp_path):
+    p = _plane("{mixture: [{weight: 1, mean: [-2, 1], cov: 0}], smoothing: 0.1}")
+    assert np.allclose(p.start.law.covs[0], 0.01 * np.eye(2))
+    assert p.start_problem.target.smoothness(p.domain)[0]
+    csv = tmp_path / "robots.csv"
+    csv.write_text("x,y\n-2,1\n-2.5,1.2\n")
+    p = load_problem_text(PLANE.format(start="{samples: robots.csv}"), base_dir=tmp_path)
+    assert p.start.law.samples.shape == (2, 2) and p.start.law.jitter == 0.05
+    draws = p.start.law.law(None).sample(500, torch.Generator().manual_seed(0))
+    assert 0.03 < float((draws[:, 1] - 1.1).std()) < 0.15  # rows plus N(0, 0.05^2): not the rows themselves
+    csv.write_text("x,y\n-2,one\n")
+    with pytest.raises(ProblemError, match="row 1 is not numbers"):
+        load_problem_text(PLANE.format(start="{samples: robots.csv}"), base_dir=tmp_path)
+
+    from diffplan.pipeline.runner import Pipeline
+    plain = load_problem_text(PLANE.format(start=START).replace(f"start: {START}\n", ""))
+    with_start = _plane()
+    a, b = Pipeline(plain), Pipeline(with_start)
+    assert a.stages() == ["check", "forward", "train", "rollout", "robustness", "report"]
+    assert b.stages()[3:5] == ["start_forward", "start_train"]
+    for stage in ("forward", "train"):  # the target's own stages are shared
+        assert a.key(stage) == b.key(stage)
+    assert a.key("rollout") != b.key("rollout")
+    assert b.key("start_forward") != b.key("forward")
+    assert b.needed("rollout") == ["forward", "train", "start_forward", "start_train", "rollout"]
