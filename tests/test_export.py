@@ -107,6 +107,28 @@ def test_sidecar_says_what_a_replay_needs(obstacles, unicycle):
     assert unicycle[1]["parity"]["guard_active_fraction"] is None
 
 
+def test_a_start_exports_both_legs_in_one_file_guarded_after_the_sign_change(work):
+    """p_start -> p_n -> p_target in one file (docs/theory.md#start-distributions): parity at times of
+    both legs, the guard exercised on each, the file's two-leg rollout where the stage's lands, and a
+    sidecar whose horizon is the whole law's."""
+    text = (PROBLEMS / "unicycle_obstacles.yaml").read_text() + (
+        "\nstart:\n  gaussian: {mean: [-2, 0, 0], cov: [0.05, 0.05, 0.1]}\n  horizon: 4.0\n")
+    (work / "obstacles_start.yaml").write_text(text)
+    path = work / "start.onnx"
+    out = diffplan("export", str(work / "obstacles_start.yaml"), *_sets(TINY_OBSTACLES), "-o", str(path),
+                   "--cache-dir", str(work / "cache"), cwd=work)
+    assert out.returncode == 0, out.stderr[-3000:]
+    side = json.loads(Path(str(path) + ".json").read_text())
+    par = side["parity"]
+    assert par["error"] < 1.5e-5 and par["guard_active_fraction"] >= 0.10  # measured 7.5e-6 and 0.157
+    assert side["horizon"] == pytest.approx(14.0) and side["legs"]["first"]["span"] == pytest.approx(4.0)
+    times = np.array(side["grid"]["times"])
+    assert times[0] == 0.0 and times[-1] == pytest.approx(14.0) and 4.0 in times  # both legs' steps
+    assert side["start"]["law"]["law"]["mean"] == [-2.0, 0.0, 0.0]
+    assert {"start_forward", "start_train"} <= set(side["cache_keys"])
+    assert par["rollout"]["relative_difference"] < 1e-6 and par["rollout"]["steps"] == 100  # 7.8e-8 measured
+
+
 def test_onnx_batch_size_is_dynamic(unicycle):
     import onnxruntime
 

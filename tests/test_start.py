@@ -67,14 +67,17 @@ def test_the_first_leg_follows_the_forward_marginals_of_p_start_and_the_second_e
     second = _ExactLaw(p, system, (1.5, 0.0), 0.25)
     meta = run_rollout(p, system, second, None, tmp_path, start_leg=StartLeg(p.start_problem, first, None))
     data = load_rollout(tmp_path, meta)
-    assert meta["split"] == pytest.approx(6.0) and meta["start"] == "start"
+    eps = p.start_problem.rollout.eps  # auto: where the forward law has added 1% of p_start's variance
+    assert eps == pytest.approx(0.01 * 0.09 / 2) and p.start_problem.rollout.grid == "dense_end"
+    L1 = meta["split"]
+    assert L1 == pytest.approx(6.0 - eps) and meta["start"] == "start"
     times, snaps = data.snapshot_times, data.snapshots.astype(np.float64)
     checked = 0
     for t, cloud in zip(times, snaps):
-        if t <= 6.0:  # the first leg at t: the forward marginal of p_start at s = t
-            mu, v = _marginal((-2.0, 1.0), 0.09, t)
+        if t <= L1:  # the first leg at t: the forward marginal of p_start at s = eps + t
+            mu, v = _marginal((-2.0, 1.0), 0.09, eps + t)
         else:  # the second: the target's forward marginal at s = T - (t - L1)
-            mu, v = _marginal((1.5, 0.0), 0.25, 4.0 - (t - 6.0))
+            mu, v = _marginal((1.5, 0.0), 0.25, 4.0 - (t - L1))
         assert np.abs(cloud.mean(0) - mu).max() < 0.05, t
         assert np.abs(cloud.var(0) / v - 1).max() < 0.08, t
         checked += 1
@@ -150,3 +153,32 @@ def test_a_dirac_or_sample_start_is_smoothed_and_keys_move_only_with_a_start(tmp
     assert a.key("rollout") != b.key("rollout")
     assert b.key("start_forward") != b.key("forward")
     assert b.needed("rollout") == ["forward", "train", "start_forward", "start_train", "rollout"]
+
+
+def test_a_start_runs_end_to_end_and_the_report_shows_both_legs(tmp_path):
+    """integrator2d (a kde law: nothing to fit) from a blob in its corner: the first leg ends near p_n,
+    the report has the First leg row and the animation, status lists the first leg's stages; a
+    first leg far too short to mix ends away from p_n, and the report says so."""
+    from conftest import TEST_PROBLEMS
+
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem
+
+    (tmp_path / "p.yaml").write_text((TEST_PROBLEMS / "integrator2d.yaml").read_text()
+                                     + "start: {gaussian: {mean: [-0.6, -0.6], cov: 0.01}}\n")
+    sets = ["forward.particles=1000", "rollout.frames=8"]
+    pipe = Pipeline(load_problem(tmp_path / "p.yaml", sets), cache=Cache(tmp_path / "c"))
+    html = pipe.report().read_text()
+    m = pipe.rollout()
+    # measured 0.094 and 0.32 (from p_n, the same law reaches 0.26 at 200 particles: a tiny problem)
+    assert m["first_leg_energy_ratio"] < 0.2 and m["energy_ratio_noise"] < 0.6
+    assert "First leg" in html and "swarm.gif" in html and "p<sub>start</sub>" in html
+    assert [r["stage"] for r in pipe.status()][3:5] == ["start_forward", "start_train"]
+    assert pipe.problem.start_problem.rollout.eps > 0 and pipe.problem.start_problem.rollout.grid == "dense_end"
+    short = Pipeline(load_problem(tmp_path / "p.yaml", [*sets, "start.horizon=0.05"]), cache=Cache(tmp_path / "c"))
+    assert short.rollout()["first_leg_energy_ratio"] > 0.3  # measured 0.62
+    from diffplan.stages.report.content import _first_leg_check
+
+    row = _first_leg_check(short.get("rollout").meta, lambda w: w)
+    assert row["status"] == "warning" and "start.horizon" in row["text"]

@@ -188,7 +188,9 @@ class Pipeline:
         rows = []
         for stage in self.stages():
             key = self.key(stage)
-            auto = [{"option": k, "value": v, "reason": why} for k, v, why in STAGES[stage].of(self.problem).resolved
+            leg = "first leg: " if stage.startswith("start_") else ""
+            auto = [{"option": leg + k, "value": v, "reason": why}
+                    for k, v, why in STAGES[stage].of(self.problem).resolved
                     if k.split(".")[0] == stage.removeprefix("start_")]
             art = self.cache.get(stage, key, allow_incomplete=True)
             if art is not None:

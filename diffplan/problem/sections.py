@@ -33,6 +33,7 @@ TOP_KEYS = ("name", "description", "states", "controls", "control_norm", "parame
             "obstacles", "target", "start", "noise", "horizon", "dt", *STAGE_OPTIONS)
 REQUIRED_KEYS = ("states", "controls", "dynamics", "domain", "target", "horizon", "dt")
 _SYMMETRY_TOL = 1e-9
+START_SPREAD = 0.01  # the first leg begins where the forward law has added this share of p_start's variance
 START_QUERIES_REASON = ("the first leg's law is fitted at the forward particles only: at small tau the KDE score "
                         "at far query points is about distance / h^2 and sets the fit's scale, so the law is worst "
                         "where the first leg begins (docs/theory.md#start-distributions)")
@@ -158,9 +159,11 @@ class ProblemReader(NodeReader):
                       parametric=parametric)
         start_problem = None
         if start is not None:  # the first leg's problem: the start law as its target, over the start's horizon
-            s_stages, s_init, s_resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=start.law,
+            s_declared, eps_note = self.start_eps(declared, start, dynamics)
+            s_stages, s_init, s_resolved = resolve_auto(s_declared, declared_init, dynamics=dynamics, target=start.law,
                                                         horizon=start.horizon, dt=dt, states=self.states,
                                                         closed_form=closed_form)
+            s_resolved = (*eps_note, *s_resolved)
             if s_stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
                 s_stages["train"] = dataclasses.replace(s_stages["train"], extra_queries=0)
                 s_resolved = (*s_resolved, ("train.extra_queries", 0, START_QUERIES_REASON))
@@ -197,6 +200,24 @@ class ProblemReader(NodeReader):
         t1 = self.number(entries["horizon"], join(path, "horizon"), gt=0.0) if "horizon" in entries else horizon
         sigma = self.number(entries["smoothing"], join(path, "smoothing"), gt=0.0) if "smoothing" in entries else 0.05
         return Start(spec.smoothed(sigma), float(t1), float(sigma))
+
+    def start_eps(self, declared: dict, start: Start, dynamics: Dynamics) -> tuple[dict, tuple]:
+        """rollout.eps of the first leg, where it is `auto`: the forward time at which the forward
+        law has added START_SPREAD of p_start's smallest variance s2 (2 eps lambda = START_SPREAD s2, lambda
+        the largest eigenvalue of G G^T at its centres, at least 1). The first leg then begins
+        there, on a grid refined towards it (dense_end), instead of at the start law's largest
+        inputs with the problem's uniform steps (docs/theory.md#start-distributions)."""
+        from .auto import AUTO, MAX_EPS_FRACTION, _two_digits, dirac_eps
+
+        ro = declared["rollout"]
+        if ro.eps != AUTO:
+            return declared, ()
+        s2, centres = start.law.spread()
+        _, lam = dirac_eps(centres, dynamics.inputs, self.states, 1.0, start.horizon)
+        eps = _two_digits(min(START_SPREAD * s2 / (2.0 * lam), MAX_EPS_FRACTION * start.horizon))
+        why = (f"the first leg begins where the forward law has added {START_SPREAD:g} of p_start's smallest "
+               f"variance {s2:.3g} (lambda = {lam:.3g})")
+        return {**declared, "rollout": dataclasses.replace(ro, eps=eps)}, (("rollout.eps", eps, why),)
 
     def start_process(self, node: Node, start_problem: Problem) -> None:
         """The first leg must carry p_start to p_n: refuse a forward process that does not drift to p_n."""

@@ -84,6 +84,11 @@ class _TargetKind:
         """The points where p_target has a Dirac (or degenerate: singular covariance) component."""
         return ()
 
+    def spread(self) -> tuple[float, tuple[tuple[float, ...], ...]]:
+        """(its smallest variance along any direction, the points it is centred on): a `start`'s
+        first leg begins where the forward law has barely changed it (problem.sections)."""
+        raise NotImplementedError
+
     def smoothed(self, sigma: float):
         """The law convolved with N(0, sigma^2 I) where it has no density (a `start`: its first leg's
         flow needs a score at s = 0; docs/theory.md#start-distributions); a law with a density as it is."""
@@ -118,6 +123,9 @@ class GaussianTarget(_TargetKind):
 
     def atoms(self) -> tuple[tuple[float, ...], ...]:
         return (self.mean,) if _singular(self.cov) else ()
+
+    def spread(self):
+        return float(np.linalg.eigvalsh(np.array(self.cov)).min()), (self.mean,)
 
     def smoothed(self, sigma: float) -> GaussianTarget:
         return self if not _singular(self.cov) else GaussianTarget(self.mean, _widened(self.cov, sigma))
@@ -177,6 +185,9 @@ class MixtureTarget(_TargetKind):
 
     def atoms(self) -> tuple[tuple[float, ...], ...]:
         return tuple(m for m, c in zip(self.means, self.covs) if _singular(c))
+
+    def spread(self):
+        return min(float(np.linalg.eigvalsh(np.array(c)).min()) for c in self.covs), tuple(self.means)
 
     def smoothed(self, sigma: float) -> MixtureTarget:
         if not self.atoms():
@@ -258,6 +269,10 @@ class UniformTarget(_TargetKind):
         whole = domain.bounded and np.allclose(self.lower, domain.lower) and np.allclose(self.upper, domain.upper)
         return bool(whole), "uniform on the domain" if whole else "uniform on a sub-box (discontinuous)"
 
+    def spread(self):
+        lo, hi = np.array(self.lower), np.array(self.upper)
+        return float(((hi - lo) ** 2 / 12).min()), (tuple(float(v) for v in (lo + hi) / 2),)
+
     def target_set(self, x, member: Membership, dirac_radius: float) -> dict[str, Any]:
         lo, hi = np.array(self.lower), np.array(self.upper)
         return {"in_target": float(np.all((x >= lo) & (x <= hi), axis=1).mean())}
@@ -322,6 +337,9 @@ class SamplesTarget(_TargetKind):
                                        f"{r.outside(arr[row], range(d))})")
         arr.setflags(write=False)
         return cls(str(file), hashlib.sha256(raw).hexdigest(), arr)
+
+    def spread(self):
+        return self.jitter ** 2, (tuple(float(v) for v in self.samples.mean(0)),)
 
     def smoothed(self, sigma: float) -> SamplesTarget:
         return SamplesTarget(self.path, self.sha256, self.samples, float(sigma))

@@ -21,7 +21,7 @@ from torch import nn
 
 from ...errors import StageError
 from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns
-from ..train.controller import Controller
+from ..train.controller import Controller, TwoLegs
 from ..train.gramian import GramianController
 from ..train.handover import SCREEN, HandoverController
 from ..train.kde_control import KDEController
@@ -353,6 +353,33 @@ class GuardedLaw(nn.Module):
         return self.guard(x, self.law(t, x).to(torch.float64))
 
 
+class NegatedLaw(nn.Module):
+    """-u: a law run backwards (a `start`'s first leg; the guard acts after the sign change)."""
+
+    def __init__(self, law: nn.Module):
+        super().__init__()
+        self.law = law
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return -self.law(t, x).to(torch.float64)
+
+
+class TwoLegLaw(nn.Module):
+    """`TwoLegs` per row: for t < L1 the first leg at L1 - t, else the second at t - L1 (both
+    computed for every row, each row taking its own leg's)."""
+
+    def __init__(self, first: nn.Module, second: nn.Module, split: float):
+        super().__init__()
+        self.first, self.second = first, second
+        self.register_buffer("split", torch.tensor(float(split), dtype=torch.float64))
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        td = t.to(torch.float64)
+        u1 = self.first(self.split - td, x).to(torch.float64)
+        u2 = self.second(td - self.split, x).to(torch.float64)
+        return torch.where((td < self.split).unsqueeze(1), u1, u2)
+
+
 def exportable_law(ctrl: Controller, problem) -> nn.Module:
     """The module of batched (t, x) for an in-process controller, guard included.
 
@@ -366,6 +393,19 @@ def exportable_law(ctrl: Controller, problem) -> nn.Module:
     Raises:
         StageError: the law has no exported form.
     """
+    if isinstance(ctrl, TwoLegs):  # a `start`: p_start -> p_n -> p_target
+        law: nn.Module = TwoLegLaw(_unsaturated(ctrl.first, problem.start_problem, reverse=True),
+                                   _unsaturated(ctrl.second, problem), ctrl.split)
+    else:
+        law = _unsaturated(ctrl, problem)
+    if ctrl.saturation is not None:
+        law = SaturatedLaw(law, ctrl.saturation)
+    return Float32Law(law).eval()
+
+
+def _unsaturated(ctrl: Controller, problem, reverse: bool = False) -> nn.Module:
+    """The module of `Controller.unsaturated`: the law, handover, slow-down, sign (a first leg's
+    `reverse`), guard and design range, in that order."""
     builders = {ScoreNetController: ScoreLaw, PolicyNetController: PolicyLaw, KDEController: KDELaw,
                 GramianController: lambda c: GramianTableLaw(c, float(problem.rollout.eps))}
     inner = ctrl.inner if isinstance(ctrl, HandoverController) else ctrl
@@ -377,10 +417,10 @@ def exportable_law(ctrl: Controller, problem) -> nn.Module:
         law = HandoverLaw(law, ctrl)
     if ctrl.design is not None and ctrl.design.stretch != 1.0:
         law = SlowedLaw(law, ctrl.design.stretch)
+    if reverse:
+        law = NegatedLaw(law)
     if ctrl.guard is not None:
         law = GuardedLaw(law, ctrl.guard)
     if ctrl.design is not None:
         law = DesignedLaw(law, ctrl.design)
-    if ctrl.saturation is not None:
-        law = SaturatedLaw(law, ctrl.saturation)
-    return Float32Law(law).eval()
+    return law

@@ -98,6 +98,41 @@ def _handover_states(ctrl, t: float, x: torch.Tensor) -> torch.Tensor:
         return x[ctrl.weight(t, x) > 0]
 
 
+class _Leg:
+    """A law at the whole law's time t, as `parity_points` reads it (`evaluate`, `guard`, `weight`):
+    the law itself, or one leg of a `TwoLegs` (the first at L1 - t, its sign flipped)."""
+
+    def __init__(self, ctrl, sign: float = 1.0, to_leg: Callable[[float], float] = lambda t: t):
+        self.ctrl, self.sign, self.to_leg, self.guard = ctrl, sign, to_leg, ctrl.guard
+
+    def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        return self.sign * self.ctrl.evaluate(self.to_leg(t), x)
+
+    def weight(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        return self.ctrl.weight(self.to_leg(t), x)
+
+
+def _parity_legs(problem, ctrl, rng) -> list[tuple[float, _Leg]]:
+    """The parity times (float32-representable) with the leg each falls in: `PARITY_TIMES` over
+    s (T - eps), or for a `start` half over each leg (each leg's own times mapped onto the whole law's)."""
+    from ..train.controller import TwoLegs
+
+    stretch = float(problem.rollout.stretch)  # the controlled times span s (T - eps)
+    if not isinstance(ctrl, TwoLegs):
+        return [(t, _Leg(ctrl)) for t in parity_times(stretch * problem.horizon, stretch * problem.rollout.eps,
+                                                      PARITY_TIMES, rng)]
+    first, L1 = problem.start_problem, ctrl.split
+    own = [(L1 - parity_times(stretch * first.horizon, stretch * first.rollout.eps, PARITY_TIMES // 2, rng),
+            _Leg(ctrl.first, -1.0, lambda t: L1 - t)),
+           (L1 + parity_times(stretch * problem.horizon, stretch * problem.rollout.eps,
+                              PARITY_TIMES - PARITY_TIMES // 2, rng), _Leg(ctrl.second, 1.0, lambda t: t - L1))]
+    out = []
+    for times, leg in own:  # rounded to float32 (what the file reads), kept inside [0, L1 + s (T - eps)]
+        times = np.clip(times, 0.0, None).astype(np.float32).astype(np.float64)
+        out += [(float(t), leg) for t in times]
+    return out
+
+
 def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     """The seeded (t, x) pairs and the in-process law there.
 
@@ -121,16 +156,15 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     geometry = Geometry.from_problem(problem) if problem.domain.bounded or problem.obstacles else None
     lo, hi = _region(problem, forward)
     k = PARITY_STATES_PER_TIME
-    handover = isinstance(ctrl, HandoverController)
-    n_guard = int(round(GUARD_SHARE * k)) if ctrl.guard is not None else 0
-    n_hand = int(round(HANDOVER_SHARE * k)) if handover else 0
     none = torch.zeros(0, problem.d, dtype=torch.float64)
     ts, xs, us, active, handed, spread, scale = [], [], [], [], [], 0.0, 0.0
-    stretch = float(problem.rollout.stretch)  # the controlled times span s (T - eps)
-    for t in parity_times(stretch * problem.horizon, stretch * problem.rollout.eps, PARITY_TIMES, rng):
-        shell = (_guard_shell(ctrl, geometry, float(t), _free_uniform(problem, geometry, lo, hi, 40 * n_guard, rng),
+    for t, leg in _parity_legs(problem, ctrl, rng):
+        handover = isinstance(leg.ctrl, HandoverController)
+        n_guard = int(round(GUARD_SHARE * k)) if leg.guard is not None else 0
+        n_hand = int(round(HANDOVER_SHARE * k)) if handover else 0
+        shell = (_guard_shell(leg, geometry, float(t), _free_uniform(problem, geometry, lo, hi, 40 * n_guard, rng),
                               rng)[:n_guard] if n_guard else none)
-        low = (_handover_states(ctrl, float(t), _free_uniform(problem, geometry, lo, hi, 10 * n_hand, rng))[:n_hand]
+        low = (_handover_states(leg, float(t), _free_uniform(problem, geometry, lo, hi, 10 * n_hand, rng))[:n_hand]
                if n_hand else none)
         x = torch.cat([shell, low, _free_uniform(problem, geometry, lo, hi, k - len(shell) - len(low), rng)])
         x = x.to(torch.float32).to(torch.float64)  # the exported file reads float32 states
@@ -138,10 +172,10 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
             u = ctrl(float(t), x)
             if ctrl.saturation is not None:  # what the law asks for: the scale of its error
                 scale = max(scale, float(ctrl.unsaturated(float(t), x).abs().max()))
-            if ctrl.guard is not None:
-                active.append(ctrl.guard.active(x, ctrl.evaluate(float(t), x)))
+            if leg.guard is not None:
+                active.append(leg.guard.active(x, leg.evaluate(float(t), x)))
             if handover:
-                handed.append(ctrl.weight(float(t), x) > 0)
+                handed.append(leg.weight(float(t), x) > 0)
             for i in range(min(SPREAD_ROWS, len(x))):
                 spread = max(spread, float((ctrl(float(t), x[i:i + 1])[0] - u[i]).abs().max()))
         ts.append(np.full(len(x), t, dtype=np.float32))
@@ -179,7 +213,7 @@ class _FileLaw:
         return torch.as_tensor(np.asarray(u), dtype=x.dtype, device=x.device)
 
 
-def exported_rollout(problem, system, run, forward) -> dict[str, Any]:
+def exported_rollout(problem, system, run, forward, split: float | None = None) -> dict[str, Any]:
     """The exported law rolled out like `diffplan rollout` (same grid, integrator, reflection,
     start particles and target samples): its terminal energy ratio.
 
@@ -188,14 +222,17 @@ def exported_rollout(problem, system, run, forward) -> dict[str, Any]:
         system: its compiled system.
         run: the file's runner, run(t (B,), x (B, d)) -> u (B, m).
         forward: the forward stage's data (start particles of `noise: forward`).
+        split: with a `start`, the first leg's length L1 (`TwoLegs.split`).
 
     Returns:
         {"energy_ratio": ..., "particles": N, "steps": ..., "integrator": ...}.
     """
     from ...numerics import metrics as M
-    from ..rollout.stage import closed_loop, reverse_rollout, rollout_plan
+    from ..rollout.stage import closed_loop, reverse_rollout, rollout_plan, two_leg_plan
 
     plan = rollout_plan(problem, forward)
+    if problem.start is not None:  # from p_start, over both legs
+        plan = two_leg_plan(problem, plan, split)
     res = reverse_rollout(closed_loop(system, _FileLaw(run)), plan.start, plan.times,
                           integrator=problem.rollout.integrator, geometry=plan.geometry,
                           label="export: rollout of the exported file")

@@ -97,16 +97,31 @@ def _control_rate(pipe: "Pipeline") -> dict[str, Any]:
                       "`tolerance` times the continuous law's (docs/theory.md#robustness)"}
 
 
+def _grid(pipe: "Pipeline", ctrl):
+    """The rollout's grid: `rollout_grid`, or a `start`'s grid over both legs."""
+    from ..rollout.stage import rollout_grid, rollout_plan, two_leg_plan
+
+    if pipe.problem.start is None:
+        return rollout_grid(pipe.problem)
+    return two_leg_plan(pipe.problem, rollout_plan(pipe.problem, pipe.load("forward")), ctrl.split).times
+
+
 def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]:
     """What a replay needs besides the law: the problem's pieces, in the words of the problem file."""
     p = pipe.problem
     ro = p.rollout
+    split = getattr(ctrl, "split", None)  # a `start`: the first leg's length L1
+    if split is not None:
+        ctrl = ctrl.second  # the guard, handover and design range below are the second leg's
     guard = ctrl.guard
     return {
         "problem": p.name,
         "states": list(p.states),
         "controls": list(p.controls),
-        "horizon": float(p.horizon),
+        # the whole law's span: with a start, L1 + T (the first leg to p_n, then the target's law)
+        "horizon": float(p.horizon) + (split or 0.0),
+        **({"legs": {"first": {"to": "p_n", "from": p.fingerprint("start"), "span": split},
+                     "second": {"from": "p_n", "horizon": float(p.horizon)}}} if split is not None else {}),
         "dt": float(p.dt),
         "eps": float(ro.eps),
         "stretch": float(ro.stretch),
@@ -119,7 +134,8 @@ def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]
         "boundary": ("after each integrator step: a step that crosses a domain wall or enters an obstacle is "
                      "mirrored back across that surface; periodic coordinates are wrapped into [lower, upper); "
                      "the law does none of this") if p.domain.bounded or p.obstacles else "none (R^d)",
-        "start": {"noise": p.fingerprint("noise"), "particles": int(ro.particles), "seed": int(ro.seed)},
+        "start": {"noise": p.fingerprint("noise"), "particles": int(ro.particles), "seed": int(ro.seed),
+                  **({"law": p.fingerprint("start")} if split is not None else {})},
         "target": p.fingerprint("target"),
         "algorithm": train_meta.get("algorithm"),
         "law": train_meta.get("time_map", {}).get("controller"),
@@ -129,7 +145,8 @@ def _describe(pipe: "Pipeline", ctrl, train_meta: dict, times) -> dict[str, Any]
         "outside": _outside(ctrl.design),
         "bounds": p.fingerprint("bounds"),
         "control_rate": _control_rate(pipe),
-        "cache_keys": {stage: pipe.key(stage) for stage in ("forward", "train", "rollout")},
+        "cache_keys": {stage: pipe.key(stage) for stage in ("forward", "train", "start_forward", "start_train",
+                                                            "rollout") if stage in pipe.stages()},
     }
 
 
@@ -148,7 +165,6 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
         StageError: an unknown format, a missing `export` extra, or a law with no exported form (exit 2).
         ParityFailed: the file and the in-process law differ by more than the limits (exit 1).
     """
-    from ..rollout.stage import rollout_grid
     from .formats import trace
     from .law import exportable_law
     from .parity import exported_rollout, parity_error, parity_points
@@ -161,10 +177,11 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
     if not path.parent.is_dir():
         raise StageError(f"export -o: the folder {path.parent} does not exist; create it first")
     problem = pipe.problem
-    if problem.start is not None:
-        raise StageError("export: a problem with a `start` has a two-leg law, which export does not write yet; "
-                         "export the problem without `start` (its second leg, from p_n: the same trained law)")
     ctrl = pipe.load("train")
+    if problem.start is not None:  # both legs in one file: p_start -> p_n -> p_target
+        from ..train.controller import TwoLegs
+
+        ctrl = TwoLegs(pipe.load("start_train"), ctrl)
     law = exportable_law(ctrl, problem)
     reference = pipe.get("rollout").meta["metrics"]
     forward = pipe.load("forward")
@@ -179,7 +196,7 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
         pts = parity_points(problem, ctrl, forward)
         u_file = run(pts["t"], pts["x"])
         err = parity_error(u_file, pts["u"], pts["scale"])
-        closed = exported_rollout(problem, pipe.system, run, forward)
+        closed = exported_rollout(problem, pipe.system, run, forward, split=getattr(ctrl, "split", None))
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -193,7 +210,7 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
                                 INPUTS[1]: f"float32 [B, {problem.d}]: the state, in the order of `states`"},
                      "output": {OUTPUT: f"float32 [B, {problem.m}]: the input, in the order of `controls`"},
                      "batch": "dynamic"},
-        **_describe(pipe, ctrl, pipe.get("train").meta, rollout_grid(problem)),
+        **_describe(pipe, ctrl, pipe.get("train").meta, _grid(pipe, ctrl)),
         "versions": _versions(form),
         "parity": {"error": err, "limit": PARITY_LIMIT, "in_process_spread": pts["spread"],
                    "points": int(len(pts["t"])),

@@ -202,7 +202,7 @@ def figure_kl(series: dict, path: Path) -> Path | None:
     return _finish(plt, fig, path)
 
 
-def figure_effort(effort: dict | None, path: Path) -> Path | None:
+def figure_effort(effort: dict | None, path: Path, split: float | None = None) -> Path | None:
     """The per-step mean and max |u| over particles (the rollout meta's `effort_steps`), log scale."""
     if not effort or not effort.get("t"):
         return None
@@ -214,6 +214,7 @@ def figure_effort(effort: dict | None, path: Path) -> Path | None:
     jump = effort.get("jump")
     if jump:
         ax.axvline(jump["t"], color="tab:red", linestyle="--", linewidth=1.0, label="effort jump")
+    _mark_split(ax, split)
     if max(effort["max_u"]) > 0:
         ax.set_yscale("log")
     ax.set_xlabel("controlled time t")
@@ -223,7 +224,8 @@ def figure_effort(effort: dict | None, path: Path) -> Path | None:
     return _finish(plt, fig, path)
 
 
-def figure_controls(problem, controls: dict | None, bounds: dict | None, path: Path) -> Path | None:
+def figure_controls(problem, controls: dict | None, bounds: dict | None, path: Path,
+                    split: float | None = None) -> Path | None:
     """Each control over time as the law asks for it: the 5-95 % band over particles, the median and
     the largest |u_i|, against the bounds (the rollout meta's `controls` and `bounds`)."""
     if not controls or not controls.get("t"):
@@ -249,6 +251,7 @@ def figure_controls(problem, controls: dict | None, bounds: dict | None, path: P
         scale = max(abs(v) for v in limits) if limits else typical
         if peak[:, j].max() > 20 * scale:  # a law that peaks far beyond its usual size: log beyond the bounds
             ax.set_yscale("symlog", linthresh=scale)
+        _mark_split(ax, split)
         ax.set_xlabel("controlled time t")
         ax.set_ylabel(f"{name} (asked, before saturation)")
         if j == 0:
@@ -490,11 +493,11 @@ def make_figures(problem: Problem, inputs: ReportInputs, out: Path) -> list[dict
         "at least 0 (docs/theory.md#metrics). Missing points: a degenerate reference such as a Dirac target.")
     add(figure_moments(problem, r.series, out / "moments.png"), "Moments over time",
         "Mean ± one standard deviation of each state, controlled vs forward at T - t.")
-    add(figure_effort((r.meta or {}).get("effort_steps"), out / "effort.png"), "Control effort",
+    add(figure_effort((r.meta or {}).get("effort_steps"), out / "effort.png", split), "Control effort",
         "Mean and max |u| over the particles per step (blocks of steps when there are many), and the first "
         "effort jump if there is one (docs/theory.md#rollout-diagnostics).")
     rmeta = r.meta or {}
-    add(figure_controls(problem, rmeta.get("controls"), rmeta.get("bounds"), out / "controls.png"),
+    add(figure_controls(problem, rmeta.get("controls"), rmeta.get("bounds"), out / "controls.png", split),
         "Controls over time",
         "Each control as the law asks for it, over the particles (band 5-95 %, median, the largest |u_i|)"
         + (", against the bounds (red): the rollout delivers the saturated inputs "

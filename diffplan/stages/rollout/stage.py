@@ -49,7 +49,8 @@ if TYPE_CHECKING:  # annotations only
 
 __all__ = [
     "MAX_STORED_TIMES", "RolloutResult", "closed_loop", "reverse_rollout", "start_particles", "time_resolved",
-    "rollout_grid", "RolloutPlan", "rollout_plan", "StartLeg", "run_rollout", "RolloutData", "load_rollout",
+    "rollout_grid", "RolloutPlan", "rollout_plan", "two_leg_plan", "StartLeg", "run_rollout", "RolloutData",
+    "load_rollout",
 ]
 
 # Stored trajectories are thinned to at most this many times (always keeping t = 0 and the end).
@@ -379,22 +380,28 @@ class StartLeg:
     forward: Any
 
 
-def _two_legs(problem, leg: StartLeg, controller, plan: RolloutPlan, device: str):
-    """The whole law (`TwoLegs`), its grid (the start problem's grid run backwards, then the
-    target's after it), the start particles (seeded draws of p_start) and L1."""
+def two_leg_plan(problem, plan: RolloutPlan, split: float) -> RolloutPlan:
+    """A `start`'s rollout plan: the start problem's grid run backwards over [0, L1 = split], then
+    the target's after it, and seeded draws of p_start as the start particles."""
     import torch
 
     from ...numerics.distributions.laws import target_distribution
+
+    first = rollout_grid(problem.start_problem)
+    times = np.concatenate([split - first[::-1], split + plan.times[1:]])
+    times[0] = 0.0
+    x0 = target_distribution(problem.start_problem, plan.geometry).sample(
+        problem.rollout.particles, _generator(problem.rollout.seed, 2), dtype=torch.float64)
+    return replace(plan, times=times, start=x0.to(plan.start.device), source="start")
+
+
+def _two_legs(problem, leg: StartLeg, controller, plan: RolloutPlan, device: str):
+    """The whole law (`TwoLegs`), its grid, the start particles (seeded draws of p_start) and L1."""
     from ..train.controller import TwoLegs
 
     law = TwoLegs(leg.controller, controller)
-    first = rollout_grid(leg.problem)
-    times = np.concatenate([law.split - first[::-1], law.split + plan.times[1:]])
-    times[0] = 0.0
-    x0 = target_distribution(leg.problem, plan.geometry).sample(problem.rollout.particles,
-                                                                _generator(problem.rollout.seed, 2),
-                                                                dtype=torch.float64)
-    return law, times, x0.to(device), law.split
+    whole = two_leg_plan(problem, plan, law.split)
+    return law, whole.times, whole.start, law.split
 
 
 def _leg_figures(problem, leg: StartLeg | None, snaps, snap_t, split, forward, *, bandwidth, seed, whole_path):
@@ -412,12 +419,21 @@ def _leg_figures(problem, leg: StartLeg | None, snaps, snap_t, split, forward, *
              (problem, ~first, (snap_t - split) / stretch, forward)]
     series: dict[str, Any] = {}
     clouds = []
-    for prob, pick, law_t, fwd in parts:
+    advice = ("the first leg drifts off the forward law of p_start: try more forward.particles or train.epochs, "
+              "or a start.horizon at which the start's forward stage says its law has mixed",
+              "the first leg ended away from p^f_T (see the report's First leg row): try a longer start.horizon, "
+              "more forward.particles or train.epochs")
+    for (prob, pick, law_t, fwd), why in zip(parts, advice):
         part = time_resolved(prob, snaps[pick], law_t[pick], fwd, bandwidth=bandwidth)
         for key, values in part.items():
             series.setdefault(key, []).extend(values)
-        clouds.append(leaving_forward_cloud(prob, snaps[pick], law_t[pick], fwd, bandwidth=bandwidth, seed=seed,
-                                            whole_path=whole_path))
+        cloud = leaving_forward_cloud(prob, snaps[pick], law_t[pick], fwd, bandwidth=bandwidth, seed=seed,
+                                      whole_path=whole_path)
+        if "t" in cloud:  # the whole law's times, and advice in the first leg's terms
+            cloud["t"] = snap_t[pick].tolist()
+            if cloud.get("advice"):
+                cloud["advice"] = why
+        clouds.append(cloud)
     series["split"] = float(split)
     return series, clouds
 
