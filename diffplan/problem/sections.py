@@ -158,21 +158,9 @@ class ProblemReader(NodeReader):
                       domain=domain, obstacles=obstacles, noise=noise, dt=float(dt), bounds=self.limits,
                       parametric=parametric)
         start_problem = None
-        if start is not None:  # the first leg's problem: the start law as its target, over the start's horizon
-            s_declared, eps_note = self.start_eps(declared, start, dynamics)
-            s_stages, s_init, s_resolved = resolve_auto(s_declared, declared_init, dynamics=dynamics, target=start.law,
-                                                        horizon=start.horizon, dt=dt, states=self.states,
-                                                        closed_form=closed_form)
-            s_resolved = (*eps_note, *s_resolved)
-            if s_stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
-                s_stages["train"] = dataclasses.replace(s_stages["train"], extra_queries=0)
-                s_resolved = (*s_resolved, ("train.extra_queries", 0, START_QUERIES_REASON))
-            start_problem = Problem(
-                name=f"{name}.start", leg="start", target=start.law, horizon=float(start.horizon), **common, **s_stages,
-                train_init=s_init, resolved=s_resolved,
-                sections=section_contents(self.states, self.controls, dynamics, domain, obstacles, start.law,
-                                          noise, start.horizon, dt, s_stages, s_init, self.limits))
-            self.start_process(top["start"], start_problem)
+        if start is not None:
+            start_problem = self.first_leg(top["start"], f"{name}.start", start, declared, declared_init, common,
+                                           closed_form)
         return Problem(
             name=name, target=target, horizon=float(horizon), **common, **stages, train_init=train_init,
             resolved=resolved, start=start, start_problem=start_problem,
@@ -200,6 +188,27 @@ class ProblemReader(NodeReader):
         t1 = self.number(entries["horizon"], join(path, "horizon"), gt=0.0) if "horizon" in entries else horizon
         sigma = self.number(entries["smoothing"], join(path, "smoothing"), gt=0.0) if "smoothing" in entries else 0.05
         return Start(spec.smoothed(sigma), float(t1), float(sigma))
+
+    def first_leg(self, node: Node, name: str, start: Start, declared: dict, declared_init, common: dict,
+                  closed_form: bool) -> Problem:
+        """The first leg's problem: the start law as its target over the start's horizon, the
+        declared stage options resolved for it (its own eps; no extra queries)."""
+        s_declared, eps_note = self.start_eps(declared, start, common["dynamics"])
+        stages, init, resolved = resolve_auto(s_declared, declared_init, dynamics=common["dynamics"],
+                                              target=start.law, horizon=start.horizon, dt=common["dt"],
+                                              states=self.states, closed_form=closed_form)
+        resolved = (*eps_note, *resolved)
+        if stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
+            stages["train"] = dataclasses.replace(stages["train"], extra_queries=0)
+            resolved = (*resolved, ("train.extra_queries", 0, START_QUERIES_REASON))
+        problem = Problem(
+            name=name, leg="start", target=start.law, horizon=float(start.horizon), **common, **stages,
+            train_init=init, resolved=resolved,
+            sections=section_contents(self.states, self.controls, common["dynamics"], common["domain"],
+                                      common["obstacles"], start.law, common["noise"], start.horizon, common["dt"],
+                                      stages, init, self.limits))
+        self.start_process(node, problem)
+        return problem
 
     def start_eps(self, declared: dict, start: Start, dynamics: Dynamics) -> tuple[dict, tuple]:
         """rollout.eps of the first leg, where it is `auto`: the forward time at which the forward

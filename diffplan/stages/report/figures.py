@@ -20,7 +20,7 @@ if TYPE_CHECKING:  # annotations only
 __all__ = [
     "MAX_POINTS", "draw_scene", "figure_snapshots", "figure_terminal", "figure_marginals", "figure_kl",
     "figure_moments", "figure_effort", "figure_controls", "figure_robustness", "figure_loss", "figure_trajectories",
-    "make_figures",
+    "animate_swarm", "make_figures",
 ]
 
 # Scatter plots draw at most this many points per cloud (seeded subsample).

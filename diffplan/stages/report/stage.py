@@ -22,7 +22,7 @@ from .render import render_page
 if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
 
-__all__ = ["ReportInputs", "build_report"]
+__all__ = ["ReportInputs", "build_report", "animation"]
 
 
 @dataclass

@@ -395,18 +395,9 @@ def two_leg_plan(problem, plan: RolloutPlan, split: float) -> RolloutPlan:
     return replace(plan, times=times, start=x0.to(plan.start.device), source="start")
 
 
-def _two_legs(problem, leg: StartLeg, controller, plan: RolloutPlan, device: str):
-    """The whole law (`TwoLegs`), its grid, the start particles (seeded draws of p_start) and L1."""
-    from ..train.controller import TwoLegs
-
-    law = TwoLegs(leg.controller, controller)
-    whole = two_leg_plan(problem, plan, law.split)
-    return law, whole.times, whole.start, law.split
-
-
 def _leg_figures(problem, leg: StartLeg | None, snaps, snap_t, split, forward, *, bandwidth, seed, whole_path):
     """The time-resolved series and the forward-cloud check, leg by leg: a snapshot of the first
-    leg at t is compared with the start's forward marginal at T1 - (L1 - t)."""
+    leg at t is compared with the start's forward marginal at s = T1 - (L1 - t) = eps + t."""
     stretch = float(problem.rollout.stretch)
     if leg is None:
         law_t = snap_t / stretch  # the law's own times: p^f_{T - t} at t
@@ -468,8 +459,12 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     times, geometry, x0, source, target = plan.times, plan.geometry, plan.start, plan.source, plan.target
     split = None
     if start_leg is not None:  # p_start -> p_n -> p_target
-        controller, times, x0, split = _two_legs(problem, start_leg, controller, plan, device)
-        T, source = T + split, "start"
+        from ..train.controller import TwoLegs
+
+        controller = TwoLegs(start_leg.controller, controller)
+        split = controller.split
+        whole = two_leg_plan(problem, plan, split)
+        times, x0, source, T = whole.times, whole.start, whole.source, T + split
     t_end, steps = float(times[-1]), len(times) - 1
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
     if split is not None:  # the first leg's end is a snapshot
