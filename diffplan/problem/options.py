@@ -111,7 +111,7 @@ class RolloutOptions:
                    "components the time at which the forward law's spread about them is dirac_radius / 4",
                    choices=("auto",), min=0.0)
     trajectories: int = opt(32, "trajectories stored for the report", min=0)
-    frames: int = opt(60, "times at which the swarm (up to 1000 particles) is stored for the report's animation "
+    frames: int = opt(30, "times at which the swarm (up to 1000 particles) is stored for the report's animation "
                           "(0: none)", min=0)
     target_samples: int = opt(2000, "fresh target samples the metrics compare against", min=2)
     dirac_radius: float = opt(0.05, "a particle within this of a Dirac counts as on it", gt=0.0)

@@ -372,7 +372,7 @@ def _broken_path(xa, xb, period_a: float | None, period_b: float | None):
     return np.insert(xa, cut, np.nan), np.insert(xb, cut, np.nan), where
 
 
-ANIMATION_FPS = 12
+ANIMATION_FPS = 10
 TRAILS = 6  # particles whose paths the animation draws behind them
 
 
@@ -416,16 +416,17 @@ def animate_swarm(problem, dims, frames, frame_times, trajectories, traj_times, 
         return [dots, title, *(line for line, *_ in trails)]
 
     fig.tight_layout()
-    anim = animation.FuncAnimation(fig, draw, frames=len(frames), blit=False)
     path = Path(path)
-    written = [path]
-    anim.save(path, writer=animation.PillowWriter(fps=ANIMATION_FPS))
+    writers = [(path, animation.PillowWriter(fps=ANIMATION_FPS))]
     if animation.writers.is_available("ffmpeg"):
-        mp4 = path.with_suffix(".mp4")
-        anim.save(mp4, writer=animation.FFMpegWriter(fps=ANIMATION_FPS))
-        written.append(mp4)
+        writers.append((path.with_suffix(".mp4"), animation.FFMpegWriter(fps=ANIMATION_FPS)))
+    for file, writer in writers:  # one draw per frame (FuncAnimation.save draws each three times)
+        with writer.saving(fig, str(file), dpi=fig.dpi):
+            for i in range(len(frames)):
+                draw(i)
+                writer.grab_frame()
     plt.close(fig)
-    return written
+    return [file for file, _ in writers]
 
 
 def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16) -> Path | None:
