@@ -41,7 +41,7 @@ import sympy
 from ..solvers import INTEGRATORS
 
 __all__ = ["AUTO", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES",
-           "Resolved", "resolve_auto", "dirac_eps"]
+           "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
@@ -69,17 +69,24 @@ def dirac_eps(atoms: Sequence[Sequence[float]], inputs: Sequence[Sequence[sympy.
         (eps, lambda): eps = dirac_radius^2 / (2 DIRAC_SPREAD^2 lambda), capped at
         MAX_EPS_FRACTION * T; lambda = max(1, largest eigenvalue of G G^T over the atoms).
     """
+    lam = gram_eigenvalue(atoms, inputs, states)
+    eps = dirac_radius ** 2 / (2.0 * DIRAC_SPREAD ** 2 * lam)
+    return min(eps, MAX_EPS_FRACTION * horizon), lam
+
+
+def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence[sympy.Expr]],
+                    states: Sequence[str]) -> float:
+    """max(1, the largest eigenvalue of G G^T over `points`): how fast the forward noise spreads there."""
     syms = [sympy.Symbol(s, real=True) for s in states]
     G = sympy.Matrix([list(g) for g in inputs]).T  # (d, m)
     fn = sympy.lambdify(syms, G, modules="numpy")
     lam = 1.0
-    for x in atoms:
+    for x in points:
         with np.errstate(all="ignore"):
             g = np.array(fn(*[float(v) for v in x]), dtype=float).reshape(len(states), -1)
         if np.isfinite(g).all():
             lam = max(lam, float(np.linalg.eigvalsh(g @ g.T).max()))
-    eps = dirac_radius ** 2 / (2.0 * DIRAC_SPREAD ** 2 * lam)
-    return min(eps, MAX_EPS_FRACTION * horizon), lam
+    return lam
 
 
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,

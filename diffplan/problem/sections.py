@@ -216,13 +216,13 @@ class ProblemReader(NodeReader):
         the largest eigenvalue of G G^T at its centres, at least 1). The first leg then begins
         there, on a grid refined towards it (dense_end), instead of at the start law's largest
         inputs with the problem's uniform steps (docs/theory.md#start-distributions)."""
-        from .auto import AUTO, MAX_EPS_FRACTION, _two_digits, dirac_eps
+        from .auto import AUTO, MAX_EPS_FRACTION, _two_digits, gram_eigenvalue
 
         ro = declared["rollout"]
         if ro.eps != AUTO:
             return declared, ()
         s2, centres = start.law.spread()
-        _, lam = dirac_eps(centres, dynamics.inputs, self.states, 1.0, start.horizon)
+        lam = gram_eigenvalue(centres, dynamics.inputs, self.states)
         eps = _two_digits(min(START_SPREAD * s2 / (2.0 * lam), MAX_EPS_FRACTION * start.horizon))
         why = (f"the first leg begins where the forward law has added {START_SPREAD:g} of p_start's smallest "
                f"variance {s2:.3g} (lambda = {lam:.3g})")

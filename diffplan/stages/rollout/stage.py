@@ -465,6 +465,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         split = controller.split
         whole = two_leg_plan(problem, plan, split)
         times, x0, source, T = whole.times, whole.start, whole.source, T + split
+    grid = times  # as planned (an adaptive scheme lands on the times below and steps as it likes)
     t_end, steps = float(times[-1]), len(times) - 1
     snap_times_wanted = np.linspace(0.0, t_end, opt.snapshots)
     if split is not None:  # the first leg's end is a snapshot
@@ -481,7 +482,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     prepare = prepare if callable(prepare) else None
     _check_field(closed_loop(system, controller), x0[: min(8, len(x0))], problem.m)
     record = ControlRecord(getattr(controller, "saturation", None))
-    watch = RolloutWatch.from_problem(problem, times, x0, target, forward)
+    watch = RolloutWatch.from_problem(problem, grid, x0, target, forward)
     t_int = time.perf_counter()
     res = reverse_rollout(closed_loop(system, controller, record), x0, times, integrator=opt.integrator,
                           geometry=geometry, snapshot_index=np.concatenate([snap_index, frame_index]),
