@@ -97,12 +97,13 @@ def test_the_readme_python_example_runs_through_the_public_api(tmp_path, monkeyp
     lines = capsys.readouterr().out.strip().splitlines()
     assert "controllable" in lines[0]
     ratio = float(lines[1])
-    assert 0 < ratio < 0.5  # the small law already halves the energy distance (measured: see below)
+    assert 0 < ratio < 0.11  # 0.053 measured (2026-12-22): within 2x of what the small law reaches
     report = Path(lines[2])
     assert report.is_file() and report.suffix == ".html" and tmp_path in report.parents
     # the same pipeline, by its other names: the artifacts the block made are reused
     problem = diffplan.load_problem(ROOT / "problems" / "unicycle.yaml", overrides=[
-        "forward.particles=1000", "train.epochs=100", "train.batch_size=2048", "rollout.particles=500"])
+        "forward.particles=1000", "forward.snapshots=20", "train.extra_queries=500", "train.epochs=100",
+        "train.batch_size=2048", "rollout.particles=500"])
     pipe = diffplan.Pipeline(problem, cache=diffplan.Cache(tmp_path / ".diffplan"))
     assert pipe.rollout()["energy_ratio"] == ratio
     assert pipe.forward().particles.shape[1:] == (1000, problem.d)

@@ -14,6 +14,7 @@ for bit on one machine.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -37,20 +38,21 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 #: What each test's fast settings reach (2026-12-16, 2-core Intel Xeon CI machine, torch 2.13.0+cpu; the
 #: three unicycle_* entries 2026-12-21, 2-core AMD EPYC, after FAST_UNICYCLE took batch 4096,
-#: one thread; printed by the command in the module docstring). Each test asserts every figure
+#: one thread; the two unicycle_obstacles_* entries 2026-12-22, 2-core AMD EPYC, after they took
+#: FAST_OBSTACLES; printed by the command in the module docstring). Each test asserts every figure
 #: within 2x of these (fractions: within 0.05 of the ideal split).
 MEASURED: dict[str, dict] = {
     "unicycle_score": {
         "energy_ratio": 0.02621, "energy_ratio_plot": 0.04629, "mean_error": 0.08242,
         "mean_error_plot": 0.06748, "cov_error": 1.372, "cov_error_plot": 1.666
     },
-    "unicycle_obstacles_score": {
-        "energy_ratio": 0.01889, "energy_ratio_plot": 0.02095, "mean_error": 0.1183,
-        "mean_error_plot": 0.1082, "cov_error": 0.4338, "cov_error_plot": 0.4024
+    "unicycle_obstacles_score": {  # FAST_OBSTACLES, 2026-12-22
+        "energy_ratio": 0.01657, "energy_ratio_plot": 0.01774, "mean_error": 0.1071,
+        "mean_error_plot": 0.09388, "cov_error": 0.2965, "cov_error_plot": 0.1448
     },
-    "unicycle_obstacles_kl": {
-        "energy_ratio": 0.01369, "energy_ratio_plot": 0.01251, "mean_error": 0.08678,
-        "mean_error_plot": 0.0744, "cov_error": 0.4046, "cov_error_plot": 0.4226
+    "unicycle_obstacles_kl": {  # FAST_OBSTACLES, 2026-12-22
+        "energy_ratio": 0.01337, "energy_ratio_plot": 0.01188, "mean_error": 0.07183,
+        "mean_error_plot": 0.06429, "cov_error": 0.3289, "cov_error_plot": 0.1773
     },
     "unicycle_kl": {
         "energy_ratio": 0.1404, "energy_ratio_plot": 0.2471, "mean_error": 0.1908, "mean_error_plot": 0.1814,
@@ -141,11 +143,16 @@ def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
         missed = _calibrated(name, m, keys)
         assert not missed, missed
 
+    # the broken laws miss by far more than a smaller cloud's noise: a third of the particles
+    # (the obstacle unicycle's handover costs two KDE densities per particle and step)
+    ro = pipe.problem.rollout
+    small = dataclasses.replace(pipe.problem, rollout=dataclasses.replace(
+        ro, particles=max(200, ro.particles // 3), target_samples=max(200, ro.target_samples // 3), frames=0))
     for kind in broken:
         law = _Zero(pipe.problem.m) if kind == "zero" else _untrained(pipe)
         out = tmp_path / f"broken-{kind}"
         out.mkdir()
-        bm = run_rollout(pipe.problem, pipe.system, law, pipe.load("forward"), out)["metrics"]
+        bm = run_rollout(small, pipe.system, law, pipe.load("forward"), out)["metrics"]
         if printing:
             print(f"BROKEN {name} {kind}: " + json.dumps({k: bm.get(k) for k in keys}))
             continue
@@ -154,7 +161,11 @@ def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
 
 FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400", "train.extra_queries=1500",
                  "train.batch_size=4096",
-                 "rollout.particles=600", "rollout.target_samples=600"]
+                 "rollout.particles=600", "rollout.target_samples=600", "rollout.frames=6"]
+# 200 rollout steps rather than the shipped 400: the handover's two KDE densities per particle and
+# step are most of the obstacle tests' time, and the fast law lands as well (2026-12-22, energy
+# ratio (x, y) 0.018 against 0.021 at 400)
+FAST_OBSTACLES = [*FAST_UNICYCLE, "rollout.steps=200"]
 
 
 def test_unicycle_score(tmp_path):
@@ -163,7 +174,7 @@ def test_unicycle_score(tmp_path):
 
 
 def test_unicycle_obstacles_score(tmp_path):
-    m, pipe = run("unicycle_obstacles.yaml", FAST_UNICYCLE, tmp_path, "unicycle_obstacles_score")
+    m, pipe = run("unicycle_obstacles.yaml", FAST_OBSTACLES, tmp_path, "unicycle_obstacles_score")
     assert m["in_obstacle_final"] == 0.0
     assert m["outside_domain_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m
@@ -187,12 +198,12 @@ def _check_stragglers(cache_dir: Path) -> None:
     buf = io.StringIO()
     args = [str(PROBLEMS / "unicycle_obstacles.yaml"), "--cache-dir", str(cache_dir), "--radius", "1.0",
             "--region", "x=-0.6:0.6", "y=2.4:3"]
-    for ov in FAST_UNICYCLE:
+    for ov in FAST_OBSTACLES:
         args += ["--set", ov]
     with contextlib.redirect_stdout(buf):
         assert stragglers.main(args) == 0
     out = buf.getvalue()
-    pipe = Pipeline(load_problem(PROBLEMS / "unicycle_obstacles.yaml", FAST_UNICYCLE), cache=Cache(cache_dir))
+    pipe = Pipeline(load_problem(PROBLEMS / "unicycle_obstacles.yaml", FAST_OBSTACLES), cache=Cache(cache_dir))
     d = pipe.get("rollout").path
     end, start = np.load(d / "terminal.npy"), np.load(d / "start.npy")
     centre = np.load(d / "target_samples.npy")[:, :2].mean(0)
@@ -211,7 +222,7 @@ def _check_stragglers(cache_dir: Path) -> None:
 
 def test_unicycle_obstacles_kl_warm_start(tmp_path):
     # the shipped kl: Algorithm 1 from the score network (fitted first), a few epochs of it here
-    m, pipe = run("unicycle_obstacles.yaml", FAST_UNICYCLE + ["train.algorithm=kl", "train.kl.epochs=8",
+    m, pipe = run("unicycle_obstacles.yaml", FAST_OBSTACLES + ["train.algorithm=kl", "train.kl.epochs=8",
                                                               "train.particles=300"], tmp_path,
                   "unicycle_obstacles_kl")
     assert m["in_obstacle_final"] == 0.0

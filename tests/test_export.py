@@ -114,9 +114,9 @@ def test_a_start_exports_both_legs_in_one_file_guarded_after_the_sign_change(wor
     text = (PROBLEMS / "unicycle_obstacles.yaml").read_text() + (
         "\nstart:\n  gaussian: {mean: [-2, 0, 0], cov: [0.05, 0.05, 0.1]}\n  horizon: 4.0\n")
     (work / "obstacles_start.yaml").write_text(text)
-    path = work / "start.onnx"
-    out = diffplan("export", str(work / "obstacles_start.yaml"), *_sets(TINY_OBSTACLES), "-o", str(path),
-                   "--cache-dir", str(work / "cache"), cwd=work)
+    path = work / "start.pt2"  # the legs are the law's, not the format's: the quicker torch.export
+    out = diffplan("export", str(work / "obstacles_start.yaml"), *_sets(TINY_OBSTACLES), "--format", "torch",
+                   "-o", str(path), "--cache-dir", str(work / "cache"), cwd=work)
     assert out.returncode == 0, out.stderr[-3000:]
     side = json.loads(Path(str(path) + ".json").read_text())
     par = side["parity"]

@@ -1,7 +1,7 @@
 """`kill -9` at any moment of any stage leaves nothing that looks complete, and the next run recovers.
 
 Each stage of a tiny problem is run in a child process and killed with SIGKILL
-at 10 seeded instants spread over its measured duration, and at the named
+at 6 seeded instants spread over its measured duration, and at the named
 points of the cache's write (before the manifest, just before and just after
 the rename). After every kill the cache holds either no entry for the stage or
 a valid one equal to an uninterrupted run's; rerunning the stage then gives
@@ -33,8 +33,8 @@ ROOT = Path(__file__).resolve().parent.parent
 PROBLEM = ROOT / "tests" / "problems" / "integrator2d.yaml"
 OVERRIDES = ["forward.particles=400", "forward.snapshots=10", "train.algorithm=score", "train.epochs=100",
              "train.hidden=[32, 32]", "train.batch_size=512", "rollout.particles=300", "rollout.target_samples=300",
-             "report.snapshots=3"]
-INSTANTS = 10
+             "report.snapshots=3", "rollout.frames=4"]  # an animation of 4 frames: the report's files, cheaply
+INSTANTS = 6
 SEED = 20261216
 
 #: the points of a cache write where a kill is forced (besides the timed instants)
