@@ -52,6 +52,10 @@ ThreadsOpt = typer.Option(0, "--threads", min=0, envvar="DIFFPLAN_THREADS", show
                                "Without it, Algorithm 2's KDE targets run one snapshot per core and its score "
                                "fit uses all cores unless a 0.06 s probe finds them slower than one.")
 ForceOpt = typer.Option(False, "--force", help="Recompute this stage even if it is cached.")
+BudgetOpt = typer.Option(None, "--budget", metavar="TIME",
+                         help="About how long the run may take (90s, 5m, 1h; or `budget:` in the file): the "
+                              "particles and epochs are scaled to it from a short measured probe run, and "
+                              "printed before the run starts. Sizes given with --set are kept.")
 
 
 def _stderr():
@@ -142,15 +146,39 @@ def _check_device(device: str) -> str:
 
 
 def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Optional[Path],
-              device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False, threads: int = 0):
+              device: str = "cpu", force: tuple[str, ...] = (), resume: bool = False, threads: int = 0,
+              budget: Optional[str] = None, measure: bool = True):
+    """The pipeline of the problem with the overrides; with a budget (--budget or `budget:`), the sizes
+    it chooses are --set strings after the user's (measure False: only from a probe already cached)."""
+    import dataclasses
+
     from .pipeline.cache import Cache
     from .pipeline.runner import Pipeline
     from .problem.loader import load_problem
+    from .progress import log
 
     overrides = list(overrides or [])
+    if budget is not None:
+        overrides.append(f"budget={budget}")
     problem = load_problem(problem_path, overrides)
-    return Pipeline(problem, cache=Cache(cache_dir), device=_check_device(device), threads=threads,
-                    force=force, resume=resume, overrides=overrides)
+    cache = Cache(cache_dir)
+    device = _check_device(device)
+    if problem.budget:
+        from .pipeline.budget import plan_budget
+
+        plan = plan_budget(problem_path, overrides, problem.budget, cache=cache, device=device, threads=threads,
+                           measure=measure)
+        if plan is None:
+            log("budget: not planned yet (the first command that computes measures this machine)")
+        else:
+            for line in plan.lines():
+                log(line)
+            # recorded without the budget itself: `diffplan report` (no problem) then finds these sizes
+            overrides = [o for o in overrides if not o.replace(" ", "").startswith("budget=")] + plan.sets
+            problem = load_problem(problem_path, overrides)
+            problem = dataclasses.replace(problem, resolved=tuple(problem.resolved) + plan.resolved)
+    return Pipeline(problem, cache=cache, device=device, threads=threads, force=force, resume=resume,
+                    overrides=overrides)
 
 
 def _emit(doc) -> None:
@@ -179,7 +207,7 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
     from .stages.check.render import render_check
     from .stages.check.stage import check_exit_code
 
-    pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else ())
+    pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else (), measure=False)
     art = pipe.get("check")
     result = art.meta
     if json_:
@@ -192,6 +220,7 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 @app.command()
 @_guard
 def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+            budget: Optional[str] = BudgetOpt,
             device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
             force: bool = ForceOpt):
     """Simulate the forward diffusion from the target and record its marginals (with a `start`,
@@ -200,7 +229,7 @@ def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json
     Example: diffplan forward problems/unicycle.yaml --set forward.particles=20000
     """
     pipe = _pipeline(problem, set_, cache_dir, device, force=("forward", "start_forward") if force else (),
-                     threads=threads)
+                     threads=threads, budget=budget)
     art = pipe.get("forward")
     if pipe.problem.start is not None:
         pipe.get("start_forward")
@@ -210,6 +239,7 @@ def forward(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json
 @app.command()
 @_guard
 def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+          budget: Optional[str] = BudgetOpt,
           device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
           force: bool = ForceOpt, resume: bool = typer.Option(False, "--resume", help="Continue an interrupted training.")):
     """Learn the feedback law (runs forward first if needed; with a `start`, the first leg's law too,
@@ -218,7 +248,7 @@ def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
     Example: diffplan train problems/unicycle.yaml --set train.epochs=500
     """
     pipe = _pipeline(problem, set_, cache_dir, device, force=("train", "start_train") if force else (),
-                     resume=resume, threads=threads)
+                     resume=resume, threads=threads, budget=budget)
     art = pipe.get("train")
     if pipe.problem.start is not None:
         pipe.get("start_train")
@@ -228,13 +258,15 @@ def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 @app.command()
 @_guard
 def rollout(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+            budget: Optional[str] = BudgetOpt,
             device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
             force: bool = ForceOpt):
     """Apply the learned feedback to fresh particles and measure it against the target.
 
     Example: diffplan rollout problems/unicycle.yaml --json | jq .energy_ratio
     """
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("rollout",) if force else (), threads=threads)
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("rollout",) if force else (), threads=threads,
+                     budget=budget)
     art = pipe.get("rollout")
     metrics = art.meta.get("metrics", {})
     if json_:
@@ -247,6 +279,7 @@ def rollout(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json
 @app.command()
 @_guard
 def robustness(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+               budget: Optional[str] = BudgetOpt,
                device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
                force: bool = ForceOpt):
     """Roll the law out on perturbed plants: a control rate with zero-order hold, process and sensor
@@ -259,7 +292,8 @@ def robustness(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, j
     """
     from .stages.robustness.stage import robustness_table
 
-    pipe = _pipeline(problem, set_, cache_dir, device, force=("robustness",) if force else (), threads=threads)
+    pipe = _pipeline(problem, set_, cache_dir, device, force=("robustness",) if force else (), threads=threads,
+                     budget=budget)
     art = pipe.get("robustness")
     if json_:
         _emit({k: art.meta.get(k) for k in ("rows", "series", "combined", "recommended_rate", "tolerance",
@@ -312,6 +346,7 @@ def report(problem: Optional[Path] = typer.Argument(None, help="The problem file
 @app.command()
 @_guard
 def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+        budget: Optional[str] = BudgetOpt,
         device: str = DeviceOpt, threads: int = ThreadsOpt, cache_dir: Optional[Path] = CacheOpt,
         no_check: bool = typer.Option(False, "--no-check", help="Go on even if `check` fails."),
         strict: bool = typer.Option(False, "--strict", help="Any boundary failure fails the check.")):
@@ -323,7 +358,7 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     from .stages.check.render import check_summary
     from .stages.check.stage import check_exit_code
 
-    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
+    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads, budget=budget)
     result = pipe.get("check").meta
     _stderr().print(f"check: {check_summary(result)}")
     if check_exit_code(result, strict=strict) != 0 and not no_check:
@@ -338,6 +373,7 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
 @app.command()
 @_guard
 def export(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+           budget: Optional[str] = BudgetOpt,
            fmt: str = typer.Option("onnx", "--format", help="onnx (needs the `export` extra) or torch "
                                    "(a torch.export .pt2)."),
            output: Optional[Path] = typer.Option(None, "--output", "-o", help="The file to write "
@@ -356,7 +392,7 @@ def export(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_
     if fmt not in FORMATS:
         raise DiffplanError(f"--format: expected one of {', '.join(sorted(FORMATS))}, got {fmt!r}")
     FORMATS[fmt].require()  # before anything is trained
-    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads)
+    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads, budget=budget)
     path = output or Path(f"{pipe.problem.name}{FORMATS[fmt].suffix}")
     sidecar = export_law(pipe, path, fmt=fmt)
     if json_:
@@ -372,12 +408,12 @@ def export(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_
 @app.command()
 @_guard
 def status(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
-           cache_dir: Optional[Path] = CacheOpt):
+           budget: Optional[str] = BudgetOpt, cache_dir: Optional[Path] = CacheOpt):
     """List each stage as cached / stale / missing, and why it is stale.
 
     Example: diffplan status problems/unicycle.yaml --set horizon=8
     """
-    pipe = _pipeline(problem, set_, cache_dir)
+    pipe = _pipeline(problem, set_, cache_dir, budget=budget, measure=False)
     rows = pipe.status()
     if json_:
         _emit(rows)
@@ -417,7 +453,7 @@ def clean(problem: Optional[Path] = typer.Argument(None, help="Remove only this 
         n = cache.clear()
         print(f"removed {n} entr{'y' if n == 1 else 'ies'} from {cache.root}", file=sys.stderr)
         return
-    pipe = _pipeline(problem, set_, cache_dir)
+    pipe = _pipeline(problem, set_, cache_dir, measure=False)
     n = pipe.clean()
     print(f"removed {n} entr{'y' if n == 1 else 'ies'} of {pipe.problem.name}", file=sys.stderr)
 

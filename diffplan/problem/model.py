@@ -189,6 +189,9 @@ class Problem:
     start: Start | None = None
     start_problem: "Problem | None" = None
     leg: str = ""  # "start" for a start problem (its warnings name start.horizon)
+    # `budget:` in seconds (None: none): `diffplan.pipeline.budget` scales the sizes to it; in no key
+    # itself, the sizes it chooses are
+    budget: float | None = None
 
     def __post_init__(self) -> None:
         """A problem built by hand (tests, the API) may still hold `auto` options: resolve them

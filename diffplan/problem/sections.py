@@ -30,7 +30,7 @@ from .yamlpos import Node
 __all__ = ["TOP_KEYS", "REQUIRED_KEYS", "ProblemReader"]
 
 TOP_KEYS = ("name", "description", "states", "controls", "control_norm", "parameters", "dynamics", "domain",
-            "obstacles", "target", "start", "noise", "horizon", "dt", *STAGE_OPTIONS)
+            "obstacles", "target", "start", "noise", "horizon", "dt", "budget", *STAGE_OPTIONS)
 REQUIRED_KEYS = ("states", "controls", "dynamics", "domain", "target", "horizon", "dt")
 _SYMMETRY_TOL = 1e-9
 START_SPREAD = 0.01  # the first leg begins where the forward law has added this share of p_start's variance
@@ -138,6 +138,7 @@ class ProblemReader(NodeReader):
         if dt > horizon:
             raise top["dt"].error("dt", f"must be <= horizon ({fmt(horizon)}), got {top['dt'].text}")
         closed_form = closed_form_applies(dynamics, domain, obstacles)
+        budget = self.duration(top["budget"], "budget") if "budget" in top else None
         start = self.start(top["start"], "start", obstacles, dynamics, noise, horizon) if "start" in top else None
         declared, declared_init = read_stages(self, top, closed_form)
         stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
@@ -163,10 +164,19 @@ class ProblemReader(NodeReader):
                                            closed_form)
         return Problem(
             name=name, target=target, horizon=float(horizon), **common, **stages, train_init=train_init,
-            resolved=resolved, start=start, start_problem=start_problem,
+            resolved=resolved, start=start, start_problem=start_problem, budget=budget,
             sections=section_contents(self.states, self.controls, dynamics, domain, obstacles, target,
                                       noise, horizon, dt, stages, train_init, self.limits, start),
         )
+
+    def duration(self, node: Node, path: str) -> float:
+        """A time in seconds: a number, or a text such as 90s, 5m, 2m30s, 1h."""
+        from ..pipeline.budget import parse_duration
+
+        try:
+            return parse_duration(node.text if node.kind == "scalar" else "")
+        except ValueError as exc:
+            raise node.error(path, str(exc)) from None
 
     def start(self, node: Node, path: str, obstacles: Sequence, dynamics: Dynamics, noise, horizon: float) -> Start:
         """`start: {<law>: ..., horizon: T1, smoothing: s}`: the law in the target's forms, the first

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -32,6 +33,8 @@ class LoopState:
     best_epoch: int = -1
     running: float = 0.0  # sum of the training losses since the last evaluation
     n_run: int = 0  # how many
+    eval_s: float = 0.0  # seconds in evaluations and checkpoints (this process): a budget's cost model
+    step_s: float = 0.0  # seconds in the steps (this process)
 
 
 def _all_reduce_gradients(model: torch.nn.Module) -> None:
@@ -97,12 +100,14 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
         log(f"diffplan: train: resuming at epoch {state.epoch} of {opts.epochs}")
 
     def evaluate(epoch: int, train_loss: float | None) -> None:
+        t0 = time.perf_counter()
         val = float(validate())
-        state.history.append({"epoch": epoch, "train": train_loss, "val": val})
+        state.history.append({"epoch": epoch, "train": train_loss, "val": val, "step_s": state.step_s})
         if val < state.best or not math.isfinite(state.best):
             state.best, state.best_epoch = val, epoch
             best.update(_state_copy(model))
         _save_checkpoint(out, model, opt, best, state)
+        state.eval_s += time.perf_counter() - t0
 
     complete = True
     try:
@@ -112,6 +117,7 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
         with progress(label, total=opts.epochs) as bar:
             bar.advance(state.epoch)
             for epoch in range(state.epoch, opts.epochs):
+                t_step = time.perf_counter()
                 for g in opt.param_groups:
                     g["lr"] = _lr_at(opts, epoch)
                 opt.zero_grad(set_to_none=True)
@@ -125,6 +131,7 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
                 state.running += loss
                 state.n_run += 1
                 state.epoch = epoch + 1
+                state.step_s += time.perf_counter() - t_step
                 if state.epoch % eval_every == 0 or state.epoch == opts.epochs:
                     model.eval()
                     with torch.no_grad():
