@@ -34,13 +34,13 @@ def run_one(problem: Path, budget: str, extra: list[str]) -> dict:
         stages = []  # every entry the run wrote (the probe's included), with its wall and train timing
         for manifest in sorted(Path(d, ".diffplan").glob("*/*/manifest.json")):
             m = json.loads(manifest.read_text())
-            hist = [h for h in m.get("meta", {}).get("history", []) if "step_s" in h]
+            marks = m.get("meta", {}).get("timing", {}).get("step_marks", [])
             stages.append({"stage": m.get("stage"), "wall_s": m.get("wall_s"),
                            "timing": {k: v for k, v in m.get("meta", {}).get("timing", {}).items()
                                       if isinstance(v, (int, float))},
                            # the fit's seconds per step (its steps only), where it has them
-                           **({"epochs": hist[-1]["epoch"], "ms_per_step": 1e3 * hist[-1]["step_s"] / hist[-1]["epoch"]}
-                              if hist and hist[-1]["epoch"] else {})})
+                           **({"epochs": marks[-1][0], "ms_per_step": 1e3 * marks[-1][1] / marks[-1][0]}
+                              if marks and marks[-1][0] else {})})
         if out.returncode != 0:
             raise SystemExit(f"{problem} --budget {budget}: exit {out.returncode}\n{out.stderr[-3000:]}")
         lines = [ln for ln in out.stderr.splitlines() if ln.startswith(("budget", "  estimated"))]

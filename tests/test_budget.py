@@ -114,12 +114,12 @@ def test_the_step_rate_is_the_median_of_the_second_half_and_the_rest_is_warm_up(
     stretch in the second half at 200 ms (another process): the rate is 20 ms, the warm-up the
     excess of the first stretch and of the slowed one (the rate is not taken from either)."""
     per = [0.05] + [0.02] * 6 + [0.2] + [0.02] * 2
-    marks, t = [{"epoch": 0, "step_s": 0.0}], 0.0
+    marks, t = [[0, 0.0]], 0.0
     for i, rate in enumerate(per):
         t += 10 * rate
-        marks.append({"epoch": 10 * (i + 1), "step_s": t})
+        marks.append([10 * (i + 1), t])
     art = SimpleNamespace(manifest={"wall_s": t + 3.0},
-                          meta={"history": marks, "timing": {"targets_s": 1.0, "fit_s": t + 0.5, "eval_s": 0.5}})
+                          meta={"timing": {"targets_s": 1.0, "fit_s": t + 0.5, "eval_s": 0.5, "step_marks": marks}})
     parts = _times("train", art)
     assert parts["steps"] == pytest.approx(100 * 0.02)
     assert parts["warm-up"] == pytest.approx(t - 100 * 0.02)

@@ -189,7 +189,8 @@ def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path
         duration = min(_kill_and_recover(server, reference, stage, tmp_path / f"timing{i}", delay=None)[1]
                        for i in range(2))
         rng = random.Random(f"{SEED}-{stage}")
-        delays = sorted(rng.uniform(0.0, 1.1 * duration) for _ in range(INSTANTS))
+        # one instant in each INSTANTS-th of the duration, so a draw cannot bunch them at its end
+        delays = [duration * (i + rng.random()) / INSTANTS for i in range(INSTANTS)]
         killed = [_kill_and_recover(server, reference, stage, tmp_path / f"t{i}", delay=delay)[0]
                   for i, delay in enumerate(delays)]
         assert sum(killed) >= INSTANTS // 2, (duration, delays, killed)  # most instants hit the work

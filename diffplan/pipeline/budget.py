@@ -275,7 +275,7 @@ def _times(stage: str, art) -> dict[str, float]:
         # the marginal step time: the median over the second half of the fit of the time per step
         # between two validations. The first steps are slower (allocation, thread start), a cost the
         # real fit pays once too; the median leaves out the intervals another process slowed
-        marks = [(h["epoch"], h["step_s"]) for h in art.meta.get("history", []) if "step_s" in h]
+        marks = [(int(e), float(s)) for e, s in timing.get("step_marks", [])]
         half = [m for m in marks if m[0] >= marks[-1][0] / 2] if marks else []
         rates = sorted((b[1] - a[1]) / (b[0] - a[0]) for a, b in zip(half, half[1:]) if b[0] > a[0])
         marginal = min(steps, rates[len(rates) // 2] * marks[-1][0]) if rates else steps

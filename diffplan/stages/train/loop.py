@@ -35,6 +35,7 @@ class LoopState:
     n_run: int = 0  # how many
     eval_s: float = 0.0  # seconds in evaluations and checkpoints (this process): a budget's cost model
     step_s: float = 0.0  # seconds in the steps (this process)
+    step_marks: list = field(default_factory=list)  # [epoch, step_s] at each evaluation (this process)
 
 
 def _all_reduce_gradients(model: torch.nn.Module) -> None:
@@ -102,7 +103,8 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
     def evaluate(epoch: int, train_loss: float | None) -> None:
         t0 = time.perf_counter()
         val = float(validate())
-        state.history.append({"epoch": epoch, "train": train_loss, "val": val, "step_s": state.step_s})
+        state.history.append({"epoch": epoch, "train": train_loss, "val": val})
+        state.step_marks.append([epoch, state.step_s])  # timing: not in the history, which is deterministic
         if val < state.best or not math.isfinite(state.best):
             state.best, state.best_epoch = val, epoch
             best.update(_state_copy(model))

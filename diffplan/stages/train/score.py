@@ -259,7 +259,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
                        "points": int(len(idx)), "val_loss": state.best},
         "fit": quality,
         "warnings": [warning] if warning else [],
-        "timing": {"targets_s": targets_s, "fit_s": fit_s, "eval_s": state.eval_s},
+        "timing": {"targets_s": targets_s, "fit_s": fit_s, "eval_s": state.eval_s, "step_marks": state.step_marks},
         "data": {"snapshots": K, "particles": N - M, "extra_queries": M, "samples": n_all},
         "_complete": complete,
     }
