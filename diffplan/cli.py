@@ -372,6 +372,40 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
 
 @app.command()
 @_guard
+def sweep(problem: Path = ProblemArg,
+          grid: List[str] = typer.Option(..., "--grid", metavar="KEY=V1,V2,...",
+                                         help="Sweep an option over these values (repeatable: every combination)."),
+          set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
+          csv_: bool = typer.Option(False, "--csv", help="Print one CSV row per run on stdout."),
+          address: Optional[str] = typer.Option(None, "--address", envvar="RAY_ADDRESS", show_envvar=True,
+                                                help="A running Ray cluster to join (default: a local Ray "
+                                                     "started here with this machine's CPUs)."),
+          cpus: int = typer.Option(1, "--cpus-per-run", min=1, metavar="N",
+                                   help="CPUs each run declares to Ray, and its torch threads."),
+          device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt):
+    """Run the pipeline of every combination of the --grid values as Ray tasks; a table of their metrics.
+
+    Over the keys ending in `.seed` it gives mean +- std, min and max. Needs the extra:
+    pip install -e '.[sweep]'. Example: diffplan sweep problems/unicycle.yaml --grid train.seed=0,1,2
+    """
+    from .pipeline.cache import Cache
+    from .pipeline.sweep import csv_text, markdown, parse_axis, run_sweep
+
+    if json_ and csv_:
+        raise DiffplanError("--json and --csv: choose one")
+    axes = [parse_axis(g) for g in grid]
+    result = run_sweep(problem, axes, list(set_ or []), cache=Cache(cache_dir), device=_check_device(device),
+                       cpus_per_task=cpus, address=address)
+    if json_:
+        _emit(result.to_json())
+    elif csv_:
+        sys.stdout.write(csv_text(result))
+    else:
+        print(markdown(result))
+
+
+@app.command()
+@_guard
 def export(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: bool = JsonOpt,
            budget: Optional[str] = BudgetOpt,
            fmt: str = typer.Option("onnx", "--format", help="onnx (needs the `export` extra) or torch "

@@ -1,0 +1,185 @@
+"""`diffplan sweep`: the grid, the summary over seeds, and Ray runs that match sequential ones bit for bit."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from diffplan.errors import DiffplanError, ProblemError
+from diffplan.pipeline.sweep import Axis, SweepResult, combinations, csv_text, markdown, parse_axis, summarise
+
+TINY = """\
+states: [x, y]
+controls: [ux, uy]
+dynamics:
+  inputs: {ux: [1, 0], uy: [0, 1]}
+domain:
+  box: {x: [-1, 1], y: [-1, 1]}
+target: {gaussian: {mean: [0.2, 0], cov: 0.05}}
+horizon: 1.0
+dt: 0.05
+forward: {particles: 300, snapshots: 5}
+train: {algorithm: score, epochs: 300, batch_size: 256, hidden: [32, 32], extra_queries: 0}
+rollout: {particles: 200, steps: 20}
+report: {animate: false}
+"""
+
+
+@pytest.mark.parametrize("spec, key, values", [
+    ("train.seed=0,1,2", "train.seed", ("0", "1", "2")),
+    ("train.hidden=[32, 32],[64, 64, 64]", "train.hidden", ("[32, 32]", "[64, 64, 64]")),
+    ("train.lr=1e-3", "train.lr", ("1e-3",)),
+    ("forward.spacing='dense_start',uniform", "forward.spacing", ("'dense_start'", "uniform")),
+])
+def test_a_grid_axis_splits_at_the_commas_outside_brackets(spec, key, values):
+    axis = parse_axis(spec)
+    assert axis == Axis(key, values)
+    assert axis.is_seed == key.endswith(".seed")
+
+
+@pytest.mark.parametrize("spec, says", [
+    ("train.seed", "expected KEY=V1,V2"),
+    ("train.seed=", "expected KEY=V1,V2"),
+    ("train.seed=0,,1", "expected KEY=V1,V2"),
+    ("train.seed=0,1,0", "repeated"),
+    ("train..seed=0,1", "invalid key path"),
+])
+def test_a_bad_grid_names_the_flag(spec, says):
+    with pytest.raises(ProblemError) as err:
+        parse_axis(spec)
+    assert "--grid train" in str(err.value) and says in str(err.value)
+
+
+def test_combinations_are_the_product_first_axis_slowest():
+    axes = [Axis("train.epochs", ("100", "200")), Axis("train.seed", ("0", "1", "2"))]
+    combos = combinations(axes)
+    assert len(combos) == 6
+    assert combos[0] == ("train.epochs=100", "train.seed=0") and combos[3] == ("train.epochs=200", "train.seed=0")
+    with pytest.raises(ProblemError, match="swept twice"):
+        combinations([Axis("train.seed", ("0",)), Axis("train.seed", ("1",))])
+
+
+def test_the_summary_over_seeds_has_the_sample_std_min_and_max():
+    axes = [Axis("train.epochs", ("100", "200")), Axis("train.seed", ("0", "1", "2"))]
+    ratios = {("100", "0"): 0.1, ("100", "1"): 0.2, ("100", "2"): 0.6, ("200", "0"): 0.05, ("200", "1"): 0.05,
+              ("200", "2"): 0.05}
+    runs = [{"options": {"train.epochs": e, "train.seed": s}, "metrics": {"energy_ratio": r}}
+            for (e, s), r in ratios.items()]
+    groups = summarise(axes, runs)
+    assert [g["options"] for g in groups] == [{"train.epochs": "100"}, {"train.epochs": "200"}]
+    first = groups[0]["metrics"]["energy_ratio"]
+    assert first["mean"] == pytest.approx(0.3) and first["min"] == 0.1 and first["max"] == 0.6
+    assert first["std"] == pytest.approx(math.sqrt(((0.2) ** 2 + 0.1 ** 2 + 0.3 ** 2) / 2))  # n - 1
+    assert groups[1]["metrics"]["energy_ratio"]["std"] == pytest.approx(0.0)
+    assert groups[0]["runs"] == 3
+    assert summarise([Axis("train.epochs", ("100",))], runs[:1]) == []  # no seed axis: no summary
+    one = summarise([Axis("forward.seed", ("0",))], [{"options": {"forward.seed": "0"}, "metrics": {"m": 1.0}}])
+    assert one[0]["metrics"]["m"]["std"] is None  # one run has no spread
+    result = SweepResult(axes, runs, groups)
+    table = markdown(result)
+    assert "| train.epochs | train.seed | energy_ratio |" in table and "0.3 +- 0.2646 (0.1 to 0.6)" in table
+    rows = csv_text(result).splitlines()
+    assert rows[0] == "train.epochs,train.seed,energy_ratio" and rows[3] == "100,2,0.6"
+
+
+def test_without_ray_the_sweep_says_how_to_install_it(tmp_path, monkeypatch):
+    from diffplan.pipeline import sweep as sweep_mod
+    from diffplan.pipeline.cache import Cache
+
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(DiffplanError, match=r"pip install -e '\.\[sweep\]'") as err:
+        sweep_mod.run_sweep(tmp_path / "tiny.yaml", [parse_axis("train.seed=0,1")], [], cache=Cache(tmp_path / "c"))
+    assert err.value.exit_code == 2
+
+
+def _cli(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess | subprocess.Popen:
+    env = {**os.environ, "NO_COLOR": "1", "COLUMNS": "200", "RAY_ADDRESS": ""}
+    env.pop("DIFFPLAN_CACHE_DIR", None)
+    cmd = [sys.executable, "-m", "diffplan", *args]
+    if kw.get("background"):
+        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory) -> dict[str, dict]:
+    """The rollout metrics of seeds 0 and 1, each a plain `diffplan rollout --threads 1`."""
+    d = tmp_path_factory.mktemp("sequential")
+    (d / "tiny.yaml").write_text(TINY)
+    out = {}
+    for seed in ("0", "1"):
+        r = _cli("rollout", "tiny.yaml", "--set", f"train.seed={seed}", "--threads", "1", "--json", cwd=d)
+        assert r.returncode == 0, r.stderr
+        out[seed] = json.loads(r.stdout)
+    assert out["0"]["energy_ratio"] != out["1"]["energy_ratio"]  # the seed matters
+    return out
+
+
+def _scalars(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
+def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequential, tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    assert "2 runs (1 forward stage shared)" in r.stderr  # the seeds share one forward stage
+    for run in doc["runs"]:
+        assert run["metrics"] == _scalars(sequential[run["options"]["train.seed"]])
+    (group,) = doc["groups"]
+    e = [sequential[s]["energy_ratio"] for s in ("0", "1")]
+    assert group["metrics"]["energy_ratio"]["mean"] == pytest.approx(sum(e) / 2)
+    assert group["metrics"]["energy_ratio"]["min"] == min(e)
+    # again: everything is cached, the same keys; the Markdown table on stdout
+    again = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert "(0 forward stages shared)" in again.stderr
+    assert again.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in again.stdout
+
+
+def _task_pids() -> list[int]:
+    """The Ray workers running a sweep task now (Ray titles them ray::_task)."""
+    pids = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                if (p / "cmdline").read_bytes().startswith(b"ray::_task"):
+                    pids.append(int(p.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the worker through /proc (Linux)")
+def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequential, tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    proc = _cli("sweep", "tiny.yaml", "--grid", "train.seed=1", "--json", cwd=tmp_path, background=True)
+    killed, t0 = None, time.monotonic()
+    while killed is None and proc.poll() is None and time.monotonic() - t0 < 120:
+        pids = _task_pids()
+        if pids:
+            time.sleep(0.3)  # into the work
+            os.kill(pids[0], signal.SIGKILL)
+            killed = pids[0]
+        time.sleep(0.02)
+    out, err = proc.communicate(timeout=600)
+    assert killed is not None, err
+    assert proc.returncode == 0, err
+    (run,) = json.loads(out)["runs"]
+    assert run["metrics"] == _scalars(sequential["1"])
+
+
+def test_a_bad_value_fails_before_any_run_naming_the_option(tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--grid", "train.epochs=100,-5", cwd=tmp_path)
+    assert r.returncode == 2 and "train.epochs" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / ".diffplan").exists()  # nothing ran
