@@ -247,8 +247,15 @@ def train(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 
     Example: diffplan train problems/unicycle.yaml --set train.epochs=500
     """
+    from .pipeline import distributed
+
     pipe = _pipeline(problem, set_, cache_dir, device, force=("train", "start_train") if force else (),
                      resume=resume, threads=threads, budget=budget)
+    if distributed.launched():  # under torchrun: the fit split over the ranks, rank 0 writes and prints
+        art = distributed.train(pipe, resume=resume)
+        if art is not None:
+            _finish_stage(art, json_)
+        return
     art = pipe.get("train")
     if pipe.problem.start is not None:
         pipe.get("start_train")

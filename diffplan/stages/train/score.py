@@ -12,6 +12,7 @@ import torch
 
 from ...numerics.kde import GaussianKDE
 from ...numerics.nets import MLP
+from ...pipeline.distributed import world as distributed_world
 from ...pipeline.fileio import save_npy, save_torch
 from ...pipeline.threads import compute_threads, intra_op_threads
 from ...progress import log, progress
@@ -131,6 +132,24 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     return out
 
 
+def _gathered_targets(targets_of, K: int, world: int, rank: int, device: str) -> np.ndarray:
+    """Data-parallel: snapshots rank, rank + world, ... on this rank, then every rank's, gathered:
+    the (K, n, m) targets of one process (each snapshot's arithmetic is the same)."""
+    import torch.distributed as dist
+
+    ks = list(range(rank, K, world))
+    mine = targets_of(ks)
+    per = -(-K // world)
+    pad = torch.zeros((per, *mine.shape[1:]), dtype=torch.float32, device=device)
+    pad[:len(ks)] = torch.as_tensor(mine, device=device)
+    parts = [torch.empty_like(pad) for _ in range(world)]
+    dist.all_gather(parts, pad)
+    out = np.empty((K, *mine.shape[1:]), dtype=np.float32)
+    for k in range(K):
+        out[k] = parts[k % world][k // world].cpu().numpy()
+    return out
+
+
 def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarray:
     """(K, M, d) float32: M points per snapshot where the KDE score is a target too, drawn from
     the noise distribution p_n (uniform on the free set, or the Gaussian on R^d); with
@@ -178,11 +197,16 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     else:
         targets = None
     queries = extra_queries(problem, parts, M, opts.seed) if M else None
+    world, rank = distributed_world()
     if targets is None:
-        targets = score_targets(system, times, np.asarray(forward.particles), fit=n_fit,
-                                bandwidth=opts.bandwidth, periodic=periodic,
-                                memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
-                                queries=queries, bandwidth_scale=opts.bandwidth_scale, workers=workers)
+        def targets_of(ks):
+            return score_targets(system, times[ks], np.asarray(forward.particles)[ks], fit=n_fit,
+                                 bandwidth=opts.bandwidth, periodic=periodic,
+                                 memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
+                                 queries=None if queries is None else queries[ks],
+                                 bandwidth_scale=opts.bandwidth_scale, workers=workers)
+
+        targets = targets_of(slice(None)) if world == 1 else _gathered_targets(targets_of, K, world, rank, device)
     save_npy(out / TARGETS, targets)
     N = n_fit
     if M:
@@ -214,9 +238,18 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     def step(epoch: int) -> float:
         g = _generator(opts.seed, 2, epoch)
         b = train_idx[torch.randint(len(train_idx), (bs,), generator=g).to(device)]
-        loss = (net(Tm[b], X[b]) - Y[b]).square().sum(-1).mean()
-        loss.backward()
-        return float(loss.detach())
+        if world == 1:
+            loss = (net(Tm[b], X[b]) - Y[b]).square().sum(-1).mean()
+            loss.backward()
+            return float(loss.detach())
+        # data-parallel: this rank's share of the same global minibatch; the loop sums the gradients
+        # over the ranks and divides by their number, hence the factor world
+        b = b[rank::world]
+        part = (net(Tm[b], X[b]) - Y[b]).square().sum(-1).sum() / bs
+        (part * world).backward()
+        total = part.detach().clone()
+        torch.distributed.all_reduce(total)
+        return float(total)
 
     def validate() -> float:
         idx = val_idx if len(val_idx) else train_idx[:50_000]

@@ -1,0 +1,92 @@
+"""Data-parallel training under torchrun (docs/cli.md#data-parallel-training).
+
+    torchrun --standalone --nproc-per-node 2 -m diffplan train problem.yaml
+
+torchrun starts the processes and sets RANK, WORLD_SIZE and the rendezvous; `train` then joins a
+`torch.distributed` group (gloo on CPU, nccl on CUDA). Algorithm 2's score fit splits the KDE
+targets' snapshots over the ranks and gathers them, and splits each minibatch: every rank draws the
+same global minibatch (same seed), takes its share, and the gradients are summed over the ranks,
+so the model is the one process's with the same global batch, to float tolerance (the sums run in
+another order). Rank 0 computes the upstream stages and writes the artifact into the cache; the
+other ranks compute alongside it into a scratch folder that is deleted. Algorithm 1 (`kl`) is not
+split yet (refused); the laws with no fit (`kde`, `gramian`) run on rank 0 alone.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import tempfile
+from pathlib import Path
+
+from ..errors import DiffplanError
+
+__all__ = ["launched", "world", "train"]
+
+
+def launched() -> bool:
+    """Started by torchrun (or a launcher that sets the same variables) with more than one process."""
+    try:
+        return int(os.environ.get("WORLD_SIZE", "1")) > 1
+    except ValueError:
+        return False
+
+
+def world() -> tuple[int, int]:
+    """(world size, rank) of the current group; (1, 0) outside one."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size(), dist.get_rank()
+    return 1, 0
+
+
+def _join(device: str) -> None:
+    import torch
+    import torch.distributed as dist
+
+    if not dist.is_available():
+        raise DiffplanError("torchrun: this torch has no torch.distributed")
+    if device.startswith("cuda"):
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+
+
+def train(pipe, *, resume: bool = False):
+    """The train stage with every rank of the torchrun group: rank 0's artifact, None on the others."""
+    import torch.distributed as dist
+
+    from ..stages.train.registry import algorithm_of
+    from .registry import STAGES
+
+    algo = algorithm_of(pipe.problem).name
+    if algo == "kl":
+        raise DiffplanError("torchrun: data-parallel training splits Algorithm 2's score fit; train.algorithm "
+                            "kl is not split yet: run it in one process")
+    if resume:
+        raise DiffplanError("torchrun: --resume is for one process; rerun without torchrun to resume")
+    if pipe.problem.start is not None:
+        raise DiffplanError("torchrun: a problem with a `start` trains two laws; run it in one process")
+    _join(pipe.device)
+    try:
+        size, rank = world()
+        if rank == 0:
+            for up in STAGES["train"].upstream_of(pipe.problem):
+                pipe.get(up)
+        dist.barrier()  # the upstream artifacts are in the cache for every rank
+        cached = "train" not in pipe.force and pipe.cache.get("train", pipe.key("train")) is not None
+        dist.barrier()  # every rank has looked before rank 0 can write
+        art = None
+        if rank == 0:
+            art = pipe.get("train")
+        elif not cached and algo == "score":
+            with tempfile.TemporaryDirectory(prefix=f"diffplan-rank{rank}-") as tmp:
+                out = Path(tmp) / "train"
+                out.mkdir()
+                with contextlib.redirect_stderr(io.StringIO()):  # rank 0 speaks for the group
+                    pipe._produce("train", out)
+        dist.barrier()
+        return art
+    finally:
+        dist.destroy_process_group()
