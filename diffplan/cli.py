@@ -389,6 +389,9 @@ def sweep(problem: Path = ProblemArg,
                                                      "started here with this machine's CPUs)."),
           cpus: int = typer.Option(1, "--cpus-per-run", min=1, metavar="N",
                                    help="CPUs each run declares to Ray, and its torch threads."),
+          report: Optional[Path] = typer.Option(None, "--report", metavar="FILE.html",
+                                                help="Also write an HTML report: the tables and a figure of "
+                                                     "each metric against each swept value."),
           device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt):
     """Run the pipeline of every combination of the --grid values as Ray tasks; a table of their metrics.
 
@@ -396,13 +399,18 @@ def sweep(problem: Path = ProblemArg,
     pip install -e '.[sweep]'. Example: diffplan sweep problems/unicycle.yaml --grid train.seed=0,1,2
     """
     from .pipeline.cache import Cache
-    from .pipeline.sweep import csv_text, markdown, parse_axis, run_sweep
+    from .pipeline.sweep import csv_text, markdown, parse_axis, run_sweep, write_report
+    from .progress import log
 
     if json_ and csv_:
         raise DiffplanError("--json and --csv: choose one")
+    if report is not None and not report.absolute().parent.is_dir():
+        raise DiffplanError(f"--report {report}: the folder {report.absolute().parent} does not exist")
     axes = [parse_axis(g) for g in grid]
     result = run_sweep(problem, axes, list(set_ or []), cache=Cache(cache_dir), device=_check_device(device),
                        cpus_per_task=cpus, address=address)
+    if report is not None:
+        log(f"sweep: report {write_report(result, report, name=problem.stem, sets=list(set_ or []))}")
     if json_:
         _emit(result.to_json())
     elif csv_:

@@ -140,10 +140,16 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     assert group["metrics"]["energy_ratio"]["mean"] == pytest.approx(sum(e) / 2)
     assert group["metrics"]["energy_ratio"]["min"] == min(e)
     # again: everything is cached, the same keys; the Markdown table on stdout
-    again = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", cwd=tmp_path)
+    again = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--report", "sweep.html", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "(0 forward stages shared)" in again.stderr
     assert again.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in again.stdout
+    # the report: the tables and a figure per metric, written whole
+    html = (tmp_path / "sweep.html").read_text()
+    assert "<h2>Over the seeds</h2>" in html and html.count('src="data:image/png;base64,') == 4  # 4 metrics
+    assert f"{e[0]:.4g}" in html and not list(tmp_path.glob(".*.tmp"))
+    missing = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0", "--report", "no/such/r.html", cwd=tmp_path)
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
 def _task_pids() -> list[int]:
@@ -183,3 +189,60 @@ def test_a_bad_value_fails_before_any_run_naming_the_option(tmp_path):
     r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--grid", "train.epochs=100,-5", cwd=tmp_path)
     assert r.returncode == 2 and "train.epochs" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / ".diffplan").exists()  # nothing ran
+
+
+def _kill_under(folder: Path) -> None:
+    """SIGKILL every process whose command line or open files are under `folder` (the cluster's
+    temp dir): `ray stop` would stop every Ray on the machine, the other tests' too."""
+    for _ in range(2):
+        for p in Path("/proc").iterdir():
+            if not p.name.isdigit() or int(p.name) == os.getpid():
+                continue
+            try:
+                hit = str(folder) in (p / "cmdline").read_bytes().decode(errors="replace")
+                if not hit:
+                    hit = any(os.readlink(fd).startswith(str(folder)) for fd in (p / "fd").iterdir())
+            except OSError:
+                continue
+            if hit:
+                try:
+                    os.kill(int(p.name), signal.SIGKILL)
+                except OSError:
+                    pass
+        time.sleep(0.5)
+
+
+@pytest.fixture
+def cluster():
+    """A Ray cluster of one node started with `ray start --head` on 127.0.0.1, as a user starts one."""
+    import socket
+    import tempfile
+
+    folder = Path(tempfile.mkdtemp(prefix="dpray", dir="/tmp"))  # short: Ray's socket paths are limited
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ADDRESS": ""}
+    ray_cli = Path(sys.executable).parent / "ray"
+    try:
+        subprocess.run([str(ray_cli), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
+                        "--num-cpus", "2", "--temp-dir", str(folder / "r"), "--include-dashboard", "false",
+                        "--disable-usage-stats"], env=env, check=True, capture_output=True, timeout=120)
+        yield f"127.0.0.1:{port}"
+    finally:
+        _kill_under(folder)
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="stops the cluster's processes through /proc (Linux)")
+def test_a_sweep_joins_a_cluster_started_with_ray_start(sequential, cluster, tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--address", cluster, "--cache-dir",
+             str(tmp_path / "shared"), "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "on 2 CPUs" in r.stderr
+    for run in json.loads(r.stdout)["runs"]:
+        assert run["metrics"] == _scalars(sequential[run["options"]["train.seed"]])
+    assert len(list((tmp_path / "shared" / "rollout").glob("*/manifest.json"))) == 2  # the cache it was given

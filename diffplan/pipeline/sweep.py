@@ -28,8 +28,8 @@ from typing import Any
 
 from ..errors import DiffplanError, ProblemError
 
-__all__ = ["Axis", "SweepResult", "parse_axis", "combinations", "run_sweep", "summarise", "SHOWN_METRICS",
-           "TASK_RETRIES"]
+__all__ = ["Axis", "SweepResult", "parse_axis", "combinations", "run_sweep", "summarise", "markdown", "csv_text",
+           "write_report", "SHOWN_METRICS", "TASK_RETRIES"]
 
 #: the metrics the Markdown table shows (all scalar metrics go to --json and --csv)
 SHOWN_METRICS = ("energy_ratio", "mean_error", "cov_error", "in_target", "in_obstacle_final")
@@ -248,9 +248,7 @@ def summarise(axes: Sequence[Axis], runs: Sequence[dict[str, Any]]) -> list[dict
 def markdown(result: SweepResult) -> str:
     """The runs and (with a seed axis) the groups as Markdown tables."""
     keys = [a.key for a in result.axes]
-    # in_obstacle_final only where some run left a particle in an obstacle (else it is 0 throughout)
-    shown = [m for m in SHOWN_METRICS if any(r["metrics"].get(m) for r in result.runs)
-             or (m != "in_obstacle_final" and any(m in r["metrics"] for r in result.runs))]
+    shown = _shown(result)
     lines = ["| " + " | ".join([*keys, *shown]) + " |", "|" + "---|" * (len(keys) + len(shown))]
     for r in result.runs:
         lines.append("| " + " | ".join([*(r["options"][k] for k in keys),
@@ -286,7 +284,72 @@ def csv_text(result: SweepResult) -> str:
     return buf.getvalue()
 
 
+def _shown(result: SweepResult) -> list[str]:
+    """The SHOWN_METRICS the runs have; in_obstacle_final only where some run left a particle in an
+    obstacle (else it is 0 throughout)."""
+    return [m for m in SHOWN_METRICS if any(r["metrics"].get(m) for r in result.runs)
+            or (m != "in_obstacle_final" and any(m in r["metrics"] for r in result.runs))]
+
+
 def _fmt(x) -> str:
     if x is None:
         return "-"
     return f"{x:.4g}"
+
+
+def _figure(result: SweepResult, metric: str) -> str:
+    """One metric against each swept value (a panel per axis; the seed axes only when alone): a
+    dot per run, the mean over the runs at each value a line. A base64 PNG."""
+    import base64
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    axes = [a for a in result.axes if not a.is_seed] or list(result.axes)
+    fig, panels = plt.subplots(1, len(axes), figsize=(3.6 * len(axes) + 0.6, 3.0), squeeze=False)
+    for ax, axis in zip(panels[0], axes):
+        pos = {v: i for i, v in enumerate(axis.values)}
+        xs = [pos[r["options"][axis.key]] for r in result.runs if metric in r["metrics"]]
+        ys = [r["metrics"][metric] for r in result.runs if metric in r["metrics"]]
+        ax.plot(xs, ys, "o", color="#1f77b4", alpha=0.6, ms=5)
+        means = [(i, sum(y for x, y in zip(xs, ys) if x == i) / xs.count(i)) for i in range(len(axis.values))
+                 if i in xs]
+        if means:
+            ax.plot(*zip(*means), "-", color="#d62728", lw=1.5)
+        ax.set_xticks(range(len(axis.values)), axis.values)
+        ax.set_xlim(-0.5, len(axis.values) - 0.5)
+        ax.set_xlabel(axis.key)
+        ax.set_ylabel(metric)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def write_report(result: SweepResult, path: str | Path, *, name: str, sets: Sequence[str] = ()) -> Path:
+    """The sweep's HTML report (figures inline), written to a scratch name and renamed into place."""
+    import jinja2
+
+    from .. import __version__
+    from ..resources import template_loader
+    from .fileio import write_text
+
+    path = Path(path)
+    metrics = _shown(result)
+    env = jinja2.Environment(loader=template_loader(), autoescape=True)
+    html = env.get_template("sweep.html.j2").render(
+        name=name, version=__version__, axes=result.axes, runs=result.runs, groups=result.groups,
+        group_keys=[a.key for a in result.axes if not a.is_seed], metrics=metrics, sets=list(sets), fmt=_fmt,
+        figures=[{"metric": m, "png": _figure(result, m)} for m in metrics])
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write_text(tmp, html)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
