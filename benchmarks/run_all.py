@@ -7,6 +7,7 @@
     python benchmarks/run_all.py --suite untuned  # problems with no stage options (benchmarks/untuned/)
     python benchmarks/run_all.py --small --threads 1 --out A.json   # every run at toy sizes (minutes)
     python benchmarks/run_all.py --small --threads 1 --compare A.json  # same figures as A, to 1e-6?
+    python benchmarks/run_all.py --seeds 5        # each run over seeds 0-4 with `diffplan sweep` (Ray)
 
 `--small` appends `SMALL` overrides to every run: the same code paths (every
 algorithm, warm start, guard, handover) at sizes that take minutes in all. With
@@ -103,6 +104,35 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
             "auto": [[k, v] for k, v, _ in prob.resolved],
             # the 1-minute load average before and after: wall times on a loaded machine are not comparable
             "load_average": [load_before, load_after]}
+
+
+SEED_KEYS = "forward.seed+train.seed+rollout.seed"  # one seed for every stage's draws, swept together
+
+
+def run_seeds(label: str, problem: str, overrides: list[str], cache_root: Path, seeds: int, threads: int) -> dict:
+    """The run over seeds 0 .. seeds - 1 (every stage's seed the same), as `diffplan sweep` runs it: a
+    Ray task per seed on this machine's CPUs (`threads` each, default 1); the metrics are the
+    means, `over_seeds` their mean, std, min and max, `seed_runs` each seed's metrics and keys."""
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.sweep import parse_axis, run_sweep
+
+    path = ROOT / problem if "/" in problem else ROOT / "problems" / problem
+    axis = parse_axis(f"{SEED_KEYS}=" + ",".join(str(s) for s in range(seeds)))
+    t0 = time.perf_counter()
+    result = run_sweep(path, [axis], overrides, cache=Cache(cache_root), cpus_per_task=max(1, threads))
+    total = time.perf_counter() - t0
+    (group,) = result.groups
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.train.registry import algorithm_of
+
+    prob = load_problem(path, overrides)
+    return {"label": label, "problem": problem, "overrides": overrides, "algorithm": algorithm_of(prob).name,
+            "obstacles": len(prob.obstacles), "seeds": seeds, "wall_s": {}, "total_s": total,
+            # the means; a metric that is not one number (dirac_fraction: one per Dirac) from seed 0
+            "metrics": {**result.runs[0]["metrics"], **{m: st["mean"] for m, st in group["metrics"].items()}},
+            "over_seeds": group["metrics"],
+            "seed_runs": [{"seed": r["options"][SEED_KEYS], "metrics": r["metrics"], "rollout_key": r["rollout_key"],
+                           "warnings": r["warnings"]} for r in result.runs]}
 
 
 def machine_info() -> dict:
@@ -231,9 +261,16 @@ def render_table(doc: dict) -> str:
         m = r["metrics"]
         has_obstacles = bool(r.get("obstacles"))
         dirac = "dirac_fraction" in m  # mean and covariance of a Dirac mixture: not the figure that counts
-        cells = [TITLES.get(r["label"], r["label"]), _sig(m.get("energy_ratio")), _sig(m.get("energy_ratio_plot")),
-                 *(["-", "-", "-"] if dirac else
-                   [_sig(m.get("mean_error")), _sig(m.get("cov_error")), _sig(m.get("cov_error_plot"))]),
+        stats = r.get("over_seeds")
+
+        def cell(name: str) -> str:  # over seeds: mean +- std
+            if stats and stats.get(name) and stats[name].get("std") is not None:
+                return f"{_sig(stats[name]['mean'])} ± {_sig(stats[name]['std'], 1)}"
+            return _sig(m.get(name))
+
+        cells = [TITLES.get(r["label"], r["label"]) + (f" (seeds 0-{r['seeds'] - 1})" if stats else ""),
+                 cell("energy_ratio"), cell("energy_ratio_plot"),
+                 *(["-", "-", "-"] if dirac else [cell("mean_error"), cell("cov_error"), cell("cov_error_plot")]),
                  _percent(m.get("obstacle_crossed_fraction")) if has_obstacles else "-",
                  _seconds(r["wall_s"].get("train")), _seconds(r["total_s"])]
         lines.append("| " + " | ".join(cells) + " |")
@@ -256,7 +293,7 @@ def print_wide_table(results: list[dict]) -> None:
     for r in results:
         m = r["metrics"]
         rows.append([r["label"], r["algorithm"], *[fmt(m.get(c)) for c in COLUMNS],
-                     fmt(r["wall_s"]["forward"]), fmt(r["wall_s"]["train"]), fmt(r["wall_s"]["rollout"]),
+                     fmt(r["wall_s"].get("forward")), fmt(r["wall_s"].get("train")), fmt(r["wall_s"].get("rollout")),
                      fmt(r["total_s"])])
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(header)]
     print("| " + " | ".join(h.ljust(w) for h, w in zip(header, widths)) + " |")
@@ -281,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare", metavar="FILE", default=None,
                     help="after the runs, check every metric and cache key against this results file")
     ap.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of --compare")
+    ap.add_argument("--seeds", type=int, default=0, metavar="N",
+                    help="each run over seeds 0 .. N-1 with diffplan sweep (the [sweep] extra): mean +- std")
     args = ap.parse_args(argv)
 
     if args.render:
@@ -297,7 +336,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.only and args.only not in label:
                 continue
             print(f"== {label}", file=sys.stderr, flush=True)
-            results.append(run_one(label, problem, [*overrides, *(SMALL if args.small else [])], cache_root))
+            sets = [*overrides, *(SMALL if args.small else [])]
+            results.append(run_seeds(label, problem, sets, cache_root, args.seeds, args.threads) if args.seeds
+                           else run_one(label, problem, sets, cache_root))
     print_wide_table(results)
 
     stage_figures = {}
@@ -337,8 +378,8 @@ def compare(before: dict, after: dict, rtol: float) -> list[str]:
         if b is None:
             lines.append(f"{r['label']}: not in the earlier file")
             continue
-        for stage, key in r["keys"].items():
-            if b["keys"].get(stage) != key:
+        for stage, key in r.get("keys", {}).items():
+            if b.get("keys", {}).get(stage) != key:
                 lines.append(f"{r['label']}: {stage} key {b['keys'].get(stage, '-')[:12]} -> {key[:12]}")
         for name in sorted(set(b["metrics"]) | set(r["metrics"])):
             x, y = b["metrics"].get(name), r["metrics"].get(name)

@@ -64,6 +64,14 @@ def test_combinations_are_the_product_first_axis_slowest():
     assert combos[0] == ("train.epochs=100", "train.seed=0") and combos[3] == ("train.epochs=200", "train.seed=0")
     with pytest.raises(ProblemError, match="swept twice"):
         combinations([Axis("train.seed", ("0",)), Axis("train.seed", ("1",))])
+    # keys joined by + move together
+    tied = parse_axis("forward.seed+train.seed=0,1")
+    assert tied.keys == ("forward.seed", "train.seed") and tied.is_seed
+    assert combinations([Axis("train.lr", ("1e-3",)), tied]) == [("train.lr=1e-3", "forward.seed=0", "train.seed=0"),
+                                                                ("train.lr=1e-3", "forward.seed=1", "train.seed=1")]
+    assert not parse_axis("forward.seed+train.lr=1,2").is_seed
+    with pytest.raises(ProblemError, match="swept twice"):
+        combinations([tied, Axis("train.seed", ("3",))])
 
 
 def test_the_summary_over_seeds_has_the_sample_std_min_and_max():
@@ -123,10 +131,6 @@ def sequential(tmp_path_factory) -> dict[str, dict]:
     return out
 
 
-def _scalars(metrics: dict) -> dict:
-    return {k: v for k, v in metrics.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-
-
 def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequential, tmp_path):
     (tmp_path / "tiny.yaml").write_text(TINY)
     r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--json", cwd=tmp_path)
@@ -134,7 +138,7 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     doc = json.loads(r.stdout)
     assert "2 runs (1 forward stage shared)" in r.stderr  # the seeds share one forward stage
     for run in doc["runs"]:
-        assert run["metrics"] == _scalars(sequential[run["options"]["train.seed"]])
+        assert run["metrics"] == sequential[run["options"]["train.seed"]]
     (group,) = doc["groups"]
     e = [sequential[s]["energy_ratio"] for s in ("0", "1")]
     assert group["metrics"]["energy_ratio"]["mean"] == pytest.approx(sum(e) / 2)
@@ -181,7 +185,7 @@ def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequent
     assert killed is not None, err
     assert proc.returncode == 0, err
     (run,) = json.loads(out)["runs"]
-    assert run["metrics"] == _scalars(sequential["1"])
+    assert run["metrics"] == sequential["1"]
 
 
 def test_a_bad_value_fails_before_any_run_naming_the_option(tmp_path):
@@ -244,5 +248,24 @@ def test_a_sweep_joins_a_cluster_started_with_ray_start(sequential, cluster, tmp
     assert r.returncode == 0, r.stderr
     assert "on 2 CPUs" in r.stderr
     for run in json.loads(r.stdout)["runs"]:
-        assert run["metrics"] == _scalars(sequential[run["options"]["train.seed"]])
+        assert run["metrics"] == sequential[run["options"]["train.seed"]]
     assert len(list((tmp_path / "shared" / "rollout").glob("*/manifest.json"))) == 2  # the cache it was given
+
+
+def test_the_results_table_of_a_run_over_seeds_shows_mean_and_std():
+    """`benchmarks/run_all.py --seeds N` records each run's statistics over the seeds; its table
+    renders them as mean ± std."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    try:
+        import run_all
+    finally:
+        sys.path.pop(0)
+    stats = {"energy_ratio": {"mean": 0.0123, "std": 0.0041, "min": 0.008, "max": 0.016},
+             "mean_error": {"mean": 0.05, "std": None, "min": 0.05, "max": 0.05}}
+    doc = {"runs": [{"label": "unicycle/score", "metrics": {"energy_ratio": 0.0123, "mean_error": 0.05},
+                     "over_seeds": stats, "seeds": 3, "obstacles": 0, "wall_s": {}, "total_s": 250.0}]}
+    (row,) = run_all.render_table(doc).splitlines()[2:]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0].endswith("(seeds 0-2)") and cells[1] == "0.012 ± 0.004" and cells[3] == "0.050"
+    assert run_all.SEED_KEYS.split("+") == ["forward.seed", "train.seed", "rollout.seed"]
+    assert parse_axis(f"{run_all.SEED_KEYS}=0,1").is_seed

@@ -38,14 +38,22 @@ TASK_RETRIES = 3  # Ray reruns a task whose worker died this many times
 
 @dataclasses.dataclass(frozen=True)
 class Axis:
-    """One `--grid KEY=V1,V2,...`: the key and its values, as the texts `--set` reads."""
+    """One `--grid KEY=V1,V2,...`: the key and its values, as the texts `--set` reads. Keys joined
+    by `+` (forward.seed+train.seed=0,1,2) move together: each value is given to every one."""
 
     key: str
     values: tuple[str, ...]
 
     @property
+    def keys(self) -> tuple[str, ...]:
+        return tuple(self.key.split("+"))
+
+    @property
     def is_seed(self) -> bool:
-        return self.key.endswith(".seed") or self.key == "seed"
+        return all(k.endswith(".seed") or k == "seed" for k in self.keys)
+
+    def sets(self, value: str) -> tuple[str, ...]:
+        return tuple(f"{k}={value}" for k in self.keys)
 
 
 def _split_top(text: str) -> list[str]:
@@ -81,20 +89,23 @@ def parse_axis(spec: str) -> Axis:
                            file=label)
     if len(set(values)) != len(values):
         raise ProblemError(f"a value is repeated in {text!r}", file=label)
+    axis = Axis("+".join(k.strip() for k in key.split("+")), values)
     for v in values:
         try:
-            parse_override(f"{key.strip()}={v}")  # a bad key path or value fails here, named
+            for s in axis.sets(v):
+                parse_override(s)  # a bad key path or value fails here, named
         except ProblemError as exc:
             raise ProblemError(exc.message, path=exc.path, file=label) from None
-    return Axis(key.strip(), values)
+    return axis
 
 
 def combinations(axes: Sequence[Axis]) -> list[tuple[str, ...]]:
     """Every combination as `--set` strings, the first axis slowest."""
-    keys = [a.key for a in axes]
+    keys = [k for a in axes for k in a.keys]
     if len(set(keys)) != len(keys):
         raise ProblemError("a key is swept twice", file=f"--grid {next(k for k in keys if keys.count(k) > 1)}")
-    return [tuple(f"{k}={v}" for k, v in zip(keys, vals)) for vals in itertools.product(*(a.values for a in axes))]
+    return [tuple(s for a, v in zip(axes, vals) for s in a.sets(v))
+            for vals in itertools.product(*(a.values for a in axes))]
 
 
 @dataclasses.dataclass
@@ -212,10 +223,10 @@ def run_sweep(path: str | Path, axes: Sequence[Axis], overrides: Sequence[str], 
         err.exit_code = out["exit_code"]
         raise err
     runs = []
-    for c, out in zip(combos, outs):
-        values = dict(zip([a.key for a in axes], [s.partition("=")[2] for s in c]))
+    for vals, out in zip(itertools.product(*(a.values for a in axes)), outs):
+        values = dict(zip([a.key for a in axes], vals))
         runs.append({"options": values, "rollout_key": out["key"],
-                     "metrics": {k: v for k, v in out["metrics"].items() if _scalar(v)}, "warnings": out["warnings"]})
+                     "metrics": out["metrics"], "warnings": out["warnings"]})
     return SweepResult(list(axes), runs, summarise(list(axes), runs))
 
 
@@ -234,7 +245,7 @@ def summarise(axes: Sequence[Axis], runs: Sequence[dict[str, Any]]) -> list[dict
         groups.setdefault(tuple(r["options"][k] for k in others), []).append(r)
     out = []
     for vals, members in groups.items():
-        names = [m for m in members[0]["metrics"] if all(m in r["metrics"] for r in members)]
+        names = [m for m in members[0]["metrics"] if all(_scalar(r["metrics"].get(m)) for r in members)]
         stats = {}
         for m in names:
             xs = [float(r["metrics"][m]) for r in members]
@@ -274,13 +285,13 @@ def csv_text(result: SweepResult) -> str:
     import io
 
     keys = [a.key for a in result.axes]
-    names = sorted({m for r in result.runs for m in r["metrics"]})
+    names = sorted({m for r in result.runs for m, v in r["metrics"].items() if _scalar(v)})
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow([*keys, *names])
     for r in result.runs:
-        w.writerow([*(r["options"][k] for k in keys), *(repr(float(r["metrics"][m])) if m in r["metrics"] else ""
-                                                        for m in names)])
+        w.writerow([*(r["options"][k] for k in keys), *(repr(float(r["metrics"][m])) if _scalar(r["metrics"].get(m))
+                                                        else "" for m in names)])
     return buf.getvalue()
 
 
@@ -288,11 +299,11 @@ def _shown(result: SweepResult) -> list[str]:
     """The SHOWN_METRICS the runs have; in_obstacle_final only where some run left a particle in an
     obstacle (else it is 0 throughout)."""
     return [m for m in SHOWN_METRICS if any(r["metrics"].get(m) for r in result.runs)
-            or (m != "in_obstacle_final" and any(m in r["metrics"] for r in result.runs))]
+            or (m != "in_obstacle_final" and any(_scalar(r["metrics"].get(m)) for r in result.runs))]
 
 
 def _fmt(x) -> str:
-    if x is None:
+    if not _scalar(x):
         return "-"
     return f"{x:.4g}"
 
@@ -312,8 +323,8 @@ def _figure(result: SweepResult, metric: str) -> str:
     fig, panels = plt.subplots(1, len(axes), figsize=(3.6 * len(axes) + 0.6, 3.0), squeeze=False)
     for ax, axis in zip(panels[0], axes):
         pos = {v: i for i, v in enumerate(axis.values)}
-        xs = [pos[r["options"][axis.key]] for r in result.runs if metric in r["metrics"]]
-        ys = [r["metrics"][metric] for r in result.runs if metric in r["metrics"]]
+        xs = [pos[r["options"][axis.key]] for r in result.runs if _scalar(r["metrics"].get(metric))]
+        ys = [r["metrics"][metric] for r in result.runs if _scalar(r["metrics"].get(metric))]
         ax.plot(xs, ys, "o", color="#1f77b4", alpha=0.6, ms=5)
         means = [(i, sum(y for x, y in zip(xs, ys) if x == i) / xs.count(i)) for i in range(len(axis.values))
                  if i in xs]
