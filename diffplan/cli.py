@@ -393,10 +393,10 @@ def sweep(problem: Path = ProblemArg,
                                                 help="Also write an HTML report: the tables and a figure of "
                                                      "each metric against each swept value."),
           device: str = DeviceOpt, cache_dir: Optional[Path] = CacheOpt):
-    """Run the pipeline of every combination of the --grid values as Ray tasks; a table of their metrics.
+    r"""Run the pipeline of every combination of the --grid values as Ray tasks; a table of their metrics.
 
-    Over the keys ending in `.seed` it gives mean +- std, min and max. Needs the extra:
-    pip install -e '.[sweep]'. Example: diffplan sweep problems/unicycle.yaml --grid train.seed=0,1,2
+    Over the keys ending in `.seed` it gives mean +- std, min and max. Needs Ray, the extra
+    pip install -e '.\[sweep]'. Example: diffplan sweep problems/unicycle.yaml --grid train.seed=0,1,2
     """
     from .pipeline.cache import Cache
     from .pipeline.sweep import csv_text, markdown, parse_axis, run_sweep, write_report

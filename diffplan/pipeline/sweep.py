@@ -26,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..errors import DiffplanError, ProblemError
+from ..errors import EXIT_INTERNAL, DiffplanError, ProblemError
 
 __all__ = ["Axis", "SweepResult", "parse_axis", "combinations", "run_sweep", "summarise", "markdown", "csv_text",
            "write_report", "SHOWN_METRICS", "TASK_RETRIES"]
@@ -207,11 +207,18 @@ def run_sweep(path: str | Path, axes: Sequence[Axis], overrides: Sequence[str], 
             log(f"sweep: {len(refs)} runs ({len(shared)} forward stage{'' if len(shared) == 1 else 's'} shared) on "
                 f"{int(ray.cluster_resources().get('CPU', 0))} CPUs, {cpus_per_task} per run")
             pending = list(refs)
-            with progress("sweep", total=len(refs)) as bar:
-                while pending:
-                    done, pending = ray.wait(pending, num_returns=1)
-                    bar.advance(len(done))
-            outs = ray.get(refs)
+            try:
+                with progress("sweep", total=len(refs)) as bar:
+                    while pending:
+                        done, pending = ray.wait(pending, num_returns=1)
+                        bar.advance(len(done))
+                outs = ray.get(refs)
+            except ray.exceptions.RayError as exc:  # a worker that died more often than Ray retries it, ...
+                first = (str(exc).strip().splitlines() or [""])[0]
+                err = DiffplanError(f"sweep: a run failed in Ray ({type(exc).__name__}: {first}); the runs "
+                                    f"done are cached, a rerun computes the rest")
+                err.exit_code = EXIT_INTERNAL
+                raise err from None
         finally:
             if started:
                 ray.shutdown()
