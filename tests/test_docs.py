@@ -59,6 +59,8 @@ def test_results_tables_are_the_committed_results_file():
     # the renderer does show the figures of the file (a changed figure changes the table)
     changed = json.loads(json.dumps(doc))
     changed["runs"][0]["metrics"]["energy_ratio"] = 12.5 * (doc["runs"][0]["metrics"]["energy_ratio"] or 1.0) + 1.0
+    if "over_seeds" in changed["runs"][0]:  # a run over seeds shows their mean
+        changed["runs"][0]["over_seeds"]["energy_ratio"]["mean"] = changed["runs"][0]["metrics"]["energy_ratio"]
     assert run_all.render_table(changed) != run_all.render_table(doc)
 
 
