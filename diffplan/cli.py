@@ -23,7 +23,7 @@ from .errors import EXIT_INTERNAL, EXIT_INTERRUPTED, EXIT_INVALID, DiffplanError
 
 __all__ = [
     "ProblemArg", "SetOpt", "JsonOpt", "CacheOpt", "DeviceOpt", "ThreadsOpt", "ForceOpt", "check", "forward",
-    "train", "rollout", "robustness", "report", "run", "export", "status", "clean", "init", "main",
+    "train", "rollout", "robustness", "report", "run", "sweep", "export", "status", "clean", "init", "main",
 ]
 
 app = typer.Typer(
