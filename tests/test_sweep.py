@@ -26,7 +26,7 @@ target: {gaussian: {mean: [0.2, 0], cov: 0.05}}
 horizon: 1.0
 dt: 0.05
 forward: {particles: 300, snapshots: 5}
-train: {algorithm: score, epochs: 300, batch_size: 256, hidden: [32, 32], extra_queries: 0}
+train: {algorithm: score, epochs: 100, batch_size: 256, hidden: [32, 32], extra_queries: 0}
 rollout: {particles: 200, steps: 20}
 report: {animate: false}
 """
