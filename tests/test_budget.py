@@ -18,22 +18,14 @@ from diffplan.problem.loader import load_problem
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# a tiny score problem whose sizes are the file's (the budget scales those, never --set ones)
-TINY = """\
-states: [x, y]
-controls: [ux, uy]
-dynamics:
-  inputs: {ux: [1, 0], uy: [0, 1]}
-domain:
-  box: {x: [-1, 1], y: [-1, 1]}
-target: {gaussian: {mean: [0, 0], cov: 0.05}}
-horizon: 1.0
-dt: 0.05
-forward: {particles: 400, snapshots: 5}
-train: {algorithm: score, epochs: 200, batch_size: 512, hidden: [32, 32], extra_queries: 100}
-rollout: {particles: 200, steps: 20}
-report: {animate: false}
-"""
+# the project's smallest problem as a score law whose sizes are the file's (the budget scales
+# those, never --set ones)
+_SMALLEST = (Path(__file__).resolve().parent / "problems" / "integrator2d.yaml").read_text()
+_SIZES = ("forward: {particles: 200, snapshots: 5}\ntrain: {algorithm: kde}\n",
+          "forward: {particles: 400, snapshots: 5}\n"
+          "train: {algorithm: score, epochs: 200, batch_size: 512, hidden: [32, 32], extra_queries: 100}\n")
+assert _SIZES[0] in _SMALLEST
+TINY = _SMALLEST.replace(*_SIZES) + "report: {animate: false}\n"
 
 
 @pytest.fixture

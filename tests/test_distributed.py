@@ -18,19 +18,10 @@ from diffplan.pipeline.cache import Cache
 from diffplan.pipeline.runner import Pipeline
 from diffplan.problem.loader import load_problem
 
-TINY = """\
-states: [x, y]
-controls: [ux, uy]
-dynamics:
-  inputs: {ux: [1, 0], uy: [0, 1]}
-domain:
-  box: {x: [-1, 1], y: [-1, 1]}
-target: {gaussian: {mean: [0.2, 0], cov: 0.05}}
-horizon: 1.0
-dt: 0.05
-forward: {particles: 300, snapshots: 5}
-train: {algorithm: score, epochs: 60, batch_size: 255, hidden: [32, 32], extra_queries: 50}
-"""
+# the project's smallest problem, as a score law: 60 steps of a global batch of 255
+PROBLEM = str(Path(__file__).resolve().parent / "problems" / "integrator2d.yaml")
+SETS = ["train.algorithm=score", "forward.particles=300", "train.epochs=60", "train.batch_size=255",
+        "train.hidden=[32, 32]", "train.extra_queries=50"]
 
 
 def _train(cwd: Path, cache: str, *launcher: str) -> Path:
@@ -38,7 +29,8 @@ def _train(cwd: Path, cache: str, *launcher: str) -> Path:
     env.pop("DIFFPLAN_CACHE_DIR", None)
     for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(k, None)
-    cmd = [*launcher, "-m", "diffplan", "train", "tiny.yaml", "--threads", "1", "--cache-dir", cache]
+    cmd = [*launcher, "-m", "diffplan", "train", PROBLEM, *(a for x in SETS for a in ("--set", x)), "--threads", "1",
+           "--cache-dir", cache]
     out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     (path,) = [ln for ln in out.stdout.splitlines() if ln.strip()]  # rank 0 alone prints the artifact
@@ -48,7 +40,6 @@ def _train(cwd: Path, cache: str, *launcher: str) -> Path:
 def test_two_gloo_ranks_train_the_one_process_model(tmp_path):
     """60 steps of a global batch of 255 (shares of 128 and 127), 5 snapshots of targets split 3 / 2:
     the targets are the one process's bit for bit, the weights and losses to float tolerance."""
-    (tmp_path / "tiny.yaml").write_text(TINY)
     one = _train(tmp_path, "one", sys.executable)
     two = _train(tmp_path, "two", sys.executable, "-m", "torch.distributed.run", "--standalone",
                  "--nproc-per-node", "2")
@@ -73,14 +64,13 @@ def test_two_gloo_ranks_train_the_one_process_model(tmp_path):
 
 @pytest.mark.parametrize("setting, says", [("train.algorithm=kl", "kl is not split yet")])
 def test_what_is_not_split_is_refused_before_the_group_forms(tmp_path, monkeypatch, setting, says):
-    (tmp_path / "tiny.yaml").write_text(TINY)
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert distributed.launched()
-    pipe = Pipeline(load_problem(tmp_path / "tiny.yaml", [setting]), cache=Cache(tmp_path / "c"))
+    pipe = Pipeline(load_problem(PROBLEM, [*SETS, setting]), cache=Cache(tmp_path / "c"))
     with pytest.raises(DiffplanError, match=says):
         distributed.train(pipe)
     with pytest.raises(DiffplanError, match="--resume is for one process"):
-        distributed.train(Pipeline(load_problem(tmp_path / "tiny.yaml", []), cache=Cache(tmp_path / "c")),
+        distributed.train(Pipeline(load_problem(PROBLEM, SETS), cache=Cache(tmp_path / "c")),
                           resume=True)
     assert not torch.distributed.is_initialized()
     monkeypatch.setenv("WORLD_SIZE", "1")

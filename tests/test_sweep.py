@@ -15,21 +15,11 @@ import pytest
 from diffplan.errors import DiffplanError, ProblemError
 from diffplan.pipeline.sweep import Axis, SweepResult, combinations, csv_text, markdown, parse_axis, summarise
 
-TINY = """\
-states: [x, y]
-controls: [ux, uy]
-dynamics:
-  inputs: {ux: [1, 0], uy: [0, 1]}
-domain:
-  box: {x: [-1, 1], y: [-1, 1]}
-target: {gaussian: {mean: [0.2, 0], cov: 0.05}}
-horizon: 1.0
-dt: 0.05
-forward: {particles: 300, snapshots: 5}
-train: {algorithm: score, epochs: 100, batch_size: 256, hidden: [32, 32], extra_queries: 0}
-rollout: {particles: 200, steps: 20}
-report: {animate: false}
-"""
+# the project's smallest problem, as a score law of a few seconds
+PROBLEM = str(Path(__file__).resolve().parent / "problems" / "integrator2d.yaml")
+SETS = ["train.algorithm=score", "forward.particles=300", "train.epochs=100", "train.batch_size=256",
+        "train.hidden=[32, 32]", "report.animate=false"]
+SET_ARGS = [a for s in SETS for a in ("--set", s)]
 
 
 @pytest.mark.parametrize("spec, key, values", [
@@ -101,10 +91,9 @@ def test_without_ray_the_sweep_says_how_to_install_it(tmp_path, monkeypatch):
     from diffplan.pipeline import sweep as sweep_mod
     from diffplan.pipeline.cache import Cache
 
-    (tmp_path / "tiny.yaml").write_text(TINY)
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     with pytest.raises(DiffplanError, match=r"pip install -e '\.\[sweep\]'") as err:
-        sweep_mod.run_sweep(tmp_path / "tiny.yaml", [parse_axis("train.seed=0,1")], [], cache=Cache(tmp_path / "c"))
+        sweep_mod.run_sweep(PROBLEM, [parse_axis("train.seed=0,1")], SETS, cache=Cache(tmp_path / "c"))
     assert err.value.exit_code == 2
 
 
@@ -121,10 +110,9 @@ def _cli(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess | subproces
 def sequential(tmp_path_factory) -> dict[str, dict]:
     """The rollout metrics of seeds 0 and 1, each a plain `diffplan rollout --threads 1`."""
     d = tmp_path_factory.mktemp("sequential")
-    (d / "tiny.yaml").write_text(TINY)
     out = {}
     for seed in ("0", "1"):
-        r = _cli("rollout", "tiny.yaml", "--set", f"train.seed={seed}", "--threads", "1", "--json", cwd=d)
+        r = _cli("rollout", PROBLEM, *SET_ARGS, "--set", f"train.seed={seed}", "--threads", "1", "--json", cwd=d)
         assert r.returncode == 0, r.stderr
         out[seed] = json.loads(r.stdout)
     assert out["0"]["energy_ratio"] != out["1"]["energy_ratio"]  # the seed matters
@@ -132,8 +120,7 @@ def sequential(tmp_path_factory) -> dict[str, dict]:
 
 
 def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequential, tmp_path):
-    (tmp_path / "tiny.yaml").write_text(TINY)
-    r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--json", cwd=tmp_path)
+    r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
     assert "2 runs (1 forward stage shared)" in r.stderr  # the seeds share one forward stage
@@ -144,7 +131,7 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     assert group["metrics"]["energy_ratio"]["mean"] == pytest.approx(sum(e) / 2)
     assert group["metrics"]["energy_ratio"]["min"] == min(e)
     # again: everything is cached, the same keys; the Markdown table on stdout
-    again = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--report", "sweep.html", cwd=tmp_path)
+    again = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--report", "sweep.html", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "(0 forward stages shared)" in again.stderr
     assert again.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in again.stdout
@@ -152,7 +139,7 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     html = (tmp_path / "sweep.html").read_text()
     assert "<h2>Over the seeds</h2>" in html and html.count('src="data:image/png;base64,') == 4  # 4 metrics
     assert f"{e[0]:.4g}" in html and not list(tmp_path.glob(".*.tmp"))
-    missing = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0", "--report", "no/such/r.html", cwd=tmp_path)
+    missing = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0", "--report", "no/such/r.html", cwd=tmp_path)
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
@@ -171,8 +158,7 @@ def _task_pids() -> list[int]:
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the worker through /proc (Linux)")
 def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequential, tmp_path):
-    (tmp_path / "tiny.yaml").write_text(TINY)
-    proc = _cli("sweep", "tiny.yaml", "--grid", "train.seed=1", "--json", cwd=tmp_path, background=True)
+    proc = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=1", "--json", cwd=tmp_path, background=True)
     killed, t0 = None, time.monotonic()
     while killed is None and proc.poll() is None and time.monotonic() - t0 < 120:
         pids = _task_pids()
@@ -189,8 +175,7 @@ def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequent
 
 
 def test_a_bad_value_fails_before_any_run_naming_the_option(tmp_path):
-    (tmp_path / "tiny.yaml").write_text(TINY)
-    r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--grid", "train.epochs=100,-5", cwd=tmp_path)
+    r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--grid", "train.epochs=100,-5", cwd=tmp_path)
     assert r.returncode == 2 and "train.epochs" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / ".diffplan").exists()  # nothing ran
 
@@ -242,8 +227,7 @@ def cluster():
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="stops the cluster's processes through /proc (Linux)")
 def test_a_sweep_joins_a_cluster_started_with_ray_start(sequential, cluster, tmp_path):
-    (tmp_path / "tiny.yaml").write_text(TINY)
-    r = _cli("sweep", "tiny.yaml", "--grid", "train.seed=0,1", "--address", cluster, "--cache-dir",
+    r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--address", cluster, "--cache-dir",
              str(tmp_path / "shared"), "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "on 2 CPUs" in r.stderr

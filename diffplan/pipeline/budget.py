@@ -46,8 +46,6 @@ PROBE_SNAPSHOTS = 4  # its forward snapshots: the KDE targets' work is per snaps
 PROBE_EPOCHS = 300  # its score-fit steps (the first hundred run slower than the rest)
 PROBE_KL_EPOCHS = 4  # its Algorithm 1 epochs (each a backpropagated rollout)
 PROBE_ROLLOUT = 500  # its rollout particles where the field sums over the forward particles (else the run's)
-VALIDATIONS = 100  # the score fit validates every epochs // 100 steps
-VALIDATION_ROWS = 50_000  # on at most this many held-out points
 CHECKPOINT_ROWS = 2_000  # a checkpoint costs about as much as a validation on this many rows
 
 
@@ -184,11 +182,12 @@ def plan_budget(path: str | Path, overrides: Sequence[str], seconds: float, *, c
     probe = load_problem(path, [*overrides, *probe_sets])
     pipe = Pipeline(probe, cache=cache, device=device, threads=threads, overrides=[*overrides, *probe_sets])
     stages = ["check", *(s for s in pipe.needed("rollout") if s != "check")]
-    if not measure and any(cache.get(s, pipe.key(s)) is None for s in stages):
+    missing = any(cache.get(s, pipe.key(s)) is None for s in stages)
+    if missing and not measure:
         return None
     from ..progress import log
 
-    if any(cache.get(s, pipe.key(s)) is None for s in stages):
+    if missing:
         log(f"budget: measuring this machine on a small run of the problem ({probe.forward.particles} particles, "
             f"{probe_sets[-1]}) ...")
     with contextlib.redirect_stderr(io.StringIO()):  # the probe's own lines and warnings are not the run's
@@ -299,6 +298,9 @@ def _work(stage: str, part: str, problem, values: dict[str, int], algo: str) -> 
         return float(values.get("train.kl.epochs", t.epochs))
     if algo != "score":
         return float(N)
+    from ..stages.train.fit_quality import FLOOR_POINTS
+    from ..stages.train.score import VALIDATION_ROWS, VALIDATIONS
+
     K = int(problem.forward.snapshots)
     n = min(values.get("train.fit_particles", t.fit_particles) or N, N)
     M = values.get("train.extra_queries", int(t.extra_queries))
@@ -310,9 +312,7 @@ def _work(stage: str, part: str, problem, values: dict[str, int], algo: str) -> 
     samples = K * (n + M)
     rows = min(VALIDATION_ROWS, max(1, int(round(t.val_fraction * samples))))
     if part == "rest":  # the fit's diagnostics: the targets' noise at FLOOR_POINTS held-out rows, KDEs of N
-        from ..stages.train.fit_quality import FLOOR_POINTS
-
         return float(min(FLOOR_POINTS, rows)) * N
-    # evals: one before the first step and one every epochs // 100 steps, each a forward pass over
+    # evals: one before the first step and one every epochs // VALIDATIONS steps, each a forward pass over
     # the held-out rows and a checkpoint (about as much as CHECKPOINT_ROWS rows)
     return (1 + E // max(1, E // VALIDATIONS)) * (rows + CHECKPOINT_ROWS)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import itertools
 import math
 import os
@@ -133,9 +134,6 @@ def _require_ray():
 def _task(stage: str, path: str, overrides: Sequence[str], cache_root: str, device: str, threads: int,
           *upstream) -> dict[str, Any]:
     """One pipeline up to `stage`, in a Ray worker (upstream: the tasks it waits for)."""
-    import contextlib
-    import io
-
     import torch
 
     from ..problem.loader import load_problem
@@ -289,7 +287,6 @@ def markdown(result: SweepResult) -> str:
 def csv_text(result: SweepResult) -> str:
     """One row per run: the swept options, then every scalar metric."""
     import csv
-    import io
 
     keys = [a.key for a in result.axes]
     names = sorted({m for r in result.runs for m, v in r["metrics"].items() if _scalar(v)})
@@ -319,7 +316,6 @@ def _figure(result: SweepResult, metric: str) -> str:
     """One metric against each swept value (a panel per axis; the seed axes only when alone): a
     dot per run, the mean over the runs at each value a line. A base64 PNG."""
     import base64
-    import io
 
     import matplotlib
 

@@ -18,8 +18,8 @@ With `rollout.handover` > 0, `load_controller` wraps a score or kl law in a
 
 The optimisation loop (`loop.fit`) is one function shared by the two network
 algorithms: a step function computes a minibatch loss and its gradients,
-gradients pass `_all_reduce_gradients` (the data-parallel point; a no-op in
-one process), Adam steps with the scheduled learning rate. Ctrl-C keeps the
+the loss and gradients pass `_all_reduce` (the data-parallel point: summed
+over the processes, a no-op in one), Adam steps with the scheduled learning rate. Ctrl-C keeps the
 best model so far and a resumable checkpoint (meta["complete"] is False).
 
 Artifact: meta (JSON: algorithm, settings, network config, normalisation,

@@ -1,7 +1,8 @@
 """The optimisation loop shared by the two network algorithms (`score`, `kl`).
 
-A step function computes a minibatch loss and its gradients, gradients pass
-`_all_reduce_gradients` (the data-parallel point; a no-op in one process),
+A step function computes a minibatch loss and its gradients, both pass
+`_all_reduce` (the data-parallel point: summed over the processes, a no-op in
+one),
 Adam steps with the scheduled learning rate. Every evaluation writes a
 resumable checkpoint (checkpoint.pt, train_state.json); Ctrl-C keeps the best
 model so far.
@@ -38,16 +39,23 @@ class LoopState:
     step_marks: list = field(default_factory=list)  # [epoch, step_s] at each evaluation (this process)
 
 
-def _all_reduce_gradients(model: torch.nn.Module) -> None:
-    """Data-parallel point: average gradients over processes (no-op without torch.distributed)."""
+def _all_reduce(model: torch.nn.Module, loss: float) -> float:
+    """Data-parallel point: each process's loss (and its gradients) is its part of the global
+    minibatch's, so both are summed over the processes, in one collective; the global loss is
+    returned. Without torch.distributed: the loss, nothing done."""
     import torch.distributed as dist
 
-    if dist.is_available() and dist.is_initialized():
-        world = dist.get_world_size()
-        for p in model.parameters():
-            if p.grad is not None:
-                dist.all_reduce(p.grad)
-                p.grad /= world
+    if not (dist.is_available() and dist.is_initialized()):
+        return loss
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    flat = torch.cat([*(g.reshape(-1) for g in grads), torch.tensor([loss], dtype=grads[0].dtype,
+                                                                    device=grads[0].device)])
+    dist.all_reduce(flat)
+    offset = 0
+    for g in grads:
+        g.copy_(flat[offset:offset + g.numel()].view_as(g))
+        offset += g.numel()
+    return float(flat[-1])
 
 
 def _lr_at(opts, epoch: int) -> float:
@@ -123,12 +131,11 @@ def fit(model: torch.nn.Module, step: Callable[[int], float], validate: Callable
                 for g in opt.param_groups:
                     g["lr"] = _lr_at(opts, epoch)
                 opt.zero_grad(set_to_none=True)
-                loss = step(epoch)
+                loss = _all_reduce(model, step(epoch))
                 if not math.isfinite(loss):
                     raise NumericalError(f"{label}: the training diverged (the loss is {loss} at epoch "
                                          f"{epoch}); the likely cause is too large a learning rate: try a "
                                          f"smaller train.lr (now {opts.lr:g})")
-                _all_reduce_gradients(model)
                 opt.step()
                 state.running += loss
                 state.n_run += 1

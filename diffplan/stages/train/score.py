@@ -132,6 +132,10 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     return out
 
 
+VALIDATIONS = 100  # the fit validates every epochs // VALIDATIONS steps (the budget's cost model counts them)
+VALIDATION_ROWS = 50_000  # on at most this many held-out points
+
+
 def _gathered_targets(targets_of, K: int, world: int, rank: int, device: str) -> np.ndarray:
     """Data-parallel: snapshots rank, rank + world, ... on this rank, then every rank's, gathered:
     the (K, n, m) targets of one process (each snapshot's arithmetic is the same)."""
@@ -229,7 +233,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     Tm = torch.as_tensor(np.repeat(times, N), dtype=torch.float32, device=device)
     Y = torch.as_tensor((targets / scale[:, None, :]).reshape(n_all, m), dtype=torch.float32, device=device)
     train_idx = train_idx.to(device)
-    val_idx = val_idx[:50_000].to(device)  # the reported held-out loss needs no more
+    val_idx = val_idx[:VALIDATION_ROWS].to(device)  # the reported held-out loss needs no more
 
     cfg = _net_config(problem, opts, m, float(times[-1]) if times[-1] > 0 else 1.0, parts)
     net = MLP(cfg, seed=opts.seed).to(device)
@@ -238,24 +242,18 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     def step(epoch: int) -> float:
         g = _generator(opts.seed, 2, epoch)
         b = train_idx[torch.randint(len(train_idx), (bs,), generator=g).to(device)]
-        if world == 1:
-            loss = (net(Tm[b], X[b]) - Y[b]).square().sum(-1).mean()
-            loss.backward()
-            return float(loss.detach())
-        # data-parallel: this rank's share of the same global minibatch; the loop sums the gradients
-        # over the ranks and divides by their number, hence the factor world
-        b = b[rank::world]
-        part = (net(Tm[b], X[b]) - Y[b]).square().sum(-1).sum() / bs
-        (part * world).backward()
-        total = part.detach().clone()
-        torch.distributed.all_reduce(total)
-        return float(total)
+        if world > 1:  # this rank's share of the same global minibatch: its part of the mean, summed by the loop
+            b = b[rank::world]
+        sq = (net(Tm[b], X[b]) - Y[b]).square().sum(-1)
+        loss = sq.mean() if world == 1 else sq.sum() / bs
+        loss.backward()
+        return float(loss.detach())
 
     def validate() -> float:
-        idx = val_idx if len(val_idx) else train_idx[:50_000]
+        idx = val_idx if len(val_idx) else train_idx[:VALIDATION_ROWS]
         return float((net(Tm[idx], X[idx]) - Y[idx]).square().sum(-1).mean())
 
-    eval_every = max(1, opts.epochs // 100)
+    eval_every = max(1, opts.epochs // VALIDATIONS)
     t1 = time.perf_counter()
     state, best, complete = fit(net, step, validate, opts, out, eval_every=eval_every,
                                 label="train: score network", resume=resume)
@@ -264,7 +262,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     save_torch(best, out / WEIGHTS)
 
     # held-out relative error in the targets' own units: |s_theta - s| / |s| over the held-out set
-    idx = val_idx if len(val_idx) else train_idx[:50_000]
+    idx = val_idx if len(val_idx) else train_idx[:VALIDATION_ROWS]
     with torch.no_grad():
         sc = torch.as_tensor(scale, dtype=torch.float32, device=device)
         k_of = (idx // N)
