@@ -2,6 +2,7 @@
 
     python benchmarks/run_all.py                  # all runs, fresh cache in a temp folder
     python benchmarks/run_all.py --only unicycle  # runs whose label contains 'unicycle'
+    python benchmarks/run_all.py --only /score,/shipped  # runs whose label contains either
     python benchmarks/run_all.py --stages         # also the forward/train stage benchmarks
     python benchmarks/run_all.py --render FILE    # the README's results table from a results file
     python benchmarks/run_all.py --suite untuned  # problems with no stage options (benchmarks/untuned/)
@@ -56,6 +57,7 @@ RUNS = [
     ("five_d_bilinear/shipped", "five_d_bilinear.yaml", [], "five_d_bilinear, `kl` (shipped, energy loss)"),
     ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"], "five_d_bilinear, `score`"),
     ("lti_bistable/gramian", "lti_bistable.yaml", [], "lti_bistable, `gramian` (shipped)"),
+    ("unstable_oscillator/gramian", "unstable_oscillator.yaml", [], "unstable_oscillator, `gramian` (shipped)"),
 ]
 # Problems nobody tuned (issue 18): files written from docs/problem-format.md alone, with no stage
 # option; what the defaults reach on them, and which warnings they print.
@@ -304,7 +306,8 @@ def print_wide_table(results: list[dict]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--only", default="", help="run only labels containing this text")
+    ap.add_argument("--only", default="",
+                    help="run only labels containing this text (several, comma-separated: any of them)")
     ap.add_argument("--suite", default="shipped", choices=sorted(SUITES),
                     help="shipped: the paper's experiments; untuned: problems with no stage options")
     ap.add_argument("--out", default=None,
@@ -333,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
 
     with cpu_threads(args.threads):
         for label, problem, overrides, _ in SUITES[args.suite]:
-            if args.only and args.only not in label:
+            if args.only and not any(part and part in label for part in args.only.split(",")):
                 continue
             print(f"== {label}", file=sys.stderr, flush=True)
             sets = [*overrides, *(SMALL if args.small else [])]
