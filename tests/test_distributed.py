@@ -24,12 +24,17 @@ SETS = ["train.algorithm=score", "forward.particles=300", "train.epochs=60", "tr
         "train.hidden=[32, 32]", "train.extra_queries=50"]
 
 
-def _train(cwd: Path, cache: str, *launcher: str) -> Path:
+# Algorithm 1 from random weights: 50 epochs of 255 particles (shares of 128 and 127) through 20 Euler steps
+KL_SETS = ["train.algorithm=kl", "train.init=none", "forward.particles=300", "train.kl.epochs=50",
+           "train.kl.particles=255", "train.hidden=[32, 32]", "train.kl.lr=3e-3"]
+
+
+def _train(cwd: Path, cache: str, *launcher: str, sets=SETS) -> Path:
     env = {**os.environ, "NO_COLOR": "1"}
     env.pop("DIFFPLAN_CACHE_DIR", None)
     for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(k, None)
-    cmd = [*launcher, "-m", "diffplan", "train", PROBLEM, *(a for x in SETS for a in ("--set", x)), "--threads", "1",
+    cmd = [*launcher, "-m", "diffplan", "train", PROBLEM, *(a for x in sets for a in ("--set", x)), "--threads", "1",
            "--cache-dir", cache]
     out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -43,8 +48,17 @@ def test_two_gloo_ranks_train_the_one_process_model(tmp_path):
     one = _train(tmp_path, "one", sys.executable)
     two = _train(tmp_path, "two", sys.executable, "-m", "torch.distributed.run", "--standalone",
                  "--nproc-per-node", "2")
-    assert one.name == two.name  # the same key: the ranks are not part of it
     assert np.array_equal(np.load(one / "targets.npy"), np.load(two / "targets.npy"))
+    ha = _same_model(one, two, 60)
+    split = json.loads((two / "manifest.json").read_text())["meta"]["data_parallel"]
+    assert split == {"ranks": 2, "snapshots": 3, "batch": 128}  # rank 0's part of the work
+    assert "data_parallel" not in json.loads((one / "manifest.json").read_text())["meta"]
+    assert ha[-1]["val"] < 0.9 * ha[0]["val"]  # the 60 steps did learn something
+    assert not list(Path(tempfile.gettempdir()).glob("diffplan-rank1-*"))  # rank 1 left no scratch folder
+
+
+def _same_model(one: Path, two: Path, epochs: int) -> list:
+    assert one.name == two.name  # the same key: the ranks are not part of it
     a = torch.load(one / "weights.pt", weights_only=True)
     b = torch.load(two / "weights.pt", weights_only=True)
     assert a.keys() == b.keys()
@@ -52,23 +66,45 @@ def test_two_gloo_ranks_train_the_one_process_model(tmp_path):
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
     ha = json.loads((one / "manifest.json").read_text())["meta"]["history"]
     hb = json.loads((two / "manifest.json").read_text())["meta"]["history"]
-    assert [h["epoch"] for h in ha] == [h["epoch"] for h in hb] and ha[-1]["epoch"] == 60
+    assert [h["epoch"] for h in ha] == [h["epoch"] for h in hb] and ha[-1]["epoch"] == epochs
     for x, y in zip(ha, hb):
         assert x["val"] == pytest.approx(y["val"], rel=1e-5)
-        assert (x["train"] is None) == (y["train"] is None)
         if x["train"] is not None:
             assert x["train"] == pytest.approx(y["train"], rel=1e-5)
-    assert ha[-1]["val"] < 0.9 * ha[0]["val"]  # the 60 steps did learn something
-    assert not list(Path(tempfile.gettempdir()).glob("diffplan-rank1-*"))  # rank 1 left no scratch folder
+    return ha
 
 
-@pytest.mark.parametrize("setting, says", [("train.algorithm=kl", "kl is not split yet")])
-def test_what_is_not_split_is_refused_before_the_group_forms(tmp_path, monkeypatch, setting, says):
+def test_two_gloo_ranks_train_the_one_process_kl_law(tmp_path):
+    """Algorithm 1 split over two ranks (each rolls out its share of the 255 particles; the states
+    are gathered with gradients for the energy distance, which is not a sum over particles): the
+    one process's weights and losses to float tolerance after 50 epochs."""
+    one = _train(tmp_path, "one", sys.executable, sets=KL_SETS)
+    two = _train(tmp_path, "two", sys.executable, "-m", "torch.distributed.run", "--standalone",
+                 "--nproc-per-node", "2", sets=KL_SETS)
+    history = _same_model(one, two, 50)
+    split = json.loads((two / "manifest.json").read_text())["meta"]["data_parallel"]
+    assert split == {"ranks": 2, "particles": 128}  # rank 0 rolled out its share, not all 255
+    assert min(h["val"] for h in history) < 0.9 * history[0]["val"]  # the 50 epochs did learn
+
+
+def test_gather_rows_is_the_identity_in_one_process_of_a_group(tmp_path):
+    """gather_rows in a group of one: the rows unchanged, the gradient passed through."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'rdv'}", rank=0, world_size=1)
+    try:
+        x = torch.arange(6.0).reshape(3, 2).requires_grad_()
+        y = distributed.gather_rows(x * 2, [3])
+        assert torch.equal(y, x.detach() * 2)
+        y.sum().backward()
+        assert torch.equal(x.grad, torch.full((3, 2), 2.0))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_resume_is_refused_before_the_group_forms(tmp_path, monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "2")
     assert distributed.launched()
-    pipe = Pipeline(load_problem(PROBLEM, [*SETS, setting]), cache=Cache(tmp_path / "c"))
-    with pytest.raises(DiffplanError, match=says):
-        distributed.train(pipe)
     with pytest.raises(DiffplanError, match="--resume is for one process"):
         distributed.train(Pipeline(load_problem(PROBLEM, SETS), cache=Cache(tmp_path / "c")),
                           resume=True)

@@ -123,7 +123,7 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     doc = json.loads(r.stdout)
-    assert "2 runs (1 forward stage shared)" in r.stderr  # the seeds share one forward stage
+    assert "2 runs (1 forward stage shared, 0 cached)" in r.stderr  # the seeds share one forward stage
     for run in doc["runs"]:
         assert run["metrics"] == sequential[run["options"]["train.seed"]]
     (group,) = doc["groups"]
@@ -133,7 +133,7 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     # again: everything is cached, the same keys; the Markdown table on stdout
     again = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--report", "sweep.html", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
-    assert "(0 forward stages shared)" in again.stderr
+    assert "(0 forward stages shared, 2 cached)" in again.stderr
     assert again.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in again.stdout
     # the report: the tables and a figure per metric, written whole
     html = (tmp_path / "sweep.html").read_text()
@@ -143,16 +143,27 @@ def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequent
     assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
-def _task_pids() -> list[int]:
-    """The Ray workers running a sweep task now (Ray titles them ray::_task)."""
+def _parent(pid: int) -> int:
+    stat = Path(f"/proc/{pid}/stat").read_text()
+    return int(stat[stat.rindex(")") + 2:].split()[1])  # the field after the state
+
+
+def _task_pids(driver: int) -> list[int]:
+    """The Ray workers running a task of the sweep `driver` now (Ray titles them ray::_task): its
+    local Ray's descendants only, never another sweep's on the same machine."""
     pids = []
     for p in Path("/proc").iterdir():
         if p.name.isdigit():
             try:
-                if (p / "cmdline").read_bytes().startswith(b"ray::_task"):
-                    pids.append(int(p.name))
-            except OSError:
-                pass
+                if not (p / "cmdline").read_bytes().startswith(b"ray::_task"):
+                    continue
+                up = int(p.name)
+                while up > 1 and up != driver:
+                    up = _parent(up)
+            except (OSError, ValueError):
+                continue
+            if up == driver:
+                pids.append(int(p.name))
     return pids
 
 
@@ -161,7 +172,7 @@ def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequent
     proc = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=1", "--json", cwd=tmp_path, background=True)
     killed, t0 = None, time.monotonic()
     while killed is None and proc.poll() is None and time.monotonic() - t0 < 120:
-        pids = _task_pids()
+        pids = _task_pids(proc.pid)
         if pids:
             time.sleep(0.3)  # into the work
             os.kill(pids[0], signal.SIGKILL)
@@ -172,6 +183,36 @@ def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequent
     assert proc.returncode == 0, err
     (run,) = json.loads(out)["runs"]
     assert run["metrics"] == sequential["1"]
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the workers through /proc (Linux)")
+def test_a_sweep_interrupted_with_ctrl_c_and_rerun_computes_only_the_missing_runs(sequential, tmp_path):
+    """Ctrl-C once the first of three runs is cached: exit 130 in one line, that run's artifact
+    kept whole; the rerun says it found it, leaves it untouched and computes the other two."""
+    grid = ("--grid", "train.seed=0,1,2")
+    proc = _cli("sweep", PROBLEM, *SET_ARGS, *grid, "--json", cwd=tmp_path, background=True)
+    rollouts = tmp_path / ".diffplan" / "rollout"
+    t0 = time.monotonic()
+    while proc.poll() is None and time.monotonic() - t0 < 300 and not list(rollouts.glob("*/manifest.json")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "interrupted" and "Traceback" not in err
+    done = {p.parent.name: p.stat().st_mtime_ns for p in rollouts.glob("*/manifest.json")}
+    assert 1 <= len(done) < 3
+    again = _cli("sweep", PROBLEM, *SET_ARGS, *grid, "--json", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr
+    assert f"3 runs (0 forward stages shared, {len(done)} cached)" in again.stderr  # the forward too
+    runs = json.loads(again.stdout)["runs"]
+    for key, mtime in done.items():  # the finished runs were found, not computed again
+        assert (rollouts / key / "manifest.json").stat().st_mtime_ns == mtime
+        assert key in {r["rollout_key"] for r in runs}
+    assert len(list(rollouts.glob("*/manifest.json"))) == 3
+    for run in runs:
+        if run["options"]["train.seed"] in sequential:
+            assert run["metrics"] == sequential[run["options"]["train.seed"]]
+    assert not [p for p in (tmp_path / ".diffplan").rglob(".tmp-*")]  # no half-written artifact left
 
 
 def test_a_bad_value_fails_before_any_run_naming_the_option(tmp_path):

@@ -8,8 +8,11 @@ targets' snapshots over the ranks and gathers them, and splits each minibatch: e
 same global minibatch (same seed), takes its share, and the gradients are summed over the ranks,
 so the model is the one process's with the same global batch, to float tolerance (the sums run in
 another order). Rank 0 computes the upstream stages and writes the artifact into the cache; the
-other ranks compute alongside it into a scratch folder that is deleted. Algorithm 1 (`kl`) is not
-split yet (refused); the laws with no fit (`kde`, `gramian`) run on rank 0 alone.
+other ranks compute alongside it into a scratch folder that is deleted. Algorithm 1 (`kl`) splits
+each epoch's rollout particles: every rank draws the same start, rolls out its share, and the
+shares' states are gathered with a gather that carries gradients (`gather_rows`), since the energy
+distance and the KDE-KL are not sums over particles; its warm start (`train.init: score`) is the
+split score fit above. The laws with no fit (`kde`, `gramian`) run on rank 0 alone.
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ from pathlib import Path
 
 from ..errors import DiffplanError
 
-__all__ = ["launched", "world", "train"]
+__all__ = ["launched", "world", "gather_rows", "train"]
 
 
 def launched() -> bool:
@@ -39,6 +42,31 @@ def world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_world_size(), dist.get_rank()
     return 1, 0
+
+
+def gather_rows(x, sizes: list[int]):
+    """Every rank's rows of x concatenated in rank order, differentiably: rank r holds sizes[r]
+    rows (the shares may differ by one; they are padded to the largest for the collective and the
+    padding dropped), and the backward sends each rank the sum over ranks of its rows' gradients."""
+    import warnings
+
+    import torch
+    import torch.distributed as dist
+    import torch.distributed._functional_collectives as fc
+
+    size, rank = world()
+    per = max(sizes)
+    pad = per - x.shape[0]
+    if pad:
+        x = torch.cat([x, x.new_zeros((pad, *x.shape[1:]))])
+    gather = getattr(fc, "all_gather_single_autograd", None) or fc.all_gather_tensor_autograd
+    with warnings.catch_warnings():  # torch marks each of its autograd gathers deprecated for the next
+        warnings.simplefilter("ignore", FutureWarning)
+        out = gather(x.contiguous(), 0, dist.group.WORLD)
+    if hasattr(out, "wait"):
+        out = out.wait()
+    keep = torch.cat([torch.arange(r * per, r * per + n, device=out.device) for r, n in enumerate(sizes)])
+    return out.index_select(0, keep)
 
 
 def _join(device: str) -> None:
@@ -61,9 +89,6 @@ def train(pipe, *, resume: bool = False):
     from .registry import STAGES
 
     algo = algorithm_of(pipe.problem).name
-    if algo == "kl":
-        raise DiffplanError("torchrun: data-parallel training splits Algorithm 2's score fit; train.algorithm "
-                            "kl is not split yet: run it in one process")
     if resume:
         raise DiffplanError("torchrun: --resume is for one process; rerun without torchrun to resume")
     if pipe.problem.start is not None:
@@ -80,7 +105,7 @@ def train(pipe, *, resume: bool = False):
         art = None
         if rank == 0:
             art = pipe.get("train")
-        elif not cached and algo == "score":
+        elif not cached and algo in ("score", "kl"):
             with tempfile.TemporaryDirectory(prefix=f"diffplan-rank{rank}-") as tmp:
                 out = Path(tmp) / "train"
                 out.mkdir()

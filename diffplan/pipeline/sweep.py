@@ -180,6 +180,8 @@ def run_sweep(path: str | Path, axes: Sequence[Axis], overrides: Sequence[str], 
     # every combination is loaded (so a bad value fails before any work) and its forward key found
     pipes = [Pipeline(load_problem(path, [*overrides, *c]), cache=cache, device=device) for c in combos]
     forward_keys = [p.key("forward") for p in pipes]
+    # the runs a previous sweep (or run) finished: their tasks find the cache and compute nothing
+    cached = sum(cache.get("rollout", p.key("rollout")) is not None for p in pipes)
     address = address or os.environ.get("RAY_ADDRESS") or None
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no report to Ray's servers unless the user asks
     # Ray's own messages (a worker died, ...) go to stderr: stdout is for data
@@ -202,8 +204,8 @@ def run_sweep(path: str | Path, axes: Sequence[Axis], overrides: Sequence[str], 
                     shared[key] = remote.remote("forward", path, [*overrides, *c], root, device, cpus_per_task)
             refs = [remote.remote("rollout", path, [*overrides, *c], root, device, cpus_per_task,
                                   *([shared[k]] if k in shared else [])) for k, c in zip(forward_keys, combos)]
-            log(f"sweep: {len(refs)} runs ({len(shared)} forward stage{'' if len(shared) == 1 else 's'} shared) on "
-                f"{int(ray.cluster_resources().get('CPU', 0))} CPUs, {cpus_per_task} per run")
+            log(f"sweep: {len(refs)} runs ({len(shared)} forward stage{'' if len(shared) == 1 else 's'} shared, "
+                f"{cached} cached) on {int(ray.cluster_resources().get('CPU', 0))} CPUs, {cpus_per_task} per run")
             pending = list(refs)
             try:
                 with progress("sweep", total=len(refs)) as bar:

@@ -14,6 +14,8 @@ import torch
 from ...errors import StageError
 from ...numerics.kde import kde_kl
 from ...numerics.nets import MLP, NetConfig
+from ...pipeline.distributed import gather_rows
+from ...pipeline.distributed import world as distributed_world
 from ...pipeline.fileio import save_torch
 from ...progress import log
 from ...solvers.ode import euler_step
@@ -237,6 +239,7 @@ class KLTrainer:
         self.policy_factory: Callable[[], Callable] | None = None
         # bounded controls: the rollout the loss sees is driven by the saturated inputs
         self.saturation = Saturation(problem.bounds) if problem.bounds is not None else None
+        self.rolled_out = None  # data-parallel: the particles this rank rolled out in its last epoch
 
     def start(self, n: int, gen: torch.Generator) -> torch.Tensor:
         if self.noise is not None:
@@ -287,10 +290,21 @@ class KLTrainer:
         return (per * self.weights).sum()
 
     def epoch_loss(self, gen: torch.Generator, n: int | None = None, policy=None) -> torch.Tensor:
+        """The loss of one rollout of n particles. Data-parallel: every rank draws the same start
+        and references, rolls out its contiguous share of the start, and the shares' snapshots
+        are gathered with a gather that carries gradients, so each rank holds the whole loss and
+        backpropagates into its own share only (docs/cli.md#data-parallel-training)."""
         n = n or self.opts.particles
         z0 = self.start(n, gen)
         refs = self.references(n, gen)
-        return self.loss(self.rollout(z0, policy), refs)
+        size, rank = distributed_world()
+        if size == 1:
+            return self.loss(self.rollout(z0, policy), refs)
+        shares = z0.tensor_split(size)
+        snaps = self.rollout(shares[rank], policy)  # (S, n_rank, d)
+        self.rolled_out = snaps.shape[1]  # what this rank rolled out (the artifact records it)
+        rows = gather_rows(snaps.transpose(0, 1), [len(s) for s in shares])  # (n, S, d), the start's order
+        return self.loss(rows.transpose(0, 1), refs)
 
 
 class _ScorePolicy:
@@ -358,10 +372,14 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
                                               dtype=trainer.dtype)
     zero = lambda k, z: z.new_zeros(z.shape[0], system.m)  # noqa: E731
 
+    world = distributed_world()[0]
+
     def step(epoch: int) -> float:
         loss = trainer.epoch_loss(_generator(opts.seed, 3, epoch))
-        loss.backward()
-        return float(loss.detach())
+        # data-parallel: every rank holds the whole loss; the gather's backward sums the ranks'
+        # gradients of each share, and the loop sums the losses, so each rank counts 1/world of it
+        (loss / world if world > 1 else loss).backward()
+        return float(loss.detach()) / world
 
     val_seed = _generator(opts.seed, 4).initial_seed()
 
@@ -396,6 +414,7 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
         "convergence": convergence,
         "warnings": [*(init_meta or {}).get("warnings", ()), *([warning] if warning else [])],
         "timing": {"fit_s": fit_s, "s_per_epoch": fit_s / max(state.epoch - start_epoch, 1)},
+        **({"data_parallel": {"ranks": world, "particles": trainer.rolled_out}} if world > 1 else {}),
         "_complete": complete,
     }
     if init_meta is not None:

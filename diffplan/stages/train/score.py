@@ -239,11 +239,15 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     net = MLP(cfg, seed=opts.seed).to(device)
     bs = min(opts.batch_size, len(train_idx))
 
+    # data-parallel: what this rank computed (its snapshots of targets, its share of a minibatch)
+    shared = {"ranks": world, "snapshots": len(range(rank, K, world))}
+
     def step(epoch: int) -> float:
         g = _generator(opts.seed, 2, epoch)
         b = train_idx[torch.randint(len(train_idx), (bs,), generator=g).to(device)]
         if world > 1:  # this rank's share of the same global minibatch: its part of the mean, summed by the loop
             b = b[rank::world]
+            shared["batch"] = int(b.numel())
         sq = (net(Tm[b], X[b]) - Y[b]).square().sum(-1)
         loss = sq.mean() if world == 1 else sq.sum() / bs
         loss.backward()
@@ -292,5 +296,6 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
         "warnings": [warning] if warning else [],
         "timing": {"targets_s": targets_s, "fit_s": fit_s, "eval_s": state.eval_s, "step_marks": state.step_marks},
         "data": {"snapshots": K, "particles": N - M, "extra_queries": M, "samples": n_all},
+        **({"data_parallel": shared} if world > 1 else {}),
         "_complete": complete,
     }
