@@ -29,23 +29,32 @@ KL_SETS = ["train.algorithm=kl", "train.init=none", "forward.particles=300", "tr
            "train.kl.particles=255", "train.hidden=[32, 32]", "train.kl.lr=3e-3"]
 
 
-def _train(cwd: Path, cache: str, *launcher: str, sets=SETS) -> Path:
+def _train_cmd(cache: str, *launcher: str, sets=SETS) -> tuple[list[str], dict]:
     env = {**os.environ, "NO_COLOR": "1"}
     env.pop("DIFFPLAN_CACHE_DIR", None)
     for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(k, None)
-    cmd = [*launcher, "-m", "diffplan", "train", PROBLEM, *(a for x in sets for a in ("--set", x)), "--threads", "1",
-           "--cache-dir", cache]
+    return [*launcher, "-m", "diffplan", "train", PROBLEM, *(a for x in sets for a in ("--set", x)), "--threads", "1",
+            "--cache-dir", cache], env
+
+
+def _train(cwd: Path, cache: str, *launcher: str, sets=SETS) -> Path:
+    cmd, env = _train_cmd(cache, *launcher, sets=sets)
     out = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     (path,) = [ln for ln in out.stdout.splitlines() if ln.strip()]  # rank 0 alone prints the artifact
     return Path(path)
 
 
-def test_two_gloo_ranks_train_the_one_process_model(tmp_path):
+@pytest.fixture(scope="module")
+def one(tmp_path_factory) -> Path:
+    """The score law trained in one process."""
+    return _train(tmp_path_factory.mktemp("one"), "one", sys.executable)
+
+
+def test_two_gloo_ranks_train_the_one_process_model(one, tmp_path):
     """60 steps of a global batch of 255 (shares of 128 and 127), 5 snapshots of targets split 3 / 2:
     the targets are the one process's bit for bit, the weights and losses to float tolerance."""
-    one = _train(tmp_path, "one", sys.executable)
     two = _train(tmp_path, "two", sys.executable, "-m", "torch.distributed.run", "--standalone",
                  "--nproc-per-node", "2")
     assert np.array_equal(np.load(one / "targets.npy"), np.load(two / "targets.npy"))
@@ -55,6 +64,29 @@ def test_two_gloo_ranks_train_the_one_process_model(tmp_path):
     assert "data_parallel" not in json.loads((one / "manifest.json").read_text())["meta"]
     assert ha[-1]["val"] < 0.9 * ha[0]["val"]  # the 60 steps did learn something
     assert not list(Path(tempfile.gettempdir()).glob("diffplan-rank1-*"))  # rank 1 left no scratch folder
+
+
+def test_two_nodes_joined_by_torchruns_rendezvous_train_the_one_process_model(one, tmp_path):
+    """Two torchrun launchers of one process each, as on two nodes (`--nnodes 2`, the c10d
+    rendezvous on 127.0.0.1), sharing one cache folder as a cluster shares a network filesystem:
+    the global rank 0, on whichever node it lands (LOCAL_RANK is 0 on both), writes the model."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    procs = []
+    for node in (0, 1):
+        cmd, env = _train_cmd(str(tmp_path / "shared"), sys.executable, "-m", "torch.distributed.run", "--nnodes",
+                              "2", "--nproc-per-node", "1", "--node-rank", str(node), "--rdzv-backend", "c10d",
+                              "--rdzv-endpoint", f"127.0.0.1:{port}", "--rdzv-id", "diffplan-test")
+        procs.append(subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True))
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _, err in outs]
+    (path,) = [ln for out, _ in outs for ln in out.splitlines() if ln.strip()]  # one rank 0 in all
+    _same_model(one, Path(path), 60)
+    assert json.loads((Path(path) / "manifest.json").read_text())["meta"]["data_parallel"]["ranks"] == 2
 
 
 def _same_model(one: Path, two: Path, epochs: int) -> list:
