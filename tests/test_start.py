@@ -182,3 +182,25 @@ def test_a_start_runs_end_to_end_and_the_report_shows_both_legs(tmp_path):
 
     row = _first_leg_check(short.get("rollout").meta, lambda w: w)
     assert row["status"] == "warning" and "start.horizon" in row["text"]
+
+
+def test_an_effort_jump_in_the_first_leg_names_the_first_legs_settings(tmp_path, capsys):
+    """A law that spikes at law time 3 of the first leg (rollout t = L1 - 3): the jump is found
+    there, and the advice is the first leg's (start.smoothing, rollout.steps), not the target's
+    rollout.eps and grid."""
+    p = load_problem_text(PLANE.format(start=START), overrides=["rollout.particles=400", "rollout.target_samples=400"])
+    system = compile_system(p)
+
+    class _Spike(_ExactLaw):
+        def evaluate(self, t, x):
+            return super().evaluate(t, x) * (400.0 if 3.0 <= t < 3.1 else 1.0)
+
+    first = _Spike(p.start_problem, system, (-2.0, 1.0), 0.09)
+    second = _ExactLaw(p, system, (1.5, 0.0), 0.25)
+    meta = run_rollout(p, system, second, None, tmp_path, start_leg=StartLeg(p.start_problem, first, None))
+    jump = meta["effort_steps"]["jump"]
+    assert jump is not None and meta["split"] - 3.2 < jump["t"] < meta["split"] - 3.0
+    err = capsys.readouterr().err
+    assert "the control effort jumps" in err
+    assert "try a larger start.smoothing (now 0.05)" in err and "more rollout.steps (the first leg now takes" in err
+    assert "rollout.eps" not in err.split("the control effort jumps")[1].split("\n\n")[0]

@@ -530,6 +530,12 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
                                   seed=opt.seed, whole_path=algorithm_of(problem).follows_forward)
     series["t"] = snap_t.tolist()
     effort_steps = watch.effort()
+    jump = (effort_steps or {}).get("jump")
+    if split is not None and jump and jump["t"] < split:  # in the first leg: its own knobs
+        first_steps = int(np.sum(np.asarray(grid) <= split)) - 1
+        effort_steps["advice"] = (f"a larger start.smoothing (now {problem.start.smoothing:g}), so the first leg "
+                                  f"starts from a less concentrated law, or more rollout.steps (the first leg "
+                                  f"now takes {first_steps})")
     cloud = clouds[-1]
     diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
     warnings = [w for w in (effort_warning(effort_steps), *map(forward_cloud_warning, clouds), bounds_note) if w]
