@@ -46,13 +46,17 @@ sys.path.insert(0, str(ROOT))
 RUNS = [
     # label, problem, overrides, the row's name in the README table
     ("unicycle/score", "unicycle.yaml", [], "unicycle, `score` (shipped)"),
-    ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl"], "unicycle, `kl` (energy loss)"),
+    # the kl rows from random weights keep the forward stage they were measured with (the
+    # problem files once set it; `auto` gives Algorithm 1 alone one substep and uniform snapshots)
+    ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl", "forward.substeps=4", "forward.spacing=dense_start"],
+     "unicycle, `kl` (energy loss)"),
     ("unicycle_obstacles/score", "unicycle_obstacles.yaml", [], "unicycle_obstacles, `score` (shipped)"),
     ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"],
      "unicycle_obstacles, `kl` (energy loss, from the score network)"),
     # Algorithm 1 from random weights (no warm start), at the settings it was shipped with before
     ("unicycle_obstacles/kl-cold", "unicycle_obstacles.yaml",
-     ["train.algorithm=kl", "train.init=none", "train.epochs=300", "train.lr=3e-3"],
+     ["train.algorithm=kl", "train.init=none", "train.epochs=300", "train.lr=3e-3", "forward.substeps=4",
+      "forward.spacing=dense_start"],
      "unicycle_obstacles, `kl` from random weights (`kl-cold`)"),
     ("five_d_bilinear/shipped", "five_d_bilinear.yaml", [], "five_d_bilinear, `kl` (shipped, energy loss)"),
     ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"], "five_d_bilinear, `score`"),

@@ -25,7 +25,6 @@ noise: {uniform: {}}
 horizon: 6.0
 dt: 0.05
 
-forward: {particles: 2000, snapshots: 50}
 # Tuned for a full `diffplan run` in ~3 min on a shared 2-core CPU (measured energy_ratio
 # 0.030 against the target 0.05; training 600 epochs at ~0.25 s). Only the terminal cloud is in the loss (loss_snapshots: 1):
 # the isotropic forward marginals p^f_{T-t} are not paths this nonholonomic system can follow,
@@ -40,5 +39,4 @@ train:
   epochs: 600
   lr: 2.0e-3
   hidden: [128, 128]
-rollout: {particles: 2000}
 report: {plot: [x1, x2]}

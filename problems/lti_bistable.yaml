@@ -32,15 +32,12 @@ noise: forward                  # no stationary noise law exists: start from p^f
 horizon: 5.0
 dt: 0.01
 
-forward: {particles: 2000, snapshots: 50}
 train:
   algorithm: gramian            # closed form, no network
 rollout:
-  particles: 2000
-  integrator: rk4
-  grid: dense_end               # half the steps uniform in t, half uniform in log(T - t)
+  # RK4 (the default) on the grid `auto` chooses for eps > 0: dense_end, half the steps
+  # uniform in t, half uniform in log(T - t)
   # The exact law at T - eps has velocity spread sqrt(2 eps) around each Dirac: eps = 1e-3
   # puts only ~47% within 0.05; at 5e-5 (sigma 0.01) the 99th percentile is ~0.03.
   eps: 5.0e-5
-  dirac_radius: 0.05
 report: {plot: [x1, x3]}

@@ -27,13 +27,14 @@ noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
 horizon: 5.0
 dt: 0.05
 
-# 4 SDE steps per dt and 200 snapshots, dense near t = 0: the score changes fast there, where
+# 200 snapshots (the defaults for a score law give 4 SDE steps per dt and snapshots dense near
+# t = 0, which the 200 keep): the score changes fast there, where
 # the reverse flow must undo the sideways spread (uniform snapshots: covariance error
 # 0.41 -> 0.29 with the substeps; dense_start: mean error 0.045 -> 0.023, and 0.066 -> 0.042
 # with train.seed 1). 40000 particles rather than 5000, with the narrower KDE and the targets
 # at 10000 of them below: energy ratio 0.0067 -> 0.0023, covariance error 0.34 -> 0.19, mean
 # error 0.023 -> 0.029 (train.seed 1: 0.0076 -> 0.0034, 0.35 -> 0.19, 0.042 -> 0.012)
-forward: {particles: 40000, snapshots: 200, substeps: 4, spacing: dense_start}
+forward: {particles: 40000, snapshots: 200}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
   # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets
@@ -56,5 +57,4 @@ train:
   # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
   # 400 of them keep the run inside 10 minutes
   kl: {epochs: 400}
-rollout: {particles: 2000}
 report: {plot: [x, y]}

@@ -30,12 +30,13 @@ noise: {uniform: {}}            # uniform on the box minus the discs
 horizon: 10.0
 dt: 0.05
 
-# 50 snapshots, dense near t = 0 where the marginals change fastest, 4 SDE steps per dt:
+# The defaults for a score law: 50 snapshots, dense near t = 0 where the marginals change
+# fastest, 4 SDE steps per dt:
 # energy ratio (x, y) 0.0148 and cov error 0.94 against 0.0214 and 1.08 with 50 uniform
 # snapshots at 1 substep (0.0212 with 100 dense ones). 20000 particles rather than 5000, with
 # the narrower KDE below: energy ratio (x, y) 0.0148 -> 0.0070, cov error (x, y) 0.94 -> 0.50
 # (train.seed 1: 0.0140 -> 0.0049, 0.90 -> 0.53)
-forward: {particles: 20000, snapshots: 50, spacing: dense_start, substeps: 4}
+forward: {particles: 20000}
 train:
   algorithm: score
   # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets of the
@@ -69,5 +70,5 @@ train:
 # (energy ratio 0.0070 -> 0.0058), from 0.65 to 0.11 with `kl`; one particle of 2000 put back
 # from a disc in each (none without it; 2 of 2000 with rollout.seed 2). The rollout took
 # 278 s instead of 24 s on a 2-core VM. The README has the variants (level, kernel, seeds)
-rollout: {particles: 2000, steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
+rollout: {steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
 report: {plot: [x, y]}

@@ -161,3 +161,37 @@ def test_the_warm_start_of_kl_is_a_score_fit(load_text):
     p = load_text(DRIFTLESS + "train: {algorithm: kl, init: score, extra_queries: 7}\n"
                               "forward: {substeps: 2, spacing: uniform}\n")
     assert (p.forward.substeps, p.forward.spacing, p.train_init.extra_queries) == (2, "uniform", 7)
+
+
+@pytest.mark.parametrize("name", ["five_d_bilinear", "lti_bistable", "unicycle", "unicycle_obstacles",
+                                  "unstable_oscillator"])
+def test_the_shipped_files_set_no_stage_option_the_defaults_give(name, tmp_path):
+    """Issue 18: a shipped file keeps a tuning key only where the defaults do otherwise. Every
+    forward, train and rollout option it sets is removed in turn: some stage key must move.
+    (train.kl, the options of the `kl` variant run_all.py runs, is the exception.)"""
+    import copy
+
+    import yaml
+
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem_text
+
+    doc = yaml.safe_load((PROBLEMS / f"{name}.yaml").read_text())
+    cache = Cache(tmp_path)
+
+    def keys(d):
+        pipe = Pipeline(load_problem_text(yaml.safe_dump(d), file=name, base_dir=PROBLEMS), cache=cache)
+        return [pipe.key(s) for s in ("forward", "train", "rollout")]
+
+    base = keys(doc)
+    same = []
+    for section in ("forward", "train", "rollout"):
+        for option in (doc.get(section) or {}):
+            if (section, option) == ("train", "kl"):
+                continue
+            less = copy.deepcopy(doc)
+            del less[section][option]
+            if keys(less) == base:
+                same.append(f"{section}.{option}")
+    assert not same, f"problems/{name}.yaml sets what the defaults give: {same}"

@@ -232,8 +232,10 @@ def test_unicycle_obstacles_kl_warm_start(tmp_path):
 
 
 def test_unicycle_kl_energy(tmp_path):
+    # the forward stage it was calibrated on (auto gives Algorithm 1 alone 1 substep, uniform snapshots)
     m, pipe = run("unicycle.yaml", ["train.algorithm=kl", "train.loss=energy", "train.particles=300",
-                                    "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600"],
+                                    "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600",
+                                    "forward.substeps=4", "forward.spacing=dense_start"],
                   tmp_path, "unicycle_kl")
     assert_calibrated("unicycle_kl", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 
