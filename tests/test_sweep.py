@@ -102,7 +102,10 @@ def _cli(*args: str, cwd: Path, **kw) -> subprocess.CompletedProcess | subproces
     env.pop("DIFFPLAN_CACHE_DIR", None)
     cmd = [sys.executable, "-m", "diffplan", *args]
     if kw.get("background"):
-        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # SIGINT at its default in the child: a suite started in the background (`cmd &`) ignores it,
+        # and a child inherits that
+        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
 
 
