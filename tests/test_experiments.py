@@ -54,9 +54,9 @@ MEASURED: dict[str, dict] = {
         "energy_ratio": 0.01337, "energy_ratio_plot": 0.01188, "mean_error": 0.07183,
         "mean_error_plot": 0.06429, "cov_error": 0.3289, "cov_error_plot": 0.1773
     },
-    "unicycle_kl": {
-        "energy_ratio": 0.1404, "energy_ratio_plot": 0.2471, "mean_error": 0.1908, "mean_error_plot": 0.1814,
-        "cov_error": 4.625, "cov_error_plot": 5.302
+    "unicycle_kl": {  # 2026-12-22, 2-core AMD EPYC: 3000 forward particles, 20 snapshots
+        "energy_ratio": 0.1198, "energy_ratio_plot": 0.2039, "mean_error": 0.1665, "mean_error_plot": 0.166,
+        "cov_error": 4.192, "cov_error_plot": 4.823
     },
     "five_d_bilinear_kl": {
         "energy_ratio": 0.1641, "energy_ratio_plot": 0.1246, "mean_error": 0.187, "mean_error_plot": 0.1688,
@@ -232,10 +232,10 @@ def test_unicycle_obstacles_kl_warm_start(tmp_path):
 
 
 def test_unicycle_kl_energy(tmp_path):
-    # the forward stage it was calibrated on (auto gives Algorithm 1 alone 1 substep, uniform snapshots)
+    # Algorithm 1 compares with 20 forward snapshots: 3000 particles of 20 are all it reads
     m, pipe = run("unicycle.yaml", ["train.algorithm=kl", "train.loss=energy", "train.particles=300",
                                     "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600",
-                                    "forward.substeps=4", "forward.spacing=dense_start"],
+                                    "forward.particles=3000", "forward.snapshots=20"],
                   tmp_path, "unicycle_kl")
     assert_calibrated("unicycle_kl", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 

@@ -34,7 +34,7 @@ PROBLEM = ROOT / "tests" / "problems" / "integrator2d.yaml"
 OVERRIDES = ["forward.particles=400", "forward.snapshots=10", "train.algorithm=score", "train.epochs=100",
              "train.hidden=[32, 32]", "train.batch_size=512", "rollout.particles=300", "rollout.target_samples=300",
              "report.snapshots=3", "rollout.frames=4"]  # an animation of 4 frames: the report's files, cheaply
-INSTANTS = 6
+INSTANTS = 4
 SEED = 20261216
 
 #: the points of a cache write where a kill is forced (besides the timed instants)

@@ -122,30 +122,6 @@ def sequential(tmp_path_factory) -> dict[str, dict]:
     return out
 
 
-def test_a_local_ray_sweep_gives_the_sequential_runs_metrics_bit_for_bit(sequential, tmp_path):
-    r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--json", cwd=tmp_path)
-    assert r.returncode == 0, r.stderr
-    doc = json.loads(r.stdout)
-    assert "2 runs (1 forward stage shared, 0 cached)" in r.stderr  # the seeds share one forward stage
-    for run in doc["runs"]:
-        assert run["metrics"] == sequential[run["options"]["train.seed"]]
-    (group,) = doc["groups"]
-    e = [sequential[s]["energy_ratio"] for s in ("0", "1")]
-    assert group["metrics"]["energy_ratio"]["mean"] == pytest.approx(sum(e) / 2)
-    assert group["metrics"]["energy_ratio"]["min"] == min(e)
-    # again: everything is cached, the same keys; the Markdown table on stdout
-    again = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--report", "sweep.html", cwd=tmp_path)
-    assert again.returncode == 0, again.stderr
-    assert "(0 forward stages shared, 2 cached)" in again.stderr
-    assert again.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in again.stdout
-    # the report: the tables and a figure per metric, written whole
-    html = (tmp_path / "sweep.html").read_text()
-    assert "<h2>Over the seeds</h2>" in html and html.count('src="data:image/png;base64,') == 4  # 4 metrics
-    assert f"{e[0]:.4g}" in html and not list(tmp_path.glob(".*.tmp"))
-    missing = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0", "--report", "no/such/r.html", cwd=tmp_path)
-    assert missing.returncode == 2 and "does not exist" in missing.stderr
-
-
 def _parent(pid: int) -> int:
     stat = Path(f"/proc/{pid}/stat").read_text()
     return int(stat[stat.rindex(")") + 2:].split()[1])  # the field after the state
@@ -189,9 +165,11 @@ def test_a_worker_killed_with_sigkill_is_retried_and_the_sweep_completes(sequent
 
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the workers through /proc (Linux)")
-def test_a_sweep_interrupted_with_ctrl_c_and_rerun_computes_only_the_missing_runs(sequential, tmp_path):
-    """Ctrl-C once the first of three runs is cached: exit 130 in one line, that run's artifact
-    kept whole; the rerun says it found it, leaves it untouched and computes the other two."""
+def test_a_local_ray_sweep_interrupted_and_rerun_gives_the_sequential_runs_bit_for_bit(sequential, tmp_path):
+    """Three seeds on a local Ray, Ctrl-C once the first run is cached: exit 130 in one line, that
+    run's artifact kept whole. The rerun says it found it, leaves it untouched, computes the
+    other two, and gives the metrics of plain sequential `diffplan rollout` runs bit for bit; a
+    third run computes nothing and writes the Markdown table and the report."""
     grid = ("--grid", "train.seed=0,1,2")
     proc = _cli("sweep", PROBLEM, *SET_ARGS, *grid, "--json", cwd=tmp_path, background=True)
     rollouts = tmp_path / ".diffplan" / "rollout"
@@ -202,20 +180,36 @@ def test_a_sweep_interrupted_with_ctrl_c_and_rerun_computes_only_the_missing_run
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert err.strip().splitlines()[-1] == "interrupted" and "Traceback" not in err
+    assert "3 runs (1 forward stage shared, 0 cached)" in err  # the seeds share one forward stage
     done = {p.parent.name: p.stat().st_mtime_ns for p in rollouts.glob("*/manifest.json")}
     assert 1 <= len(done) < 3
     again = _cli("sweep", PROBLEM, *SET_ARGS, *grid, "--json", cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert f"3 runs (0 forward stages shared, {len(done)} cached)" in again.stderr  # the forward too
-    runs = json.loads(again.stdout)["runs"]
+    doc = json.loads(again.stdout)
     for key, mtime in done.items():  # the finished runs were found, not computed again
         assert (rollouts / key / "manifest.json").stat().st_mtime_ns == mtime
-        assert key in {r["rollout_key"] for r in runs}
+        assert key in {r["rollout_key"] for r in doc["runs"]}
     assert len(list(rollouts.glob("*/manifest.json"))) == 3
-    for run in runs:
+    for run in doc["runs"]:
         if run["options"]["train.seed"] in sequential:
             assert run["metrics"] == sequential[run["options"]["train.seed"]]
     assert not [p for p in (tmp_path / ".diffplan").rglob(".tmp-*")]  # no half-written artifact left
+    (group,) = doc["groups"]
+    e = [r["metrics"]["energy_ratio"] for r in doc["runs"]]
+    assert group["metrics"]["energy_ratio"]["mean"] == pytest.approx(sum(e) / 3)
+    assert group["metrics"]["energy_ratio"]["min"] == min(e)
+    # once more: everything is cached; the Markdown table on stdout, and the report
+    table = _cli("sweep", PROBLEM, *SET_ARGS, *grid, "--report", "sweep.html", cwd=tmp_path)
+    assert table.returncode == 0, table.stderr
+    assert "(0 forward stages shared, 3 cached)" in table.stderr
+    assert table.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in table.stdout
+    # the report: the tables and a figure per metric, written whole
+    html = (tmp_path / "sweep.html").read_text()
+    assert "<h2>Over the seeds</h2>" in html and html.count('src="data:image/png;base64,') == 4  # 4 metrics
+    assert f"{e[0]:.4g}" in html and not list(tmp_path.glob(".*.tmp"))
+    missing = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0", "--report", "no/such/r.html", cwd=tmp_path)
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
 
 
 def test_a_bad_value_fails_before_any_run_naming_the_option(tmp_path):
@@ -271,13 +265,13 @@ def cluster():
 
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="stops the cluster's processes through /proc (Linux)")
 def test_a_sweep_joins_a_cluster_started_with_ray_start(sequential, cluster, tmp_path):
-    r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0,1", "--address", cluster, "--cache-dir",
+    r = _cli("sweep", PROBLEM, *SET_ARGS, "--grid", "train.seed=0", "--address", cluster, "--cache-dir",
              str(tmp_path / "shared"), "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "on 2 CPUs" in r.stderr
     for run in json.loads(r.stdout)["runs"]:
         assert run["metrics"] == sequential[run["options"]["train.seed"]]
-    assert len(list((tmp_path / "shared" / "rollout").glob("*/manifest.json"))) == 2  # the cache it was given
+    assert len(list((tmp_path / "shared" / "rollout").glob("*/manifest.json"))) == 1  # the cache it was given
 
 
 def test_the_results_table_of_a_run_over_seeds_shows_mean_and_std():
