@@ -54,7 +54,6 @@ def gather_rows(x, sizes: list[int]):
     import torch.distributed as dist
     import torch.distributed._functional_collectives as fc
 
-    size, rank = world()
     per = max(sizes)
     pad = per - x.shape[0]
     if pad:
