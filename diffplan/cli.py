@@ -529,9 +529,9 @@ def init(name: str = typer.Argument(..., help="Name of the new problem (file NAM
     if not path.parent.is_dir():
         raise DiffplanError(f"--output: the folder {path.parent} does not exist; create it first")
     load_problem_text(text, file=str(path), base_dir=path.parent)  # written files are always valid
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from .pipeline.fileio import replace_text
+
+    replace_text(path, text)
     print(path)
 
 

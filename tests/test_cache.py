@@ -336,6 +336,21 @@ def test_a_full_disk_leaves_no_entry_and_says_so(tmp_path, monkeypatch, budget):
     assert Cache(tmp_path).put("forward", KEY, {}, {}, produce).complete  # the next run recovers
 
 
+def test_a_file_replaced_on_a_full_disk_keeps_its_old_text_and_no_scratch(tmp_path, monkeypatch):
+    """fileio.replace_text (reports, sidecars, `init`): written whole or not at all."""
+    import diffplan.pipeline.fileio as fileio
+
+    path = tmp_path / "report.html"
+    path.write_text("old")
+    monkeypatch.setattr(fileio, "_open", lambda p: _FullDisk(p, [10]))
+    with pytest.raises(OSError, match="No space left on device"):
+        fileio.replace_text(path, "new text longer than ten bytes")
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["report.html"]
+    monkeypatch.undo()
+    fileio.replace_text(path, "new")
+    assert path.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["report.html"]
+
+
 def test_a_read_only_cache_folder_is_one_clear_error(tmp_path, monkeypatch):
     import diffplan.pipeline.fileio as fileio
 

@@ -23,8 +23,8 @@ from typing import IO, Any
 import numpy as np
 
 __all__ = [
-    "DISK_ERRNOS", "write_bytes", "write_text", "write_json", "save_npy", "save_torch", "save_figure",
-    "NpyWriter",
+    "DISK_ERRNOS", "write_bytes", "write_text", "write_json", "replace_text", "save_npy", "save_torch",
+    "save_figure", "NpyWriter",
 ]
 
 #: The errors that mean "the disk or folder cannot take this write", not a bug.
@@ -47,6 +47,18 @@ def write_text(path: Path | str, text: str) -> None:
 
 def write_json(path: Path | str, obj: Any, **kwargs: Any) -> None:
     write_text(path, json.dumps(obj, **kwargs) + "\n")
+
+
+def replace_text(path: Path | str, text: str) -> None:
+    """A file outside the cache (a report, a sidecar, a new problem file) written whole or not at
+    all: to a scratch name beside it, then renamed over it; the scratch file is removed on a fault."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write_text(tmp, text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def save_npy(path: Path | str, arr: np.ndarray) -> None:

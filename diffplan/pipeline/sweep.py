@@ -353,7 +353,7 @@ def write_report(result: SweepResult, path: str | Path, *, name: str, sets: Sequ
 
     from .. import __version__
     from ..resources import template_loader
-    from .fileio import write_text
+    from .fileio import replace_text
 
     path = Path(path)
     metrics = _shown(result)
@@ -362,10 +362,5 @@ def write_report(result: SweepResult, path: str | Path, *, name: str, sets: Sequ
         name=name, version=__version__, axes=result.axes, runs=result.runs, groups=result.groups,
         group_keys=[a.key for a in result.axes if not a.is_seed], metrics=metrics, sets=list(sets), fmt=_fmt,
         figures=[{"metric": m, "png": _figure(result, m)} for m in metrics])
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        write_text(tmp, html)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    replace_text(path, html)
     return path

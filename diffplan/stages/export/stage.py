@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 from ...errors import EXIT_CHECK_FAILED, DiffplanError, StageError
 from ...jsonutil import jsonable
+from ...pipeline.fileio import replace_text
 from ...progress import log
 from .formats import FORMATS, INPUTS, OUTPUT
 from .parity import PARITY_LIMIT, ROLLOUT_TOLERANCE
@@ -227,9 +228,7 @@ def export_law(pipe: "Pipeline", path: Path, *, fmt: str = "onnx") -> dict[str, 
         sidecar["parity"]["gramian_table"] = table
     sidecar = jsonable(sidecar)
     side = sidecar_path(path)
-    tmp_side = side.with_name(f".{side.name}.{os.getpid()}.tmp")
-    tmp_side.write_text(json.dumps(sidecar, indent=2) + "\n")
-    os.replace(tmp_side, side)
+    replace_text(side, json.dumps(sidecar, indent=2) + "\n")
     log(f"diffplan: export: parity error {err:.3g} (limit {PARITY_LIMIT:g}; the in-process law's own spread "
         f"{pts['spread']:.2g}); energy ratio of the file's rollout "
         f"{ratio:.4g}, of `diffplan rollout` {ref_ratio:.4g}")
