@@ -24,16 +24,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PROBLEM = """\
-states: [x, y]
-controls: [ux, uy]
-dynamics:
-  inputs: {ux: [1, 0], uy: [0, 1]}
-domain:
-  box: {x: [-1, 1], y: [-1, 1]}
-target: {gaussian: {mean: [0.2, 0], cov: 0.05}}
-horizon: 2.0
-dt: 0.05
+# the shared small problem, with this benchmark's sizes
+PROBLEM = (ROOT / "benchmarks" / "problems" / "plane.yaml").read_text() + """\
 forward: {particles: 4000, snapshots: 20}
 train: {algorithm: score, epochs: 1000, batch_size: 4096, hidden: [128, 128, 128], extra_queries: 0}
 """

@@ -22,16 +22,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PROBLEM = """\
-states: [x, y]
-controls: [ux, uy]
-dynamics:
-  inputs: {ux: [1, 0], uy: [0, 1]}
-domain:
-  box: {x: [-1, 1], y: [-1, 1]}
-target: {gaussian: {mean: [0.2, 0], cov: 0.05}}
-horizon: 2.0
-dt: 0.05
+# the shared small problem, with this benchmark's sizes
+PROBLEM = (ROOT / "benchmarks" / "problems" / "plane.yaml").read_text() + """\
 forward: {particles: 1000, snapshots: 10}
 train: {algorithm: score, epochs: 600, batch_size: 1024, hidden: [64, 64], extra_queries: 0}
 rollout: {particles: 500}
