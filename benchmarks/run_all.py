@@ -9,6 +9,7 @@
     python benchmarks/run_all.py --small --threads 1 --out A.json   # every run at toy sizes (minutes)
     python benchmarks/run_all.py --small --threads 1 --compare A.json  # same figures as A, to 1e-6?
     python benchmarks/run_all.py --seeds 5        # each run over seeds 0-4 with `diffplan sweep` (Ray)
+    python benchmarks/run_all.py --suite untuned --set train.walls=none --out B.json  # every run with that too
 
 `--small` appends `SMALL` overrides to every run: the same code paths (every
 algorithm, warm start, guard, handover) at sizes that take minutes in all. With
@@ -327,6 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of --compare")
     ap.add_argument("--seeds", type=int, default=0, metavar="N",
                     help="each run over seeds 0 .. N-1 with diffplan sweep (the [sweep] extra): mean +- std")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override appended to every run's (repeatable), after --small's")
     args = ap.parse_args(argv)
 
     if args.render:
@@ -343,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.only and not any(part and part in label for part in args.only.split(",")):
                 continue
             print(f"== {label}", file=sys.stderr, flush=True)
-            sets = [*overrides, *(SMALL if args.small else [])]
+            sets = [*overrides, *(SMALL if args.small else []), *args.sets]
             results.append(run_seeds(label, problem, sets, cache_root, args.seeds, args.threads) if args.seeds
                            else run_one(label, problem, sets, cache_root))
     print_wide_table(results)
@@ -359,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
            "command": " ".join(["python", "benchmarks/run_all.py", *(argv if argv is not None else sys.argv[1:])]),
            "suite": args.suite, "runs": results, "stages": stage_figures}
     name = f"{started:%Y-%m-%d}-{'' if args.suite == 'shipped' else args.suite + '-'}{git['commit'][:7] or 'nogit'}"
+    name += "".join("-" + s.replace("=", "-").replace(".", "_") for s in args.sets)
     out = Path(args.out) if args.out else RESULTS / f"{name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")

@@ -53,6 +53,10 @@ train:
   # the KDE bandwidth of the score targets times 0.75: less smoothing bias, and with many
   # particles not too noisy (0.6 with 10000 particles: mean error 0.077 with train.seed 1)
   bandwidth_scale: 0.75
+  # the KDE of the score targets as it was before the default renormalised it at the walls
+  # (train.walls: auto); the results in the README were measured so (docs/results.md has
+  # this problem with the default too)
+  walls: none
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
   # 400 of them keep the run inside 10 minutes

@@ -52,6 +52,10 @@ train:
   # particles, 0.7 gave energy ratio (x, y) 0.0111 and cov error 0.70; 0.4 with 5000 particles
   # gave 0.0243, and 0.25% of the particles put back from a disc)
   bandwidth_scale: 0.6
+  # the KDE of the score targets as it was before the default renormalised it at the walls
+  # (train.walls: auto); the results in the README were measured so (docs/results.md has
+  # this problem with the default too)
+  walls: none
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: Algorithm 1 starts from the score network above (fitted
   # first, with the options outside this block), then 120 backpropagated 200-step rollouts

@@ -87,7 +87,8 @@ def test_a_short_horizon_runs_its_forward_stage(load_text, tmp_path):
 def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
     auto = lti(load_text)
     written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50",
-                                        "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0"])
+                                        "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0",
+                                        "train.walls=none"])
     for section in ("forward", "train", "rollout"):
         assert auto.fingerprint(section) == written.fingerprint(section)
     assert written.resolved == ()
@@ -195,3 +196,25 @@ def test_the_shipped_files_set_no_stage_option_the_defaults_give(name, tmp_path)
             if keys(less) == base:
                 same.append(f"{section}.{option}")
     assert not same, f"problems/{name}.yaml sets what the defaults give: {same}"
+
+
+def test_walls_renormalize_only_kde_scores_on_a_domain_with_walls_and_key_nothing_else(load_text):
+    box = load_text(DRIFTLESS)
+    assert box.train.walls == "renormalize" and "score on a bounded domain" in resolved(box)["train.walls"][1]
+    # its key moved with it: `none` written out is another train key, `renormalize` written out the same
+    assert load_text(DRIFTLESS, ["train.walls=renormalize"]).fingerprint("train") == box.fingerprint("train")
+    assert load_text(DRIFTLESS, ["train.walls=none"]).fingerprint("train") != box.fingerprint("train")
+    assert load_text(DRIFTLESS, ["train.algorithm=kde"]).train.walls == "renormalize"
+    # Algorithm 1 from random weights, and R^d, have nothing to renormalise: `none`, which leaves the key as it was
+    kl = load_text(DRIFTLESS, ["train.algorithm=kl"])
+    assert kl.train.walls == "none" and "no KDE scores" in resolved(kl)["train.walls"][1]
+    assert "walls" not in json.dumps(kl.fingerprint("train"))
+    free = lti(load_text, target=GAUSS, overrides=["train.algorithm=score"])
+    assert free.train.walls == "none" and resolved(free)["train.walls"][1] == "no walls"
+    # a box whose every coordinate wraps (a torus) has no walls either
+    torus = load_text(DRIFTLESS.replace("domain: {box: {x: [-1, 1], y: [-1, 1]}}",
+                                        "domain: {box: {x: [-1, 1], y: [-1, 1]}, periodic: [x, y]}"))
+    assert torus.train.walls == "none"
+    # kl warm-started from score: its score fit renormalises
+    warm = load_text(DRIFTLESS, ["train.algorithm=kl", "train.init=score"])
+    assert warm.train.walls == "none" and warm.train_init.walls == "renormalize"

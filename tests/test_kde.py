@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -196,3 +197,50 @@ def test_bandwidth_scale_narrows_the_kernel_and_its_bias():
     assert rule.h == pytest.approx(0.6 * bandwidth_factor("scott", 50_000, 1))
     with pytest.raises(ValueError, match="scale"):
         GaussianKDE(pts, scale=0.0)
+
+
+# ------------------------------------------------------------------ near the walls
+def _box_mass(kde, x, lower, upper):
+    """log C(x) from scipy's normal CDF, independently of `wall_correction`."""
+    from scipy.stats import norm
+
+    Winv = np.linalg.inv(kde.W.double().numpy())
+    sd = np.sqrt(np.diag(Winv @ Winv.T)) * kde.h
+    out = np.zeros(len(x))
+    for i in range(x.shape[1]):
+        if i in kde.periodic:
+            continue
+        out += np.log(norm.cdf((upper[i] - x[:, i]) / sd[i]) - norm.cdf((lower[i] - x[:, i]) / sd[i]))
+    return out
+
+
+def test_the_wall_correction_is_the_log_kernel_mass_in_the_box_and_its_gradient():
+    gen = torch.Generator().manual_seed(3)
+    pts = torch.rand(500, 3, generator=gen, dtype=torch.float64) * 2 - 1
+    kde = GaussianKDE(pts, periodic=((2, 2.0),))  # the third coordinate wraps: no walls there
+    lo, hi = [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]
+    x = torch.tensor([[-1.0, 0.0, 0.9], [0.93, 0.99, -1.0], [0.0, 0.1, 0.0], [-0.7, 1.0, 0.5]], dtype=torch.float64)
+    logc, grad = kde.wall_correction(x, lo, hi)
+    assert logc.numpy() == pytest.approx(_box_mass(kde, x.numpy(), lo, hi), rel=1e-10, abs=1e-12)
+    eps = 1e-6  # the gradient by central differences
+    fd = torch.stack([(kde.wall_correction(x + eps * e, lo, hi)[0] - kde.wall_correction(x - eps * e, lo, hi)[0])
+                      / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], 1)
+    assert torch.allclose(grad, fd, rtol=1e-6, atol=1e-8)
+    assert torch.all(grad[:, 2] == 0)  # the wrapping coordinate has no walls
+
+
+def test_renormalised_at_the_walls_the_score_of_a_uniform_cloud_is_near_zero():
+    # uniform on the square: the true score is 0 everywhere; the plain KDE's points inwards at a wall
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(4000, 2, generator=gen, dtype=torch.float64) * 2 - 1
+    kde = GaussianKDE(pts)
+    edge = torch.tensor([[-1.0, 0.0], [1.0, 0.3], [0.2, -1.0], [-0.5, 0.98]], dtype=torch.float64)
+    inward = torch.tensor([[1.0, 0], [-1, 0], [0, 1], [0, -1]], dtype=torch.float64)
+    plain = kde.score(edge)
+    fixed = plain - kde.wall_correction(edge, [-1, -1], [1, 1])[1]
+    assert torch.all((plain * inward).sum(1) > 4.0)  # about 0.8 / (h sigma): 5 to 5.6 measured
+    assert float(fixed.norm(dim=1).max()) < 1.5  # sampling noise of 4000 points: 0.2 to 1.1 measured
+    # far from every wall it changes nothing: a tight cloud in the middle
+    mid = GaussianKDE(0.05 * torch.randn(500, 2, generator=gen, dtype=torch.float64))
+    logc, grad = mid.wall_correction(torch.zeros(3, 2, dtype=torch.float64), [-1, -1], [1, 1])
+    assert float(logc.abs().max()) < 1e-12 and float(grad.abs().max()) < 1e-10

@@ -69,7 +69,7 @@ def test_stage_registry_orders_the_pipeline_and_names_the_cache_folders(tmp_path
         assert all(list(STAGES).index(up) < list(STAGES).index(name) for up in st.upstream)
     pipe = Pipeline(load_problem(PROBLEMS / "integrator2d.yaml"), cache=Cache(tmp_path))
     # a bounded domain: the law at a stage outside the box is the projection's (DesignRange)
-    assert list(pipe.material("rollout"))[-4:] == ["algorithm", "plot", "outside_domain", "kl_series"]
+    assert list(pipe.material("rollout"))[-5:] == ["algorithm", "plot", "outside_domain", "kl_series", "target_miss"]
     assert list(pipe.material("forward"))[-1] == "process"
     assert pipe.upstream_keys("report").keys() == {"check", "forward", "train", "rollout"}
     (tmp_path / "somethingelse").mkdir()

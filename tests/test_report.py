@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import PROBLEMS
 
 from diffplan.problem.loader import load_problem_text
 from diffplan.stages.report.content import algorithm_label
@@ -185,13 +186,23 @@ def test_the_page_shows_the_training_verdict(problem, tmp_path):
     assert "## Training\n\n**poor**: The kl loss is still falling" in md and "Raise train.epochs (now 30)" in md
 
 
-def _rollout_diagnostics(jump=None, left=False):
+def _rollout_diagnostics(jump=None, left=False, cov_error=0.1):
     effort = {"explosion": {"max_excess": 0.004, "spans": 10.0}, "worst_ratio": 1.6, "median_max_u": 2.5,
               "threshold": 10.0, "jump": jump, "advice": "more rollout.steps (now 20)"}
     cloud = {"t": [0.0, 1.0, 2.0], "forward_t": [2.0, 1.0, 0.0], "fraction": [0.02, 0.4 if left else 0.03, None],
              "quantile": 0.01, "threshold": 0.1, "judged": "path", "worst": 1, "left": left,
              "advice": "the rollout drifts off the forward law: try more forward.particles"}
-    return {"effort_steps": effort, "forward_cloud": cloud}
+    from diffplan.stages.rollout.diagnose import target_miss
+
+    metrics = {"energy_ratio": 0.01, "cov_error": cov_error}
+    miss = target_miss(_problem_for_advice(), metrics, {"energy_ratio": 0.001, "cov_error": 0.05}, None, horizon=2.0)
+    return {"effort_steps": effort, "forward_cloud": cloud, "metrics": metrics, "target_miss": miss}
+
+
+def _problem_for_advice():
+    from diffplan.problem.loader import load_problem
+
+    return load_problem(PROBLEMS / "unicycle.yaml")
 
 
 def test_the_report_gives_the_rollout_checks_verdicts():
@@ -199,11 +210,15 @@ def test_the_report_gives_the_rollout_checks_verdicts():
 
     ok = rollout_checks(_rollout_diagnostics())
     assert [(c["name"], c["status"]) for c in ok] == [("States", "ok"), ("Control effort", "ok"),
-                                                     ("Forward cloud", "ok")]
+                                                     ("Forward cloud", "ok"), ("Target", "ok")]
+    assert ok[3]["text"] == ("The end meets the target: energy ratio 0.01 (threshold 0.03), covariance error 0.1 "
+                             "(threshold 0.3).")
     assert "0.004 spans outside" in ok[0]["text"] and "1.6 times" in ok[1]["text"] and "3.0%" in ok[2]["text"]
     jump = {"step": 19, "t": 1.9, "t_end": 2.0, "max_u": 4800.0, "ratio": 41.0, "count": 1}
-    bad = rollout_checks(_rollout_diagnostics(jump=jump, left=True))
-    assert [c["status"] for c in bad] == ["ok", "warning", "warning"]
+    bad = rollout_checks(_rollout_diagnostics(jump=jump, left=True, cov_error=0.5))
+    assert [c["status"] for c in bad] == ["ok", "warning", "warning", "warning"]
+    assert bad[3]["text"].startswith("the end misses the target: covariance error 0.5 (threshold 0.3; a fresh "
+                                     "target sample scores 0.05).") and "more forward.particles (now 40000)" in bad[3]["text"]
     assert bad[1]["text"].startswith("the control effort jumps at t = 1.9 (the step to 2)")
     assert "\n" not in bad[1]["text"]
     assert "at t = 1, 40% of the rollout particles" in bad[2]["text"]

@@ -25,6 +25,9 @@ from diffplan.stages.rollout.diagnose import (
     effort_jump,
     effort_warning,
     forward_cloud_warning,
+    path_deviation,
+    target_miss,
+    target_miss_warning,
 )
 from diffplan.stages.rollout.stage import reverse_rollout
 
@@ -138,7 +141,9 @@ def test_a_coarse_last_step_into_a_tight_target_warns_of_an_effort_jump(tmp_path
 
 def test_a_wide_target_on_a_fine_grid_has_no_effort_jump(tmp_path, capsys):
     meta = rollout(SQUARE % (0.05, 20), tmp_path)
-    assert meta["effort_steps"]["jump"] is None and meta["effort_steps"]["worst_ratio"] < EFFORT_JUMP / 2
+    # 5.4 measured (2.3 before train.walls renormalised the KDE at the walls: the particles then reach
+    # the target, where the field is strongest, in the last steps)
+    assert meta["effort_steps"]["jump"] is None and meta["effort_steps"]["worst_ratio"] < 0.75 * EFFORT_JUMP
     assert "effort jumps" not in capsys.readouterr().err
 
 
@@ -157,3 +162,66 @@ def test_a_rollout_that_follows_the_forward_law_stays_in_its_cloud(tmp_path):
     cloud = rollout(SQUARE % (0.05, 20), tmp_path)["forward_cloud"]
     assert cloud["left"] is False and max(cloud["fraction"]) < OUTSIDE_FRACTION / 2
     assert forward_cloud_warning(cloud) is None
+
+
+
+# ----------------------------------------------------------- missing the target
+def _series(scales, means=None):
+    """A time-resolved series over t = 0, 1, 2, 3 of T = 4: the forward covariance I, the rollout's
+    scales[j] I, the rollout's mean means[j] e_1 (the forward mean 0)."""
+    n = len(scales)
+    means = means or [0.0] * n
+    eye = np.eye(2)
+    return {"t": [float(j) for j in range(n)], "forward_t": [float(4 - j) for j in range(n)],
+            "mean": [[m, 0.0] for m in means], "cov": [(c * eye).tolist() for c in scales],
+            "forward_mean": [[0.0, 0.0]] * n, "forward_cov": [eye.tolist()] * n}
+
+
+def test_path_deviation_finds_where_the_moments_first_stray_and_which_way():
+    path = path_deviation(_series([1.0, 1.1, 1.3, 0.6]))
+    assert path["cov"] == pytest.approx([0.0, 0.1, 0.3, 0.4]) and path["onset"] == 2
+    assert path["trace_ratio"] == pytest.approx(0.6)
+    # the mean counts in units of the forward spread, sqrt(tr Sigma_f) = sqrt(2)
+    assert path_deviation(_series([1.0] * 4, [0.0, 0.3, 0.0, 0.0]))["onset"] == 1
+    assert path_deviation(_series([1.0] * 4, [0.0, 0.2, 0.0, 0.0]))["onset"] is None  # 0.2 / sqrt(2) = 0.14
+    # a Dirac end (Sigma_f = 0) has no relative covariance deviation, and no trace ratio
+    dirac = _series([1.0, 1.0])
+    dirac["forward_cov"] = [np.eye(2).tolist(), np.zeros((2, 2)).tolist()]
+    dev = path_deviation(dirac)
+    assert dev["cov"][1] is None and dev["mean"][1] is None and dev["trace_ratio"] is None
+    assert path_deviation({"t": [0.0], "mean": [[0.0]], "cov": [[[1.0]]]}) is None  # no forward stage
+
+
+def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text):
+    p = load_text(SQUARE % (0.05, 20))
+    met = target_miss(p, {"energy_ratio": 0.02, "cov_error": 0.25}, {"energy_ratio": 0.001, "cov_error": 0.05},
+                      _series([1.0] * 4), horizon=4.0)
+    assert met["missed"] is False and target_miss_warning(met) is None
+    # 0.35 is over 0.3 but under twice a floor of 0.2 (few particles): not a miss
+    noisy = target_miss(p, {"energy_ratio": 0.02, "cov_error": 0.35}, {"energy_ratio": 0.001, "cov_error": 0.2},
+                        None, horizon=4.0)
+    assert noisy["missed"] is False
+    late = target_miss(p, {"energy_ratio": 0.05, "cov_error": 0.6}, {"energy_ratio": 0.001, "cov_error": 0.05},
+                       _series([1.0, 1.0, 1.05, 1.6]), horizon=4.0)
+    assert [f["name"] for f in late["failed"]] == ["energy_ratio", "cov_error"] and late["where"] == "late"
+    text = target_miss_warning(late)
+    assert text.startswith("warning: rollout: the end misses the target: energy ratio 0.05 (threshold 0.03; a fresh "
+                           "target sample scores 0.001), covariance error 0.6 (threshold 0.3; a fresh target")
+    assert "strays from the forward law from t = 3 (T - t = 1): deviation 0.6" in text
+    assert "the end is wider than the target (trace ratio 1.6)" in text and "more forward.particles (now 400)" in text
+    early = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 0.7, 0.5, 0.4]),
+                        horizon=4.0)
+    assert early["where"] == "early" and "narrower than the target" in target_miss_warning(early)
+
+
+def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renormalised_it_does_far_less(tmp_path,
+                                                                                                         capsys):
+    # the square's target spreads to the walls by T: the plain KDE's score there points inwards
+    plain = rollout(SQUARE % (0.05, 20), tmp_path, ["train.walls=none"])
+    miss = plain["target_miss"]
+    assert miss["missed"] and miss["where"] == "early" and miss["path"]["trace_ratio"] < 0.15  # 0.07 measured
+    err = capsys.readouterr().err
+    assert "the end misses the target: energy ratio 0.17" in err and "--set train.walls=renormalize" in err
+    fixed = rollout(SQUARE % (0.05, 20), tmp_path)  # the default: renormalize
+    ratio = fixed["metrics"]["energy_ratio"] / plain["metrics"]["energy_ratio"]
+    assert ratio < 0.5 and fixed["target_miss"]["path"]["trace_ratio"] > 0.3  # 0.28 and 0.52 measured

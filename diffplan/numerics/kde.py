@@ -323,6 +323,34 @@ class GaussianKDE:
         _, mean, _ = self._sums(x, leave_one_out, True)
         return (mean[0] @ self.W) / self.h ** 2
 
+    def wall_correction(self, x: torch.Tensor, lower: Sequence[float], upper: Sequence[float]
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log C(x) (B,), grad log C(x) (B, d)), C(x) the mass inside the box [lower, upper] of the
+        kernel centred at x, a product over the coordinates that do not wrap around of the kernel's
+        marginal mass between the walls (exact at one wall, the product's approximation in a
+        corner). phat(x) / C(x) is the locally renormalised KDE, whose score is
+        `score(x) - grad log C(x)` (docs/theory.md#kde-near-the-walls). Float64 throughout; meant
+        for x inside the box (far outside it C underflows and is floored).
+        """
+        x = x.detach().to(torch.float64)
+        B = x.shape[0]
+        logc = torch.zeros(B, dtype=torch.float64, device=x.device)
+        grad = torch.zeros(B, self.d, dtype=torch.float64, device=x.device)
+        Winv = torch.linalg.inv(self.W.to(torch.float64))
+        var = (Winv @ Winv.T).diagonal() * self.h ** 2  # the kernel's marginal variance per coordinate
+        root2 = math.sqrt(2.0)
+        for i in range(self.d):
+            if i in self.periodic or not (math.isfinite(lower[i]) and math.isfinite(upper[i])):
+                continue
+            sd = math.sqrt(float(var[i]))
+            a, b = (float(lower[i]) - x[:, i]) / sd, (float(upper[i]) - x[:, i]) / sd
+            mass = 0.5 * (torch.erf(b / root2) - torch.erf(a / root2))  # inside the box: at least about 1/4
+            mass = mass.clamp_min(1e-300)
+            logc += torch.log(mass)
+            phi_a, phi_b = (torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) for z in (a, b))
+            grad[:, i] = (phi_a - phi_b) / (sd * mass)  # d C / d x_i over C
+        return logc, grad
+
     def log_prob_and_score(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(log phat(x) (B,), grad log phat(x) (B, d)) from one pass over the kernels."""
         lse, mean, log_norm = self._sums(x, False, True)

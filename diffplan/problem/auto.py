@@ -90,7 +90,7 @@ def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence
 
 
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
-                 dt: float, states: Sequence[str], closed_form: bool
+                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False
                  ) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
@@ -103,6 +103,8 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         dt: the base step.
         states: the state names.
         closed_form: the LTI closed form applies (for `train.algorithm: auto`).
+        walls: the domain has walls the forward process reflects at (a box with a coordinate that
+            does not wrap around), for `train.walls: auto`.
 
     Returns:
         The stage options and the warm start's with no `auto` left, and (path, value, reason)
@@ -134,6 +136,15 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         put("train", "extra_queries", SCORE_EXTRA_QUERIES if algo.name == "score" else 0,
             f"train.algorithm {algo.name}" + (": targets where few forward particles go, too"
                                               if algo.name == "score" else ": not a score fit"))
+    if out["train"].walls == AUTO:
+        fit = algo.score_targets and walls
+        put("train", "walls", "renormalize" if fit else "none",
+            f"train.algorithm {algo.name} on a bounded domain: its KDE scores near a wall miss the kernel's mass "
+            "outside it" if fit else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
+    if warm and train_init.walls == AUTO:
+        train_init = dataclasses.replace(train_init, walls="renormalize" if walls else "none")
+        resolved.append(("train.init.walls", train_init.walls, "the warm start is a score fit"
+                         + (" on a bounded domain" if walls else ", no walls")))
     if warm and train_init.extra_queries == AUTO:
         train_init = dataclasses.replace(train_init, extra_queries=SCORE_EXTRA_QUERIES)
         resolved.append(("train.init.extra_queries", SCORE_EXTRA_QUERIES, "the warm start is a score fit"))

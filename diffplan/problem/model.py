@@ -143,6 +143,11 @@ def closed_form_applies(dynamics, domain, obstacles) -> bool:
     return bool(dynamics.is_lti and not domain.bounded and not obstacles)
 
 
+def has_walls(domain) -> bool:
+    """The domain has walls the forward process reflects at: a box with a coordinate that does not wrap."""
+    return bool(domain.bounded and len(domain.periodic) < len(domain.lower))
+
+
 @dataclass(frozen=True, eq=False)
 class Problem:
     """A validated problem, immutable: what every stage reads (never the raw YAML).
@@ -205,7 +210,8 @@ class Problem:
         stages, init, resolved = resolve_auto(
             {n: getattr(self, n) for n in names}, self.train_init, dynamics=self.dynamics, target=self.target,
             horizon=self.horizon, dt=self.dt, states=self.states,
-            closed_form=closed_form_applies(self.dynamics, self.domain, self.obstacles))
+            closed_form=closed_form_applies(self.dynamics, self.domain, self.obstacles),
+            walls=has_walls(self.domain))
         for n in names:
             object.__setattr__(self, n, stages[n])
         object.__setattr__(self, "train_init", init)

@@ -76,6 +76,10 @@ class TrainOptions:
     extra_queries: Any = opt("auto", "Algorithm 2: points per snapshot, drawn from the noise distribution, "
                              "where the KDE score is a target too (covers where few particles go); auto: 2000 "
                              "for score, else 0", choices=("auto",), min=0, integer=True)
+    walls: str = opt("auto", "Algorithm 2's KDE scores (score targets, the kde law) near the domain's walls: "
+                     "renormalize (the KDE divided by its kernel's mass inside the box, "
+                     "docs/theory.md#kde-near-the-walls) | none; auto: renormalize for score and kde on a "
+                     "bounded domain", choices=("auto", "renormalize", "none"))
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
     loss: str = opt("kl", "Algorithm 1 loss: kl (the paper's KDE-KL) | energy (energy distance)",
                     choices=("kl", "energy"))
@@ -90,7 +94,7 @@ class TrainOptions:
 
 # Algorithm 2's own options: Algorithm 1 has no use for them except through its warm start, so
 # given in the `kl` block they set the options of the score fit that `init: score` starts from.
-WARM_START_OPTIONS = ("bandwidth_scale", "fit_particles", "extra_queries")
+WARM_START_OPTIONS = ("bandwidth_scale", "fit_particles", "extra_queries", "walls")
 
 
 @dataclass(frozen=True)
@@ -172,7 +176,8 @@ class CheckOptions:
 
 # options added after their section was keyed, with the default at which they leave its key as it was
 # (`canon.section_contents` drops them there): a new option does not invalidate every cached artifact
-KEYLESS_DEFAULTS: dict[tuple[str, str], Any] = {("rollout", "stretch"): 1.0, ("report", "robustness"): False}
+KEYLESS_DEFAULTS: dict[tuple[str, str], Any] = {("rollout", "stretch"): 1.0, ("report", "robustness"): False,
+                                               ("train", "walls"): "none"}
 
 STAGE_OPTIONS: dict[str, type] = {
     "forward": ForwardOptions,

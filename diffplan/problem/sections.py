@@ -21,7 +21,7 @@ from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
 from . import expr as _expr
 from .auto import resolve_auto
 from .canon import section_contents
-from .model import ControlBounds, Domain, Dynamics, Problem, Start, closed_form_applies
+from .model import ControlBounds, Domain, Dynamics, Problem, Start, closed_form_applies, has_walls
 from .nodes import NodeReader, close, fmt, fmt_vec, int_or_float, join, names_list
 from .options import STAGE_OPTIONS
 from .stage_options import read_stages
@@ -143,7 +143,7 @@ class ProblemReader(NodeReader):
         declared, declared_init = read_stages(self, top, closed_form)
         stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
-                                                    closed_form=closed_form)
+                                                    closed_form=closed_form, walls=has_walls(domain))
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
             raise self.option_node(top, "rollout", "stretch").error(
                 "rollout.stretch", "slows the law down along the same paths, which only a driftless system does "
@@ -206,7 +206,8 @@ class ProblemReader(NodeReader):
         s_declared, eps_note = self.start_eps(declared, start, common["dynamics"])
         stages, init, resolved = resolve_auto(s_declared, declared_init, dynamics=common["dynamics"],
                                               target=start.law, horizon=start.horizon, dt=common["dt"],
-                                              states=self.states, closed_form=closed_form)
+                                              states=self.states, closed_form=closed_form,
+                                              walls=has_walls(common["domain"]))
         resolved = (*eps_note, *resolved)
         if stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
             stages["train"] = dataclasses.replace(stages["train"], extra_queries=0)

@@ -21,6 +21,7 @@ train:
   extra_queries: 5000
   fit_particles: 10000
   bandwidth_scale: 0.75
+  walls: none
   loss: energy
   kl: {epochs: 400}
 rollout: {particles: 2000}

@@ -182,6 +182,32 @@ class SnapshotKDE(nn.Module):
         self.register_buffer("const", f64(const))  # (S,)
         self.register_buffer("factor", f64(factor))  # (S,): score = factor W^T shift
         self.floor = _log_floor(dt)
+        # train.walls: each snapshot's kernel mass inside the box, as `GaussianKDE.wall_correction`
+        self.walls = ctrl.walls is not None
+        if self.walls:
+            lo, hi = (torch.tensor(v, dtype=torch.float64) for v in ctrl.walls)
+            walled = torch.tensor([i not in first.periodic and bool(torch.isfinite(lo[i]) & torch.isfinite(hi[i]))
+                                   for i in range(first.d)])
+            sd = []
+            for kde in kdes:
+                Winv = torch.linalg.inv(kde.W.to(torch.float64))
+                sd.append(torch.sqrt((Winv @ Winv.T).diagonal()) * kde.h)
+            self.register_buffer("wall_lo", torch.where(walled, lo, torch.zeros_like(lo)))
+            self.register_buffer("wall_hi", torch.where(walled, hi, torch.ones_like(hi)))
+            self.register_buffer("walled", walled.to(torch.float64))
+            self.register_buffer("wall_sd", torch.stack(sd))  # (S, d)
+
+    def _wall_terms(self, side: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log C (B,), grad log C (B, d)) of each row's snapshot `side` at x float64."""
+        sd = self.wall_sd.index_select(0, side)
+        a, b = (self.wall_lo - x) / sd, (self.wall_hi - x) / sd
+        r2 = math.sqrt(2.0)
+        # erf in float32 (ONNX Runtime has no float64 Erf): about 1e-7 off, on masses of at least 1/4
+        erf = lambda z: torch.erf((z / r2).to(torch.float32)).to(torch.float64)  # noqa: E731
+        mass = (0.5 * (erf(b) - erf(a))).clamp_min(1e-300)
+        mass = torch.where(self.walled > 0, mass, torch.ones_like(mass))
+        phi = lambda z: torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)  # noqa: E731
+        return torch.log(mass).sum(1), self.walled * (phi(a) - phi(b)) / (sd * mass)
 
     def _sums(self, k: int, A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(log sum_j K (R,), sum_j w_j F_j / sum_j w_j (R, f), None without the score) of snapshot
@@ -225,6 +251,9 @@ class SnapshotKDE(nn.Module):
                 if self.with_score:
                     mean = mean.index_put((rows,), mean_k)
             lk = lse.double() + self.const[side]
+            if self.walls:
+                logc, grad = self._wall_terms(side, x.to(torch.float64))
+                lk = lk - logc
             lp = weight[:, 0] * lk if lp is None else lp + weight[:, 0] * lk
             if not self.with_score:
                 continue
@@ -233,6 +262,8 @@ class SnapshotKDE(nn.Module):
             shift = _mean_shift(mean, a[side, rows_all], *trig, self.c[side, 0], self.lin, self.per_idx,
                                self.omega[side, 0], self.kappa[side, 0])
             s = torch.einsum("bd,bde->be", shift, self.W[side]).double() * self.factor[side].unsqueeze(1)
+            if self.walls:
+                s = s - grad
             score = weight * s if score is None else score + weight * s
         return lp, score
 

@@ -354,11 +354,29 @@ def rollout_checks(rmeta: dict[str, Any]) -> list[dict[str, str]]:
         rows.append({"name": "Forward cloud", "status": "ok", "text": (
             f"The particles stay in the forward cloud {where}: at most {cloud['fraction'][cloud['worst']]:.1%} "
             f"lie where p^f_(T-t) has almost no mass (threshold {cloud['threshold']:.0%}).")})
+    rows.append(_target_check(rmeta, plain))
     if rmeta.get("bounds") is not None:
         rows.append(_bounds_check(rmeta, plain))
     if rmeta.get("split") is not None:
         rows.append(_first_leg_check(rmeta, plain))
     return rows
+
+
+def _target_check(rmeta: dict[str, Any], plain) -> dict[str, str]:
+    """The end against the target: a miss in words, or the figures that met the thresholds."""
+    from ..rollout.diagnose import target_miss_warning
+
+    miss = rmeta.get("target_miss")
+    if not miss:
+        return {"name": "Target", "status": "unknown", "text": "Not measured (a rollout artifact of an earlier version)."}
+    warning = target_miss_warning(miss)
+    if warning:
+        return {"name": "Target", "status": "warning", "text": plain(warning)}
+    metrics, th = rmeta.get("metrics") or {}, miss["thresholds"]
+    figures = [f"energy ratio {metrics['energy_ratio']:.3g} (threshold {th['energy_ratio']:g})"]
+    if metrics.get("cov_error") is not None:
+        figures.append(f"covariance error {metrics['cov_error']:.3g} (threshold {th['cov_error']:g})")
+    return {"name": "Target", "status": "ok", "text": "The end meets the target: " + ", ".join(figures) + "."}
 
 
 FIRST_LEG_RATIO = 0.1  # the first leg's end against p_n: its energy distance over p_start's, at most this

@@ -4,7 +4,7 @@
     watch.effort()                          # the per-step |u| series (thinned), and its jump verdict
     leaving_forward_cloud(problem, snaps, snap_times, forward)      # the forward-cloud verdict
 
-Three checks, each with a named threshold:
+Four checks, each with a named threshold:
 
 - **Exploding states** (during the integration, every step): a particle more than
   `EXPLODE_SPANS` spans outside the reference box, the smallest box holding the start particles
@@ -21,6 +21,12 @@ Three checks, each with a named threshold:
   below the `OUTSIDE_QUANTILE` quantile of the forward particles' own leave-one-out
   log-densities (where p^f_{T-t} has almost no mass); above `OUTSIDE_FRACTION` at some time:
   a warning.
+- **Missing the target** (after it): the end's energy ratio above `MISS_ENERGY_RATIO`, or its
+  covariance error above `MISS_COV_ERROR` (a target with a covariance), each also above
+  `MISS_FLOOR` times what a fresh sample of the target of the rollout's size scores (the
+  sampling floor), is a miss: a warning that says where along the path the rollout's mean or
+  covariance first strays from the forward law's by more than `PATH_DEVIATION` (relative), whether
+  the end is wider or narrower than the target, and what to change for that stretch of the path.
 """
 from __future__ import annotations
 
@@ -36,7 +42,8 @@ from ...errors import NumericalError
 __all__ = [
     "EXPLODE_SPANS", "EFFORT_JUMP", "EFFORT_SERIES_POINTS", "OUTSIDE_QUANTILE", "OUTSIDE_FRACTION",
     "OUTSIDE_PARTICLES", "RolloutWatch", "nearest_snapshot", "jump_ratios", "effort_jump", "leaving_forward_cloud",
-    "effort_warning", "forward_cloud_warning",
+    "effort_warning", "forward_cloud_warning", "MISS_ENERGY_RATIO", "MISS_COV_ERROR", "MISS_FLOOR",
+    "PATH_DEVIATION", "LATE_SHARE", "path_deviation", "target_miss", "target_miss_warning",
 ]
 
 EXPLODE_SPANS = 100.0  # a particle this many spans outside the box of the start and target clouds: diverged
@@ -45,6 +52,11 @@ EFFORT_SERIES_POINTS = 200  # the stored per-step |u| series: at most this many 
 OUTSIDE_QUANTILE = 0.01  # "almost no mass": below this quantile of the forward particles' own LOO log-densities
 OUTSIDE_FRACTION = 0.1  # a snapshot with more rollout particles than this share below it: a warning
 OUTSIDE_PARTICLES = 500  # seeded subsample of each cloud (forward snapshot, rollout snapshot): the cost is quadratic
+MISS_ENERGY_RATIO = 0.03  # the end's energy ratio above this (and above the sampling floor): a miss
+MISS_COV_ERROR = 0.3  # its covariance error above this (and above the sampling floor): a miss
+MISS_FLOOR = 2.0  # a figure counts as missed only above this many times a fresh target sample's
+PATH_DEVIATION = 0.15  # where the path strays: mean or covariance deviation from p^f_{T-t} above this
+LATE_SHARE = 0.25  # a stray that starts in the last quarter of the path (s = T - t <= this x T): "late"
 _STREAM = 0x6F7574  # "out": the subsamples' generator is seeded with (rollout.seed, this, snapshot)
 
 
@@ -325,3 +337,120 @@ def forward_cloud_warning(cloud: dict[str, Any] | None) -> str | None:
             f"snapshot at T - t = {cloud['forward_t'][j]:.4g} has almost no mass (below its particles' "
             f"{cloud['quantile']:g} log-density quantile; threshold {cloud['threshold']:.0%}).\n"
             f"  The law knows little there: {cloud['advice']}.")
+
+
+# ------------------------------------------------------------- the end vs the target
+def path_deviation(series: dict[str, Any]) -> dict[str, Any] | None:
+    """How far the rollout's moments stray from the forward law's along the path.
+
+    Args:
+        series: `time_resolved`'s (t, mean, cov and, with a forward stage, forward_t,
+            forward_mean, forward_cov per snapshot).
+
+    Returns:
+        None without a forward stage, else t, forward_t, mean (|mu_c - mu_f| / sqrt(tr Sigma_f)),
+        cov (||Sigma_c - Sigma_f||_F / ||Sigma_f||_F; None where Sigma_f = 0, a Dirac), onset (the
+        index of the first snapshot where either exceeds `PATH_DEVIATION`, or None) and the trace
+        ratio tr Sigma_c / tr Sigma_f at the last snapshot (None where Sigma_f = 0).
+    """
+    if not series or "forward_cov" not in series or not series["forward_cov"]:
+        return None
+    mean, cov = [], []
+    for mu, c, fmu, fc in zip(series["mean"], series["cov"], series["forward_mean"], series["forward_cov"]):
+        c, fc = np.atleast_2d(np.asarray(c, float)), np.atleast_2d(np.asarray(fc, float))
+        scale = float(np.trace(fc))
+        den = float(np.linalg.norm(fc))
+        cov.append(float(np.linalg.norm(c - fc) / den) if den > 0 else None)
+        mean.append(float(np.linalg.norm(np.subtract(mu, fmu)) / math.sqrt(scale)) if scale > 0 else None)
+    over = [j for j, (m, c) in enumerate(zip(mean, cov))
+            if (m is not None and m > PATH_DEVIATION) or (c is not None and c > PATH_DEVIATION)]
+    last_f = float(np.trace(np.atleast_2d(series["forward_cov"][-1])))
+    last_c = float(np.trace(np.atleast_2d(series["cov"][-1])))
+    return {"t": list(series["t"]), "forward_t": list(series["forward_t"]), "mean": mean, "cov": cov,
+            "onset": over[0] if over else None, "threshold": PATH_DEVIATION,
+            "trace_ratio": last_c / last_f if last_f > 0 else None}
+
+
+def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series: dict[str, Any] | None,
+                *, horizon: float) -> dict[str, Any]:
+    """The rollout meta's `target_miss` (docs/theory.md#rollout-diagnostics).
+
+    Args:
+        problem: the problem (its stage options, for the advice).
+        metrics: the end's metrics (`compare_to_target`).
+        floor: the same figures for a fresh target sample of the rollout's size (energy_ratio,
+            cov_error).
+        series: the time-resolved series of the target's leg (its times from the leg's start), or None.
+        horizon: that leg's span (the law's T times rollout.stretch).
+
+    Returns:
+        missed (bool), failed (one entry per figure over its threshold and the floor: name, value,
+        threshold, floor), path (`path_deviation`), where ("early", "late" or None), advice, definition.
+    """
+    checks = (("energy_ratio", MISS_ENERGY_RATIO), ("cov_error", MISS_COV_ERROR))
+    failed = []
+    for name, threshold in checks:
+        value, base = metrics.get(name), floor.get(name)
+        if value is None or not math.isfinite(value):
+            continue
+        bar = max(threshold, MISS_FLOOR * (base or 0.0))
+        if value > bar:
+            failed.append({"name": name, "value": float(value), "threshold": threshold,
+                           "floor": None if base is None else float(base)})
+    path = path_deviation(series) if series else None
+    where = None
+    if path is not None and path["onset"] is not None:
+        t_on = float(path["t"][path["onset"]])
+        where = "late" if horizon - t_on <= LATE_SHARE * horizon + 1e-12 else "early"
+    out = {"missed": bool(failed), "failed": failed, "path": path, "where": where,
+           "thresholds": {name: threshold for name, threshold in checks}, "floor_factor": MISS_FLOOR,
+           "definition": (f"a miss: the end's energy ratio above {MISS_ENERGY_RATIO:g} or its covariance error above "
+                          f"{MISS_COV_ERROR:g}, and above {MISS_FLOOR:g} times a fresh target sample's of the "
+                          f"rollout's size; the path strays where its mean or covariance deviates from the forward "
+                          f"law's at T - t by more than {PATH_DEVIATION:g} (relative)")}
+    if failed:
+        out["advice"] = _miss_advice(problem, where, path)
+    return out
+
+
+def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str:
+    """What to change, by the stretch of the path where the rollout first strays."""
+    from ..train.registry import algorithm_of
+
+    more = (f"more forward.particles (now {problem.forward.particles}), or a time for diffplan to size the run "
+            f"to: --budget 10m")
+    if where == "late":
+        return (f"the rollout follows the forward law until the last quarter of the path, where the scores are "
+                f"sharpest and a KDE of few particles smooths them most: {more}")
+    if where == "early":
+        tips = []
+        walls = problem.domain.bounded and len(problem.domain.periodic) < problem.d
+        if walls and algorithm_of(problem).score_targets and problem.train.walls == "none":
+            tips.append("--set train.walls=renormalize (the KDE near the walls pulls particles inwards)")
+        tips.append("a longer horizon if the forward stage warned that its law had not mixed")
+        return (f"the rollout strays from the forward law early, where the forward law is close to p_n: "
+                f"{'; '.join(tips)}; else {more}")
+    return f"the rollout's moments follow the forward law, but its end does not meet the target: {more}"
+
+
+def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
+    """The warning for an end that misses the target, None when it meets it (or nothing was measured)."""
+    if not miss or not miss.get("missed"):
+        return None
+    parts = []
+    for f in miss["failed"]:
+        label = {"energy_ratio": "energy ratio", "cov_error": "covariance error"}[f["name"]]
+        floor = f"; a fresh target sample scores {f['floor']:.2g}" if f["floor"] is not None else ""
+        parts.append(f"{label} {f['value']:.3g} (threshold {f['threshold']:g}{floor})")
+    text = "warning: rollout: the end misses the target: " + ", ".join(parts) + "."
+    path = miss.get("path")
+    if path is not None and path["onset"] is not None:
+        j = path["onset"]
+        dev = [v for v in (path["mean"][j], path["cov"][j]) if v is not None]
+        text += (f"\n  The path strays from the forward law from t = {path['t'][j]:.4g} (T - t = "
+                 f"{path['forward_t'][j]:.4g}): deviation {max(dev):.2g} (threshold {path['threshold']:g})")
+        ratio = path.get("trace_ratio")
+        if ratio is not None and abs(ratio - 1) > PATH_DEVIATION:
+            text += f"; the end is {'wider' if ratio > 1 else 'narrower'} than the target (trace ratio {ratio:.2g})"
+        text += "."
+    return text + f"\n  {miss['advice'][0].upper()}{miss['advice'][1:]}."

@@ -39,7 +39,15 @@ from ...solvers.grids import GRIDS
 from ...solvers.ode import Field, evaluation_times
 from ..train.registry import algorithm_of
 from .controls import ControlRecord, bounds_warning
-from .diagnose import RolloutWatch, effort_warning, forward_cloud_warning, leaving_forward_cloud, nearest_snapshot
+from .diagnose import (
+    RolloutWatch,
+    effort_warning,
+    forward_cloud_warning,
+    leaving_forward_cloud,
+    nearest_snapshot,
+    target_miss,
+    target_miss_warning,
+)
 
 if TYPE_CHECKING:  # annotations only
     from ...numerics.system import CompiledSystem
@@ -537,8 +545,11 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
                                   f"starts from a less concentrated law, or more rollout.steps (the first leg "
                                   f"now takes {first_steps})")
     cloud = clouds[-1]
+    miss = target_miss(problem, metrics, _sampling_floor(problem, tgt, metrics), _target_leg(series, split),
+                       horizon=T)
     diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
-    warnings = [w for w in (effort_warning(effort_steps), *map(forward_cloud_warning, clouds), bounds_note) if w]
+    warnings = [w for w in (effort_warning(effort_steps), *map(forward_cloud_warning, clouds), bounds_note,
+                            target_miss_warning(miss)) if w]
     for warning in warnings:
         log(warning)
 
@@ -579,12 +590,40 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         **({"bounds": problem.fingerprint("bounds"), "unbounded": jsonable(unbounded), "bounds_warning": bounds_note}
            if problem.bounds is not None else {}),
         "forward_cloud": jsonable(cloud),
+        "target_miss": jsonable(miss),
         **({"split": float(split), "start_cloud": jsonable(clouds[0])} if split is not None else {}),
         "diagnostics_s": diagnostics_s,
         "warnings": warnings,
         "wall_s": time.perf_counter() - t0,
     }
     return meta
+
+
+def _sampling_floor(problem, tgt: np.ndarray, metrics: dict[str, Any]) -> dict[str, Any]:
+    """The end's miss figures for a fresh seeded sample of the target of the rollout's size: what
+    sampling alone scores (`diagnose.target_miss` counts a figure as missed only well above it)."""
+    import torch
+
+    from ...numerics import metrics as M
+    from ...numerics.distributions.laws import target_distribution
+
+    opt = problem.rollout
+    fresh = target_distribution(problem).sample(opt.particles, _generator(opt.seed, 4), dtype=torch.float64)
+    fresh = fresh.numpy()
+    periodic = M.problem_periodic(problem)
+    return {"energy_ratio": M.ratio(M.energy_distance(fresh, tgt, periodic=periodic),
+                                    metrics.get("energy_distance_start")),
+            "cov_error": M.cov_error(fresh, tgt, periodic=periodic)}
+
+
+def _target_leg(series: dict[str, Any], split: float | None) -> dict[str, Any]:
+    """The time-resolved series of the target's leg alone, its times from that leg's start."""
+    if split is None:
+        return series
+    keep = [j for j, t in enumerate(series["t"]) if t > split]
+    out = {k: [v[j] for j in keep] for k, v in series.items() if isinstance(v, list) and len(v) == len(series["t"])}
+    out["t"] = [float(t) - split for t in out["t"]]
+    return out
 
 
 def _first_leg_metrics(problem, geometry, mid, start, terminal, tgt) -> dict[str, Any]:

@@ -21,8 +21,9 @@ class KDEController(Controller):
     algorithm = "kde"
 
     def __init__(self, system, times, particles, horizon: float, *, bandwidth, periodic, memory_mb,
-                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0):
+                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0, walls=None):
         self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
+        self.walls = None if walls is None else (tuple(map(float, walls[0])), tuple(map(float, walls[1])))
         self.times = np.asarray(times, dtype=np.float64)
         self.particles = particles
         self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
@@ -59,8 +60,14 @@ class KDEController(Controller):
     def evaluate(self, t, x):
         xk = x.to(device=self.device, dtype=torch.float32)
         # the score linear in tau between the snapshots, then G^T once (as the exported file does)
-        s = self.in_time(t, lambda k: self._kde(k).score(xk).double() * self.score_factor(self._kde(k)))
+        s = self.in_time(t, lambda k: self._score(self._kde(k), xk))
         return self._law(s, x).to(x.dtype)
+
+    def _score(self, kde: GaussianKDE, x: torch.Tensor) -> torch.Tensor:
+        """The law's score of one snapshot at x, float64: the KDE's times `score_factor`, renormalised
+        at the walls with `walls` (docs/theory.md#kde-near-the-walls)."""
+        s = kde.score(x).double() * self.score_factor(kde)
+        return s if self.walls is None else s - kde.wall_correction(x, *self.walls)[1].to(s.device)
 
     def precise(self, t: float, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the law u (B, m), log phat_{T-t}(x) (B,)), both float64 and from float64 kernel sums
@@ -70,7 +77,11 @@ class KDEController(Controller):
         def at(k):
             kde = self._kde(k, torch.float64)
             lp, s = kde.log_prob_and_score(xk)
-            return torch.cat([s * self.score_factor(kde), lp.unsqueeze(1)], 1)
+            s = s * self.score_factor(kde)
+            if self.walls is not None:
+                logc, grad = kde.wall_correction(xk, *self.walls)
+                lp, s = lp - logc, s - grad
+            return torch.cat([s, lp.unsqueeze(1)], 1)
 
         out = self.in_time(t, at)
         return self._law(out[:, :-1], x), out[:, -1].to(x.device)

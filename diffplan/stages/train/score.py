@@ -73,7 +73,7 @@ class ScoreNetController(Controller):
 
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
                   label="train: KDE targets", deconvolve: bool = False, queries=None,
-                  bandwidth_scale: float = 1.0, fit: int = 0, workers: int = 1) -> np.ndarray:
+                  bandwidth_scale: float = 1.0, fit: int = 0, workers: int = 1, walls=None) -> np.ndarray:
     """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
     with queries (K, M, d), also at those points (no point left out), after the particles':
     (K, N + M, m). fit > 0: the targets only at the first `fit` particles of each snapshot (still
@@ -86,13 +86,19 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     workers = 1, which several intra-op threads would not give (their reductions split
     differently); and on 2 cores it is a little faster too (`benchmarks/threads.py`).
 
+    walls: (lower, upper) of the domain's box, or None: the targets are those of the KDE divided by
+    its kernel's mass inside the box, C(x) (docs/theory.md#kde-near-the-walls): the score minus
+    grad log C. Near a wall the plain KDE misses the mass its kernels put outside the box, and
+    its score points inwards even where the density is flat.
+
     deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
     Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
     score is the true one divided by 1 + h^2. Left in, that shrinkage under-contracts the reverse
     flow at every step (unicycle, 5000 particles, h = 0.30: terminal energy ratio 0.020 -> 0.012);
     where the density is flat the score, and the change, vanish. (Mirror images across the walls
     and obstacles were tried too: they impose d p / d n = 0, not the conormal zero-flux condition
-    of the forward SDE, and made the obstacle unicycle worse.)
+    of the forward SDE, and made the obstacle unicycle worse; the renormalisation of `walls`
+    imposes no boundary condition.)
     """
     K, N_all, d = particles.shape
     N = min(fit, N_all) if fit else N_all  # targets at the first N particles, KDE of all of them
@@ -110,6 +116,8 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
             at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
         if deconvolve and isinstance(bandwidth, str):
             s = s * (1.0 + kde.h ** 2)
+        if walls is not None:
+            s = s - kde.wall_correction(at, *walls)[1].double()
         G = system.inputs(at.double())
         out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
 
@@ -208,7 +216,9 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
                                  bandwidth=opts.bandwidth, periodic=periodic,
                                  memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
                                  queries=None if queries is None else queries[ks],
-                                 bandwidth_scale=opts.bandwidth_scale, workers=workers)
+                                 bandwidth_scale=opts.bandwidth_scale, workers=workers,
+                                 walls=(problem.domain.lower, problem.domain.upper)
+                                 if opts.walls == "renormalize" and problem.domain.bounded else None)
 
         targets = targets_of(slice(None)) if world == 1 else _gathered_targets(targets_of, K, world, rank, device)
     save_npy(out / TARGETS, targets)

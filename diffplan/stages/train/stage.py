@@ -132,12 +132,15 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
     return HandoverController(ctrl, kde, noise, ro.handover)
 
 
-def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float) -> KDEController:
-    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale."""
+def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float,
+                    walls: bool = False) -> KDEController:
+    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale; walls: renormalised
+    at the domain's walls (train.walls)."""
     opts = problem.train
     return KDEController(system, forward.times, forward.particles, problem.horizon,
                          bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
-                         noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale)
+                         noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale,
+                         walls=(problem.domain.lower, problem.domain.upper) if walls else None)
 
 
 def _subtracts(meta: dict, problem) -> bool:
@@ -180,4 +183,5 @@ def load_gramian(dir: Path, meta: dict, problem, system, forward, device: str) -
 def load_kde(dir: Path, meta: dict, problem, system, forward, device: str) -> Controller:
     """kde: the KDE score of the forward snapshots, evaluated on the fly."""
     noise = _NoiseScore(system, _noise(problem, _geometry(problem))) if _subtracts(meta, problem) else None
-    return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale)
+    return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale,
+                           walls=problem.train.walls == "renormalize" and problem.domain.bounded)
