@@ -88,7 +88,7 @@ def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
     auto = lti(load_text)
     written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50",
                                         "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0",
-                                        "train.walls=none"])
+                                        "train.walls=none", "forward.particles=2000"])
     for section in ("forward", "train", "rollout"):
         assert auto.fingerprint(section) == written.fingerprint(section)
     assert written.resolved == ()
@@ -115,8 +115,8 @@ def test_status_and_report_show_what_auto_chose(tmp_path):
     assert out.returncode == 0, out.stderr
     rows = {r["stage"]: r for r in json.loads(out.stdout)}
     assert [a["option"] for a in rows["rollout"]["auto"]] == ["rollout.eps", "rollout.grid"]
-    assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.substeps", "forward.spacing",
-                                                              "forward.snapshots"]
+    assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.particles", "forward.substeps",
+                                                              "forward.spacing", "forward.snapshots"]
     text = diffplan("status", str(src), "--cache-dir", str(tmp_path / "c"), cwd=ROOT).stdout
     assert "options chosen by auto" in text and "dense_end" in text
 
@@ -218,3 +218,18 @@ def test_walls_renormalize_only_kde_scores_on_a_domain_with_walls_and_key_nothin
     # kl warm-started from score: its score fit renormalises
     warm = load_text(DRIFTLESS, ["train.algorithm=kl", "train.init=score"])
     assert warm.train.walls == "none" and warm.train_init.walls == "renormalize"
+
+
+def test_forward_particles_are_8000_where_the_law_is_fitted_to_kde_scores_else_2000(load_text):
+    score = load_text(DRIFTLESS)
+    assert score.forward.particles == A.SCORE_PARTICLES == 8000
+    assert "fitted to KDE scores" in resolved(score)["forward.particles"][1]
+    assert load_text(DRIFTLESS, ["train.algorithm=kde"]).forward.particles == 8000
+    assert load_text(DRIFTLESS, ["train.algorithm=kl", "train.init=score"]).forward.particles == 8000
+    assert load_text(DRIFTLESS, ["train.algorithm=kl"]).forward.particles == 2000
+    assert lti(load_text).forward.particles == A.DEFAULT_PARTICLES == 2000  # gramian
+    # a given count wins and is not listed as resolved; 2000 by hand keys as the old default did
+    given = load_text(DRIFTLESS, ["forward.particles=3000"])
+    assert given.forward.particles == 3000 and "forward.particles" not in resolved(given)
+    gram = lti(load_text, overrides=["forward.particles=2000"])
+    assert gram.fingerprint("forward") == lti(load_text).fingerprint("forward")

@@ -48,10 +48,10 @@ def _problem(*, algorithm="score", lti=False, bounded=True, horizon=2.0, noise=N
         parameters=(), dynamics=dyn, domain=dom, obstacles=(),
         target=GaussianTarget(mean=(0.0, 0.0), cov=((TARGET_VAR, 0.0), (0.0, TARGET_VAR))),
         noise=noise if noise is not None else (UniformNoise() if bounded else ForwardNoise()),
-        # the defaults before `auto` decided them for score laws: these tests were calibrated on them
+        # the defaults before `auto` decided them for score laws (the walls too): these tests were calibrated on them
         horizon=horizon, dt=0.05, forward=ForwardOptions(substeps=1, spacing="uniform"), rollout=RolloutOptions(),
         report=ReportOptions(), check=CheckOptions(),
-        train=TrainOptions(algorithm=algorithm, **{"extra_queries": 0, **train}))
+        train=TrainOptions(algorithm=algorithm, **{"extra_queries": 0, "walls": "none", **train}))
 
 
 @dataclass
@@ -422,6 +422,22 @@ def _score_targets(forward, out, **train):
     out.mkdir()
     run_train(p, compile_system(p), forward, out)
     return p, np.load(out / "targets.npy", allow_pickle=False)
+
+
+def test_renormalised_at_the_walls_the_targets_are_the_kde_score_minus_grad_log_kernel_mass(forward, tmp_path):
+    from diffplan.numerics.kde import GaussianKDE
+    from diffplan.stages.train.score import extra_queries
+
+    p, got = _score_targets(forward, tmp_path / "walls", extra_queries=200, walls="renormalize")
+    q = torch.as_tensor(extra_queries(p, forward.particles, 200, p.train.seed)[5])
+    kde = GaussianKDE(torch.as_tensor(forward.particles[5]))
+    plain = kde.score(q).double() * (1 + kde.h ** 2)
+    want = plain - kde.wall_correction(q, [-2.0, -2.0], [2.0, 2.0])[1]
+    assert np.allclose(got[5, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)
+    # the correction matters at the walls: the plain score there points inwards, the renormalised far less
+    edge = (q.abs() > 1.9).any(1)
+    inward = -(plain[edge] * torch.sign(q[edge])).clamp_min(0).sum(1).mean()
+    assert float(-(want[edge] * torch.sign(q[edge])).clamp_min(0).sum(1).mean()) < 0.5 * float(inward)
 
 
 def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_path):

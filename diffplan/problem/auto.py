@@ -40,8 +40,8 @@ import sympy
 
 from ..solvers import INTEGRATORS
 
-__all__ = ["AUTO", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES",
-           "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue"]
+__all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
+           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
@@ -49,6 +49,10 @@ DIRAC_SPREAD = 4.0  # the forward spread about a Dirac at s = eps is dirac_radiu
 MAX_EPS_FRACTION = 0.01  # eps is at most this share of the horizon
 SCORE_SUBSTEPS = 4  # forward SDE steps per dt where the law is fitted to KDE scores
 SCORE_EXTRA_QUERIES = 2000  # score: points per snapshot drawn from p_n where the KDE score is a target too
+DEFAULT_PARTICLES = 2000  # forward particles of a law that is not fitted to KDE scores
+SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE scores (score, kde, kl from score):
+# on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
+# every target (docs/results.md#problems-nobody-tuned)
 
 #: (option path, resolved value, reason) of each option that was `auto`
 Resolved = tuple[str, Any, str]
@@ -126,6 +130,9 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
            + (": its law is fitted to KDE scores of the forward snapshots" if fitted
               else ": no KDE score targets"))
     fwd = out["forward"]
+    if fwd.particles == AUTO:
+        put("forward", "particles", SCORE_PARTICLES if fitted else DEFAULT_PARTICLES,
+            f"{why}" + (", whose scores near the target a KDE of few particles smooths most" if fitted else ""))
     if fwd.substeps == AUTO:
         put("forward", "substeps", SCORE_SUBSTEPS if fitted else 1,
             f"{why}" + (", which a finer forward simulation sharpens" if fitted else ""))

@@ -21,7 +21,7 @@ from .options import CheckOptions, ForwardOptions, ReportOptions, RobustnessOpti
 
 __all__ = [
     "Vector", "Matrix", "Dynamics", "ControlBounds", "Start", "Domain", "Obstacle", "default_plot",
-    "closed_form_applies", "Problem",
+    "closed_form_applies", "has_walls", "Problem",
 ]
 
 Vector = tuple[float, ...]

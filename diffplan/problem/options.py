@@ -37,7 +37,9 @@ def opt(default: Any, doc: str, **constraints: Any) -> Any:
 
 @dataclass(frozen=True)
 class ForwardOptions:
-    particles: int = opt(2000, "number of forward particles drawn from p_target", min=2)
+    particles: Any = opt("auto", "number of forward particles drawn from p_target (auto: 8000 where the law is "
+                         "fitted to KDE scores: score, kde, kl from score; else 2000)", choices=("auto",), min=2,
+                         integer=True)
     snapshots: Any = opt("auto", "recorded marginals, t = 0 first and t = T last (auto: 50, fewer when "
                          "horizon / dt * substeps has fewer steps)", choices=("auto",), min=2, integer=True)
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)

@@ -12,5 +12,6 @@ target: {gaussian: {mean: [0, 0], cov: 0.05}}
 horizon: 1.0
 dt: 0.05
 forward: {particles: 200, snapshots: 5}
-train: {algorithm: kde}
+# the KDE as it was before train.walls renormalised it at the walls: the tests on this file were calibrated so
+train: {algorithm: kde, walls: none}
 rollout: {particles: 200, steps: 20}
