@@ -21,7 +21,9 @@ ROOT = Path(__file__).resolve().parent.parent
 # the project's smallest problem as a score law whose sizes are the file's (the budget scales
 # those, never --set ones)
 _SMALLEST = (Path(__file__).resolve().parent / "problems" / "integrator2d.yaml").read_text()
-_SIZES = ("forward: {particles: 200, snapshots: 5}\ntrain: {algorithm: kde}\n",
+_SIZES = ("forward: {particles: 200, snapshots: 5}\n"
+          "# the KDE as it was before train.walls renormalised it at the walls: the tests on this file were calibrated so\n"
+          "train: {algorithm: kde, walls: none}\n",
           "forward: {particles: 400, snapshots: 5}\n"
           "train: {algorithm: score, epochs: 200, batch_size: 512, hidden: [32, 32], extra_queries: 100}\n")
 assert _SIZES[0] in _SMALLEST
