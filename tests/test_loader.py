@@ -331,7 +331,7 @@ GOLDEN = [
      "p.yaml:13:20: train.algorithm: must be one of auto, score, kl, gramian, kde; got 'scor' "
      "(did you mean `score`?)"),
     ("wrong type", BASE + "forward: {particles: many}\n",
-     "p.yaml:13:22: forward.particles: expected a number or one of auto, got 'many'"),
+     "p.yaml:13:22: forward.particles: expected an integer or one of auto, got 'many'"),
     ("option range", BASE + "train: {val_fraction: 0.7}\n",
      "p.yaml:13:23: train.val_fraction: must be <= 0.5, got 0.7"),
     ("bandwidth", BASE + "train: {bandwidth: scot}\n",

@@ -115,7 +115,8 @@ def _option(r: ProblemReader, node: Node, path: str, f: dataclasses.Field) -> An
         if node.kind == "scalar" and node.tag == "str" and (
                 node.value in choices or not _is_constant(node.value)):
             if node.value not in choices:
-                raise node.error(path, f"expected a number or one of {names_list(choices)}, "
+                what = "an integer" if md.get("integer") else "a number"
+                raise node.error(path, f"expected {what} or one of {names_list(choices)}, "
                                        f"got {node.show()}{close(node.value, choices)}")
             return node.value
         if md.get("integer"):
