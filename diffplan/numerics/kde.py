@@ -41,7 +41,7 @@ from typing import Union
 import torch
 
 __all__ = [
-    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "CPU_BLOCK_ENTRIES", "GaussianKDE",
+    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "box_log_mass", "CPU_BLOCK_ENTRIES", "GaussianKDE",
     "nonholonomic_score", "kde_kl",
 ]
 
@@ -323,38 +323,47 @@ class GaussianKDE:
         _, mean, _ = self._sums(x, leave_one_out, True)
         return (mean[0] @ self.W) / self.h ** 2
 
+    @property
+    def kernel_sd(self) -> torch.Tensor:
+        """The kernel's marginal standard deviation per coordinate, h sqrt([(W^T W)^-1]_ii): (d,) float64."""
+        if getattr(self, "_kernel_sd", None) is None:
+            Winv = torch.linalg.inv(self.W.to(torch.float64))
+            self._kernel_sd = torch.sqrt((Winv @ Winv.T).diagonal()) * self.h
+        return self._kernel_sd
+
     def wall_correction(self, x: torch.Tensor, lower: Sequence[float], upper: Sequence[float]
                         ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(log C(x) (B,), grad log C(x) (B, d)), C(x) the mass inside the box [lower, upper] of the
-        kernel centred at x, a product over the coordinates that do not wrap around of the kernel's
-        marginal mass between the walls (exact at one wall, the product's approximation in a
-        corner). phat(x) / C(x) is the locally renormalised KDE, whose score is
-        `score(x) - grad log C(x)` (docs/theory.md#kde-near-the-walls). Float64 throughout; meant
-        for x inside the box (far outside it C underflows and is floored).
-        """
+        """(log C(x) (B,), grad log C(x) (B, d)) of the box [lower, upper] (`box_log_mass` with this
+        kernel's marginal widths; a periodic coordinate, or an infinite bound, has no wall).
+        phat(x) / C(x) is the locally renormalised KDE, whose score is `score(x) - grad log C(x)`
+        (docs/theory.md#kde-near-the-walls). Float64."""
         x = x.detach().to(torch.float64)
-        B = x.shape[0]
-        logc = torch.zeros(B, dtype=torch.float64, device=x.device)
-        grad = torch.zeros(B, self.d, dtype=torch.float64, device=x.device)
-        Winv = torch.linalg.inv(self.W.to(torch.float64))
-        var = (Winv @ Winv.T).diagonal() * self.h ** 2  # the kernel's marginal variance per coordinate
-        root2 = math.sqrt(2.0)
-        for i in range(self.d):
-            if i in self.periodic or not (math.isfinite(lower[i]) and math.isfinite(upper[i])):
-                continue
-            sd = math.sqrt(float(var[i]))
-            a, b = (float(lower[i]) - x[:, i]) / sd, (float(upper[i]) - x[:, i]) / sd
-            mass = 0.5 * (torch.erf(b / root2) - torch.erf(a / root2))  # inside the box: at least about 1/4
-            mass = mass.clamp_min(1e-300)
-            logc += torch.log(mass)
-            phi_a, phi_b = (torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) for z in (a, b))
-            grad[:, i] = (phi_a - phi_b) / (sd * mass)  # d C / d x_i over C
-        return logc, grad
+        lo = torch.tensor([-math.inf if i in self.periodic else float(v) for i, v in enumerate(lower)],
+                          dtype=torch.float64, device=x.device)
+        hi = torch.tensor([math.inf if i in self.periodic else float(v) for i, v in enumerate(upper)],
+                          dtype=torch.float64, device=x.device)
+        return box_log_mass(x, lo, hi, self.kernel_sd.to(x.device))
 
     def log_prob_and_score(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(log phat(x) (B,), grad log phat(x) (B, d)) from one pass over the kernels."""
         lse, mean, log_norm = self._sums(x, False, True)
         return lse[0] + self.log_constant() - log_norm[0], (mean[0] @ self.W) / self.h ** 2
+
+
+def box_log_mass(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, sd: torch.Tensor, erf=torch.erf
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log C(x) (B,), grad log C(x) (B, d)): C(x) the mass inside the box [lower, upper] of a Gaussian
+    kernel centred at x with marginal widths sd, the product over the coordinates of each marginal's
+    mass between its walls (exact at one wall, the product's approximation in a corner). lower, upper
+    (d,): -inf / inf where a coordinate has no wall; sd (d,) or (B, d). Meant for x inside the box
+    (inside, every factor is at least about 1/4; far outside, C underflows and is floored).
+    erf: the error function to use (the exported law passes a float32 one: ONNX Runtime has no float64 Erf).
+    """
+    a, b = (lower - x) / sd, (upper - x) / sd
+    root2 = math.sqrt(2.0)
+    mass = (0.5 * (erf(b / root2) - erf(a / root2))).clamp_min(1e-300)
+    phi_a, phi_b = (torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) for z in (a, b))
+    return torch.log(mass).sum(1), (phi_a - phi_b) / (sd * mass)  # d C / d x_i over C
 
 
 def nonholonomic_score(kde: GaussianKDE, system, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:

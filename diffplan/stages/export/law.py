@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from ...errors import StageError
-from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns
+from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns, box_log_mass
 from ..train.controller import Controller, TwoLegs
 from ..train.gramian import GramianController
 from ..train.handover import SCREEN, HandoverController
@@ -182,32 +182,20 @@ class SnapshotKDE(nn.Module):
         self.register_buffer("const", f64(const))  # (S,)
         self.register_buffer("factor", f64(factor))  # (S,): score = factor W^T shift
         self.floor = _log_floor(dt)
-        # train.walls: each snapshot's kernel mass inside the box, as `GaussianKDE.wall_correction`
+        # train.walls: each snapshot's kernel widths and the box (no wall: infinite), as `GaussianKDE.wall_correction`
         self.walls = ctrl.walls is not None
         if self.walls:
-            lo, hi = (torch.tensor(v, dtype=torch.float64) for v in ctrl.walls)
-            walled = torch.tensor([i not in first.periodic and bool(torch.isfinite(lo[i]) & torch.isfinite(hi[i]))
-                                   for i in range(first.d)])
-            sd = []
-            for kde in kdes:
-                Winv = torch.linalg.inv(kde.W.to(torch.float64))
-                sd.append(torch.sqrt((Winv @ Winv.T).diagonal()) * kde.h)
-            self.register_buffer("wall_lo", torch.where(walled, lo, torch.zeros_like(lo)))
-            self.register_buffer("wall_hi", torch.where(walled, hi, torch.ones_like(hi)))
-            self.register_buffer("walled", walled.to(torch.float64))
-            self.register_buffer("wall_sd", torch.stack(sd))  # (S, d)
+            lo = [-math.inf if i in first.periodic else v for i, v in enumerate(ctrl.walls[0])]
+            hi = [math.inf if i in first.periodic else v for i, v in enumerate(ctrl.walls[1])]
+            self.register_buffer("wall_lo", torch.tensor(lo, dtype=torch.float64))
+            self.register_buffer("wall_hi", torch.tensor(hi, dtype=torch.float64))
+            self.register_buffer("wall_sd", torch.stack([kde.kernel_sd for kde in kdes]))  # (S, d)
 
     def _wall_terms(self, side: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(log C (B,), grad log C (B, d)) of each row's snapshot `side` at x float64."""
-        sd = self.wall_sd.index_select(0, side)
-        a, b = (self.wall_lo - x) / sd, (self.wall_hi - x) / sd
-        r2 = math.sqrt(2.0)
-        # erf in float32 (ONNX Runtime has no float64 Erf): about 1e-7 off, on masses of at least 1/4
-        erf = lambda z: torch.erf((z / r2).to(torch.float32)).to(torch.float64)  # noqa: E731
-        mass = (0.5 * (erf(b) - erf(a))).clamp_min(1e-300)
-        mass = torch.where(self.walled > 0, mass, torch.ones_like(mass))
-        phi = lambda z: torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)  # noqa: E731
-        return torch.log(mass).sum(1), self.walled * (phi(a) - phi(b)) / (sd * mass)
+        """(log C (B,), grad log C (B, d)) of each row's snapshot `side` at x float64, with erf in
+        float32 (ONNX Runtime has no float64 Erf): about 1e-7 off, on masses of at least 1/4."""
+        erf = lambda z: torch.erf(z.to(torch.float32)).to(torch.float64)  # noqa: E731
+        return box_log_mass(x, self.wall_lo, self.wall_hi, self.wall_sd.index_select(0, side), erf=erf)
 
     def _sums(self, k: int, A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(log sum_j K (R,), sum_j w_j F_j / sum_j w_j (R, f), None without the score) of snapshot

@@ -415,6 +415,7 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
 
 def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str:
     """What to change, by the stretch of the path where the rollout first strays."""
+    from ...problem.model import has_walls
     from ..train.registry import algorithm_of
 
     more = (f"more forward.particles (now {problem.forward.particles}), or a time for diffplan to size the run "
@@ -424,8 +425,7 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
                 f"sharpest and a KDE of few particles smooths them most: {more}")
     if where == "early":
         tips = []
-        walls = problem.domain.bounded and len(problem.domain.periodic) < problem.d
-        if walls and algorithm_of(problem).score_targets and problem.train.walls == "none":
+        if has_walls(problem.domain) and algorithm_of(problem).score_targets and problem.train.walls == "none":
             tips.append("--set train.walls=renormalize (the KDE near the walls pulls particles inwards)")
         tips.append("a longer horizon if the forward stage warned that its law had not mixed")
         return (f"the rollout strays from the forward law early, where the forward law is close to p_n: "

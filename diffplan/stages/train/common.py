@@ -35,6 +35,14 @@ def _subtracts_noise_score(problem) -> bool:
     return problem.noise.has_density
 
 
+def _kde_walls(problem):
+    """The box (lower, upper) the KDE scores are renormalised at (`train.walls: renormalize`,
+    docs/theory.md#kde-near-the-walls), or None."""
+    if problem.train.walls != "renormalize" or not problem.domain.bounded:
+        return None
+    return problem.domain.lower, problem.domain.upper
+
+
 def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:
     """An independent, reproducible stream per (seed, purpose, epoch): resuming needs no RNG state."""
     return torch.Generator().manual_seed((int(seed) * 1_000_003 + stream * 7919 + epoch) % (2**63))

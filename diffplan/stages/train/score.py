@@ -16,7 +16,7 @@ from ...pipeline.distributed import world as distributed_world
 from ...pipeline.fileio import save_npy, save_torch
 from ...pipeline.threads import compute_threads, intra_op_threads
 from ...progress import log, progress
-from .common import TARGETS, WEIGHTS, _generator, _geometry, _net_config, _noise, _subtracts_noise_score
+from .common import TARGETS, WEIGHTS, _generator, _geometry, _kde_walls, _net_config, _noise, _subtracts_noise_score
 from .controller import Controller
 from .fit_quality import measure_score_fit, normalised_noise, score_fit_warning
 from .loop import fit
@@ -217,8 +217,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
                                  memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
                                  queries=None if queries is None else queries[ks],
                                  bandwidth_scale=opts.bandwidth_scale, workers=workers,
-                                 walls=(problem.domain.lower, problem.domain.upper)
-                                 if opts.walls == "renormalize" and problem.domain.bounded else None)
+                                 walls=_kde_walls(problem))
 
         targets = targets_of(slice(None)) if world == 1 else _gathered_targets(targets_of, K, world, rank, device)
     save_npy(out / TARGETS, targets)

@@ -17,7 +17,7 @@ from ...errors import StageError
 from ...jsonutil import jsonable
 from ...numerics.nets import MLP, NetConfig
 from ...pipeline.fileio import write_text
-from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _noise
+from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _kde_walls, _noise
 from .controller import Controller, DesignRange, ObstacleGuard, Saturation
 from .gramian import GramianController
 from .handover import HandoverController
@@ -133,14 +133,14 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
 
 
 def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float,
-                    walls: bool = False) -> KDEController:
-    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale; walls: renormalised
-    at the domain's walls (train.walls)."""
+                    walls=None) -> KDEController:
+    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale; walls: the box
+    (lower, upper) it is renormalised at (`common._kde_walls`), or None."""
     opts = problem.train
     return KDEController(system, forward.times, forward.particles, problem.horizon,
                          bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
                          noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale,
-                         walls=(problem.domain.lower, problem.domain.upper) if walls else None)
+                         walls=walls)
 
 
 def _subtracts(meta: dict, problem) -> bool:
@@ -184,4 +184,4 @@ def load_kde(dir: Path, meta: dict, problem, system, forward, device: str) -> Co
     """kde: the KDE score of the forward snapshots, evaluated on the fly."""
     noise = _NoiseScore(system, _noise(problem, _geometry(problem))) if _subtracts(meta, problem) else None
     return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale,
-                           walls=problem.train.walls == "renormalize" and problem.domain.bounded)
+                           walls=_kde_walls(problem))
