@@ -16,7 +16,8 @@ from conftest import TEST_PROBLEMS
 from diffplan.errors import ProblemError
 from diffplan.problem.loader import load_problem
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.xdist_group("bounds")]
 
 INTEGRATOR = TEST_PROBLEMS / "integrator2d.yaml"
 B = 0.1  # |u_i| <= B on integrator2d: T B = 0.1, a tenth of the way from the walls to the target

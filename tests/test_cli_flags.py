@@ -31,6 +31,9 @@ from typer.testing import CliRunner
 
 from diffplan.cli import app
 
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("cli_flags")
+
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ROOT / "tests" / "problems" / "integrator2d.yaml"
 #: Small enough that a whole `run` of TINY takes a few seconds.

@@ -18,6 +18,9 @@ from diffplan.pipeline.cache import Cache
 from diffplan.pipeline.runner import Pipeline
 from diffplan.problem.loader import load_problem
 
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("distributed")
+
 # the project's smallest problem, as a score law: 60 steps of a global batch of 255
 PROBLEM = str(Path(__file__).resolve().parent / "problems" / "integrator2d.yaml")
 SETS = ["train.algorithm=score", "forward.particles=300", "train.epochs=60", "train.batch_size=255",

@@ -18,6 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("export")
+
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEMS = ROOT / "problems"
 REPLAY = ROOT / "examples" / "replay_onnx.py"

@@ -29,6 +29,9 @@ from diffplan.pipeline.registry import STAGES
 from diffplan.pipeline.runner import Pipeline
 from diffplan.problem.loader import load_problem
 
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("faults")
+
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEM = ROOT / "tests" / "problems" / "integrator2d.yaml"
 OVERRIDES = ["forward.particles=400", "forward.snapshots=10", "train.algorithm=score", "train.epochs=100",

@@ -19,6 +19,9 @@ from diffplan.stages.report.render import summary_table
 from diffplan.stages.report.stage import ReportInputs, build_report
 from diffplan.stages.rollout.stage import RolloutData
 
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("report")
+
 PROBLEM = """
 name: toy-report
 description: A point in the plane pushed to a Gaussian around a disc.

@@ -20,7 +20,8 @@ from diffplan.problem.loader import load_problem
 from diffplan.stages.robustness.perturb import Perturbation, perturbed_plant, perturbed_rollout
 from diffplan.stages.train.controller import Controller
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.xdist_group("robustness")]
 
 INTEGRATOR = TEST_PROBLEMS / "integrator2d.yaml"
 

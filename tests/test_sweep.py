@@ -15,6 +15,9 @@ import pytest
 from diffplan.errors import DiffplanError, ProblemError
 from diffplan.pipeline.sweep import Axis, SweepResult, combinations, csv_text, markdown, parse_axis, summarise
 
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = pytest.mark.xdist_group("sweep")
+
 # the project's smallest problem, as a score law of a few seconds
 PROBLEM = str(Path(__file__).resolve().parent / "problems" / "integrator2d.yaml")
 SETS = ["train.algorithm=score", "forward.particles=300", "train.epochs=100", "train.batch_size=256",
@@ -202,7 +205,7 @@ def test_a_local_ray_sweep_interrupted_and_rerun_gives_the_sequential_runs_bit_f
     # once more: everything is cached; the Markdown table on stdout, and the report
     table = _cli("sweep", PROBLEM, *SET_ARGS, *grid, "--report", "sweep.html", cwd=tmp_path)
     assert table.returncode == 0, table.stderr
-    assert "(0 forward stages shared, 3 cached)" in table.stderr
+    assert "(0 forward stages shared, 3 cached): nothing to compute, Ray not started" in table.stderr
     assert table.stdout.startswith("| train.seed | energy_ratio |") and "Over train.seed: mean +- std" in table.stdout
     # the report: the tables and a figure per metric, written whole
     html = (tmp_path / "sweep.html").read_text()

@@ -33,7 +33,8 @@ from diffplan.stages.train.fit_quality import (
     time_bands,
 )
 
-pytestmark = pytest.mark.usefixtures("one_thread")
+# one xdist group: the module runs on one worker, so its module fixtures are built once (--dist loadgroup)
+pytestmark = [pytest.mark.usefixtures("one_thread"), pytest.mark.xdist_group("train_fit")]
 
 SQUARE = """
 states: [x, y]

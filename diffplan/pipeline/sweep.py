@@ -136,11 +136,17 @@ def _task(stage: str, path: str, overrides: Sequence[str], cache_root: str, devi
     """One pipeline up to `stage`, in a Ray worker (upstream: the tasks it waits for)."""
     import torch
 
+    torch.set_num_threads(max(1, threads))
+    return _run_one(stage, path, overrides, cache_root, device, threads)
+
+
+def _run_one(stage: str, path: str, overrides: Sequence[str], cache_root: str, device: str,
+             threads: int) -> dict[str, Any]:
+    """One pipeline up to `stage`: its key, metrics and warnings, or its error and exit code."""
     from ..problem.loader import load_problem
     from .cache import Cache
     from .runner import Pipeline
 
-    torch.set_num_threads(max(1, threads))
     pipe = Pipeline(load_problem(path, list(overrides)), cache=Cache(cache_root), device=device, threads=threads,
                     overrides=list(overrides))
     with contextlib.redirect_stderr(io.StringIO()) as err:  # a worker's progress lines are not the sweep's
@@ -182,6 +188,12 @@ def run_sweep(path: str | Path, axes: Sequence[Axis], overrides: Sequence[str], 
     forward_keys = [p.key("forward") for p in pipes]
     # the runs a previous sweep (or run) finished: their tasks find the cache and compute nothing
     cached = sum(cache.get("rollout", p.key("rollout")) is not None for p in pipes)
+    if cached == len(pipes):  # nothing to compute: read every run here, with no Ray to start
+        log(f"sweep: {len(pipes)} runs (0 forward stages shared, {cached} cached): nothing to compute, "
+            "Ray not started")
+        root = str(cache.root)
+        outs = [_run_one("rollout", path, [*overrides, *c], root, device, cpus_per_task) for c in combos]
+        return _result(axes, combos, outs)
     address = address or os.environ.get("RAY_ADDRESS") or None
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no report to Ray's servers unless the user asks
     # Ray's own messages (a worker died, ...) go to stderr: stdout is for data
@@ -222,6 +234,11 @@ def run_sweep(path: str | Path, axes: Sequence[Axis], overrides: Sequence[str], 
         finally:
             if started:
                 ray.shutdown()
+    return _result(axes, combos, outs)
+
+
+def _result(axes: Sequence[Axis], combos: list[tuple[str, ...]], outs: list[dict[str, Any]]) -> SweepResult:
+    """The runs' outcomes as a `SweepResult`; the first failed run raised with its exit code."""
     failed = [(c, out) for c, out in zip(combos, outs) if "error" in out]
     if failed:
         c, out = failed[0]
