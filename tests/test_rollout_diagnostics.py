@@ -212,6 +212,19 @@ def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text)
     early = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 0.7, 0.5, 0.4]),
                         horizon=4.0)
     assert early["where"] == "early" and "narrower than the target" in target_miss_warning(early)
+    assert "in the first half of the path" in target_miss_warning(early)
+    # T = 5: a stray from t = 3 (s = 2, between a quarter and a half of T) is in the middle; with an
+    # obstacle and no handover the advice names the handover, with it on it does not
+    middle = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),
+                         horizon=5.0)
+    assert middle["where"] == "middle" and "in the third quarter of the path" in target_miss_warning(middle)
+    assert "rollout.handover" not in middle["advice"]
+    walled = SQUARE.replace("noise:", "obstacles: [{ball: {center: {x: -0.5, y: -0.5}, radius: 0.2}}]\nnoise:")
+    for handover, named in (("0", True), ("0.1", False)):
+        q = load_text(walled % (0.05, 20), [f"rollout.handover={handover}"], name=f"walled{handover}.yaml")
+        advice = target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),
+                             horizon=5.0)["advice"]
+        assert ("--set rollout.handover=0.1" in advice) is named
 
 
 def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renormalised_it_does_far_less(tmp_path,

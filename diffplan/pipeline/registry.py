@@ -81,8 +81,9 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     start = {} if problem.start is None else {  # the first leg's rollout options too (its own eps and grid)
         "start": problem.fingerprint("start"), "start_rollout": problem.start_problem.fingerprint("rollout")}
     # the time-resolved KL: the estimate that cannot go below zero (the paper's before 2026-12-22)
-    # the end against the target: `target_miss` in the meta and its warning (since 2026-12-22)
-    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 1, **start}
+    # the end against the target: `target_miss` in the meta and its warning (since 2026-12-22; 2: the
+    # stretch where the path strays is early, middle or late, 2026-12-23)
+    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 2, **start}
 
 
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:

@@ -43,7 +43,7 @@ __all__ = [
     "EXPLODE_SPANS", "EFFORT_JUMP", "EFFORT_SERIES_POINTS", "OUTSIDE_QUANTILE", "OUTSIDE_FRACTION",
     "OUTSIDE_PARTICLES", "RolloutWatch", "nearest_snapshot", "jump_ratios", "effort_jump", "leaving_forward_cloud",
     "effort_warning", "forward_cloud_warning", "MISS_ENERGY_RATIO", "MISS_COV_ERROR", "MISS_FLOOR",
-    "PATH_DEVIATION", "LATE_SHARE", "path_deviation", "target_miss", "target_miss_warning",
+    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "path_deviation", "target_miss", "target_miss_warning",
 ]
 
 EXPLODE_SPANS = 100.0  # a particle this many spans outside the box of the start and target clouds: diverged
@@ -57,6 +57,7 @@ MISS_COV_ERROR = 0.3  # its covariance error above this (and above the sampling 
 MISS_FLOOR = 2.0  # a figure counts as missed only above this many times a fresh target sample's
 PATH_DEVIATION = 0.15  # where the path strays: mean or covariance deviation from p^f_{T-t} above this
 LATE_SHARE = 0.25  # a stray that starts in the last quarter of the path (s = T - t <= this x T): "late"
+EARLY_SHARE = 0.5  # one that starts in the first half (s = T - t >= this x T): "early"; between: "middle"
 _STREAM = 0x6F7574  # "out": the subsamples' generator is seeded with (rollout.seed, this, snapshot)
 
 
@@ -385,7 +386,7 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
 
     Returns:
         missed (bool), failed (one entry per figure over its threshold and the floor: name, value,
-        threshold, floor), path (`path_deviation`), where ("early", "late" or None), advice, definition.
+        threshold, floor), path (`path_deviation`), where ("early", "middle", "late" or None), advice, definition.
     """
     checks = (("energy_ratio", MISS_ENERGY_RATIO), ("cov_error", MISS_COV_ERROR))
     failed = []
@@ -401,7 +402,9 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
     where = None
     if path is not None and path["onset"] is not None:
         t_on = float(path["t"][path["onset"]])
-        where = "late" if horizon - t_on <= LATE_SHARE * horizon + 1e-12 else "early"
+        left = horizon - t_on  # s = T - t where it strays
+        where = ("late" if left <= LATE_SHARE * horizon + 1e-12 else
+                 "early" if left >= EARLY_SHARE * horizon - 1e-12 else "middle")
     out = {"missed": bool(failed), "failed": failed, "path": path, "where": where,
            "thresholds": {name: threshold for name, threshold in checks}, "floor_factor": MISS_FLOOR,
            "definition": (f"a miss: the end's energy ratio above {MISS_ENERGY_RATIO:g} or its covariance error above "
@@ -428,8 +431,15 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
         if has_walls(problem.domain) and algorithm_of(problem).score_targets and problem.train.walls == "none":
             tips.append("--set train.walls=renormalize (the KDE near the walls pulls particles inwards)")
         tips.append("a longer horizon if the forward stage warned that its law had not mixed")
-        return (f"the rollout strays from the forward law early, where the forward law is close to p_n: "
-                f"{'; '.join(tips)}; else {more}")
+        return (f"the rollout strays from the forward law early, in the first half of the path, where the forward "
+                f"law is far from the target: {'; '.join(tips)}; else {more}")
+    if where == "middle":
+        tips = []
+        if problem.obstacles and not problem.rollout.handover:
+            tips.append("with obstacles, the handover to the KDE field where the network knows little, "
+                        "--set rollout.handover=0.1")
+        return (f"the rollout strays from the forward law in the third quarter of the path, where the forward "
+                f"cloud is still wide: {'; '.join([*tips, more])}")
     return f"the rollout's moments follow the forward law, but its end does not meet the target: {more}"
 
 
