@@ -88,13 +88,33 @@ def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
     auto = lti(load_text)
     written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50",
                                         "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0",
-                                        "train.walls=none", "forward.particles=2000"])
+                                        "train.walls=none", "forward.particles=2000", "train.algorithm=gramian"])
     for section in ("forward", "train", "rollout"):
         assert auto.fingerprint(section) == written.fingerprint(section)
     assert written.resolved == ()
+    assert ("train.algorithm", "gramian") in [(o, v) for o, v, _ in auto.resolved]
+    # a driftless system: `algorithm: score` and `process: system` written out are what auto gives
+    # (before 2026-12-23 the written algorithm moved the train key, the written process the forward's)
+    said = load_text(DRIFTLESS + "train: {algorithm: score}\nforward: {process: system}\n", name="said.yaml")
+    unsaid = load_text(DRIFTLESS, name="unsaid.yaml")
+    for section in ("forward", "train", "rollout"):
+        assert said.fingerprint(section) == unsaid.fingerprint(section)
     # the shipped problems' keys did not move: what auto gives is what they had
     uni = load_problem(PROBLEMS / "unicycle.yaml")
     assert (uni.rollout.eps, uni.rollout.grid) == (0.0, "uniform")
+
+
+def test_a_score_fit_is_keyed_without_the_options_only_algorithm_1_reads(load_text):
+    # a file that keeps Algorithm 1's settings for `--set train.algorithm=kl` keys its score fit as
+    # one that does not (before 2026-12-23 train.loss moved the score fit's key)
+    kl_settings = "train: {loss: energy, particles: 300, terminal_weight: 3.0, loss_snapshots: 4}\n"
+    plain, keeps = load_text(DRIFTLESS, name="plain.yaml"), load_text(DRIFTLESS + kl_settings, name="keeps.yaml")
+    assert plain.fingerprint("train") == keeps.fingerprint("train")
+    # under kl they are read, and each one is keyed
+    kl = load_text(DRIFTLESS, ["train.algorithm=kl"], name="kl.yaml").fingerprint("train")
+    for option in ("loss=energy", "particles=300", "terminal_weight=3.0", "loss_snapshots=4"):
+        moved = load_text(DRIFTLESS, ["train.algorithm=kl", f"train.{option}"], name="kl2.yaml")
+        assert moved.fingerprint("train") != kl, option
 
 
 def test_auto_is_accepted_in_the_file_and_rejects_other_words(load_text):
@@ -117,6 +137,8 @@ def test_status_and_report_show_what_auto_chose(tmp_path):
     assert [a["option"] for a in rows["rollout"]["auto"]] == ["rollout.eps", "rollout.grid"]
     assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.particles", "forward.substeps",
                                                               "forward.spacing", "forward.snapshots"]
+    # the closed form: train.algorithm is decided (gramian); its lti process is no value a file writes
+    assert [(a["option"], a["value"]) for a in rows["train"]["auto"]][-1] == ("train.algorithm", "gramian")
     text = diffplan("status", str(src), "--cache-dir", str(tmp_path / "c"), cwd=ROOT).stdout
     assert "options chosen by auto" in text and "dense_end" in text
 
@@ -169,7 +191,9 @@ def test_the_warm_start_of_kl_is_a_score_fit(load_text):
 def test_the_shipped_files_set_no_stage_option_the_defaults_give(name, tmp_path):
     """Issue 18: a shipped file keeps a tuning key only where the defaults do otherwise. Every
     forward, train and rollout option it sets is removed in turn: some stage key must move.
-    (train.kl, the options of the `kl` variant run_all.py runs, is the exception.)"""
+    (train.kl, the options of the `kl` variant run_all.py runs, and train.algorithm, which a file
+    may name though auto gives the same, are the exceptions; an option Algorithm 1 alone reads is
+    removed with train.algorithm set to kl, where it is keyed.)"""
     import copy
 
     import yaml
@@ -177,6 +201,7 @@ def test_the_shipped_files_set_no_stage_option_the_defaults_give(name, tmp_path)
     from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.runner import Pipeline
     from diffplan.problem.loader import load_problem_text
+    from diffplan.problem.options import ALGORITHM_ONLY
 
     doc = yaml.safe_load((PROBLEMS / f"{name}.yaml").read_text())
     cache = Cache(tmp_path)
@@ -185,15 +210,16 @@ def test_the_shipped_files_set_no_stage_option_the_defaults_give(name, tmp_path)
         pipe = Pipeline(load_problem_text(yaml.safe_dump(d), file=name, base_dir=PROBLEMS), cache=cache)
         return [pipe.key(s) for s in ("forward", "train", "rollout")]
 
-    base = keys(doc)
     same = []
     for section in ("forward", "train", "rollout"):
         for option in (doc.get(section) or {}):
-            if (section, option) == ("train", "kl"):
+            if (section, option) in (("train", "kl"), ("train", "algorithm")):  # the issue lets a file name it
                 continue
-            less = copy.deepcopy(doc)
+            more, less = copy.deepcopy(doc), copy.deepcopy(doc)
             del less[section][option]
-            if keys(less) == base:
+            if section == "train" and option in ALGORITHM_ONLY["kl"]:  # read by the kl variant alone: keyed there
+                more["train"]["algorithm"] = less["train"]["algorithm"] = "kl"
+            if keys(less) == keys(more):
                 same.append(f"{section}.{option}")
     assert not same, f"problems/{name}.yaml sets what the defaults give: {same}"
 

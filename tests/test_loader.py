@@ -245,7 +245,7 @@ def test_defaults():
     assert p.noise == UniformNoise() and p.obstacles == ()
     assert p.report.plot == ("x", "y")
     # the defaults, with `auto` decided for a score problem (diffplan.problem.auto)
-    assert p.train == STAGE_OPTIONS["train"](extra_queries=2000, walls="renormalize")
+    assert p.train == STAGE_OPTIONS["train"](algorithm="score", extra_queries=2000, walls="renormalize")
     assert (p.forward.substeps, p.forward.spacing) == (4, "dense_start")
 
 

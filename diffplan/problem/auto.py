@@ -39,6 +39,7 @@ import numpy as np
 import sympy
 
 from ..solvers import INTEGRATORS
+from ..stages.forward.processes import PROCESSES
 
 __all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
            "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue"]
@@ -186,6 +187,18 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
                                                 "the field of a Dirac target grows like 1 / (T - t)")
         else:
             put("rollout", "grid", "uniform", "eps = 0: the field stays bounded up to T")
+    # last, so that the rules above read `auto` where they ask which algorithm was chosen; in place,
+    # so that writing the chosen value in the file changes no key
+    if out["train"].algorithm == AUTO:
+        put("train", "algorithm", algo.name,
+            "an LTI system on R^d with no obstacles: the closed form" if algo.name == "gramian"
+            else "not an LTI system on R^d with no obstacles: Algorithm 2")
+    process = algo.forward_process(out["train"].init)
+    # gramian's lti process is no value a file can write: it stays auto (and its key as it was)
+    if out["forward"].process == AUTO and PROCESSES.get(process):
+        put("forward", "process", process,
+            f"the process train.algorithm {algo.name} reverses"
+            + (" (its warm start from score)" if algo.warm_start and out["train"].init == "score" else ""))
     return out, train_init, tuple(resolved)
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import sympy
 
 from .model import ControlBounds, Domain, Dynamics
-from .options import KEYLESS_DEFAULTS, STAGE_OPTIONS
+from .options import ALGORITHM_ONLY, KEYLESS_DEFAULTS, STAGE_OPTIONS
 
 __all__ = ["SECTIONS", "section_contents"]
 
@@ -88,6 +88,17 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
         for (where, name), default in KEYLESS_DEFAULTS.items():
             if where == sec and sections[sec].get(name) == default:
                 del sections[sec][name]
+    if "train" in sections:
+        _drop_unread(sections["train"])
     if train_init is not None:  # the warm start's options are part of what train reads
-        sections["train"]["init_options"] = _canon(train_init, False)
+        sections["train"]["init_options"] = _drop_unread(_canon(train_init, False))
     return tuple((k, sections[k]) for k in SECTIONS)
+
+
+def _drop_unread(train: dict[str, Any]) -> dict[str, Any]:
+    """The train options without those another algorithm alone reads (`ALGORITHM_ONLY`)."""
+    for algorithm, names in ALGORITHM_ONLY.items():
+        if train.get("algorithm") != algorithm:
+            for name in names:
+                train.pop(name, None)
+    return train

@@ -181,6 +181,11 @@ class CheckOptions:
 KEYLESS_DEFAULTS: dict[tuple[str, str], Any] = {("rollout", "stretch"): 1.0, ("report", "robustness"): False,
                                                ("train", "walls"): "none"}
 
+# train options that one algorithm alone reads (`stages/train/kl.py`): not in the train key of another
+# (`canon.section_contents` drops them), so a file that keeps Algorithm 1's settings for
+# `--set train.algorithm=kl` keys its score fit as one that does not
+ALGORITHM_ONLY: dict[str, tuple[str, ...]] = {"kl": ("loss", "particles", "terminal_weight", "loss_snapshots")}
+
 STAGE_OPTIONS: dict[str, type] = {
     "forward": ForwardOptions,
     "train": TrainOptions,
