@@ -214,14 +214,16 @@ def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text)
     assert early["where"] == "early" and "narrower than the target" in target_miss_warning(early)
     assert "in the first half of the path" in target_miss_warning(early)
     # T = 5: a stray from t = 3 (s = 2, between a quarter and a half of T) is in the middle; with an
-    # obstacle and no handover the advice names the handover, with it on it does not
+    # obstacle and no handover the advice of a score law names the handover, with it on it does not
     middle = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),
                          horizon=5.0)
     assert middle["where"] == "middle" and "in the third quarter of the path" in target_miss_warning(middle)
     assert "rollout.handover" not in middle["advice"]
     walled = SQUARE.replace("noise:", "obstacles: [{ball: {center: {x: -0.5, y: -0.5}, radius: 0.2}}]\nnoise:")
-    for handover, named in (("0", True), ("0.1", False)):
-        q = load_text(walled % (0.05, 20), [f"rollout.handover={handover}"], name=f"walled{handover}.yaml")
+    # (the kde law has no network to hand over from: not named for it)
+    for algorithm, handover, named in (("score", "0", True), ("score", "0.1", False), ("kde", "0", False)):
+        q = load_text(walled % (0.05, 20), [f"rollout.handover={handover}", f"train.algorithm={algorithm}"],
+                      name=f"walled{algorithm}{handover}.yaml")
         advice = target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),
                              horizon=5.0)["advice"]
         assert ("--set rollout.handover=0.1" in advice) is named

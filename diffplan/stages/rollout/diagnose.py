@@ -435,7 +435,8 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
                 f"law is far from the target: {'; '.join(tips)}; else {more}")
     if where == "middle":
         tips = []
-        if problem.obstacles and not problem.rollout.handover:
+        if (problem.obstacles and not problem.rollout.handover and algorithm_of(problem).handover
+                and problem.noise.has_density):  # the handover needs a law it blends and a p_n density
             tips.append("with obstacles, the handover to the KDE field where the network knows little, "
                         "--set rollout.handover=0.1")
         return (f"the rollout strays from the forward law in the third quarter of the path, where the forward "
