@@ -14,7 +14,8 @@ stage is counted from the resolved options, not timed:
   one exp each, and the fit's flops (steps x batch x 6 x network parameters:
   2 per parameter forward, 4 backward);
 - rollout: network evaluations (particles x steps x 4 for rk4) and their flops,
-  and where the handover is on, the KDE terms of the two densities it evaluates.
+  and where the handover is on, the KDE terms its float32 screen summed (counted by the
+  rollout; a one-pass screen would sum two snapshot densities at every evaluation).
 
 Next to them, in the same process: a 4096 x 4096 float32 matmul (GFLOP/s) and
 torch.exp on 1e8 floats (elements/s), on the same threads. The "of peak"
@@ -93,7 +94,10 @@ def work(prob, pipe) -> dict:
     if params:
         rw["flops"] = evals * 2 * params
     if ro.handover > 0:
-        rw["kernel_terms"] = evals * 2 * f.particles  # two snapshot densities per evaluation
+        # what the screen summed (the rollout counts it), else two snapshot densities per evaluation
+        counted = pipe.get("rollout").meta.get("metrics", {}).get("handover_screen_terms")
+        rw["kernel_terms"] = counted if counted is not None else evals * 2 * f.particles
+        rw["kernel_terms_one_pass"] = evals * 2 * f.particles
     out["rollout"] = rw
     return out
 

@@ -270,6 +270,41 @@ def test_handover_blends_into_the_kde_field_where_the_forward_density_is_low(for
     assert not hasattr(load_controller(tmp_path / "kde", kmeta, kq, sysm, forward), "share")
 
 
+def test_the_tiered_handover_screen_keeps_the_rows_of_the_one_pass_screen_with_fewer_kernels(forward, tmp_path):
+    """The screen adds the kernels in tiers and drops a row once a partial sum (a lower bound on
+    phat) clears it: every tier's bound is below the full log density, and the rows kept, hence
+    w and the law, are the one-pass screen's."""
+    from diffplan.stages.train.handover import tier_order
+
+    order, ends = tier_order(100)
+    assert sorted(order.tolist()) == list(range(100)) and ends == (7, 13, 25, 50, 100)
+    assert order[:7].tolist() == list(range(0, 100, 16)) and order[50:].tolist() == list(range(1, 100, 2))
+
+    p = _problem(epochs=10, hidden=(16,), batch_size=256)
+    sysm = compile_system(p)
+    meta = run_train(p, sysm, forward, tmp_path)
+    q = replace(p, rollout=RolloutOptions(handover=0.3, handover_bandwidth_scale=0.5))
+    ctrl = load_controller(tmp_path, meta, q, sysm, forward)
+    y = torch.as_tensor(np.random.default_rng(4).uniform(-2, 2, (3000, 2)))
+    full = ctrl.kde._kde(1).log_prob(y.float()).double()
+    bound = torch.full_like(full, -math.inf)
+    for kde, log_share in ctrl._tier_kdes(1):
+        bound = torch.logaddexp(bound, kde.log_prob(y.float()).double() + log_share)
+        assert bool((bound <= full + 1e-4).all())
+    assert torch.allclose(bound, full, rtol=0, atol=1e-4)  # all five tiers: every kernel once
+    for t in (q.horizon - 0.12, q.horizon - 0.1, 0.5):  # between two snapshots, on one, late
+        bar = ctrl.noise.log_prob(y) + ctrl.log_level + 0.1
+        ctrl.kernel_terms, ctrl.tiered = 0, False
+        one_pass = ctrl._screen(t, y, bar)
+        terms_one, w_one = ctrl.kernel_terms, ctrl.weight(t, y)
+        ctrl.kernel_terms, ctrl.tiered = 0, True
+        tiered = ctrl._screen(t, y, bar)
+        terms = ctrl.kernel_terms
+        assert torch.equal(tiered, one_pass) and 0 < len(tiered) < len(y), t
+        assert torch.equal(ctrl.weight(t, y), w_one)
+        assert terms < 0.8 * terms_one, (t, terms, terms_one)
+
+
 def test_gramian_beats_no_control_on_the_unbounded_integrator(tmp_path):
     p = _problem(algorithm="auto", lti=True, bounded=False)
     law = LTIForwardLaw(np.zeros((2, 2)), np.eye(2), [1.0], [np.zeros(2)], [TARGET_VAR * np.eye(2)])

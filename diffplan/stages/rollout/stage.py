@@ -519,6 +519,11 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     share = getattr(controller, "share", None)  # rollout.handover: the mean weight of the KDE field
     if share is not None:
         metrics["handover_share"] = float(share)
+        # the kernel terms the handover's float32 screen summed (a fraction of 2 x the forward
+        # particles per particle evaluation: docs/theory.md#handover-and-obstacle-guard)
+        terms = getattr(controller, "kernel_terms", None)
+        if terms is not None:
+            metrics["handover_screen_terms"] = int(terms)
     controls = record.series()
     unbounded = None
     if record.saturation is not None:

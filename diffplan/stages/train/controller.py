@@ -217,3 +217,8 @@ class TwoLegs(Controller):
     def share(self):
         """The handover's mean KDE weight, of the second leg (None without a handover)."""
         return getattr(self.second, "share", None)
+
+    @property
+    def kernel_terms(self):
+        """The kernel terms the handover's screen summed, of the second leg (None without a handover)."""
+        return getattr(self.second, "kernel_terms", None)

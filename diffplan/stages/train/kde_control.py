@@ -42,14 +42,23 @@ class KDEController(Controller):
         score_targets), else 1."""
         return 1.0 + kde.h ** 2 if isinstance(self.kw["bandwidth"], str) else 1.0
 
-    def in_time(self, t: float, at):
-        """at(k) of the two snapshots around tau = T - t, linear in tau between them (clamped
-        to the recorded times; one evaluation when tau is on a snapshot)."""
+    def around(self, t: float) -> list[tuple[int, float]]:
+        """The snapshots around tau = T - t and their weights, linear in tau between them (clamped
+        to the recorded times): [(k, 1.0)] when tau is on a snapshot, else [(k, 1 - w), (k + 1, w)]."""
         tau = min(max(self.horizon - t, self.times[0]), self.times[-1])
         i = int(np.clip(np.searchsorted(self.times, tau, side="right"), 1, len(self.times) - 1))
         t0, t1 = self.times[i - 1], self.times[i]
         w = (tau - t0) / (t1 - t0) if t1 > t0 else 0.0
-        return at(i - 1) if w < 1e-9 else at(i) if w > 1 - 1e-9 else (1 - w) * at(i - 1) + w * at(i)
+        return [(i - 1, 1.0)] if w < 1e-9 else [(i, 1.0)] if w > 1 - 1e-9 else [(i - 1, 1 - w), (i, w)]
+
+    def in_time(self, t: float, at):
+        """at(k) of the two snapshots around tau = T - t (`around`), linear in tau between them
+        (one evaluation when tau is on a snapshot)."""
+        pairs = self.around(t)
+        if len(pairs) == 1:
+            return at(pairs[0][0])
+        (a, wa), (b, wb) = pairs
+        return wa * at(a) + wb * at(b)
 
     def _law(self, s: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """u = G(x)^T s - grad_c log p_n(x) for the KDE score s (B, d), in float64."""
