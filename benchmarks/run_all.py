@@ -24,8 +24,10 @@ The results file is `benchmarks/results/<date>-<commit>.json`: the machine
 (processor, cores, memory), the versions (Python, torch, numpy, scipy, sympy,
 the git commit and whether the tree was dirty), and for every run its
 overrides, every metric of the rollout and the wall time of every stage. The
-README's results table is `--render` of the committed file it names (a test
-checks that they agree), so every figure in it traces back to a run.
+README's results table is `--render` of the committed files it names (a test
+checks that they agree), so every figure in it traces back to a run. With
+several files, a later file's run replaces an earlier file's of the same label
+(a row measured again after its problem changed keeps the other rows' file).
 """
 from __future__ import annotations
 
@@ -48,8 +50,10 @@ RUNS = [
     # label, problem, overrides, the row's name in the README table
     ("unicycle/score", "unicycle.yaml", [], "unicycle, `score` (shipped)"),
     # the kl rows from random weights keep the forward stage they were measured with (the
-    # problem files once set it; `auto` gives Algorithm 1 alone one substep and uniform snapshots)
-    ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl", "forward.substeps=4", "forward.spacing=dense_start"],
+    # problem files once set it; `auto` gives Algorithm 1 alone one substep and uniform snapshots;
+    # the unicycle's file had 40000 forward particles until 2026-12-23)
+    ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl", "forward.substeps=4", "forward.spacing=dense_start",
+                                      "forward.particles=40000"],
      "unicycle, `kl` (energy loss)"),
     ("unicycle_obstacles/score", "unicycle_obstacles.yaml", [], "unicycle_obstacles, `score` (shipped)"),
     ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"],
@@ -259,6 +263,27 @@ def render_untuned(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def merge_results(docs: list[dict]) -> dict:
+    """One results document from several: a later document's run replaces an earlier one's of the same
+    label, in the earlier one's place; the first document's header (suite, commit, machine) is kept."""
+    merged = {**docs[0], "runs": list(docs[0]["runs"])}
+    for doc in docs[1:]:
+        if doc.get("suite", "shipped") != merged.get("suite", "shipped"):
+            raise ValueError(f"results of suite {doc.get('suite')!r} among {merged.get('suite')!r}")
+        for run in doc["runs"]:
+            at = [i for i, r in enumerate(merged["runs"]) if r["label"] == run["label"]]
+            if at:
+                merged["runs"][at[0]] = run
+            else:
+                merged["runs"].append(run)
+    return merged
+
+
+def render_files(paths: list[Path]) -> str:
+    """The table of `merge_results` of the results files at `paths`."""
+    return render_table(merge_results([json.loads(Path(p).read_text()) for p in paths]))
+
+
 def render_table(doc: dict) -> str:
     """The README's results table: one row per run of a results file."""
     if doc.get("suite") == "untuned":
@@ -319,8 +344,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="where to write the results (default benchmarks/results/<date>-<commit>.json)")
     ap.add_argument("--cache-dir", default=None, help="cache folder (default: a fresh temporary one)")
     ap.add_argument("--stages", action="store_true", help="also run the stage benchmarks")
-    ap.add_argument("--render", metavar="FILE", default=None,
-                    help="print the README's results table from a results file and exit")
+    ap.add_argument("--render", metavar="FILE", nargs="+", default=None,
+                    help="print the README's results table from results files (a later file's run replaces an "
+                         "earlier's of the same label) and exit")
     ap.add_argument("--small", action="store_true", help="every run at toy sizes (SMALL overrides)")
     ap.add_argument("--threads", type=int, default=0, help="pin torch's CPU threads (0: its default)")
     ap.add_argument("--compare", metavar="FILE", default=None,
@@ -333,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     if args.render:
-        print(render_table(json.loads(Path(args.render).read_text())))
+        print(render_files(args.render))
         return 0
 
     started = _dt.datetime.now(_dt.timezone.utc)

@@ -73,6 +73,7 @@ train:
 # origin come home, and the covariance error (x, y) goes from 0.50 to 0.13 with `score`
 # (energy ratio 0.0070 -> 0.0058), from 0.65 to 0.11 with `kl`; one particle of 2000 put back
 # from a disc in each (none without it; 2 of 2000 with rollout.seed 2). The rollout took
-# 278 s instead of 24 s on a 2-core VM. The README has the variants (level, kernel, seeds)
+# 278 s instead of 24 s on a 2-core VM (110 s since its screen adds the kernels in tiers,
+# 2026-12-23). The README has the variants (level, kernel, seeds)
 rollout: {steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
 report: {plot: [x, y]}

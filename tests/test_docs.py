@@ -5,6 +5,8 @@ import re
 from dataclasses import fields
 from pathlib import Path
 
+import pytest
+
 from diffplan.problem.expr import FUNCTIONS
 from diffplan.problem.options import STAGE_OPTIONS
 
@@ -48,20 +50,43 @@ def test_results_tables_are_the_committed_results_file():
         sys.path.pop(0)
     for page in ("README.md", "docs/results.md"):
         text = (ROOT / page).read_text()
-        blocks = re.findall(r"<!-- results-table: (\S+) -->\n(.*?)\n<!-- /results-table -->", text, re.S)
+        blocks = re.findall(r"<!-- results-table: ([^>]+?) -->\n(.*?)\n<!-- /results-table -->", text, re.S)
         assert blocks, f"{page} has no <!-- results-table: FILE --> block"
-        for name, table in blocks:
-            path = ROOT / name
-            assert path.is_file() and path.parent == ROOT / "benchmarks" / "results", (page, path)
-            doc = json.loads(path.read_text())
-            assert doc["git"]["commit"] and doc["machine"]["cpus"] and doc["machine"]["versions"]["torch"]
-            assert table.strip() == run_all.render_table(doc).strip(), page
+        for names, table in blocks:
+            paths = [ROOT / name for name in names.split()]
+            for path in paths:
+                assert path.is_file() and path.parent == ROOT / "benchmarks" / "results", (page, path)
+                doc = json.loads(path.read_text())
+                assert doc["git"]["commit"] and doc["machine"]["cpus"] and doc["machine"]["versions"]["torch"]
+            assert table.strip() == run_all.render_files(paths).strip(), page
     # the renderer does show the figures of the file (a changed figure changes the table)
     changed = json.loads(json.dumps(doc))
     changed["runs"][0]["metrics"]["energy_ratio"] = 12.5 * (doc["runs"][0]["metrics"]["energy_ratio"] or 1.0) + 1.0
     if "over_seeds" in changed["runs"][0]:  # a run over seeds shows their mean
         changed["runs"][0]["over_seeds"]["energy_ratio"]["mean"] = changed["runs"][0]["metrics"]["energy_ratio"]
     assert run_all.render_table(changed) != run_all.render_table(doc)
+
+
+def test_a_later_results_file_replaces_the_rows_of_its_labels():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import run_all
+    finally:
+        sys.path.pop(0)
+
+    def run(label, ratio):
+        return {"label": label, "metrics": {"energy_ratio": ratio}, "wall_s": {}, "total_s": 1.0}
+
+    first = {"suite": "shipped", "git": {"commit": "a"}, "runs": [run("one", 0.5), run("two", 0.25)]}
+    later = {"suite": "shipped", "git": {"commit": "b"}, "runs": [run("two", 0.125), run("three", 0.0625)]}
+    merged = run_all.merge_results([first, later])
+    assert [(r["label"], r["metrics"]["energy_ratio"]) for r in merged["runs"]] == [
+        ("one", 0.5), ("two", 0.125), ("three", 0.0625)]
+    assert merged["git"]["commit"] == "a" and [r["label"] for r in first["runs"]] == ["one", "two"]
+    with pytest.raises(ValueError, match="suite 'untuned'"):
+        run_all.merge_results([first, {**later, "suite": "untuned"}])
 
 
 def test_the_readme_example_problem_loads_and_its_stages_fit_the_defaults():

@@ -41,10 +41,14 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 #: one thread; the two unicycle_obstacles_* entries 2026-12-22, 2-core AMD EPYC, after they took
 #: FAST_OBSTACLES; printed by the command in the module docstring). Each test asserts every figure
 #: within 2x of these (fractions: within 0.05 of the ideal split).
+#: The share of a one-pass screen's kernel terms the obstacle test's tiered handover screen sums
+#: (2026-12-23, 2-core AMD EPYC; printed with the metrics)
+SCREEN_SHARE = 0.4021
+
 MEASURED: dict[str, dict] = {
-    "unicycle_score": {
-        "energy_ratio": 0.02621, "energy_ratio_plot": 0.04629, "mean_error": 0.08242,
-        "mean_error_plot": 0.06748, "cov_error": 1.372, "cov_error_plot": 1.666
+    "unicycle_score": {  # 2026-12-23, 2-core AMD EPYC: the shipped file's KDE renormalised at the walls
+        "energy_ratio": 0.01629, "energy_ratio_plot": 0.02156, "mean_error": 0.07893,
+        "mean_error_plot": 0.07274, "cov_error": 1.021, "cov_error_plot": 1.234
     },
     "unicycle_obstacles_score": {  # FAST_OBSTACLES, 2026-12-22
         "energy_ratio": 0.01657, "energy_ratio_plot": 0.01774, "mean_error": 0.1071,
@@ -180,6 +184,13 @@ def test_unicycle_obstacles_score(tmp_path):
     assert m["obstacle_crossed_fraction"] <= 0.01, m
     # the shipped rollout hands over to the KDE field in the sparse regions only
     assert 0 < m["handover_share"] < 0.2, m
+    # the tiered screen sums a fraction of the kernels a one-pass screen would (two snapshots'
+    # at every rk4 stage of every particle); measured 2026-12-23 at the fast settings: MEASURED
+    p = pipe.problem
+    one_pass = p.rollout.particles * p.rollout.steps * 4 * 2 * p.forward.particles
+    if os.environ.get("DIFFPLAN_PRINT_METRICS"):
+        print(f"\nMEASURED unicycle_obstacles_score screen share {m['handover_screen_terms'] / one_pass:.4g}")
+    assert m["handover_screen_terms"] < 2.0 * SCREEN_SHARE * one_pass, (m["handover_screen_terms"], one_pass)
     assert_calibrated("unicycle_obstacles_score", m, pipe, tmp_path,
                       ("energy_ratio_plot", "mean_error_plot", "cov_error_plot"))
     _check_stragglers(tmp_path)

@@ -82,8 +82,8 @@ def test_unicycle_matches_the_paper_table():
     assert p.target == GaussianTarget((0.0, 0.0, 0.0), tuple(tuple(0.2 * np.eye(3)[i]) for i in range(3)))
     assert p.noise == UniformNoise()
     assert (p.horizon, p.dt) == (5.0, 0.05)
-    assert (p.train.algorithm, p.forward.particles, p.forward.snapshots, p.forward.substeps) == ("score", 40000, 200, 4)
-    assert (p.train.bandwidth_scale, p.train.fit_particles) == (0.75, 10000)
+    assert (p.train.algorithm, p.forward.particles, p.forward.snapshots, p.forward.substeps) == ("score", 8000, 200, 4)
+    assert (p.train.bandwidth_scale, p.train.fit_particles, p.train.walls) == (0.75, 0, "renormalize")
     assert p.train.epochs == 1500 and load_problem(PROBLEMS / "unicycle.yaml", ["train.algorithm=kl"]).train.epochs == 400
     assert p.rollout.particles == 2000 and p.report.plot == ("x", "y")
 

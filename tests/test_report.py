@@ -221,7 +221,7 @@ def test_the_report_gives_the_rollout_checks_verdicts():
     bad = rollout_checks(_rollout_diagnostics(jump=jump, left=True, cov_error=0.5))
     assert [c["status"] for c in bad] == ["ok", "warning", "warning", "warning"]
     assert bad[3]["text"].startswith("the end misses the target: covariance error 0.5 (threshold 0.3; a fresh "
-                                     "target sample scores 0.05).") and "more forward.particles (now 40000)" in bad[3]["text"]
+                                     "target sample scores 0.05).") and "more forward.particles (now 8000)" in bad[3]["text"]
     assert bad[1]["text"].startswith("the control effort jumps at t = 1.9 (the step to 2)")
     assert "\n" not in bad[1]["text"]
     assert "at t = 1, 40% of the rollout particles" in bad[2]["text"]

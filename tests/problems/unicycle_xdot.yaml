@@ -12,16 +12,14 @@ target:
 noise: {uniform: {}}
 horizon: 5.0
 dt: 0.05
-forward: {particles: 40000, snapshots: 200, substeps: 4, spacing: dense_start}
+forward: {snapshots: 200, substeps: 4, spacing: dense_start}
 train:
   algorithm: score
   epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
   extra_queries: 5000
-  fit_particles: 10000
   bandwidth_scale: 0.75
-  walls: none
   loss: energy
   kl: {epochs: 400}
 rollout: {particles: 2000}
