@@ -303,6 +303,13 @@ def test_the_tiered_handover_screen_keeps_the_rows_of_the_one_pass_screen_with_f
         assert torch.equal(tiered, one_pass) and 0 < len(tiered) < len(y), t
         assert torch.equal(ctrl.weight(t, y), w_one)
         assert terms < 0.8 * terms_one, (t, terms, terms_one)
+    # a forward stage of 20 particles (tiers of one kernel would be no KDE) is screened in one tier
+    few = _forward(n=20)
+    small = load_controller(tmp_path, meta, q, sysm, few)
+    assert len(small._tier_kdes(1)) == 1
+    t = q.horizon - 0.12
+    want = (small.noise.log_prob(y) + small.log_level - small.kde.precise(t, y)[1]).clamp(0, 1)
+    assert torch.allclose(small.weight(t, y), want, rtol=0, atol=1e-12) and bool((want > 0).any())
 
 
 def test_gramian_beats_no_control_on_the_unbounded_integrator(tmp_path):

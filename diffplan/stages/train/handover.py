@@ -88,8 +88,11 @@ class HandoverController(Controller):
             full = self.kde._kde(k)
             order, ends = tier_order(full.n)
             order = order.to(full.points.device)
-            self._tiers[k] = [(GaussianKDE(full.points[order[a:b]], kernel_of=full, memory_mb=full.memory_mb),
-                               math.log((b - a) / full.n)) for a, b in zip((0, *ends[:-1]), ends)]
+            bounds = list(zip((0, *ends[:-1]), ends))
+            # a snapshot of fewer than 32 particles is screened in one tier (a KDE needs 2 points)
+            self._tiers[k] = ([(full, 0.0)] if full.n < 32 else
+                              [(GaussianKDE(full.points[order[a:b]], kernel_of=full, memory_mb=full.memory_mb),
+                                math.log((b - a) / full.n)) for a, b in bounds])
         return self._tiers[k]
 
     def _screen(self, t: float, x: torch.Tensor, bar: torch.Tensor) -> torch.Tensor:
@@ -109,11 +112,14 @@ class HandoverController(Controller):
             return rows[lp < bar[rows]]
         # the log of each snapshot's partial kernel sums, normalised by all its kernels
         acc = {k: torch.full((len(rows),), -math.inf, dtype=torch.float64, device=x.device) for k, _ in pairs}
-        for tier in range(5):
+        for tier in range(max(len(self._tier_kdes(k)) for k, _ in pairs)):
             if len(rows) == 0:
                 break
             for k, _ in pairs:
-                kde, log_share = self._tier_kdes(k)[tier]
+                tiers = self._tier_kdes(k)
+                if tier >= len(tiers):
+                    continue
+                kde, log_share = tiers[tier]
                 acc[k] = torch.logaddexp(acc[k], log_prob(kde, rows) + log_share)
             keep = sum(w * acc[k] for k, w in pairs) < bar[rows]
             rows, acc = rows[keep], {k: v[keep] for k, v in acc.items()}
