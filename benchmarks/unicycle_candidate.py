@@ -1,13 +1,13 @@
-"""The shipped unicycle against the candidate settings, back to back in one process.
+"""The shipped unicycle against its settings before 2026-12-23, back to back in one process.
 
     python benchmarks/unicycle_candidate.py [--out benchmarks/results/FILE.json]
 
-The candidate (docs/results.md#problems-nobody-tuned) is the shipped file with the
-default 8000 forward particles instead of 40000, score targets at all of them
-(train.fit_particles 0 instead of 10000) and the KDE renormalised at the walls (the
-default) instead of `walls: none`; every other key of the file is kept. Each run is
-`diffplan run` on a fresh cache (`run_all.run_one`, default seeds); the ratio of the
-two wall times is the speed-up on this machine, and the metrics say what it costs.
+Until 2026-12-23 the shipped file ran 40000 forward particles, score targets at 10000 of
+them (train.fit_particles) and the KDE without the walls' renormalisation (`walls: none`);
+the file now runs the default 8000 particles, targets at all of them and `walls: auto`
+(docs/results.md#problems-nobody-tuned, where this comparison was called the candidate).
+Each run is `diffplan run` on a fresh cache (`run_all.run_one`, default seeds); the ratio of
+the two wall times is the speed-up on this machine, and the metrics say what it costs.
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-CANDIDATE = ["forward.particles=8000", "train.fit_particles=0", "train.walls=renormalize"]
+BEFORE = ["forward.particles=40000", "train.fit_particles=10000", "train.walls=none"]
 SHOWN = ("energy_ratio", "mean_error", "cov_error", "energy_ratio_plot", "cov_error_plot")
 
 
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="also write the runs to this JSON file")
     args = parser.parse_args(argv)
     runs = []
-    for label, overrides in (("shipped", []), ("candidate", CANDIDATE)):
+    for label, overrides in (("before", BEFORE), ("shipped", [])):
         with tempfile.TemporaryDirectory() as tmp:
             print(f"== {label} {' '.join(overrides)}", file=sys.stderr, flush=True)
             runs.append(run_all.run_one(label, "unicycle.yaml", overrides, Path(tmp)))
@@ -43,8 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         m = r["metrics"]
         print(f"| {r['label']} | {r['total_s']:.0f} | " + " | ".join(f"{m[k]:.3g}" for k in SHOWN) + " |")
     ratio = runs[0]["total_s"] / runs[1]["total_s"]
-    print(f"\nspeed-up of the candidate on this machine: {ratio:.2f}x (shipped {runs[0]['total_s']:.0f} s, "
-          f"candidate {runs[1]['total_s']:.0f} s)")
+    print(f"\nspeed-up of the shipped file on this machine: {ratio:.2f}x (before {runs[0]['total_s']:.0f} s, "
+          f"shipped {runs[1]['total_s']:.0f} s)")
     if args.out:
         doc = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "machine": run_all.machine_info(),
                "git": run_all.git_state(), "runs": runs, "speedup": ratio}

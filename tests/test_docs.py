@@ -36,11 +36,8 @@ def test_ci_runs_the_readme_test_command():
     assert "<!-- test-command -->" in (ROOT / ".ci" / "run").read_text()
 
 
-def test_results_tables_are_the_committed_results_file():
-    """Every results table in the README and docs/results.md is `run_all.py --render` of the results
-    file it names, which is committed: every figure traces back to one run's machine, versions and
-    commit."""
-    import json
+def _run_all():
+    """benchmarks/run_all.py, imported."""
     import sys
 
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -48,6 +45,16 @@ def test_results_tables_are_the_committed_results_file():
         import run_all
     finally:
         sys.path.pop(0)
+    return run_all
+
+
+def test_results_tables_are_the_committed_results_file():
+    """Every results table in the README and docs/results.md is `run_all.py --render` of the results
+    file it names, which is committed: every figure traces back to one run's machine, versions and
+    commit."""
+    import json
+
+    run_all = _run_all()
     for page in ("README.md", "docs/results.md"):
         text = (ROOT / page).read_text()
         blocks = re.findall(r"<!-- results-table: ([^>]+?) -->\n(.*?)\n<!-- /results-table -->", text, re.S)
@@ -68,13 +75,7 @@ def test_results_tables_are_the_committed_results_file():
 
 
 def test_a_later_results_file_replaces_the_rows_of_its_labels():
-    import sys
-
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import run_all
-    finally:
-        sys.path.pop(0)
+    run_all = _run_all()
 
     def run(label, ratio):
         return {"label": label, "metrics": {"energy_ratio": ratio}, "wall_s": {}, "total_s": 1.0}

@@ -276,6 +276,7 @@ def test_the_tiered_handover_screen_keeps_the_rows_of_the_one_pass_screen_with_f
     w and the law, are the one-pass screen's."""
     from diffplan.stages.train.handover import tier_order
 
+    assert [len(o) for o in tier_order(31)] == [31, 1] and tier_order(31)[1] == (31,)  # one tier: no KDE of one kernel
     order, ends = tier_order(100)
     assert sorted(order.tolist()) == list(range(100)) and ends == (7, 13, 25, 50, 100)
     assert order[:7].tolist() == list(range(0, 100, 16)) and order[50:].tolist() == list(range(1, 100, 2))

@@ -34,8 +34,8 @@ of their number, is a lower bound on phat, so where that partial sum already cle
 therefore adds the kernels in tiers (1/16 of them, strided over the snapshot, then up to 1/8,
 1/4, 1/2 and all) and drops the rows each tier clears; the rows left after all of them are the
 rows a one-pass screen keeps, up to float32 round-off at the margin, where w = 0 either way
-(docs/theory.md#handover-and-obstacle-guard). The law is the same; the screen does a third to
-a fifth of the work on the shipped obstacle unicycle (`benchmarks/handover_screen.py`).
+(docs/theory.md#handover-and-obstacle-guard). The law is the same; on the shipped obstacle
+unicycle the screen sums 4.25 times fewer kernel terms (`benchmarks/handover_screen.py`).
 """
 from __future__ import annotations
 
@@ -59,8 +59,11 @@ SCREEN = 0.1
 def tier_order(n: int) -> tuple[torch.Tensor, tuple[int, ...]]:
     """(an order of n kernels, the tiers' ends in it): every 16th, then every 8th, 4th, 2nd and
     the rest, so each tier's kernels are spread over the whole snapshot (a snapshot stored in
-    groups, one Dirac's particles after another's, is sampled evenly by every tier)."""
+    groups, one Dirac's particles after another's, is sampled evenly by every tier). Fewer than
+    32 kernels are one tier: a tier of one kernel would be no KDE."""
     ar = torch.arange(n)
+    if n < 32:
+        return ar, (n,)
     parts = [ar[0::16], ar[8::16], ar[4::8], ar[2::4], ar[1::2]]
     ends = tuple(int(e) for e in torch.cumsum(torch.tensor([len(p) for p in parts]), 0))
     return torch.cat(parts), ends
@@ -88,11 +91,9 @@ class HandoverController(Controller):
             full = self.kde._kde(k)
             order, ends = tier_order(full.n)
             order = order.to(full.points.device)
-            bounds = list(zip((0, *ends[:-1]), ends))
-            # a snapshot of fewer than 32 particles is screened in one tier (a KDE needs 2 points)
-            self._tiers[k] = ([(full, 0.0)] if full.n < 32 else
-                              [(GaussianKDE(full.points[order[a:b]], kernel_of=full, memory_mb=full.memory_mb),
-                                math.log((b - a) / full.n)) for a, b in bounds])
+            self._tiers[k] = [(full, 0.0) if (a, b) == (0, full.n) else
+                              (GaussianKDE(full.points[order[a:b]], kernel_of=full, memory_mb=full.memory_mb),
+                               math.log((b - a) / full.n)) for a, b in zip((0, *ends[:-1]), ends)]
         return self._tiers[k]
 
     def _screen(self, t: float, x: torch.Tensor, bar: torch.Tensor) -> torch.Tensor:
@@ -102,25 +103,24 @@ class HandoverController(Controller):
         pairs = self.kde.around(t)
         rows = torch.isfinite(bar).nonzero()[:, 0]
 
-        def log_prob(kde: GaussianKDE, rows: torch.Tensor) -> torch.Tensor:
-            self.kernel_terms += len(rows) * kde.n
-            xk = x[rows].to(device=self.kde.device, dtype=torch.float32)
+        def log_prob(kde: GaussianKDE, xk: torch.Tensor) -> torch.Tensor:
+            self.kernel_terms += len(xk) * kde.n
             return kde.log_prob(xk).to(device=x.device, dtype=torch.float64)
 
         if not self.tiered:
-            lp = sum(w * log_prob(self.kde._kde(k), rows) for k, w in pairs)
+            xk = x[rows].to(device=self.kde.device, dtype=torch.float32)
+            lp = sum(w * log_prob(self.kde._kde(k), xk) for k, w in pairs)
             return rows[lp < bar[rows]]
-        # the log of each snapshot's partial kernel sums, normalised by all its kernels
+        # the log of each snapshot's partial kernel sums, normalised by all its kernels (every
+        # snapshot of a forward stage holds as many particles, so they have the same tiers)
         acc = {k: torch.full((len(rows),), -math.inf, dtype=torch.float64, device=x.device) for k, _ in pairs}
-        for tier in range(max(len(self._tier_kdes(k)) for k, _ in pairs)):
+        for tier in range(len(self._tier_kdes(pairs[0][0]))):
             if len(rows) == 0:
                 break
+            xk = x[rows].to(device=self.kde.device, dtype=torch.float32)
             for k, _ in pairs:
-                tiers = self._tier_kdes(k)
-                if tier >= len(tiers):
-                    continue
-                kde, log_share = tiers[tier]
-                acc[k] = torch.logaddexp(acc[k], log_prob(kde, rows) + log_share)
+                kde, log_share = self._tier_kdes(k)[tier]
+                acc[k] = torch.logaddexp(acc[k], log_prob(kde, xk) + log_share)
             keep = sum(w * acc[k] for k, w in pairs) < bar[rows]
             rows, acc = rows[keep], {k: v[keep] for k, v in acc.items()}
         return rows
