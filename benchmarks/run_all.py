@@ -6,6 +6,7 @@
     python benchmarks/run_all.py --stages         # also the forward/train stage benchmarks
     python benchmarks/run_all.py --render FILE    # the README's results table from a results file
     python benchmarks/run_all.py --suite untuned  # problems with no stage options (benchmarks/untuned/)
+    python benchmarks/run_all.py --suite start    # start distributions: p_start -> p_n -> p_target
     python benchmarks/run_all.py --small --threads 1 --out A.json   # every run at toy sizes (minutes)
     python benchmarks/run_all.py --small --threads 1 --compare A.json  # same figures as A, to 1e-6?
     python benchmarks/run_all.py --seeds 5        # each run over seeds 0-4 with `diffplan sweep` (Ray)
@@ -79,7 +80,17 @@ UNTUNED = [
     ("untuned/unstable_oscillator", "problems/unstable_oscillator.yaml", [],
      "unstable oscillator, three Diracs (`gramian`)"),
 ]
-SUITES = {"shipped": RUNS, "untuned": UNTUNED}
+# Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
+# problems' settings and two files with no stage options
+START = [
+    ("start/unicycle", "examples/unicycle_start.yaml", [], "unicycle from a corner blob, shipped settings"),
+    ("start/unicycle_obstacles", "examples/unicycle_obstacles_start.yaml", [],
+     "obstacle unicycle from left of the discs, shipped settings"),
+    ("start/unicycle_corner", "benchmarks/untuned/unicycle_corner_start.yaml", [],
+     "unicycle from a corner blob, no stage options"),
+    ("start/plane", "benchmarks/untuned/plane_start.yaml", [], "plane from a corner blob, no stage options"),
+]
+SUITES = {"shipped": RUNS, "untuned": UNTUNED, "start": START}
 TITLES = {label: title for suite in SUITES.values() for label, _, _, title in suite}
 
 # toy sizes for --small: a few minutes for all runs on 2 cores
@@ -263,6 +274,24 @@ def render_untuned(doc: dict) -> str:
     return "\n".join(lines)
 
 
+START_HEADER = ("| problem | start mean to target mean | first leg vs p_n | energy ratio vs p_n's "
+                "| cov error | cov error (plot) | put back from an obstacle | total s |")
+
+
+def render_start(doc: dict) -> str:
+    """The table of the start suite: the first leg's end against p_n, the end against the target
+    (`energy_ratio_noise`: over fresh p_n samples' distance, the ratio a run from p_n is judged by)."""
+    lines = [START_HEADER, "|" + "---|" * 8]
+    for r in doc["runs"]:
+        m = r["metrics"]
+        cells = [TITLES.get(r["label"], r["label"]), _sig(m.get("mean_error_start")),
+                 _sig(m.get("first_leg_energy_ratio")), _sig(m.get("energy_ratio_noise")), _sig(m.get("cov_error")),
+                 _sig(m.get("cov_error_plot")),
+                 _percent(m.get("obstacle_crossed_fraction")) if r.get("obstacles") else "-", _seconds(r["total_s"])]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def merge_results(docs: list[dict]) -> dict:
     """One results document from several: a later document's run replaces an earlier one's of the same
     label, in the earlier one's place; the first document's header (suite, commit, machine) is kept."""
@@ -288,6 +317,8 @@ def render_table(doc: dict) -> str:
     """The README's results table: one row per run of a results file."""
     if doc.get("suite") == "untuned":
         return render_untuned(doc)
+    if doc.get("suite") == "start":
+        return render_start(doc)
     lines = [TABLE_HEADER, "|" + "---|" * 9]
     for r in doc["runs"]:
         m = r["metrics"]
@@ -339,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="",
                     help="run only labels containing this text (several, comma-separated: any of them)")
     ap.add_argument("--suite", default="shipped", choices=sorted(SUITES),
-                    help="shipped: the paper's experiments; untuned: problems with no stage options")
+                    help="shipped: the paper's experiments; untuned: problems with no stage options; "
+                         "start: start distributions")
     ap.add_argument("--out", default=None,
                     help="where to write the results (default benchmarks/results/<date>-<commit>.json)")
     ap.add_argument("--cache-dir", default=None, help="cache folder (default: a fresh temporary one)")

@@ -1,6 +1,7 @@
 # The obstacle unicycle with a start: the swarm parked left of the two discs, steered
 # through the gap to the Gaussian at the origin (the first leg spreads it to uniform noise
-# on the free arena, the second is problems/unicycle_obstacles.yaml's own law, shared).
+# on the free arena, the second is problems/unicycle_obstacles.yaml's law, with the KDE
+# renormalised at the walls for both legs).
 #   diffplan run examples/unicycle_obstacles_start.yaml
 description: >-
   Unicycle from a blob at (-2.2, 0), left of two discs at (0, 1.8) and (0, -1.8)
@@ -38,12 +39,13 @@ noise: {uniform: {}}            # uniform on the box minus the discs
 horizon: 10.0
 dt: 0.05
 
-# 50 snapshots, dense near t = 0 where the marginals change fastest, 4 SDE steps per dt:
+# The defaults for a score law: 50 snapshots, dense near t = 0 where the marginals change
+# fastest, 4 SDE steps per dt:
 # energy ratio (x, y) 0.0148 and cov error 0.94 against 0.0214 and 1.08 with 50 uniform
 # snapshots at 1 substep (0.0212 with 100 dense ones). 20000 particles rather than 5000, with
 # the narrower KDE below: energy ratio (x, y) 0.0148 -> 0.0070, cov error (x, y) 0.94 -> 0.50
 # (train.seed 1: 0.0140 -> 0.0049, 0.90 -> 0.53)
-forward: {particles: 20000, snapshots: 50, spacing: dense_start, substeps: 4}
+forward: {particles: 20000}
 train:
   algorithm: score
   # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets of the
@@ -59,6 +61,9 @@ train:
   # particles, 0.7 gave energy ratio (x, y) 0.0111 and cov error 0.70; 0.4 with 5000 particles
   # gave 0.0243, and 0.25% of the particles put back from a disc)
   bandwidth_scale: 0.6
+  # train.walls stays auto (the KDE renormalised at the walls), unlike the shipped file's
+  # `none`: the first leg's law, run backwards, pushes particles into the walls where the KDE
+  # misses the kernels' mass beyond them (docs/results.md#from-where-the-swarm-is-start-distributions)
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: Algorithm 1 starts from the score network above (fitted
   # first, with the options outside this block), then 120 backpropagated 200-step rollouts
@@ -76,6 +81,7 @@ train:
 # origin come home, and the covariance error (x, y) goes from 0.50 to 0.13 with `score`
 # (energy ratio 0.0070 -> 0.0058), from 0.65 to 0.11 with `kl`; one particle of 2000 put back
 # from a disc in each (none without it; 2 of 2000 with rollout.seed 2). The rollout took
-# 278 s instead of 24 s on a 2-core VM. The README has the variants (level, kernel, seeds)
-rollout: {particles: 2000, steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
+# 278 s instead of 24 s on a 2-core VM (110 s since its screen adds the kernels in tiers,
+# 2026-12-23). The README has the variants (level, kernel, seeds)
+rollout: {steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
 report: {plot: [x, y]}

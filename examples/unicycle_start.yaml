@@ -1,8 +1,8 @@
 # The shipped unicycle with a start: a swarm parked in one corner of the arena, headings
 # around east, steered to the Gaussian at the origin. The first leg spreads the corner
 # blob to uniform noise (the start law run backwards), the second is problems/unicycle.yaml's
-# own law (same keys, so its trained law is shared). Not yet measured end to end: with
-# the shipped unicycle's settings both laws train, about twice the shipped run's time.
+# own law (same keys, so its trained law is shared). With the shipped unicycle's settings
+# both laws train (docs/results.md#from-where-the-swarm-is-start-distributions).
 #   diffplan run examples/unicycle_start.yaml
 description: >-
   Unicycle carried from a blob in the corner (-2, -2) to N(0, 0.2 I) at the origin:
@@ -37,17 +37,18 @@ noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
 horizon: 5.0
 dt: 0.05
 
-# 4 SDE steps per dt and 200 snapshots, dense near t = 0: the score changes fast there, where
-# the reverse flow must undo the sideways spread (uniform snapshots: covariance error
-# 0.41 -> 0.29 with the substeps; dense_start: mean error 0.045 -> 0.023, and 0.066 -> 0.042
-# with train.seed 1). 40000 particles rather than 5000, with the narrower KDE and the targets
-# at 10000 of them below: energy ratio 0.0067 -> 0.0023, covariance error 0.34 -> 0.19, mean
-# error 0.023 -> 0.029 (train.seed 1: 0.0076 -> 0.0034, 0.35 -> 0.19, 0.042 -> 0.012)
-forward: {particles: 40000, snapshots: 200, substeps: 4, spacing: dense_start}
+# 200 snapshots (the defaults for a score law give 4 SDE steps per dt and snapshots dense near
+# t = 0, which the 200 keep): the score changes fast there, where the reverse flow must undo
+# the sideways spread. The default 8000 forward particles, with score targets at all of them
+# and the KDE renormalised at the walls (train.walls: auto): over seeds 0-4 these settings gave
+# covariance errors 0.17, 0.14, 0.18, 0.28, 0.15, where 40000 particles with targets at 10000
+# of them gave 0.20, 0.10, 0.27, 0.18, 0.22 in 2.8 times the time (docs/results.md).
+forward: {snapshots: 200}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
-  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine); train, KDE targets
-  # included, takes about 8 min
+  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine). On the defaults' worst
+  # seed (3), the 200 snapshots, these three keys, extra_queries and bandwidth_scale took the
+  # covariance error from 0.45 to 0.28 together; none of the four alone below 0.40
   epochs: 1500
   batch_size: 16384
   lr: 3.0e-3
@@ -55,16 +56,10 @@ train:
   # the network then knows the field where lagging particles are (with 1500 epochs instead
   # of 400: covariance error 1.17 -> 0.41)
   extra_queries: 5000
-  # the score targets at the first 10000 particles of each snapshot, but of the KDE of all
-  # 40000: a finer density estimate for the cost of 4 x 10000 particles' targets, not 16 x
-  # (with 10000 particles, targets at all of them: covariance error 0.34, 0.21 with seed 1)
-  fit_particles: 10000
-  # the KDE bandwidth of the score targets times 0.75: less smoothing bias, and with many
-  # particles not too noisy (0.6 with 10000 particles: mean error 0.077 with train.seed 1)
+  # the KDE bandwidth of the score targets times 0.75: less smoothing bias
   bandwidth_scale: 0.75
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
   # 400 of them keep the run inside 10 minutes
   kl: {epochs: 400}
-rollout: {particles: 2000}
 report: {plot: [x, y]}
