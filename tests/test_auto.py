@@ -246,6 +246,24 @@ def test_walls_renormalize_only_kde_scores_on_a_domain_with_walls_and_key_nothin
     assert warm.train.walls == "none" and warm.train_init.walls == "renormalize"
 
 
+def test_renormalising_at_obstacles_keys_apart_only_the_trains_that_have_obstacles_to_renormalise_at():
+    """Since the walls' renormalisation covers the obstacles too, the trains it changes (obstacles
+    and `renormalize`, for the fit or its warm start) key apart; every other train keeps its key."""
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+
+    def material(name, *sets):
+        return Pipeline(load_problem(PROBLEMS / name, list(sets)), cache=Cache(ROOT / "unused")).material("train")
+
+    assert material("unicycle_obstacles.yaml", "train.walls=renormalize")["walls_at"] == "box and obstacles"
+    warm = ("train.walls=renormalize", "train.algorithm=kl")  # the shipped kl: warm-started from score
+    assert load_problem(PROBLEMS / "unicycle_obstacles.yaml", list(warm)).train_init.walls == "renormalize"
+    assert material("unicycle_obstacles.yaml", *warm)["walls_at"] == "box and obstacles"
+    assert "walls_at" not in material("unicycle_obstacles.yaml")  # the shipped file's walls: none
+    assert "walls_at" not in material("unicycle_obstacles.yaml", "train.algorithm=kl", "train.init=none")
+    assert "walls_at" not in material("unicycle.yaml")  # renormalised, but no obstacles
+
+
 def test_forward_particles_are_8000_where_the_law_is_fitted_to_kde_scores_else_2000(load_text):
     score = load_text(DRIFTLESS)
     assert score.forward.particles == A.SCORE_PARTICLES == 8000

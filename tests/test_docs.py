@@ -55,6 +55,7 @@ def test_results_tables_are_the_committed_results_file():
     import json
 
     run_all = _run_all()
+    docs = []
     for page in ("README.md", "docs/results.md"):
         text = (ROOT / page).read_text()
         blocks = re.findall(r"<!-- results-table: ([^>]+?) -->\n(.*?)\n<!-- /results-table -->", text, re.S)
@@ -66,12 +67,16 @@ def test_results_tables_are_the_committed_results_file():
                 doc = json.loads(path.read_text())
                 assert doc["git"]["commit"] and doc["machine"]["cpus"] and doc["machine"]["versions"]["torch"]
             assert table.strip() == run_all.render_files(paths).strip(), page
+            docs.append(json.loads(paths[-1].read_text()))
     # the renderer does show the figures of the file (a changed figure changes the table)
-    changed = json.loads(json.dumps(doc))
-    changed["runs"][0]["metrics"]["energy_ratio"] = 12.5 * (doc["runs"][0]["metrics"]["energy_ratio"] or 1.0) + 1.0
-    if "over_seeds" in changed["runs"][0]:  # a run over seeds shows their mean
-        changed["runs"][0]["over_seeds"]["energy_ratio"]["mean"] = changed["runs"][0]["metrics"]["energy_ratio"]
-    assert run_all.render_table(changed) != run_all.render_table(doc)
+    for doc in docs:  # each table's kind (results, untuned, start) has its own columns
+        changed = json.loads(json.dumps(doc))
+        for name, v in doc["runs"][0]["metrics"].items():
+            if isinstance(v, float):
+                changed["runs"][0]["metrics"][name] = 12.5 * v + 1.0
+                if "over_seeds" in changed["runs"][0] and name in changed["runs"][0]["over_seeds"]:
+                    changed["runs"][0]["over_seeds"][name]["mean"] = 12.5 * v + 1.0  # a run over seeds: their mean
+        assert run_all.render_table(changed) != run_all.render_table(doc), doc.get("suite")
 
 
 def test_a_later_results_file_replaces_the_rows_of_its_labels():

@@ -91,15 +91,22 @@ def server():
     return ctx
 
 
+#: how long each stage took in the reference run (one thread, as in the children), seconds
+DURATIONS: dict[str, float] = {}
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    """Every stage computed without interruption (one thread: bit-for-bit comparable)."""
+    """Every stage computed without interruption (one thread: bit-for-bit comparable), each
+    timed into DURATIONS."""
     n = torch.get_num_threads()
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("reference")
     pipe = _pipe(root)
     for stage in pipe.needed("report"):
+        t0 = time.perf_counter()
         pipe.get(stage)
+        DURATIONS[stage] = time.perf_counter() - t0
     torch.set_num_threads(n)
     return root
 
@@ -187,10 +194,10 @@ def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, del
 def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path, stage):
     n = torch.get_num_threads()
     try:
-        # how long the stage takes in a child, start to exit: the faster of two runs, since the
-        # first can be slowed by a cold start and would spread the kill instants past the work
-        duration = min(_kill_and_recover(server, reference, stage, tmp_path / f"timing{i}", delay=None)[1]
-                       for i in range(2))
+        # how long the stage takes: the reference run's time, in this process with the modules the
+        # children's server preloads imported or (the first stage) imported on the way, so at most
+        # a child's time (a fork from the server costs milliseconds) and the instants fall in the work
+        duration = DURATIONS[stage]
         rng = random.Random(f"{SEED}-{stage}")
         # one instant in each INSTANTS-th of the duration, so a draw cannot bunch them at its end
         delays = [duration * (i + rng.random()) / INSTANTS for i in range(INSTANTS)]

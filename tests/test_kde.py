@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import PROBLEMS
 
 from diffplan.numerics.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score
 
@@ -244,3 +245,92 @@ def test_renormalised_at_the_walls_the_score_of_a_uniform_cloud_is_near_zero():
     mid = GaussianKDE(0.05 * torch.randn(500, 2, generator=gen, dtype=torch.float64))
     logc, grad = mid.wall_correction(torch.zeros(3, 2, dtype=torch.float64), [-1, -1], [1, 1])
     assert float(logc.abs().max()) < 1e-12 and float(grad.abs().max()) < 1e-10
+
+
+def test_the_obstacle_correction_is_the_kernel_mass_beyond_a_flat_face_and_its_gradient():
+    """A box obstacle's face is flat: the mass outside it is a normal CDF of the distance, exactly;
+    the gradient is the central differences'; a kernel far from every obstacle is untouched."""
+    from scipy.stats import norm
+
+    from diffplan.geometry.shapes import Ball, Box
+
+    gen = torch.Generator().manual_seed(5)
+    kde = GaussianKDE(torch.rand(400, 3, generator=gen, dtype=torch.float64) * 2 - 1)
+    sd = kde.kernel_sd
+    wall = Box(dims=(0, 1), lower=(0.5, -10.0), upper=(10.0, 10.0))  # x > 0.5: a flat face facing -x
+    x = torch.tensor([[0.45, 0.0, 0.2], [0.3, 0.5, -0.4], [-0.9, 0.1, 0.0]], dtype=torch.float64)
+    logc, grad = kde.wall_correction(x, [-np.inf] * 3, [np.inf] * 3, (wall,))
+    want = norm.logcdf((0.5 - x[:, 0].numpy()) / float(sd[0]))
+    assert logc.numpy() == pytest.approx(want, rel=1e-10, abs=1e-12)
+    disc = Ball(dims=(0, 1), center=(0.0, 0.0), radius=0.4)
+    obs = (wall, disc)
+    y = torch.tensor([[0.41, 0.1, 0.0], [-0.3, -0.35, 0.5], [0.0, 0.47, 0.3]], dtype=torch.float64)
+    eps = 1e-6
+    lo, hi = [-np.inf] * 3, [np.inf] * 3
+
+    def f(z):
+        return kde.wall_correction(z, lo, hi, obs)[0]
+
+    fd = torch.stack([(f(y + eps * e) - f(y - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], 1)
+    # the normal and its width held fixed: exact for the flat face; at the disc the dropped terms are
+    # those of the normal's turning, small next to phi / Phi where the mass is cut
+    assert torch.allclose(kde.wall_correction(y, lo, hi, obs)[1], fd, rtol=0.05, atol=1e-3)
+    far = kde.wall_correction(torch.tensor([[-3.0, -3.0, 0.0]], dtype=torch.float64), lo, hi, obs)
+    assert float(far[0].abs().max()) < 1e-12 and float(far[1].abs().max()) < 1e-10
+
+
+def test_renormalised_at_a_disc_the_score_of_a_uniform_cloud_around_it_is_near_zero():
+    # uniform on the square minus a disc: the true score is 0 outside the disc; the plain KDE's
+    # points away from the disc at its surface, since its kernels lose their mass inside
+    from diffplan.geometry.shapes import Ball
+
+    gen = torch.Generator().manual_seed(1)
+    pts = torch.rand(12000, 2, generator=gen, dtype=torch.float64) * 6 - 3
+    pts = pts[pts.norm(dim=1) > 1.0]
+    kde = GaussianKDE(pts)
+    ang = torch.linspace(0, 2 * np.pi, 9, dtype=torch.float64)[:-1]
+    out = torch.stack([ang.cos(), ang.sin()], 1)  # the outward normals
+    edge = 1.02 * out
+    plain = kde.score(edge)
+    fixed = plain - kde.wall_correction(edge, [-3, -3], [3, 3], (Ball(dims=(0, 1), center=(0.0, 0.0),
+                                                                       radius=1.0),))[1]
+    away = (plain * out).sum(1)
+    assert torch.all(away > 1.0), away  # 1.5 to 1.64 measured
+    # -0.05 to -0.20 measured (a flat face's correction, without the disc's curvature term: -0.35 to -0.50)
+    assert float((fixed * out).sum(1).abs().max()) < 0.25 * float(away.min()), (fixed * out).sum(1)
+
+
+def test_the_kde_law_renormalised_at_a_disc_is_the_exported_modules_law():
+    """The `kde` law with `train.walls: renormalize` carries the obstacles' term, in process and in
+    the exported module alike, and near a disc that term is what moves it."""
+    from diffplan.numerics.system import compile_system
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.export.law import KDELaw
+    from diffplan.stages.train.common import _kde_walls
+    from diffplan.stages.train.kde_control import KDEController
+
+    problem = load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.algorithm=kde", "train.walls=renormalize"])
+    system = compile_system(problem)
+    gen = torch.Generator().manual_seed(2)
+    box = torch.tensor([3.0, 3.0, math.pi], dtype=torch.float64)
+    pts = (torch.rand(6000, 3, generator=gen, dtype=torch.float64) * 2 - 1) * box
+    free = torch.ones(len(pts), dtype=torch.bool)
+    for ob in problem.obstacles:
+        free &= ~ob.contains(pts[:, list(ob.dims)])
+    snaps = pts[free][:4000].reshape(2, 2000, 3).numpy()  # two snapshots, uniform on the free set
+    walls = _kde_walls(problem)
+    assert len(walls[2]) == 2
+
+    def law(w):
+        return KDEController(system, [0.0, problem.horizon], snaps, problem.horizon, bandwidth="scott",
+                             periodic=problem.periods, memory_mb=64, walls=w)
+
+    ctrl, box_only = law(walls), law(walls[:2])
+    x = torch.tensor([[0.0, 1.13, 0.3], [0.1, -1.15, -1.0], [-2.0, 0.0, 0.5]], dtype=torch.float64)  # 0.07 off a disc
+    t = 4.0
+    u = ctrl.evaluate(t, x)
+    module = KDELaw(ctrl, torch.float64)
+    # float32 kernel sums in process, float64 in the module: 1.0e-6 apart measured
+    assert float((module(torch.full((3,), t, dtype=torch.float64), x) - u).abs().max()) < 1e-5
+    moved = (u - box_only.evaluate(t, x)).norm(dim=1)
+    assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved  # 0.23, 0.60 and 2.7e-4 measured

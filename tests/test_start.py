@@ -182,6 +182,13 @@ def test_a_start_runs_end_to_end_and_the_report_shows_both_legs(tmp_path):
 
     row = _first_leg_check(short.get("rollout").meta, lambda w: w)
     assert row["status"] == "warning" and "start.horizon" in row["text"]
+    # the first leg's cloud check compares with the start's forward law, and its warning says so
+    from diffplan.stages.rollout.diagnose import forward_cloud_warning
+
+    first, second = short.get("rollout").meta["start_cloud"], short.get("rollout").meta["forward_cloud"]
+    assert first["snapshot"] == "the start's forward snapshot at s" and "snapshot" not in second
+    assert "where the start's forward snapshot at s = " in forward_cloud_warning({**first, "left": True})
+    assert "where the forward snapshot at T - t = " in forward_cloud_warning({**second, "left": True})
 
 
 def test_an_effort_jump_in_the_first_leg_names_the_first_legs_settings(tmp_path, capsys):

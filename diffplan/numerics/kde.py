@@ -41,7 +41,7 @@ from typing import Union
 import torch
 
 __all__ = [
-    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "box_log_mass", "CPU_BLOCK_ENTRIES", "GaussianKDE",
+    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "box_log_mass", "obstacle_log_mass", "CPU_BLOCK_ENTRIES", "GaussianKDE",
     "nonholonomic_score", "kde_kl",
 ]
 
@@ -331,18 +331,24 @@ class GaussianKDE:
             self._kernel_sd = torch.sqrt((Winv @ Winv.T).diagonal()) * self.h
         return self._kernel_sd
 
-    def wall_correction(self, x: torch.Tensor, lower: Sequence[float], upper: Sequence[float]
-                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    def wall_correction(self, x: torch.Tensor, lower: Sequence[float], upper: Sequence[float],
+                        obstacles: Sequence = ()) -> tuple[torch.Tensor, torch.Tensor]:
         """(log C(x) (B,), grad log C(x) (B, d)) of the box [lower, upper] (`box_log_mass` with this
-        kernel's marginal widths; a periodic coordinate, or an infinite bound, has no wall).
-        phat(x) / C(x) is the locally renormalised KDE, whose score is `score(x) - grad log C(x)`
+        kernel's marginal widths; a periodic coordinate, or an infinite bound, has no wall), times
+        the mass outside each obstacle (`obstacle_log_mass`). phat(x) / C(x) is the locally
+        renormalised KDE, whose score is `score(x) - grad log C(x)`
         (docs/theory.md#kde-near-the-walls). Float64."""
         x = x.detach().to(torch.float64)
         lo = torch.tensor([-math.inf if i in self.periodic else float(v) for i, v in enumerate(lower)],
                           dtype=torch.float64, device=x.device)
         hi = torch.tensor([math.inf if i in self.periodic else float(v) for i, v in enumerate(upper)],
                           dtype=torch.float64, device=x.device)
-        return box_log_mass(x, lo, hi, self.kernel_sd.to(x.device))
+        sd = self.kernel_sd.to(x.device)
+        logc, grad = box_log_mass(x, lo, hi, sd)
+        if obstacles:
+            lo_o, grad_o = obstacle_log_mass(x, obstacles, self.periodic, sd)
+            logc, grad = logc + lo_o, grad + grad_o
+        return logc, grad
 
     def log_prob_and_score(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(log phat(x) (B,), grad log phat(x) (B, d)) from one pass over the kernels."""
@@ -364,6 +370,38 @@ def box_log_mass(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, sd: 
     mass = (0.5 * (erf(b / root2) - erf(a / root2))).clamp_min(1e-300)
     phi_a, phi_b = (torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) for z in (a, b))
     return torch.log(mass).sum(1), (phi_a - phi_b) / (sd * mass)  # d C / d x_i over C
+
+
+def obstacle_log_mass(x: torch.Tensor, obstacles: Sequence, periods, sd: torch.Tensor, erf=torch.erf
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(log C(x) (B,), grad log C(x) (B, d)): C(x) the mass outside the obstacles of a Gaussian
+    kernel centred at x with marginal widths sd, each obstacle's surface taken flat at its nearest
+    point (`distance_normal`: signed distance delta, outward normal n): the mass beyond a plane,
+    Phi(delta / sigma_n) with sigma_n^2 = sum_i n_i^2 sd_i^2, exact at a flat face (a box's); a
+    ball of radius R in k coordinates curves away from the kernel, which moves the plane to
+    delta + (k - 1) sigma_n^2 / (2 R) (the mean of the surface's sag over the kernel's tangential
+    spread, to first order). The product over the obstacles. grad log C = phi / (sigma_n Phi) n,
+    with n and sigma_n held fixed (docs/theory.md#kde-near-the-walls). periods: {state index:
+    period}. erf: as in `box_log_mass`. Float64 in, float64 out."""
+    B, d = x.shape
+    logc = x.new_zeros(B)
+    grad = x.new_zeros(B, d)
+    root2 = math.sqrt(2.0)
+    for ob in obstacles:
+        dims = list(ob.dims)
+        delta, n = ob.distance_normal(x[:, dims], periods)
+        s = sd[..., dims]
+        sigma = torch.sqrt(((n * s) ** 2).sum(1))
+        radius = getattr(ob, "radius", None)  # a ball's curvature (a box's faces are flat)
+        if radius is not None:
+            delta = delta + (len(dims) - 1) * sigma * sigma / (2.0 * float(radius))
+        z = delta / sigma
+        mass = (0.5 * (1.0 + erf(z / root2))).clamp_min(1e-300)
+        logc = logc + torch.log(mass)
+        g = torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) / (sigma * mass)
+        # one-hot columns, not an index assignment: a traced export keeps its batch dynamic
+        grad = grad + (g.unsqueeze(1) * n) @ torch.eye(d, dtype=x.dtype, device=x.device)[dims]
+    return logc, grad
 
 
 def nonholonomic_score(kde: GaussianKDE, system, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:

@@ -55,11 +55,19 @@ def _bounds(problem) -> dict[str, Any]:
     return {} if problem.bounds is None else {"bounds": problem.fingerprint("bounds")}
 
 
+def _walls_at(problem) -> dict[str, Any]:
+    """`train.walls: renormalize` renormalises the KDE at the obstacles too (since 2026-12-23): key
+    material where there are obstacles to renormalise at (keys without them stay as they were)."""
+    walls = {problem.train.walls, getattr(problem.train_init, "walls", None)}
+    return {"walls_at": "box and obstacles"} if problem.obstacles and "renormalize" in walls else {}
+
+
 def _algorithm(problem) -> dict[str, Any]:
     from ..stages.train.registry import algorithm_of
 
     algo = algorithm_of(problem)
-    return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {})}  # kl trains through them
+    return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {}),  # kl trains through them
+            **_walls_at(problem)}
 
 
 def _algorithm_and_plot(problem) -> dict[str, Any]:

@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from ...errors import StageError
-from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns, box_log_mass
+from ...numerics.kde import _Augmented, _log_floor, _mean_shift, _query_columns, box_log_mass, obstacle_log_mass
 from ..train.controller import Controller, TwoLegs
 from ..train.gramian import GramianController
 from ..train.handover import SCREEN, HandoverController
@@ -190,12 +190,20 @@ class SnapshotKDE(nn.Module):
             self.register_buffer("wall_lo", torch.tensor(lo, dtype=torch.float64))
             self.register_buffer("wall_hi", torch.tensor(hi, dtype=torch.float64))
             self.register_buffer("wall_sd", torch.stack([kde.kernel_sd for kde in kdes]))  # (S, d)
+            # the obstacles too (`obstacle_log_mass`): shapes whose distances trace as plain tensor ops
+            self.wall_obstacles = tuple(ctrl.walls[2]) if len(ctrl.walls) > 2 else ()
+            self.wall_periods = dict(first.periodic)
 
     def _wall_terms(self, side: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(log C (B,), grad log C (B, d)) of each row's snapshot `side` at x float64, with erf in
         float32 (ONNX Runtime has no float64 Erf): about 1e-7 off, on masses of at least 1/4."""
         erf = lambda z: torch.erf(z.to(torch.float32)).to(torch.float64)  # noqa: E731
-        return box_log_mass(x, self.wall_lo, self.wall_hi, self.wall_sd.index_select(0, side), erf=erf)
+        sd = self.wall_sd.index_select(0, side)
+        logc, grad = box_log_mass(x, self.wall_lo, self.wall_hi, sd, erf=erf)
+        if self.wall_obstacles:
+            lo_o, grad_o = obstacle_log_mass(x, self.wall_obstacles, self.wall_periods, sd, erf=erf)
+            logc, grad = logc + lo_o, grad + grad_o
+        return logc, grad
 
     def _sums(self, k: int, A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(log sum_j K (R,), sum_j w_j F_j / sum_j w_j (R, f), None without the score) of snapshot

@@ -334,8 +334,9 @@ def forward_cloud_warning(cloud: dict[str, Any] | None) -> str | None:
         return None
     j = cloud["worst"]
     frac = cloud["fraction"][j]
-    return (f"warning: rollout: at t = {cloud['t'][j]:.4g}, {frac:.0%} of the rollout particles lie where the forward "
-            f"snapshot at T - t = {cloud['forward_t'][j]:.4g} has almost no mass (below its particles' "
+    snapshot = cloud.get("snapshot", "the forward snapshot at T - t")  # the first leg's: the start's, at s
+    return (f"warning: rollout: at t = {cloud['t'][j]:.4g}, {frac:.0%} of the rollout particles lie where "
+            f"{snapshot} = {cloud['forward_t'][j]:.4g} has almost no mass (below its particles' "
             f"{cloud['quantile']:g} log-density quantile; threshold {cloud['threshold']:.0%}).\n"
             f"  The law knows little there: {cloud['advice']}.")
 

@@ -432,6 +432,8 @@ def _leg_figures(problem, leg: StartLeg | None, snaps, snap_t, split, forward, *
             cloud["t"] = snap_t[pick].tolist()
             if cloud.get("advice"):
                 cloud["advice"] = why
+            if prob is leg.problem:  # compared with the start's forward law at s = eps + t, not with p^f_(T - t)
+                cloud["snapshot"] = "the start's forward snapshot at s"
         clouds.append(cloud)
     series["split"] = float(split)
     return series, clouds

@@ -23,7 +23,9 @@ class KDEController(Controller):
     def __init__(self, system, times, particles, horizon: float, *, bandwidth, periodic, memory_mb,
                  noise_score=None, device="cpu", bandwidth_scale: float = 1.0, walls=None):
         self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
-        self.walls = None if walls is None else (tuple(map(float, walls[0])), tuple(map(float, walls[1])))
+        # (lower, upper, obstacles): `common._kde_walls`
+        self.walls = None if walls is None else (tuple(map(float, walls[0])), tuple(map(float, walls[1])),
+                                                 tuple(walls[2]) if len(walls) > 2 else ())
         self.times = np.asarray(times, dtype=np.float64)
         self.particles = particles
         self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
