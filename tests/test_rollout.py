@@ -139,6 +139,18 @@ def test_reflection_counts_obstacle_crossings():
     # the box stops the two that pass: the right wall reflects them
     assert (res.reflections.numpy()[[0, 4]] > 0).all()
     assert res.trajectories.shape == (121, 5, 2)
+    assert res.first_crossings is None  # no start, no first leg
+    # with a split (a start's first leg ends there) at t = 1 the particles are still left of the
+    # disc: no crossing is the first leg's; at t = 3 the two that graze it have passed, and the one
+    # held on it head-on (y = 0, put back at every step) has a third of its crossings behind it
+    def split_at(t):
+        return reverse_rollout(push, x0, uniform_grid(6.0, 120, 6.0), integrator="euler", geometry=geo, split=t)
+
+    early, mid = split_at(1.0), split_at(3.0)
+    assert early.first_crossings.sum() == 0 and torch.equal(early.crossings, res.crossings)
+    first, every = mid.first_crossings.tolist(), res.crossings.tolist()
+    assert first[:2] + first[3:] == every[:2] + every[3:] and first[1] > 0 and first[3] > 0
+    assert 0 < first[2] < every[2]  # 30 of 90 measured
 
 
 PROBLEM = """

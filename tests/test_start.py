@@ -211,3 +211,15 @@ def test_an_effort_jump_in_the_first_leg_names_the_first_legs_settings(tmp_path,
     assert "the control effort jumps" in err
     assert "try a larger start.smoothing (now 0.05)" in err and "more rollout.steps (the first leg now takes" in err
     assert "rollout.eps" not in err.split("the control effort jumps")[1].split("\n\n")[0]
+
+
+def test_the_first_leg_row_says_how_many_it_put_back_from_an_obstacle():
+    from diffplan.stages.report.content import _first_leg_check
+
+    meta = {"split": 12.0, "metrics": {"first_leg_energy_ratio": 0.03, "obstacle_crossed_fraction": 0.05,
+                                       "obstacle_crossed_fraction_first_leg": 0.04}}
+    row = _first_leg_check(meta, lambda w: w)
+    assert row["status"] == "ok" and "4.0% of the particles were put back from an obstacle on this leg (5.0% in all)" \
+        in row["text"]
+    meta["metrics"]["obstacle_crossed_fraction"] = 0.0  # none put back: nothing to say
+    assert "put back" not in _first_leg_check(meta, lambda w: w)["text"]

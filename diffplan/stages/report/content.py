@@ -390,6 +390,9 @@ def _first_leg_check(rmeta: dict[str, Any], plain) -> dict[str, str]:
     ratio = metrics.get("first_leg_energy_ratio")
     text = (f"At t = {rmeta['split']:.3g} the energy distance to p_n is {ratio:.3g} of p_start's (threshold "
             f"{FIRST_LEG_RATIO:g}).")
+    put_back, every = metrics.get("obstacle_crossed_fraction_first_leg"), metrics.get("obstacle_crossed_fraction")
+    if put_back is not None and every:  # where the put-backs happened, when there were some
+        text += f" {put_back:.1%} of the particles were put back from an obstacle on this leg ({every:.1%} in all)."
     cloud = forward_cloud_warning(rmeta.get("start_cloud"))
     if ratio is not None and ratio > FIRST_LEG_RATIO:
         return {"name": "First leg", "status": "warning",

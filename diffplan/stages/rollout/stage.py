@@ -79,6 +79,7 @@ class RolloutResult:
     effort: Any  # (N,) int |u|^2 dt
     times: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the end of every step taken, and t = 0
     steps: dict[str, Any] = field(default_factory=dict)  # accepted, rejected, h_min, h_max, evaluations
+    first_crossings: Any = None  # (N,) int: those of the steps before `split` (a start's first leg), or None
 
 
 def closed_loop(system, controller, record: Callable[[float, Any], None] | None = None) -> Field:
@@ -118,12 +119,15 @@ class _Path:
     """What the rollout keeps of each accepted step: the reflection at walls and obstacles (with its
     counts), the effort, the step's end time, the stored trajectories and the snapshots."""
 
-    def __init__(self, x0, t0: float, geometry, n_traj: int, snap_stops: set[int], watch=None):
+    def __init__(self, x0, t0: float, geometry, n_traj: int, snap_stops: set[int], watch=None,
+                 split: float | None = None):
         import torch
 
         B = x0.shape[0]
         self.geometry, self.n_traj, self.snap_stops, self.watch = geometry, n_traj, snap_stops, watch
         self.crossings = torch.zeros(B, dtype=torch.long, device=x0.device)
+        self.split = split  # the steps that begin before it count into first_crossings too
+        self.first_crossings = None if split is None else torch.zeros_like(self.crossings)
         self.reflections = torch.zeros(B, dtype=torch.long, device=x0.device)
         self.effort = torch.zeros(B, dtype=x0.dtype, device=x0.device)
         self.times, self.traj = [float(t0)], [x0[:n_traj].clone()]
@@ -137,6 +141,8 @@ class _Path:
             x_ref, hit = self.geometry.reflect(x, x_new)
             moved = (x_ref != self.geometry.wrap(x_new)).any(1)
             self.crossings += hit.long()
+            if self.first_crossings is not None and self.times[-1] < self.split:
+                self.first_crossings += hit.long()
             self.reflections += (moved & ~hit).long()
             x_new = x_ref
         if self.watch is not None:
@@ -159,14 +165,15 @@ class _Path:
             snapshot_index=np.array([self.snaps[k][0] for k in snap_stops], dtype=int),
             trajectories=torch.stack([self.traj[i] for i in stored]), stored_index=stored,
             crossings=self.crossings, reflections=self.reflections, effort=self.effort,
-            times=np.array(self.times, dtype=np.float64), steps=steps)
+            times=np.array(self.times, dtype=np.float64), steps=steps, first_crossings=self.first_crossings)
 
 
 def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4", geometry=None,
                     snapshot_index: np.ndarray | None = None, n_traj: int = 0, label: str = "rollout",
                     rtol: float = 1e-5, atol: float = 1e-6, max_step: float | None = None,
                     prepare: Callable[[np.ndarray], None] | None = None,
-                    watch: Callable[[float, float, Any, Any], None] | None = None) -> RolloutResult:
+                    watch: Callable[[float, float, Any, Any], None] | None = None,
+                    split: float | None = None) -> RolloutResult:
     """Integrate xdot = f(t, x) over `times` from x0, reflecting each step
     (docs/theory.md#the-reverse-rollout).
 
@@ -191,6 +198,8 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
             scheme: all of them at once; an adaptive one: each step's), e.g. the gramian law's.
         watch: called after each accepted step as watch(t, t_new, x_new, effort) with the step's end
             state (reflected) and its effort per particle; it may raise (`diagnose.RolloutWatch`).
+        split: a time of `times` (a start's first leg ends there): the obstacle crossings of the
+            steps before it are counted apart too (`RolloutResult.first_crossings`).
 
     Returns:
         `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort, the times
@@ -213,7 +222,7 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
         evaluations[0] += 1
         return f(t, x if geometry is None else geometry.wrap(x))
 
-    path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()), watch)
+    path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()), watch, split)
     x = x0.clone()
     with torch.no_grad():
         if scheme.pair is None:
@@ -497,7 +506,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     res = reverse_rollout(closed_loop(system, controller, record), x0, times, integrator=opt.integrator,
                           geometry=geometry, snapshot_index=np.concatenate([snap_index, frame_index]),
                           n_traj=min(opt.trajectories, opt.particles), rtol=opt.rtol, atol=opt.atol,
-                          max_step=max_step, prepare=prepare, watch=watch)
+                          max_step=max_step, prepare=prepare, watch=watch, split=split)
     integrate_s = time.perf_counter() - t_int
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
@@ -518,6 +527,8 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "effort_mean": float(effort.mean()),
         "effort_max": float(effort.max()),
     })
+    if res.first_crossings is not None:  # a start: how many of them the first leg put back
+        metrics["obstacle_crossed_fraction_first_leg"] = float((res.first_crossings.cpu().numpy() > 0).mean())
     share = getattr(controller, "share", None)  # rollout.handover: the mean weight of the KDE field
     if share is not None:
         metrics["handover_share"] = float(share)

@@ -86,8 +86,9 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     workers = 1, which several intra-op threads would not give (their reductions split
     differently); and on 2 cores it is a little faster too (`benchmarks/threads.py`).
 
-    walls: (lower, upper) of the domain's box, or None: the targets are those of the KDE divided by
-    its kernel's mass inside the box, C(x) (docs/theory.md#kde-near-the-walls): the score minus
+    walls: (lower, upper, obstacles) of the domain (`common._kde_walls`), or None: the targets are
+    those of the KDE divided by its kernel's mass inside the box and outside the obstacles, C(x)
+    (docs/theory.md#kde-near-the-walls): the score minus
     grad log C. Near a wall the plain KDE misses the mass its kernels put outside the box, and
     its score points inwards even where the density is flat.
 
