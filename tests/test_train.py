@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -268,6 +269,24 @@ def test_handover_blends_into_the_kde_field_where_the_forward_density_is_low(for
     kq = replace(q, train=TrainOptions(algorithm="kde"))
     kmeta = run_train(kq, sysm, forward, tmp_path / "kde")
     assert not hasattr(load_controller(tmp_path / "kde", kmeta, kq, sysm, forward), "share")
+
+
+def test_the_handover_field_is_renormalised_at_the_walls_as_train_walls_says(forward):
+    """With train.walls: renormalize the handover's KDE field (and its density, the blend's
+    weight) is divided by the kernel mass inside the box and outside the obstacles, like the score
+    targets; with none it is the plain KDE. Near a wall the two differ, in the middle they agree."""
+    from diffplan.stages.train.stage import _handover
+
+    sysm = compile_system(_problem())
+    fields = {}
+    for walls in ("none", "renormalize"):
+        q = replace(_problem(walls=walls), rollout=RolloutOptions(handover=0.1))
+        fields[walls] = _handover(SimpleNamespace(algorithm="score"), q, sysm, forward, "cpu").kde
+    assert fields["none"].walls is None and fields["renormalize"].walls[:2] == ((-2.0, -2.0), (2.0, 2.0))
+    x = torch.tensor([[-1.98, 0.0], [0.0, 0.0]], dtype=torch.float64)
+    (u0, lp0), (u1, lp1) = (fields[w].precise(0.5, x) for w in ("none", "renormalize"))
+    assert float(lp1[0] - lp0[0]) > 0.3 and float((u1[0] - u0[0]).abs().max()) > 0.1  # at the wall
+    assert float((lp1[1] - lp0[1]).abs()) < 1e-6 and float((u1[1] - u0[1]).abs().max()) < 1e-6  # in the middle
 
 
 def test_the_tiered_handover_screen_keeps_the_rows_of_the_one_pass_screen_with_fewer_kernels(forward, tmp_path):

@@ -76,6 +76,8 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
     out = {"algorithm": algorithm_of(problem).name, **_bounds(problem), "plot": list(problem.plot_coords())}
     if problem.rollout.handover > 0:  # the blend's sums: float32 until 0.1.0's float64 pass
         out["handover_sums"] = "float32 screen, float64 blend"
+        if problem.train.walls == "renormalize" and (problem.domain.bounded or problem.obstacles):
+            out["handover_walls"] = "renormalized"  # the field as train.walls says, since 2026-12-23
     if problem.domain.bounded:  # an integrator's stage outside the box: the law at its projection
         out["outside_domain"] = "projected"
     return out

@@ -126,16 +126,18 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
     geometry = _geometry(problem)
     noise = _noise(problem, geometry)
     ro = problem.rollout
+    # renormalised at the walls and obstacles like the score targets (train.walls): unrenormalised,
+    # the field near a disc points away from it, and a first leg, run backwards, pushes into it
     kde = _kde_controller(problem, system, forward, device,
                           None if problem.noise.score_vanishes else _NoiseScore(system, noise),
-                          ro.handover_bandwidth_scale or problem.train.bandwidth_scale)
+                          ro.handover_bandwidth_scale or problem.train.bandwidth_scale, walls=_kde_walls(problem))
     return HandoverController(ctrl, kde, noise, ro.handover)
 
 
 def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float,
                     walls=None) -> KDEController:
     """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale; walls: the box
-    (lower, upper) it is renormalised at (`common._kde_walls`), or None."""
+    and obstacles (lower, upper, obstacles) it is renormalised at (`common._kde_walls`), or None."""
     opts = problem.train
     return KDEController(system, forward.times, forward.particles, problem.horizon,
                          bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
