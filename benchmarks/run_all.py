@@ -275,19 +275,22 @@ def render_untuned(doc: dict) -> str:
 
 
 START_HEADER = ("| problem | start mean to target mean | first leg vs p_n | energy ratio vs p_n's "
-                "| cov error | cov error (plot) | put back from an obstacle | total s |")
+                "| cov error | cov error (plot) | put back from an obstacle | stages s |")
 
 
 def render_start(doc: dict) -> str:
     """The table of the start suite: the first leg's end against p_n, the end against the target
-    (`energy_ratio_noise`: over fresh p_n samples' distance, the ratio a run from p_n is judged by)."""
+    (`energy_ratio_noise`: over fresh p_n samples' distance, the ratio a run from p_n is judged by).
+    "stages s" sums the stages' own wall times, each from its artifact: a run that took some of them
+    from the cache of an earlier run of the same keys still shows what they cost there."""
     lines = [START_HEADER, "|" + "---|" * 8]
     for r in doc["runs"]:
         m = r["metrics"]
         cells = [TITLES.get(r["label"], r["label"]), _sig(m.get("mean_error_start")),
                  _sig(m.get("first_leg_energy_ratio")), _sig(m.get("energy_ratio_noise")), _sig(m.get("cov_error")),
                  _sig(m.get("cov_error_plot")),
-                 _percent(m.get("obstacle_crossed_fraction")) if r.get("obstacles") else "-", _seconds(r["total_s"])]
+                 _percent(m.get("obstacle_crossed_fraction")) if r.get("obstacles") else "-",
+                 _seconds(sum(v for v in r["wall_s"].values() if v is not None))]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
