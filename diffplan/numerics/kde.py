@@ -41,8 +41,8 @@ from typing import Union
 import torch
 
 __all__ = [
-    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "box_log_mass", "obstacle_log_mass", "CPU_BLOCK_ENTRIES", "GaussianKDE",
-    "nonholonomic_score", "kde_kl",
+    "Bandwidth", "BANDWIDTH_RULES", "bandwidth_factor", "box_log_mass", "CPU_BLOCK_ENTRIES", "GaussianKDE",
+    "nonholonomic_score", "kde_kl", "obstacle_log_mass",
 ]
 
 Bandwidth = Union[str, float]

@@ -78,8 +78,9 @@ class TrainOptions:
     extra_queries: Any = opt("auto", "Algorithm 2: points per snapshot, drawn from the noise distribution, "
                              "where the KDE score is a target too (covers where few particles go); auto: 2000 "
                              "for score, else 0", choices=("auto",), min=0, integer=True)
-    walls: str = opt("auto", "Algorithm 2's KDE scores (score targets, the kde law, the handover's field) near the domain's walls: "
-                     "renormalize (the KDE divided by its kernel's mass inside the box and outside the obstacles, "
+    walls: str = opt("auto", "Algorithm 2's KDE scores (score targets, the kde law, the handover's field) "
+                     "near the domain's walls: renormalize (the KDE divided by its kernel's mass inside the box "
+                     "and outside the obstacles, "
                      "docs/theory.md#kde-near-the-walls) | none; auto: renormalize for score and kde on a "
                      "bounded domain", choices=("auto", "renormalize", "none"))
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
