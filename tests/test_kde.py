@@ -325,7 +325,7 @@ def test_the_kde_law_renormalised_at_a_disc_is_the_exported_modules_law():
         return KDEController(system, [0.0, problem.horizon], snaps, problem.horizon, bandwidth="scott",
                              periodic=problem.periods, memory_mb=64, walls=w)
 
-    ctrl, box_only = law(walls), law(walls[:2])
+    ctrl, box_only = law(walls), law((*walls[:2], ()))
     x = torch.tensor([[0.0, 1.13, 0.3], [0.1, -1.15, -1.0], [-2.0, 0.0, 0.5]], dtype=torch.float64)  # 0.07 off a disc
     t = 4.0
     u = ctrl.evaluate(t, x)

@@ -191,7 +191,7 @@ class SnapshotKDE(nn.Module):
             self.register_buffer("wall_hi", torch.tensor(hi, dtype=torch.float64))
             self.register_buffer("wall_sd", torch.stack([kde.kernel_sd for kde in kdes]))  # (S, d)
             # the obstacles too (`obstacle_log_mass`): shapes whose distances trace as plain tensor ops
-            self.wall_obstacles = tuple(ctrl.walls[2]) if len(ctrl.walls) > 2 else ()
+            self.wall_obstacles = ctrl.walls[2]
             self.wall_periods = dict(first.periodic)
 
     def _wall_terms(self, side: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

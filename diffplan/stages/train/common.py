@@ -37,17 +37,15 @@ def _subtracts_noise_score(problem) -> bool:
     return problem.noise.has_density
 
 
-def _kde_walls(problem, walls: str | None = None):
+def _kde_walls(problem):
     """(lower, upper, obstacles): the box and the obstacles the KDE scores are renormalised at
     (`train.walls: renormalize`, docs/theory.md#kde-near-the-walls; an unbounded domain's box is
-    infinite), or None. walls: the option's value, default `problem.train.walls`."""
-    walls = problem.train.walls if walls is None else walls
-    if walls != "renormalize" or not (problem.domain.bounded or problem.obstacles):
+    infinite), or None."""
+    if problem.train.walls != "renormalize" or not (problem.domain.bounded or problem.obstacles):
         return None
     if problem.domain.bounded:
         return problem.domain.lower, problem.domain.upper, tuple(problem.obstacles)
-    inf = [math.inf] * problem.d
-    return [-v for v in inf], inf, tuple(problem.obstacles)
+    return [-math.inf] * problem.d, [math.inf] * problem.d, tuple(problem.obstacles)
 
 
 def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:

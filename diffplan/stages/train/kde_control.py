@@ -25,7 +25,7 @@ class KDEController(Controller):
         self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
         # (lower, upper, obstacles): `common._kde_walls`
         self.walls = None if walls is None else (tuple(map(float, walls[0])), tuple(map(float, walls[1])),
-                                                 tuple(walls[2]) if len(walls) > 2 else ())
+                                                 tuple(walls[2]))
         self.times = np.asarray(times, dtype=np.float64)
         self.particles = particles
         self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)

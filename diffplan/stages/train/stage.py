@@ -130,19 +130,18 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
     # the field near a disc points away from it, and a first leg, run backwards, pushes into it
     kde = _kde_controller(problem, system, forward, device,
                           None if problem.noise.score_vanishes else _NoiseScore(system, noise),
-                          ro.handover_bandwidth_scale or problem.train.bandwidth_scale, walls=_kde_walls(problem))
+                          ro.handover_bandwidth_scale or problem.train.bandwidth_scale)
     return HandoverController(ctrl, kde, noise, ro.handover)
 
 
-def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float,
-                    walls=None) -> KDEController:
-    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale; walls: the box
-    and obstacles (lower, upper, obstacles) it is renormalised at (`common._kde_walls`), or None."""
+def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float) -> KDEController:
+    """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale, renormalised at
+    the walls and obstacles as train.walls says (`common._kde_walls`)."""
     opts = problem.train
     return KDEController(system, forward.times, forward.particles, problem.horizon,
                          bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
                          noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale,
-                         walls=walls)
+                         walls=_kde_walls(problem))
 
 
 def _subtracts(meta: dict, problem) -> bool:
@@ -185,5 +184,4 @@ def load_gramian(dir: Path, meta: dict, problem, system, forward, device: str) -
 def load_kde(dir: Path, meta: dict, problem, system, forward, device: str) -> Controller:
     """kde: the KDE score of the forward snapshots, evaluated on the fly."""
     noise = _NoiseScore(system, _noise(problem, _geometry(problem))) if _subtracts(meta, problem) else None
-    return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale,
-                           walls=_kde_walls(problem))
+    return _kde_controller(problem, system, forward, device, noise, problem.train.bandwidth_scale)
