@@ -136,3 +136,14 @@ def test_the_architecture_doc_lists_every_module():
         if rel.name not in tree:
             missing.append(str(rel))
     assert not missing, "docs/architecture.md's tree lacks: " + ", ".join(sorted(set(missing)))
+
+
+def test_the_docs_hold_no_control_characters():
+    """A formula written through an escaping string loses its backslashes to control characters
+    ("\\frac" -> form feed + "rac"): none may reach a committed text file."""
+    texts = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md")),
+             *sorted((ROOT / "problems").glob("*.yaml")), *sorted((ROOT / "examples").glob("*.yaml"))]
+    bad = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
+    found = [f"{p.relative_to(ROOT)}:{i}" for p in texts
+             for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if bad.search(line)]
+    assert not found, f"control characters in {found}"
