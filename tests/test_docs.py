@@ -140,10 +140,10 @@ def test_the_architecture_doc_lists_every_module():
 
 def test_the_docs_hold_no_control_characters():
     """A formula written through an escaping string loses its backslashes to control characters
-    ("\\frac" -> form feed + "rac"): none may reach a committed text file."""
+    ("\\frac" -> form feed + "rac", "\\tau" -> tab + "au"): none may reach a committed text file."""
     texts = [ROOT / "README.md", ROOT / "CHANGELOG.md", *sorted((ROOT / "docs").glob("*.md")),
              *sorted((ROOT / "problems").glob("*.yaml")), *sorted((ROOT / "examples").glob("*.yaml"))]
-    bad = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
+    bad = re.compile(r"[\x00-\x09\x0b-\x1f\x7f]")  # a tab too: "\tau" -> tab + "au"
     found = [f"{p.relative_to(ROOT)}:{i}" for p in texts
              for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if bad.search(line)]
     assert not found, f"control characters in {found}"

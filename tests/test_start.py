@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffplan.errors import ProblemError
+from diffplan.errors import NumericalError, ProblemError
 from diffplan.numerics.system import compile_system
 from diffplan.problem.loader import load_problem_text
 from diffplan.stages.rollout.stage import StartLeg, load_rollout, run_rollout
@@ -223,3 +223,102 @@ def test_the_first_leg_row_says_how_many_it_put_back_from_an_obstacle():
         in row["text"]
     meta["metrics"]["obstacle_crossed_fraction"] = 0.0  # none put back: nothing to say
     assert "put back" not in _first_leg_check(meta, lambda w: w)["text"]
+
+
+class _WildTails(_ExactLaw):
+    """The exact law inside 3.5 standard deviations of the marginal, 30 times it outside: a fit
+    that is poor where few forward particles are."""
+
+    def evaluate(self, t, x):
+        u = super().evaluate(t, x)
+        mu, v = _marginal(self.mean0, self.var0, self.horizon - t)
+        r = (x - torch.as_tensor(mu, dtype=x.dtype)).norm(dim=1) / math.sqrt(v)
+        return torch.where((r > 3.5).unsqueeze(1), 30.0 * u, u)
+
+
+def _exact_snapshots(mean0, var0, taus, n=2000, seed=0):  # ENVELOPE_PARTICLES: all of them
+    gen = np.random.default_rng(seed)
+    out = []
+    for s in taus:
+        mu, v = _marginal(mean0, var0, s)
+        out.append(mu + math.sqrt(v) * gen.standard_normal((n, 2)))
+    return out
+
+
+def test_the_input_envelope_holds_a_first_leg_whose_fit_is_wild_in_the_tails(tmp_path):
+    """`InputEnvelope` (docs/theory.md#start-distributions): its caps are twice the largest 99th
+    percentile of |u| on the snapshots next to each table time, the larger of two neighbours'
+    in between; a law 30 times too fast beyond 3.5 sigma of the exact marginals diverges without
+    it, and with it the first leg stays near q_t (the tails somewhat wide: they still go at twice
+    the cloud's pace)."""
+    from diffplan.stages.train.controller import ENVELOPE_FACTOR, InputEnvelope
+
+    p = _plane()
+    system = compile_system(p)
+    sp = p.start_problem
+    taus = np.linspace(0.0, sp.horizon, 25)
+    snaps = _exact_snapshots((-2.0, 1.0), 0.09, taus)
+    exact = _ExactLaw(sp, system, (-2.0, 1.0), 0.09)
+    env = InputEnvelope.fit(exact, sp.horizon, taus, snaps)
+    assert len(env.taus) == 3 * 24 + 1  # ENVELOPE_SUBSTEPS per interval, and the last snapshot
+
+    def q99(tau, k):  # the law at tau = T - t, t within the law's design (t_end = T - eps)
+        u = exact.evaluate(min(sp.horizon - tau, exact.design.law_end), torch.as_tensor(snaps[k]))
+        return float(torch.quantile(u.norm(dim=1), 0.99))
+
+    for k in (0, 6, 24):  # at a snapshot: 2 x the largest 99th percentile of |u| on it and its neighbours
+        j = int(np.argmin(np.abs(env.taus - taus[k])))
+        near = [i for i in (k - 1, k, k + 1) if 0 <= i < 25]
+        assert env.caps[j] == pytest.approx(ENVELOPE_FACTOR * max(q99(taus[k], i) for i in near), rel=1e-9)
+    inner = taus[3] + (taus[4] - taus[3]) / 3  # within an interval: the law at its time on both clouds
+    j = int(np.argmin(np.abs(env.taus - inner)))
+    assert env.caps[j] == pytest.approx(ENVELOPE_FACTOR * max(q99(inner, 3), q99(inner, 4)), rel=1e-9)
+    mid = sp.horizon - 0.5 * (env.taus[j] + env.taus[j + 1])
+    assert env.cap(mid) == pytest.approx(max(env.caps[j], env.caps[j + 1]))
+    u = torch.tensor([[3.0, 4.0], [0.0, 1e3]], dtype=torch.float64)
+    held = env(mid, u)
+    assert torch.equal(held[0], u[0]) or env.cap(mid) < 5.0
+    assert float(held[1].norm()) == pytest.approx(env.cap(mid)) and held[1, 0] == 0 and held[1, 1] > 0
+
+    second = _ExactLaw(p, system, (1.5, 0.0), 0.25)
+    wild = _WildTails(sp, system, (-2.0, 1.0), 0.09)
+    (tmp_path / "without").mkdir()
+    with pytest.raises(NumericalError, match="diverged"):  # without it the tails are thrown out
+        run_rollout(p, system, second, None, tmp_path / "without", start_leg=StartLeg(sp, wild, None))
+    wild.envelope = env
+    meta = run_rollout(p, system, second, None, tmp_path, start_leg=StartLeg(sp, wild, None))
+    data = load_rollout(tmp_path, meta)
+    eps, worst = sp.rollout.eps, [0.0, 0.0]
+    for t, cloud in zip(data.snapshot_times, data.snapshots.astype(np.float64)):
+        if t <= meta["split"]:  # the first leg against q_t
+            mu, v = _marginal((-2.0, 1.0), 0.09, eps + t)
+            worst = [max(worst[0], float(np.abs(cloud.mean(0) - mu).max())),
+                     max(worst[1], float(np.abs(cloud.var(0) / v - 1).max()))]
+    # measured: mean error 0.018, variance error 0.17, first leg energy ratio 0.00032
+    assert worst[0] < 0.035 and worst[1] < 0.25
+    assert meta["metrics"]["first_leg_energy_ratio"] < 0.001
+
+
+def test_the_exported_envelope_caps_each_row_as_the_in_process_one_does():
+    """`EnvelopedLaw` (the exported first leg) against `InputEnvelope`, row by row, at times
+    inside the table's intervals, on its times exactly and beyond both ends."""
+    from torch import nn
+
+    from diffplan.stages.export.law import EnvelopedLaw
+    from diffplan.stages.train.controller import InputEnvelope
+
+    env = InputEnvelope([0.0, 0.5, 1.0, 2.0], [8.0, 3.0, 5.0, 1.0], horizon=2.0)
+
+    class _Big(nn.Module):
+        def forward(self, t, x):
+            return x * 10.0
+
+    law = EnvelopedLaw(_Big(), env)
+    gen = torch.Generator().manual_seed(0)
+    t = torch.cat([torch.rand(200, generator=gen, dtype=torch.float64) * 2.4 - 0.2,
+                   torch.tensor([0.0, 1.0, 1.5, 2.0], dtype=torch.float64)])
+    x = torch.randn(len(t), 3, generator=gen, dtype=torch.float64)
+    got = law(t, x)
+    want = torch.stack([env(float(ti), xi.unsqueeze(0) * 10.0)[0] for ti, xi in zip(t, x)])
+    assert torch.allclose(got, want, rtol=1e-12, atol=1e-12)
+    assert float(got.norm(dim=1).max()) <= 8.0 + 1e-12 and (got.norm(dim=1) < 10 * x.norm(dim=1) - 1e-9).any()

@@ -78,6 +78,8 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
         out["handover_sums"] = "float32 screen, float64 blend"
         if problem.train.walls == "renormalize" and (problem.domain.bounded or problem.obstacles):
             out["handover_walls"] = "renormalized"  # the field as train.walls says, since 2026-12-23
+    if problem.obstacles and problem.rollout.grid != "uniform":  # since 2026-12-23 the guard's rate is
+        out["guard_rate"] = "1 / (2 h_max)"  # 1 / (2 h) at the grid's largest step h, not at horizon / steps
     if problem.domain.bounded:  # an integrator's stage outside the box: the law at its projection
         out["outside_domain"] = "projected"
     return out
@@ -89,7 +91,10 @@ def _start_problem(problem) -> "Problem | None":
 
 def _rollout_resolved(problem) -> dict[str, Any]:
     start = {} if problem.start is None else {  # the first leg's rollout options too (its own eps and grid)
-        "start": problem.fingerprint("start"), "start_rollout": problem.start_problem.fingerprint("rollout")}
+        "start": problem.fingerprint("start"), "start_rollout": problem.start_problem.fingerprint("rollout"),
+        # since 2026-12-23: the first leg's inputs within 2 x the 99th percentile at its forward
+        # particles (`InputEnvelope`), no handover on it, its guard's rate from its largest step
+        "first_leg": "input envelope 2 x q0.99, no handover, guard rate 1 / (2 h_max)"}
     # the time-resolved KL: the estimate that cannot go below zero (the paper's before 2026-12-22)
     # the end against the target: `target_miss` in the meta and its warning (since 2026-12-22; 2: the
     # stretch where the path strays is early, middle or late, 2026-12-23)

@@ -37,6 +37,9 @@ START_SPREAD = 0.01  # the first leg begins where the forward law has added this
 START_QUERIES_REASON = ("the first leg's law is fitted at the forward particles only: at small tau the KDE score "
                         "at far query points is about distance / h^2 and sets the fit's scale, so the law is worst "
                         "where the first leg begins (docs/theory.md#start-distributions)")
+START_HANDOVER_REASON = ("the first leg's particles follow the start's own forward cloud, where its law was fitted; "
+                         "the KDE field the handover blends in is largest in that cloud's tails, where the first "
+                         "leg runs outwards (docs/theory.md#start-distributions)")
 _PSD_TOL = 1e-10
 
 
@@ -202,7 +205,7 @@ class ProblemReader(NodeReader):
     def first_leg(self, node: Node, name: str, start: Start, declared: dict, declared_init, common: dict,
                   closed_form: bool) -> Problem:
         """The first leg's problem: the start law as its target over the start's horizon, the
-        declared stage options resolved for it (its own eps; no extra queries)."""
+        declared stage options resolved for it (its own eps; no extra queries, no handover)."""
         s_declared, eps_note = self.start_eps(declared, start, common["dynamics"])
         stages, init, resolved = resolve_auto(s_declared, declared_init, dynamics=common["dynamics"],
                                               target=start.law, horizon=start.horizon, dt=common["dt"],
@@ -212,6 +215,9 @@ class ProblemReader(NodeReader):
         if stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
             stages["train"] = dataclasses.replace(stages["train"], extra_queries=0)
             resolved = (*resolved, ("train.extra_queries", 0, START_QUERIES_REASON))
+        if stages["rollout"].handover:  # no handover on the first leg
+            stages["rollout"] = dataclasses.replace(stages["rollout"], handover=0.0)
+            resolved = (*resolved, ("rollout.handover", 0.0, START_HANDOVER_REASON))
         problem = Problem(
             name=name, leg="start", target=start.law, horizon=float(start.horizon), **common, **stages,
             train_init=init, resolved=resolved,

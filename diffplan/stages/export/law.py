@@ -346,6 +346,33 @@ class SaturatedLaw(nn.Module):
         return self.saturation(self.law(t, x).to(torch.float64))
 
 
+class EnvelopedLaw(nn.Module):
+    """`InputEnvelope`: |u| at most the cap of the law's time (the larger of the two snapshots'
+    caps around tau = horizon - t), direction kept; a `start`'s first leg."""
+
+    def __init__(self, law: nn.Module, envelope):
+        super().__init__()
+        self.law = law
+        self.horizon = float(envelope.horizon)
+        f64 = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
+        self.register_buffer("taus", f64(envelope.taus))
+        caps = np.asarray(envelope.caps, dtype=np.float64)
+        # the cap of each interval [tau_{k-1}, tau_k] (k = 1..K-1), the ends' outside them
+        pair = np.maximum(caps[:-1], caps[1:]) if len(caps) > 1 else caps
+        self.register_buffer("pair_caps", f64(pair))
+
+    def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        u = self.law(t, x).to(torch.float64)
+        tau = self.horizon - t.to(torch.float64)
+        # the interval's index by comparison with the K snapshot times (K is tens): searchsorted's
+        # side="left" as `InputEnvelope.cap` takes it, clamped to the first and last interval
+        k = (tau.unsqueeze(1) > self.taus.unsqueeze(0)).sum(1).clamp(1, max(1, self.taus.shape[0] - 1)) - 1
+        k = k.clamp(0, self.pair_caps.shape[0] - 1)
+        cap = self.pair_caps[k].unsqueeze(1)
+        norm = torch.linalg.vector_norm(u, dim=1, keepdim=True)
+        return u * (cap / norm.clamp_min(1e-300)).clamp(max=1.0)
+
+
 class SlowedLaw(nn.Module):
     """`rollout.stretch` s: the law's inputs divided by s (before the guard, as in-process; the
     time is mapped by `DesignedLaw`)."""
@@ -432,8 +459,8 @@ def exportable_law(ctrl: Controller, problem) -> nn.Module:
 
 
 def _unsaturated(ctrl: Controller, problem, reverse: bool = False) -> nn.Module:
-    """The module of `Controller.unsaturated`: the law, handover, slow-down, sign (a first leg's
-    `reverse`), guard and design range, in that order."""
+    """The module of `Controller.unsaturated`: the law, handover, input envelope (a first leg's),
+    slow-down, sign (a first leg's `reverse`), guard and design range, in that order."""
     builders = {ScoreNetController: ScoreLaw, PolicyNetController: PolicyLaw, KDEController: KDELaw,
                 GramianController: lambda c: GramianTableLaw(c, float(problem.rollout.eps))}
     inner = ctrl.inner if isinstance(ctrl, HandoverController) else ctrl
@@ -443,6 +470,8 @@ def _unsaturated(ctrl: Controller, problem, reverse: bool = False) -> nn.Module:
     law = build(inner)
     if inner is not ctrl:
         law = HandoverLaw(law, ctrl)
+    if ctrl.envelope is not None:
+        law = EnvelopedLaw(law, ctrl.envelope)
     if ctrl.design is not None and ctrl.design.stretch != 1.0:
         law = SlowedLaw(law, ctrl.design.stretch)
     if reverse:

@@ -100,6 +100,7 @@ class Controller:
     guard: "ObstacleGuard | None" = None  # set by load_controller when the problem has obstacles
     design: DesignRange | None = None  # set by load_controller: what the law does outside its range
     saturation: Saturation | None = None  # set by load_controller when the problem bounds the controls
+    envelope: "InputEnvelope | None" = None  # set by load_controller for a start's first leg
 
     def __call__(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """The inputs the actuators deliver: the law, guarded, then saturated."""
@@ -116,6 +117,8 @@ class Controller:
                     return torch.zeros(x.shape[0], d.m, dtype=x.dtype, device=x.device)
                 t, x = d.time(t), d.project(x)
             u = self.evaluate(float(t), x)
+            if self.envelope is not None:
+                u = self.envelope(float(t), u)
             if d is not None and d.stretch != 1.0:
                 u = u / d.stretch
             if reverse:
@@ -124,6 +127,78 @@ class Controller:
 
     def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+
+# the first leg's input envelope: ENVELOPE_FACTOR times the ENVELOPE_QUANTILE of |u| on (every k-th
+# of) ENVELOPE_PARTICLES forward particles of the snapshots next to each of its times
+ENVELOPE_PARTICLES = 2000
+ENVELOPE_QUANTILE = 0.99
+ENVELOPE_FACTOR = 2.0
+ENVELOPE_SUBSTEPS = 3  # table times per interval between snapshots
+
+
+class InputEnvelope:
+    """|u| at most twice what the law asks on the forward clouds it was fitted at: a `start`'s
+    first leg (docs/theory.md#start-distributions).
+
+    The first leg runs the start law outwards, into the tails of its forward cloud, where the
+    fitted score is poorest and an error grows along the path (a particle sent too fast lands
+    further out, where the fit is worse still). The envelope holds each particle to the inputs
+    the law asks on the clouds: at ENVELOPE_SUBSTEPS times per interval between forward
+    snapshots (the snapshot times included), the cap is ENVELOPE_FACTOR times the largest
+    ENVELOPE_QUANTILE of |pi(T - tau, x)| over the particles of each snapshot next to tau (up to
+    ENVELOPE_PARTICLES of each, evenly strided; a quantile, since the largest is the fit's own
+    tail error). Between two snapshots the law moves fast where the clouds do (a KDE law blends
+    two snapshots' fields; the swarm lies between their clouds), so the law is taken at the
+    interval's own times on both clouds. Between two table times the larger cap holds; a row above
+    it is scaled down to it, direction kept.
+    """
+
+    def __init__(self, taus, caps, horizon: float):
+        import numpy as np
+
+        taus, caps = np.asarray(taus, dtype=np.float64), np.asarray(caps, dtype=np.float64)
+        order = np.argsort(taus)
+        self.taus, self.caps, self.horizon = taus[order], caps[order], float(horizon)
+
+    @classmethod
+    def fit(cls, ctrl: "Controller", horizon: float, times, particles, device: str = "cpu") -> "InputEnvelope":
+        """The caps of ctrl's raw law (`evaluate`, at times within its design) on the forward
+        snapshots (times tau, particles)."""
+        import numpy as np
+
+        times = np.asarray(times, dtype=np.float64)
+        clouds = []
+        for pts in particles:
+            pts = np.asarray(pts)
+            stride = max(1, -(-len(pts) // ENVELOPE_PARTICLES))
+            clouds.append(torch.as_tensor(np.array(pts[::stride], dtype=np.float64), device=device))
+        table = []  # (tau, the snapshots next to it)
+        for k in range(len(times)):
+            table.append((times[k], [j for j in (k - 1, k, k + 1) if 0 <= j < len(times)]))
+            if k + 1 < len(times):
+                table += [(times[k] + f * (times[k + 1] - times[k]), [k, k + 1])
+                          for f in np.arange(1, ENVELOPE_SUBSTEPS) / ENVELOPE_SUBSTEPS]
+        caps = []
+        with torch.no_grad():
+            for tau, near in table:
+                t = min(max(float(horizon) - float(tau), 0.0), ctrl.design.law_end)
+                q = [float(torch.quantile(torch.linalg.vector_norm(ctrl.evaluate(t, clouds[j]).to(torch.float64),
+                                                                   dim=1), ENVELOPE_QUANTILE)) for j in near]
+                caps.append(ENVELOPE_FACTOR * max(q))
+        return cls([tau for tau, _ in table], caps, horizon)
+
+    def cap(self, t: float) -> float:
+        """The largest |u| allowed at the law's time t (tau = horizon - t)."""
+        import numpy as np
+
+        tau = self.horizon - float(t)
+        i = int(np.clip(np.searchsorted(self.taus, tau), 1, len(self.taus) - 1)) if len(self.taus) > 1 else 0
+        return float(max(self.caps[i - 1], self.caps[i])) if len(self.taus) > 1 else float(self.caps[0])
+
+    def __call__(self, t: float, u: torch.Tensor) -> torch.Tensor:
+        norm = torch.linalg.vector_norm(u, dim=1, keepdim=True)
+        return u * (self.cap(t) / norm.clamp_min(1e-300)).clamp(max=1.0).to(u.dtype)
 
 
 class ObstacleGuard:

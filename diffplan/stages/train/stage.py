@@ -18,7 +18,7 @@ from ...jsonutil import jsonable
 from ...numerics.nets import MLP, NetConfig
 from ...pipeline.fileio import write_text
 from .common import CHECKPOINT, FORMAT, TRAIN_STATE, WEIGHTS, _geometry, _kde_walls, _noise
-from .controller import Controller, DesignRange, ObstacleGuard, Saturation
+from .controller import Controller, DesignRange, InputEnvelope, ObstacleGuard, Saturation
 from .gramian import GramianController
 from .handover import HandoverController
 from .kde_control import KDEController
@@ -84,7 +84,8 @@ def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: C
     """The feedback pi(t, x) an artifact describes (weights loaded with weights_only=True).
 
     With obstacles, the laws `ALGORITHMS` marks guarded (score, kde, kl) come with an
-    `ObstacleGuard` at rate 1 / (2 dt), dt the rollout step; with `rollout.handover` > 0 a law
+    `ObstacleGuard` at rate 1 / (2 dt), dt the rollout's largest step (`guard_rate`); a start
+    problem's law (the first leg) comes with its `InputEnvelope`; with `rollout.handover` > 0 a law
     marked handover (score, kl) is wrapped in a `HandoverController` (the KDE field where the
     forward density is low) first (docs/theory.md#handover-and-obstacle-guard).
 
@@ -109,13 +110,26 @@ def load_controller(dir: Path, meta: dict[str, Any], problem: Problem, system: C
     if problem.rollout.handover > 0 and algo.handover:
         ctrl = _handover(ctrl, problem, system, forward, device)
     if problem.obstacles and algo.guarded:
-        steps = problem.rollout.steps or max(1, round(float(problem.horizon) / problem.dt))
-        span = float(problem.horizon) * float(problem.rollout.stretch)  # the rollout's, stretched
-        ctrl.guard = ObstacleGuard(problem, system, rate=0.5 * steps / span)
+        ctrl.guard = ObstacleGuard(problem, system, rate=guard_rate(problem))
     ctrl.design = DesignRange(problem, system)
+    if problem.leg == "start":  # the first leg runs outwards: its inputs within the law's own
+        ctrl.envelope = InputEnvelope.fit(ctrl, float(problem.horizon), forward.times, forward.particles, device)
     if problem.bounds is not None:
         ctrl.saturation = Saturation(problem.bounds)
     return ctrl
+
+
+def guard_rate(problem) -> float:
+    """The obstacle guard's rate: 1 / (2 h), h the largest step of the rollout's grid (stretched),
+    so that r h <= 1/2 holds at every step (a `dense_end` grid's largest step is up to twice
+    horizon / steps; docs/theory.md#handover-and-obstacle-guard)."""
+    from ..rollout.stage import rollout_grid
+
+    opt = problem.rollout
+    if opt.grid == "uniform":  # every step is the span / steps
+        steps = opt.steps or max(1, round(float(problem.horizon) / problem.dt))
+        return 0.5 * steps / (float(problem.horizon) * float(opt.stretch))
+    return 0.5 / float(np.diff(rollout_grid(problem)).max())
 
 
 def _handover(ctrl: Controller, problem, system, forward, device: str) -> HandoverController:
