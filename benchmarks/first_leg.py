@@ -76,15 +76,15 @@ def main(argv: list[str] | None = None) -> int:
     periodic = M.problem_periodic(problem)
     base = M.energy_distance(start, noise, periodic=periodic)
     runs = []
+    shipped = pipe.load("start_train")  # the shipped first leg: no handover, the envelope, the new rate
+    envelope = shipped.envelope  # (the loaded law is one object: each variant sets what it changes)
     for name in VARIANTS:
-        law = pipe.load("start_train")  # the shipped first leg: no handover, the envelope, the new rate
+        law = shipped
         if name == VARIANTS[0] and problem.rollout.handover > 0:
-            envelope, guard, design = law.envelope, law.guard, law.design
             with_handover = replace(sp, rollout=replace(sp.rollout, handover=problem.rollout.handover))
             law = _handover(law, with_handover, pipe.system, start_forward, pipe.device)
-            law.guard, law.design, law.envelope = guard, design, envelope
-        if name != VARIANTS[3]:
-            law.envelope = None
+            law.guard, law.design = shipped.guard, shipped.design
+        law.envelope = envelope if name == VARIANTS[3] else None
         if law.guard is not None:
             law.guard.rate = old_rate if name in VARIANTS[:2] else guard_rate(sp)
         t0 = time.perf_counter()
