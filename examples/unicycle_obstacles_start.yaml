@@ -83,5 +83,8 @@ train:
 # from a disc in each (none without it; 2 of 2000 with rollout.seed 2). The rollout took
 # 278 s instead of 24 s on a 2-core VM (110 s since its screen adds the kernels in tiers,
 # 2026-12-23). The README has the variants (level, kernel, seeds)
+# The first leg runs without the handover, its inputs held to its law's own on the start's
+# forward clouds (docs/theory.md#start-distributions): with the handover 5.35% of the
+# particles were put back from a disc on it, now none (docs/results.md)
 rollout: {steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
 report: {plot: [x, y]}

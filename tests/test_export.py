@@ -124,6 +124,9 @@ def test_a_start_exports_both_legs_in_one_file_guarded_after_the_sign_change(wor
     side = json.loads(Path(str(path) + ".json").read_text())
     par = side["parity"]
     assert par["error"] < 1.5e-5 and par["guard_active_fraction"] >= 0.10  # measured 7.5e-6 and 0.157
+    # the first leg's input envelope: at these tiny settings the law stays within it at the parity
+    # states (measured 0), so it is exercised below with its caps cut tenfold
+    assert par["envelope_active_fraction"] is not None
     L1 = 4.0 - 0.01 * 0.05 / 2  # the first leg begins at the start problem's eps (1% of p_start's variance)
     assert side["legs"]["first"]["span"] == pytest.approx(L1) and side["horizon"] == pytest.approx(L1 + 10.0)
     times = np.array(side["grid"]["times"])
@@ -133,6 +136,33 @@ def test_a_start_exports_both_legs_in_one_file_guarded_after_the_sign_change(wor
     # 0.0043 measured: the first leg spreads the swarm, which amplifies the file's float32 differences
     # (7.8e-8 on the same problem when the first leg began at eps = 0 with 50 uniform steps)
     assert par["rollout"]["relative_difference"] < 0.01 and par["rollout"]["steps"] == 100
+
+    # the exported module keeps the envelope in its place (after the law, before the sign and the guard):
+    # with its caps cut tenfold it binds at most rows of the first leg, in the file as in process
+    import torch
+
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.export.law import exportable_law
+    from diffplan.stages.train.controller import TwoLegs
+
+    problem = load_problem(work / "obstacles_start.yaml", TINY_OBSTACLES)
+    pipe = Pipeline(problem, cache=Cache(work / "cache"))
+    law = TwoLegs(pipe.load("start_train"), pipe.load("train"))
+    law.first.envelope.caps = law.first.envelope.caps / 10
+    module = exportable_law(law, problem)
+    gen = torch.Generator().manual_seed(0)
+    x = (torch.rand(300, 3, generator=gen, dtype=torch.float64) * torch.tensor([6.0, 6.0, 6.28])
+         - torch.tensor([3.0, 3.0, 3.14])).to(torch.float32)
+    bound = 0
+    for t in (0.5, 2.0, 3.9):  # first-leg times of the whole law
+        want = law(t, x.double())
+        got = module(torch.full((len(x),), t, dtype=torch.float32), x).double()
+        assert torch.allclose(got, want, rtol=1e-4, atol=1e-5 * float(want.abs().max()))
+        raw = law.first.evaluate(L1 - t, x.double())
+        bound += int((raw.norm(dim=1) > law.first.envelope.cap(L1 - t)).sum())
+    assert bound > 300  # the cut caps bind at more than a third of the 900 rows
 
 
 def test_onnx_batch_size_is_dynamic(unicycle):

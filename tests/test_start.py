@@ -322,3 +322,17 @@ def test_the_exported_envelope_caps_each_row_as_the_in_process_one_does():
     want = torch.stack([env(float(ti), xi.unsqueeze(0) * 10.0)[0] for ti, xi in zip(t, x)])
     assert torch.allclose(got, want, rtol=1e-12, atol=1e-12)
     assert float(got.norm(dim=1).max()) <= 8.0 + 1e-12 and (got.norm(dim=1) < 10 * x.norm(dim=1) - 1e-9).any()
+
+
+def test_the_first_leg_runs_without_the_handover_and_status_says_why():
+    from diffplan.pipeline.runner import Pipeline
+
+    p = load_problem_text(PLANE.format(start=START).replace("target_samples: 2000}",
+                                                            "target_samples: 2000, handover: 0.1}"))
+    assert p.rollout.handover == 0.1 and p.start_problem.rollout.handover == 0.0
+    rows = {r["option"]: r for row in Pipeline(p).status() if row["stage"] == "rollout" for r in row["auto"]}
+    assert rows["first leg: rollout.handover"]["value"] == 0.0
+    assert "tails" in rows["first leg: rollout.handover"]["reason"]
+    assert rows["first leg: rollout.eps"]["value"] == pytest.approx(0.01 * 0.09 / 2)
+    plain = load_problem_text(PLANE.format(start=START))  # without a handover there is nothing to turn off
+    assert "rollout.handover" not in [k for k, _, _ in plain.start_problem.resolved]

@@ -192,6 +192,9 @@ class Pipeline:
             auto = [{"option": leg + k, "value": v, "reason": why}
                     for k, v, why in STAGES[stage].of(self.problem).resolved
                     if k.split(".")[0] == stage.removeprefix("start_")]
+            if stage == "rollout" and self.problem.start_problem is not None:  # the first leg's own choices
+                auto += [{"option": "first leg: " + k, "value": v, "reason": why}
+                         for k, v, why in self.problem.start_problem.resolved if k.split(".")[0] == "rollout"]
             art = self.cache.get(stage, key, allow_incomplete=True)
             if art is not None:
                 state = "cached" if art.complete else "incomplete"

@@ -347,8 +347,8 @@ class SaturatedLaw(nn.Module):
 
 
 class EnvelopedLaw(nn.Module):
-    """`InputEnvelope`: |u| at most the cap of the law's time (the larger of the two snapshots'
-    caps around tau = horizon - t), direction kept; a `start`'s first leg."""
+    """`InputEnvelope`: |u| at most the cap of the law's time (the larger of the caps at the two
+    table times around tau = horizon - t), direction kept; a `start`'s first leg."""
 
     def __init__(self, law: nn.Module, envelope):
         super().__init__()
@@ -364,7 +364,7 @@ class EnvelopedLaw(nn.Module):
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         u = self.law(t, x).to(torch.float64)
         tau = self.horizon - t.to(torch.float64)
-        # the interval's index by comparison with the K snapshot times (K is tens): searchsorted's
+        # the interval's index by comparison with the K table times (K is a few hundred): searchsorted's
         # side="left" as `InputEnvelope.cap` takes it, clamped to the first and last interval
         k = (tau.unsqueeze(1) > self.taus.unsqueeze(0)).sum(1).clamp(1, max(1, self.taus.shape[0] - 1)) - 1
         k = k.clamp(0, self.pair_caps.shape[0] - 1)

@@ -105,8 +105,20 @@ class _Leg:
     def __init__(self, ctrl, sign: float = 1.0, to_leg: Callable[[float], float] = lambda t: t):
         self.ctrl, self.sign, self.to_leg, self.guard = ctrl, sign, to_leg, ctrl.guard
 
+    def raw(self, t: float, x: torch.Tensor) -> torch.Tensor:
+        return self.ctrl.evaluate(self.to_leg(t), x)
+
     def evaluate(self, t: float, x: torch.Tensor) -> torch.Tensor:
-        return self.sign * self.ctrl.evaluate(self.to_leg(t), x)
+        """The law's u before the guard: evaluated, within its envelope (a first leg's), signed."""
+        u, env = self.raw(t, x), self.ctrl.envelope
+        return self.sign * (u if env is None else env(self.to_leg(t), u))
+
+    def capped(self, t: float, x: torch.Tensor) -> torch.Tensor | None:
+        """(B,) bool: where the input envelope scales u down (None without one)."""
+        env = self.ctrl.envelope
+        if env is None:
+            return None
+        return torch.linalg.vector_norm(self.raw(t, x).to(torch.float64), dim=1) > env.cap(self.to_leg(t))
 
     def weight(self, t: float, x: torch.Tensor) -> torch.Tensor:
         return self.ctrl.weight(self.to_leg(t), x)
@@ -145,6 +157,8 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
         {"t": (N,) float32, "x": (N, d) float32, "u": (N, m) float64 the controller's output,
         "guard_active": fraction of the pairs where the guard changes u (None without a guard),
         "handover_active": fraction where the handover weight is above zero (None without it),
+        "envelope_active": fraction where the input envelope scales u down (None without one: a
+        start's first leg has it),
         "exercised": fraction where either is (None with neither), "scale": the largest input the law
         asks for before its saturation (0 without bounds), "spread": max |u(one row) - u(in the
         batch)| / max(max |u|, scale, U_FLOOR) over SPREAD_ROWS states per time}.
@@ -157,7 +171,7 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     lo, hi = _region(problem, forward)
     k = PARITY_STATES_PER_TIME
     none = torch.zeros(0, problem.d, dtype=torch.float64)
-    ts, xs, us, active, handed, spread, scale = [], [], [], [], [], 0.0, 0.0
+    ts, xs, us, active, handed, enveloped, spread, scale = [], [], [], [], [], [], 0.0, 0.0
     for t, leg in _parity_legs(problem, ctrl, rng):
         handover = isinstance(leg.ctrl, HandoverController)
         n_guard = int(round(GUARD_SHARE * k)) if leg.guard is not None else 0
@@ -176,6 +190,9 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
                 active.append(leg.guard.active(x, leg.evaluate(float(t), x)))
             if handover:
                 handed.append(leg.weight(float(t), x) > 0)
+            capped = leg.capped(float(t), x)
+            if capped is not None:
+                enveloped.append(capped)
             for i in range(min(SPREAD_ROWS, len(x))):
                 spread = max(spread, float((ctrl(float(t), x[i:i + 1])[0] - u[i]).abs().max()))
         ts.append(np.full(len(x), t, dtype=np.float32))
@@ -185,6 +202,7 @@ def parity_points(problem, ctrl, forward) -> dict[str, Any]:
     either = [a | h for a, h in zip(active, handed)] if active and handed else active or handed
     return {"t": np.concatenate(ts), "x": np.concatenate(xs), "u": np.concatenate(us),
             "guard_active": fraction(active), "handover_active": fraction(handed), "exercised": fraction(either),
+            "envelope_active": fraction(enveloped),
             "scale": scale, "spread": spread / max(float(np.abs(np.concatenate(us)).max()), scale, U_FLOOR)}
 
 
