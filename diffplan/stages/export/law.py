@@ -29,8 +29,8 @@ from ..train.kl import PolicyNetController
 from ..train.score import ScoreNetController
 
 __all__ = ["GRAMIAN_TABLE_POINTS", "KDE_BLOCK", "ScoreLaw", "PolicyLaw", "GramianTableLaw", "SnapshotKDE", "KDELaw",
-           "HandoverLaw", "DesignedLaw", "SaturatedLaw", "SlowedLaw", "Float32Law", "GuardedLaw", "NegatedLaw",
-           "TwoLegLaw", "exportable_law"]
+           "HandoverLaw", "DesignedLaw", "SaturatedLaw", "EnvelopedLaw", "SlowedLaw", "Float32Law", "GuardedLaw",
+           "NegatedLaw", "TwoLegLaw", "exportable_law"]
 
 # Nodes of the gramian law's time table, uniform in log(T - t) over [eps, T]: the linear
 # interpolation's relative error is about (9/8) h^2 for h the node spacing in log(T - t)

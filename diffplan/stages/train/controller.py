@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["Controller", "DesignRange", "Saturation", "ObstacleGuard", "TwoLegs"]
+__all__ = ["Controller", "DesignRange", "Saturation", "InputEnvelope", "ObstacleGuard", "TwoLegs", "ENVELOPE_PARTICLES",
+           "ENVELOPE_QUANTILE", "ENVELOPE_FACTOR", "ENVELOPE_SUBSTEPS"]
 
 
 class Saturation:

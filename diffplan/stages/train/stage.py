@@ -31,7 +31,7 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from ..forward.stage import ForwardData
 
-__all__ = ["run_train", "load_controller", "load_network", "load_gramian", "load_kde"]
+__all__ = ["run_train", "load_controller", "guard_rate", "load_network", "load_gramian", "load_kde"]
 
 
 def run_train(problem: Problem, system: CompiledSystem, forward: ForwardData, out: Path, *, device: str = "cpu",
