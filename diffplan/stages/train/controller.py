@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["Controller", "DesignRange", "Saturation", "InputEnvelope", "ObstacleGuard", "TwoLegs", "ENVELOPE_PARTICLES",
-           "ENVELOPE_QUANTILE", "ENVELOPE_FACTOR", "ENVELOPE_SUBSTEPS"]
+           "ENVELOPE_QUANTILE", "ENVELOPE_FACTOR", "ENVELOPE_SUBSTEPS", "GUARD_MARGIN"]
 
 
 class Saturation:
@@ -202,6 +202,11 @@ class InputEnvelope:
         return u * (self.cap(t) / norm.clamp_min(1e-300)).clamp(max=1.0).to(u.dtype)
 
 
+# the guard's shell, a share of the obstacle's size (1% before 2026-12-24: particles sliding along a
+# wall at 1% cut its corner within a step; docs/theory.md#handover-and-obstacle-guard)
+GUARD_MARGIN = 0.05
+
+
 class ObstacleGuard:
     """u -> u' with the closed-loop velocity's component into each obstacle limited to rate times
     the distance to it: n . (g0 + G u') >= -rate * dist (n the outward normal of the obstacle).
@@ -213,12 +218,13 @@ class ObstacleGuard:
     outside too), inside it pushes out; elsewhere u is untouched.
     """
 
-    def __init__(self, problem, system, rate: float):
+    def __init__(self, problem, system, rate: float, margin: float = GUARD_MARGIN):
         self.system, self.rate = system, float(rate)
         self.obstacles = list(problem.obstacles)
-        # the bound holds off a thin shell (1% of the obstacle's size), not the surface itself, so
-        # particles the field presses against an obstacle hover outside it instead of grazing it
-        self.margin = {id(ob): 0.01 * ob.size for ob in self.obstacles}
+        # the bound holds off a thin shell (GUARD_MARGIN of the obstacle's size), not the surface
+        # itself, so particles the field presses against an obstacle hover outside it instead of
+        # grazing it, and a step that slides along a face past a box's corner clears the corner
+        self.margin = {id(ob): float(margin) * ob.size for ob in self.obstacles}
         dom = problem.domain
         self.periods = ({i: float(dom.upper[i] - dom.lower[i]) for i in dom.periodic}
                         if dom.bounded else {})
