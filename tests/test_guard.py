@@ -2,8 +2,9 @@
 does to a velocity that points into an obstacle, against values worked out by hand.
 
 The contract (train/controller.py): u' makes n . (g0 + G u') >= -rate * (dist - margin), n the
-outward normal, margin a share of the obstacle's size (the radius; a box's shortest side; 5% by
-default, 1% in these tests); where the bound is violated u' = u + G^T n (n^T G G^T n)^-1 (-rate (dist - margin) - n . v), elsewhere u' = u.
+outward normal, margin a share of the obstacle's size (the radius, 1% by default; a box's shortest
+side, 5% by default; 1% for both in these tests); where the bound is violated
+u' = u + G^T n (n^T G G^T n)^-1 (-rate (dist - margin) - n . v), elsewhere u' = u.
 For the integrator xdot = u (G = I) that is u' = u + need * n: only the normal component changes,
 to exactly -rate (dist - margin).
 """
@@ -17,7 +18,7 @@ import torch
 from diffplan.geometry.free_set import Geometry
 from diffplan.numerics.system import compile_system
 from diffplan.problem.loader import load_problem_text
-from diffplan.stages.train.controller import GUARD_MARGIN, ObstacleGuard
+from diffplan.stages.train.controller import BOX_GUARD_MARGIN, GUARD_MARGIN, ObstacleGuard
 
 pytestmark = pytest.mark.usefixtures("one_thread")  # deterministic floats, fast small tensors
 
@@ -74,9 +75,9 @@ def test_disc_distance_and_normal(angle, radius, dist):
 def test_disc_margin_is_its_share_of_the_radius():
     guard = guard_of(DISC, rate=1.0)
     assert guard.margin[id(guard.obstacles[0])] == pytest.approx(0.005, abs=1e-15)
-    problem = load_problem_text(DISC)  # by default GUARD_MARGIN (5%) of the radius
+    problem = load_problem_text(DISC)  # by default GUARD_MARGIN (1%) of the radius
     default = ObstacleGuard(problem, compile_system(problem), rate=1.0)
-    assert GUARD_MARGIN == 0.05 and default.margin[id(default.obstacles[0])] == pytest.approx(0.025, abs=1e-15)
+    assert GUARD_MARGIN == 0.01 and default.margin[id(default.obstacles[0])] == pytest.approx(0.005, abs=1e-15)
 
 
 def test_disc_velocity_into_it_near_the_surface_is_cut_to_rate_times_distance():
@@ -240,9 +241,12 @@ def test_box_distance_and_normal_of_the_nearest_face(point, dist, normal):
     assert got_n[0].tolist() == list(normal)
 
 
-def test_box_margin_is_one_percent_of_the_shortest_side():
+def test_box_margin_is_its_share_of_the_shortest_side():
     guard = guard_of(BOX, rate=1.0)
     assert guard.margin[id(guard.obstacles[0])] == pytest.approx(0.005, abs=1e-15)
+    problem = load_problem_text(BOX)  # by default BOX_GUARD_MARGIN (5%): a box's corners need the room
+    default = ObstacleGuard(problem, compile_system(problem), rate=1.0)
+    assert BOX_GUARD_MARGIN == 0.05 and default.margin[id(default.obstacles[0])] == pytest.approx(0.025, abs=1e-15)
 
 
 def test_box_velocity_into_a_face_is_cut_and_the_parallel_part_kept():

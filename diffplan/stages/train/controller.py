@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 
 __all__ = ["Controller", "DesignRange", "Saturation", "InputEnvelope", "ObstacleGuard", "TwoLegs", "ENVELOPE_PARTICLES",
-           "ENVELOPE_QUANTILE", "ENVELOPE_FACTOR", "ENVELOPE_SUBSTEPS", "GUARD_MARGIN"]
+           "ENVELOPE_QUANTILE", "ENVELOPE_FACTOR", "ENVELOPE_SUBSTEPS", "GUARD_MARGIN",
+           "BOX_GUARD_MARGIN"]
 
 
 class Saturation:
@@ -202,9 +203,11 @@ class InputEnvelope:
         return u * (self.cap(t) / norm.clamp_min(1e-300)).clamp(max=1.0).to(u.dtype)
 
 
-# the guard's shell, a share of the obstacle's size (1% before 2026-12-24: particles sliding along a
-# wall at 1% cut its corner within a step; docs/theory.md#handover-and-obstacle-guard)
-GUARD_MARGIN = 0.05
+# the guard's shell, a share of the obstacle's size: a ball's (a smooth surface's), and a box's, whose
+# corners a particle sliding along a face at 1% cut within a step (1% for boxes too before 2026-12-24;
+# docs/theory.md#handover-and-obstacle-guard)
+GUARD_MARGIN = 0.01
+BOX_GUARD_MARGIN = 0.05
 
 
 class ObstacleGuard:
@@ -218,13 +221,21 @@ class ObstacleGuard:
     outside too), inside it pushes out; elsewhere u is untouched.
     """
 
-    def __init__(self, problem, system, rate: float, margin: float = GUARD_MARGIN):
+    def __init__(self, problem, system, rate: float, margin: float | None = None):
+        from ...geometry.shapes import Box
+
         self.system, self.rate = system, float(rate)
         self.obstacles = list(problem.obstacles)
-        # the bound holds off a thin shell (GUARD_MARGIN of the obstacle's size), not the surface
-        # itself, so particles the field presses against an obstacle hover outside it instead of
-        # grazing it, and a step that slides along a face past a box's corner clears the corner
-        self.margin = {id(ob): float(margin) * ob.size for ob in self.obstacles}
+        # the bound holds off a thin shell (GUARD_MARGIN of a ball's size, BOX_GUARD_MARGIN of a box's;
+        # `margin`: one share for every shape), not the surface itself, so particles the field presses
+        # against an obstacle hover outside it instead of grazing it, and a step that slides along a
+        # box's face past its corner clears the corner
+        def share(ob) -> float:
+            if margin is not None:
+                return float(margin)
+            return BOX_GUARD_MARGIN if isinstance(ob, Box) else GUARD_MARGIN
+
+        self.margin = {id(ob): share(ob) * ob.size for ob in self.obstacles}
         dom = problem.domain
         self.periods = ({i: float(dom.upper[i] - dom.lower[i]) for i in dom.periodic}
                         if dom.bounded else {})
