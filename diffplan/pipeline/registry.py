@@ -78,7 +78,7 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
         out["handover_sums"] = "float32 screen, float64 blend"
         if problem.train.walls == "renormalize" and (problem.domain.bounded or problem.obstacles):
             out["handover_walls"] = "renormalized"  # the field as train.walls says, since 2026-12-23
-    if any(type(ob).__name__ == "Box" for ob in problem.obstacles):  # since 2026-12-24 the guard's shell
+    if any(not ob.smooth for ob in problem.obstacles):  # since 2026-12-24 the guard's shell
         out["guard_margin_box"] = 0.05  # at a box is 5% of its shortest side (1% before; a ball's: 1%)
     if problem.obstacles and problem.rollout.grid != "uniform":  # since 2026-12-23 the guard's rate is
         out["guard_rate"] = "1 / (2 h_max)"  # 1 / (2 h) at the grid's largest step h, not at horizon / steps

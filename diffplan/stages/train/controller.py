@@ -222,8 +222,6 @@ class ObstacleGuard:
     """
 
     def __init__(self, problem, system, rate: float, margin: float | None = None):
-        from ...geometry.shapes import Box
-
         self.system, self.rate = system, float(rate)
         self.obstacles = list(problem.obstacles)
         # the bound holds off a thin shell (GUARD_MARGIN of a ball's size, BOX_GUARD_MARGIN of a box's;
@@ -233,7 +231,7 @@ class ObstacleGuard:
         def share(ob) -> float:
             if margin is not None:
                 return float(margin)
-            return BOX_GUARD_MARGIN if isinstance(ob, Box) else GUARD_MARGIN
+            return GUARD_MARGIN if ob.smooth else BOX_GUARD_MARGIN  # a box has edges and corners
 
         self.margin = {id(ob): share(ob) * ob.size for ob in self.obstacles}
         dom = problem.domain
