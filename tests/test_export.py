@@ -145,12 +145,13 @@ def test_a_start_exports_both_legs_in_one_file_guarded_after_the_sign_change(wor
     from diffplan.pipeline.runner import Pipeline
     from diffplan.problem.loader import load_problem
     from diffplan.stages.export.law import exportable_law
-    from diffplan.stages.train.controller import TwoLegs
+    from diffplan.stages.train.controller import InputEnvelope, TwoLegs
 
     problem = load_problem(work / "obstacles_start.yaml", TINY_OBSTACLES)
     pipe = Pipeline(problem, cache=Cache(work / "cache"))
     law = TwoLegs(pipe.load("start_train"), pipe.load("train"))
-    law.first.envelope.caps = law.first.envelope.caps / 10
+    env = law.first.envelope
+    law.first.envelope = InputEnvelope(env.taus, env.caps / 10, env.horizon)
     module = exportable_law(law, problem)
     gen = torch.Generator().manual_seed(0)
     x = (torch.rand(300, 3, generator=gen, dtype=torch.float64) * torch.tensor([6.0, 6.0, 6.28])

@@ -356,19 +356,15 @@ class EnvelopedLaw(nn.Module):
         self.horizon = float(envelope.horizon)
         f64 = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
         self.register_buffer("taus", f64(envelope.taus))
-        caps = np.asarray(envelope.caps, dtype=np.float64)
-        # the cap of each interval [tau_{k-1}, tau_k] (k = 1..K-1), the ends' outside them
-        pair = np.maximum(caps[:-1], caps[1:]) if len(caps) > 1 else caps
-        self.register_buffer("pair_caps", f64(pair))
+        self.register_buffer("interval_caps", f64(envelope.interval_caps))
 
     def forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         u = self.law(t, x).to(torch.float64)
         tau = self.horizon - t.to(torch.float64)
-        # the interval's index by comparison with the K table times (K is a few hundred): searchsorted's
-        # side="left" as `InputEnvelope.cap` takes it, clamped to the first and last interval
-        k = (tau.unsqueeze(1) > self.taus.unsqueeze(0)).sum(1).clamp(1, max(1, self.taus.shape[0] - 1)) - 1
-        k = k.clamp(0, self.pair_caps.shape[0] - 1)
-        cap = self.pair_caps[k].unsqueeze(1)
+        # the interval as `InputEnvelope.cap` finds it (searchsorted, side "left"), by comparison with
+        # the table's times (a few hundred), clamped to the first and last interval
+        k = ((tau.unsqueeze(1) > self.taus.unsqueeze(0)).sum(1) - 1).clamp(0, self.interval_caps.shape[0] - 1)
+        cap = self.interval_caps[k].unsqueeze(1)
         norm = torch.linalg.vector_norm(u, dim=1, keepdim=True)
         return u * (cap / norm.clamp_min(1e-300)).clamp(max=1.0)
 

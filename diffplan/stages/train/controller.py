@@ -162,6 +162,9 @@ class InputEnvelope:
         taus, caps = np.asarray(taus, dtype=np.float64), np.asarray(caps, dtype=np.float64)
         order = np.argsort(taus)
         self.taus, self.caps, self.horizon = taus[order], caps[order], float(horizon)
+        # the cap of each interval between two table times (the larger of its ends'); outside the
+        # table the first or the last interval's
+        self.interval_caps = np.maximum(self.caps[:-1], self.caps[1:]) if len(self.caps) > 1 else self.caps
 
     @classmethod
     def fit(cls, ctrl: "Controller", horizon: float, times, particles, device: str = "cpu") -> "InputEnvelope":
@@ -194,9 +197,8 @@ class InputEnvelope:
         """The largest |u| allowed at the law's time t (tau = horizon - t)."""
         import numpy as np
 
-        tau = self.horizon - float(t)
-        i = int(np.clip(np.searchsorted(self.taus, tau), 1, len(self.taus) - 1)) if len(self.taus) > 1 else 0
-        return float(max(self.caps[i - 1], self.caps[i])) if len(self.taus) > 1 else float(self.caps[0])
+        k = int(np.searchsorted(self.taus, self.horizon - float(t))) - 1
+        return float(self.interval_caps[min(max(k, 0), len(self.interval_caps) - 1)])
 
     def __call__(self, t: float, u: torch.Tensor) -> torch.Tensor:
         norm = torch.linalg.vector_norm(u, dim=1, keepdim=True)

@@ -140,8 +140,7 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
     geometry = _geometry(problem)
     noise = _noise(problem, geometry)
     ro = problem.rollout
-    # renormalised at the walls and obstacles like the score targets (train.walls): unrenormalised,
-    # the field near a disc points away from it, and a first leg, run backwards, pushes into it
+    # renormalised at the walls and obstacles like the score targets (train.walls)
     kde = _kde_controller(problem, system, forward, device,
                           None if problem.noise.score_vanishes else _NoiseScore(system, noise),
                           ro.handover_bandwidth_scale or problem.train.bandwidth_scale)
