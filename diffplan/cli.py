@@ -152,17 +152,19 @@ def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Opt
     it chooses are --set strings after the user's (measure False: only from a probe already cached)."""
     import dataclasses
 
-    from .pipeline.cache import Cache
-    from .pipeline.runner import Pipeline
     from .problem.loader import load_problem
-    from .progress import log
 
     overrides = list(overrides or [])
     if budget is not None:
         overrides.append(f"budget={budget}")
+    # the file first: a mistake in it is reported before torch is imported (a second, not three)
     problem = load_problem(problem_path, overrides)
-    cache = Cache(cache_dir)
     device = _check_device(device)
+    from .pipeline.cache import Cache
+    from .pipeline.runner import Pipeline
+    from .progress import log
+
+    cache = Cache(cache_dir)
     if problem.budget:
         from .pipeline.budget import plan_budget
 
@@ -204,10 +206,10 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
 
     Example: diffplan check problems/unicycle.yaml
     """
+    pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else (), measure=False)
     from .stages.check.render import render_check
     from .stages.check.stage import check_exit_code
 
-    pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else (), measure=False)
     art = pipe.get("check")
     result = art.meta
     if json_:
@@ -362,10 +364,11 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
     Example: diffplan run problems/unicycle.yaml
     """
     from .errors import CheckFailed
+
+    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads, budget=budget)
     from .stages.check.render import check_summary
     from .stages.check.stage import check_exit_code
 
-    pipe = _pipeline(problem, set_, cache_dir, device, threads=threads, budget=budget)
     result = pipe.get("check").meta
     _stderr().print(f"check: {check_summary(result)}")
     if check_exit_code(result, strict=strict) != 0 and not no_check:
@@ -436,12 +439,13 @@ def export(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_
     Example: diffplan export problems/unicycle.yaml -o policy.onnx
     """
     from .stages.export.formats import FORMATS
-    from .stages.export.stage import export_law, sidecar_path
 
     if fmt not in FORMATS:
         raise DiffplanError(f"--format: expected one of {', '.join(sorted(FORMATS))}, got {fmt!r}")
     FORMATS[fmt].require()  # before anything is trained
     pipe = _pipeline(problem, set_, cache_dir, device, threads=threads, budget=budget)
+    from .stages.export.stage import export_law, sidecar_path
+
     path = output or Path(f"{pipe.problem.name}{FORMATS[fmt].suffix}")
     sidecar = export_law(pipe, path, fmt=fmt)
     if json_:

@@ -29,6 +29,21 @@ def test_help_is_fast_and_imports_no_torch():
     assert "check" in out.stdout and "rollout" in out.stdout
 
 
+@pytest.mark.parametrize("command", ["check", "train", "run", "export", "status"])
+def test_a_mistake_in_the_file_is_reported_before_torch_is_imported(tmp_path, command):
+    """The file and the --set values are validated first: a typo costs a second, not torch's import."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(UNICYCLE.read_text().replace("horizon:", "horizon: -1\nold_horizon:", 1))
+    code = ("import sys\nimport diffplan.cli as c\n"
+            f"sys.argv = ['diffplan', {command!r}, {str(bad)!r}, '--cache-dir', {str(tmp_path / 'c')!r}]\n"
+            "try:\n    c.main()\nexcept SystemExit as e:\n    print('EXIT', e.code, file=sys.stderr)\n"
+            "print('TORCH' if 'torch' in sys.modules else 'NO-TORCH', file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert "EXIT 2" in out.stderr and "bad.yaml:" in out.stderr and "horizon" in out.stderr, out.stderr
+    assert "NO-TORCH" in out.stderr
+    assert not (tmp_path / "c").exists()
+
+
 def test_every_command_has_help(tmp_path):
     for cmd in ("check", "forward", "train", "rollout", "report", "run", "export", "robustness", "status",
                 "clean", "init"):

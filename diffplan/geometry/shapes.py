@@ -15,11 +15,14 @@ included) are what cache keys hash.
 """
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
-from typing import Any, ClassVar, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, Mapping, Sequence
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # annotations only: a problem file is validated without importing torch
+    import torch
 
 __all__ = ["Vector", "NO_PERIODS", "Shape", "Ball", "Box", "SHAPES"]
 
@@ -27,15 +30,23 @@ Vector = tuple[float, ...]
 NO_PERIODS: Mapping[int, float] = {}
 
 
+def _is_tensor(v) -> bool:
+    """A torch tensor, asked without importing torch (none can exist before it is imported)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(v, torch.Tensor)
+
+
 def _const(values, like):
     """values as an array of `like`'s kind: a tensor of its dtype and device, or float64 numpy."""
-    if isinstance(like, torch.Tensor):
+    if _is_tensor(like):
+        import torch
+
         return torch.as_tensor(np.asarray(values, dtype=float), dtype=like.dtype, device=like.device)
     return np.asarray(values, dtype=float)
 
 
 def _round(v):
-    return torch.round(v) if isinstance(v, torch.Tensor) else np.round(v)
+    return sys.modules["torch"].round(v) if _is_tensor(v) else np.round(v)
 
 
 class Shape:
@@ -55,7 +66,7 @@ class Shape:
         per = [k for k, j in enumerate(self.dims) if j in periods]
         if not per:
             return None
-        shift = np.zeros_like(xs) if isinstance(xs, np.ndarray) else torch.zeros_like(xs)
+        shift = np.zeros_like(xs) if isinstance(xs, np.ndarray) else sys.modules["torch"].zeros_like(xs)
         for k in per:
             p = float(periods[self.dims[k]])
             shift[:, k] = p * _round((xs[:, k] - float(self.anchor[k])) / p)
@@ -105,6 +116,8 @@ class Ball(Shape):
     def entry(self, a: torch.Tensor, d: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS):
         """(s, extra): s (N,) in (0, 1] where a + s d first enters the ball (+inf if it does not);
         extra is what `land` needs (the image shift)."""
+        import torch
+
         shift = self.image_shift(a, periods)
         f = a - _const(self.center, a) - (0 if shift is None else shift)
         qa = (d * d).sum(1)
@@ -128,6 +141,8 @@ class Ball(Shape):
 
     def mirror(self, xs: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS) -> torch.Tensor:
         """Points inside moved radially to their mirror image (radius r - e -> r + e); others unchanged."""
+        import torch
+
         rel = self.offset(xs, periods)
         dist = rel.norm(dim=1, keepdim=True).clamp_min(1e-12)
         b = float(self.radius)
@@ -234,6 +249,8 @@ class Box(Shape):
 
     def distance_normal(self, xs: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS):
         """(signed distance (N,): exact inside, a lower bound outside; outward normal (N, k) of the nearest face)."""
+        import torch
+
         xs = self.image(xs, periods)
         gaps = torch.cat([_const(self.lower, xs) - xs, xs - _const(self.upper, xs)], 1)  # > 0: outside that face
         g, face = gaps.max(1)
@@ -245,6 +262,8 @@ class Box(Shape):
     def entry(self, a: torch.Tensor, d: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS):
         """(s, extra): s (N,) in (0, 1] where a + s d first enters the open box (+inf if it does not);
         extra = (image shift, entry face) for `land`."""
+        import torch
+
         shift = self.image_shift(a, periods)
         if shift is not None:
             a = a - shift
@@ -259,6 +278,8 @@ class Box(Shape):
 
     def land(self, p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, extra):
         """(p, n): the crossing points p (N, k) put exactly on the entry face, and its normal into the free set."""
+        import torch
+
         shift, face = extra
         lo, hi = _const(self.lower, p), _const(self.upper, p)
         up = (b - a).gather(1, face.unsqueeze(1)).squeeze(1) > 0
@@ -277,6 +298,8 @@ class Box(Shape):
 
         No periodic image is taken here (the KL rollout's reflection never took one), so `periods` is unused.
         """
+        import torch
+
         a, b = _const(self.lower, xs), _const(self.upper, xs)
         k = len(self.dims)
         inside = ((xs > a) & (xs < b)).all(1, keepdim=True)
