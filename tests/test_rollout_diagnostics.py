@@ -209,6 +209,7 @@ def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text)
                            "target sample scores 0.001), covariance error 0.6 (threshold 0.3; a fresh target")
     assert "strays from the forward law from t = 3 (T - t = 1): deviation 0.6" in text
     assert "the end is wider than the target (trace ratio 1.6)" in text and "more forward.particles (now 400)" in text
+    assert "At the end, x, y are wider than the target's (variance 1.6, 1.6 times)." in text
     early = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 0.7, 0.5, 0.4]),
                         horizon=4.0)
     assert early["where"] == "early" and "narrower than the target" in target_miss_warning(early)
@@ -218,6 +219,14 @@ def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text)
     middle = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),
                          horizon=5.0)
     assert middle["where"] == "middle" and "in the third quarter of the path" in target_miss_warning(middle)
+    assert "At the end" not in target_miss_warning(middle)  # 1.5 times: within COORDINATE_SPREAD
+    # one coordinate too wide and the other too narrow: a trace ratio near 1 hides both, the names do not
+    split = _series([1.0, 1.0, 1.0, 1.0])
+    split["cov"][-1] = [[1.7, 0.0], [0.0, 0.4]]
+    both = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, split, horizon=4.0)
+    assert both["path"]["variance_ratio"] == pytest.approx([1.7, 0.4])
+    assert ("At the end, x is wider than the target's (variance 1.7 times); y is narrower than the "
+            "target's (variance 0.4 times).") in target_miss_warning(both)
     assert "rollout.handover" not in middle["advice"]
     walled = SQUARE.replace("noise:", "obstacles: [{ball: {center: {x: -0.5, y: -0.5}, radius: 0.2}}]\nnoise:")
     # (the kde law has no network to hand over from: not named for it)

@@ -43,7 +43,7 @@ __all__ = [
     "EXPLODE_SPANS", "EFFORT_JUMP", "EFFORT_SERIES_POINTS", "OUTSIDE_QUANTILE", "OUTSIDE_FRACTION",
     "OUTSIDE_PARTICLES", "RolloutWatch", "nearest_snapshot", "jump_ratios", "effort_jump", "leaving_forward_cloud",
     "effort_warning", "forward_cloud_warning", "MISS_ENERGY_RATIO", "MISS_COV_ERROR", "MISS_FLOOR",
-    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "path_deviation", "target_miss", "target_miss_warning",
+    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "COORDINATE_SPREAD", "path_deviation", "target_miss", "target_miss_warning",
 ]
 
 EXPLODE_SPANS = 100.0  # a particle this many spans outside the box of the start and target clouds: diverged
@@ -58,6 +58,7 @@ MISS_FLOOR = 2.0  # a figure counts as missed only above this many times a fresh
 PATH_DEVIATION = 0.15  # where the path strays: mean or covariance deviation from p^f_{T-t} above this
 LATE_SHARE = 0.25  # a stray that starts in the last quarter of the path (s = T - t <= this x T): "late"
 EARLY_SHARE = 0.5  # one that starts in the first half (s = T - t >= this x T): "early"; between: "middle"
+COORDINATE_SPREAD = 1.5  # a miss names the coordinates whose end variance is this many times the target's, or 1 / this
 _STREAM = 0x6F7574  # "out": the subsamples' generator is seeded with (rollout.seed, this, snapshot)
 
 
@@ -352,8 +353,9 @@ def path_deviation(series: dict[str, Any]) -> dict[str, Any] | None:
     Returns:
         None without a forward stage, else t, forward_t, mean (|mu_c - mu_f| / sqrt(tr Sigma_f)),
         cov (||Sigma_c - Sigma_f||_F / ||Sigma_f||_F; None where Sigma_f = 0, a Dirac), onset (the
-        index of the first snapshot where either exceeds `PATH_DEVIATION`, or None) and the trace
-        ratio tr Sigma_c / tr Sigma_f at the last snapshot (None where Sigma_f = 0).
+        index of the first snapshot where either exceeds `PATH_DEVIATION`, or None), the trace
+        ratio tr Sigma_c / tr Sigma_f at the last snapshot (None where Sigma_f = 0) and there, per
+        coordinate, the variance ratio (Sigma_c)_ii / (Sigma_f)_ii (None where (Sigma_f)_ii = 0).
     """
     if not series or "forward_cov" not in series or not series["forward_cov"]:
         return None
@@ -366,11 +368,13 @@ def path_deviation(series: dict[str, Any]) -> dict[str, Any] | None:
         mean.append(float(np.linalg.norm(np.subtract(mu, fmu)) / math.sqrt(scale)) if scale > 0 else None)
     over = [j for j, (m, c) in enumerate(zip(mean, cov))
             if (m is not None and m > PATH_DEVIATION) or (c is not None and c > PATH_DEVIATION)]
-    last_f = float(np.trace(np.atleast_2d(series["forward_cov"][-1])))
-    last_c = float(np.trace(np.atleast_2d(series["cov"][-1])))
+    end_f = np.diag(np.atleast_2d(np.asarray(series["forward_cov"][-1], float)))
+    end_c = np.diag(np.atleast_2d(np.asarray(series["cov"][-1], float)))
+    last_f, last_c = float(end_f.sum()), float(end_c.sum())
     return {"t": list(series["t"]), "forward_t": list(series["forward_t"]), "mean": mean, "cov": cov,
             "onset": over[0] if over else None, "threshold": PATH_DEVIATION,
-            "trace_ratio": last_c / last_f if last_f > 0 else None}
+            "trace_ratio": last_c / last_f if last_f > 0 else None,
+            "variance_ratio": [float(c / f) if f > 0 else None for c, f in zip(end_c, end_f)]}
 
 
 def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series: dict[str, Any] | None,
@@ -406,6 +410,9 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
         left = horizon - t_on  # s = T - t where it strays
         where = ("late" if left <= LATE_SHARE * horizon + 1e-12 else
                  "early" if left >= EARLY_SHARE * horizon - 1e-12 else "middle")
+    if path is not None:  # the coordinates whose spread at the end is off the target's, by name
+        path["states"] = list(problem.states)
+        path["coordinate_spread"] = COORDINATE_SPREAD
     out = {"missed": bool(failed), "failed": failed, "path": path, "where": where,
            "thresholds": {name: threshold for name, threshold in checks}, "floor_factor": MISS_FLOOR,
            "definition": (f"a miss: the end's energy ratio above {MISS_ENERGY_RATIO:g} or its covariance error above "
@@ -445,6 +452,23 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     return f"the rollout's moments follow the forward law, but its end does not meet the target: {more}"
 
 
+def _off_coordinates(path: dict[str, Any] | None) -> str:
+    """'x, y are wider than the target's (variance 2.9, 2.3 times), phi narrower (0.35 times)': the
+    coordinates whose end variance is off the target's by more than `COORDINATE_SPREAD`; '' if none."""
+    if not path or not path.get("variance_ratio") or not path.get("states"):
+        return ""
+    spread = path.get("coordinate_spread", COORDINATE_SPREAD)
+    pairs = [(name, r) for name, r in zip(path["states"], path["variance_ratio"]) if r is not None]
+    parts = []
+    for word, pick in (("wider", [(n, r) for n, r in pairs if r > spread]),
+                       ("narrower", [(n, r) for n, r in pairs if r < 1.0 / spread])):
+        if pick:
+            names, ratios = ", ".join(n for n, _ in pick), ", ".join(f"{r:.2g}" for _, r in pick)
+            parts.append(f"{names} {'is' if len(pick) == 1 else 'are'} {word} than the target's "
+                         f"(variance {ratios} times)")
+    return "; ".join(parts)
+
+
 def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
     """The warning for an end that misses the target, None when it meets it (or nothing was measured)."""
     if not miss or not miss.get("missed"):
@@ -465,4 +489,7 @@ def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
         if ratio is not None and abs(ratio - 1) > PATH_DEVIATION:
             text += f"; the end is {'wider' if ratio > 1 else 'narrower'} than the target (trace ratio {ratio:.2g})"
         text += "."
+    by_state = _off_coordinates(path)
+    if by_state:
+        text += f"\n  At the end, {by_state}."
     return text + f"\n  {miss['advice'][0].upper()}{miss['advice'][1:]}."
