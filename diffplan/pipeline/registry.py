@@ -57,9 +57,15 @@ def _bounds(problem) -> dict[str, Any]:
 
 def _walls_at(problem) -> dict[str, Any]:
     """`train.walls: renormalize` renormalises the KDE at the obstacles too (since 2026-12-23): key
-    material where there are obstacles to renormalise at (keys without them stay as they were)."""
-    walls = {problem.train.walls, getattr(problem.train_init, "walls", None)}
-    return {"walls_at": "box and obstacles"} if problem.obstacles and "renormalize" in walls else {}
+    material where there are obstacles to renormalise at (keys without them stay as they were).
+    Since 2026-12-24 a rule bandwidth's deconvolution factor scales the renormalised score, the
+    walls' term included (it scaled the plain score before, leaving h^2 grad log C at the walls)."""
+    inits = [problem.train, *([problem.train_init] if problem.train_init is not None else [])]
+    renorm = [o for o in inits if o.walls == "renormalize"]
+    out = {"walls_at": "box and obstacles"} if problem.obstacles and renorm else {}
+    if (problem.domain.bounded or problem.obstacles) and any(isinstance(o.bandwidth, str) for o in renorm):
+        out["walls_deconvolved"] = "(score - grad log C) (1 + h^2)"
+    return out
 
 
 def _algorithm(problem) -> dict[str, Any]:
@@ -99,8 +105,9 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         "first_leg": "input envelope 2 x q0.99, no handover, guard rate 1 / (2 h_max)"}
     # the time-resolved KL: the estimate that cannot go below zero (the paper's before 2026-12-22)
     # the end against the target: `target_miss` in the meta and its warning (since 2026-12-22; 2: the
-    # stretch where the path strays is early, middle or late, 2026-12-23)
-    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 2, **start}
+    # stretch where the path strays is early, middle or late, 2026-12-23; 3: the end's variance ratio per
+    # coordinate, named in the warning, 2026-12-24)
+    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 3, **start}
 
 
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:
