@@ -57,15 +57,9 @@ def _bounds(problem) -> dict[str, Any]:
 
 def _walls_at(problem) -> dict[str, Any]:
     """`train.walls: renormalize` renormalises the KDE at the obstacles too (since 2026-12-23): key
-    material where there are obstacles to renormalise at (keys without them stay as they were).
-    Since 2026-12-24 a rule bandwidth's deconvolution factor scales the renormalised score, the
-    walls' term included (it scaled the plain score before, leaving h^2 grad log C at the walls)."""
-    inits = [problem.train, *([problem.train_init] if problem.train_init is not None else [])]
-    renorm = [o for o in inits if o.walls == "renormalize"]
-    out = {"walls_at": "box and obstacles"} if problem.obstacles and renorm else {}
-    if (problem.domain.bounded or problem.obstacles) and any(isinstance(o.bandwidth, str) for o in renorm):
-        out["walls_deconvolved"] = "(score - grad log C) (1 + h^2)"
-    return out
+    material where there are obstacles to renormalise at (keys without them stay as they were)."""
+    walls = {problem.train.walls, getattr(problem.train_init, "walls", None)}
+    return {"walls_at": "box and obstacles"} if problem.obstacles and "renormalize" in walls else {}
 
 
 def _algorithm(problem) -> dict[str, Any]:

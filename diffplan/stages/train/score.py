@@ -115,10 +115,10 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
         if M:
             q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
             at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
-        if walls is not None:  # renormalised first: the factor below scales the score of phat / C
-            s = s - kde.wall_correction(at, *walls)[1].double()
         if deconvolve and isinstance(bandwidth, str):
             s = s * (1.0 + kde.h ** 2)
+        if walls is not None:
+            s = s - kde.wall_correction(at, *walls)[1].double()
         G = system.inputs(at.double())
         out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
 
