@@ -157,7 +157,7 @@ def _pipeline(problem_path: Path, overrides: Optional[List[str]], cache_dir: Opt
     overrides = list(overrides or [])
     if budget is not None:
         overrides.append(f"budget={budget}")
-    # the file first: a mistake in it is reported before torch is imported (a second, not three)
+    # the file first: a mistake in it is reported before torch is imported
     problem = load_problem(problem_path, overrides)
     device = _check_device(device)
     from .pipeline.cache import Cache
