@@ -46,7 +46,7 @@ def _const(values, like):
 
 
 def _round(v):
-    return sys.modules["torch"].round(v) if _is_tensor(v) else np.round(v)
+    return v.round() if _is_tensor(v) else np.round(v)
 
 
 class Shape:
@@ -66,7 +66,7 @@ class Shape:
         per = [k for k, j in enumerate(self.dims) if j in periods]
         if not per:
             return None
-        shift = np.zeros_like(xs) if isinstance(xs, np.ndarray) else sys.modules["torch"].zeros_like(xs)
+        shift = np.zeros_like(xs) if isinstance(xs, np.ndarray) else xs.new_zeros(xs.shape)
         for k in per:
             p = float(periods[self.dims[k]])
             shift[:, k] = p * _round((xs[:, k] - float(self.anchor[k])) / p)

@@ -43,7 +43,8 @@ __all__ = [
     "EXPLODE_SPANS", "EFFORT_JUMP", "EFFORT_SERIES_POINTS", "OUTSIDE_QUANTILE", "OUTSIDE_FRACTION",
     "OUTSIDE_PARTICLES", "RolloutWatch", "nearest_snapshot", "jump_ratios", "effort_jump", "leaving_forward_cloud",
     "effort_warning", "forward_cloud_warning", "MISS_ENERGY_RATIO", "MISS_COV_ERROR", "MISS_FLOOR",
-    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "COORDINATE_SPREAD", "path_deviation", "target_miss", "target_miss_warning",
+    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "COORDINATE_SPREAD", "path_deviation", "target_miss",
+    "target_miss_warning",
 ]
 
 EXPLODE_SPANS = 100.0  # a particle this many spans outside the box of the start and target clouds: diverged
@@ -455,9 +456,9 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
 def _off_coordinates(path: dict[str, Any] | None) -> str:
     """'x, y are wider than the target's (variance 2.9, 2.3 times), phi narrower (0.35 times)': the
     coordinates whose end variance is off the target's by more than `COORDINATE_SPREAD`; '' if none."""
-    if not path or not path.get("variance_ratio") or not path.get("states"):
+    if not path or not path.get("variance_ratio") or not path.get("states"):  # a meta from before them
         return ""
-    spread = path.get("coordinate_spread", COORDINATE_SPREAD)
+    spread = path["coordinate_spread"]
     pairs = [(name, r) for name, r in zip(path["states"], path["variance_ratio"]) if r is not None]
     parts = []
     for word, pick in (("wider", [(n, r) for n, r in pairs if r > spread]),
