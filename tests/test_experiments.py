@@ -177,8 +177,17 @@ def test_unicycle_score(tmp_path):
     assert_calibrated("unicycle_score", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 
 
-def test_unicycle_obstacles_score(tmp_path):
-    m, pipe = run("unicycle_obstacles.yaml", FAST_OBSTACLES, tmp_path, "unicycle_obstacles_score")
+@pytest.fixture(scope="module")
+def obstacles_cache(tmp_path_factory) -> Path:
+    """One cache for the two obstacle tests (one xdist group, so one worker, in file order): the kl
+    test's warm start is then the score test's cached fit, as a user's `--set train.algorithm=kl`
+    after a score run; run alone, it fits it itself, to the same floats (one thread)."""
+    return tmp_path_factory.mktemp("obstacles-cache")
+
+
+@pytest.mark.xdist_group("obstacles")
+def test_unicycle_obstacles_score(tmp_path, obstacles_cache):
+    m, pipe = run("unicycle_obstacles.yaml", FAST_OBSTACLES, obstacles_cache, "unicycle_obstacles_score")
     assert m["in_obstacle_final"] == 0.0
     assert m["outside_domain_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m
@@ -193,10 +202,10 @@ def test_unicycle_obstacles_score(tmp_path):
     assert m["handover_screen_terms"] < 2.0 * SCREEN_SHARE * one_pass, (m["handover_screen_terms"], one_pass)
     assert_calibrated("unicycle_obstacles_score", m, pipe, tmp_path,
                       ("energy_ratio_plot", "mean_error_plot", "cov_error_plot"))
-    _check_stragglers(tmp_path)
+    _check_stragglers(obstacles_cache, tmp_path)
 
 
-def _check_stragglers(cache_dir: Path) -> None:
+def _check_stragglers(cache_dir: Path, scratch: Path) -> None:
     """benchmarks/stragglers.py on the run above: its counts are the artifact's."""
     import numpy as np
     sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -226,15 +235,16 @@ def _check_stragglers(cache_dir: Path) -> None:
     assert 0 < far.sum() < len(end)  # a map with something on it, and a covariance without them
     # a region on a state the problem does not have is refused before anything runs
     with pytest.raises(SystemExit, match="STATE=LO:HI with STATE one of x, y, theta"):
-        stragglers.main([str(PROBLEMS / "unicycle_obstacles.yaml"), "--cache-dir", str(cache_dir / "none"),
+        stragglers.main([str(PROBLEMS / "unicycle_obstacles.yaml"), "--cache-dir", str(scratch / "none"),
                          "--region", "z=0:1"])
-    assert not (cache_dir / "none").exists()
+    assert not (scratch / "none").exists()
 
 
-def test_unicycle_obstacles_kl_warm_start(tmp_path):
-    # the shipped kl: Algorithm 1 from the score network (fitted first), a few epochs of it here
+@pytest.mark.xdist_group("obstacles")
+def test_unicycle_obstacles_kl_warm_start(tmp_path, obstacles_cache):
+    # the shipped kl: Algorithm 1 from the score network (the score test's fit, cached), a few epochs of it here
     m, pipe = run("unicycle_obstacles.yaml", FAST_OBSTACLES + ["train.algorithm=kl", "train.kl.epochs=8",
-                                                              "train.particles=300"], tmp_path,
+                                                              "train.particles=300"], obstacles_cache,
                   "unicycle_obstacles_kl")
     assert m["in_obstacle_final"] == 0.0
     assert m["obstacle_crossed_fraction"] <= 0.01, m

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -571,6 +572,60 @@ def test_kl_warm_start_begins_at_the_score_network(forward, tmp_path):
     x0 = _uniform_start()
     free = _distance_to_target(_rollout(None, sysm, x0))
     assert _distance_to_target(_rollout(tuned_ctrl, sysm, x0)) < 0.25 * free
+
+
+INTEGRATOR = Path(__file__).resolve().parent / "problems" / "integrator2d.yaml"
+WARM_KEYS = ["forward.particles=300", "train.epochs=60", "train.hidden=[16, 16]", "train.batch_size=256",
+             "train.extra_queries=0"]
+KL_KEYS = ["train.algorithm=kl", "train.init=score", "train.kl.epochs=3", "train.particles=100",
+           "train.loss=energy", "train.loss_snapshots=2"]
+
+
+def _weights(art_dir):
+    return {f.relative_to(art_dir).as_posix(): torch.load(f, weights_only=True)
+            for f in sorted(art_dir.rglob("weights.pt"))}
+
+
+def test_a_kl_warm_start_reuses_the_cached_score_fit_of_its_settings(tmp_path, capsys):
+    """`--set train.algorithm=kl` after a score run of the same settings: the warm start is the
+    cached fit, copied, not fitted again, and the law is the one a fresh cache gives."""
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.problem.loader import load_problem
+
+    def pipe(cache, keys):
+        return Pipeline(load_problem(INTEGRATOR, keys), cache=Cache(cache), overrides=keys)
+
+    fresh = pipe(tmp_path / "fresh", WARM_KEYS + KL_KEYS).get("train")
+    assert "the cached score fit" not in capsys.readouterr().err
+    score = pipe(tmp_path / "c", WARM_KEYS + ["train.algorithm=score"]).get("train")
+    capsys.readouterr()
+    kl = pipe(tmp_path / "c", WARM_KEYS + KL_KEYS).get("train")
+    err = capsys.readouterr().err
+    assert f"the cached score fit of the same settings ({score.path})" in err, err
+    assert "running train" in err and err.count("train: the warm start") == 1  # no fit of its own
+    want, got = _weights(fresh.path), _weights(kl.path)
+    assert sorted(got) == ["init/weights.pt", "weights.pt"]
+    for name in want:
+        _same_tensors(got[name], want[name])
+    _same_tensors(got["init/weights.pt"], _weights(score.path)["weights.pt"])
+    assert kl.meta["init"]["validation"] == fresh.meta["init"]["validation"]
+    # a score fit of other settings is not the warm start's: fitted afresh
+    other = pipe(tmp_path / "c", WARM_KEYS + ["train.algorithm=score", "train.epochs=61"]).get("train")
+    assert other.key != score.key
+    capsys.readouterr()
+    pipe(tmp_path / "c", WARM_KEYS + KL_KEYS + ["train.kl.epochs=4"]).get("train")
+    assert "the cached score fit of the same settings (" + str(score.path) in capsys.readouterr().err
+    pipe(tmp_path / "c2", WARM_KEYS + ["train.algorithm=score", "train.epochs=61"]).get("train")
+    capsys.readouterr()
+    pipe(tmp_path / "c2", WARM_KEYS + KL_KEYS).get("train")
+    assert "the cached score fit" not in capsys.readouterr().err
+
+
+def _same_tensors(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
 
 
 def test_kl_warm_start_needs_the_system_forward_process(forward, tmp_path):

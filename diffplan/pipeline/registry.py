@@ -135,7 +135,20 @@ def _run_train(pipe: "Pipeline", out: Path) -> dict[str, Any]:
         resume = prev.path if prev is not None else None
         if resume is None:
             log("diffplan: --resume: no interrupted training for these settings; starting afresh")
-    return run_train(pipe.problem, pipe.system, pipe.load("forward"), out, device=pipe.device, resume=resume)
+    return run_train(pipe.problem, pipe.system, pipe.load("forward"), out, device=pipe.device, resume=resume,
+                     warm=None if resume is not None else _cached_warm_start(pipe))
+
+
+def _cached_warm_start(pipe: "Pipeline") -> "Artifact | None":
+    """A `kl` law's warm start (train.init = score) as a cached `score` train artifact of the same
+    settings and forward stage, or None: then the warm start is fitted, not repeated."""
+    warm = pipe.problem.warm_start_problem()
+    if warm is None:
+        return None
+    from .runner import Pipeline
+
+    art = pipe.cache.get("train", Pipeline(warm, cache=pipe.cache).key("train"))
+    return art if art is not None and art.meta.get("algorithm") == "score" else None
 
 
 def _load_train(pipe: "Pipeline", art: "Artifact"):

@@ -19,7 +19,7 @@ import sympy
 from .model import ControlBounds, Domain, Dynamics
 from .options import ALGORITHM_ONLY, KEYLESS_DEFAULTS, STAGE_OPTIONS
 
-__all__ = ["SECTIONS", "section_contents"]
+__all__ = ["SECTIONS", "section_contents", "stage_section"]
 
 SECTIONS = ("states", "controls", "bounds", "dynamics", "domain", "obstacles", "target", "start", "noise",
             "horizon", "dt", *STAGE_OPTIONS)
@@ -84,15 +84,20 @@ def section_contents(states: tuple[str, ...], controls: tuple[str, ...], dynamic
         "dt": float(dt),
     }
     for sec, opts in stages.items():
-        sections[sec] = _canon(opts, False)
-        for (where, name), default in KEYLESS_DEFAULTS.items():
-            if where == sec and sections[sec].get(name) == default:
-                del sections[sec][name]
-    if "train" in sections:
-        _drop_unread(sections["train"])
+        sections[sec] = stage_section(sec, opts)
     if train_init is not None:  # the warm start's options are part of what train reads
         sections["train"]["init_options"] = _drop_unread(_canon(train_init, False))
     return tuple((k, sections[k]) for k in SECTIONS)
+
+
+def stage_section(section: str, opts: Any) -> dict[str, Any]:
+    """The canonical content of one stage's options (`section_contents` keys it): defaults that
+    are in no key dropped, and for `train` the options another algorithm alone reads."""
+    content = _canon(opts, False)
+    for (where, name), default in KEYLESS_DEFAULTS.items():
+        if where == section and content.get(name) == default:
+            del content[name]
+    return _drop_unread(content) if section == "train" else content
 
 
 def _drop_unread(train: dict[str, Any]) -> dict[str, Any]:

@@ -230,6 +230,19 @@ class Problem:
         """(state index, period) of each periodic coordinate."""
         return self.domain.periods()
 
+    def warm_start_problem(self) -> "Problem | None":
+        """The problem whose `score` fit a `kl` law's warm start is (train.init = score): this one
+        with the warm start's train options as its own, keyed as a `--set train.algorithm=score` run
+        of it would be, so that a cached fit of those settings is reused rather than repeated
+        (`pipeline/registry.py`). None when the law has no warm start."""
+        if self.train_init is None:
+            return None
+        from .canon import stage_section
+
+        sections = tuple((k, stage_section("train", self.train_init) if k == "train" else v)
+                         for k, v in self.sections)
+        return dataclasses.replace(self, train=self.train_init, train_init=None, sections=sections)
+
     @property
     def closed_form(self) -> bool:
         """The LTI closed form applies: linear dynamics on R^d with no obstacles.

@@ -3,6 +3,7 @@ rollout, loss the KDE-KL (or the energy distance) to the forward marginals p^f_{
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -14,6 +15,7 @@ import torch
 from ...errors import StageError
 from ...numerics.kde import kde_kl
 from ...numerics.nets import MLP, NetConfig
+from ...pipeline.cache import MANIFEST
 from ...pipeline.distributed import gather_rows
 from ...pipeline.distributed import world as distributed_world
 from ...pipeline.fileio import save_torch
@@ -326,9 +328,10 @@ class _ScorePolicy:
         return lambda k, z: step(k, z) * sigma[k] - noise(z)
 
 
-def _warm_start(problem, system, forward, out: Path, device: str, resume: Path | None):
-    """Fit Algorithm 2's score network into out/init (train.init = score): (net, its meta), or
-    (None, meta) when that fit was interrupted."""
+def _warm_start(problem, system, forward, out: Path, device: str, resume: Path | None, cached=None):
+    """Fit Algorithm 2's score network into out/init (train.init = score), or copy it there from
+    `cached`, a `score` train artifact of the same settings: (net, its meta), or (None, meta) when
+    that fit was interrupted."""
     if forward.process != "system":
         raise StageError(f"train.init: score starts from Algorithm 2's network, which reverses the "
                          f"system forward process, but the forward stage ran `{forward.process}`; "
@@ -336,11 +339,19 @@ def _warm_start(problem, system, forward, out: Path, device: str, resume: Path |
     warm = problem.train_init or replace(problem.train, algorithm="score", init="none")
     init_dir = Path(out) / INIT_DIR
     init_dir.mkdir(parents=True, exist_ok=True)
-    prev = Path(resume) / INIT_DIR if resume is not None else None
-    if prev is not None and not (prev / CHECKPOINT).exists():
-        prev = None
-    meta = train_score(replace(problem, train=warm), system, forward, init_dir, device, prev,
-                       label="train: the warm start (train.init: score)")
+    if cached is not None:
+        log(f"train: the warm start (train.init: score) is the cached score fit of the same settings "
+            f"({cached.path})")
+        for f in sorted(Path(cached.path).iterdir()):
+            if f.is_file() and f.name != MANIFEST:
+                shutil.copyfile(f, init_dir / f.name)
+        meta = dict(cached.meta)
+    else:
+        prev = Path(resume) / INIT_DIR if resume is not None else None
+        if prev is not None and not (prev / CHECKPOINT).exists():
+            prev = None
+        meta = train_score(replace(problem, train=warm), system, forward, init_dir, device, prev,
+                           label="train: the warm start (train.init: score)")
     if not meta.get("_complete", True):
         return None, meta
     net = MLP(NetConfig.from_json(meta["net"])).to(device)
@@ -348,11 +359,13 @@ def _warm_start(problem, system, forward, out: Path, device: str, resume: Path |
     return net, meta
 
 
-def train_kl(problem, system, forward, out: Path, device: str, resume: Path | None) -> dict:
+def train_kl(problem, system, forward, out: Path, device: str, resume: Path | None, warm=None) -> dict:
+    """Algorithm 1 into `out`; with train.init = score from the score network, fitted first or,
+    given `warm` (a cached `score` train artifact of the warm start's settings), copied from it."""
     opts = problem.train
     init_meta = None
     if opts.init == "score":
-        net, init_meta = _warm_start(problem, system, forward, out, device, resume)
+        net, init_meta = _warm_start(problem, system, forward, out, device, resume, warm)
         if net is None:  # interrupted in the warm start: --resume continues it
             return {"init": {k: v for k, v in init_meta.items() if k != "_complete"},
                     "history": [], "_complete": False}

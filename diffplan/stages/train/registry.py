@@ -38,8 +38,8 @@ class Algorithm:
     score_targets: bool = False  # its law comes from KDE scores of the forward snapshots (Algorithm 2)
     trains_bounded: bool = False  # its training sees the saturated inputs (bounded controls are key material)
 
-    def train(self, problem, system, forward, out, device: str, resume) -> dict:
-        return _function(self.trainer)(problem, system, forward, out, device, resume)
+    def train(self, problem, system, forward, out, device: str, resume, **extra) -> dict:
+        return _function(self.trainer)(problem, system, forward, out, device, resume, **extra)
 
     def load(self, dir, meta: dict, problem, system, forward, device: str):
         return _function(self.loader)(dir, meta, problem, system, forward, device)

@@ -35,7 +35,7 @@ __all__ = ["run_train", "load_controller", "guard_rate", "load_network", "load_g
 
 
 def run_train(problem: Problem, system: CompiledSystem, forward: ForwardData, out: Path, *, device: str = "cpu",
-              resume: Path | None = None) -> dict[str, Any]:
+              resume: Path | None = None, warm: Any = None) -> dict[str, Any]:
     """Stage `train`: the feedback law, by the algorithm `ALGORITHMS` resolves for the problem.
 
     Args:
@@ -45,6 +45,8 @@ def run_train(problem: Problem, system: CompiledSystem, forward: ForwardData, ou
         out: the empty folder the artifact is written into.
         device: the torch device.
         resume: an interrupted artifact of the same key to continue from, or None.
+        warm: for a `kl` law with train.init = score, the cached `score` train artifact (an
+            `Artifact`) of its warm start's settings, copied instead of fitted; or None.
 
     Returns:
         The JSON-able meta (algorithm, settings, loss history, wall time; `complete` False
@@ -67,7 +69,7 @@ def run_train(problem: Problem, system: CompiledSystem, forward: ForwardData, ou
         if not ((Path(resume) / CHECKPOINT).exists() or (Path(resume) / INIT_DIR / CHECKPOINT).exists()):
             resume = None
     t0 = time.perf_counter()
-    meta = algo.train(problem, system, forward, out, device, resume)
+    meta = algo.train(problem, system, forward, out, device, resume, **({"warm": warm} if warm is not None else {}))
     wall = time.perf_counter() - t0 + prev_wall
     complete = bool(meta.pop("_complete", True))
     if (out / TRAIN_STATE).exists():  # the wall time carries over to a resumed run
