@@ -76,6 +76,7 @@ UNTUNED = [
     ("untuned/car", "benchmarks/untuned/car.yaml", [], "kinematic car with steering (4-D)"),
     ("untuned/bot_box", "benchmarks/untuned/bot_box.yaml", [], "unicycle around a box, off-centre target"),
     ("untuned/brockett", "benchmarks/untuned/brockett.yaml", [], "Brockett integrator"),
+    ("untuned/trailer", "benchmarks/untuned/trailer.yaml", [], "unicycle with a trailer (4-D)"),
     ("untuned/room_passage", "benchmarks/untuned/room_passage.yaml", [], "room with a narrow passage"),
     ("untuned/unstable_oscillator", "problems/unstable_oscillator.yaml", [],
      "unstable oscillator, three Diracs (`gramian`)"),

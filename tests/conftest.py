@@ -8,6 +8,28 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROBLEMS = ROOT / "problems"  # the shipped problems
+
+# A kinematic car with steering (L = 0.5), the textbook system whose input fields span every direction
+# only with Lie brackets of depth 3
+CAR = """
+states: [x, y, theta, phi]
+controls: [v, w]
+dynamics: {inputs: {v: [cos(theta), sin(theta), 2 * tan(phi), 0], w: [0, 0, 0, 1]}}
+domain: {box: {x: [-3, 3], y: [-3, 3], theta: [-pi, pi], phi: [-0.6, 0.6]}, periodic: [theta]}
+target: {gaussian: {mean: [0, 0, 0, 0], cov: [0.2, 0.2, 0.2, 0.02]}}
+horizon: 5.0
+dt: 0.05
+"""
+# the unicycle on the same box: depth 2
+UNICYCLE = """
+states: [x, y, theta]
+controls: [v, w]
+dynamics: {inputs: {v: [cos(theta), sin(theta), 0], w: [0, 0, 1]}}
+domain: {box: {x: [-3, 3], y: [-3, 3], theta: [-pi, pi]}, periodic: [theta]}
+target: {gaussian: {mean: [0, 0, 0], cov: 0.2}}
+horizon: 5.0
+dt: 0.05
+"""
 TEST_PROBLEMS = ROOT / "tests" / "problems"  # small problems for tests
 SHIPPED = sorted(PROBLEMS.glob("*.yaml"))
 

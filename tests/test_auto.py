@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import PROBLEMS, ROOT
+from conftest import CAR, PROBLEMS, ROOT, UNICYCLE
 
 from diffplan.problem import auto as A
 from diffplan.problem.loader import load_problem
@@ -184,6 +184,41 @@ def test_the_warm_start_of_kl_is_a_score_fit(load_text):
     p = load_text(DRIFTLESS + "train: {algorithm: kl, init: score, extra_queries: 7}\n"
                               "forward: {substeps: 2, spacing: uniform}\n")
     assert (p.forward.substeps, p.forward.spacing, p.train_init.extra_queries) == (2, "uniform", 7)
+
+
+def test_deep_brackets_pick_algorithm_1_from_the_score_network(load_text):
+    """A driftless system that needs brackets of depth 3 (a car with steering): auto is kl from the
+    score network, a short fine-tune on the energy distance; the top-level options are the score
+    fit's. Depth 2 (the unicycle) and a written algorithm keep what they had."""
+    from diffplan.problem.stage_options import AUTO_KL
+    from diffplan.stages.train.registry import KL_DEPTH
+
+    car = load_text(CAR, name="car.yaml")
+    t, why = car.train, resolved(car)
+    assert (t.algorithm, t.init, t.epochs, t.loss) == ("kl", AUTO_KL["init"], AUTO_KL["epochs"], AUTO_KL["loss"])
+    assert "Lie brackets of depth 3" in why["train.algorithm"][1] and KL_DEPTH == 3
+    assert {k for k in why if k.startswith("train.kl.")} == {"train.kl.init", "train.kl.epochs", "train.kl.loss"}
+    assert car.train_init.algorithm == "score" and car.train_init.epochs == 2000  # the top-level default
+    assert (car.forward.particles, car.forward.process) == (A.SCORE_PARTICLES, "system")
+    # the same keys as the settings written out
+    written = load_text(CAR, ["train.algorithm=kl", "train.init=score", "train.kl.epochs=120",
+                              "train.loss=energy"], name="written.yaml")
+    for section in ("forward", "train", "rollout"):
+        assert car.fingerprint(section) == written.fingerprint(section), section
+    # the file's top-level epochs are the score fit's; the kl block's and --set win
+    filed = load_text(CAR + "train: {epochs: 300, kl: {epochs: 40}}\n", name="filed.yaml")
+    assert (filed.train.epochs, filed.train_init.epochs) == (40, 300)
+    top = load_text(CAR + "train: {epochs: 300, loss: kl}\n", name="top.yaml")
+    assert (top.train.epochs, top.train_init.epochs, top.train.loss) == (120, 300, "kl")
+    assert load_text(CAR, ["train.kl.epochs=7"], name="cli.yaml").train.epochs == 7
+    said = load_text(CAR, ["train.algorithm=score"], name="said.yaml")
+    assert said.train.algorithm == "score" and said.train_init is None
+    assert load_text(UNICYCLE, name="uni.yaml").train.algorithm == "score"
+    # with a start, the first leg keeps score (auto without the depth)
+    start = load_text(CAR.replace("horizon: 5.0", "noise: {uniform: {}}\nhorizon: 5.0\nstart: {gaussian: "
+                                  "{mean: [1, 1, 0, 0], cov: 0.05}}"), name="start.yaml")
+    assert start.train.algorithm == "kl" and start.start_problem.train.algorithm == "score"
+    assert start.start_problem.train.epochs == 2000
 
 
 @pytest.mark.parametrize("name", ["five_d_bilinear", "lti_bistable", "unicycle", "unicycle_obstacles",

@@ -68,6 +68,14 @@ def test_the_knobs_follow_the_algorithm_and_leave_what_the_command_line_set(tiny
     kl = load_problem(tiny, ["train.algorithm=kl", "train.kl.epochs=30"])
     assert [(k.option, k.base) for k in knobs(kl, set())] == [("train.kl.epochs", 30)]
     assert knobs(kl, {"train.epochs"}) == []  # train.epochs on the command line is kl's epochs too
+    # Algorithm 1 from the score network: the warm start's fit (its options in train.score) and kl's epochs
+    warm = load_problem(tiny, ["train.algorithm=kl", "train.init=score", "train.kl.epochs=30"])
+    assert [(k.option, k.base) for k in knobs(warm, set())] == [
+        ("forward.particles", 400), ("train.score.epochs", 200), ("train.score.extra_queries", 100),
+        ("train.kl.epochs", 30)]
+    assert [k.option for k in knobs(warm, {"train.epochs"})] == ["forward.particles", "train.score.extra_queries"]
+    assert [k.option for k in knobs(warm, {"train.score.epochs"})] == [
+        "forward.particles", "train.score.extra_queries", "train.kl.epochs"]
     assert [k.option for k in knobs(load_problem(tiny, ["train.algorithm=kde"]), set())] == ["forward.particles"]
     lti = load_problem(ROOT / "problems" / "lti_bistable.yaml")
     assert knobs(lti, set()) == []  # the closed form has no size to scale
@@ -182,10 +190,44 @@ def test_a_bad_budget_names_the_file_line_and_field(tiny, tmp_path):
     assert flag.returncode == 2 and "budget" in flag.stderr and "above zero" in flag.stderr
 
 
-def test_status_does_not_measure_and_a_warm_started_kl_is_refused(tiny, tmp_path):
+def test_status_does_not_measure(tiny, tmp_path):
     out = _cli("status", str(tiny), "--budget", "1m", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "budget: not planned yet" in out.stderr and not (tmp_path / ".diffplan" / "train").exists()
-    kl = _cli("train", str(tiny), "--budget", "1m", "--set", "train.algorithm=kl", "--set",
-              "train.init=score", cwd=tmp_path)
-    assert kl.returncode == 2 and "budget: not available with train.init = score" in kl.stderr
+
+
+def test_a_warm_started_kl_is_planned_from_its_two_phases(tiny, tmp_path):
+    """Algorithm 1 from the score network (what auto picks for deep brackets): the probe runs both
+    phases, its train time splits into the score fit's parts and kl's, and a longer budget buys
+    more of each."""
+    over = ["train.algorithm=kl", "train.init=score", "train.kl.epochs=30", "train.kl.particles=100",
+            "train.kl.loss_snapshots=2"]
+    cache = Cache(tmp_path / "c")
+    short = plan_budget(tiny, over, 20.0, cache=cache, threads=1)
+    assert set(short.values) == {"forward.particles", "train.score.epochs", "train.score.extra_queries"}
+    assert "train.kl.epochs" not in short.values  # set on the command line: the user's
+    assert short.estimate["train"] > 0 and short.estimate["probe"] > 0
+    longer = plan_budget(tiny, over, 60.0, cache=cache, threads=1, measure=False)  # the probe is cached
+    assert all(longer.values[k][1] >= short.values[k][1] for k in short.values)
+    assert longer.total > short.total
+    assert longer.values["train.score.epochs"][1] > short.values["train.score.epochs"][1]
+    free = plan_budget(tiny, over[:2], 60.0, cache=cache, threads=1)
+    assert "train.kl.epochs" in free.values and free.values["train.kl.epochs"][1] > 200  # the file's 200, scaled
+
+
+def test_the_parts_of_a_warm_started_kl_are_its_score_fit_and_its_epochs():
+    marks = [[0, 0.0], [10, 1.0], [20, 2.0], [30, 3.0]]
+    art = SimpleNamespace(manifest={"wall_s": 20.0}, meta={
+        "timing": {"fit_s": 8.0, "s_per_epoch": 0.8},
+        "init": {"timing": {"targets_s": 4.0, "fit_s": 3.5, "eval_s": 0.5, "step_marks": marks}}})
+    parts = _times("train", art)
+    assert parts["kl"] == 8.0 and parts["targets"] == 4.0 and parts["evals"] == 0.5
+    assert parts["steps"] == pytest.approx(3.0) and parts["rest"] == pytest.approx(20.0 - 8.0 - 4.0 - 3.5)
+    p = SimpleNamespace(forward=SimpleNamespace(particles=1000, snapshots=10),
+                        train=SimpleNamespace(epochs=30, fit_particles=0, extra_queries=0),
+                        train_init=SimpleNamespace(fit_particles=0, extra_queries=500, epochs=2000, val_fraction=0.1),
+                        rollout=SimpleNamespace(particles=2000, handover=0.0))
+    assert _work("train", "kl", p, {"train.kl.epochs": 60}, "kl") == 60
+    assert _work("train", "targets", p, {}, "kl") == 10 * 1500 * 1000
+    assert _work("train", "steps", p, {"train.score.epochs": 500}, "kl") == 500
+    assert _work("train", "steps", p, {"train.epochs": 500}, "kl") == 2000  # not the score fit's option

@@ -381,6 +381,19 @@ def test_known_answer(case, results):
         assert f"rank drops to {x['rank']} < {r['system']['d']} on {x['equations'][0]}" in r["verdict"]["sentence"]
 
 
+@pytest.mark.parametrize("case", [c for c in CORPUS if c.cls == "driftless"], ids=lambda c: c.name)
+def test_the_loaders_bracket_depth_is_checks(case, results, tmp_path):
+    """`problem.auto.bracket_depth` (numpy, torch-free; the rollout's miss advice reads it) gives
+    check's depth of full rank at its samples, for every driftless system of the corpus."""
+    from diffplan.problem.auto import bracket_depth
+
+    f = tmp_path / f"{case.name}.yaml"
+    f.write_text(case.yaml)
+    p = load_problem(f)
+    want = results[case.name]["controllability"]["lie"]["full_rank_at_samples_depth"]
+    assert bracket_depth(p.dynamics.inputs, p.states, p.domain) == want
+
+
 @pytest.mark.parametrize("case", CORPUS, ids=IDS)
 def test_numerical_route_gives_the_same_answer(case, numerical, results):
     r, ref = numerical[case.name], results[case.name]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import CAR, UNICYCLE
 from typer.testing import CliRunner
 
 from diffplan.cli import app
@@ -236,6 +237,24 @@ def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text)
         advice = target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),
                              horizon=5.0)["advice"]
         assert ("--set rollout.handover=0.1" in advice) is named
+
+
+def test_the_miss_of_a_score_law_that_needs_deep_brackets_names_algorithm_1_from_it(load_text):
+    """A car with steering needs brackets of depth 3: the advice names kl from the score network
+    for a score or kde law, and not for a kl law, nor for the unicycle (depth 2)."""
+    from diffplan.stages.rollout.diagnose import KL_FROM_SCORE
+
+    def advice(text, overrides=(), name="car.yaml"):
+        q = load_text(text, list(overrides), name=name)
+        return target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.6]),
+                           horizon=5.0)["advice"]
+
+    for algorithm in ("score", "kde"):
+        got = advice(CAR, [f"train.algorithm={algorithm}"], name=f"car-{algorithm}.yaml")
+        assert "Lie brackets of depth 3" in got and KL_FROM_SCORE in got, got
+        assert got.index(KL_FROM_SCORE) < got.index("more forward.particles")
+    assert KL_FROM_SCORE not in advice(CAR, ["train.algorithm=kl"], name="car-kl.yaml")
+    assert KL_FROM_SCORE not in advice(UNICYCLE, name="unicycle.yaml")
 
 
 def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renormalised_it_does_far_less(tmp_path,

@@ -98,18 +98,22 @@ def knobs(problem, fixed: set[str]) -> list[Knob]:
 
     algo = algorithm_of(problem).name
     f, t = problem.forward, problem.train
+    warm = problem.train_init if algo == "kl" else None  # Algorithm 1 from the score network
     out = []
-    if algo in ("score", "kde"):
+    if algo in ("score", "kde") or warm is not None:
         out.append(Knob("forward.particles", f.particles, 500, 100_000))
-    if algo == "score":
-        out.append(Knob("train.epochs", t.epochs, 100, 50_000))
-        if t.fit_particles:
-            out.append(Knob("train.fit_particles", t.fit_particles, 200, 100_000))
-        if t.extra_queries:
-            out.append(Knob("train.extra_queries", int(t.extra_queries), 200, 50_000))
+    fit, prefix = (t, "train.") if algo == "score" else (warm, "train.score.")
+    if fit is not None:  # the score fit: the score law's, or the warm start's (its options in train.score)
+        out.append(Knob(f"{prefix}epochs", fit.epochs, 100, 50_000))
+        if fit.fit_particles:
+            out.append(Knob(f"{prefix}fit_particles", fit.fit_particles, 200, 100_000))
+        if fit.extra_queries:
+            out.append(Knob(f"{prefix}extra_queries", int(fit.extra_queries), 200, 50_000))
     if algo == "kl":
         out.append(Knob("train.kl.epochs", t.epochs, 10, 20_000))
-    return [k for k in out if k.option not in fixed and not (k.option == "train.kl.epochs" and "train.epochs" in fixed)]
+    # `--set train.<option>` sets the option of every block too (the score fit's and the kl block's)
+    return [k for k in out if k.option not in fixed
+            and not (k.option.count(".") == 2 and f"train.{k.option.split('.')[-1]}" in fixed)]
 
 
 @dataclasses.dataclass
@@ -175,8 +179,6 @@ def plan_budget(path: str | Path, overrides: Sequence[str], seconds: float, *, c
     problem = load_problem(path, overrides)
     fixed = {parse_override(o).key for o in overrides}
     algo = algorithm_of(problem).name
-    if algo == "kl" and problem.train_init is not None:
-        raise _refusal("train.init = score (Algorithm 1 from Algorithm 2's network)")
     ks = knobs(problem, fixed)
     probe_sets = _probe_sets(problem, algo)
     probe = load_problem(path, [*overrides, *probe_sets])
@@ -250,15 +252,17 @@ def _probe_sets(problem, algo: str) -> list[str]:
     sets = [f"forward.particles={n}", f"forward.snapshots={min(int(f.snapshots), PROBE_SNAPSHOTS)}"]
     if r.handover > 0 or algo == "kde":  # a rollout whose field sums over the forward particles
         sets.append(f"rollout.particles={min(r.particles, PROBE_ROLLOUT)}")
-    if t.fit_particles:
-        sets.append(f"train.fit_particles={min(t.fit_particles, n)}")
-    if algo == "score" and t.extra_queries:
-        sets.append(f"train.extra_queries={min(int(t.extra_queries), n)}")
-    if algo == "score":
-        sets.append(f"train.epochs={PROBE_EPOCHS}")
-    elif algo == "kl":
+    warm = problem.train_init if algo == "kl" else None
+    fit, prefix = (t, "train.") if algo != "kl" else (warm, "train.score.")
+    if fit is not None and fit.fit_particles:
+        sets.append(f"{prefix}fit_particles={min(fit.fit_particles, n)}")
+    if fit is not None and (algo == "score" or warm is not None) and fit.extra_queries:
+        sets.append(f"{prefix}extra_queries={min(int(fit.extra_queries), n)}")
+    if algo == "score" or warm is not None:
+        sets.append(f"{prefix}epochs={PROBE_EPOCHS}")
+    if algo == "kl":
         sets.append(f"train.kl.epochs={PROBE_KL_EPOCHS}")
-    else:
+    elif algo != "score":
         sets.append(f"train.epochs={t.epochs}")
     return sets
 
@@ -267,20 +271,30 @@ def _times(stage: str, art) -> dict[str, float]:
     """The probe stage's seconds, by part (train: the KDE targets, the fit and the rest)."""
     wall = float(art.manifest.get("wall_s") or 0.0)
     timing = art.meta.get("timing", {}) if stage.removeprefix("start_") == "train" else {}
+    init = (art.meta.get("init") or {}).get("timing", {}) if stage.removeprefix("start_") == "train" else {}
+    if "targets_s" in init and "fit_s" in init and "fit_s" in timing:  # kl from the score network
+        parts = _fit_parts(init, wall - float(timing["fit_s"]))
+        return {**parts, "kl": float(timing["fit_s"])}
     if "targets_s" in timing and "fit_s" in timing:
-        targets, fit = float(timing["targets_s"]), float(timing["fit_s"])
-        evals = min(fit, float(timing.get("eval_s", 0.0)))
-        steps = fit - evals
-        # the marginal step time: the median over the second half of the fit of the time per step
-        # between two validations. The first steps are slower (allocation, thread start), a cost the
-        # real fit pays once too; the median leaves out the intervals another process slowed
-        marks = [(int(e), float(s)) for e, s in timing.get("step_marks", [])]
-        half = [m for m in marks if m[0] >= marks[-1][0] / 2] if marks else []
-        rates = sorted((b[1] - a[1]) / (b[0] - a[0]) for a, b in zip(half, half[1:]) if b[0] > a[0])
-        marginal = min(steps, rates[len(rates) // 2] * marks[-1][0]) if rates else steps
-        return {"targets": targets, "steps": marginal, "warm-up": steps - marginal, "evals": evals,
-                "rest": max(0.0, wall - targets - fit)}
+        return _fit_parts(timing, wall)
     return {"all": wall}
+
+
+def _fit_parts(timing: dict[str, Any], wall: float) -> dict[str, float]:
+    """A score fit's seconds by part (the KDE targets, the steps, their warm-up, the validations, the
+    rest of `wall`), from its meta's `timing`."""
+    targets, fit = float(timing["targets_s"]), float(timing["fit_s"])
+    evals = min(fit, float(timing.get("eval_s", 0.0)))
+    steps = fit - evals
+    # the marginal step time: the median over the second half of the fit of the time per step
+    # between two validations. The first steps are slower (allocation, thread start), a cost the
+    # real fit pays once too; the median leaves out the intervals another process slowed
+    marks = [(int(e), float(s)) for e, s in timing.get("step_marks", [])]
+    half = [m for m in marks if m[0] >= marks[-1][0] / 2] if marks else []
+    rates = sorted((b[1] - a[1]) / (b[0] - a[0]) for a, b in zip(half, half[1:]) if b[0] > a[0])
+    marginal = min(steps, rates[len(rates) // 2] * marks[-1][0]) if rates else steps
+    return {"targets": targets, "steps": marginal, "warm-up": steps - marginal, "evals": evals,
+            "rest": max(0.0, wall - targets - fit)}
 
 
 def _work(stage: str, part: str, problem, values: dict[str, int], algo: str) -> float:
@@ -294,19 +308,22 @@ def _work(stage: str, part: str, problem, values: dict[str, int], algo: str) -> 
     if stage == "rollout":  # the probe's rollout is the run's, but where its field sums over the particles
         return float(r.particles) * N if (r.handover > 0 or algo == "kde") else 1.0
     # train
+    prefix = "train."
     if algo == "kl":
-        return float(values.get("train.kl.epochs", t.epochs))
-    if algo != "score":
+        if part in ("kl", "all") or problem.train_init is None:
+            return float(values.get("train.kl.epochs", t.epochs))
+        t, prefix = problem.train_init, "train.score."  # a part of its warm start's score fit
+    elif algo != "score":
         return float(N)
     from ..stages.train.fit_quality import FLOOR_POINTS
     from ..stages.train.score import VALIDATION_ROWS, VALIDATIONS
 
     K = int(problem.forward.snapshots)
-    n = min(values.get("train.fit_particles", t.fit_particles) or N, N)
-    M = values.get("train.extra_queries", int(t.extra_queries))
+    n = min(values.get(f"{prefix}fit_particles", t.fit_particles) or N, N)
+    M = values.get(f"{prefix}extra_queries", int(t.extra_queries))
     if part == "targets":
         return float(K) * (n + M) * N
-    E = values.get("train.epochs", t.epochs)
+    E = values.get(f"{prefix}epochs", t.epochs)
     if part == "steps":
         return float(E)  # at the same minibatch size
     samples = K * (n + M)

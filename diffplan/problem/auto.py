@@ -24,6 +24,9 @@ The rules (each constant is stated in the docs):
   sqrt(2 s lambda) (its diffusion is sqrt(2) G(x_k), or sqrt(2) I, lambda the largest of 1 and
   the eigenvalues of G(x_k) G(x_k)^T). eps makes that spread `dirac_radius / DIRAC_SPREAD`:
   eps = dirac_radius^2 / (2 DIRAC_SPREAD^2 lambda), at most `MAX_EPS_FRACTION` of the horizon.
+- `train.algorithm`: `gramian` for an LTI system on R^d with no obstacles; `kl` from the score
+  network (`stage_options.AUTO_KL`) for a driftless system that needs Lie brackets of depth
+  `KL_DEPTH` (3) or more (`bracket_depth`), where a law fitted to KDE scores steers weakly; else `score`.
 - `rollout.grid`: `dense_end` (steps refined towards T - eps) when eps > 0, else `uniform`:
   near a Dirac the field grows like 1/(T - t), which a uniform explicit grid does not resolve.
   With an adaptive integrator (dopri5), which chooses its own steps, `uniform` (unused).
@@ -42,7 +45,8 @@ from ..solvers import INTEGRATORS
 from ..stages.forward.processes import PROCESSES
 
 __all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
-           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue"]
+           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue",
+           "bracket_depth"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
@@ -94,9 +98,56 @@ def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence
     return lam
 
 
+BRACKET_POINTS = 32  # random points of the domain where `bracket_depth` measures the rank
+MAX_BRACKET_DEPTH = 4
+
+
+def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str], domain: Any = None,
+                  max_depth: int = MAX_BRACKET_DEPTH, seed: int = 0) -> int | None:
+    """The smallest depth k at which the input fields g_i and their Lie brackets up to depth k span
+    R^d at 90% of `BRACKET_POINTS` random points of the domain (its box shrunk by 5% each side, or
+    standard normal points on R^d): 1 when the g_i alone span it (fully actuated), 2 for the
+    unicycle, 3 for a car with steering. None when depth `max_depth` does not reach it. The same
+    count as `check`'s `full_rank_at_samples_depth`, from right-nested brackets [g_i, B] evaluated
+    with numpy (no torch, a few hundredths of a second for the shipped systems)."""
+    syms = [sympy.Symbol(s, real=True) for s in states]
+    d = len(syms)
+    X = sympy.Matrix(syms)
+    gens = [sympy.Matrix(list(g)) for g in inputs]
+    rng = np.random.default_rng(seed)
+    if domain is not None and getattr(domain, "bounded", False):
+        lo, hi = np.asarray(domain.lower, float), np.asarray(domain.upper, float)
+        pts = lo + (hi - lo) * (0.05 + 0.9 * rng.random((BRACKET_POINTS, d)))
+    else:
+        pts = rng.standard_normal((BRACKET_POINTS, d))
+
+    def values(f: sympy.Matrix) -> np.ndarray:
+        fn = sympy.lambdify(syms, list(f), modules="numpy")
+        with np.errstate(all="ignore"):
+            return np.array([np.broadcast_to(np.asarray(fn(*x), dtype=float), (d,)) for x in pts])
+
+    cols: list[np.ndarray] = []
+    level = gens
+    for depth in range(1, max_depth + 1):
+        cols += [values(f) for f in level]
+        V = np.stack(cols, 2)  # (points, d, fields)
+        finite = np.isfinite(V).all((1, 2))
+        if not finite.any():
+            return None
+        sv = np.linalg.svd(V[finite], compute_uv=False)
+        rank = (sv > 1e-8 * np.maximum(sv[:, :1], 1e-300)).sum(1)
+        if (rank >= d).mean() >= 0.9:
+            return depth
+        brackets = (f.jacobian(X) * g - g.jacobian(X) * f for g in gens for f in level)  # [g, f]
+        level = [b for b in brackets if any(e != 0 for e in b)]
+        if not level:
+            return None
+    return None
+
+
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
-                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False
-                 ) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
+                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, depth=None,
+                 auto_kl: Sequence[tuple[str, Any]] = ()) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
     Args:
@@ -110,6 +161,10 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         closed_form: the LTI closed form applies (for `train.algorithm: auto`).
         walls: the domain has walls the forward process reflects at (a box with a coordinate that
             does not wrap around), for `train.walls: auto`.
+        depth: a callable giving the bracket depth of a driftless system (None with a drift), for
+            `train.algorithm: auto` (kl from the score network at `KL_DEPTH` or more); None: not asked.
+        auto_kl: (option, value) of each of Algorithm 1's settings the reader set because auto
+            picked it (`stage_options.AUTO_KL`), listed as resolved.
 
     Returns:
         The stage options and the warm start's with no `auto` left, and (path, value, reason)
@@ -124,7 +179,7 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         out[section] = dataclasses.replace(out[section], **{name: value})
         resolved.append((f"{section}.{name}", value, reason))
 
-    algo = ALGORITHMS[resolve_algorithm(out["train"].algorithm, closed_form)]
+    algo = ALGORITHMS[resolve_algorithm(out["train"].algorithm, closed_form, depth)]
     warm = train_init is not None
     fitted = algo.score_targets or warm
     why = (f"train.algorithm {algo.name}" + (" (warm start from score)" if warm else "")
@@ -190,9 +245,23 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
     # last, so that the rules above read `auto` where they ask which algorithm was chosen; in place,
     # so that writing the chosen value in the file changes no key
     if out["train"].algorithm == AUTO:
-        put("train", "algorithm", algo.name,
-            "an LTI system on R^d with no obstacles: the closed form" if algo.name == "gramian"
-            else "not an LTI system on R^d with no obstacles: Algorithm 2")
+        if algo.name == "kl":
+            k = depth() if callable(depth) else depth
+            put("train", "algorithm", algo.name,
+                f"a driftless system whose input fields span every direction only with Lie brackets of depth {k} "
+                f"(3 or more), which a law fitted to KDE scores steers weakly: Algorithm 1 from Algorithm 2's "
+                f"network, its loss on the rollout itself")
+            why_kl = {"init": "auto picked kl: it starts from the score network (fitted with the options above "
+                              "the kl block)",
+                      "epochs": "auto picked kl: a short fine-tune of the score network (the top-level epochs are "
+                                "the score fit's)",
+                      "loss": "auto picked kl: the energy distance, far better than the KDE-KL from a warm start"}
+            for name, value in auto_kl:
+                resolved.append((f"train.kl.{name}", value, why_kl[name]))
+        else:
+            put("train", "algorithm", algo.name,
+                "an LTI system on R^d with no obstacles: the closed form" if algo.name == "gramian"
+                else "not an LTI system on R^d with no obstacles: Algorithm 2")
     process = algo.forward_process(out["train"].init)
     # gramian's lti process is no value a file can write: it stays auto (and its key as it was)
     if out["forward"].process == AUTO and PROCESSES.get(process):

@@ -58,7 +58,8 @@ class ForwardOptions:
 @dataclass(frozen=True)
 class TrainOptions:
     algorithm: str = opt("auto", "score (Algorithm 2) | kl (Algorithm 1) | gramian (LTI closed form) "
-                         "| kde (KDE score, no network) | auto (gramian for LTI, else score)",
+                         "| kde (KDE score, no network) | auto (gramian for LTI; kl from the score network for a "
+                         "driftless system that needs Lie brackets of depth 3 or more; else score)",
                          choices=("auto", *ALGORITHMS))
     epochs: int = opt(2000, "optimisation steps (score: passes over minibatches; kl: rollouts)", min=0)
     lr: float = opt(1.0e-3, "Adam learning rate", gt=0.0)

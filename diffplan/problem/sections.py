@@ -143,10 +143,12 @@ class ProblemReader(NodeReader):
         closed_form = closed_form_applies(dynamics, domain, obstacles)
         budget = self.duration(top["budget"], "budget") if "budget" in top else None
         start = self.start(top["start"], "start", obstacles, dynamics, noise, horizon) if "start" in top else None
-        declared, declared_init = read_stages(self, top, closed_form)
+        depth = _depth_of(dynamics, self.states, domain)
+        declared, declared_init, auto_kl = read_stages(self, top, closed_form, depth)
         stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
-                                                    closed_form=closed_form, walls=has_walls(domain))
+                                                    closed_form=closed_form, walls=has_walls(domain),
+                                                    depth=depth, auto_kl=auto_kl)
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
             raise self.option_node(top, "rollout", "stretch").error(
                 "rollout.stretch", "slows the law down along the same paths, which only a driftless system does "
@@ -163,6 +165,8 @@ class ProblemReader(NodeReader):
                       parametric=parametric)
         start_problem = None
         if start is not None:
+            if auto_kl:  # the first leg keeps auto's choice without the bracket depth (score)
+                declared, declared_init, _ = read_stages(self, top, closed_form)
             start_problem = self.first_leg(top["start"], f"{name}.start", start, declared, declared_init, common,
                                            closed_form)
         return Problem(
@@ -569,3 +573,17 @@ def _detect_lti(drift, inputs, names: dict[str, sympy.Expr], states: Sequence[st
         A.append(tuple(float(c) for c in row))
     B = tuple(tuple(float(inputs[j][i]) for j in range(len(inputs))) for i in range(len(x)))
     return tuple(A), B
+
+
+def _depth_of(dynamics: Dynamics, states, domain: Domain):
+    """The bracket depth of a driftless system (`auto.bracket_depth`), computed once when first
+    asked (only `train.algorithm: auto` asks); None for a system with a drift."""
+    from functools import cache
+
+    from .auto import bracket_depth
+
+    @cache
+    def depth():
+        return bracket_depth(dynamics.inputs, states, domain) if dynamics.is_driftless else None
+
+    return depth

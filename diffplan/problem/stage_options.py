@@ -1,6 +1,6 @@
 """The stage sections (`forward:`, `train:`, `rollout:`, `report:`, `check:`) -> the dataclasses of `options.py`.
 
-    stages, train_init = read_stages(reader, top, closed_form)
+    stages, train_init, applied = read_stages(reader, top, closed_form, depth)
 
 Each option is validated from its field's type annotation and metadata, so a
 new option needs no code here. `train:` may hold one block per algorithm
@@ -31,27 +31,39 @@ __all__ = ["read_stages"]
 _NAME_TUPLE_LENGTH = {("report", "plot"): 2}
 
 
-def read_stages(r: ProblemReader, top: Mapping[str, Node], closed_form: bool) -> tuple[dict[str, Any], Any]:
+#: what `train.algorithm: auto` sets of Algorithm 1 where it picks it (a driftless system that needs
+#: brackets of depth KL_DEPTH or more), unless the kl block or `--set train.<option>` gives them: the
+#: warm start from the score network, then a short fine-tune on the energy distance (on the untuned
+#: car and trailer: docs/results.md#the-kinematic-car-looked-into). The top-level options are the score fit's.
+AUTO_KL = {"init": "score", "epochs": 120, "loss": "energy"}
+
+
+def read_stages(r: ProblemReader, top: Mapping[str, Node], closed_form: bool,
+                depth=None) -> tuple[dict[str, Any], Any, tuple]:
     """Every stage section of the document, defaults filled in.
 
     Args:
         r: the problem's reader (its states are declared).
         top: the document's top-level nodes by key.
         closed_form: the LTI closed form applies (for `train.algorithm: auto`).
+        depth: a callable giving the bracket depth of a driftless system (None where it has a
+            drift), for `train.algorithm: auto`; None: auto never picks kl.
 
     Returns:
-        The options by section, and the `TrainOptions` of the warm start's score fit
-        (train.init = score) or None.
+        The options by section, the `TrainOptions` of the warm start's score fit
+        (train.init = score) or None, and (option, value) of each `AUTO_KL` setting applied.
     """
     train_init = None
     stages: dict[str, Any] = {}
+    applied: tuple = ()
     for sec, cls in STAGE_OPTIONS.items():
-        stages[sec], init = _stage(r, top.get(sec), sec, cls, closed_form)
+        stages[sec], init, got = _stage(r, top.get(sec), sec, cls, closed_form, depth)
         train_init = init if init is not None else train_init
-    return stages, train_init
+        applied += got
+    return stages, train_init, applied
 
 
-def _stage(r: ProblemReader, node: Node | None, section: str, cls: type, closed_form: bool):
+def _stage(r: ProblemReader, node: Node | None, section: str, cls: type, closed_form: bool, depth=None):
     fields_ = {f.name: f for f in dataclasses.fields(cls)}
     # `train.<algorithm>` blocks: train options that apply only when that algorithm runs
     # (`train: {epochs: 2000, kl: {epochs: 300}}`); `--set train.<option>` wins
@@ -82,8 +94,19 @@ def _stage(r: ProblemReader, node: Node | None, section: str, cls: type, closed_
         return out
 
     if section == "train":
-        algo = ALGORITHMS[resolve_algorithm(values.get("algorithm", "auto"), closed_form)]
+        auto = values.get("algorithm", "auto") == "auto"
+        algo = ALGORITHMS[resolve_algorithm(values.get("algorithm", "auto"), closed_form, depth)]
         final = merged(algo.name)
+        applied = []
+        if auto and algo.name == "kl":  # auto picked Algorithm 1: its warm start and fine-tune
+            block = parsed_blocks.get("kl", {})
+            for k, v in AUTO_KL.items():
+                top_node = entries.get(k)
+                from_cli = top_node is not None and not isinstance(top_node.where, Location)
+                # the file's top-level epochs are the score fit's; its loss and init are the user's
+                if k not in block and not from_cli and (k == "epochs" or top_node is None):
+                    final[k] = v
+                    applied.append((k, v))
         train_init = None
         if algo.warm_start and final.get("init", "none") == "score":
             # Algorithm 1 warm-started from Algorithm 2: the score network is fitted with the
@@ -92,10 +115,10 @@ def _stage(r: ProblemReader, node: Node | None, section: str, cls: type, closed_
             warm = merged("score")
             warm.update({k: final[k] for k in WARM_START_OPTIONS if k in parsed_blocks.get(algo.name, {})})
             train_init = cls(**{**warm, "algorithm": "score", "init": "none"})
-        return cls(**final), train_init
+        return cls(**final), train_init, tuple(applied)
     if section == "report" and "plot" not in values:
         values["plot"] = default_plot(r.states)
-    return cls(**values), None
+    return cls(**values), None, ()
 
 
 def _option(r: ProblemReader, node: Node, path: str, f: dataclasses.Field) -> Any:

@@ -432,6 +432,9 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
 
     more = (f"more forward.particles (now {problem.forward.particles}), or a time for diffplan to size the run "
             f"to: --budget 10m")
+    deep = _deep_brackets(problem)
+    if deep:
+        more = f"{deep}; or {more}"
     if where == "late":
         return (f"the rollout follows the forward law until the last quarter of the path, where the scores are "
                 f"sharpest and a KDE of few particles smooths them most: {more}")
@@ -451,6 +454,31 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
         return (f"the rollout strays from the forward law in the third quarter of the path, where the forward "
                 f"cloud is still wide: {'; '.join([*tips, more])}")
     return f"the rollout's moments follow the forward law, but its end does not meet the target: {more}"
+
+
+#: a driftless system whose input fields span the tangent space only with Lie brackets of this depth or
+#: more: a law fitted to KDE scores steers it weakly, and the miss advice names Algorithm 1 from it
+DEEP_BRACKETS = 3
+#: Algorithm 1's settings from the score network that the advice names (measured on the untuned car,
+#: docs/results.md#the-kinematic-car-looked-into)
+KL_FROM_SCORE = ("--set train.algorithm=kl --set train.init=score --set train.kl.epochs=120 "
+                 "--set train.kl.lr=1e-3 --set train.loss=energy")
+
+
+def _deep_brackets(problem) -> str:
+    """The advice for a score or kde law of a driftless system that needs brackets of depth
+    `DEEP_BRACKETS` or more, '' otherwise."""
+    from ...problem.auto import bracket_depth
+    from ..train.registry import algorithm_of
+
+    if not algorithm_of(problem).score_targets or not problem.dynamics.is_driftless:
+        return ""
+    depth = bracket_depth(problem.dynamics.inputs, problem.states, problem.domain)
+    if depth is None or depth < DEEP_BRACKETS:
+        return ""
+    return (f"its input fields span every direction only with Lie brackets of depth {depth}, which a law "
+            f"fitted to KDE scores steers weakly (the KDE smooths the correlations that drive them): Algorithm 1 "
+            f"from the score network, which fits the rollout's end itself, {KL_FROM_SCORE}")
 
 
 def _off_coordinates(path: dict[str, Any] | None) -> str:

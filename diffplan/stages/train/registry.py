@@ -12,7 +12,7 @@ from functools import lru_cache
 from importlib import import_module
 from typing import Callable
 
-__all__ = ["Algorithm", "ALGORITHMS", "resolve_algorithm", "algorithm_of"]
+__all__ = ["Algorithm", "ALGORITHMS", "KL_DEPTH", "resolve_algorithm", "algorithm_of"]
 
 
 @lru_cache(maxsize=None)
@@ -65,11 +65,21 @@ ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (
 )}
 
 
-def resolve_algorithm(algorithm: str, closed_form: bool) -> str:
+#: `train.algorithm: auto` picks Algorithm 1 from the score network (kl, train.init score) for a driftless
+#: system whose input fields span every direction only with Lie brackets of this depth or more
+KL_DEPTH = 3
+
+
+def resolve_algorithm(algorithm: str, closed_form: bool, depth=None) -> str:
     """train.algorithm, with auto -> gramian where the LTI closed form applies (LTI on R^d, no
-    obstacles: `Problem.closed_form`), else score."""
+    obstacles: `Problem.closed_form`); kl where `depth` (a callable giving the bracket depth of a
+    driftless system, `problem.auto.bracket_depth`, or None: not asked) is `KL_DEPTH` or more;
+    else score."""
     if algorithm == "auto":
-        return "gramian" if closed_form else "score"
+        if closed_form:
+            return "gramian"
+        k = depth() if callable(depth) else depth
+        return "kl" if k is not None and k >= KL_DEPTH else "score"
     return algorithm
 
 
