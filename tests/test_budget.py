@@ -211,8 +211,18 @@ def test_a_warm_started_kl_is_planned_from_its_two_phases(tiny, tmp_path):
     assert all(longer.values[k][1] >= short.values[k][1] for k in short.values)
     assert longer.total > short.total
     assert longer.values["train.score.epochs"][1] > short.values["train.score.epochs"][1]
-    free = plan_budget(tiny, over[:2], 60.0, cache=cache, threads=1)
-    assert "train.kl.epochs" in free.values and free.values["train.kl.epochs"][1] > 200  # the file's 200, scaled
+    # with kl's epochs free: below the base sizes the fine-tune gives way first (down to 0 epochs,
+    # the score law), then the score fit shrinks; above them both grow
+    plans = [plan_budget(tiny, over[:2], b, cache=cache, threads=1) for b in (5.0, 15.0, 25.0, 40.0, 300.0)]
+    kl = [p.values["train.kl.epochs"][1] for p in plans]
+    early = [tuple(v for k, (_, v) in p.values.items() if k != "train.kl.epochs") for p in plans]
+    base_kl = plans[0].values["train.kl.epochs"][0]
+    assert kl == sorted(kl) and kl[0] == 0 and kl[-1] > base_kl, kl
+    assert all(all(a <= b for a, b in zip(e, f)) for e, f in zip(early, early[1:])), early
+    # while the fine-tune is shortened, the score fit keeps one set of sizes (its base, within the knobs' ranges)
+    assert len({e for e, k in zip(early, kl) if 0 < k < base_kl}) <= 1, (early, kl)
+    totals = [p.total for p in plans]
+    assert totals == sorted(totals)
 
 
 def test_the_parts_of_a_warm_started_kl_are_its_score_fit_and_its_epochs():

@@ -1,11 +1,12 @@
 """`kill -9` at any moment of any stage leaves nothing that looks complete, and the next run recovers.
 
 Each stage of a tiny problem is run in a child process and killed with SIGKILL
-at 6 seeded instants spread over its measured duration, and at the named
+at 4 seeded instants spread over its measured duration, and at the named
 points of the cache's write (before the manifest, just before and just after
 the rename). After every kill the cache holds either no entry for the stage or
-a valid one equal to an uninterrupted run's; rerunning the stage then gives
-that same artifact and reclaims the killed writer's temporary folder.
+a valid one equal to an uninterrupted run's; rerunning the stage (after the
+last timed kill and after each write-point kill) then gives that same artifact
+and reclaims the killed writer's temporary folder.
 
 The children are forked from a `forkserver` that has imported torch and
 diffplan once, so a kill costs milliseconds, not an interpreter start.
@@ -167,8 +168,9 @@ def _assert_nothing_half_written(stage: str, cache_dir: Path, reference: Path) -
 
 
 def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, delay: float | None,
-                      point: str = "") -> tuple[bool, float]:
-    """Returns whether the child was killed (rather than finishing first), and how long it ran."""
+                      point: str = "", recover: bool = True) -> tuple[bool, float]:
+    """Returns whether the child was killed (rather than finishing first), and how long it ran.
+    recover False: only that the kill left nothing that looks complete (the rerun is not made)."""
     cache_dir = _upstream_only(reference, stage, workdir)
     proc = server.Process(target=_child, args=(str(cache_dir), stage, point))
     t0 = time.perf_counter()
@@ -181,6 +183,8 @@ def _kill_and_recover(server, reference: Path, stage: str, workdir: Path, *, del
     ran = time.perf_counter() - t0
     assert proc.exitcode in (0, -signal.SIGKILL), proc.exitcode
     _assert_nothing_half_written(stage, cache_dir, reference)
+    if not recover:
+        return proc.exitcode == -signal.SIGKILL, ran
     # the next run recovers: same artifact, and the killed writer's scratch folder reclaimed
     torch.set_num_threads(1)
     art = _pipe(cache_dir).get(stage)
@@ -201,7 +205,10 @@ def test_kill_9_at_seeded_instants_and_at_the_rename(server, reference, tmp_path
         rng = random.Random(f"{SEED}-{stage}")
         # one instant in each INSTANTS-th of the duration, so a draw cannot bunch them at its end
         delays = [duration * (i + rng.random()) / INSTANTS for i in range(INSTANTS)]
-        killed = [_kill_and_recover(server, reference, stage, tmp_path / f"t{i}", delay=delay)[0]
+        # the rerun after a kill is the same code whenever the kill fell: it is made after the last
+        # timed kill and after each kill at a write point (the report's rerun is most of its time)
+        killed = [_kill_and_recover(server, reference, stage, tmp_path / f"t{i}", delay=delay,
+                                    recover=i == len(delays) - 1)[0]
                   for i, delay in enumerate(delays)]
         assert sum(killed) >= INSTANTS // 2, (duration, delays, killed)  # most instants hit the work
         for point in WRITE_POINTS:

@@ -20,6 +20,9 @@ How the sizes are chosen:
    train.epochs (Algorithm 1: its epochs), train.fit_particles and train.extra_queries where they
    are set, each rounded to two digits and held within [minimum, maximum]. a is the root of
    total(a) = budget, found by bisection; the kernel terms grow like a^2, the rest like a.
+   Algorithm 1 from the score network (train.init = score): above the base sizes every size
+   scales by a; below them its fine-tune gives way first (train.kl.epochs down to 0, where the
+   law is the score fit's), and only then do the score fit's sizes shrink.
 
 What the command line sets with `--set` is the user's and is never scaled; the file's values
 (or the defaults) are the base the factor multiplies.
@@ -135,8 +138,8 @@ class Plan:
         return float(sum(self.estimate.values()))
 
     def reason(self, option: str) -> str:
-        base, _ = self.values[option]
-        return (f"budget {format_duration(self.seconds)}: {base} x {self.scale:.3g}, for an estimated "
+        base, chosen = self.values[option]
+        return (f"budget {format_duration(self.seconds)}: {base} -> {chosen}, for an estimated "
                 f"{format_duration(self.total)} on this machine (docs/cli.md#a-time-budget)")
 
     @property
@@ -198,8 +201,19 @@ def plan_budget(path: str | Path, overrides: Sequence[str], seconds: float, *, c
     probe_total = sum(sum(v.values()) for s, v in measured.items() if s != "check")
     fixed_s = {"start-up": STARTUP_S, "check": measured["check"]["all"], "probe": probe_total, "report": REPORT_S}
 
+    # Algorithm 1 from the score network: below the base sizes its fine-tune gives way first (its epochs
+    # down to 0, where the law is the score fit's), then the score fit's sizes shrink
+    late = [k for k in ks if k.option == "train.kl.epochs" and problem.train_init is not None]
+
+    def sizes(a: float) -> dict[str, int]:
+        if not late or a >= 1.0:
+            return {k.option: k.at(a) for k in ks}
+        if a >= 0.5:
+            return {k.option: int(round(k.base * (a - 0.5) / 0.5)) if k in late else k.at(1.0) for k in ks}
+        return {k.option: 0 if k in late else k.at(2.0 * a) for k in ks}
+
     def estimate(a: float) -> dict[str, float]:
-        values = {k.option: k.at(a) for k in ks}
+        values = sizes(a)
         est = dict(fixed_s)
         for s in stages:
             if s == "check":
@@ -215,7 +229,7 @@ def plan_budget(path: str | Path, overrides: Sequence[str], seconds: float, *, c
         return float(sum(estimate(a).values()))
 
     # below lo every size is at its minimum, above hi at its maximum
-    lo = min([k.minimum / k.base for k in ks] or [1.0])
+    lo = min([k.minimum / k.base for k in ks if k not in late] or [1.0]) / (2.0 if late else 1.0)
     hi = max([k.maximum / k.base for k in ks] or [1.0])
     note = ""
     if not ks:
@@ -235,7 +249,8 @@ def plan_budget(path: str | Path, overrides: Sequence[str], seconds: float, *, c
             mid = 0.5 * (lo_ + hi_)
             lo_, hi_ = (mid, hi_) if total(math.exp(mid)) < seconds else (lo_, mid)
         a = math.exp(0.5 * (lo_ + hi_))
-    values = {k.option: (k.base, k.at(a)) for k in ks}
+    chosen = sizes(a)
+    values = {k.option: (k.base, chosen[k.option]) for k in ks}
     return Plan(seconds=seconds, scale=a, values=values, estimate=estimate(a), note=note)
 
 
