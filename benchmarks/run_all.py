@@ -77,6 +77,7 @@ UNTUNED = [
     ("untuned/bot_box", "benchmarks/untuned/bot_box.yaml", [], "unicycle around a box, off-centre target"),
     ("untuned/brockett", "benchmarks/untuned/brockett.yaml", [], "Brockett integrator"),
     ("untuned/trailer", "benchmarks/untuned/trailer.yaml", [], "unicycle with a trailer (4-D)"),
+    ("untuned/chained5", "benchmarks/untuned/chained5.yaml", [], "five-dimensional chained form (depth 4)"),
     ("untuned/room_passage", "benchmarks/untuned/room_passage.yaml", [], "room with a narrow passage"),
     ("untuned/unstable_oscillator", "problems/unstable_oscillator.yaml", [],
      "unstable oscillator, three Diracs (`gramian`)"),

@@ -628,6 +628,17 @@ def _same_tensors(a, b):
         assert torch.equal(a[k], b[k]), k
 
 
+def test_a_fine_tune_that_never_beats_its_warm_start_says_so(forward, tmp_path, capsys):
+    sysm = compile_system(_warm_problem(0))
+    good = run_train(_warm_problem(30, lr=1e-3), sysm, forward, tmp_path / "good")
+    assert good["best_epoch"] > 0 and not any("no epoch of the fine-tune" in w for w in good["warnings"])
+    capsys.readouterr()
+    bad = run_train(_warm_problem(6, lr=0.1), sysm, forward, tmp_path / "bad")  # every step overshoots
+    assert bad["best_epoch"] == 0 and bad["epochs_run"] == 6
+    (w,) = [w for w in bad["warnings"] if "no epoch of the fine-tune" in w]
+    assert "train.kl.lr (now 0.1) lower" in w and "train.kl.epochs=0" in w and w in capsys.readouterr().err
+
+
 def test_kl_warm_start_needs_the_system_forward_process(forward, tmp_path):
     iso = FakeForward(forward.times, forward.particles, process="isotropic")
     p = _warm_problem(5)

@@ -28,7 +28,8 @@ from .loop import _resume_epoch, fit
 from .score import _NoiseScore, _ScaleTable, train_score
 
 __all__ = [
-    "INIT_DIR", "PolicyNetController", "energy_distance", "KLSetup", "kl_setup", "closed_loop_velocity",
+    "INIT_DIR", "PolicyNetController", "energy_distance", "fine_tune_warning", "KLSetup", "kl_setup",
+    "closed_loop_velocity",
     "KLTrainer", "train_kl",
 ]
 
@@ -359,6 +360,17 @@ def _warm_start(problem, system, forward, out: Path, device: str, resume: Path |
     return net, meta
 
 
+def fine_tune_warning(state, opts) -> str | None:
+    """A warm-started kl whose epochs never beat the warm start's held-out loss (its best epoch is
+    0: the law is the score network's, and the epochs were spent for nothing), or None."""
+    if state.best_epoch != 0 or state.epoch == 0:
+        return None
+    return (f"warning: train: kl: no epoch of the fine-tune beat its warm start's held-out loss "
+            f"{state.best:.4g} ({state.epoch} epochs): the law is the score network's as it was.\n"
+            f"  A smaller step may descend where this one did not: train.kl.lr (now {opts.lr:g}) lower, "
+            f"or train.kl.epochs=0 to skip the fine-tune")
+
+
 def train_kl(problem, system, forward, out: Path, device: str, resume: Path | None, warm=None) -> dict:
     """Algorithm 1 into `out`; with train.init = score from the score network, fitted first or,
     given `warm` (a cached `score` train artifact of the warm start's settings), copied from it."""
@@ -411,6 +423,8 @@ def train_kl(problem, system, forward, out: Path, device: str, resume: Path | No
     save_torch(best, out / WEIGHTS)
     convergence = measure_convergence(state.history, opts, f"train: kl ({opts.loss})")
     warning = convergence_warning(convergence, asdict(opts))
+    if warning is None and init_meta is not None and complete:
+        warning = fine_tune_warning(state, opts)
     if warning:
         log(warning)
     s = trainer.setup
