@@ -211,6 +211,9 @@ def test_deep_brackets_pick_algorithm_1_from_the_score_network(load_text):
     top = load_text(CAR + "train: {epochs: 300, loss: kl}\n", name="top.yaml")
     assert (top.train.epochs, top.train_init.epochs, top.train.loss) == (120, 300, "kl")
     assert load_text(CAR, ["train.kl.epochs=7"], name="cli.yaml").train.epochs == 7
+    scratch = load_text(CAR + "train: {init: none}\n", name="scratch.yaml")  # kl from random weights: its own
+    assert (scratch.train.algorithm, scratch.train.init, scratch.train.epochs, scratch.train.loss) == (
+        "kl", "none", 2000, "kl") and scratch.train_init is None
     said = load_text(CAR, ["train.algorithm=score"], name="said.yaml")
     assert said.train.algorithm == "score" and said.train_init is None
     assert load_text(UNICYCLE, name="uni.yaml").train.algorithm == "score"

@@ -103,7 +103,10 @@ def _stage(r: ProblemReader, node: Node | None, section: str, cls: type, closed_
             for k, v in AUTO_KL.items():
                 top_node = entries.get(k)
                 from_cli = top_node is not None and not isinstance(top_node.where, Location)
-                # the file's top-level epochs are the score fit's; its loss and init are the user's
+                # the file's top-level epochs are the score fit's; its loss and init are the user's. The
+                # fine-tune's settings only where it fine-tunes (an `init: none` of the user's keeps kl's own)
+                if k != "init" and final.get("init") != "score":
+                    continue
                 if k not in block and not from_cli and (k == "epochs" or top_node is None):
                     final[k] = v
                     applied.append((k, v))

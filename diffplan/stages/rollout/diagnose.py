@@ -456,9 +456,6 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     return f"the rollout's moments follow the forward law, but its end does not meet the target: {more}"
 
 
-#: a driftless system whose input fields span the tangent space only with Lie brackets of this depth or
-#: more: a law fitted to KDE scores steers it weakly, and the miss advice names Algorithm 1 from it
-DEEP_BRACKETS = 3
 #: Algorithm 1's settings from the score network that the advice names (measured on the untuned car,
 #: docs/results.md#the-kinematic-car-looked-into)
 KL_FROM_SCORE = ("--set train.algorithm=kl --set train.init=score --set train.kl.epochs=120 "
@@ -467,14 +464,14 @@ KL_FROM_SCORE = ("--set train.algorithm=kl --set train.init=score --set train.kl
 
 def _deep_brackets(problem) -> str:
     """The advice for a score or kde law of a driftless system that needs brackets of depth
-    `DEEP_BRACKETS` or more, '' otherwise."""
+    `KL_DEPTH` or more (where `train.algorithm: auto` picks kl), '' otherwise."""
     from ...problem.auto import bracket_depth
-    from ..train.registry import algorithm_of
+    from ..train.registry import KL_DEPTH, algorithm_of
 
     if not algorithm_of(problem).score_targets or not problem.dynamics.is_driftless:
         return ""
     depth = bracket_depth(problem.dynamics.inputs, problem.states, problem.domain)
-    if depth is None or depth < DEEP_BRACKETS:
+    if depth is None or depth < KL_DEPTH:
         return ""
     return (f"its input fields span every direction only with Lie brackets of depth {depth}, which a law "
             f"fitted to KDE scores steers weakly (the KDE smooths the correlations that drive them): Algorithm 1 "
