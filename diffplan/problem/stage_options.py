@@ -35,7 +35,7 @@ _NAME_TUPLE_LENGTH = {("report", "plot"): 2}
 #: brackets of depth KL_DEPTH or more), unless the kl block or `--set train.<option>` gives them: the
 #: warm start from the score network, then a short fine-tune on the energy distance (on the untuned
 #: car and trailer: docs/results.md#the-kinematic-car-looked-into). The top-level options are the score fit's.
-AUTO_KL = {"init": "score", "epochs": 120, "loss": "energy"}
+AUTO_KL = {"init": "score", "epochs": 120, "loss": "energy"}  # init first: the others apply only where it is score
 
 
 def read_stages(r: ProblemReader, top: Mapping[str, Node], closed_form: bool,
