@@ -59,6 +59,29 @@ def test_chunking_gives_the_unchunked_answer():
         assert float(abs(fast - slow).detach()) < 1e-12 and torch.allclose(g_fast, g_slow, atol=1e-12)
 
 
+def test_the_points_side_is_built_once_and_kept_only_for_points_without_a_gradient():
+    x, q = _gauss(400, 8), _gauss(50, 9)
+    for per in ((), ((1, 7.0),)):
+        kde = GaussianKDE(x, periodic=per)
+        first = (kde.log_prob(q), kde.score(q), *kde.log_prob_and_score(q), kde.score(x, True))
+        kept = kde._points_cache
+        again = (kde.log_prob(q), kde.score(q), *kde.log_prob_and_score(q), kde.score(x, True))
+        assert kept is not None and kde._points_cache is kept  # built at the first call, then reused
+        fresh = [GaussianKDE(x, periodic=per) for _ in first]  # a new KDE at every call: built afresh
+        ref = (fresh[0].log_prob(q), fresh[1].score(q), *fresh[2].log_prob_and_score(q), fresh[4].score(x, True))
+        for a, b, c in zip(first, again, ref):
+            assert torch.equal(a, b) and torch.equal(a, c)
+        # points with a gradient (a loss through the KDE) keep nothing: the gradient of two
+        # evaluations is twice one's
+        pts = x.clone().requires_grad_(True)
+        kde = GaussianKDE(pts, periodic=per)
+        (g2,) = torch.autograd.grad(kde.log_prob(q).sum() + kde.log_prob(q).sum(), pts)
+        assert getattr(kde, "_points_cache", None) is None
+        pts1 = x.clone().requires_grad_(True)
+        (g1,) = torch.autograd.grad(GaussianKDE(pts1, periodic=per).log_prob(q).sum(), pts1)
+        assert torch.allclose(g2, 2 * g1, rtol=1e-12, atol=0) and g1.abs().sum() > 0
+
+
 def test_matches_the_explicit_formula_and_leave_one_out():
     x = _gauss(50, 5)
     kde = GaussianKDE(x, bandwidth=0.3)

@@ -113,38 +113,55 @@ def _chunk_sizes(B: int, N: int, itemsize: int, memory_mb: float, per_elem: int,
     return rows, max(1, budget // rows)
 
 
-class _Augmented:
-    """Whitened queries zq (S, B, d), points zp (S, N, d), bandwidths h (S,) and the periodic
-    coordinates' whitened periods (S, p) -> augmented rows A (S, B, k), P (S, N, k) with
-    A_b . P_j = log-kernel(b, j), and the per-dimension log normalisers."""
+class _PointSide:
+    """The point side of the augmented inner product for whitened points zp (S, N, d) at
+    bandwidths h (S,): P (S, N, k), its transpose Pt (S, k, N) (the layout bmm is several times
+    faster on), the score's features F and the periodic dimensions' log normalisers. It depends on
+    the points and the kernel alone, so a KDE whose points need no gradient builds it once
+    (`GaussianKDE`), not at every evaluation: at a few hundred queries, as the handover screen's
+    later tiers see, building it costs more than the kernel sums themselves."""
 
-    def __init__(self, zq, zp, h, per_idx, per_period):
-        S, _, d = zq.shape
+    def __init__(self, zp, h, per_idx, per_period):
+        S, _, d = zp.shape
         self.per_idx = list(per_idx)
         self.lin = [i for i in range(d) if i not in self.per_idx]
-        self.c = (1.0 / (math.sqrt(2.0) * h)).view(S, 1, 1).to(zq.dtype)  # log-kernel = -|c (zq - zp)|^2
+        self.c = (1.0 / (math.sqrt(2.0) * h)).view(S, 1, 1).to(zp.dtype)  # log-kernel = -|c (zq - zp)|^2
         b = zp * self.c
         bl = b[..., self.lin]
         colsP = [2 * bl, -torch.ones_like(bl[..., :1]), -(bl * bl).sum(-1, keepdim=True)]
-        self.log_norm = torch.zeros(S, dtype=zq.dtype, device=zq.device)  # periodic dims' log normalisers
+        self.log_norm = torch.zeros(S, dtype=zp.dtype, device=zp.device)  # periodic dims' log normalisers
         self.omega = self.kappa = None
         if self.per_idx:
-            Ps = per_period.to(zq.dtype) * self.c[:, :, 0]  # periods in the scaled coordinates
+            Ps = per_period.to(zp.dtype) * self.c[:, :, 0]  # periods in the scaled coordinates
             self.omega = (2 * math.pi / Ps).unsqueeze(1)  # (S, 1, p)
             self.kappa = (Ps ** 2 / (2 * math.pi ** 2)).unsqueeze(1)  # chord^2 = kappa (1 - cos(w u))
             ang_b = b[..., self.per_idx] * self.omega
-            self.cos_b, self.sin_b = torch.cos(ang_b), torch.sin(ang_b)
+            cos_b, sin_b = torch.cos(ang_b), torch.sin(ang_b)
             colsP[2] = colsP[2] - self.kappa.sum(-1, keepdim=True).expand_as(colsP[2])
-            colsP += [self.cos_b, self.sin_b]
+            colsP += [cos_b, sin_b]
             # int over a period of exp(-kappa (1 - cos(w u))) du = P e^{-kappa} I0(kappa), in zq units
             kap = self.kappa[:, 0].double()
             self.log_norm = (torch.log(Ps.double() / self.c[:, :, 0].double())
-                             + torch.log(torch.special.i0e(kap))).sum(-1).to(zq.dtype)
+                             + torch.log(torch.special.i0e(kap))).sum(-1).to(zp.dtype)
+        self.P = torch.cat(colsP, -1)
+        self.Pt = self.P.transpose(1, 2).contiguous()
+        # the features the score needs: sum_j w_j [b_lin, sin(w b), cos(w b)]
+        self.F = torch.cat([bl] + ([sin_b, cos_b] if self.per_idx else []), -1)
+
+
+class _Augmented:
+    """Whitened queries zq (S, B, d), points zp (S, N, d), bandwidths h (S,) and the periodic
+    coordinates' whitened periods (S, p) -> augmented rows A (S, B, k), P (S, N, k) with
+    A_b . P_j = log-kernel(b, j), and the per-dimension log normalisers. points: the points'
+    `_PointSide`, when already built (then zp, h and per_period are not read)."""
+
+    def __init__(self, zq, zp, h, per_idx, per_period, points: _PointSide | None = None):
+        pts = points if points is not None else _PointSide(zp, h, per_idx, per_period)
+        self.per_idx, self.lin, self.c = pts.per_idx, pts.lin, pts.c
+        self.omega, self.kappa, self.log_norm = pts.omega, pts.kappa, pts.log_norm
+        self.P, self.Pt, self.F = pts.P, pts.Pt, pts.F
         self.a, self.A, self.cos_a, self.sin_a = _query_columns(zq, self.c, self.lin, self.per_idx, self.omega,
                                                                self.kappa)
-        self.P = torch.cat(colsP, -1)
-        # the features the score needs: sum_j w_j [b_lin, sin(w b), cos(w b)]
-        self.F = torch.cat([bl] + ([self.sin_b, self.cos_b] if self.per_idx else []), -1)
 
     def mean_to_shift(self, m: torch.Tensor, b0: int, b1: int) -> torch.Tensor:
         """sum_j w_j F_j (S, B', k) -> 'sum_j w_j (zp_j - zq)' in whitened units (`_mean_shift`)."""
@@ -186,20 +203,21 @@ def _mean_shift(m, a, cos_a, sin_a, c, lin, per_idx, omega, kappa) -> torch.Tens
 
 def _kernel_sums(zq: torch.Tensor, zp: torch.Tensor, h: torch.Tensor, per_idx: Sequence[int],
                  per_period: torch.Tensor | None, *, loo: bool, want_mean: bool,
-                 memory_mb: float) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+                 memory_mb: float, points: _PointSide | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """For whitened queries zq (S, B, d) and points zp (S, N, d), with bandwidths h (S,):
 
     lse (S, B)      = log sum_j K(zq_b, zp_j)    (log-kernel: -|.|^2 / (2 h^2), chord on per_idx)
     mean (S, B, d)  = h^2 grad_zq lse            (= sum_j w_bj (zp_j - zq_b) for a Gaussian)
     log_norm (S,)   = the periodic dimensions' log normalisers
 
-    Blocks over B and N combined with logaddexp; j == b dropped when loo.
+    Blocks over B and N combined with logaddexp; j == b dropped when loo. points: the points'
+    `_PointSide` when already built.
     """
     S, B, d = zq.shape
     N = zp.shape[1]
-    aug = _Augmented(zq, zp, h, per_idx, per_period)
-    A, F = aug.A, aug.F
-    Pt = aug.P.transpose(1, 2).contiguous()  # (S, k, N): bmm is several times faster on this layout
+    aug = _Augmented(zq, zp, h, per_idx, per_period, points)
+    A, F, Pt = aug.A, aug.F, aug.Pt
     cap = CPU_BLOCK_ENTRIES if zq.device.type == "cpu" else None
     bc, nc = _chunk_sizes(B * S, N, zq.element_size(), memory_mb, 3 if want_mean else 2, cap)
     bc = max(1, bc // S)
@@ -304,7 +322,16 @@ class GaussianKDE:
         zq = self._check(x, leave_one_out)
         h = torch.tensor([self.h], dtype=zq.dtype, device=zq.device)
         return _kernel_sums(zq, self._zp, h, self._per_idx, self._per_period, loo=leave_one_out,
-                            want_mean=want_mean, memory_mb=self.memory_mb)
+                            want_mean=want_mean, memory_mb=self.memory_mb, points=self._point_side(h))
+
+    def _point_side(self, h: torch.Tensor) -> _PointSide | None:
+        """The points' `_PointSide`, built at the first evaluation and kept; None (built afresh at
+        each evaluation) where the points carry a gradient, whose graph one backward frees."""
+        if self._zp.requires_grad:
+            return None
+        if getattr(self, "_points_cache", None) is None:
+            self._points_cache = _PointSide(self._zp, h, self._per_idx, self._per_period)
+        return self._points_cache
 
     def log_prob(self, x: torch.Tensor, leave_one_out: bool = False) -> torch.Tensor:
         """log phat(x): (B,)."""
