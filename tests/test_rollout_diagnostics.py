@@ -19,10 +19,12 @@ from diffplan.pipeline.runner import Pipeline
 from diffplan.problem.loader import load_problem, load_problem_text
 from diffplan.solvers.grids import dense_end_grid, uniform_grid
 from diffplan.stages.rollout.diagnose import (
+    COV_PARTS,
     EFFORT_JUMP,
     EXPLODE_SPANS,
     OUTSIDE_FRACTION,
     RolloutWatch,
+    covariance_parts,
     effort_jump,
     effort_warning,
     forward_cloud_warning,
@@ -191,6 +193,36 @@ def test_path_deviation_finds_where_the_moments_first_stray_and_which_way():
     dev = path_deviation(dirac)
     assert dev["cov"][1] is None and dev["mean"][1] is None and dev["trace_ratio"] is None
     assert path_deviation({"t": [0.0], "mean": [[0.0]], "cov": [[[1.0]]]}) is None  # no forward stage
+
+
+def test_a_covariance_miss_names_where_its_error_lies(load_text):
+    p = load_text(SQUARE % (0.05, 20))
+    floor = {"energy_ratio": 0.001, "cov_error": 0.05}
+    # each variance the target's, a correlation the target does not have: the ratios name nothing
+    corr = _series([1.0] * 4)
+    corr["cov"][-1] = [[1.0, 0.5], [0.5, 1.0]]
+    text = target_miss_warning(target_miss(p, {"energy_ratio": 0.01, "cov_error": 0.71}, floor, corr, horizon=4.0))
+    assert "At the end," not in text
+    assert ("Of the covariance's difference from the target's at the end, 100% is in the covariance of x and y "
+            "(0.5 against 0).") in text
+    # y's variance is 0.3 times its target's and named, but y is narrow: the error is x's (1.3 against 1)
+    narrow = _series([1.0] * 4)
+    narrow["forward_cov"] = [np.eye(2).tolist()] * 3 + [[[1.0, 0.0], [0.0, 0.1]]]
+    narrow["cov"][-1] = [[1.3, 0.0], [0.0, 0.03]]
+    miss = target_miss(p, {"energy_ratio": 0.01, "cov_error": 0.35}, {"energy_ratio": 0.001, "cov_error": 0.01},
+                       narrow, horizon=4.0)
+    assert [part["share"] for part in miss["path"]["cov_parts"]] == pytest.approx([0.09 / 0.0949])  # 80% reached
+    text = target_miss_warning(miss)
+    assert "y is narrower than the target's (variance 0.3 times)" in text
+    assert "at the end, 95% is in the variance of x (1.3 against 1)." in text
+    # a miss on the energy ratio alone says nothing of the covariance's parts
+    only = target_miss(p, {"energy_ratio": 0.05, "cov_error": 0.1}, floor, corr, horizon=4.0)
+    assert "Of the covariance" not in target_miss_warning(only)
+    assert covariance_parts(np.eye(2), np.eye(2)) == []
+    # every entry off (variances by 0.2, covariances by 0.1): the three variances, 2/9 each, and no more
+    parts = covariance_parts(1.1 * np.eye(3) + 0.1, np.eye(3))
+    assert len(parts) == COV_PARTS and all(q["i"] == q["j"] for q in parts)
+    assert [q["share"] for q in parts] == pytest.approx([2 / 9] * 3)
 
 
 def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text):

@@ -43,7 +43,8 @@ __all__ = [
     "EXPLODE_SPANS", "EFFORT_JUMP", "EFFORT_SERIES_POINTS", "OUTSIDE_QUANTILE", "OUTSIDE_FRACTION",
     "OUTSIDE_PARTICLES", "RolloutWatch", "nearest_snapshot", "jump_ratios", "effort_jump", "leaving_forward_cloud",
     "effort_warning", "forward_cloud_warning", "MISS_ENERGY_RATIO", "MISS_COV_ERROR", "MISS_FLOOR",
-    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "COORDINATE_SPREAD", "path_deviation", "target_miss",
+    "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "COORDINATE_SPREAD", "COV_PARTS", "COV_PARTS_SHARE",
+    "covariance_parts", "path_deviation", "target_miss",
     "target_miss_warning",
 ]
 
@@ -60,6 +61,10 @@ PATH_DEVIATION = 0.15  # where the path strays: mean or covariance deviation fro
 LATE_SHARE = 0.25  # a stray that starts in the last quarter of the path (s = T - t <= this x T): "late"
 EARLY_SHARE = 0.5  # one that starts in the first half (s = T - t >= this x T): "early"; between: "middle"
 COORDINATE_SPREAD = 1.5  # a miss names the coordinates whose end variance is this many times the target's, or 1 / this
+# a covariance miss names the entries of the end's covariance that make up this share of its squared
+# difference from the target's, at most COV_PARTS of them (`covariance_parts`)
+COV_PARTS_SHARE = 0.8
+COV_PARTS = 3
 _STREAM = 0x6F7574  # "out": the subsamples' generator is seeded with (rollout.seed, this, snapshot)
 
 
@@ -369,13 +374,38 @@ def path_deviation(series: dict[str, Any]) -> dict[str, Any] | None:
         mean.append(float(np.linalg.norm(np.subtract(mu, fmu)) / math.sqrt(scale)) if scale > 0 else None)
     over = [j for j, (m, c) in enumerate(zip(mean, cov))
             if (m is not None and m > PATH_DEVIATION) or (c is not None and c > PATH_DEVIATION)]
-    end_f = np.diag(np.atleast_2d(np.asarray(series["forward_cov"][-1], float)))
-    end_c = np.diag(np.atleast_2d(np.asarray(series["cov"][-1], float)))
+    full_f = np.atleast_2d(np.asarray(series["forward_cov"][-1], float))
+    full_c = np.atleast_2d(np.asarray(series["cov"][-1], float))
+    end_f, end_c = np.diag(full_f), np.diag(full_c)
     last_f, last_c = float(end_f.sum()), float(end_c.sum())
     return {"t": list(series["t"]), "forward_t": list(series["forward_t"]), "mean": mean, "cov": cov,
             "onset": over[0] if over else None, "threshold": PATH_DEVIATION,
             "trace_ratio": last_c / last_f if last_f > 0 else None,
-            "variance_ratio": [float(c / f) if f > 0 else None for c, f in zip(end_c, end_f)]}
+            "variance_ratio": [float(c / f) if f > 0 else None for c, f in zip(end_c, end_f)],
+            "cov_parts": covariance_parts(full_c, full_f)}
+
+
+def covariance_parts(c: np.ndarray, f: np.ndarray) -> list[dict[str, Any]]:
+    """Where ||C - F||_F^2 lies: each variance (i, i) and each covariance (i, j), i < j, counted twice
+    as the symmetric matrix holds it twice, as a share of the total, largest first, as many as
+    make up `COV_PARTS_SHARE` of it (at most `COV_PARTS`): i, j, share, value (C_ij), target (F_ij).
+    [] when C = F. A covariance error read off the diagonal alone can name the wrong coordinate: a
+    variance 0.3 times the target's in a coordinate whose variance is small moves the Frobenius
+    norm less than a correlation the target does not have between two wide ones."""
+    diff = c - f
+    total = float((diff ** 2).sum())
+    if not total > 0:
+        return []
+    d = len(c)
+    parts = sorted(((float(diff[i, j] ** 2 * (1 if i == j else 2)) / total, i, j)
+                    for i in range(d) for j in range(i, d)), reverse=True)
+    out, covered = [], 0.0
+    for share, i, j in parts[:COV_PARTS]:
+        out.append({"i": i, "j": j, "share": share, "value": float(c[i, j]), "target": float(f[i, j])})
+        covered += share
+        if covered >= COV_PARTS_SHARE:
+            break
+    return out
 
 
 def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series: dict[str, Any] | None,
@@ -495,6 +525,21 @@ def _off_coordinates(path: dict[str, Any] | None) -> str:
     return "; ".join(parts)
 
 
+def _cov_parts_text(path: dict[str, Any] | None) -> str:
+    """'45% is in the variance of y (0.275 against 0.19), 17% in the covariance of x and theta
+    (0.064 against 0.003)': `covariance_parts` in words; '' without them (a meta from before them)."""
+    if not path or not path.get("cov_parts") or not path.get("states"):
+        return ""
+    names = path["states"]
+    words = []
+    for k, p in enumerate(path["cov_parts"]):
+        what = (f"the variance of {names[p['i']]}" if p["i"] == p["j"] else
+                f"the covariance of {names[p['i']]} and {names[p['j']]}")
+        words.append(f"{p['share']:.0%} {'is ' if k == 0 else ''}in {what} ({p['value']:.3g} against "
+                     f"{p['target']:.3g})")
+    return ", ".join(words)
+
+
 def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
     """The warning for an end that misses the target, None when it meets it (or nothing was measured)."""
     if not miss or not miss.get("missed"):
@@ -518,4 +563,8 @@ def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
     by_state = _off_coordinates(path)
     if by_state:
         text += f"\n  At the end, {by_state}."
+    if any(f["name"] == "cov_error" for f in miss["failed"]):
+        parts = _cov_parts_text(path)
+        if parts:
+            text += f"\n  Of the covariance's difference from the target's at the end, {parts}."
     return text + f"\n  {miss['advice'][0].upper()}{miss['advice'][1:]}."
