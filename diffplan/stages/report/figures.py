@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ...pipeline.fileio import save_figure
+from ...pipeline.fileio import save_figure, write_bytes
 from .content import algorithm_label, plot_limits
 
 if TYPE_CHECKING:  # annotations only
@@ -417,16 +417,47 @@ def animate_swarm(problem, dims, frames, frame_times, trajectories, traj_times, 
 
     fig.tight_layout()
     path = Path(path)
-    writers = [(path, animation.PillowWriter(fps=ANIMATION_FPS))]
+    files = [path]
+    _write_gif(fig, ax, draw, len(frames), path)
     if animation.writers.is_available("ffmpeg"):
-        writers.append((path.with_suffix(".mp4"), animation.FFMpegWriter(fps=ANIMATION_FPS)))
-    for file, writer in writers:  # one draw per frame (FuncAnimation.save draws each three times)
-        with writer.saving(fig, str(file), dpi=fig.dpi):
-            for i in range(len(frames)):
+        writer = animation.FFMpegWriter(fps=ANIMATION_FPS)
+        with writer.saving(fig, str(path.with_suffix(".mp4")), dpi=fig.dpi):
+            for i in range(len(frames)):  # one draw per frame (FuncAnimation.save draws each three times)
                 draw(i)
                 writer.grab_frame()
+        files.append(path.with_suffix(".mp4"))
     plt.close(fig)
-    return [file for file, _ in writers]
+    return files
+
+
+def _write_gif(fig, ax, draw, n: int, path: Path) -> None:
+    """The GIF by blitting: what stays (axes, scene, target) drawn once, then per frame only the
+    artists `draw` returns, over a copy of it (about 20 times faster than a full draw of each frame
+    as matplotlib's writers do). Those artists are drawn over the scene. Written whole (`write_bytes`)."""
+    import io
+
+    from PIL import Image
+
+    animated = draw(0)
+    for artist in animated:
+        artist.set_animated(True)
+    canvas = fig.canvas
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    size = canvas.get_width_height()
+    images = []
+    for i in range(n):
+        animated = draw(i)
+        canvas.restore_region(background)
+        for artist in animated:
+            ax.draw_artist(artist)
+        images.append(Image.frombuffer("RGBA", size, bytes(canvas.buffer_rgba()), "raw", "RGBA", 0, 1))
+    for artist in animated:  # a later full draw (the MP4's) draws them again
+        artist.set_animated(False)
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:],
+                   duration=int(1000 / ANIMATION_FPS), loop=0)
+    write_bytes(path, buf.getvalue())
 
 
 def figure_trajectories(problem, dims, trajectories, path: Path, *, n: int = 16) -> Path | None:
