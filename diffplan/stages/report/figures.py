@@ -379,7 +379,7 @@ TRAILS = 6  # particles whose paths the animation draws behind them
 def animate_swarm(problem, dims, frames, frame_times, trajectories, traj_times, path: Path, *,
                   split: float | None = None) -> list[Path]:
     """The swarm over the whole horizon (the rollout's frames), over obstacles and the target's 2-sigma
-    set, with the trails of a few particles: a GIF (matplotlib's Pillow writer), and an MP4 beside
+    set, with the trails of a few particles: a GIF (`_write_gif`, blitted), and an MP4 beside
     it when ffmpeg is on the machine. Returns the files written (none without frames)."""
     if frames is None or len(frames) < 2 or len(dims) < 2:
         return []
