@@ -24,6 +24,24 @@ def test_import_diffplan_loads_no_torch_and_every_export_resolves():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 
+def test_status_and_check_load_no_torch(tmp_path):
+    """Commands that compute nothing heavy skip torch's import (about 2.5 s of each call): status
+    computes the keys, check the controllability verdict (numpy, scipy and sympy)."""
+    problem = str(ROOT / "tests" / "problems" / "integrator2d.yaml")
+    code = ("import sys\n"
+            "from diffplan.cli import main\n"
+            "sys.argv = ['diffplan', *sys.argv[1:]]\n"
+            "try:\n    main()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "assert 'torch' not in sys.modules, 'the command pulled in torch'\n")
+    for args in (["status", problem], ["check", problem], ["check", problem, "--json"]):
+        out = subprocess.run([sys.executable, "-c", code, *args], cwd=tmp_path, capture_output=True, text=True)
+        assert out.returncode == 0, (args, out.stderr[-2000:])
+    # a stage that computes does import it (the check above is not vacuous)
+    forward = subprocess.run([sys.executable, "-c", code, "forward", problem, "--set", "forward.particles=50"],
+                             cwd=tmp_path, capture_output=True, text=True)
+    assert "the command pulled in torch" in forward.stderr
+
+
 def test_unknown_attribute_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         diffplan.nope  # noqa: B018

@@ -18,11 +18,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import scipy.linalg
-import torch
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = [
     "transitions", "transition", "gramian", "psd_sqrt", "SINGULAR_RCOND", "MEMO_SIZE", "LTIForwardLaw",
@@ -117,7 +119,11 @@ class LTIForwardLaw:
         return np.einsum("k,kij->ij", w, c) + np.einsum("k,ki,kj->ij", w, r, r)
 
     def sample(self, t: float, n: int, generator: torch.Generator, *, device="cpu",
-               dtype=torch.float64) -> torch.Tensor:
+               dtype: torch.dtype | None = None) -> torch.Tensor:
+        """n draws of p^f_t (dtype: float64 unless given)."""
+        import torch  # here, not at the top: `check` reads this module's gramian without torch
+
+        dtype = torch.float64 if dtype is None else dtype
         w, m, c = self.components(t)
         k = torch.multinomial(torch.as_tensor(w), n, replacement=True, generator=generator) \
             if len(w) > 1 else torch.zeros(n, dtype=torch.long)
@@ -171,6 +177,8 @@ class LTIForwardLaw:
         return p
 
     def _parts(self, t: float, x: torch.Tensor):
+        import torch
+
         p = self._pieces(t)
         kw = dict(dtype=x.dtype, device=x.device)
         prec = torch.as_tensor(p.prec, **kw)
@@ -181,10 +189,14 @@ class LTIForwardLaw:
 
     def log_prob(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """log p^f_t(x) (B,), log-sum-exp over the components."""
+        import torch
+
         return torch.logsumexp(self._parts(t, x)[0], 1)
 
     def score(self, t: float, x: torch.Tensor) -> torch.Tensor:
         """grad log p^f_t(x) (B, d), exact."""
+        import torch
+
         if x.device.type == "cpu" and not x.requires_grad:
             # numpy: on a small CPU batch torch's threaded kernels cost more than the arithmetic
             # (several ms per op on a loaded 2-core machine); the same formula, float64

@@ -45,7 +45,7 @@ def _nothing(problem) -> dict[str, Any]:
 
 
 def _process(problem) -> dict[str, Any]:
-    from ..stages.forward.stage import resolve_process
+    from ..stages.forward.processes import resolve_process
 
     return {"process": resolve_process(problem)}
 

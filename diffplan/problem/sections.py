@@ -251,7 +251,7 @@ class ProblemReader(NodeReader):
 
     def start_process(self, node: Node, start_problem: Problem) -> None:
         """The first leg must carry p_start to p_n: refuse a forward process that does not drift to p_n."""
-        from ..stages.forward.stage import resolve_process
+        from ..stages.forward.processes import resolve_process
 
         process = resolve_process(start_problem)
         if process == "lti":

@@ -43,9 +43,8 @@ from ...progress import log, progress
 from ...solvers.grids import dense_start_levels
 from ...solvers.lti import lti_exact_step
 from ...solvers.sde import euler_maruyama
-from ..train.registry import algorithm_of
 from .mixing import measure_mixing, mixing_warning
-from .processes import PROCESSES
+from .processes import PROCESSES, resolve_process
 
 __all__ = [
     "EXPLORED_CELLS", "EXPLORED_THRESHOLD", "MAX_DIRAC_COMPONENTS", "resolve_process", "ForwardSDE",
@@ -55,19 +54,6 @@ __all__ = [
 EXPLORED_CELLS = 20  # per plot axis
 EXPLORED_THRESHOLD = 0.1  # a cell is occupied with >= 10% of a uniform spread's count (and >= 1)
 MAX_DIRAC_COMPONENTS = 4096  # a samples target becomes an exact Dirac mixture up to this size
-
-
-def resolve_process(problem: Problem) -> str:
-    """forward.process, else the process of train.algorithm's entry in `ALGORITHMS`: kl ->
-    isotropic (system when train.init is score: the warm start reverses the system process);
-    score, kde -> system; gramian -> lti; auto -> lti for an LTI system on R^d, system otherwise."""
-    if problem.forward.process != "auto":
-        return problem.forward.process
-    algo = algorithm_of(problem)
-    if algo.needs_lti and not problem.dynamics.is_lti:
-        raise StageError(f"train.algorithm: {algo.name} needs an LTI system (dynamics {{A, B}} or linear "
-                         "expressions); try train.algorithm: score")
-    return algo.forward_process(problem.train.init)
 
 
 # ------------------------------------------------------------------------ the SDE
