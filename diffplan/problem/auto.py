@@ -99,6 +99,7 @@ def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence
 
 
 BRACKET_POINTS = 32  # random points of the domain where `bracket_depth` measures the rank
+RANK_TOL = 1e-8  # its rank tolerance: check's default `check.tol`, with check's `point_rank`
 MAX_BRACKET_DEPTH = 4
 
 
@@ -108,11 +109,14 @@ def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str],
     R^d at 90% of `BRACKET_POINTS` random points of the domain (its box shrunk by 5% each side, or
     standard normal points on R^d): 1 when the g_i alone span it (fully actuated), 2 for the
     unicycle, 3 for a car with steering. None when depth `max_depth` does not reach it. The same
-    count as `check`'s `full_rank_at_samples_depth`, from right-nested brackets [g_i, B] evaluated
-    with numpy (no torch, a few hundredths of a second for the shipped systems)."""
+    count as `check`'s `full_rank_at_samples_depth`, from right-nested brackets [g_i, B]
+    (`numerics.symbolic.lie_bracket`, with check's `point_rank`) evaluated with numpy (no torch, a
+    few hundredths of a second for the shipped systems)."""
+    from ..numerics.symbolic import lie_bracket
+    from ..stages.check.lie import point_rank
+
     syms = [sympy.Symbol(s, real=True) for s in states]
     d = len(syms)
-    X = sympy.Matrix(syms)
     gens = [sympy.Matrix(list(g)) for g in inputs]
     rng = np.random.default_rng(seed)
     if domain is not None and getattr(domain, "bounded", False):
@@ -134,11 +138,9 @@ def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str],
         finite = np.isfinite(V).all((1, 2))
         if not finite.any():
             return None
-        sv = np.linalg.svd(V[finite], compute_uv=False)
-        rank = (sv > 1e-8 * np.maximum(sv[:, :1], 1e-300)).sum(1)
-        if (rank >= d).mean() >= 0.9:
+        if (point_rank(V[finite], RANK_TOL) >= d).mean() >= 0.9:
             return depth
-        brackets = (f.jacobian(X) * g - g.jacobian(X) * f for g in gens for f in level)  # [g, f]
+        brackets = (lie_bracket(g, f, syms) for g in gens for f in level)  # [g, f]
         level = [b for b in brackets if any(e != 0 for e in b)]
         if not level:
             return None
