@@ -102,7 +102,8 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     # stretch where the path strays is early, middle or late, 2026-12-23; 3: the end's variance ratio per
     # coordinate, named in the warning, 2026-12-24; 4: the advice names Algorithm 1 from the score network
     # for a score or kde law of a driftless system that needs brackets of depth 3 or more, 2026-12-24;
-    # 5: a covariance miss names the entries of the end's covariance where its error lies, 2026-12-24)
+    # 5: a covariance miss names the entries of the end's covariance where its error lies, and the advice's
+    # Algorithm 1 flags are built from AUTO_KL (the default lr no longer spelled out), 2026-12-24)
     return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 5, **start}
 
 

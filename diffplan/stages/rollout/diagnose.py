@@ -486,10 +486,18 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     return f"the rollout's moments follow the forward law, but its end does not meet the target: {more}"
 
 
-#: Algorithm 1's settings from the score network that the advice names (measured on the untuned car,
-#: docs/results.md#the-kinematic-car-looked-into)
-KL_FROM_SCORE = ("--set train.algorithm=kl --set train.init=score --set train.kl.epochs=120 "
-                 "--set train.kl.lr=1e-3 --set train.loss=energy")
+def _kl_from_score() -> str:
+    """Algorithm 1's settings from the score network as `--set` flags: what `train.algorithm: auto`
+    sets where it picks it (`stage_options.AUTO_KL`; measured on the untuned car,
+    docs/results.md#the-kinematic-car-looked-into), so the advice and auto cannot drift apart."""
+    from ...problem.stage_options import AUTO_KL
+
+    where = {"init": "train.init", "epochs": "train.kl.epochs", "loss": "train.loss"}  # the kl block's epochs
+    return " ".join(f"--set {o}" for o in ("train.algorithm=kl", *(f"{where[k]}={v}" for k, v in AUTO_KL.items())))
+
+
+#: the advice's flags for Algorithm 1 from the score network
+KL_FROM_SCORE = _kl_from_score()
 
 
 def _deep_brackets(problem) -> str:
