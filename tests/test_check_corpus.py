@@ -15,7 +15,9 @@ Known answers (d = states):
   planar rigid body (1), rolling disc (3), Brockett integrator (2), chained forms
   with 1, 2 and 3 chains (3, 2, 2), rational fields (2 and 3), sqrt and exp/tanh
   Grushin-type fields whose depth-2 bracket vanishes on x1 = 0 (3), abs on a
-  half-space where it is smooth (2), the double integrator (Kalman), the Dubins car
+  half-space where it is smooth (2), g2 = (0, x1^2) in 2-D (3: one level beyond the
+  default depth 2, to which check goes on), g2 = (0, abs(x1)) across its kink (2, with
+  the line x1 = 0 found at depth 1), the double integrator (Kalman), the Dubins car
   with its constant forward speed as drift (accessible at depth 2; no theorem for
   drift, exit 0);
 - not controllable: two commuting fields in 3-D (x3 - x1 x2 is invariant), fields
@@ -217,6 +219,30 @@ dynamics:
 domain:
   box: {x1: [0.5, 2], x2: [-1, 1], x3: [-1, 1]}
 """ + _tail(3, "1, 0, 0"), True, "driftless", "up_to_measure_zero", 2),
+    # g2 vanishes on the line x1 = 0 with its first bracket; the second bracket (0, 2) spans there,
+    # one level beyond the default depth for d = 2, which check goes on to (not controllable before)
+    Case("grushin_square_2d", """
+states: [x1, x2]
+controls: [u1, u2]
+dynamics:
+  inputs:
+    u1: [1, 0]
+    u2: [0, x1**2]
+domain:
+  box: {x1: [-1, 1], x2: [-1, 1]}
+""" + _tail(2), True, "driftless", "up_to_measure_zero", 3, {"singular_levels": (2, 3)}),
+    # abs has a kink at its zero: g2 vanishes on x1 = 0 (rank 1 there at depth 1), and its bracket
+    # (0, sign(x1)) spans beside it (the line was missed before: Newton bounced 1e-7 off the kink)
+    Case("abs_kink_2d", """
+states: [x1, x2]
+controls: [u1, u2]
+dynamics:
+  inputs:
+    u1: [1, 0]
+    u2: [0, abs(x1)]
+domain:
+  box: {x1: [-1, 1], x2: [-1, 1]}
+""" + _tail(2), True, "driftless", "up_to_measure_zero", 2, {"singular_levels": (1, 2)}),
     Case("lti_double_integrator", """
 states: [q, p]
 controls: [u]
@@ -358,6 +384,14 @@ def _assert_known_answer(case: Case, r: dict) -> None:
     if "positive_faces" in x:
         assert r["boundary"]["positive_measure_failures"] == x["positive_faces"]
         assert all(s["status"] == POSITIVE for s in r["boundary"]["surfaces"] if s["surface"] in x["positive_faces"])
+    if "singular_levels" in x:  # (first, last): singular points from level first, rank-deficient
+        first, last = x["singular_levels"]  # at every level before last, all of full rank at last
+        lv = lie["levels"]
+        assert lie["full_rank_at_samples_depth"] <= first and len(lv) == last
+        assert all(v["singular_points"] > 0 and v["singular_points_full_rank"] < v["singular_points"]
+                   for v in lv[first - 1:last - 1])
+        assert lv[last - 1]["singular_points_full_rank"] == lv[last - 1]["singular_points"] > 0
+        assert all(abs(p[0]) < 1e-6 for p in lie["rank_drop"]["points"])
     if x.get("singular_line"):  # depth 2 spans off x1 = 0 only; depth 3 covers the line
         lv = lie["levels"]
         assert lie["full_rank_at_samples_depth"] == 2
@@ -390,8 +424,11 @@ def test_the_loaders_bracket_depth_is_checks(case, results, tmp_path):
     f = tmp_path / f"{case.name}.yaml"
     f.write_text(case.yaml)
     p = load_problem(f)
-    want = results[case.name]["controllability"]["lie"]["full_rank_at_samples_depth"]
-    assert bracket_depth(p.dynamics.inputs, p.states, p.domain) == want
+    lie = results[case.name]["controllability"]["lie"]
+    want, got = lie["full_rank_at_samples_depth"], bracket_depth(p.dynamics.inputs, p.states, p.domain)
+    # check asks every sample, auto 90% of its points: a sample of check's within 1e-4 of the line
+    # where g2 = (0, x1^2) vanishes to second order counts in check alone (grushin_square_2d)
+    assert got == want or (got < want and lie["levels"][got - 1]["full_rank_fraction"] >= 0.9), (got, want)
 
 
 @pytest.mark.parametrize("case", CORPUS, ids=IDS)

@@ -107,6 +107,12 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 5, **start}
 
 
+def _check_resolved(problem) -> dict[str, Any]:
+    # since 2026-12-24 the default depth goes on, to 8, where only the singular set lacks rank (a
+    # verdict of "not controllable" for g2 = (0, x1^2) in 2-D before); a depth the file sets is kept
+    return {} if problem.check.depth else {"lie_depth": "extended where only the singular set lacks rank"}
+
+
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:
     return art.meta
 
@@ -232,7 +238,7 @@ _SYSTEM = ("states", "controls", "dynamics", "domain", "obstacles")
 
 #: The stages in pipeline order; each has a folder of entries in the cache.
 STAGES: dict[str, Stage] = {s.name: s for s in (
-    Stage("check", (), _SYSTEM + ("horizon", "check"), _nothing, _run_check, _meta),
+    Stage("check", (), _SYSTEM + ("horizon", "check"), _check_resolved, _run_check, _meta),
     Stage("forward", (), _SYSTEM + ("target", "noise", "horizon", "dt", "forward"), _process,
           _run_forward, _load_forward),
     Stage("train", ("forward",), _SYSTEM + ("target", "noise", "horizon", "dt", "train"), _algorithm,

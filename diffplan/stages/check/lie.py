@@ -44,6 +44,8 @@ SYMBOLIC_SECONDS = 5.0
 SYMBOLIC_TOTAL_SECONDS = 20.0
 #: seconds the numerical brackets of one check may take; then no deeper level is built
 NUMERICAL_SECONDS = 15.0
+#: seconds the levels beyond the requested depth may take (`lie_rank_analysis`'s `extend`)
+EXTEND_SECONDS = 10.0
 
 
 # ------------------------------------------------------------------ the sympy guard
@@ -271,8 +273,14 @@ def newton_zeros(f: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
     """Gauss-Newton on a residual f: (N, d) -> (N, r), minimum-norm steps, finite differences.
 
     Returns the points where max |f| < tol after the iterations (projected by `project`).
+    A start that does not get there is tried once more from its last iterate with difference
+    steps relative to |f|: at a kink of f at its zero (a field with abs(x1) or sqrt(x1**2)),
+    steps of 1e-7 straddle the zero and the iterate bounces about 1e-7 from it, above tol.
     """
     x, ok = newton(f, x0, project, tol, iters)
+    if x.shape[0] and not ok.all():
+        again, ok_again = newton(f, x[~ok], project, tol, iters, relative_step=True)
+        x[~ok], ok[~ok] = again, ok_again
     return x[ok]
 
 
@@ -366,11 +374,14 @@ def _symbolic_bracket(system: CompiledSystem, f: sympy.Matrix, g: sympy.Matrix):
 def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, tol: float, *,
                       project: Callable[[np.ndarray], np.ndarray],
                       valid: Callable[[np.ndarray], np.ndarray],
-                      with_drift: bool, guard: Symbolic | None = None) -> dict:
+                      with_drift: bool, guard: Symbolic | None = None, extend: int = 0) -> dict:
     """Brackets level by level up to `depth`; the rank at `points` and on the singular set.
 
     `guard` runs the sympy steps (default: a fresh `Symbolic()`); where one fails the bracket
     or the determinant is taken numerically and `method` is "numerical", `method_reasons` why.
+    `extend`: a deeper level, up to this one, is built while the samples have full rank and
+    only the singular set lacks it (g2 = (0, x1^2) in 2-D: depth 2 leaves the line x1 = 0,
+    depth 3 covers it), for at most EXTEND_SECONDS.
     """
     guard = guard if guard is not None else Symbolic()
     d = system.d
@@ -378,7 +389,8 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
     if with_drift:
         gens.append(("g0", system.g0))
     gens += [(f"g{i + 1}", g) for i, g in enumerate(system.g)]
-    words = [w for w in lyndon_words(len(gens), depth)]
+    top = max(depth, extend)
+    words = [w for w in lyndon_words(len(gens), top)]
 
     brackets: dict[tuple[int, ...], _Bracket] = {}
     kept: list[_Bracket] = []  # non-vanishing, in order
@@ -403,7 +415,14 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
             b.tfn = torch_field(system, b.field)
         return b.tfn
 
-    for level in range(1, depth + 1):
+    t_extend = None
+    for level in range(1, top + 1):
+        if level > depth:  # only where the samples span and the singular set does not (the break below)
+            t_extend = t_extend or time.perf_counter()
+            if time.perf_counter() - t_extend > EXTEND_SECONDS:
+                reasons.append(f"the levels beyond depth {depth} took over {EXTEND_SECONDS:g} s: "
+                               f"stopped at depth {level - 1}")
+                break
         new = 0
         for w in (w for w in words if len(w) == level):
             numeric = False
@@ -491,7 +510,7 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
         if full_samples and full_crit:
             full_everywhere_depth = level
             break
-        if stopped:
+        if stopped or (level >= depth and not (full_samples and crit.shape[0])):
             break
 
     # where does the rank drop, at the last level built?
@@ -518,7 +537,7 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
         reasons.append(stopped)
     return {
         "generators": [n for n, _ in gens],
-        "max_depth": depth_reached if stopped else depth,
+        "max_depth": depth_reached if stopped or depth_reached > depth else depth,
         "levels": levels,
         "full_rank_at_samples_depth": full_at_samples_depth,
         "full_rank_everywhere_depth": full_everywhere_depth,

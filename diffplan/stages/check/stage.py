@@ -37,9 +37,14 @@ THM_LTI = ('the LTI theorem (deterministic realization of the reverse process un
 NO_GUARANTEE = "no guarantee from the paper; the method may still work"
 
 
+#: the deepest Lie bracket level check builds (`check.depth`, and the default's extension)
+MAX_DEPTH = 8
+
+
 def default_depth(d: int) -> int:
-    """Enough for the chained/bilinear systems of dimension d (the paper's 5-D needs 4), at most 8."""
-    return max(2, min(d, 8))
+    """Enough for the chained/bilinear systems of dimension d (the paper's 5-D needs 4), at most 8;
+    `_run_check` goes on to MAX_DEPTH where only the singular set lacks rank."""
+    return max(2, min(d, MAX_DEPTH))
 
 
 # ---------------------------------------------------------------- sample points
@@ -123,7 +128,9 @@ def _run_check(problem: Problem, system: CompiledSystem) -> dict:
     timing["classify"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    lie_args = dict(project=region.wrap, valid=region.contains, with_drift=not driftless)
+    # the default depth goes deeper where only the singular set lacks rank; a depth the file sets is kept
+    lie_args = dict(project=region.wrap, valid=region.contains, with_drift=not driftless,
+                    extend=0 if opts.depth else MAX_DEPTH)
     try:
         lie = lie_rank_analysis(system, points, depth, opts.tol, guard=guard, **lie_args)
     except Exception as exc:  # a failure outside the guarded steps: redo it all numerically
