@@ -262,3 +262,33 @@ def test_gramian_rollout_lands_on_the_diracs(tmp_path):
     assert sum(m["dirac_fraction"]) >= 0.99 and all(0.45 <= f <= 0.55 for f in m["dirac_fraction"])
     euler, _, _ = median_miss("rollout.integrator=euler", "rollout.grid=uniform", "rollout.eps=0.01")
     assert euler["dirac_distance_median"] > 0.25
+
+
+def test_noise_forward_starts_from_the_read_only_forward_cloud_with_no_warning(tmp_path):
+    """`noise: forward` on a system with drift: the start is a seeded subsample of the forward
+    artifact's terminal cloud, a read-only memory map, taken without torch's warning about a
+    non-writable array reaching the user's terminal."""
+    import warnings
+    from types import SimpleNamespace
+
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.rollout.stage import start_particles
+
+    f = tmp_path / "pendulum.yaml"
+    f.write_text("states: [th, w]\ncontrols: [tau]\ndynamics: {drift: [w, -sin(th)], inputs: {tau: [0, 1]}}\n"
+                 "domain: {box: {th: [-pi, pi], w: [-4, 4]}, periodic: [th]}\n"
+                 "target: {gaussian: {mean: [3, 0], cov: 0.05}}\nhorizon: 2.0\ndt: 0.05\n")
+    problem = load_problem(f)
+    assert problem.noise.law(problem.domain, None) is None  # the default with drift: noise: forward
+    cloud = np.random.default_rng(0).normal(size=(3, 50, 2)).astype(np.float32)
+    np.save(tmp_path / "particles.npy", cloud)
+    forward = SimpleNamespace(particles=np.load(tmp_path / "particles.npy", mmap_mode="r"), process="system", meta={})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        x, source = start_particles(problem, forward, 20, 0, None)
+        more, source_more = start_particles(problem, forward, 80, 0, None)
+    assert source == "forward_terminal" and source_more == "forward_terminal_resampled"
+    last = torch.as_tensor(cloud[-1], dtype=torch.float64)
+    assert x.shape == (20, 2) and all(any(torch.equal(r, c) for c in last) for r in x)
+    assert len({tuple(r.tolist()) for r in x}) == 20  # without replacement
+    assert more.shape == (80, 2)

@@ -302,7 +302,8 @@ def start_particles(problem, forward, n: int, seed: int, geometry) -> tuple[Any,
         return torch.as_tensor(law.sample(problem.horizon, n, gen), dtype=torch.float64), "lti_exact"
     if forward is None:
         raise StageError("noise: forward needs the forward stage's particles, and none were given")
-    pts = torch.as_tensor(np.asarray(forward.particles[-1]), dtype=torch.float64)
+    # a copy: the artifact's particles are a read-only memory map, from which torch would warn
+    pts = torch.as_tensor(np.array(forward.particles[-1]), dtype=torch.float64)
     # a seeded subsample of the forward terminal cloud (with replacement only if more are asked for)
     if n <= len(pts):
         idx = torch.randperm(len(pts), generator=gen)[:n]
