@@ -454,3 +454,13 @@ def test_the_cli_exit_code_follows_the_verdict(tmp_path):
         out = runner.invoke(app, ["check", str(path), "--json", "--cache-dir", str(tmp_path / "cache")])
         assert "internal error" not in out.output, out.output
         assert out.exit_code == case.exit_code, (case.name, out.output[-2000:])
+
+
+def test_a_field_with_abs_is_shown_as_the_file_writes_it_and_its_zeros_as_equations(results):
+    """The check names functions as a problem file does (abs, not sympy's Abs), and a failing set
+    where abs(x1) (or a power of x1) vanishes reads x1 = 0."""
+    r = results["abs_kink_2d"]
+    assert r["system"]["inputs"]["g2"] == ["0", "abs(x1)"]
+    sets = [s["failing_set"] for s in r["boundary"]["surfaces"] if s["failing_set"]]
+    assert sets == ["x2 = -1, x1 = 0", "x2 = 1, x1 = 0"], sets
+    assert "Abs" not in r["verdict"]["sentence"] and "x1 = 0" in r["verdict"]["sentence"]

@@ -20,7 +20,7 @@ import sympy
 from ...geometry.shapes import Ball, Box
 from ...numerics.system import CompiledSystem
 from ...problem.model import Problem
-from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy
+from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy, zero_form
 
 __all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis"]
 
@@ -197,7 +197,7 @@ def _equations(s: Surface, crossing: list[int], guard: Symbolic) -> list[str]:
         e = s.display[i]
         if s.flat:
             e = guard.attempt("factor n . g on a surface", _factored, e, default=e)
-        out.append(f"{show(e)} = 0")
+        out.append(f"{show(zero_form(e))} = 0")
     return out
 
 

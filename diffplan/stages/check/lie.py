@@ -35,7 +35,7 @@ from ...numerics.system import CompiledSystem
 __all__ = [
     "SYMBOLIC_SECONDS", "SYMBOLIC_TOTAL_SECONDS", "NUMERICAL_SECONDS", "SymbolicFailed", "Symbolic",
     "lyndon_words", "standard_factorization", "TorchField", "torch_field", "bracket_torch", "numpy_of",
-    "point_rank", "newton_zeros", "newton", "tidy", "show", "lie_rank_analysis",
+    "point_rank", "newton_zeros", "newton", "tidy", "show", "zero_form", "lie_rank_analysis",
 ]
 
 #: seconds one sympy step (a bracket, a determinant, a simplification) may take
@@ -339,8 +339,18 @@ def tidy(expr: sympy.Expr) -> sympy.Expr:
     return expr.xreplace(reps) if reps else expr
 
 
+class _FileNames(sympy.printing.str.StrPrinter):
+    """sympy's string form with the function names a problem file uses (abs, not Abs)."""
+
+    def _print_Abs(self, expr):
+        return f"abs({self._print(expr.args[0])})"
+
+
+_PRINTER = _FileNames({"full_prec": False})
+
+
 def show(expr: sympy.Expr) -> str:
-    return sympy.sstr(tidy(expr), full_prec=False)
+    return _PRINTER.doprint(tidy(expr))
 
 
 def _display_field(v: sympy.Matrix | None, guard: Symbolic) -> list[str] | None:
@@ -354,8 +364,16 @@ def _display_field(v: sympy.Matrix | None, guard: Symbolic) -> list[str] | None:
     return out
 
 
+def zero_form(expr: sympy.Expr) -> sympy.Expr:
+    """f for abs(f) or f^k (k > 0), which vanish where f does (for the equation shown)."""
+    while isinstance(expr, sympy.Abs) or (isinstance(expr, sympy.Pow) and expr.exp.is_positive):
+        expr = expr.args[0]
+    return expr
+
+
 def _equation(factor: sympy.Expr) -> str:
-    """`x1 = 0` for a factor linear in one symbol, else `factor = 0`."""
+    """`x1 = 0` for a factor linear in one symbol, else `factor = 0` (`zero_form` of it)."""
+    factor = zero_form(factor)
     syms = sorted(factor.free_symbols, key=lambda s: s.name)
     if len(syms) == 1 and factor.is_polynomial(syms[0]) and sympy.degree(factor, syms[0]) == 1:
         sol = sympy.solve(factor, syms[0])
