@@ -81,6 +81,10 @@ UNTUNED = [
     ("untuned/room_passage", "benchmarks/untuned/room_passage.yaml", [], "room with a narrow passage"),
     ("untuned/unstable_oscillator", "problems/unstable_oscillator.yaml", [],
      "unstable oscillator, three Diracs (`gramian`)"),
+    ("untuned/pendulum", "benchmarks/untuned/pendulum.yaml", [],
+     "damped pendulum to upright (drift, `noise: forward`)"),
+    ("untuned/bounded_ball", "benchmarks/untuned/bounded_ball.yaml", [],
+     "bounded point robot around a ball, uniform box target"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
