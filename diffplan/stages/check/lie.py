@@ -44,6 +44,8 @@ SYMBOLIC_SECONDS = 5.0
 SYMBOLIC_TOTAL_SECONDS = 20.0
 #: seconds the numerical brackets of one check may take; then no deeper level is built
 NUMERICAL_SECONDS = 15.0
+#: `newton_zeros` retries, with steps relative to the residual, a start that ends below this
+NEAR_ZERO = 1e-4
 #: seconds the levels beyond the requested depth may take (`lie_rank_analysis`'s `extend`)
 EXTEND_SECONDS = 10.0
 
@@ -273,14 +275,18 @@ def newton_zeros(f: Callable[[np.ndarray], np.ndarray], x0: np.ndarray,
     """Gauss-Newton on a residual f: (N, d) -> (N, r), minimum-norm steps, finite differences.
 
     Returns the points where max |f| < tol after the iterations (projected by `project`).
-    A start that does not get there is tried once more from its last iterate with difference
-    steps relative to |f|: at a kink of f at its zero (a field with abs(x1) or sqrt(x1**2)),
-    steps of 1e-7 straddle the zero and the iterate bounces about 1e-7 from it, above tol.
+    A start that ends near a zero without reaching tol (|f| < NEAR_ZERO) is tried once more from
+    its last iterate with difference steps relative to |f|: at a kink of f at its zero (a field
+    with abs(x1) or sqrt(x1**2)), steps of 1e-7 straddle the zero and the iterate bounces about
+    1e-7 from it, above tol.
     """
     x, ok = newton(f, x0, project, tol, iters)
     if x.shape[0] and not ok.all():
-        again, ok_again = newton(f, x[~ok], project, tol, iters, relative_step=True)
-        x[~ok], ok[~ok] = again, ok_again
+        idx = np.flatnonzero(~ok)
+        r = np.abs(np.nan_to_num(f(x[idx]), nan=np.inf)).max(axis=1)
+        idx = idx[r < NEAR_ZERO]
+        if idx.size:
+            x[idx], ok[idx] = newton(f, x[idx], project, tol, iters, relative_step=True)
     return x[ok]
 
 

@@ -128,9 +128,11 @@ def _run_check(problem: Problem, system: CompiledSystem) -> dict:
     timing["classify"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    # the default depth goes deeper where only the singular set lacks rank; a depth the file sets is kept
+    # a driftless system's default depth goes deeper where only the singular set lacks rank (with a
+    # drift the rank is accessibility alone, and an LTI system's verdict is Kalman's); a depth the
+    # file sets is kept
     lie_args = dict(project=region.wrap, valid=region.contains, with_drift=not driftless,
-                    extend=0 if opts.depth else MAX_DEPTH)
+                    extend=MAX_DEPTH if driftless and not opts.depth else 0)
     try:
         lie = lie_rank_analysis(system, points, depth, opts.tol, guard=guard, **lie_args)
     except Exception as exc:  # a failure outside the guarded steps: redo it all numerically
