@@ -334,6 +334,7 @@ GOLDEN = [
      "p.yaml:13:22: forward.particles: expected an integer or one of auto, got 'many'"),
     ("option range", BASE + "train: {val_fraction: 0.7}\n",
      "p.yaml:13:23: train.val_fraction: must be <= 0.5, got 0.7"),
+    ("check depth", BASE + "check: {depth: 9}\n", "p.yaml:13:16: check.depth: must be <= 8, got 9"),
     ("bandwidth", BASE + "train: {bandwidth: scot}\n",
      "p.yaml:13:20: train.bandwidth: expected a number or one of scott, silverman, got 'scot' "
      "(did you mean `scott`?)"),

@@ -171,7 +171,7 @@ class RobustnessOptions:
 @dataclass(frozen=True)
 class CheckOptions:
     depth: int = opt(0, "Lie bracket depth (0: enough for the dimension, deeper where only the singular set "
-                        "lacks rank; at most 8)", min=0)
+                        "lacks rank; at most 8)", min=0, max=8)
     samples: int = opt(256, "interior points where the bracket rank is evaluated", min=1)
     boundary_samples: int = opt(2000, "points sampled per boundary surface when not solved "
                                 "symbolically", min=1)
