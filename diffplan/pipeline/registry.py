@@ -108,12 +108,11 @@ def _rollout_resolved(problem) -> dict[str, Any]:
 
 
 def _check_resolved(problem) -> dict[str, Any]:
-    # since 2026-12-24 the default depth goes on, to 8, where only the singular set lacks rank (a
-    # verdict of "not controllable" for g2 = (0, x1^2) in 2-D before); a depth the file sets is kept.
-    # Since the same day (the same key) abs is shown as abs, and abs(f) = 0 as f = 0
-    if problem.check.depth or not problem.dynamics.is_driftless:
-        return {}
-    return {"lie_depth": "extended where only the singular set lacks rank"}
+    # since 2026-12-24 a driftless system's default depth goes on, to 8, where only the singular set
+    # lacks rank (a verdict of "not controllable" for g2 = (0, x1^2) in 2-D before); a depth the file
+    # sets is kept. Since the same day (the same key) abs is shown as abs, and abs(f) = 0 as f = 0.
+    # Whether the system is driftless is check's own finding, so the marker does not ask it
+    return {} if problem.check.depth else {"lie_depth": "driftless: extended where only the singular set lacks rank"}
 
 
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:

@@ -444,8 +444,8 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
         if level > depth:  # only where the samples span and the singular set does not (the break below)
             t_extend = t_extend or time.perf_counter()
             if time.perf_counter() - t_extend > EXTEND_SECONDS:
-                reasons.append(f"the levels beyond depth {depth} took over {EXTEND_SECONDS:g} s: "
-                               f"stopped at depth {level - 1}")
+                stopped = (f"the levels beyond depth {depth} took over {EXTEND_SECONDS:g} s: "
+                           f"stopped at depth {level - 1}")
                 break
         new = 0
         for w in (w for w in words if len(w) == level):
@@ -561,7 +561,7 @@ def lie_rank_analysis(system: CompiledSystem, points: np.ndarray, depth: int, to
         reasons.append(stopped)
     return {
         "generators": [n for n, _ in gens],
-        "max_depth": depth_reached if stopped or depth_reached > depth else depth,
+        "max_depth": depth_reached if stopped else max(depth, depth_reached),
         "levels": levels,
         "full_rank_at_samples_depth": full_at_samples_depth,
         "full_rank_everywhere_depth": full_everywhere_depth,
