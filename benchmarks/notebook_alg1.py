@@ -1,7 +1,7 @@
 """Algorithm 1 as the authors' notebook runs it, next to diffplan's `kl`, timed in one process.
 
     python benchmarks/notebook_alg1.py                 # 22 baseline epochs, then diffplan until it gets there
-    python benchmarks/notebook_alg1.py --epochs 5      # a smoke run
+    python benchmarks/notebook_alg1.py --epochs 5 --quick   # a smoke run
 
 The baseline is a re-implementation, from the notebook's description, of its
 training loop on the 5-D bilinear system (x1' = u1, x2' = u2, x3' = x2 u1,
@@ -24,7 +24,10 @@ baseline's loss, without gradients, on one fixed seeded set of start particles
 and references. Printed: the seconds per epoch of each (median), the yardstick
 after each epoch, and the time diffplan's `kl` (its own estimator and rollout,
 at the notebook's sizes) needs to reach the yardstick value the baseline
-reaches after `--epochs` epochs, as a ratio of the two times.
+reaches after `--epochs` epochs, as a ratio of the two times: one row per
+configuration in ROWS (its default terminal weight, the notebook's uniform
+weighting, and that with a larger step on fewer particles), each the median
+over its seeds (train.seed 0, 1, 2: the network's initialisation and draws).
 The notebook itself is not in this repository: how close the re-implementation's
 epoch time is to the notebook's own can only be measured where both run.
 """
@@ -38,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -106,17 +110,51 @@ def yardstick(policy, refs, z0) -> float:
         return float(rollout_loss(policy, z0, refs))
 
 
+# diffplan's rows: (label, overrides beyond the notebook's sizes, seeds). diffplan weights its
+# terminal snapshot 10x by default (train.terminal_weight), a different objective from the
+# notebook's uniform mean that the yardstick measures; the first row keeps it, the others use
+# the notebook's weighting.
+ROWS = [
+    ("diffplan `kl`, its default terminal weight 10", [], 1),
+    ("diffplan `kl`, the notebook's weighting (terminal_weight 1)", ["train.terminal_weight=1"], 3),
+    ("the same, lr 1e-2 and 350 particles", ["train.terminal_weight=1", "train.lr=1e-2", "train.particles=350"], 3),
+]
+
+
+def _diffplan_until(overrides, seed, goal, refs, z_eval, max_epochs, fwd, system) -> dict:
+    """diffplan's `kl` epochs (train.seed `seed`) until the yardstick reaches `goal`."""
+    from diffplan.numerics.nets import MLP
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.train import KLTrainer, _generator, _net_config
+
+    problem = load_problem(ROOT / "problems" / "five_d_bilinear.yaml", overrides + [f"train.seed={seed}"])
+    net = MLP(_net_config(problem, problem.train, system.m, problem.horizon, fwd.particles), seed=seed)
+    trainer = KLTrainer(problem, system, fwd, net)
+    opt = torch.optim.Adam(net.parameters(), lr=problem.train.lr)
+    times, mark = [], math.inf
+    for e in range(max_epochs):
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        trainer.epoch_loss(_generator(seed, 3, e)).backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+        mark = yardstick(lambda t, x: net(t, x), refs, z_eval)
+        if mark <= goal:
+            break
+    return {"reached": mark <= goal, "epochs": len(times), "seconds": round(sum(times), 2),
+            "s_per_epoch": statistics.median(times), "mark": mark}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--epochs", type=int, default=22, help="baseline epochs (the notebook's 22)")
     ap.add_argument("--max-diffplan-epochs", type=int, default=400)
+    ap.add_argument("--quick", action="store_true", help="diffplan's first row only, one seed (a smoke run)")
     args = ap.parse_args(argv)
 
-    from diffplan.numerics.nets import MLP
     from diffplan.numerics.system import compile_system
     from diffplan.problem.loader import load_problem
     from diffplan.stages.forward.stage import load_forward, run_forward
-    from diffplan.stages.train import KLTrainer, _generator, _net_config
 
     overrides = ["horizon=5.0", "dt=0.05", "forward.particles=2000", "forward.snapshots=21",
                  "train.algorithm=kl", "train.loss=kl", "train.particles=700", "train.loss_snapshots=20",
@@ -125,7 +163,7 @@ def main(argv=None) -> int:
     system = compile_system(problem)
     out = Path(tempfile.mkdtemp(prefix="nb_fwd_"))
     fwd = load_forward(out, run_forward(problem, system, out))
-    ref_all = torch.as_tensor(fwd.particles[:], dtype=torch.float32)
+    ref_all = torch.as_tensor(np.array(fwd.particles), dtype=torch.float32)
     refs = references(ref_all)
     z_eval = start(torch.Generator().manual_seed(12345))
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads", file=sys.stderr)
@@ -146,42 +184,40 @@ def main(argv=None) -> int:
             if e == 0:
                 torch.autograd.set_detect_anomaly(True)  # the notebook turns it on after its first epoch
             base_marks.append(yardstick(policy, refs, z_eval))
-            print(f"baseline epoch {e + 1}: {base_times[-1]:.2f} s, loss {float(loss):.4g}, "
+            print(f"baseline epoch {e + 1}: {base_times[-1]:.2f} s, loss {float(loss.detach()):.4g}, "
                   f"yardstick {base_marks[-1]:.4g}", file=sys.stderr, flush=True)
     finally:
         torch.autograd.set_detect_anomaly(False)
     goal = base_marks[-1]
     base_total = sum(base_times)
 
-    # ---- diffplan's kl at the same sizes, scored by the same yardstick
-    net = MLP(_net_config(problem, problem.train, system.m, problem.horizon, fwd.particles), seed=0)
-    trainer = KLTrainer(problem, system, fwd, net)
-    opt = torch.optim.Adam(net.parameters(), lr=problem.train.lr)
-    ours_times, reached = [], None
-    for e in range(args.max_diffplan_epochs):
-        t0 = time.perf_counter()
-        opt.zero_grad(set_to_none=True)
-        trainer.epoch_loss(_generator(0, 3, e)).backward()
-        opt.step()
-        ours_times.append(time.perf_counter() - t0)
-        mark = yardstick(lambda t, x: net(t, x), refs, z_eval)
-        if mark <= goal:
-            reached = (e + 1, sum(ours_times), mark)
-            break
+    # ---- diffplan's kl, scored by the same yardstick: each row one configuration over seeds
+    rows = []
+    for label, extra, seeds in ROWS[: 1 if args.quick else None]:
+        runs = [_diffplan_until(overrides + extra, seed, goal, refs, z_eval, args.max_diffplan_epochs, fwd, system)
+                for seed in range(seeds if not args.quick else 1)]
+        rows.append((label, runs))
+        for seed, r in enumerate(runs):
+            print(f"{label}, seed {seed}: {r}", file=sys.stderr, flush=True)
 
-    print("| run | s/epoch (median) | epochs | seconds | yardstick |")
-    print("|---|---|---|---|---|")
-    print(f"| notebook loop (re-implemented) | {statistics.median(base_times):.3f} | {args.epochs} | "
-          f"{base_total:.1f} | {goal:.4g} |")
-    if reached:
-        e, secs, mark = reached
-        print(f"| diffplan `kl` until the same yardstick | {statistics.median(ours_times):.3f} | {e} | {secs:.1f} | "
-              f"{mark:.4g} |")
-        print(f"\ntime to the baseline's epoch-{args.epochs} loss: {base_total / secs:.1f}x faster; "
-              f"per epoch {statistics.median(base_times) / statistics.median(ours_times):.1f}x")
-    else:
-        print(f"| diffplan `kl` | {statistics.median(ours_times):.3f} | {len(ours_times)} (not reached) | "
-              f"{sum(ours_times):.1f} | |")
+    print("| run | seeds | s/epoch (median) | epochs (median) | seconds (median) | yardstick | "
+          "time to the baseline's loss |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| notebook loop (re-implemented) | 1 | {statistics.median(base_times):.3f} | {args.epochs} | "
+          f"{base_total:.1f} | {goal:.4g} | 1x |")
+    for label, runs in rows:
+        done = [r for r in runs if r["reached"]]
+        per = statistics.median(r["s_per_epoch"] for r in runs)
+        if len(done) == len(runs):
+            secs = statistics.median(r["seconds"] for r in runs)
+            each = ", ".join(f"{r['seconds']:.1f}" for r in runs)
+            print(f"| {label} | {len(runs)} | {per:.3f} | {statistics.median(r['epochs'] for r in runs):g} | "
+                  f"{secs:.1f} ({each}) | "
+                  f"{max(r['mark'] for r in runs):.4g} | {base_total / secs:.1f}x faster |")
+        else:
+            print(f"| {label} | {len(runs)} | {per:.3f} | not reached by {len(runs) - len(done)} of {len(runs)} "
+                  f"in {args.max_diffplan_epochs} | | | |")
+    print(f"\nbaseline per epoch {statistics.median(base_times):.3f} s (median of {args.epochs})")
     return 0
 
 
