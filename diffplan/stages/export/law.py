@@ -152,7 +152,7 @@ class SnapshotKDE(nn.Module):
         self.dtype, self.with_score = dtype, bool(score)
         self.per_idx, self.n, self.block = list(first._per_idx), first.n, int(block)
         self.lin = [i for i in range(first.d) if i not in self.per_idx]
-        W, c, Pt, F, omega, kappa, const, factor = [], [], [], [], [], [], [], []
+        W, c, Pt, F, omega, kappa, const, factor, deconv = [], [], [], [], [], [], [], [], []
         for kde in kdes:
             h = torch.tensor([kde.h], dtype=kde._zp.dtype)
             aug = _Augmented(kde._zp[:, :1], kde._zp, h, kde._per_idx, kde._per_period)
@@ -165,6 +165,7 @@ class SnapshotKDE(nn.Module):
                 kappa.append(aug.kappa[0])
             const.append(kde.log_constant() - float(aug.log_norm[0]))  # GaussianKDE.log_prob's
             factor.append(ctrl.score_factor(kde) / kde.h ** 2)  # GaussianKDE.score's 1 / h^2 too
+            deconv.append(ctrl.score_factor(kde))  # the walls' gradient is deconvolved with the score
         S = len(kdes)
         f64 = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
         self.register_buffer("times", f64(np.asarray(ctrl.times, dtype=np.float64)))
@@ -181,6 +182,7 @@ class SnapshotKDE(nn.Module):
         self.register_buffer("kappa", torch.stack(kappa).to(dt) if kappa else none)
         self.register_buffer("const", f64(const))  # (S,)
         self.register_buffer("factor", f64(factor))  # (S,): score = factor W^T shift
+        self.register_buffer("deconv", f64(deconv))  # (S,): ... - deconv grad log C at the walls
         self.floor = _log_floor(dt)
         # train.walls: each snapshot's kernel widths and the box (no wall: infinite), as `GaussianKDE.wall_correction`
         self.walls = ctrl.walls is not None
@@ -259,7 +261,7 @@ class SnapshotKDE(nn.Module):
                                self.omega[side, 0], self.kappa[side, 0])
             s = torch.einsum("bd,bde->be", shift, self.W[side]).double() * self.factor[side].unsqueeze(1)
             if self.walls:
-                s = s - grad
+                s = s - grad * self.deconv[side].unsqueeze(1)
             score = weight * s if score is None else score + weight * s
         return lp, score
 

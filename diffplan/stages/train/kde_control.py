@@ -77,8 +77,10 @@ class KDEController(Controller):
     def _score(self, kde: GaussianKDE, x: torch.Tensor) -> torch.Tensor:
         """The law's score of one snapshot at x, float64: the KDE's times `score_factor`, renormalised
         at the walls with `walls` (docs/theory.md#kde-near-the-walls)."""
-        s = kde.score(x).double() * self.score_factor(kde)
-        return s if self.walls is None else s - kde.wall_correction(x, *self.walls)[1].to(s.device)
+        s = kde.score(x).double()
+        if self.walls is not None:  # renormalised, then deconvolved (as score_targets)
+            s = s - kde.wall_correction(x, *self.walls)[1].to(s.device)
+        return s * self.score_factor(kde)
 
     def precise(self, t: float, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(the law u (B, m), log phat_{T-t}(x) (B,)), both float64 and from float64 kernel sums
@@ -88,10 +90,10 @@ class KDEController(Controller):
         def at(k):
             kde = self._kde(k, torch.float64)
             lp, s = kde.log_prob_and_score(xk)
-            s = s * self.score_factor(kde)
             if self.walls is not None:
                 logc, grad = kde.wall_correction(xk, *self.walls)
                 lp, s = lp - logc, s - grad
+            s = s * self.score_factor(kde)
             return torch.cat([s, lp.unsqueeze(1)], 1)
 
         out = self.in_time(t, at)

@@ -115,10 +115,10 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
         if M:
             q = torch.as_tensor(np.asarray(queries[k]), dtype=torch.float32, device=device)
             at, s = torch.cat([at, q]), torch.cat([s, kde.score(q).double()])
+        if walls is not None:  # renormalised first: the deconvolution is of the corrected KDE's score
+            s = s - kde.wall_correction(at, *walls)[1].double()
         if deconvolve and isinstance(bandwidth, str):
             s = s * (1.0 + kde.h ** 2)
-        if walls is not None:
-            s = s - kde.wall_correction(at, *walls)[1].double()
         G = system.inputs(at.double())
         out[k] = torch.einsum("bdm,bd->bm", G, s).cpu().numpy()
 
@@ -178,6 +178,22 @@ def extra_queries(problem, particles: np.ndarray, M: int, seed: int) -> np.ndarr
     return q.reshape(K, M, d).astype(np.float32)
 
 
+EXTRA_QUANTILE = 0.99
+
+
+def _bounded_extra(targets: np.ndarray, n_fit: int, scale: np.ndarray) -> np.ndarray:
+    """The extra queries' targets, each no longer (in the per-snapshot scale) than the
+    EXTRA_QUANTILE of the particles' own: far from every forward particle a KDE's score grows
+    as the distance over h^2, not over the cloud's variance, which at small forward times is
+    tens of times the marginal's score there (docs/theory.md#extra-queries)."""
+    norm = np.linalg.norm(targets / scale[:, None, :], axis=2)  # (K, n)
+    cap = np.quantile(norm[:, :n_fit], EXTRA_QUANTILE, axis=1)  # (K,)
+    over = np.maximum(norm[:, n_fit:] / np.maximum(cap[:, None], 1e-30), 1.0)
+    out = targets.copy()
+    out[:, n_fit:] /= over[:, :, None]
+    return out
+
+
 def train_score(problem, system, forward, out: Path, device: str, resume: Path | None,
                 label: str = "train") -> dict:
     """Algorithm 2's artifact; the fit's quality in meta["fit"], a warning on stderr when it is
@@ -230,9 +246,11 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
 
     # per-snapshot, per-output RMS: every time gets equal weight in the loss, so the small
     # forward times, where the score is large and changes fast, are not drowned out (or vice versa)
-    scale = np.sqrt(np.mean(targets.astype(np.float64) ** 2, axis=1))  # (K, m)
+    scale = np.sqrt(np.mean(targets[:, :n_fit].astype(np.float64) ** 2, axis=1))  # (K, m)
     floor = 1e-3 * max(float(scale.max()), 1e-12)
     scale = np.maximum(scale, floor)
+    if M:
+        targets = _bounded_extra(targets, n_fit, scale)
 
     gen = _generator(opts.seed, 1)
     n_all = K * N
