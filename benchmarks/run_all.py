@@ -85,6 +85,9 @@ UNTUNED = [
      "damped pendulum to upright (drift, `noise: forward`)"),
     ("untuned/bounded_ball", "benchmarks/untuned/bounded_ball.yaml", [],
      "bounded point robot around a ball, uniform box target"),
+    ("untuned/plane", "benchmarks/untuned/plane_from_noise.yaml", [], "fully actuated plane, centred Gaussian"),
+    ("untuned/plane_corner", "benchmarks/untuned/plane_corner.yaml", [],
+     "fully actuated plane, Gaussian near a corner"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options

@@ -495,12 +495,65 @@ def test_renormalised_at_the_walls_the_targets_are_the_kde_score_minus_grad_log_
     q = torch.as_tensor(extra_queries(p, forward.particles, 200, p.train.seed)[5])
     kde = GaussianKDE(torch.as_tensor(forward.particles[5]))
     plain = kde.score(q).double() * (1 + kde.h ** 2)
-    want = plain - kde.wall_correction(q, [-2.0, -2.0], [2.0, 2.0])[1]
+    # renormalised, then deconvolved: the factor 1 + h^2 multiplies the corrected score
+    want = (kde.score(q).double() - kde.wall_correction(q, [-2.0, -2.0], [2.0, 2.0])[1]) * (1 + kde.h ** 2)
     assert np.allclose(got[5, 1000:], want.numpy(), rtol=1e-3, atol=1e-3)
     # the correction matters at the walls: the plain score there points inwards, the renormalised far less
     edge = (q.abs() > 1.9).any(1)
     inward = -(plain[edge] * torch.sign(q[edge])).clamp_min(0).sum(1).mean()
     assert float(-(want[edge] * torch.sign(q[edge])).clamp_min(0).sum(1).mean()) < 0.5 * float(inward)
+
+
+def test_a_uniform_cloud_in_a_box_gets_no_inward_score_at_the_walls():
+    """The mixed forward law on a box is uniform, whose score is 0 up to the walls (the reflected
+    SDE's density has no normal derivative there). The renormalised KDE's score is 0 up to its
+    noise; deconvolved before the renormalisation (the order until 2026-12-24) it kept h^2 grad
+    log C, an inward pull of about 0.15 at the walls that shrank the whole reverse flow (a 2-D
+    integrator ended with half the target's variance)."""
+    from diffplan.numerics.kde import GaussianKDE
+    from diffplan.stages.train.common import _kde_walls
+    from diffplan.stages.train.score import score_targets
+
+    p = _problem(walls="renormalize")
+    system = compile_system(p)
+    gen = torch.Generator().manual_seed(0)
+    cloud = (torch.rand(1, 8000, 2, generator=gen, dtype=torch.float64) * 4 - 2).numpy()
+    q = (torch.rand(1, 4000, 2, generator=gen, dtype=torch.float64) * 4 - 2).numpy().astype(np.float32)
+    s = score_targets(system, np.array([1.0]), cloud, bandwidth="scott", periodic=(), memory_mb=64.0,
+                      deconvolve=True, queries=q, walls=_kde_walls(p))[0, 8000:]
+    qq = q[0]
+    edge = np.abs(qq).max(1) > 1.7
+    outward = np.sign(qq) * (np.abs(qq) > 1.7)  # the unit normal of the nearest wall(s)
+    inward = -(s[edge] * outward[edge]).sum(1).mean()
+    kde = GaussianKDE(torch.as_tensor(cloud[0], dtype=torch.float32))
+    grad = kde.wall_correction(torch.as_tensor(qq), [-2.0, -2.0], [2.0, 2.0])[1].numpy()
+    old = -((kde.h ** 2 * grad)[edge] * outward[edge]).sum(1).mean()  # what the old order added
+    assert old > 0.1
+    assert abs(inward) < 0.25 * old
+
+
+def test_far_from_the_forward_cloud_the_extra_queries_targets_are_bounded(tmp_path):
+    """At small forward times a KDE's score far from its kernels grows as the distance over h^2;
+    the extra queries' targets are capped at the particles' own 99th percentile norm (in each
+    snapshot's scale, itself the particles' RMS), their directions kept."""
+    from diffplan.stages.train.score import EXTRA_QUANTILE, _bounded_extra
+
+    gen = np.random.default_rng(0)
+    n, M = 1000, 300
+    targets = gen.normal(size=(3, n + M, 2))
+    targets[:, n:] *= 50.0  # the far field: fifty times the particles' scores
+    scale = np.sqrt(np.mean(targets[:, :n] ** 2, axis=1))
+    out = _bounded_extra(targets, n, scale)
+    assert np.array_equal(out[:, :n], targets[:, :n])
+    norm = np.linalg.norm(out / scale[:, None, :], axis=2)
+    cap = np.quantile(np.linalg.norm(targets[:, :n] / scale[:, None, :], axis=2), EXTRA_QUANTILE, axis=1)
+    assert np.allclose(norm[:, n:], cap[:, None])
+    cosine = (out[:, n:] * targets[:, n:]).sum(-1) / (np.linalg.norm(out[:, n:], axis=-1)
+                                                       * np.linalg.norm(targets[:, n:], axis=-1))
+    assert np.allclose(cosine, 1.0)
+    small = targets.copy()
+    small[:, n:] *= 0.01  # already within the cap: untouched
+    assert np.array_equal(_bounded_extra(small, n, scale), small)
 
 
 def test_bandwidth_scale_narrows_the_kernel_of_the_score_targets(forward, tmp_path):
