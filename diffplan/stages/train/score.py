@@ -92,9 +92,10 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     grad log C. Near a wall the plain KDE misses the mass its kernels put outside the box, and
     its score points inwards even where the density is flat.
 
-    deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply by the
-    Gaussian deconvolution factor 1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose
-    score is the true one divided by 1 + h^2. Left in, that shrinkage under-contracts the reverse
+    deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply the
+    score, renormalised first where there are walls, by the Gaussian deconvolution factor
+    1 + h^2: the KDE of N(mu, Sigma) is N(mu, (1 + h^2) Sigma), whose score is the true one
+    divided by 1 + h^2. Left in, that shrinkage under-contracts the reverse
     flow at every step (unicycle, 5000 particles, h = 0.30: terminal energy ratio 0.020 -> 0.012);
     where the density is flat the score, and the change, vanish. (Mirror images across the walls
     and obstacles were tried too: they impose d p / d n = 0, not the conormal zero-flux condition
@@ -185,7 +186,7 @@ def _bounded_extra(targets: np.ndarray, n_fit: int, scale: np.ndarray) -> np.nda
     """The extra queries' targets, each no longer (in the per-snapshot scale) than the
     EXTRA_QUANTILE of the particles' own: far from every forward particle a KDE's score grows
     as the distance over h^2, not over the cloud's variance, which at small forward times is
-    tens of times the marginal's score there (docs/theory.md#extra-queries)."""
+    tens of times the marginal's score there (docs/theory.md#algorithm-2-score-regression)."""
     norm = np.linalg.norm(targets / scale[:, None, :], axis=2)  # (K, n)
     cap = np.quantile(norm[:, :n_fit], EXTRA_QUANTILE, axis=1)  # (K,)
     over = np.maximum(norm[:, n_fit:] / np.maximum(cap[:, None], 1e-30), 1.0)
