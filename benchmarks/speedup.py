@@ -2,6 +2,7 @@
 
     python benchmarks/speedup.py --baseline 8802cc5 problems/unicycle.yaml
     python benchmarks/speedup.py --baseline 8802cc5 problems/unicycle.yaml --set train.seed=1 --out F.json
+    python benchmarks/speedup.py --baseline 8802cc5 problems/unicycle.yaml --set-current forward.snapshots=100
 
 The baseline commit is checked out into a temporary git worktree (removed
 after); each tree runs `python -m diffplan run PROBLEM --json` in a child
@@ -68,6 +69,9 @@ def main(argv=None) -> int:
     ap.add_argument("problem", type=Path, help="a problem file, relative to the repository root")
     ap.add_argument("--baseline", required=True, help="the commit to compare against")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an override for both runs")
+    ap.add_argument("--set-current", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override for the current tree's run only (a candidate setting against the "
+                         "baseline's file as it was)")
     ap.add_argument("--out", type=Path, help="write the figures as JSON here")
     args = ap.parse_args(argv)
     base = git("rev-parse", args.baseline)
@@ -78,7 +82,7 @@ def main(argv=None) -> int:
         git("worktree", "add", "--detach", str(wt), base)
         try:
             print(f"current tree ({head[:7]}{' + changes' if dirty else ''}) ...", file=sys.stderr, flush=True)
-            cur = run_tree(ROOT, args.problem, args.set, Path(tmp) / "cache-current")
+            cur = run_tree(ROOT, args.problem, args.set + args.set_current, Path(tmp) / "cache-current")
             print(f"baseline ({base[:7]}) ...", file=sys.stderr, flush=True)
             old = run_tree(wt, args.problem, args.set, Path(tmp) / "cache-baseline")
         finally:
@@ -92,7 +96,7 @@ def main(argv=None) -> int:
         print(f"| {name} | {r['wall_s']:.1f} | {st} | {figs} | {r['load_before']:.2f}, {r['load_after']:.2f} |")
     print(f"\nspeed-up (baseline wall / current wall): {ratio:.2f}x")
     if args.out:
-        args.out.write_text(json.dumps({"problem": str(args.problem), "overrides": args.set,
+        args.out.write_text(json.dumps({"problem": str(args.problem), "overrides": args.set, "current_overrides": args.set_current,
                                         "baseline": base, "current": head, "current_dirty": dirty,
                                         "runs": {"baseline": old, "current": cur}, "speedup": ratio}, indent=1) + "\n")
     return 0
