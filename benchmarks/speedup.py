@@ -96,7 +96,8 @@ def main(argv=None) -> int:
         print(f"| {name} | {r['wall_s']:.1f} | {st} | {figs} | {r['load_before']:.2f}, {r['load_after']:.2f} |")
     print(f"\nspeed-up (baseline wall / current wall): {ratio:.2f}x")
     if args.out:
-        args.out.write_text(json.dumps({"problem": str(args.problem), "overrides": args.set, "current_overrides": args.set_current,
+        args.out.write_text(json.dumps({"problem": str(args.problem), "overrides": args.set,
+                                        "current_overrides": args.set_current,
                                         "baseline": base, "current": head, "current_dirty": dirty,
                                         "runs": {"baseline": old, "current": cur}, "speedup": ratio}, indent=1) + "\n")
     return 0

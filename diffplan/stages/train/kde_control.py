@@ -75,8 +75,8 @@ class KDEController(Controller):
         return self._law(s, x).to(x.dtype)
 
     def _score(self, kde: GaussianKDE, x: torch.Tensor) -> torch.Tensor:
-        """The law's score of one snapshot at x, float64: the KDE's times `score_factor`, renormalised
-        at the walls with `walls` (docs/theory.md#kde-near-the-walls)."""
+        """The law's score of one snapshot at x, float64: the KDE's, renormalised at the walls with
+        `walls` (docs/theory.md#kde-near-the-walls), times `score_factor`."""
         s = kde.score(x).double()
         if self.walls is not None:  # renormalised, then deconvolved (as score_targets)
             s = s - kde.wall_correction(x, *self.walls)[1].to(s.device)
