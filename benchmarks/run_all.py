@@ -140,15 +140,16 @@ def run_one(label: str, problem: str, overrides: list[str], cache_root: Path) ->
 SEED_KEYS = "forward.seed+train.seed+rollout.seed"  # one seed for every stage's draws, swept together
 
 
-def run_seeds(label: str, problem: str, overrides: list[str], cache_root: Path, seeds: int, threads: int) -> dict:
-    """The run over seeds 0 .. seeds - 1 (every stage's seed the same), as `diffplan sweep` runs it: a
+def run_seeds(label: str, problem: str, overrides: list[str], cache_root: Path, seeds: int, threads: int,
+              first: int = 0) -> dict:
+    """The run over seeds first .. first + seeds - 1 (every stage's seed the same), as `diffplan sweep` runs it: a
     Ray task per seed on this machine's CPUs (`threads` each, default 1); the metrics are the
     means, `over_seeds` their mean, std, min and max, `seed_runs` each seed's metrics and keys."""
     from diffplan.pipeline.cache import Cache
     from diffplan.pipeline.sweep import parse_axis, run_sweep
 
     path = ROOT / problem if "/" in problem else ROOT / "problems" / problem
-    axis = parse_axis(f"{SEED_KEYS}=" + ",".join(str(s) for s in range(seeds)))
+    axis = parse_axis(f"{SEED_KEYS}=" + ",".join(str(s) for s in range(first, first + seeds)))
     t0 = time.perf_counter()
     result = run_sweep(path, [axis], overrides, cache=Cache(cache_root), cpus_per_task=max(1, threads))
     total = time.perf_counter() - t0
@@ -158,7 +159,7 @@ def run_seeds(label: str, problem: str, overrides: list[str], cache_root: Path, 
 
     prob = load_problem(path, overrides)
     return {"label": label, "problem": problem, "overrides": overrides, "algorithm": algorithm_of(prob).name,
-            "obstacles": len(prob.obstacles), "seeds": seeds, "wall_s": {}, "total_s": total,
+            "obstacles": len(prob.obstacles), "seeds": seeds, "first_seed": first, "wall_s": {}, "total_s": total,
             # the means; a metric that is not one number (dirac_fraction: one per Dirac) from seed 0
             "metrics": {**result.runs[0]["metrics"], **{m: st["mean"] for m, st in group["metrics"].items()}},
             "over_seeds": group["metrics"],
@@ -343,7 +344,8 @@ def render_table(doc: dict) -> str:
                 return f"{_sig(stats[name]['mean'])} ± {_sig(stats[name]['std'], 1)}"
             return _sig(m.get(name))
 
-        cells = [TITLES.get(r["label"], r["label"]) + (f" (seeds 0-{r['seeds'] - 1})" if stats else ""),
+        k = r.get("first_seed", 0)
+        cells = [TITLES.get(r["label"], r["label"]) + (f" (seeds {k}-{k + r['seeds'] - 1})" if stats else ""),
                  cell("energy_ratio"), cell("energy_ratio_plot"),
                  *(["-", "-", "-"] if dirac else [cell("mean_error"), cell("cov_error"), cell("cov_error_plot")]),
                  _percent(m.get("obstacle_crossed_fraction")) if has_obstacles else "-",
@@ -398,6 +400,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance of --compare")
     ap.add_argument("--seeds", type=int, default=0, metavar="N",
                     help="each run over seeds 0 .. N-1 with diffplan sweep (the [sweep] extra): mean +- std")
+    ap.add_argument("--first-seed", type=int, default=0, metavar="K",
+                    help="with --seeds N: seeds K .. K+N-1 instead of 0 .. N-1 (to extend an earlier file)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="an override appended to every run's (repeatable), after --small's")
     args = ap.parse_args(argv)
@@ -417,7 +421,8 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"== {label}", file=sys.stderr, flush=True)
             sets = [*overrides, *(SMALL if args.small else []), *args.sets]
-            results.append(run_seeds(label, problem, sets, cache_root, args.seeds, args.threads) if args.seeds
+            results.append(run_seeds(label, problem, sets, cache_root, args.seeds, args.threads, args.first_seed)
+                           if args.seeds
                            else run_one(label, problem, sets, cache_root))
     print_wide_table(results)
 
