@@ -27,19 +27,21 @@ noise: {uniform: {}}            # so the reverse starts from fresh uniform draws
 horizon: 5.0
 dt: 0.05
 
-# 200 snapshots (the defaults for a score law give 4 SDE steps per dt and snapshots dense near
-# t = 0, which the 200 keep): the score changes fast there, where the reverse flow must undo
+# 100 snapshots (the defaults for a score law give 4 SDE steps per dt and snapshots dense near
+# t = 0, which the 100 keep): the score changes fast there, where the reverse flow must undo
 # the sideways spread. The default 8000 forward particles, with score targets at all of them
-# and the KDE renormalised at the walls (train.walls: auto): over seeds 0-4 these settings gave
-# covariance errors 0.17, 0.14, 0.18, 0.28, 0.15, where 40000 particles with targets at 10000
-# of them gave 0.20, 0.10, 0.27, 0.18, 0.22 in 2.8 times the time (docs/results.md).
-forward: {snapshots: 200}
+# and the KDE renormalised at the walls (train.walls: auto). Over seeds 0-4 these settings gave
+# covariance errors 0.056, 0.10, 0.16, 0.21, 0.16 and energy ratios 0.0017 to 0.0028; 200
+# snapshots and 1500 epochs gave 0.072, 0.13, 0.13 over seeds 0-2 in 1.7 times the time
+# (docs/results.md#issue-19-a-cheaper-unicycle-2026-12-24)
+forward: {snapshots: 100}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
-  # 1500 Adam steps on 16384-sample minibatches (lr 3e-3, cosine). On the defaults' worst
-  # seed (3), the 200 snapshots, these three keys, extra_queries and bandwidth_scale took the
+  # 1000 Adam steps on 16384-sample minibatches (lr 3e-3, cosine). On the defaults' worst
+  # seed (3), the snapshots, these three keys, extra_queries and bandwidth_scale took the
   # covariance error from 0.45 to 0.28 together; none of the four alone below 0.40
-  epochs: 1500
+  # (measured with 200 snapshots and 1500 epochs, before the score targets' fix of 2026-12-24)
+  epochs: 1000
   batch_size: 16384
   lr: 3.0e-3
   # KDE-score targets also at 5000 uniform points per snapshot, not only at the particles:

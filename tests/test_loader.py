@@ -82,9 +82,9 @@ def test_unicycle_matches_the_paper_table():
     assert p.target == GaussianTarget((0.0, 0.0, 0.0), tuple(tuple(0.2 * np.eye(3)[i]) for i in range(3)))
     assert p.noise == UniformNoise()
     assert (p.horizon, p.dt) == (5.0, 0.05)
-    assert (p.train.algorithm, p.forward.particles, p.forward.snapshots, p.forward.substeps) == ("score", 8000, 200, 4)
+    assert (p.train.algorithm, p.forward.particles, p.forward.snapshots, p.forward.substeps) == ("score", 8000, 100, 4)
     assert (p.train.bandwidth_scale, p.train.fit_particles, p.train.walls) == (0.75, 0, "renormalize")
-    assert p.train.epochs == 1500 and load_problem(PROBLEMS / "unicycle.yaml", ["train.algorithm=kl"]).train.epochs == 400
+    assert p.train.epochs == 1000 and load_problem(PROBLEMS / "unicycle.yaml", ["train.algorithm=kl"]).train.epochs == 400
     assert p.rollout.particles == 2000 and p.report.plot == ("x", "y")
 
 

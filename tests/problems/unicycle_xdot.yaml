@@ -12,10 +12,10 @@ target:
 noise: {uniform: {}}
 horizon: 5.0
 dt: 0.05
-forward: {snapshots: 200, substeps: 4, spacing: dense_start}
+forward: {snapshots: 100, substeps: 4, spacing: dense_start}
 train:
   algorithm: score
-  epochs: 1500
+  epochs: 1000
   batch_size: 16384
   lr: 3.0e-3
   extra_queries: 5000
