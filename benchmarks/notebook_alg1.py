@@ -118,6 +118,8 @@ ROWS = [
     ("diffplan `kl`, its default terminal weight 10", [], 1),
     ("diffplan `kl`, the notebook's weighting (terminal_weight 1)", ["train.terminal_weight=1"], 3),
     ("the same, lr 1e-2 and 350 particles", ["train.terminal_weight=1", "train.lr=1e-2", "train.particles=350"], 3),
+    ("the same, lr 1e-2 and 200 particles", ["train.terminal_weight=1", "train.lr=1e-2", "train.particles=200"], 3),
+    ("the same, lr 2e-2 and 350 particles", ["train.terminal_weight=1", "train.lr=2e-2", "train.particles=350"], 3),
 ]
 
 
