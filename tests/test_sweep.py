@@ -292,5 +292,9 @@ def test_the_results_table_of_a_run_over_seeds_shows_mean_and_std():
     (row,) = run_all.render_table(doc).splitlines()[2:]
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[0].endswith("(seeds 0-2)") and cells[1] == "0.012 ± 0.004" and cells[3] == "0.050"
+    # --first-seed K: a file that extends an earlier one names its own seeds
+    doc["runs"][0].update(first_seed=3, seeds=2)
+    (row,) = run_all.render_table(doc).splitlines()[2:]
+    assert row.split("|")[1].strip().endswith("(seeds 3-4)"), row
     assert run_all.SEED_KEYS.split("+") == ["forward.seed", "train.seed", "rollout.seed"]
     assert parse_axis(f"{run_all.SEED_KEYS}=0,1").is_seed
