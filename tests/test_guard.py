@@ -360,3 +360,48 @@ def test_the_guard_traces_with_a_dynamic_batch_for_export(obstacle):
         t = torch.zeros(batch, dtype=torch.float32)
         u = program.module()(t, x.float())
         torch.testing.assert_close(u, guard(x.float().double(), -x.float().double()), rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- near a characteristic point
+BOX_UNICYCLE = """
+states: [x, y, theta]
+controls: [v, omega]
+dynamics: {inputs: {v: [cos(theta), sin(theta), 0], omega: [0, 0, 1]}}
+domain: {box: {x: [-3, 3], y: [-3, 3], theta: [-pi, pi]}, periodic: [theta]}
+obstacles: [{box: {lower: {x: -0.5, y: -1.5}, upper: {x: 0.5, y: 1.5}}}]
+target: {gaussian: {mean: [1.5, 0.5, 0], cov: 0.2}}
+horizon: 1
+dt: 0.1
+"""
+
+
+@pytest.mark.parametrize("theta", [-math.pi / 2 + 0.0017, -math.pi / 2 + 0.05, math.pi / 2 - 0.03, -math.pi / 2 + 0.2])
+def test_a_unicycle_heading_along_a_face_inside_the_shell_is_not_flung(theta):
+    # 0.024 right of the box's face x = 0.5 (inside the 5% shell of its shortest side, 0.05), heading
+    # nearly along the face: G^T n = (cos theta, 0). The old least-norm push, r (margin - dist) / |cos theta|,
+    # was 155 at cos theta = 0.0017 (the case a box unicycle's rollout met, 2026-12-24). Now the push is
+    # damped there, at most r (margin - dist) / (0.01 |G|_F^2 / m)^(1/2) = 10 r (margin - dist), and the
+    # particle is still kept from approaching: n . v' >= 0
+    from diffplan.stages.train.controller import GUARD_DAMPING
+
+    rate = 10.0
+    problem = load_problem_text(BOX_UNICYCLE)
+    guard = ObstacleGuard(problem, compile_system(problem), rate=rate)
+    dist, margin = 0.024, BOX_GUARD_MARGIN * 1.0
+    x = T([0.5 + dist, -1.3, theta], [0.5 + dist, -1.3, theta])
+    u = T([0.0, 0.3], [-2.0, 0.3])  # at rest; and driven towards the face (cos theta v < 0)
+    out = guard(x, u)
+    push = rate * (margin - dist)
+    floor = GUARD_DAMPING * 2 / 2  # |G|_F^2 = cos^2 + sin^2 + 1 = 2, m = 2
+    assert bool(((out - u)[:, 0].abs() <= u[:, 0].abs() + push / math.sqrt(floor) + 1e-9).all()), out
+    assert torch.equal(out[:, 1], u[:, 1])  # the turn rate untouched
+    normal_speed = math.cos(theta) * out[:, 0]  # n = (1, 0, 0)
+    assert bool((normal_speed >= -1e-12).all()), normal_speed
+    c = abs(math.cos(theta))
+    if c * c >= floor:  # where the inputs move along n enough: exactly the bound, as before
+        torch.testing.assert_close(normal_speed, torch.full((2,), push, dtype=torch.float64), rtol=0, atol=1e-12)
+    else:  # damped: the push is c^2 / floor of the bound's, and far below the old push / c
+        torch.testing.assert_close(normal_speed, torch.full((2,), push * c * c / floor, dtype=torch.float64),
+                                   rtol=1e-9, atol=1e-12)
+        # at rest: |dv| = push c / floor, against the old push / c (155 at c = 0.0017)
+        assert float((out - u)[0, 0].abs()) == pytest.approx(push * c / floor, rel=1e-9)

@@ -80,6 +80,8 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
             out["handover_walls"] = "renormalized"  # the field as train.walls says, since 2026-12-23
     if any(not ob.smooth for ob in problem.obstacles):  # since 2026-12-24 the guard's shell
         out["guard_margin_box"] = 0.05  # at a box is 5% of its shortest side (1% before; a ball's: 1%)
+    if problem.obstacles:  # since 2026-12-24 the guard's push out of its shell is damped where the inputs
+        out["guard_push"] = "damped below 0.01 |G|_F^2 / m"  # barely move along n (was push / |G^T n|)
     if problem.obstacles and problem.rollout.grid != "uniform":  # since 2026-12-23 the guard's rate is
         out["guard_rate"] = "1 / (2 h_max)"  # 1 / (2 h) at the grid's largest step h, not at horizon / steps
     if problem.domain.bounded:  # an integrator's stage outside the box: the law at its projection

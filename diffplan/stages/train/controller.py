@@ -210,6 +210,12 @@ class InputEnvelope:
 # docs/theory.md#handover-and-obstacle-guard)
 GUARD_MARGIN = 0.01
 BOX_GUARD_MARGIN = 0.05
+# inside the shell, the push out of it is exact where |G^T n|^2 >= GUARD_DAMPING times the mean
+# squared input field |G|_F^2 / m, and is damped below (|G^T n|^2 replaced by that floor), so that
+# an input nearly tangent to the surface (a unicycle heading along a face) is not asked for
+# push / |G^T n|: 155 for one particle of a box unicycle before 2026-12-24
+# (docs/theory.md#handover-and-obstacle-guard)
+GUARD_DAMPING = 0.01
 
 
 class ObstacleGuard:
@@ -220,7 +226,10 @@ class ObstacleGuard:
     enters an obstacle; a fitted one leaks through it. The guard adds the least-norm correction
     G^T n (n^T G G^T n)^-1 (-rate dist - n . v) where the bound is violated: the distance then
     decays at most like exp(-rate t) and stays positive (rate dt <= 1/2 keeps rk4 and Euler steps
-    outside too), inside it pushes out; elsewhere u is untouched.
+    outside too), inside it pushes out; elsewhere u is untouched. Inside the guard's shell the part
+    of the correction that stops the approach is exact, and the push out is damped where the
+    inputs barely move along n (|G^T n|^2 below GUARD_DAMPING |G|_F^2 / m), so that its size stays
+    below push / (GUARD_DAMPING |G|_F^2 / m)^(1/2) instead of push / |G^T n|.
     """
 
     def __init__(self, problem, system, rate: float, margin: float | None = None):
@@ -253,15 +262,22 @@ class ObstacleGuard:
         xd = x.to(torch.float64)
         ud = u.to(torch.float64)
         G = self.system.inputs(xd)  # (B, d, m)
+        floor = GUARD_DAMPING * G.square().sum((1, 2)) / G.shape[2]  # of |G^T n|^2, for the push out
         active = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
         for ob in self.obstacles:
             dist, n = self._distance_normal(ob, xd)
             v = self.system.velocity(xd, ud)
             gn = torch.einsum("bdm,bd->bm", G, n)  # G^T n
-            need = -self.rate * (dist - self.margin[id(ob)]) - (n * v).sum(1)  # > 0: approaching too fast
+            bound = -self.rate * (dist - self.margin[id(ob)])  # n . v >= bound (> 0 inside the shell)
+            nv = (n * v).sum(1)
+            need = bound - nv  # > 0: approaching too fast
+            # up to the bound outside the shell, up to no approach inside it: exact; the rest (the
+            # push out of the shell) damped where G^T n is small
+            core = (bound.clamp(max=0.0) - nv).clamp(min=0.0)
             q = gn.square().sum(1)
             fix = (need > 0) & (q > 1e-12)
-            ud = ud + torch.where(fix, need / q.clamp_min(1e-12), 0.0).unsqueeze(1) * gn
+            coef = core / q.clamp_min(1e-12) + (need - core) / torch.maximum(q, floor).clamp_min(1e-12)
+            ud = ud + torch.where(fix, coef, 0.0).unsqueeze(1) * gn
             active = active | fix
         return ud, active
 
