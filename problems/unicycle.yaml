@@ -32,13 +32,15 @@ dt: 0.05
 # the sideways spread. The default 8000 forward particles, with score targets at all of them
 # and the KDE renormalised at the walls (train.walls: auto). Over seeds 0-4 these settings gave
 # covariance errors 0.056, 0.10, 0.16, 0.21, 0.16 and energy ratios 0.0017 to 0.0028; 200
-# snapshots and 1500 epochs gave 0.072, 0.13, 0.13 over seeds 0-2 in 1.7 times the time
-# (docs/results.md#issue-19-a-cheaper-unicycle-2026-12-24)
+# snapshots and 1500 epochs gave 0.072, 0.13, 0.13 over seeds 0-2, with twice the targets' work
+# and 1.5 times the fit's (docs/results.md#issue-19-a-cheaper-unicycle-2026-12-24). The score
+# targets' kernel is the default's 0.75 of Scott's bandwidth (train.bandwidth_scale: auto), which
+# this file set by hand until 2026-12-24
 forward: {snapshots: 100}
 train:
   algorithm: score              # Algorithm 2: regress the KDE nonholonomic score
   # 1000 Adam steps on 16384-sample minibatches (lr 3e-3, cosine). On the defaults' worst
-  # seed (3), the snapshots, these three keys, extra_queries and bandwidth_scale took the
+  # seed (3), the snapshots, these three keys, extra_queries and bandwidth_scale 0.75 took the
   # covariance error from 0.45 to 0.28 together; none of the four alone below 0.40
   # (measured with 200 snapshots and 1500 epochs, before the score targets' fix of 2026-12-24)
   epochs: 1000
@@ -48,8 +50,6 @@ train:
   # the network then knows the field where lagging particles are (with 1500 epochs instead
   # of 400: covariance error 1.17 -> 0.41)
   extra_queries: 5000
-  # the KDE bandwidth of the score targets times 0.75: less smoothing bias
-  bandwidth_scale: 0.75
   loss: energy                  # Algorithm 1 only: the energy distance, far better than KDE-KL
   # with `--set train.algorithm=kl`: one backpropagated rollout per epoch (~1 s each), so
   # 400 of them keep the run inside 10 minutes

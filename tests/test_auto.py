@@ -88,7 +88,8 @@ def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
     auto = lti(load_text)
     written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50",
                                         "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0",
-                                        "train.walls=none", "forward.particles=2000", "train.algorithm=gramian"])
+                                        "train.walls=none", "forward.particles=2000", "train.algorithm=gramian",
+                                        "train.bandwidth_scale=1.0"])
     for section in ("forward", "train", "rollout"):
         assert auto.fingerprint(section) == written.fingerprint(section)
     assert written.resolved == ()

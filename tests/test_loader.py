@@ -245,7 +245,8 @@ def test_defaults():
     assert p.noise == UniformNoise() and p.obstacles == ()
     assert p.report.plot == ("x", "y")
     # the defaults, with `auto` decided for a score problem (diffplan.problem.auto)
-    assert p.train == STAGE_OPTIONS["train"](algorithm="score", extra_queries=2000, walls="renormalize")
+    assert p.train == STAGE_OPTIONS["train"](algorithm="score", extra_queries=2000, walls="renormalize",
+                                             bandwidth_scale=0.75)
     assert (p.forward.substeps, p.forward.spacing) == (4, "dense_start")
 
 
@@ -483,7 +484,7 @@ def test_kl_block_algorithm2_options_set_the_warm_start_only():
     # ... while its epochs and lr stay the score fit's, and the score run never sees them
     assert (p.train_init.epochs, p.train_init.lr) == (900, 3e-3)
     score = load(warm).train
-    assert (score.bandwidth_scale, score.extra_queries) == (1.0, 2000)  # score's auto, not the block's 50
+    assert (score.bandwidth_scale, score.extra_queries) == (0.75, 2000)  # score's auto, not the block's 0.3, 50
     assert p.fingerprint("train")["init_options"]["bandwidth_scale"] == 0.3
     # --set on the block wins, as for any block option
     q = load(warm, ("train.algorithm=kl", "train.kl.bandwidth_scale=0.5"))

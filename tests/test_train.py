@@ -53,7 +53,8 @@ def _problem(*, algorithm="score", lti=False, bounded=True, horizon=2.0, noise=N
         # the defaults before `auto` decided them for score laws (the walls too): these tests were calibrated on them
         horizon=horizon, dt=0.05, forward=ForwardOptions(substeps=1, spacing="uniform"), rollout=RolloutOptions(),
         report=ReportOptions(), check=CheckOptions(),
-        train=TrainOptions(algorithm=algorithm, **{"extra_queries": 0, "walls": "none", **train}))
+        train=TrainOptions(algorithm=algorithm,
+                           **{"extra_queries": 0, "walls": "none", "bandwidth_scale": 1.0, **train}))
 
 
 @dataclass

@@ -46,7 +46,8 @@ noise: {uniform: {}}
 horizon: 1.0
 dt: 0.05
 forward: {particles: 1000, snapshots: 6, substeps: 1, spacing: uniform}
-train: {algorithm: score, epochs: 300, hidden: [64, 64], batch_size: 512, lr: 1.0e-2, extra_queries: 0, walls: none}
+train: {algorithm: score, epochs: 300, hidden: [64, 64], batch_size: 512, lr: 1.0e-2, extra_queries: 0, walls: none,
+        bandwidth_scale: 1.0}
 """
 
 

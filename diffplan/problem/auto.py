@@ -45,7 +45,8 @@ from ..solvers import INTEGRATORS
 from ..stages.forward.processes import PROCESSES
 
 __all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
-           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue",
+           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES",
+           "SCORE_BANDWIDTH_SCALE", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue",
            "bracket_depth"]
 
 AUTO = "auto"
@@ -54,6 +55,9 @@ DIRAC_SPREAD = 4.0  # the forward spread about a Dirac at s = eps is dirac_radiu
 MAX_EPS_FRACTION = 0.01  # eps is at most this share of the horizon
 SCORE_SUBSTEPS = 4  # forward SDE steps per dt where the law is fitted to KDE scores
 SCORE_EXTRA_QUERIES = 2000  # score: points per snapshot drawn from p_n where the KDE score is a target too
+SCORE_BANDWIDTH_SCALE = 0.75  # score: the targets' KDE bandwidth times this. With the 1 + h^2 deconvolution
+# the narrower kernel's smaller bias wins over its noise: the untuned unicycle's covariance error over
+# seeds 0-2 went from 0.31, 0.35, 0.38 to 0.072, 0.14, 0.16 (docs/results.md#problems-nobody-tuned)
 DEFAULT_PARTICLES = 2000  # forward particles of a law that is not fitted to KDE scores
 SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE scores (score, kde, kl from score):
 # on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
@@ -201,6 +205,14 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         put("train", "extra_queries", SCORE_EXTRA_QUERIES if algo.name == "score" else 0,
             f"train.algorithm {algo.name}" + (": targets where few forward particles go, too"
                                               if algo.name == "score" else ": not a score fit"))
+    if out["train"].bandwidth_scale == AUTO:
+        put("train", "bandwidth_scale", SCORE_BANDWIDTH_SCALE if algo.name == "score" else 1.0,
+            f"train.algorithm {algo.name}" + (": a narrower kernel for the score targets, less smoothing bias "
+                                              "(the 1 + h^2 deconvolution corrects the rest)" if algo.name == "score"
+                                              else ": the KDE's own bandwidth"))
+    if warm and train_init.bandwidth_scale == AUTO:
+        train_init = dataclasses.replace(train_init, bandwidth_scale=SCORE_BANDWIDTH_SCALE)
+        resolved.append(("train.init.bandwidth_scale", SCORE_BANDWIDTH_SCALE, "the warm start is a score fit"))
     if out["train"].walls == AUTO:
         fit = algo.score_targets and walls
         put("train", "walls", "renormalize" if fit else "none",

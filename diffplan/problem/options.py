@@ -72,8 +72,9 @@ class TrainOptions:
     seed: int = opt(0, "seed of initialisation, minibatches and fresh draws", min=0)
     bandwidth: Any = opt("scott", "KDE bandwidth: scott | silverman (on whitened coordinates) "
                          "or a positive number", choices=("scott", "silverman"), gt=0.0)
-    bandwidth_scale: float = opt(1.0, "Algorithm 2: factor on the KDE bandwidth of the score (targets, the kde "
-                                 "controller); below 1, less smoothing bias and more noise", gt=0.0)
+    bandwidth_scale: Any = opt("auto", "Algorithm 2: factor on the KDE bandwidth of the score (targets, the kde "
+                               "controller); below 1, less smoothing bias and more noise; auto: 0.75 for score "
+                               "(and a warm start from it), else 1", choices=("auto",), gt=0.0)
     fit_particles: int = opt(0, "Algorithm 2: forward particles per snapshot where the KDE score is a "
                              "target (0: all); the KDE itself uses all of them", min=0)
     extra_queries: Any = opt("auto", "Algorithm 2: points per snapshot, drawn from the noise distribution, "

@@ -19,7 +19,6 @@ train:
   batch_size: 16384
   lr: 3.0e-3
   extra_queries: 5000
-  bandwidth_scale: 0.75
   loss: energy
   kl: {epochs: 400}
 rollout: {particles: 2000}
