@@ -16,6 +16,8 @@ The rules (each constant is stated in the docs):
   `SCORE_EXTRA_QUERIES` extra target points per snapshot (`score` only); otherwise 1, `uniform`
   and 0, the defaults before `auto`. Measured on problems nobody tuned
   (docs/results.md#problems-nobody-tuned).
+- `train.bandwidth_scale`: `SCORE_BANDWIDTH_SCALE` for `score` and `kl`'s warm start from it,
+  else 1 (docs/results.md#the-kernels-width-2026-12-24).
 - `forward.snapshots`: `DEFAULT_SNAPSHOTS`, or horizon / dt * substeps + 1 when the forward
   simulation has fewer steps than that.
 - `rollout.eps`: 0 for a target with a density. For a target with Dirac (singular) components
@@ -45,9 +47,8 @@ from ..solvers import INTEGRATORS
 from ..stages.forward.processes import PROCESSES
 
 __all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
-           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES",
-           "SCORE_BANDWIDTH_SCALE", "Resolved", "resolve_auto", "dirac_eps", "gram_eigenvalue",
-           "bracket_depth"]
+           "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "SCORE_BANDWIDTH_SCALE", "Resolved", "resolve_auto",
+           "dirac_eps", "gram_eigenvalue", "bracket_depth"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
@@ -57,7 +58,8 @@ SCORE_SUBSTEPS = 4  # forward SDE steps per dt where the law is fitted to KDE sc
 SCORE_EXTRA_QUERIES = 2000  # score: points per snapshot drawn from p_n where the KDE score is a target too
 SCORE_BANDWIDTH_SCALE = 0.75  # score: the targets' KDE bandwidth times this. With the 1 + h^2 deconvolution
 # the narrower kernel's smaller bias wins over its noise: the untuned unicycle's covariance error over
-# seeds 0-2 went from 0.31, 0.35, 0.38 to 0.072, 0.14, 0.16 (docs/results.md#problems-nobody-tuned)
+# seeds 0-2 went from 0.31, 0.35, 0.38 to 0.072, 0.14, 0.16; Brockett's from 0.46, 0.30, 0.28 to 0.50,
+# 0.36, 0.35 (docs/results.md#the-kernels-width-2026-12-24)
 DEFAULT_PARTICLES = 2000  # forward particles of a law that is not fitted to KDE scores
 SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE scores (score, kde, kl from score):
 # on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
