@@ -52,9 +52,12 @@ RUNS = [
     ("unicycle/score", "unicycle.yaml", [], "unicycle, `score` (shipped)"),
     # the kl rows from random weights keep the forward stage they were measured with (the
     # problem files once set it; `auto` gives Algorithm 1 alone one substep and uniform snapshots;
-    # the unicycle's file had 40000 forward particles until 2026-12-23)
+    # the unicycle's file had 40000 forward particles until 2026-12-23, and until 2026-12-24 the rest
+    # of these: the row's keys are those it was measured with)
     ("unicycle/kl", "unicycle.yaml", ["train.algorithm=kl", "forward.substeps=4", "forward.spacing=dense_start",
-                                      "forward.particles=40000"],
+                                      "forward.particles=40000", "forward.snapshots=100", "train.loss=energy",
+                                      "train.epochs=400", "train.lr=3e-3", "train.batch_size=16384",
+                                      "train.extra_queries=5000"],
      "unicycle, `kl` (energy loss)"),
     ("unicycle_obstacles/score", "unicycle_obstacles.yaml", [], "unicycle_obstacles, `score` (shipped)"),
     ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"],

@@ -5,7 +5,7 @@ description: >-
   Linear system xdot = A x + B u with the paper's displayed (A, B), from the
   forward law at T to an even mixture of Diracs at (-5, 0, 5, 0) and
   (5, 0, -5, 0); closed-form Gramian feedback, RK4 on a grid dense near T,
-  stopping eps = 5e-5 before T where the Dirac score blows up.
+  stopping eps before T where the Dirac score blows up.
 
 states: [x1, x2, x3, x4]
 controls: [u1, u2]
@@ -32,12 +32,12 @@ noise: forward                  # no stationary noise law exists: start from p^f
 horizon: 5.0
 dt: 0.01
 
+# No stage option but the algorithm. RK4 (the default) on the grid `auto` chooses for a Dirac
+# target, dense_end (half the steps uniform in t, half uniform in log(T - t)), stopping
+# eps = 7.8e-5 before T (auto: the forward spread about each Dirac a quarter of
+# rollout.dirac_radius; `diffplan status` shows why). The file set eps 5e-5 until 2026-12-24;
+# over seeds 0-4 auto's eps leaves 99.85% or more within 0.05 of a Dirac
+# (docs/results.md#the-shipped-files-with-no-tuning-keys-2026-12-24).
 train:
   algorithm: gramian            # closed form, no network
-rollout:
-  # RK4 (the default) on the grid `auto` chooses for eps > 0: dense_end, half the steps
-  # uniform in t, half uniform in log(T - t)
-  # The exact law at T - eps has velocity spread sqrt(2 eps) around each Dirac: eps = 1e-3
-  # puts only ~47% within 0.05; at 5e-5 (sigma 0.01) the 99th percentile is ~0.03.
-  eps: 5.0e-5
 report: {plot: [x1, x3]}

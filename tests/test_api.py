@@ -121,7 +121,7 @@ def test_the_readme_python_example_runs_through_the_public_api(tmp_path, monkeyp
     # the same pipeline, by its other names: the artifacts the block made are reused
     problem = diffplan.load_problem(ROOT / "problems" / "unicycle.yaml", overrides=[
         "forward.particles=1000", "forward.snapshots=20", "train.extra_queries=500", "train.epochs=100",
-        "train.batch_size=2048", "rollout.particles=500"])
+        "train.batch_size=2048", "train.lr=3e-3", "rollout.particles=500"])
     pipe = diffplan.Pipeline(problem, cache=diffplan.Cache(tmp_path / ".diffplan"))
     assert pipe.rollout()["energy_ratio"] == ratio
     assert pipe.forward().particles.shape[1:] == (1000, problem.d)

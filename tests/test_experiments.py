@@ -164,7 +164,7 @@ def assert_calibrated(name: str, m: dict, pipe: Pipeline, tmp_path: Path,
 
 
 FAST_UNICYCLE = ["forward.particles=1500", "forward.snapshots=20", "train.epochs=400", "train.extra_queries=1500",
-                 "train.batch_size=4096",
+                 "train.batch_size=4096", "train.lr=3e-3",
                  "rollout.particles=600", "rollout.target_samples=600", "rollout.frames=6"]
 # 200 rollout steps rather than the shipped 400: the handover's two KDE densities per particle and
 # step are most of the obstacle tests' time, and the fast law lands as well (2026-12-22, energy
@@ -255,8 +255,8 @@ def test_unicycle_obstacles_kl_warm_start(tmp_path, obstacles_cache):
 def test_unicycle_kl_energy(tmp_path):
     # Algorithm 1 compares with 20 forward snapshots: 3000 particles of 20 are all it reads
     m, pipe = run("unicycle.yaml", ["train.algorithm=kl", "train.loss=energy", "train.particles=300",
-                                    "train.epochs=80", "rollout.particles=600", "rollout.target_samples=600",
-                                    "forward.particles=3000", "forward.snapshots=20"],
+                                    "train.epochs=80", "train.lr=3e-3", "rollout.particles=600",
+                                    "rollout.target_samples=600", "forward.particles=3000", "forward.snapshots=20"],
                   tmp_path, "unicycle_kl")
     assert_calibrated("unicycle_kl", m, pipe, tmp_path, ("energy_ratio", "mean_error", "cov_error"))
 

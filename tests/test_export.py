@@ -280,7 +280,7 @@ def test_gramian_exports_as_a_table_whose_error_is_measured(work):
     path, side = _export(work, "lti_bistable.yaml", TINY_LTI, "lti.onnx")
     par = side["parity"]
     assert side["algorithm"] == "gramian"
-    assert par["gramian_table"]["points"] == 8193 and par["gramian_table"]["tau_min"] == 5e-5
+    assert par["gramian_table"]["points"] == 8193 and par["gramian_table"]["tau_min"] == 7.8e-5
     assert par["error"] < 7e-7  # 3.4e-7 measured
     assert par["rollout"]["relative_difference"] < 0.02  # 0.006 measured (the table along the rollout)
     assert side["grid"]["kind"] == "dense_end" and len(side["grid"]["times"]) == 201

@@ -82,9 +82,10 @@ def test_unicycle_matches_the_paper_table():
     assert p.target == GaussianTarget((0.0, 0.0, 0.0), tuple(tuple(0.2 * np.eye(3)[i]) for i in range(3)))
     assert p.noise == UniformNoise()
     assert (p.horizon, p.dt) == (5.0, 0.05)
-    assert (p.train.algorithm, p.forward.particles, p.forward.snapshots, p.forward.substeps) == ("score", 8000, 100, 4)
+    # no tuning key since 2026-12-24: every stage option is the default or auto's
+    assert (p.train.algorithm, p.forward.particles, p.forward.snapshots, p.forward.substeps) == ("score", 8000, 50, 4)
     assert (p.train.bandwidth_scale, p.train.fit_particles, p.train.walls) == (0.75, 0, "renormalize")
-    assert p.train.epochs == 1000 and load_problem(PROBLEMS / "unicycle.yaml", ["train.algorithm=kl"]).train.epochs == 400
+    assert (p.train.epochs, p.train.batch_size, p.train.lr, p.train.extra_queries) == (2000, 4096, 1e-3, 2000)
     assert p.rollout.particles == 2000 and p.report.plot == ("x", "y")
 
 
@@ -114,7 +115,7 @@ def test_lti_bistable():
     assert p.target == MixtureTarget((0.5, 0.5), ((-5.0, 0.0, 5.0, 0.0), (5.0, 0.0, -5.0, 0.0)),
                                      (((0.0,) * 4,) * 4,) * 2)
     r = p.rollout
-    assert (r.integrator, r.grid, r.eps, r.dirac_radius, p.dt) == ("rk4", "dense_end", 5e-5, 0.05, 0.01)
+    assert (r.integrator, r.grid, r.eps, r.dirac_radius, p.dt) == ("rk4", "dense_end", 7.8e-5, 0.05, 0.01)
     assert p.train.algorithm == "gramian"
 
 

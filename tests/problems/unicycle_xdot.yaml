@@ -12,14 +12,8 @@ target:
 noise: {uniform: {}}
 horizon: 5.0
 dt: 0.05
-forward: {snapshots: 100, substeps: 4, spacing: dense_start}
+forward: {substeps: 4, spacing: dense_start}
 train:
   algorithm: score
-  epochs: 1000
-  batch_size: 16384
-  lr: 3.0e-3
-  extra_queries: 5000
-  loss: energy
-  kl: {epochs: 400}
 rollout: {particles: 2000}
 report: {plot: [x, y]}
