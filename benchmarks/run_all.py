@@ -91,6 +91,9 @@ UNTUNED = [
     ("untuned/plane", "benchmarks/untuned/plane_from_noise.yaml", [], "fully actuated plane, centred Gaussian"),
     ("untuned/plane_corner", "benchmarks/untuned/plane_corner.yaml", [],
      "fully actuated plane, Gaussian near a corner"),
+    ("untuned/obstacles_plain", "benchmarks/untuned/obstacles_plain.yaml", [],
+     "obstacle unicycle, no tuning keys"),
+    ("untuned/plane_box", "benchmarks/untuned/plane_box.yaml", [], "fully actuated plane around a box"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
