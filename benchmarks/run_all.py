@@ -71,6 +71,7 @@ RUNS = [
     ("five_d_bilinear/score", "five_d_bilinear.yaml", ["train.algorithm=score"], "five_d_bilinear, `score`"),
     ("lti_bistable/gramian", "lti_bistable.yaml", [], "lti_bistable, `gramian` (shipped)"),
     ("unstable_oscillator/gramian", "unstable_oscillator.yaml", [], "unstable_oscillator, `gramian` (shipped)"),
+    ("plane_box/score", "plane_box.yaml", [], "plane_box, `score` (shipped)"),
 ]
 # Problems nobody tuned (issue 18): files written from docs/problem-format.md alone, with no stage
 # option; what the defaults reach on them, and which warnings they print.

@@ -225,7 +225,7 @@ def test_deep_brackets_pick_algorithm_1_from_the_score_network(load_text):
     assert start.start_problem.train.epochs == 2000
 
 
-@pytest.mark.parametrize("name", ["five_d_bilinear", "lti_bistable", "unicycle", "unicycle_obstacles",
+@pytest.mark.parametrize("name", ["five_d_bilinear", "lti_bistable", "plane_box", "unicycle", "unicycle_obstacles",
                                   "unstable_oscillator"])
 def test_the_shipped_files_set_no_stage_option_the_defaults_give(name, tmp_path):
     """Issue 18: a shipped file keeps a tuning key only where the defaults do otherwise. Every

@@ -57,7 +57,8 @@ def error_of(text, overrides=()) -> str:
 
 # ------------------------------------------------------------ shipped problems
 def test_every_shipped_problem_is_here():
-    assert shipped_ids() == ["five_d_bilinear", "lti_bistable", "unicycle", "unicycle_obstacles", "unstable_oscillator"]
+    assert shipped_ids() == ["five_d_bilinear", "lti_bistable", "plane_box", "unicycle", "unicycle_obstacles",
+                            "unstable_oscillator"]
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=shipped_ids())

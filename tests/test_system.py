@@ -265,7 +265,11 @@ def _oscillator_by_hand(x):  # problems/unstable_oscillator.yaml: eigenvalues 0.
     return x @ A.T, np.broadcast_to(B, (len(x), 2, 1)), np.zeros((len(x), 1)), np.zeros_like(x)
 
 
-HAND_FIELDS = {"unicycle": _unicycle_by_hand, "unicycle_obstacles": _unicycle_by_hand,
+def _plane_by_hand(x):  # problems/plane_box.yaml: xdot = u
+    return np.zeros_like(x), np.broadcast_to(np.eye(2), (len(x), 2, 2)), np.zeros((len(x), 2)), np.zeros_like(x)
+
+
+HAND_FIELDS = {"plane_box": _plane_by_hand, "unicycle": _unicycle_by_hand, "unicycle_obstacles": _unicycle_by_hand,
                "five_d_bilinear": _five_d_by_hand, "lti_bistable": _lti_by_hand,
                "unstable_oscillator": _oscillator_by_hand}
 
