@@ -367,12 +367,13 @@ def run(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_: b
 
     pipe = _pipeline(problem, set_, cache_dir, device, threads=threads, budget=budget)
     from .stages.check.render import check_summary
-    from .stages.check.stage import check_exit_code
+    from .stages.check.stage import check_failure
 
     result = pipe.get("check").meta
     _stderr().print(f"check: {check_summary(result)}")
-    if check_exit_code(result, strict=strict) != 0 and not no_check:
-        raise CheckFailed("check failed (see `diffplan check` for details); --no-check runs anyway")
+    why = check_failure(result, strict=strict)
+    if why is not None and not no_check:
+        raise CheckFailed(f"check failed: {why} (`diffplan check` shows where); --no-check runs anyway")
     for stage in pipe.needed("report"):  # in pipeline order, report last
         art = pipe.get(stage)
     if not json_:

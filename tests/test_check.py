@@ -32,7 +32,8 @@ from diffplan.stages.check.boundary import HOLDS, MEASURE_ZERO, POSITIVE
 from diffplan.stages.check.lie import lyndon_words, standard_factorization
 from diffplan.stages.check.lti import is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
 from diffplan.stages.check.render import check_summary, render_check
-from diffplan.stages.check.stage import NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_LTI, check_exit_code, run_check
+from diffplan.stages.check.stage import (NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_LTI, check_exit_code, check_failure,
+                                         run_check)
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_A = ((0, 1, 0, 0), (0, 1, 0, 0), (0, 0, 0, 1), (0, 0, 0, 1))
@@ -521,3 +522,17 @@ def test_shipped_problems(name):
     if name == "unicycle_obstacles":
         discs = [s for s in r["boundary"]["surfaces"] if s["kind"] == "ball"]
         assert len(discs) == 2 and all(s["status"] == MEASURE_ZERO for s in discs)
+
+
+def test_a_drift_system_whose_walls_no_input_crosses_fails_and_says_why():
+    # a double integrator on a box in (x, v): the input moves v only, so x's walls are characteristic
+    # everywhere; before, the verdict named only the drift and `run` said "check failed" with no reason
+    r = make("x v", [("0", "1")], drift=("v", "0"), lower=(-1, -1), upper=(1, 1))
+    assert r["boundary"]["positive_measure_failures"] == ["x = -1", "x = 1"]
+    assert check_exit_code(r) == 1
+    assert "characteristic on 2 surfaces" in check_summary(r)
+    why = check_failure(r)
+    assert why.startswith("the boundary is characteristic on x = -1, x = 1") and "periodic" in why
+    ok = make("x v", [("1", "0"), ("0", "1")], drift=("v", "0"), lower=(-1, -1), upper=(1, 1))
+    assert check_exit_code(ok) == 0 and check_failure(ok) is None
+    assert "characteristic" not in check_summary(ok)

@@ -263,6 +263,8 @@ def _verdict(r: dict) -> dict:
             reasons.append("the Gramian Sigma_T is numerically singular")
         if b["bounded"]:
             reasons.append("the LTI theorem is stated for Omega = R^d, not a bounded domain")
+        if b["positive_measure_failures"]:
+            reasons.append(_boundary_phrase(b) + " on a set of positive measure")
         if isinstance(dens["target"], str) and "Dirac" in dens["target"]:
             caveats.append("the theorem asks p_target in L^2; Dirac targets need a stop at T - eps")
         if reasons:
@@ -281,12 +283,33 @@ def _verdict(r: dict) -> dict:
         if not ctrl["controllable"]:
             reasons.append(_not_controllable(ctrl["lie"], d).replace("the system is not controllable",
                                                                       "the system is not even accessible"))
+        if b["positive_measure_failures"]:
+            reasons.append(_boundary_phrase(b) + " on a set of positive measure")
         sentence = f"{NO_GUARANTEE[0].upper()}{NO_GUARANTEE[1:]}: " + "; ".join(reasons) + "."
     return {"status": status, "theorems": theorems, "reasons": reasons, "caveats": caveats,
             "sentence": sentence}
 
 
 # ---------------------------------------------------------------- exit code
+def check_failure(result: dict, strict: bool = False) -> str | None:
+    """Why `check_exit_code` is 1, in one sentence with what to change; None when it is 0."""
+    if check_exit_code(result, strict) == EXIT_OK:
+        return None
+    ctrl, b = result["controllability"], result["boundary"]
+    if not ctrl["controllable"]:
+        lti = result.get("lti")
+        if lti is not None and not lti.get("controllable", True):
+            return (f"(A, B) is not controllable (Kalman rank {lti['kalman_rank']} < {result['system']['d']}): "
+                    "no feedback reaches every target; add an input that moves the missing directions")
+        return (_not_controllable(ctrl["lie"], result["system"]["d"])
+                + ": add an input field, or check the fields for a typo")
+    fails = b["positive_measure_failures"] if b["positive_measure_failures"] else b["failures"]
+    return (f"the boundary is characteristic on {', '.join(fails)}: no input moves the state across "
+            f"{'it' if len(fails) == 1 else 'them'} there, so the forward noise cannot reflect off "
+            f"{'that wall' if len(fails) == 1 else 'those walls'}; where no wall is meant, make the coordinate "
+            "periodic or the domain unbounded (`domain: {unbounded: true}`)")
+
+
 def check_exit_code(result: dict, strict: bool = False) -> int:
     """1 when not controllable or the boundary fails on positive measure; strict: any boundary failure."""
     if not result["controllability"]["controllable"]:
