@@ -18,6 +18,9 @@ The rules (each constant is stated in the docs):
   (docs/results.md#problems-nobody-tuned).
 - `train.bandwidth_scale`: `SCORE_BANDWIDTH_SCALE` for `score` and `kl`'s warm start from it,
   else 1 (docs/results.md#the-kernels-width-2026-12-24).
+- `train.walls`: `renormalize` for a law fitted to KDE scores on a domain with walls, but `box`
+  (the domain's walls only, not the obstacles) for `score` and the warm start where there are
+  obstacles (`BOX_WALLS_REASON`); else `none`.
 - `forward.snapshots`: `DEFAULT_SNAPSHOTS`, or horizon / dt * substeps + 1 when the forward
   simulation has fewer steps than that.
 - `rollout.eps`: 0 for a target with a density. For a target with Dirac (singular) components
@@ -64,6 +67,10 @@ DEFAULT_PARTICLES = 2000  # forward particles of a law that is not fitted to KDE
 SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE scores (score, kde, kl from score):
 # on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
 # every target (docs/results.md#problems-nobody-tuned)
+
+BOX_WALLS_REASON = ("with obstacles, renormalised at the domain's walls only (`box`): at the obstacles too, the "
+                    "end was off-centre towards them on every obstacle problem measured "
+                    "(docs/results.md#the-kde-at-the-obstacles-2026-12-24)")
 
 #: (option path, resolved value, reason) of each option that was `auto`
 Resolved = tuple[str, Any, str]
@@ -154,7 +161,8 @@ def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str],
 
 
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
-                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, depth=None,
+                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, obstacles: bool = False,
+                 depth=None,
                  auto_kl: Sequence[tuple[str, Any]] = ()) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
@@ -169,6 +177,7 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         closed_form: the LTI closed form applies (for `train.algorithm: auto`).
         walls: the domain has walls the forward process reflects at (a box with a coordinate that
             does not wrap around), for `train.walls: auto`.
+        obstacles: the problem has obstacles, for `train.walls: auto` (`box` for a score fit).
         depth: a callable giving the bracket depth of a driftless system (None with a drift), for
             `train.algorithm: auto` (kl from the score network at `KL_DEPTH` or more); None: not asked.
         auto_kl: (option, value) of each of Algorithm 1's settings the reader set because auto
@@ -217,13 +226,16 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         resolved.append(("train.init.bandwidth_scale", SCORE_BANDWIDTH_SCALE, "the warm start is a score fit"))
     if out["train"].walls == AUTO:
         fit = algo.score_targets and walls
-        put("train", "walls", "renormalize" if fit else "none",
-            f"train.algorithm {algo.name} on a bounded domain: its KDE scores near a wall miss the kernel's mass "
-            "outside it" if fit else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
+        box = fit and obstacles and algo.name == "score"
+        put("train", "walls", "box" if box else "renormalize" if fit else "none",
+            (f"train.algorithm {algo.name} on a bounded domain: its KDE scores near a wall miss the kernel's mass "
+             "outside it" + (f"; {BOX_WALLS_REASON}" if box else "")) if fit
+            else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
     if warm and train_init.walls == AUTO:
-        train_init = dataclasses.replace(train_init, walls="renormalize" if walls else "none")
+        train_init = dataclasses.replace(train_init, walls=("box" if obstacles else "renormalize") if walls else "none")
         resolved.append(("train.init.walls", train_init.walls, "the warm start is a score fit"
-                         + (" on a bounded domain" if walls else ", no walls")))
+                         + ((f" on a bounded domain; {BOX_WALLS_REASON}" if obstacles else " on a bounded domain")
+                            if walls else ", no walls")))
     if warm and train_init.extra_queries == AUTO:
         train_init = dataclasses.replace(train_init, extra_queries=SCORE_EXTRA_QUERIES)
         resolved.append(("train.init.extra_queries", SCORE_EXTRA_QUERIES, "the warm start is a score fit"))

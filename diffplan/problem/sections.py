@@ -148,7 +148,7 @@ class ProblemReader(NodeReader):
         stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
                                                     closed_form=closed_form, walls=has_walls(domain),
-                                                    depth=depth, auto_kl=auto_kl)
+                                                    obstacles=bool(obstacles), depth=depth, auto_kl=auto_kl)
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
             raise self.option_node(top, "rollout", "stretch").error(
                 "rollout.stretch", "slows the law down along the same paths, which only a driftless system does "
@@ -214,7 +214,8 @@ class ProblemReader(NodeReader):
         stages, init, resolved = resolve_auto(s_declared, declared_init, dynamics=common["dynamics"],
                                               target=start.law, horizon=start.horizon, dt=common["dt"],
                                               states=self.states, closed_form=closed_form,
-                                              walls=has_walls(common["domain"]))
+                                              walls=has_walls(common["domain"]),
+                                              obstacles=bool(common.get("obstacles")))
         resolved = (*eps_note, *resolved)
         if stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
             stages["train"] = dataclasses.replace(stages["train"], extra_queries=0)

@@ -39,13 +39,15 @@ def _subtracts_noise_score(problem) -> bool:
 
 def _kde_walls(problem):
     """(lower, upper, obstacles): the box and the obstacles the KDE scores are renormalised at
-    (`train.walls: renormalize`, docs/theory.md#kde-near-the-walls; an unbounded domain's box is
-    infinite), or None."""
-    if problem.train.walls != "renormalize" or not (problem.domain.bounded or problem.obstacles):
+    (`train.walls: renormalize`; `box`: the box alone; docs/theory.md#kde-near-the-walls; an unbounded
+    domain's box is infinite), or None."""
+    walls = problem.train.walls
+    obstacles = tuple(problem.obstacles) if walls == "renormalize" else ()  # `box`: the domain's walls only
+    if walls not in ("renormalize", "box") or not (problem.domain.bounded or obstacles):
         return None
     if problem.domain.bounded:
-        return problem.domain.lower, problem.domain.upper, tuple(problem.obstacles)
-    return [-math.inf] * problem.d, [math.inf] * problem.d, tuple(problem.obstacles)
+        return problem.domain.lower, problem.domain.upper, obstacles
+    return [-math.inf] * problem.d, [math.inf] * problem.d, obstacles
 
 
 def _generator(seed: int, stream: int, epoch: int = 0) -> torch.Generator:
