@@ -69,7 +69,7 @@ SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE score
 # every target (docs/results.md#problems-nobody-tuned)
 
 BOX_WALLS_REASON = ("with obstacles, renormalised at the domain's walls only (`box`): at the obstacles too, the "
-                    "end was off-centre towards them on every obstacle problem measured "
+                    "end's mean and energy distance were further off on every obstacle problem measured "
                     "(docs/results.md#the-kde-at-the-obstacles-2026-12-24)")
 
 #: (option path, resolved value, reason) of each option that was `auto`
