@@ -318,14 +318,14 @@ def test_forward_particles_are_8000_where_the_law_is_fitted_to_kde_scores_else_2
     assert gram.fingerprint("forward") == lti(load_text).fingerprint("forward")
 
 
-def test_a_score_fit_with_obstacles_is_renormalised_at_the_box_alone():
-    """`train.walls: auto` is `box` for score with obstacles (docs/results.md#the-kde-at-the-obstacles-2026-12-24):
+def test_a_score_fit_with_obstacles_is_renormalised_at_the_domains_walls_alone():
+    """`train.walls: auto` is `domain` for score with obstacles (docs/results.md#the-kde-at-the-obstacles-2026-12-24):
     the targets' renormalisation keeps the domain's walls and drops the obstacles; without
     obstacles, and for the kde law, it stays `renormalize`, whose keys do not move."""
     from diffplan.stages.train.common import _kde_walls
 
     plane = load_problem(PROBLEMS / "plane_box.yaml")
-    assert plane.train.walls == "box" and "domain's walls only" in dict(
+    assert plane.train.walls == "domain" and "domain's walls only" in dict(
         (k, why) for k, _, why in plane.resolved)["train.walls"]
     lower, upper, obstacles = _kde_walls(plane)
     assert (lower, upper, obstacles) == ((-3.0, -3.0), (3.0, 3.0), ())
@@ -335,4 +335,4 @@ def test_a_score_fit_with_obstacles_is_renormalised_at_the_box_alone():
     assert load_problem(PROBLEMS / "unicycle.yaml").train.walls == "renormalize"  # no obstacles
     # the warm start of kl from score, with obstacles: box too
     warm = load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.algorithm=kl", "train.walls=auto"])
-    assert warm.train_init.walls == "box"
+    assert warm.train_init.walls == "domain"

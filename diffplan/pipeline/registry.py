@@ -76,7 +76,7 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
     out = {"algorithm": algorithm_of(problem).name, **_bounds(problem), "plot": list(problem.plot_coords())}
     if problem.rollout.handover > 0:  # the blend's sums: float32 until 0.1.0's float64 pass
         out["handover_sums"] = "float32 screen, float64 blend"
-        if problem.train.walls in ("renormalize", "box") and (problem.domain.bounded or problem.obstacles):
+        if problem.train.walls in ("renormalize", "domain") and (problem.domain.bounded or problem.obstacles):
             out["handover_walls"] = "renormalized"  # the field as train.walls says, since 2026-12-23
     if any(not ob.smooth for ob in problem.obstacles):  # since 2026-12-24 the guard's shell
         out["guard_margin_box"] = 0.05  # at a box is 5% of its shortest side (1% before; a ball's: 1%)

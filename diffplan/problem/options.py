@@ -83,9 +83,9 @@ class TrainOptions:
     walls: str = opt("auto", "Algorithm 2's KDE scores (score targets, the kde law, the handover's field) "
                      "near the domain's walls: renormalize (the KDE divided by its kernel's mass inside the box "
                      "and outside the obstacles, "
-                     "docs/theory.md#kde-near-the-walls) | box (inside the box only) | none; auto: renormalize "
-                     "for score and kde on a bounded domain, box for score with obstacles",
-                     choices=("auto", "renormalize", "box", "none"))
+                     "docs/theory.md#kde-near-the-walls) | domain (inside the box only) | none; auto: renormalize "
+                     "for score and kde on a bounded domain, domain for score with obstacles",
+                     choices=("auto", "renormalize", "domain", "none"))
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
     loss: str = opt("kl", "Algorithm 1 loss: kl (the paper's KDE-KL) | energy (energy distance)",
                     choices=("kl", "energy"))

@@ -26,7 +26,7 @@ from .lti import format_complex, lti_analysis
 
 __all__ = [
     "SCHEMA", "THM_ALG2", "THM_ALG1", "THM_LTI", "NO_GUARANTEE", "default_depth", "run_check",
-    "check_exit_code", "format_point",
+    "check_exit_code", "check_failure", "format_point",
 ]
 
 SCHEMA = 1

@@ -39,11 +39,11 @@ def _subtracts_noise_score(problem) -> bool:
 
 def _kde_walls(problem):
     """(lower, upper, obstacles): the box and the obstacles the KDE scores are renormalised at
-    (`train.walls: renormalize`; `box`: the box alone; docs/theory.md#kde-near-the-walls; an unbounded
+    (`train.walls: renormalize`; `domain`: the box alone; docs/theory.md#kde-near-the-walls; an unbounded
     domain's box is infinite), or None."""
     walls = problem.train.walls
-    obstacles = tuple(problem.obstacles) if walls == "renormalize" else ()  # `box`: the domain's walls only
-    if walls not in ("renormalize", "box") or not (problem.domain.bounded or obstacles):
+    obstacles = tuple(problem.obstacles) if walls == "renormalize" else ()  # `domain`: the domain's walls only
+    if walls not in ("renormalize", "domain") or not (problem.domain.bounded or obstacles):
         return None
     if problem.domain.bounded:
         return problem.domain.lower, problem.domain.upper, obstacles
