@@ -300,3 +300,27 @@ def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renorma
     fixed = rollout(SQUARE % (0.05, 20), tmp_path)  # the default: renormalize
     ratio = fixed["metrics"]["energy_ratio"] / plain["metrics"]["energy_ratio"]
     assert ratio < 0.5 and fixed["target_miss"]["path"]["trace_ratio"] > 0.3  # 0.28 and 0.52 measured
+
+
+def test_particles_put_back_from_an_obstacle_warn_above_one_percent(load_text):
+    from diffplan.stages.rollout.diagnose import PUT_BACK_FRACTION, put_back_warning
+
+    box = load_text("""
+states: [x, y]
+controls: [ux, uy]
+dynamics: {inputs: {ux: [1, 0], uy: [0, 1]}}
+domain: {box: {x: [-3, 3], y: [-3, 3]}}
+obstacles: [{box: {lower: {x: -0.4, y: -1.5}, upper: {x: 0.4, y: 1.5}}}]
+target: {gaussian: {mean: [1.6, 0], cov: 0.1}}
+horizon: 5.0
+dt: 0.05
+""", name="box.yaml")
+    assert PUT_BACK_FRACTION == 0.01
+    warning = put_back_warning(box, {"obstacle_crossed_fraction": 0.3135})  # the double integrator's
+    assert warning.startswith("warning: rollout: 31.4% of the particles stepped into an obstacle")
+    assert "more rollout.steps (now 100)" in warning and "diffplan check" in warning
+    # the shipped obstacle unicycle's worst seed (0.2%) and the threshold itself do not warn
+    assert put_back_warning(box, {"obstacle_crossed_fraction": 0.002}) is None
+    assert put_back_warning(box, {"obstacle_crossed_fraction": 0.01}) is None
+    free = load_text(SQUARE % (0.05, 20), name="free.yaml")  # no obstacles: nothing to put back from
+    assert put_back_warning(free, {"obstacle_crossed_fraction": 0.5}) is None

@@ -45,7 +45,7 @@ __all__ = [
     "effort_warning", "forward_cloud_warning", "MISS_ENERGY_RATIO", "MISS_COV_ERROR", "MISS_FLOOR",
     "PATH_DEVIATION", "LATE_SHARE", "EARLY_SHARE", "COORDINATE_SPREAD", "COV_PARTS", "COV_PARTS_SHARE",
     "covariance_parts", "path_deviation", "target_miss",
-    "target_miss_warning",
+    "target_miss_warning", "PUT_BACK_FRACTION", "put_back_warning",
 ]
 
 EXPLODE_SPANS = 100.0  # a particle this many spans outside the box of the start and target clouds: diverged
@@ -54,6 +54,7 @@ EFFORT_SERIES_POINTS = 200  # the stored per-step |u| series: at most this many 
 OUTSIDE_QUANTILE = 0.01  # "almost no mass": below this quantile of the forward particles' own LOO log-densities
 OUTSIDE_FRACTION = 0.1  # a snapshot with more rollout particles than this share below it: a warning
 OUTSIDE_PARTICLES = 500  # seeded subsample of each cloud (forward snapshot, rollout snapshot): the cost is quadratic
+PUT_BACK_FRACTION = 0.01  # more of the particles than this put back from an obstacle at least once: a warning
 MISS_ENERGY_RATIO = 0.03  # the end's energy ratio above this (and above the sampling floor): a miss
 MISS_COV_ERROR = 0.3  # its covariance error above this (and above the sampling floor): a miss
 MISS_FLOOR = 2.0  # a figure counts as missed only above this many times a fresh target sample's
@@ -252,6 +253,22 @@ def effort_warning(effort: dict[str, Any] | None) -> str | None:
             f"max |u| {jump['max_u']:.3g}, {jump['ratio']:.3g} times the previous step's and the run's median "
             f"(threshold {effort['threshold']:g}{more}).\n"
             f"  The step is too coarse for the field there: try {effort.get('advice', 'more rollout.steps')}.")
+
+
+def put_back_warning(problem, metrics: dict[str, Any], threshold: float = PUT_BACK_FRACTION) -> str | None:
+    """The warning when more than `threshold` of the particles had a step that crossed into an
+    obstacle and was put back (`obstacle_crossed_fraction`), None otherwise or without obstacles.
+    The end's figures do not show it (every particle is outside the obstacles at T), but each
+    put-back is a step the law and the guard did not keep free (docs/theory.md#rollout-diagnostics)."""
+    share = float(metrics.get("obstacle_crossed_fraction") or 0.0)
+    if not problem.obstacles or share <= threshold:
+        return None
+    steps = problem.rollout.steps or max(1, int(round(problem.horizon / problem.dt)))
+    return (f"warning: rollout: {share:.1%} of the particles stepped into an obstacle and were put back at least once "
+            f"(threshold {threshold:.0%}).\n"
+            f"  The law steers them into it faster than a step resolves, or no input can turn them away from its "
+            f"faces (`diffplan check` names characteristic faces): more rollout.steps (now {steps}), or keep the "
+            f"obstacle out of the path the particles must take.")
 
 
 # ---------------------------------------------------------- after the rollout

@@ -45,6 +45,7 @@ from .diagnose import (
     forward_cloud_warning,
     leaving_forward_cloud,
     nearest_snapshot,
+    put_back_warning,
     target_miss,
     target_miss_warning,
 )
@@ -568,7 +569,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
                        horizon=T)
     diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
     warnings = [w for w in (effort_warning(effort_steps), *map(forward_cloud_warning, clouds), bounds_note,
-                            target_miss_warning(miss)) if w]
+                            put_back_warning(problem, metrics), target_miss_warning(miss)) if w]
     for warning in warnings:
         log(warning)
 
