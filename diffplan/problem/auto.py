@@ -20,7 +20,7 @@ The rules (each constant is stated in the docs):
   else 1 (docs/results.md#the-kernels-width-2026-12-24).
 - `train.walls`: `renormalize` for a law fitted to KDE scores on a domain with walls, but `domain`
   (the domain's walls only, not the obstacles) for `score` and the warm start where there are
-  obstacles (`BOX_WALLS_REASON`); else `none`.
+  obstacles (`DOMAIN_WALLS_REASON`); else `none`.
 - `forward.snapshots`: `DEFAULT_SNAPSHOTS`, or horizon / dt * substeps + 1 when the forward
   simulation has fewer steps than that.
 - `rollout.eps`: 0 for a target with a density. For a target with Dirac (singular) components
@@ -68,7 +68,7 @@ SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE score
 # on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
 # every target (docs/results.md#problems-nobody-tuned)
 
-BOX_WALLS_REASON = ("with obstacles, renormalised at the domain's walls only (`domain`): at the obstacles too, the "
+DOMAIN_WALLS_REASON = ("with obstacles, renormalised at the domain's walls only (`domain`): at the obstacles too, the "
                     "end's mean and energy distance were further off on every obstacle problem measured "
                     "(docs/results.md#the-kde-at-the-obstacles-2026-12-24)")
 
@@ -226,15 +226,15 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         resolved.append(("train.init.bandwidth_scale", SCORE_BANDWIDTH_SCALE, "the warm start is a score fit"))
     if out["train"].walls == AUTO:
         fit = algo.score_targets and walls
-        box = fit and obstacles and algo.name == "score"
-        put("train", "walls", "domain" if box else "renormalize" if fit else "none",
+        domain_only = fit and obstacles and algo.name == "score"
+        put("train", "walls", "domain" if domain_only else "renormalize" if fit else "none",
             (f"train.algorithm {algo.name} on a bounded domain: its KDE scores near a wall miss the kernel's mass "
-             "outside it" + (f"; {BOX_WALLS_REASON}" if box else "")) if fit
+             "outside it" + (f"; {DOMAIN_WALLS_REASON}" if domain_only else "")) if fit
             else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
     if warm and train_init.walls == AUTO:
         train_init = dataclasses.replace(train_init, walls=("domain" if obstacles else "renormalize") if walls else "none")
         resolved.append(("train.init.walls", train_init.walls, "the warm start is a score fit"
-                         + ((f" on a bounded domain; {BOX_WALLS_REASON}" if obstacles else " on a bounded domain")
+                         + ((f" on a bounded domain; {DOMAIN_WALLS_REASON}" if obstacles else " on a bounded domain")
                             if walls else ", no walls")))
     if warm and train_init.extra_queries == AUTO:
         train_init = dataclasses.replace(train_init, extra_queries=SCORE_EXTRA_QUERIES)
