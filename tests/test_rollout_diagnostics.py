@@ -316,11 +316,11 @@ horizon: 5.0
 dt: 0.05
 """, name="box.yaml")
     assert PUT_BACK_FRACTION == 0.01
-    warning = put_back_warning(box, {"obstacle_crossed_fraction": 0.3135})  # the double integrator's
+    warning = put_back_warning(box, {"obstacle_crossed_fraction": 0.3135}, steps=100)  # the double integrator's
     assert warning.startswith("warning: rollout: 31.4% of the particles stepped into an obstacle")
     assert "more rollout.steps (now 100)" in warning and "diffplan check" in warning
     # the shipped obstacle unicycle's worst seed (0.2%) and the threshold itself do not warn
-    assert put_back_warning(box, {"obstacle_crossed_fraction": 0.002}) is None
-    assert put_back_warning(box, {"obstacle_crossed_fraction": 0.01}) is None
+    assert put_back_warning(box, {"obstacle_crossed_fraction": 0.002}, steps=100) is None
+    assert put_back_warning(box, {"obstacle_crossed_fraction": 0.01}, steps=100) is None
     free = load_text(SQUARE % (0.05, 20), name="free.yaml")  # no obstacles: nothing to put back from
-    assert put_back_warning(free, {"obstacle_crossed_fraction": 0.5}) is None
+    assert put_back_warning(free, {"obstacle_crossed_fraction": 0.5}, steps=100) is None

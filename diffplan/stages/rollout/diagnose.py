@@ -255,15 +255,16 @@ def effort_warning(effort: dict[str, Any] | None) -> str | None:
             f"  The step is too coarse for the field there: try {effort.get('advice', 'more rollout.steps')}.")
 
 
-def put_back_warning(problem, metrics: dict[str, Any], threshold: float = PUT_BACK_FRACTION) -> str | None:
+def put_back_warning(problem, metrics: dict[str, Any], steps: int,
+                     threshold: float = PUT_BACK_FRACTION) -> str | None:
     """The warning when more than `threshold` of the particles had a step that crossed into an
     obstacle and was put back (`obstacle_crossed_fraction`), None otherwise or without obstacles.
+    steps: the rollout grid's steps (what the advice names).
     The end's figures do not show it (every particle is outside the obstacles at T), but each
     put-back is a step the law and the guard did not keep free (docs/theory.md#rollout-diagnostics)."""
     share = float(metrics.get("obstacle_crossed_fraction") or 0.0)
     if not problem.obstacles or share <= threshold:
         return None
-    steps = problem.rollout.steps or max(1, int(round(problem.horizon / problem.dt)))
     return (f"warning: rollout: {share:.1%} of the particles stepped into an obstacle and were put back at least once "
             f"(threshold {threshold:.0%}).\n"
             f"  The law steers them into it faster than a step resolves, or no input can turn them away from its "

@@ -569,7 +569,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
                        horizon=T)
     diagnostics_s = time.perf_counter() - tic + watch.elapsed_s
     warnings = [w for w in (effort_warning(effort_steps), *map(forward_cloud_warning, clouds), bounds_note,
-                            put_back_warning(problem, metrics), target_miss_warning(miss)) if w]
+                            put_back_warning(problem, metrics, steps), target_miss_warning(miss)) if w]
     for warning in warnings:
         log(warning)
 
