@@ -32,8 +32,15 @@ from diffplan.stages.check.boundary import HOLDS, MEASURE_ZERO, POSITIVE
 from diffplan.stages.check.lie import lyndon_words, standard_factorization
 from diffplan.stages.check.lti import is_hurwitz, kalman_matrix, lti_analysis, matrix_rank
 from diffplan.stages.check.render import check_summary, render_check
-from diffplan.stages.check.stage import (NO_GUARANTEE, THM_ALG1, THM_ALG2, THM_LTI, check_exit_code, check_failure,
-                                         run_check)
+from diffplan.stages.check.stage import (
+    NO_GUARANTEE,
+    THM_ALG1,
+    THM_ALG2,
+    THM_LTI,
+    check_exit_code,
+    check_failure,
+    run_check,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_A = ((0, 1, 0, 0), (0, 1, 0, 0), (0, 0, 0, 1), (0, 0, 0, 1))

@@ -232,7 +232,8 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
              "outside it" + (f"; {DOMAIN_WALLS_REASON}" if domain_only else "")) if fit
             else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
     if warm and train_init.walls == AUTO:
-        train_init = dataclasses.replace(train_init, walls=("domain" if obstacles else "renormalize") if walls else "none")
+        init_walls = ("domain" if obstacles else "renormalize") if walls else "none"
+        train_init = dataclasses.replace(train_init, walls=init_walls)
         resolved.append(("train.init.walls", train_init.walls, "the warm start is a score fit"
                          + ((f" on a bounded domain; {DOMAIN_WALLS_REASON}" if obstacles else " on a bounded domain")
                             if walls else ", no walls")))
