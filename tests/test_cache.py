@@ -202,6 +202,21 @@ def test_a_folder_another_process_is_tagging_this_instant_is_not_refused(tmp_pat
     assert Cache(other).foreign_content() == ".OTHER.TAG.0123abcd.tmp"
 
 
+def test_a_tag_renamed_into_place_between_the_listing_and_the_look_is_not_refused(tmp_path, monkeypatch):
+    """The listing shows another process's tag temp file, which it renames before this one looks at
+    it (a sweep's runs tagging one fresh cache at once: 1 of 5 failed so): still diffplan's own."""
+    import diffplan.pipeline.cache as cache_mod
+
+    root = tmp_path / "c"
+    root.mkdir()
+    gone = f".{MARKER_FILE}.0123abcd.tmp"
+    real = os.listdir
+    monkeypatch.setattr(cache_mod.os, "listdir", lambda p: [*real(p), gone] if Path(p) == root else real(p))
+    assert Cache(root).foreign_content() is None
+    Cache(root).claim()
+    assert Cache(root).is_tagged()
+
+
 def test_a_cache_root_that_is_a_file_is_refused(tmp_path):
     (tmp_path / "f").write_text("x")
     with pytest.raises(CacheError, match="is a file"):

@@ -165,8 +165,10 @@ class Cache:
                 if name == TAG_FILE and not self._is_our_tag(path):
                     return f"{name} (another program's cache tag)"
                 continue
-            if _TAG_TMP.match(name) and path.is_file() and not path.is_symlink():
-                continue  # another diffplan process tagging the folder this instant (`_write_tag`)
+            if _TAG_TMP.match(name) and not path.is_symlink() and (path.is_file() or not path.exists()):
+                # another diffplan process tagging the folder this instant (`_write_tag`), or one that
+                # has just renamed it into place since the listing
+                continue
             if name not in (*STAGES, RUNS_DIR) or path.is_symlink() or not path.is_dir():
                 return name
             for child in sorted(os.listdir(path)):
