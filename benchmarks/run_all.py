@@ -95,6 +95,8 @@ UNTUNED = [
     ("untuned/obstacles_plain", "benchmarks/untuned/obstacles_plain.yaml", [],
      "obstacle unicycle, no tuning keys"),
     ("untuned/plane_box", "benchmarks/untuned/plane_box.yaml", [], "fully actuated plane around a box"),
+    ("untuned/plane_tight", "benchmarks/untuned/plane_tight.yaml", [],
+     "fully actuated plane, tight Gaussian (std 0.1)"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options

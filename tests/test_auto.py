@@ -27,7 +27,7 @@ states: [x, y]
 controls: [u, v]
 dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
 domain: {box: {x: [-1, 1], y: [-1, 1]}}
-target: {gaussian: {mean: [0, 0], cov: 0.05}}
+target: {gaussian: {mean: [0, 0], cov: 0.1}}
 horizon: 2.0
 dt: 0.05
 """
@@ -177,6 +177,25 @@ def test_a_law_fitted_to_kde_scores_gets_the_finer_forward_and_the_extra_targets
     assert p.forward.snapshots == (50 if substeps == 4 else 41)
 
 
+@pytest.mark.parametrize("cov, algorithm, substeps, spacing", [
+    (0.03, "score", 4, "fine_start"),    # tau = 0.015 < dt = 0.05: ceil(dt / tau) = 4 substeps
+    (0.005, "score", 20, "fine_start"),  # tau = 0.0025: 20 substeps, a substep within tau
+    (0.005, "kde", 20, "fine_start"),
+    (0.1, "score", 4, "dense_start"),    # tau = 0.05 = dt: the dt grid resolves it
+    (0.005, "kl", 1, "uniform"),         # Algorithm 1 compares its rollout with snapshots on the dt grid
+    (0.005, "score/5", 4, "dense_start"),  # 5 snapshots: too few to spread down to one substep
+])
+def test_a_target_narrower_than_one_dt_of_noise_gets_snapshots_on_the_substeps(load_text, cov, algorithm, substeps,
+                                                                             spacing):
+    algorithm, _, few = algorithm.partition("/")
+    p = load_text(DRIFTLESS.replace("cov: 0.1", f"cov: {cov}"),
+                  [f"train.algorithm={algorithm}", *([f"forward.snapshots={few}"] if few else [])])
+    assert (p.forward.substeps, p.forward.spacing) == (substeps, spacing)
+    if spacing == "fine_start":
+        assert "time scale tau" in resolved(p)["forward.spacing"][1]
+    assert A.target_time_scale(p.target, p.dynamics.inputs, p.states) == pytest.approx(cov / 2)
+
+
 def test_the_warm_start_of_kl_is_a_score_fit(load_text):
     p = load_text(DRIFTLESS, ["train.algorithm=kl", "train.init=score"])
     assert (p.forward.substeps, p.forward.spacing) == (A.SCORE_SUBSTEPS, "dense_start")
@@ -318,21 +337,28 @@ def test_forward_particles_are_8000_where_the_law_is_fitted_to_kde_scores_else_2
     assert gram.fingerprint("forward") == lti(load_text).fingerprint("forward")
 
 
-def test_a_score_fit_with_obstacles_is_renormalised_at_the_domains_walls_alone():
-    """`train.walls: auto` is `domain` for score with obstacles (docs/results.md#the-kde-at-the-obstacles-2026-12-24):
-    the targets' renormalisation keeps the domain's walls and drops the obstacles; without
-    obstacles, and for the kde law, it stays `renormalize`, whose keys do not move."""
+def test_a_score_fit_is_renormalised_at_box_obstacles_and_at_the_domains_walls_alone_near_balls():
+    """`train.walls: auto` for score with obstacles: `renormalize` where every obstacle is a box, whose
+    kernel mass is exact, else `domain` (docs/results.md#the-kde-at-a-boxs-corners-2026-12-24): the
+    targets' renormalisation then keeps the domain's walls and drops the obstacles; the kde law
+    and a problem with no obstacles stay `renormalize`."""
     from diffplan.stages.train.common import _kde_walls
 
     plane = load_problem(PROBLEMS / "plane_box.yaml")
-    assert plane.train.walls == "domain" and "domain's walls only" in dict(
+    assert plane.train.walls == "renormalize" and "every one a box" in dict(
         (k, why) for k, _, why in plane.resolved)["train.walls"]
-    lower, upper, obstacles = _kde_walls(plane)
-    assert (lower, upper, obstacles) == ((-3.0, -3.0), (3.0, 3.0), ())
-    full = load_problem(PROBLEMS / "plane_box.yaml", ["train.walls=renormalize"])
-    assert len(_kde_walls(full)[2]) == 1 and full.fingerprint("train") != plane.fingerprint("train")
-    assert load_problem(PROBLEMS / "plane_box.yaml", ["train.algorithm=kde"]).train.walls == "renormalize"
+    assert len(_kde_walls(plane)[2]) == 1
+    discs = load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.walls=auto"])
+    assert discs.train.walls == "domain" and "domain's walls only" in dict(
+        (k, why) for k, _, why in discs.resolved)["train.walls"]
+    assert _kde_walls(discs)[2] == ()
+    full = load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.walls=renormalize"])
+    assert len(_kde_walls(full)[2]) == 2 and full.fingerprint("train") != discs.fingerprint("train")
+    assert load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.algorithm=kde", "train.walls=auto"]
+                        ).train.walls == "renormalize"
     assert load_problem(PROBLEMS / "unicycle.yaml").train.walls == "renormalize"  # no obstacles
-    # the warm start of kl from score, with obstacles: box too
+    # the warm start of kl from score, with obstacles: boxes renormalised, balls the domain's walls only
     warm = load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.algorithm=kl", "train.walls=auto"])
     assert warm.train_init.walls == "domain"
+    assert load_problem(PROBLEMS / "plane_box.yaml", ["train.algorithm=kl", "train.init=score"]
+                        ).train_init.walls == "renormalize"

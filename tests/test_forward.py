@@ -299,3 +299,14 @@ def test_column_major_simulation_matches_the_row_major_path(problem_file, alg):
     assert float(same.double().mean()) > 0.995  # a rounding difference can flip a branch for a rare particle
     assert abs(h1 - h2) <= 0.005 * 4000 * 5 + 2
     assert bool(geo.contains(fast).all())
+
+
+def test_fine_start_snapshots_refine_down_to_one_substep():
+    """forward.spacing=fine_start: dense_start's levels on the SDE's own steps, so the first snapshot
+    after the target is one substep after it, not one dt."""
+    opts = ["forward.snapshots=50", "horizon=10.0", "dt=0.05", "forward.substeps=4"]
+    steps, _, fine = snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", [*opts, "forward.spacing=fine_start"]))
+    dense = snapshot_steps(load_problem(PROBLEMS / "unicycle.yaml", [*opts, "forward.spacing=dense_start"]))[2]
+    assert steps == 800 and len(fine) == 50 and fine[0] == 0 and fine[-1] == 800
+    assert fine[1] == 1 and dense[1] == 4 and (np.diff(fine) > 0).all()
+    assert (fine % 4 != 0).any()  # not on the dt grid

@@ -8,7 +8,7 @@ import pytest
 import torch
 from conftest import PROBLEMS
 
-from diffplan.numerics.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score
+from diffplan.numerics.kde import GaussianKDE, bandwidth_factor, kde_kl, nonholonomic_score, obstacle_log_mass
 
 F64 = torch.float64
 STD = torch.tensor([1.0, 2.0], dtype=F64)
@@ -300,6 +300,27 @@ def test_the_obstacle_correction_is_the_kernel_mass_beyond_a_flat_face_and_its_g
     assert torch.allclose(kde.wall_correction(y, lo, hi, obs)[1], fd, rtol=0.05, atol=1e-3)
     far = kde.wall_correction(torch.tensor([[-3.0, -3.0, 0.0]], dtype=torch.float64), lo, hi, obs)
     assert float(far[0].abs().max()) < 1e-12 and float(far[1].abs().max()) < 1e-10
+
+
+def test_a_box_obstacles_kernel_mass_is_exact_at_its_corners_and_through_a_thin_wall():
+    """A box's mass outside is 1 - prod of the kernel's marginal masses in its intervals: at a corner
+    (where a flat face at the nearest face would cut off half the kernel) and beside a wall thinner
+    than the kernel (whose far side gives mass back) it is the Monte Carlo mass of independent
+    coordinates, and its gradient is the autograd one of its own formula."""
+    from diffplan.geometry.shapes import Box
+
+    wall = Box(dims=(0, 1), lower=(0.0, 0.0), upper=(0.2, 1.0))  # thinner than the kernel in x
+    sd = torch.tensor([0.25, 0.3], dtype=torch.float64)
+    x = torch.tensor([[-0.1, 1.1], [-0.05, 0.5], [0.1, 0.5], [0.3, -0.2]], dtype=torch.float64, requires_grad=True)
+    logc, grad = obstacle_log_mass(x, (wall,), {}, sd)
+    z = torch.randn(400_000, 2, generator=torch.Generator().manual_seed(2), dtype=torch.float64) * sd
+    for i, xi in enumerate(x.detach()):
+        pts = xi + z
+        outside = 1.0 - ((pts > 0.0) & (pts < torch.tensor([0.2, 1.0], dtype=torch.float64))).all(1).double().mean()
+        assert float(logc[i].exp()) == pytest.approx(float(outside), abs=3e-3)
+    # beside the thin wall and at its corner more than half of the kernel stays outside
+    assert float(logc[0].exp()) > 0.8 and float(logc[1].exp()) > 0.6
+    assert torch.allclose(torch.autograd.grad(logc.sum(), x)[0], grad, atol=1e-12)
 
 
 def test_renormalised_at_a_disc_the_score_of_a_uniform_cloud_around_it_is_near_zero():

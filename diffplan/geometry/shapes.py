@@ -55,6 +55,9 @@ class Shape:
     dims: tuple[int, ...]
     kind: str
     smooth: ClassVar[bool]  # a C^2 surface (the theorems' assumption; a box has edges)
+    # its `kernel_log_mass` is exact for a kernel with independent coordinates (a box's), not a flat-face
+    # approximation at the nearest point (`numerics.kde.obstacle_log_mass`)
+    kernel_mass_exact: ClassVar[bool] = False
 
     @property
     def anchor(self) -> Vector:
@@ -217,6 +220,7 @@ class Box(Shape):
     upper: Vector
     kind: str = "box"
     smooth: ClassVar[bool] = False
+    kernel_mass_exact: ClassVar[bool] = True
 
     @property
     def anchor(self) -> Vector:
@@ -258,6 +262,31 @@ class Box(Shape):
         # one-hot, not an index assignment over arange(len(xs)): a traced export keeps its batch dynamic
         sign = torch.where(face < k, -1.0, 1.0).to(xs.dtype)
         return g, torch.nn.functional.one_hot(face % k, k).to(xs.dtype) * sign.unsqueeze(1)
+
+    def kernel_log_mass(self, xs: torch.Tensor, sd: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS,
+                        erf=None):
+        """(log C (N,), grad log C (N, k)): C the mass outside the box of a Gaussian kernel centred at xs
+        with marginal widths sd ((k,) or (N, k)), 1 - prod_i m_i with m_i the kernel's marginal mass in
+        [lower_i, upper_i]: exact for a kernel with independent coordinates, at a face, an edge or a
+        corner, and for a box thinner than the kernel, whose far side gives mass back
+        (docs/theory.md#kde-near-the-walls). erf: the error function (torch.erf by default)."""
+        import math
+
+        import torch
+
+        erf = torch.erf if erf is None else erf
+        xs = self.image(xs, periods)
+        a, b = (_const(self.lower, xs) - xs) / sd, (_const(self.upper, xs) - xs) / sd
+        root2, norm = math.sqrt(2.0), 1.0 / math.sqrt(2 * math.pi)
+        m = 0.5 * (erf(b / root2) - erf(a / root2))  # (N, k)
+        dm = (torch.exp(-0.5 * a * a) - torch.exp(-0.5 * b * b)) * norm / sd  # d m_i / d x_i
+        k = m.shape[1]
+        inside = m.prod(1)
+        mass = (1.0 - inside).clamp_min(1e-300)
+        # prod over j != i by explicit products (m_i may be 0), one column each: k is a shape's few coordinates
+        others = torch.stack([m[:, [j for j in range(k) if j != i]].prod(1) if k > 1 else torch.ones_like(inside)
+                              for i in range(k)], 1)
+        return torch.log(mass), -(others * dm) / mass.unsqueeze(1)
 
     def entry(self, a: torch.Tensor, d: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS):
         """(s, extra): s (N,) in (0, 1] where a + s d first enters the open box (+inf if it does not);

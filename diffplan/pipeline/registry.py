@@ -59,7 +59,11 @@ def _walls_at(problem) -> dict[str, Any]:
     """`train.walls: renormalize` renormalises the KDE at the obstacles too (since 2026-12-23): key
     material where there are obstacles to renormalise at (keys without them stay as they were)."""
     walls = {problem.train.walls, getattr(problem.train_init, "walls", None)}
-    return {"walls_at": "box and obstacles"} if problem.obstacles and "renormalize" in walls else {}
+    if not (problem.obstacles and "renormalize" in walls):
+        return {}
+    # since 2026-12-24 a box obstacle's kernel mass is exact (`Box.kernel_log_mass`), not a flat face
+    exact = {"box_obstacle_mass": "exact"} if any(ob.kernel_mass_exact for ob in problem.obstacles) else {}
+    return {"walls_at": "box and obstacles", **exact}
 
 
 def _algorithm(problem) -> dict[str, Any]:
@@ -78,6 +82,8 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
         out["handover_sums"] = "float32 screen, float64 blend"
         if problem.train.walls in ("renormalize", "domain") and (problem.domain.bounded or problem.obstacles):
             out["handover_walls"] = "renormalized"  # the field as train.walls says, since 2026-12-23
+            if problem.train.walls == "renormalize" and any(ob.kernel_mass_exact for ob in problem.obstacles):
+                out["handover_box_obstacle_mass"] = "exact"  # since 2026-12-24 (`Box.kernel_log_mass`)
     if any(not ob.smooth for ob in problem.obstacles):  # since 2026-12-24 the guard's shell
         out["guard_margin_box"] = 0.05  # at a box is 5% of its shortest side (1% before; a ball's: 1%)
     if problem.obstacles:  # since 2026-12-24 the guard's push out of its shell is damped where the inputs

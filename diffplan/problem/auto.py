@@ -18,9 +18,16 @@ The rules (each constant is stated in the docs):
   (docs/results.md#problems-nobody-tuned).
 - `train.bandwidth_scale`: `SCORE_BANDWIDTH_SCALE` for `score` and `kl`'s warm start from it,
   else 1 (docs/results.md#the-kernels-width-2026-12-24).
-- `train.walls`: `renormalize` for a law fitted to KDE scores on a domain with walls, but `domain`
-  (the domain's walls only, not the obstacles) for `score` and the warm start where there are
-  obstacles (`DOMAIN_WALLS_REASON`); else `none`.
+- `train.walls`: `renormalize` for a law fitted to KDE scores on a domain with walls (at box
+  obstacles too, whose kernel mass is exact: `BOX_WALLS_REASON`), but `domain` (the domain's walls
+  only) for `score` and the warm start where an obstacle is not a box (`DOMAIN_WALLS_REASON`); else `none`.
+- `forward.spacing: fine_start` and more `forward.substeps` for a target narrower than one dt of the
+  forward noise: where the target's time scale tau = s2 / (2 lambda) (s2 its smallest variance,
+  lambda as for `rollout.eps` at its centres) is below dt, a law fitted to KDE scores by `score` or
+  `kde` gets its snapshots on the SDE's own steps near t = 0 and ceil(dt / tau) substeps (at least
+  `SCORE_SUBSTEPS`, at most `MAX_SUBSTEPS`), so the first snapshot after the target comes within
+  tau of it (`target_time_scale`), when it records at least `FINE_START_MIN_SNAPSHOTS` snapshots.
+  Not for `kl`, whose loss compares its rollout with snapshots on the dt grid.
 - `forward.snapshots`: `DEFAULT_SNAPSHOTS`, or horizon / dt * substeps + 1 when the forward
   simulation has fewer steps than that.
 - `rollout.eps`: 0 for a target with a density. For a target with Dirac (singular) components
@@ -51,13 +58,18 @@ from ..stages.forward.processes import PROCESSES
 
 __all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
            "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "SCORE_BANDWIDTH_SCALE", "Resolved", "resolve_auto",
-           "dirac_eps", "gram_eigenvalue", "bracket_depth"]
+           "dirac_eps", "gram_eigenvalue", "bracket_depth", "target_time_scale", "MAX_SUBSTEPS",
+           "FINE_START_MIN_SNAPSHOTS"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
 DIRAC_SPREAD = 4.0  # the forward spread about a Dirac at s = eps is dirac_radius / DIRAC_SPREAD
 MAX_EPS_FRACTION = 0.01  # eps is at most this share of the horizon
 SCORE_SUBSTEPS = 4  # forward SDE steps per dt where the law is fitted to KDE scores
+MAX_SUBSTEPS = 64  # the most SDE steps per dt the tight-target rule asks for (target_time_scale)
+FINE_START_MIN_SNAPSHOTS = 20  # fewer snapshots spread down to one substep leave the rest of [0, T] too bare: a
+# start's first leg on integrator2d (5 snapshots) ended at energy ratio 0.25 with fine_start, 0.094 without,
+# and 0.028 with fine_start at 20 snapshots
 SCORE_EXTRA_QUERIES = 2000  # score: points per snapshot drawn from p_n where the KDE score is a target too
 SCORE_BANDWIDTH_SCALE = 0.75  # score: the targets' KDE bandwidth times this. With the 1 + h^2 deconvolution
 # the narrower kernel's smaller bias wins over its noise: the untuned unicycle's covariance error over
@@ -68,9 +80,11 @@ SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE score
 # on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
 # every target (docs/results.md#problems-nobody-tuned)
 
-DOMAIN_WALLS_REASON = ("with obstacles, renormalised at the domain's walls only (`domain`): at the obstacles too, the "
-                    "end's mean and energy distance were further off on every obstacle problem measured "
-                    "(docs/results.md#the-kde-at-the-obstacles-2026-12-24)")
+DOMAIN_WALLS_REASON = ("with obstacles that are not all boxes, renormalised at the domain's walls only (`domain`): a "
+                       "ball's kernel mass is a flat-face approximation, and with it the end was further off on "
+                       "every ball problem measured (docs/results.md#the-kde-at-a-boxs-corners-2026-12-24)")
+BOX_WALLS_REASON = ("at the obstacles too, every one a box, whose kernel mass is exact (one minus the product of the "
+                    "marginal masses in its intervals; docs/results.md#the-kde-at-a-boxs-corners-2026-12-24)")
 
 #: (option path, resolved value, reason) of each option that was `auto`
 Resolved = tuple[str, Any, str]
@@ -109,6 +123,19 @@ def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence
         if np.isfinite(g).all():
             lam = max(lam, float(np.linalg.eigvalsh(g @ g.T).max()))
     return lam
+
+
+def target_time_scale(target: Any, inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str]) -> float | None:
+    """tau = s2 / (2 lambda): the forward time in which the noise adds the target's smallest variance s2
+    (`spread()`) at its centres, lambda = `gram_eigenvalue` there; None for a target with Dirac components
+    (`rollout.eps` handles those) or no spread. A score fitted to snapshots a dt apart has to interpolate
+    over a dt in which the law near t = 0 changes by a factor 1 + 2 dt / s2 ... where tau < dt."""
+    if target.atoms():
+        return None
+    s2, centres = target.spread()
+    if not s2 > 0:
+        return None
+    return float(s2) / (2.0 * gram_eigenvalue(centres, inputs, states))
 
 
 BRACKET_POINTS = 32  # random points of the domain where `bracket_depth` measures the rank
@@ -162,7 +189,7 @@ def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str],
 
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
                  dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, obstacles: bool = False,
-                 depth=None,
+                 obstacle_mass_exact: bool = False, depth=None,
                  auto_kl: Sequence[tuple[str, Any]] = ()) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
@@ -178,6 +205,8 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         walls: the domain has walls the forward process reflects at (a box with a coordinate that
             does not wrap around), for `train.walls: auto`.
         obstacles: the problem has obstacles, for `train.walls: auto` (`domain` for a score fit).
+        obstacle_mass_exact: every obstacle's kernel mass is exact (`Shape.kernel_mass_exact`: boxes),
+            for `train.walls: auto` (`renormalize` for a score fit there too).
         depth: a callable giving the bracket depth of a driftless system (None with a drift), for
             `train.algorithm: auto` (kl from the score network at `KL_DEPTH` or more); None: not asked.
         auto_kl: (option, value) of each of Algorithm 1's settings the reader set because auto
@@ -206,12 +235,26 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
     if fwd.particles == AUTO:
         put("forward", "particles", SCORE_PARTICLES if fitted else DEFAULT_PARTICLES,
             f"{why}" + (", whose scores near the target a KDE of few particles smooths most" if fitted else ""))
+    # a target narrower than one dt of the forward noise: the snapshots near t = 0 on the SDE's own steps
+    tau = target_time_scale(target, dynamics.inputs, states) if fitted and algo.name != "kl" else None
+    snapshots = DEFAULT_SNAPSHOTS if fwd.snapshots == AUTO else fwd.snapshots
+    tight = tau is not None and tau < dt and snapshots >= FINE_START_MIN_SNAPSHOTS
+    tight_why = (f"; the target's time scale tau = s2 / (2 lambda) = {tau:.3g} is below dt = {dt:g}" if tight else "")
     if fwd.substeps == AUTO:
-        put("forward", "substeps", SCORE_SUBSTEPS if fitted else 1,
-            f"{why}" + (", which a finer forward simulation sharpens" if fitted else ""))
+        if tight:
+            sub = int(min(MAX_SUBSTEPS, max(SCORE_SUBSTEPS, math.ceil(dt / tau - 1e-9))))
+            put("forward", "substeps", sub, f"{why}{tight_why}: ceil(dt / tau) steps per dt (at least "
+                                            f"{SCORE_SUBSTEPS}, at most {MAX_SUBSTEPS}), a substep within tau")
+        else:
+            put("forward", "substeps", SCORE_SUBSTEPS if fitted else 1,
+                f"{why}" + (", which a finer forward simulation sharpens" if fitted else ""))
     if fwd.spacing == AUTO:
-        put("forward", "spacing", "dense_start" if fitted else "uniform",
-            f"{why}" + (", most of whose change is near t = 0" if fitted else ""))
+        if tight:
+            put("forward", "spacing", "fine_start", f"{why}{tight_why}: snapshots refined towards t = 0 down to "
+                                                   "one substep, not one dt")
+        else:
+            put("forward", "spacing", "dense_start" if fitted else "uniform",
+                f"{why}" + (", most of whose change is near t = 0" if fitted else ""))
     if out["train"].extra_queries == AUTO:
         put("train", "extra_queries", SCORE_EXTRA_QUERIES if algo.name == "score" else 0,
             f"train.algorithm {algo.name}" + (": targets where few forward particles go, too"
@@ -226,16 +269,18 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         resolved.append(("train.init.bandwidth_scale", SCORE_BANDWIDTH_SCALE, "the warm start is a score fit"))
     if out["train"].walls == AUTO:
         fit = algo.score_targets and walls
-        domain_only = fit and obstacles and algo.name == "score"
+        domain_only = fit and obstacles and not obstacle_mass_exact and algo.name == "score"
         put("train", "walls", "domain" if domain_only else "renormalize" if fit else "none",
             (f"train.algorithm {algo.name} on a bounded domain: its KDE scores near a wall miss the kernel's mass "
-             "outside it" + (f"; {DOMAIN_WALLS_REASON}" if domain_only else "")) if fit
+             "outside it" + (f"; {DOMAIN_WALLS_REASON}" if domain_only
+                             else f"; {BOX_WALLS_REASON}" if obstacles else "")) if fit
             else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
     if warm and train_init.walls == AUTO:
-        init_walls = ("domain" if obstacles else "renormalize") if walls else "none"
+        init_walls = ("domain" if obstacles and not obstacle_mass_exact else "renormalize") if walls else "none"
         train_init = dataclasses.replace(train_init, walls=init_walls)
         resolved.append(("train.init.walls", train_init.walls, "the warm start is a score fit"
-                         + ((f" on a bounded domain; {DOMAIN_WALLS_REASON}" if obstacles else " on a bounded domain")
+                         + ((f" on a bounded domain; {DOMAIN_WALLS_REASON}" if init_walls == "domain"
+                             else " on a bounded domain")
                             if walls else ", no walls")))
     if warm and train_init.extra_queries == AUTO:
         train_init = dataclasses.replace(train_init, extra_queries=SCORE_EXTRA_QUERIES)

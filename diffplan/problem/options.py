@@ -44,11 +44,14 @@ class ForwardOptions:
                          "horizon / dt * substeps has fewer steps)", choices=("auto",), min=2, integer=True)
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)
     substeps: Any = opt("auto", "SDE steps per dt (a finer forward simulation; the other stages keep dt); "
-                        "auto: 4 where the law is fitted to KDE scores (score, kde), else 1",
+                        "auto: 4 where the law is fitted to KDE scores (score, kde), ceil(dt / tau) (4 to 64) "
+                        "there for a target narrower than one dt of the noise, else 1",
                         choices=("auto",), min=1, integer=True)
-    spacing: str = opt("auto", "snapshot times: uniform, or dense_start (refined near t = 0, where the "
-                       "marginals change fastest); auto: dense_start where the law is fitted to KDE scores "
-                       "(score, kde), else uniform", choices=("auto", "uniform", "dense_start"))
+    spacing: str = opt("auto", "snapshot times: uniform, dense_start (refined near t = 0, where the "
+                       "marginals change fastest, down to one dt), or fine_start (down to one substep); "
+                       "auto: dense_start where the law is fitted to KDE scores (score, kde), fine_start "
+                       "there for a target narrower than one dt of the noise, else uniform",
+                       choices=("auto", "uniform", "dense_start", "fine_start"))
     process: str = opt("auto", "forward SDE: isotropic (Algorithm 1), system (Algorithm 2), "
                        "auto (from train.algorithm)",
                        choices=("auto", *(name for name, pick in PROCESSES.items() if pick)))
@@ -84,7 +87,7 @@ class TrainOptions:
                      "near the domain's walls: renormalize (the KDE divided by its kernel's mass inside the box "
                      "and outside the obstacles, "
                      "docs/theory.md#kde-near-the-walls) | domain (inside the box only) | none; auto: renormalize "
-                     "for score and kde on a bounded domain, domain for score with obstacles",
+                     "for score and kde on a bounded domain, domain for score with obstacles that are not all boxes",
                      choices=("auto", "renormalize", "domain", "none"))
     kde_memory_mb: float = opt(256.0, "memory bound of one KDE kernel chunk, MB", gt=0.0)
     loss: str = opt("kl", "Algorithm 1 loss: kl (the paper's KDE-KL) | energy (energy distance)",

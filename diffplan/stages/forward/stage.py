@@ -167,7 +167,7 @@ def forward_sde(problem: Problem, system, process: str | None = None, *, correct
 def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     """(steps, dt on the grid, snapshot step indices): steps = round(T/dt) * forward.substeps, K
     indices spread over them, evenly (`forward.spacing: uniform`) or refined towards t = 0
-    (`dense_start`, `dense_start_levels`)."""
+    (`dense_start`, `dense_start_levels`, on the dt grid; `fine_start`, on the substeps)."""
     T, K = problem.horizon, problem.forward.snapshots
     sub = problem.forward.substeps
     base = max(1, int(round(T / problem.dt)))
@@ -175,9 +175,11 @@ def snapshot_steps(problem: Problem) -> tuple[int, float, np.ndarray]:
     if K > steps + 1:
         raise StageError(f"forward.snapshots = {K} needs at least {K - 1} steps, but horizon / dt "
                          f"* forward.substeps gives {steps}; lower forward.snapshots, or raise forward.substeps")
-    # on the dt grid, which Algorithm 1's rollout compares against, whenever K fits on it
-    unit, n = (sub, base) if K <= base + 1 else (1, steps)
-    if problem.forward.spacing == "dense_start":
+    # on the dt grid, which Algorithm 1's rollout compares against, whenever K fits on it; fine_start:
+    # on the SDE's own steps, so the first snapshot after t = 0 is one substep away
+    fine = problem.forward.spacing == "fine_start"
+    unit, n = (sub, base) if K <= base + 1 and not fine else (1, steps)
+    if problem.forward.spacing in ("dense_start", "fine_start"):
         idx = unit * _distinct(dense_start_levels(n, K))
     else:
         idx = unit * np.floor(np.linspace(0, n, K) + 0.5).astype(int)
