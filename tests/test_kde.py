@@ -319,7 +319,7 @@ def test_a_box_obstacles_kernel_mass_is_exact_at_its_corners_and_through_a_thin_
         outside = 1.0 - ((pts > 0.0) & (pts < torch.tensor([0.2, 1.0], dtype=torch.float64))).all(1).double().mean()
         assert float(logc[i].detach().exp()) == pytest.approx(float(outside), abs=3e-3)
     # beside the thin wall and at its corner more than half of the kernel stays outside
-    assert float(logc[0].exp()) > 0.8 and float(logc[1].exp()) > 0.6
+    assert float(logc[0].detach().exp()) > 0.8 and float(logc[1].detach().exp()) > 0.6
     assert torch.allclose(torch.autograd.grad(logc.sum(), x)[0], grad, atol=1e-12)
 
 
