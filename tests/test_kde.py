@@ -378,3 +378,35 @@ def test_the_kde_law_renormalised_at_a_disc_is_the_exported_modules_law():
     assert float((module(torch.full((3,), t, dtype=torch.float64), x) - u).abs().max()) < 1e-5
     moved = (u - box_only.evaluate(t, x)).norm(dim=1)
     assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved  # 0.23, 0.60 and 2.7e-4 measured
+
+
+def test_the_kde_law_renormalised_at_a_box_is_the_exported_modules_law():
+    """The same at a box, whose term is `Box.kernel_log_mass`: the exported module (its erf in
+    float32) gives the in-process law beside a face and at a corner, and the term moves it there."""
+    from diffplan.numerics.system import compile_system
+    from diffplan.problem.loader import load_problem
+    from diffplan.stages.export.law import KDELaw
+    from diffplan.stages.train.common import _kde_walls
+    from diffplan.stages.train.kde_control import KDEController
+
+    problem = load_problem(PROBLEMS / "plane_box.yaml", ["train.algorithm=kde"])
+    system = compile_system(problem)
+    gen = torch.Generator().manual_seed(3)
+    pts = (torch.rand(6000, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 3.0
+    (ob,) = problem.obstacles
+    snaps = pts[~ob.contains(pts)][:4000].reshape(2, 2000, 2).numpy()  # two snapshots, uniform on the free set
+    walls = _kde_walls(problem)
+    assert len(walls[2]) == 1
+
+    def law(w):
+        return KDEController(system, [0.0, problem.horizon], snaps, problem.horizon, bandwidth="scott",
+                             periodic=problem.periods, memory_mb=64, walls=w)
+
+    ctrl, box_only = law(walls), law((*walls[:2], ()))
+    x = torch.tensor([[-0.45, 0.0], [0.45, 1.55], [-2.5, 0.0]], dtype=torch.float64)  # a face, a corner, far
+    t = 10.0
+    u = ctrl.evaluate(t, x)
+    module = KDELaw(ctrl, torch.float64)
+    assert float((module(torch.full((3,), t, dtype=torch.float64), x) - u).abs().max()) < 1e-5
+    moved = (u - box_only.evaluate(t, x)).norm(dim=1)
+    assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved  # 1.10, 0.57 and 1.4e-4 measured
