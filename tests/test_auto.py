@@ -194,6 +194,10 @@ def test_a_target_narrower_than_one_dt_of_noise_gets_snapshots_on_the_substeps(l
     if spacing == "fine_start":
         assert "time scale tau" in resolved(p)["forward.spacing"][1]
     assert A.target_time_scale(p.target, p.dynamics.inputs, p.states) == pytest.approx(cov / 2)
+    if spacing == "fine_start":  # snapshots kept on the dt grid by the file: no substeps for them
+        kept = load_text(DRIFTLESS.replace("cov: 0.1", f"cov: {cov}"),
+                         [f"train.algorithm={algorithm}", "forward.spacing=dense_start"])
+        assert kept.forward.substeps == A.SCORE_SUBSTEPS
 
 
 def test_the_warm_start_of_kl_is_a_score_fit(load_text):

@@ -128,8 +128,9 @@ def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence
 def target_time_scale(target: Any, inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str]) -> float | None:
     """tau = s2 / (2 lambda): the forward time in which the noise adds the target's smallest variance s2
     (`spread()`) at its centres, lambda = `gram_eigenvalue` there; None for a target with Dirac components
-    (`rollout.eps` handles those) or no spread. A score fitted to snapshots a dt apart has to interpolate
-    over a dt in which the law near t = 0 changes by a factor 1 + 2 dt / s2 ... where tau < dt."""
+    (`rollout.eps` handles those) or no spread. Where tau < dt, a score fitted to snapshots a dt apart
+    interpolates across a first gap in which the law's variance near the target grows by 1 + dt / tau
+    or more (docs/theory.md#the-forward-processes)."""
     if target.atoms():
         return None
     s2, centres = target.spread()
@@ -241,7 +242,7 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
     tight = tau is not None and tau < dt and snapshots >= FINE_START_MIN_SNAPSHOTS
     tight_why = (f"; the target's time scale tau = s2 / (2 lambda) = {tau:.3g} is below dt = {dt:g}" if tight else "")
     if fwd.substeps == AUTO:
-        if tight:
+        if tight and fwd.spacing in (AUTO, "fine_start"):  # the substeps serve snapshots placed on them
             sub = int(min(MAX_SUBSTEPS, max(SCORE_SUBSTEPS, math.ceil(dt / tau - 1e-9))))
             put("forward", "substeps", sub, f"{why}{tight_why}: ceil(dt / tau) steps per dt (at least "
                                             f"{SCORE_SUBSTEPS}, at most {MAX_SUBSTEPS}), a substep within tau")

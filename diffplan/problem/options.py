@@ -45,7 +45,7 @@ class ForwardOptions:
     seed: int = opt(0, "seed of the forward stage's random draws", min=0)
     substeps: Any = opt("auto", "SDE steps per dt (a finer forward simulation; the other stages keep dt); "
                         "auto: 4 where the law is fitted to KDE scores (score, kde), ceil(dt / tau) (4 to 64) "
-                        "there for a target narrower than one dt of the noise, else 1",
+                        "there for a target narrower than one dt of the noise (with fine_start), else 1",
                         choices=("auto",), min=1, integer=True)
     spacing: str = opt("auto", "snapshot times: uniform, dense_start (refined near t = 0, where the "
                        "marginals change fastest, down to one dt), or fine_start (down to one substep); "
