@@ -344,69 +344,42 @@ def test_renormalised_at_a_disc_the_score_of_a_uniform_cloud_around_it_is_near_z
     assert float((fixed * out).sum(1).abs().max()) < 0.25 * float(away.min()), (fixed * out).sum(1)
 
 
-def test_the_kde_law_renormalised_at_a_disc_is_the_exported_modules_law():
+@pytest.mark.parametrize("name, seed, extent, x, t", [
+    # two discs: 0.07 off the first, beside the second, far from both; moved 0.23, 0.60 and 2.7e-4 measured
+    ("unicycle_obstacles", 2, (3.0, 3.0, math.pi), [[0.0, 1.13, 0.3], [0.1, -1.15, -1.0], [-2.0, 0.0, 0.5]], 4.0),
+    # a box (`Box.kernel_log_mass`): beside a face, at a corner, far; moved 1.10, 0.57 and 1.4e-4 measured
+    ("plane_box", 3, (3.0, 3.0), [[-0.45, 0.0], [0.45, 1.55], [-2.5, 0.0]], 10.0),
+])
+def test_the_kde_law_renormalised_at_the_obstacles_is_the_exported_modules_law(name, seed, extent, x, t):
     """The `kde` law with `train.walls: renormalize` carries the obstacles' term, in process and in
-    the exported module alike, and near a disc that term is what moves it."""
+    the exported module (its erf in float32) alike, and near an obstacle that term is what moves it."""
     from diffplan.numerics.system import compile_system
     from diffplan.problem.loader import load_problem
     from diffplan.stages.export.law import KDELaw
     from diffplan.stages.train.common import _kde_walls
     from diffplan.stages.train.kde_control import KDEController
 
-    problem = load_problem(PROBLEMS / "unicycle_obstacles.yaml", ["train.algorithm=kde", "train.walls=renormalize"])
+    problem = load_problem(PROBLEMS / f"{name}.yaml", ["train.algorithm=kde", "train.walls=renormalize"])
     system = compile_system(problem)
-    gen = torch.Generator().manual_seed(2)
-    box = torch.tensor([3.0, 3.0, math.pi], dtype=torch.float64)
-    pts = (torch.rand(6000, 3, generator=gen, dtype=torch.float64) * 2 - 1) * box
+    gen = torch.Generator().manual_seed(seed)
+    box = torch.tensor(extent, dtype=torch.float64)
+    pts = (torch.rand(6000, len(extent), generator=gen, dtype=torch.float64) * 2 - 1) * box
     free = torch.ones(len(pts), dtype=torch.bool)
     for ob in problem.obstacles:
         free &= ~ob.contains(pts[:, list(ob.dims)])
-    snaps = pts[free][:4000].reshape(2, 2000, 3).numpy()  # two snapshots, uniform on the free set
+    snaps = pts[free][:4000].reshape(2, 2000, len(extent)).numpy()  # two snapshots, uniform on the free set
     walls = _kde_walls(problem)
-    assert len(walls[2]) == 2
+    assert len(walls[2]) == len(problem.obstacles)
 
     def law(w):
         return KDEController(system, [0.0, problem.horizon], snaps, problem.horizon, bandwidth="scott",
                              periodic=problem.periods, memory_mb=64, walls=w)
 
     ctrl, box_only = law(walls), law((*walls[:2], ()))
-    x = torch.tensor([[0.0, 1.13, 0.3], [0.1, -1.15, -1.0], [-2.0, 0.0, 0.5]], dtype=torch.float64)  # 0.07 off a disc
-    t = 4.0
+    x = torch.tensor(x, dtype=torch.float64)
     u = ctrl.evaluate(t, x)
     module = KDELaw(ctrl, torch.float64)
-    # float32 kernel sums in process, float64 in the module: 1.0e-6 apart measured
+    # float32 kernel sums in process, float64 in the module: 1.0e-6 (discs), 3.4e-6 (box) apart measured
     assert float((module(torch.full((3,), t, dtype=torch.float64), x) - u).abs().max()) < 1e-5
     moved = (u - box_only.evaluate(t, x)).norm(dim=1)
-    assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved  # 0.23, 0.60 and 2.7e-4 measured
-
-
-def test_the_kde_law_renormalised_at_a_box_is_the_exported_modules_law():
-    """The same at a box, whose term is `Box.kernel_log_mass`: the exported module (its erf in
-    float32) gives the in-process law beside a face and at a corner, and the term moves it there."""
-    from diffplan.numerics.system import compile_system
-    from diffplan.problem.loader import load_problem
-    from diffplan.stages.export.law import KDELaw
-    from diffplan.stages.train.common import _kde_walls
-    from diffplan.stages.train.kde_control import KDEController
-
-    problem = load_problem(PROBLEMS / "plane_box.yaml", ["train.algorithm=kde"])
-    system = compile_system(problem)
-    gen = torch.Generator().manual_seed(3)
-    pts = (torch.rand(6000, 2, generator=gen, dtype=torch.float64) * 2 - 1) * 3.0
-    (ob,) = problem.obstacles
-    snaps = pts[~ob.contains(pts)][:4000].reshape(2, 2000, 2).numpy()  # two snapshots, uniform on the free set
-    walls = _kde_walls(problem)
-    assert len(walls[2]) == 1
-
-    def law(w):
-        return KDEController(system, [0.0, problem.horizon], snaps, problem.horizon, bandwidth="scott",
-                             periodic=problem.periods, memory_mb=64, walls=w)
-
-    ctrl, box_only = law(walls), law((*walls[:2], ()))
-    x = torch.tensor([[-0.45, 0.0], [0.45, 1.55], [-2.5, 0.0]], dtype=torch.float64)  # a face, a corner, far
-    t = 10.0
-    u = ctrl.evaluate(t, x)
-    module = KDELaw(ctrl, torch.float64)
-    assert float((module(torch.full((3,), t, dtype=torch.float64), x) - u).abs().max()) < 1e-5
-    moved = (u - box_only.evaluate(t, x)).norm(dim=1)
-    assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved  # 1.10, 0.57 and 1.4e-4 measured
+    assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved

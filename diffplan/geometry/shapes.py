@@ -56,12 +56,20 @@ class Shape:
     kind: str
     smooth: ClassVar[bool]  # a C^2 surface (the theorems' assumption; a box has edges)
     # its `kernel_log_mass` is exact for a kernel with independent coordinates (a box's), not a flat-face
-    # approximation at the nearest point (`numerics.kde.obstacle_log_mass`)
+    # approximation at the nearest point (a ball's)
     kernel_mass_exact: ClassVar[bool] = False
 
     @property
     def anchor(self) -> Vector:
         """The point whose periodic image nearest a state picks the image of the shape."""
+        raise NotImplementedError
+
+    def kernel_log_mass(self, xs: torch.Tensor, sd: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS,
+                        erf=None):
+        """(log C (N,), grad log C (N, k)): C the mass outside the shape of a Gaussian kernel centred at
+        xs with marginal widths sd ((k,) or (N, k)), in the shape's coordinates; the KDE's
+        renormalisation at obstacles (`numerics.kde.obstacle_log_mass`, docs/theory.md#kde-near-the-walls).
+        erf: the error function (torch.erf by default; the exported law passes a float32 one)."""
         raise NotImplementedError
 
     def image_shift(self, xs, periods: Mapping[int, float]):
@@ -115,6 +123,26 @@ class Ball(Shape):
         rel = self.offset(xs, periods)
         r = rel.norm(dim=1).clamp_min(1e-12)
         return r - float(self.radius), rel / r.unsqueeze(1)
+
+    def kernel_log_mass(self, xs: torch.Tensor, sd: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS,
+                        erf=None):
+        """`Shape.kernel_log_mass` with the surface taken flat at the nearest point (`distance_normal`:
+        signed distance delta, outward normal n): the mass beyond a plane, Phi(delta / sigma_n) with
+        sigma_n^2 = sum_i n_i^2 sd_i^2, the plane moved to delta + (k - 1) sigma_n^2 / (2 R) because the
+        ball curves away from the kernel (the mean of the surface's sag over the kernel's tangential
+        spread, to first order). grad log C = phi / (sigma_n Phi) n, with n and sigma_n held fixed."""
+        import math
+
+        import torch
+
+        erf = torch.erf if erf is None else erf
+        delta, n = self.distance_normal(xs, periods)
+        sigma = torch.sqrt(((n * sd) ** 2).sum(1))
+        delta = delta + (len(self.dims) - 1) * sigma * sigma / (2.0 * float(self.radius))
+        z = delta / sigma
+        mass = (0.5 * (1.0 + erf(z / math.sqrt(2.0)))).clamp_min(1e-300)
+        g = torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) / (sigma * mass)
+        return torch.log(mass), g.unsqueeze(1) * n
 
     def entry(self, a: torch.Tensor, d: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS):
         """(s, extra): s (N,) in (0, 1] where a + s d first enters the ball (+inf if it does not);
@@ -265,11 +293,9 @@ class Box(Shape):
 
     def kernel_log_mass(self, xs: torch.Tensor, sd: torch.Tensor, periods: Mapping[int, float] = NO_PERIODS,
                         erf=None):
-        """(log C (N,), grad log C (N, k)): C the mass outside the box of a Gaussian kernel centred at xs
-        with marginal widths sd ((k,) or (N, k)), 1 - prod_i m_i with m_i the kernel's marginal mass in
-        [lower_i, upper_i]: exact for a kernel with independent coordinates, at a face, an edge or a
-        corner, and for a box thinner than the kernel, whose far side gives mass back
-        (docs/theory.md#kde-near-the-walls). erf: the error function (torch.erf by default)."""
+        """`Shape.kernel_log_mass`: C = 1 - prod_i m_i with m_i the kernel's marginal mass in
+        [lower_i, upper_i], exact for a kernel with independent coordinates, at a face, an edge or a
+        corner, and for a box thinner than the kernel, whose far side gives mass back."""
         import math
 
         import torch

@@ -402,39 +402,19 @@ def box_log_mass(x: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, sd: 
 def obstacle_log_mass(x: torch.Tensor, obstacles: Sequence, periods, sd: torch.Tensor, erf=torch.erf
                       ) -> tuple[torch.Tensor, torch.Tensor]:
     """(log C(x) (B,), grad log C(x) (B, d)): C(x) the mass outside the obstacles of a Gaussian
-    kernel centred at x with marginal widths sd. A shape with a `kernel_log_mass` (a box: one minus
-    the product of the marginal masses in its intervals) gives its own; any other has its surface
-    taken flat at its nearest point (`distance_normal`: signed distance delta, outward normal n):
-    the mass beyond a plane, Phi(delta / sigma_n) with sigma_n^2 = sum_i n_i^2 sd_i^2; a
-    ball of radius R in k coordinates curves away from the kernel, which moves the plane to
-    delta + (k - 1) sigma_n^2 / (2 R) (the mean of the surface's sag over the kernel's tangential
-    spread, to first order). The product over the obstacles. grad log C = phi / (sigma_n Phi) n,
-    with n and sigma_n held fixed (docs/theory.md#kde-near-the-walls). periods: {state index:
-    period}. erf: as in `box_log_mass`. Float64 in, float64 out."""
+    kernel centred at x with marginal widths sd, the product over the obstacles of each shape's
+    `kernel_log_mass` (a box's exact, one minus the product of the marginal masses in its intervals;
+    a ball's the flat face at its nearest point, moved for its curvature; docs/theory.md#kde-near-the-walls).
+    periods: {state index: period}. erf: as in `box_log_mass`. Float64 in, float64 out."""
     B, d = x.shape
     logc = x.new_zeros(B)
     grad = x.new_zeros(B, d)
-    root2 = math.sqrt(2.0)
     for ob in obstacles:
         dims = list(ob.dims)
-        s = sd[..., dims]
-        exact = getattr(ob, "kernel_log_mass", None)  # a box's mass is a product of marginal masses
-        if exact is not None:
-            lo_o, g_o = exact(x[:, dims], s, periods, erf=erf)
-            logc = logc + lo_o
-            grad = grad + g_o @ torch.eye(d, dtype=x.dtype, device=x.device)[dims]
-            continue
-        delta, n = ob.distance_normal(x[:, dims], periods)
-        sigma = torch.sqrt(((n * s) ** 2).sum(1))
-        radius = getattr(ob, "radius", None)  # a ball's curvature (a box's faces are flat)
-        if radius is not None:
-            delta = delta + (len(dims) - 1) * sigma * sigma / (2.0 * float(radius))
-        z = delta / sigma
-        mass = (0.5 * (1.0 + erf(z / root2))).clamp_min(1e-300)
-        logc = logc + torch.log(mass)
-        g = torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi) / (sigma * mass)
+        lo_o, g_o = ob.kernel_log_mass(x[:, dims], sd[..., dims], periods, erf=erf)
+        logc = logc + lo_o
         # one-hot columns, not an index assignment: a traced export keeps its batch dynamic
-        grad = grad + (g.unsqueeze(1) * n) @ torch.eye(d, dtype=x.dtype, device=x.device)[dims]
+        grad = grad + g_o @ torch.eye(d, dtype=x.dtype, device=x.device)[dims]
     return logc, grad
 
 

@@ -189,8 +189,8 @@ def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str],
 
 
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
-                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, obstacles: bool = False,
-                 obstacle_mass_exact: bool = False, depth=None,
+                 dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, obstacles: Sequence = (),
+                 depth=None,
                  auto_kl: Sequence[tuple[str, Any]] = ()) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
@@ -205,9 +205,8 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         closed_form: the LTI closed form applies (for `train.algorithm: auto`).
         walls: the domain has walls the forward process reflects at (a box with a coordinate that
             does not wrap around), for `train.walls: auto`.
-        obstacles: the problem has obstacles, for `train.walls: auto` (`domain` for a score fit).
-        obstacle_mass_exact: every obstacle's kernel mass is exact (`Shape.kernel_mass_exact`: boxes),
-            for `train.walls: auto` (`renormalize` for a score fit there too).
+        obstacles: the problem's obstacle shapes, for `train.walls: auto` (`domain` for a score fit
+            unless every one's kernel mass is exact, `Shape.kernel_mass_exact`: boxes).
         depth: a callable giving the bracket depth of a driftless system (None with a drift), for
             `train.algorithm: auto` (kl from the score network at `KL_DEPTH` or more); None: not asked.
         auto_kl: (option, value) of each of Algorithm 1's settings the reader set because auto
@@ -221,6 +220,8 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
 
     out = dict(stages)
     resolved: list[Resolved] = []
+    # an obstacle whose kernel mass is a flat-face approximation (a ball): score fits renormalise at the walls alone
+    inexact = any(not ob.kernel_mass_exact for ob in obstacles)
 
     def put(section: str, name: str, value: Any, reason: str) -> None:
         out[section] = dataclasses.replace(out[section], **{name: value})
@@ -270,14 +271,14 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
         resolved.append(("train.init.bandwidth_scale", SCORE_BANDWIDTH_SCALE, "the warm start is a score fit"))
     if out["train"].walls == AUTO:
         fit = algo.score_targets and walls
-        domain_only = fit and obstacles and not obstacle_mass_exact and algo.name == "score"
+        domain_only = fit and inexact and algo.name == "score"
         put("train", "walls", "domain" if domain_only else "renormalize" if fit else "none",
             (f"train.algorithm {algo.name} on a bounded domain: its KDE scores near a wall miss the kernel's mass "
              "outside it" + (f"; {DOMAIN_WALLS_REASON}" if domain_only
                              else f"; {BOX_WALLS_REASON}" if obstacles else "")) if fit
             else ("no walls" if not walls else f"train.algorithm {algo.name}: no KDE scores"))
     if warm and train_init.walls == AUTO:
-        init_walls = ("domain" if obstacles and not obstacle_mass_exact else "renormalize") if walls else "none"
+        init_walls = ("domain" if inexact else "renormalize") if walls else "none"
         train_init = dataclasses.replace(train_init, walls=init_walls)
         resolved.append(("train.init.walls", train_init.walls, "the warm start is a score fit"
                          + ((f" on a bounded domain; {DOMAIN_WALLS_REASON}" if init_walls == "domain"

@@ -148,9 +148,7 @@ class ProblemReader(NodeReader):
         stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
                                                     closed_form=closed_form, walls=has_walls(domain),
-                                                    obstacles=bool(obstacles),
-                                                    obstacle_mass_exact=all(o.kernel_mass_exact for o in obstacles),
-                                                    depth=depth, auto_kl=auto_kl)
+                                                    obstacles=tuple(obstacles), depth=depth, auto_kl=auto_kl)
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
             raise self.option_node(top, "rollout", "stretch").error(
                 "rollout.stretch", "slows the law down along the same paths, which only a driftless system does "
@@ -217,9 +215,7 @@ class ProblemReader(NodeReader):
                                               target=start.law, horizon=start.horizon, dt=common["dt"],
                                               states=self.states, closed_form=closed_form,
                                               walls=has_walls(common["domain"]),
-                                              obstacles=bool(common.get("obstacles")),
-                                              obstacle_mass_exact=all(o.kernel_mass_exact
-                                                                      for o in common.get("obstacles") or ()))
+                                              obstacles=tuple(common.get("obstacles") or ()))
         resolved = (*eps_note, *resolved)
         if stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
             stages["train"] = dataclasses.replace(stages["train"], extra_queries=0)

@@ -192,7 +192,7 @@ class SnapshotKDE(nn.Module):
             self.register_buffer("wall_lo", torch.tensor(lo, dtype=torch.float64))
             self.register_buffer("wall_hi", torch.tensor(hi, dtype=torch.float64))
             self.register_buffer("wall_sd", torch.stack([kde.kernel_sd for kde in kdes]))  # (S, d)
-            # the obstacles too (`obstacle_log_mass`): shapes whose distances trace as plain tensor ops
+            # the obstacles too (`obstacle_log_mass`): each shape's `kernel_log_mass` traces as plain tensor ops
             self.wall_obstacles = ctrl.walls[2]
             self.wall_periods = dict(first.periodic)
 
