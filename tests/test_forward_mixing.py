@@ -42,6 +42,21 @@ train: {algorithm: kde}
 """
 
 
+# two modes side by side in x: the target's x marginal is already spread over the box
+BIMODAL = """
+states: [x, y]
+controls: [ux, uy]
+dynamics: {inputs: {ux: [1, 0], uy: [0, 1]}}
+domain: {box: {x: [-2, 2], y: [-2, 2]}}
+target: {mixture: [{weight: 0.5, mean: [-1, 0], cov: 0.05}, {weight: 0.5, mean: [1, 0.5], cov: 0.05}]}
+noise: {uniform: {}}
+horizon: 5.0
+dt: 0.05
+forward: {particles: 600, snapshots: 6, substeps: 1, spacing: uniform, seed: 30}
+train: {algorithm: kde}
+"""
+
+
 def forward(problem, tmp_path, name="f"):
     return run_forward(problem, compile_system(problem), tmp_path / name)
 
@@ -85,6 +100,29 @@ def test_a_well_mixed_forward_law_has_ratio_near_0_and_no_warning(tmp_path, caps
     assert abs(mix["ratio"]) < 0.3 * MIXING_THRESHOLD
     assert all(abs(r) < MIXING_THRESHOLD for r in mix["ratio_per_coordinate"].values())
     assert "warning" not in capsys.readouterr().err
+
+
+def test_a_coordinate_whose_target_marginal_is_near_p_ns_is_not_unmixed_on_sampling_noise(tmp_path, capsys):
+    """The target's x marginal is close to uniform already, so E_0 of x is small, while the
+    unbiased estimate of E_T at 500 particles spreads by about 0.005 whether or not the law has
+    mixed: on this seed E_T / E_0 of x is above the threshold, and the check warned before it had a
+    floor (a new user's two-mode file asked for twice the horizon). The plane has mixed by T = 5
+    (its slowest mode decays like exp(-(pi/4)^2 T) = 0.046): E_T is below the floor, measured
+    from fresh draws of p_n, so no warning."""
+    mix = forward(load_problem_text(BIMODAL), tmp_path)["mixing"]
+    assert mix["ratio_per_coordinate"]["x"] > mix["threshold"]  # the ratio alone says not mixed
+    assert 0 < mix["energy_per_coordinate"]["x"][-1] < mix["floor_per_coordinate"]["x"]
+    assert mix["mixed"] is True and mix["suggest"] is None and mix["worst_coordinate"] is None
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_the_floor_is_far_below_an_unmixed_coordinates_distance(room):
+    """The floor does not hide a law that has not mixed: in the room at horizon 5 the x marginal's
+    E_T is many times the floor, which is of the size of the unbiased estimate's spread."""
+    _, meta = room
+    mix = meta["mixing"]
+    assert mix["energy_per_coordinate"]["x"][-1] > 3 * mix["floor_per_coordinate"]["x"]
+    assert 0 < mix["floor_per_coordinate"]["x"] < 0.1 * mix["energy_per_coordinate"]["x"][0]
 
 
 def test_a_tiny_horizon_leaves_the_ratio_near_1_and_warns(tmp_path, capsys):

@@ -4,8 +4,10 @@ The reverse starts from p_n, so p^f_T must be close to it. After the simulation 
 stage draws a seeded sample of p_n (its own generator stream, so the forward particles do not
 change) and measures the energy distance (`numerics.metrics.energy_distance`, unbiased, periodic
 coordinates wrapped) of p^f_t to it at a few snapshot times, t = 0 (p_target) and t = T among
-them, overall and per coordinate. The ratio E_T / E_0 above `MIXING_THRESHOLD` is a warning
-that names the horizon that would mix, from the decay of the ratio over the snapshots.
+them, overall and per coordinate. The ratio E_T / E_0 above `MIXING_THRESHOLD`, where E_T is also
+above the sampling floor (`NULL_FACTOR` times the rms of the same distance for `NULL_DRAWS` fresh
+samples of p_n), is a warning that names the horizon that would mix, from the decay of the ratio
+over the snapshots.
 """
 from __future__ import annotations
 
@@ -21,13 +23,20 @@ from ...numerics.distributions.laws import noise_distribution
 from ...numerics.metrics import energy_distance, problem_periodic, restrict_periodic
 from ...problem.model import Problem
 
-__all__ = ["MIXING_THRESHOLD", "MIXING_PARTICLES", "MIXING_TIMES", "NEGLIGIBLE_COORDINATE",
+__all__ = ["MIXING_THRESHOLD", "MIXING_PARTICLES", "MIXING_TIMES", "NEGLIGIBLE_COORDINATE", "NULL_DRAWS", "NULL_FACTOR",
            "mixing_threshold", "mixing_snapshots", "suggest_horizon", "measure_mixing", "mixing_warning"]
 
 MIXING_THRESHOLD = 0.1  # E_T / E_0 above this: p^f_T is not p_n (calibration: docs/theory.md)
 MIXING_PARTICLES = 500  # of p^f_t and of p_n per measurement: ~0.05 s per snapshot in 3-D
 MIXING_TIMES = 5  # measured snapshots, evenly in time over [0, T]: the fit gets T/2, 3T/4, T
 NEGLIGIBLE_COORDINATE = 0.02  # a coordinate whose E_0 is below this share of the largest has no ratio
+# the sampling floor: E_T of a law that is p_n, at the measurement's size, from this many fresh draws of p_n
+NULL_DRAWS = 16
+# E_T at most this many times that floor's rms is indistinguishable from p_n, whatever the ratio (the
+# unbiased estimate's spread does not shrink with E_0: a coordinate whose target marginal is already
+# close to p_n's, E_0 small, has a ratio of noise); its null distribution has a heavy right tail
+# (500 of each, uniform on an interval: 99.9% quantile 7 times the rms), hence not 3
+NULL_FACTOR = 5.0
 _STREAM = 0x6D6978  # "mix": the p_n sample's generator is seeded with (forward.seed, this)
 
 
@@ -91,25 +100,42 @@ def measure_mixing(problem: Problem, geo: Geometry, times: np.ndarray,
     gen = torch.Generator().manual_seed(int(np.random.SeedSequence((problem.forward.seed, _STREAM))
                                             .generate_state(1)[0]))
     n = min(MIXING_PARTICLES, problem.forward.particles)
-    noise = noise_distribution(problem, geo).sample(n, gen, dtype=torch.float64).numpy()
+    law = noise_distribution(problem, geo)
+    noise = law.sample(n, gen, dtype=torch.float64).numpy()
     periodic = problem_periodic(problem)
     idx = mixing_snapshots(times)
     names = list(problem.states)
+
+    def distances(x: np.ndarray) -> tuple[float, list[float]]:
+        """(E overall, E per coordinate) of the states x against the p_n sample."""
+        return (energy_distance(x, noise, periodic=periodic, unbiased=True),
+                [energy_distance(x[:, [j]], noise[:, [j]], periodic=restrict_periodic(periodic, [j]),
+                                 unbiased=True) for j in range(len(names))])
+
     energy, per = [], {s: [] for s in names}
     for k in idx:
-        x = np.asarray(snapshot(int(k))[:n], dtype=np.float64)
-        energy.append(energy_distance(x, noise, periodic=periodic, unbiased=True))
-        for j, s in enumerate(names):
-            per[s].append(energy_distance(x[:, [j]], noise[:, [j]], periodic=restrict_periodic(periodic, [j]),
-                                          unbiased=True))
+        e, e_per = distances(np.asarray(snapshot(int(k))[:n], dtype=np.float64))
+        energy.append(e)
+        for s, v in zip(names, e_per):
+            per[s].append(v)
+    # the sampling floor: the same statistic for fresh draws of p_n itself (drawn after the sample
+    # above, from the same stream: that sample, and every figure before 2026-12-25, unchanged)
+    null = [distances(law.sample(n, gen, dtype=torch.float64).numpy()) for _ in range(NULL_DRAWS)]
+    floor = NULL_FACTOR * math.sqrt(float(np.mean([e * e for e, _ in null])))
+    floor_per = {s: NULL_FACTOR * math.sqrt(float(np.mean([v[j] ** 2 for _, v in null])))
+                 for j, s in enumerate(names)}
     ratios = _ratios(energy)
     top = max(v[0] for v in per.values())
     per_ratios = {s: _ratios(v) for s, v in per.items() if v[0] > NEGLIGIBLE_COORDINATE * top}
-    worst = max(per_ratios, key=lambda s: per_ratios[s][-1], default=None)
-    # the law has mixed when it has overall and in every coordinate: the slowest of them decides
-    slowest = np.max([ratios, *per_ratios.values()], axis=0)
     threshold = mixing_threshold(n)
-    mixed = bool(slowest[-1] <= threshold)
+    # not mixed: the ratio above the threshold and E_T above the floor, overall or in some coordinate;
+    # the slowest of those decides the suggested horizon and names the coordinate
+    unmixed_all = bool(ratios[-1] > threshold and energy[-1] > floor)
+    unmixed = [s for s in per_ratios if per_ratios[s][-1] > threshold and per[s][-1] > floor_per[s]]
+    worst = max(unmixed, key=lambda s: per_ratios[s][-1], default=None)
+    mixed = not (unmixed_all or unmixed)
+    series = [*([ratios] if unmixed_all else []), *(per_ratios[s] for s in unmixed)]
+    slowest = np.max(series, axis=0) if series else None
     t = [float(times[k]) for k in idx]
     return {
         "times": t,
@@ -117,6 +143,8 @@ def measure_mixing(problem: Problem, geo: Geometry, times: np.ndarray,
         "energy_per_coordinate": {s: [float(e) for e in v] for s, v in per.items()},
         "ratio": float(ratios[-1]),
         "ratio_per_coordinate": {s: (float(per_ratios[s][-1]) if s in per_ratios else None) for s in names},
+        "floor": float(floor),
+        "floor_per_coordinate": {s: float(v) for s, v in floor_per.items()},
         "worst_coordinate": worst,
         "threshold": threshold,
         "mixed": mixed,
@@ -124,7 +152,9 @@ def measure_mixing(problem: Problem, geo: Geometry, times: np.ndarray,
         "particles": n,
         "definition": (f"energy distance (unbiased, {n} particles of each) of p^f_t to a sample of p_n, "
                        "and of each coordinate's marginal; ratio: at t = T over at t = 0 (p_target); "
-                       f"mixed when the ratio, overall and of every coordinate, is at most {threshold:g}"),
+                       f"mixed when the ratio, overall and of every coordinate, is at most {threshold:g}, or "
+                       f"E_T is at most {NULL_FACTOR:g} times the rms of the same distance for {NULL_DRAWS} "
+                       "fresh samples of p_n (the floor: indistinguishable from p_n at this size)"),
         "elapsed_s": time.perf_counter() - tic,
     }
 
