@@ -97,6 +97,17 @@ UNTUNED = [
     ("untuned/plane_box", "benchmarks/untuned/plane_box.yaml", [], "fully actuated plane around a box"),
     ("untuned/plane_tight", "benchmarks/untuned/plane_tight.yaml", [],
      "fully actuated plane, tight Gaussian (std 0.1)"),
+    # six more written from the docs on 2026-12-24 (docs/results.md#six-more-files-written-from-the-docs-2026-12-24)
+    ("untuned/plane_two_modes", "benchmarks/untuned/plane_two_modes.yaml", [],
+     "fully actuated plane, two-mode Gaussian mixture"),
+    ("untuned/unicycle_offcentre", "benchmarks/untuned/unicycle_offcentre.yaml", [],
+     "unicycle, off-centre target with a heading"),
+    ("untuned/sphere3d", "benchmarks/untuned/sphere3d.yaml", [], "point robots in 3-D around a sphere"),
+    ("untuned/double_integrator", "benchmarks/untuned/double_integrator.yaml", [],
+     "double integrator on the plane (`gramian`)"),
+    ("untuned/plane_rational", "benchmarks/untuned/plane_rational.yaml", [],
+     "plane with rational and exponential input fields"),
+    ("untuned/chained4", "benchmarks/untuned/chained4.yaml", [], "four-dimensional chained form (depth 3)"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
