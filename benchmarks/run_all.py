@@ -97,7 +97,7 @@ UNTUNED = [
     ("untuned/plane_box", "benchmarks/untuned/plane_box.yaml", [], "fully actuated plane around a box"),
     ("untuned/plane_tight", "benchmarks/untuned/plane_tight.yaml", [],
      "fully actuated plane, tight Gaussian (std 0.1)"),
-    # six more written from the docs on 2026-12-24 (docs/results.md#six-more-files-written-from-the-docs-2026-12-24)
+    # six more written from the docs on 2026-12-25 (docs/results.md#six-more-files-written-from-the-docs-2026-12-25)
     ("untuned/plane_two_modes", "benchmarks/untuned/plane_two_modes.yaml", [],
      "fully actuated plane, two-mode Gaussian mixture"),
     ("untuned/unicycle_offcentre", "benchmarks/untuned/unicycle_offcentre.yaml", [],
