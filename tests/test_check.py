@@ -306,6 +306,19 @@ def test_driftless_verdict_names_the_theorem_and_the_c2_caveat(unicycle, five_d)
     assert "x3 = 4, x2 = 0" in check_summary(five_d)
 
 
+def test_a_box_that_wraps_in_all_coordinates_but_one_has_no_edges():
+    # a torus has no boundary, a slab S^1 x [-1, 1] two flat faces: neither is "not C^2"
+    torus = make("a b", [("1", "0.5*cos(a)"), ("0", "1")], lower=(-math.pi, -math.pi), upper=(math.pi, math.pi),
+                 periodic=(0, 1))
+    assert not torus["boundary"]["box_edges"] and torus["boundary"]["c2_boundary"]
+    assert torus["verdict"]["status"] == "applies" and "C^2" in check_summary(torus)
+    slab = make("a b", [("1", "0"), ("0", "1")], lower=(-math.pi, -1), upper=(math.pi, 1), periodic=(0,))
+    assert slab["verdict"]["status"] == "applies"
+    box = make("a b", [("1", "0"), ("0", "1")], lower=(-1, -1), upper=(1, 1))
+    assert box["boundary"]["box_edges"] and "not a C^2 boundary" in check_summary(box)
+    assert box["verdict"]["status"] == "up_to_measure_zero"
+
+
 def test_general_drift_has_no_guarantee():
     r = make("q p", [("0", "1")], drift=("p", "-sin(q)"), lower=(-3, -3), upper=(3, 3),
              noise=GaussianNoise((0.0, 0.0), ((1.0, 0.0), (0.0, 1.0))))

@@ -310,3 +310,46 @@ def test_fine_start_snapshots_refine_down_to_one_substep():
     assert steps == 800 and len(fine) == 50 and fine[0] == 0 and fine[-1] == 800
     assert fine[1] == 1 and dense[1] == 4 and (np.diff(fine) > 0).all()
     assert (fine % 4 != 0).any()  # not on the dt grid
+
+
+LINE = """
+states: [x]
+controls: [u]
+dynamics: {drift: [%s], inputs: {u: [1]}}
+domain: {unbounded: true}
+target: {gaussian: {mean: [0], cov: 1.0}}
+horizon: 5.0
+dt: %s
+forward: {particles: 2000, substeps: 1}
+train: {algorithm: score}
+"""
+
+
+def test_a_drift_whose_reverse_escapes_in_finite_time_is_named_with_a_horizon(tmp_path):
+    """xdot = -x^3 + u: the forward process follows +x^3, which leaves every start x0 for infinity at
+    1 / (2 x0^2). Smaller steps cannot help, so the message says so and names a horizon."""
+    from diffplan.errors import NumericalError
+
+    p = load_problem_text(LINE % ("-x**3", "0.05"))
+    with pytest.raises(NumericalError) as err:
+        run_forward(p, compile_system(p), tmp_path / "a")
+    msg = str(err.value)
+    assert "finite escape time" in msg and "smaller steps will not help" in msg
+    t_prev = float(msg.split("where they were at t = ")[1].split(" ")[0])
+    suggest = float(msg.split("horizon of about ")[1].split(" ")[0])
+    assert 0 < t_prev < 0.5 and suggest == pytest.approx(0.5 * t_prev, rel=0.05)
+    # the forward stage gets through that horizon
+    ok = load_problem_text(LINE % ("-x**3", "0.05"), overrides=[f"horizon={suggest}"])
+    run_forward(ok, compile_system(ok), tmp_path / "b")
+
+
+def test_a_stiff_drift_that_pulls_inwards_is_blamed_on_the_steps(tmp_path):
+    """xdot = x^3 + u: the forward drift -x^3 is stable, but an explicit step of 0.5 overshoots it:
+    the message asks for smaller steps, not a shorter horizon."""
+    from diffplan.errors import NumericalError
+
+    p = load_problem_text(LINE % ("x**3", "0.5"))
+    with pytest.raises(NumericalError) as err:
+        run_forward(p, compile_system(p), tmp_path)
+    msg = str(err.value)
+    assert "try a smaller dt or more forward.substeps" in msg and "escape" not in msg

@@ -149,6 +149,28 @@ def test_periodic_coordinate_wraps():
     assert torch.allclose(b.log_prob(rot(q, 1.7)), a.log_prob(q), atol=1e-8)
 
 
+@pytest.mark.parametrize("d", [1, 2])
+@pytest.mark.parametrize("bandwidth", ["scott", 0.3])
+def test_a_kde_on_a_torus_integrates_to_one(d, bandwidth):
+    # every coordinate wraps: no linear coordinate carries the kernel's constant columns (they were
+    # empty once, and the density came out e^kappa per coordinate too large: 66910 for d = 1, h = 0.3)
+    P = 2 * math.pi
+    g = torch.Generator().manual_seed(11)
+    x = torch.remainder(0.5 * torch.randn(300, d, generator=g, dtype=F64) + 3.0 + math.pi, P) - math.pi
+    per = tuple((k, P) for k in range(d))
+    kde = GaussianKDE(x, bandwidth=bandwidth, periodic=per)
+    n = 240
+    a = torch.linspace(-math.pi, math.pi, n + 1, dtype=F64)[:-1] + P / (2 * n)
+    grid = torch.stack(torch.meshgrid(*([a] * d), indexing="ij"), -1).reshape(-1, d)
+    assert float(kde.log_prob(grid).exp().sum()) * (P / n) ** d == pytest.approx(1.0, abs=1e-3)
+    # so the KL of the uniform law on the torus to this cloud is large and positive, and of two
+    # draws of one law near zero
+    u = (torch.rand(1000, d, generator=g, dtype=F64) - 0.5) * P
+    assert float(kde_kl(u, x, periodic=per)) > 0.5
+    y = torch.remainder(0.5 * torch.randn(300, d, generator=g, dtype=F64) + 3.0 + math.pi, P) - math.pi
+    assert abs(float(kde_kl(y, x, periodic=per))) < 0.1
+
+
 def test_nonholonomic_score_projects_on_the_input_fields():
     class Unicycle:
         m = 2

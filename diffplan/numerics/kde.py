@@ -128,7 +128,10 @@ class _PointSide:
         self.c = (1.0 / (math.sqrt(2.0) * h)).view(S, 1, 1).to(zp.dtype)  # log-kernel = -|c (zq - zp)|^2
         b = zp * self.c
         bl = b[..., self.lin]
-        colsP = [2 * bl, -torch.ones_like(bl[..., :1]), -(bl * bl).sum(-1, keepdim=True)]
+        # the constant columns are shaped from zp itself: bl has no columns when every coordinate
+        # wraps, and a ones_like of its first column would be empty too (the kernel then lost -kappa)
+        one = zp.new_ones(*zp.shape[:-1], 1)
+        colsP = [2 * bl, -one, -(bl * bl).sum(-1, keepdim=True)]
         self.log_norm = torch.zeros(S, dtype=zp.dtype, device=zp.device)  # periodic dims' log normalisers
         self.omega = self.kappa = None
         if self.per_idx:
@@ -175,7 +178,7 @@ def _query_columns(zq, c, lin, per_idx, omega, kappa):
     point side is `_Augmented`'s P, and A . P_j is the log-kernel of query b and point j."""
     a = zq * c
     al = a[..., lin]
-    cols = [al, (al * al).sum(-1, keepdim=True), torch.ones_like(al[..., :1])]
+    cols = [al, (al * al).sum(-1, keepdim=True), a.new_ones(*a.shape[:-1], 1)]
     cos_a = sin_a = None
     if per_idx:
         ang_a = a[..., per_idx] * omega

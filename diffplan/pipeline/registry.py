@@ -112,7 +112,13 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     # for a score or kde law of a driftless system that needs brackets of depth 3 or more, 2026-12-24;
     # 5: a covariance miss names the entries of the end's covariance where its error lies, and the advice's
     # Algorithm 1 flags are built from AUTO_KL (the default lr no longer spelled out), 2026-12-24)
-    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 5, **start}
+    torus = {}
+    if problem.domain.bounded and len(problem.domain.periodic) == problem.d:
+        # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
+        # e^kappa per coordinate too large: the kl metric, the handover's weight)
+        torus = {"kde_torus": "normalised"}
+    return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 5, **start,
+            **torus}
 
 
 def _check_resolved(problem) -> dict[str, Any]:
@@ -120,7 +126,13 @@ def _check_resolved(problem) -> dict[str, Any]:
     # lacks rank (a verdict of "not controllable" for g2 = (0, x1^2) in 2-D before); a depth the file
     # sets is kept. Since the same day (the same key) abs is shown as abs, and abs(f) = 0 as f = 0.
     # Whether the system is driftless is check's own finding, so the marker does not ask it
-    return {} if problem.check.depth else {"lie_depth": "driftless: extended where only the singular set lacks rank"}
+    out = {} if problem.check.depth else {"lie_depth": "driftless: extended where only the singular set lacks rank"}
+    # since 2026-12-25 a box whose coordinates all wrap but at most one (a torus, a slab) has no edges
+    # and corners, so the verdict no longer says it is not C^2 (the key moves for those problems only)
+    dom = problem.domain
+    if dom.bounded and problem.d - len(dom.periodic) <= 1:
+        out["box_edges"] = "none: at most one coordinate has walls"
+    return out
 
 
 def _meta(pipe: "Pipeline", art: "Artifact") -> dict[str, Any]:

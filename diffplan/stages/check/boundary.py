@@ -273,7 +273,9 @@ def boundary_analysis(problem: Problem, system: CompiledSystem, region: Region, 
     fails = [r["surface"] for r in results if r["status"] != HOLDS]
     positive = [r["surface"] for r in results if r["status"] == POSITIVE]
     periodic = [problem.states[k] for k in region.periodic]
-    box_c2 = not region.bounded  # a box has edges and corners: never C^2
+    # a box has edges and corners where two walled coordinates meet; with at most one coordinate
+    # that does not wrap (a torus, or a slab S^1 x ... x [a, b]) its boundary is flat faces only
+    box_edges = region.bounded and region.d - len(region.periodic) >= 2
     return {
         "bounded": region.bounded,
         "periodic": periodic,
@@ -281,6 +283,7 @@ def boundary_analysis(problem: Problem, system: CompiledSystem, region: Region, 
         "failures": fails,
         "positive_measure_failures": positive,
         "non_characteristic": not fails,
-        "c2_boundary": box_c2 and all(o.smooth for o in problem.obstacles),
+        "box_edges": box_edges,
+        "c2_boundary": not box_edges and all(o.smooth for o in problem.obstacles),
         "method": "numerical" if any("method_reason" in r for r in results) else "symbolic",
     }

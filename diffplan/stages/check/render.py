@@ -119,7 +119,7 @@ def render_check(result: dict, console) -> None:
             console.print("[yellow]boundary route: numerical[/yellow] on the surfaces marked so, because:")
             for why in reasons:
                 console.print(f"  - {esc(why)}")
-        if b["bounded"]:
+        if b.get("box_edges", b["bounded"]):
             console.print("note: a box is not a C^2 boundary (edges and corners), which the theorems assume.")
     v = result["verdict"]
     style = {"applies": "green", "up_to_measure_zero": "yellow", "none": "red"}[v["status"]]

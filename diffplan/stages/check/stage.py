@@ -234,8 +234,10 @@ def _verdict(r: dict) -> dict:
             reasons.append('Assumption "Smoothness of Density" fails (' + ", ".join(bad) + ")")
         if b["failures"] and not b["positive_measure_failures"]:
             caveats.append(_boundary_phrase(b) + ", a set of measure zero")
-        if b["bounded"] and not b["c2_boundary"]:
+        if b.get("box_edges", b["bounded"]):
             caveats.append("a box is not a C^2 boundary (its edges and corners)")
+        elif not b["c2_boundary"]:
+            caveats.append("a box obstacle is not a C^2 boundary (its edges and corners)")
         if reasons:
             status = "none"
             sentence = f"{NO_GUARANTEE}: " + "; ".join(reasons) + "."

@@ -48,7 +48,7 @@ from .processes import PROCESSES, resolve_process
 
 __all__ = [
     "EXPLORED_CELLS", "EXPLORED_THRESHOLD", "MAX_DIRAC_COMPONENTS", "resolve_process", "ForwardSDE",
-    "forward_sde", "snapshot_steps", "run_forward", "ForwardData", "load_forward",
+    "forward_sde", "snapshot_steps", "run_forward", "ForwardData", "load_forward", "ESCAPE_NORM", "drift_escape_time",
 ]
 
 EXPLORED_CELLS = 20  # per plot axis
@@ -197,6 +197,70 @@ def _distinct(levels: np.ndarray) -> np.ndarray:
     return idx
 
 
+ESCAPE_NORM = 1e8  # a state this large (or not finite) under the drift alone has escaped
+
+
+def drift_escape_time(system: CompiledSystem, x0: np.ndarray, span: float, h: float,
+                      centre: np.ndarray | None = None) -> float | None:
+    """The first time within `span` at which the flow xdot = -g0(x) of the forward process's drift
+    alone (no noise, no shaping) carries one of the states x0 (n, d) to infinity (non-finite or
+    beyond ESCAPE_NORM), by RK4 at steps h and h / 8 in float64; None when either step keeps them
+    all finite (then the divergence is the SDE's steps, not the drift), or when -g0 points inwards
+    (towards `centre`, the other particles' mean) at most of x0: a stiff drift that pulls states in
+    also blows up an explicit step, and that is not an escape. The later of the two times."""
+    if len(x0) == 0 or span <= 0:
+        return None
+    x = torch.as_tensor(np.asarray(x0, dtype=np.float64))
+    with np.errstate(all="ignore"):
+        out = -system.drift(x).numpy()
+        c = np.zeros(x.shape[1]) if centre is None or not np.isfinite(centre).all() else centre
+        radial = np.einsum("nd,nd->n", np.asarray(x0, dtype=np.float64) - c, out)
+    if not (np.nan_to_num(radial, nan=-1.0) > 0).mean() > 0.5:
+        return None
+    found = []
+    for step in (h, h / 8):
+        x = torch.as_tensor(np.asarray(x0, dtype=np.float64))
+        f = lambda y: -system.drift(y)  # noqa: E731
+        n = int(np.ceil(span / step))
+        hit = None
+        with torch.no_grad(), np.errstate(all="ignore"):
+            for i in range(n):
+                k1 = f(x)
+                k2 = f(x + 0.5 * step * k1)
+                k3 = f(x + 0.5 * step * k2)
+                k4 = f(x + step * k3)
+                x = x + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                if not bool(torch.isfinite(x).all()) or float(x.abs().max()) > ESCAPE_NORM:
+                    hit = (i + 1) * step
+                    break
+        if hit is None:
+            return None
+        found.append(hit)
+    return max(found)
+
+
+def _divergence_message(problem: Problem, opts, bad: int, N: int, t: float, t_prev: float,
+                        escape: float | None) -> str:
+    head = f"forward: {bad} of {N} particles are not finite at t = {t:.4g}: "
+    if escape is None:
+        return head + (f"the forward SDE diverged; try a smaller dt or more forward.substeps "
+                       f"(now {opts.substeps})")
+    suggest = float(f"{0.5 * t_prev:.2g}")
+    if problem.noise.has_density:
+        tail = ("with `noise: forward` the reverse would start from the forward law at T, which need not "
+                "have reached p_n")
+    else:
+        tail = ("with `noise: forward` the reverse starts from the forward law at T, which need not have "
+                "reached a stationary law")
+    return head + (f"the forward process runs the system's drift backwards (-g0), and that flow alone, "
+                   f"without the noise, carries them from where they were at t = {t_prev:.4g} to "
+                   f"infinity within {escape:.2g} (a finite escape time; a step 8 times finer gives the "
+                   f"same): the forward law has no limit, and smaller steps will not help. Use a "
+                   f"horizon of about {suggest:g} or less (half the last time at which every particle "
+                   f"was finite; {tail}), or a domain whose walls the inputs cross "
+                   f"(docs/theory.md#the-forward-processes)")
+
+
 def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: str = "cpu",
                 dtype: torch.dtype = torch.float32) -> dict[str, Any]:
     """Stage `forward`: simulate the forward diffusion from p_target (docs/theory.md#the-forward-processes).
@@ -238,15 +302,23 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
     writer = NpyWriter(path, (K, N, d), np.float32)  # reserves the file's size: a full disk fails here
     stats = _Stats(problem, geo)
 
+    last: list[np.ndarray] = []  # the previous snapshot's particles, for the escape diagnosis
+
     def record(k: int, x: torch.Tensor) -> None:
         arr = x.detach().to("cpu", torch.float32).numpy()
         if not np.isfinite(arr).all():
-            bad = int((~np.isfinite(arr).all(1)).sum())
-            raise NumericalError(
-                f"forward: {bad} of {N} particles are not finite at t = {times[k]:.4g}: the forward SDE "
-                f"diverged; try a smaller dt or more forward.substeps (now {opts.substeps})")
+            rows = ~np.isfinite(arr).all(1)
+            bad = int(rows.sum())
+            escape = None
+            if last and not system.is_driftless:
+                escape = drift_escape_time(system, last[0][rows], float(problem.horizon - times[k - 1]),
+                                           float(dt / opts.substeps), centre=last[0][~rows].mean(0))
+            raise NumericalError(_divergence_message(problem, opts, bad, N, float(times[k]),
+                                                     float(times[k - 1]) if k else 0.0, escape))
         writer.write(k, arr)
         stats.add(k, arr)
+        if not system.is_driftless:  # arr may share the simulation's memory, which the next steps change
+            last[:] = [arr.copy()]
 
     tic = time.perf_counter()
     x = target_distribution(problem, geo).sample(N, gen_init, device="cpu", dtype=torch.float64)
