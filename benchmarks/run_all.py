@@ -108,6 +108,13 @@ UNTUNED = [
     ("untuned/plane_rational", "benchmarks/untuned/plane_rational.yaml", [],
      "plane with rational and exponential input fields"),
     ("untuned/chained4", "benchmarks/untuned/chained4.yaml", [], "four-dimensional chained form (depth 3)"),
+    # four more on 2026-12-25 (docs/results.md#a-torus-drifts-and-a-ring-2026-12-25)
+    ("untuned/torus2", "benchmarks/untuned/torus2.yaml", [], "two angles on a torus, coupled inputs"),
+    ("untuned/van_der_pol", "benchmarks/untuned/van_der_pol.yaml", ["horizon=0.54"],
+     "Van der Pol on R^2, at the horizon its forward stage names"),
+    ("untuned/dubins_open", "benchmarks/untuned/dubins_open.yaml", [], "Dubins-like car (speed as a drift) on R^3"),
+    ("untuned/ring_samples", "benchmarks/untuned/ring_samples.yaml", [],
+     "unicycle, bounded controls, a ring of samples"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
@@ -118,6 +125,8 @@ START = [
     ("start/unicycle_corner", "benchmarks/untuned/unicycle_corner_start.yaml", [],
      "unicycle from a corner blob, no stage options"),
     ("start/plane", "benchmarks/untuned/plane_start.yaml", [], "plane from a corner blob, no stage options"),
+    ("start/plane_norm", "benchmarks/untuned/plane_norm_start.yaml", [],
+     "plane, |u| <= 3, two clusters to a uniform square, no stage options"),
 ]
 SUITES = {"shipped": RUNS, "untuned": UNTUNED, "start": START}
 TITLES = {label: title for suite in SUITES.values() for label, _, _, title in suite}
