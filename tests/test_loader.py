@@ -241,6 +241,17 @@ def test_parameters_are_substituted():
     assert not any(s.name in ("r", "w") for e in p.dynamics.inputs[0] for s in e.free_symbols)
 
 
+def test_numeric_fields_take_constant_expressions_of_the_parameters():
+    # the format page promises `2*r` in a radius; it was refused ("expected a number, got '2*r'")
+    text = BASE.replace("controls:", "parameters: {r: 0.5, L: 3}\ncontrols:").replace(
+        "x: [-3, 3]", "x: [-L, L]") + "obstacles: [{ball: {center: {x: L - r, y: 0}, radius: 2*r}}]\n"
+    p = load(text)
+    assert p.domain.lower[0] == -3.0 and p.domain.upper[0] == 3.0
+    assert p.obstacles[0].radius == 1.0 and p.obstacles[0].center[0] == 2.5
+    msg = error_of(text.replace("radius: 2*r", "radius: 2*q"))
+    assert "p.yaml:" in msg and "obstacles[0].ball.radius" in msg and "pi, r, L" in msg and "'2*q'" in msg
+
+
 def test_defaults():
     p = load(BASE)
     assert p.name == "p" and p.description == "" and p.source is None

@@ -137,9 +137,10 @@ def parse_expr(text: str, names: Mapping[str, sympy.Expr], *, describe_names: st
     return result
 
 
-def parse_constant(text: str) -> float:
-    """A constant expression such as `2*pi` or `sqrt(2)/2` as a float."""
-    value = parse_expr(text, {})
+def parse_constant(text: str, names: Mapping[str, sympy.Expr] | None = None) -> float:
+    """A constant expression such as `2*pi`, `sqrt(2)/2` or (with `names`, the problem's
+    parameters and their values) `2*r` as a float."""
+    value = parse_expr(text, names or {})
     try:
         out = float(value)
     except (TypeError, OverflowError):

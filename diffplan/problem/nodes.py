@@ -107,10 +107,13 @@ class NodeReader:
             if not math.isfinite(value):
                 raise node.error(path, f"must be a finite number, got {node.text}")
         elif node.kind == "scalar" and node.tag == "str":
+            constants = getattr(self, "constants", None) or {}
             try:
-                value = _expr.parse_constant(node.value)
+                value = _expr.parse_constant(node.value, constants)
             except _expr.ExprError:
-                raise node.error(path, f"expected a number, got {node.show()}") from None
+                names = "pi" + "".join(f", {k}" for k in constants)
+                raise node.error(path, f"expected a number or a constant expression of numbers and {names}, "
+                                       f"got {node.show()}") from None
         else:
             raise node.error(path, f"expected a number, got {node.show()}")
         self.bounds(node, path, value, gt=gt, min=min, max=max)

@@ -55,6 +55,9 @@ class ProblemReader(NodeReader):
         self.controls: tuple[str, ...] = ()
         self.limits: ControlBounds | None = None
         self.params: dict[str, sympy.Expr] = {}
+        # the parameters' values, for numeric fields (`radius: 2*r`); kept numeric while the
+        # parametric pass over the dynamics makes `params` symbols
+        self.constants: dict[str, sympy.Expr] = {}
         self.domain: Domain | None = None
 
     # ---- values over the states ---------------------------------------------------
@@ -319,6 +322,7 @@ class ProblemReader(NodeReader):
             if e.is_Float and float(e).is_integer():  # 2*r with r = 0.5 is 1, not 1.0
                 e = sympy.Integer(int(e))
             self.params[name] = e
+            self.constants[name] = e
 
     def control_bounds(self, cnode: Node, nnode: Node | None) -> ControlBounds | None:
         """`controls: {u: [lo, hi] | b (for [-b, b]) | null}` and `control_norm: b` -> the bounds,
