@@ -110,6 +110,8 @@ UNTUNED = [
     ("untuned/chained4", "benchmarks/untuned/chained4.yaml", [], "four-dimensional chained form (depth 3)"),
     # four more on 2026-12-25 (docs/results.md#a-torus-drifts-and-a-ring-2026-12-25)
     ("untuned/torus2", "benchmarks/untuned/torus2.yaml", [], "two angles on a torus, coupled inputs"),
+    ("untuned/torus_obstacle", "benchmarks/untuned/torus_obstacle.yaml", [],
+     "two angles on a torus, a disc across the seam"),
     ("untuned/van_der_pol", "benchmarks/untuned/van_der_pol.yaml", ["horizon=0.54"],
      "Van der Pol on R^2, at the horizon its forward stage names"),
     ("untuned/dubins_open", "benchmarks/untuned/dubins_open.yaml", [], "Dubins-like car (speed as a drift) on R^3"),
