@@ -117,6 +117,10 @@ UNTUNED = [
     ("untuned/dubins_open", "benchmarks/untuned/dubins_open.yaml", [], "Dubins-like car (speed as a drift) on R^3"),
     ("untuned/ring_samples", "benchmarks/untuned/ring_samples.yaml", [],
      "unicycle, bounded controls, a ring of samples"),
+    ("untuned/unicycle_forward_only", "benchmarks/untuned/unicycle_forward_only.yaml", [],
+     "unicycle that only drives forward (v in [0, 1.5])"),
+    ("untuned/two_unicycles", "benchmarks/untuned/two_unicycles.yaml", [], "two unicycles as one 6-D system"),
+    ("untuned/lti1_diracs", "benchmarks/untuned/lti1_diracs.yaml", [], "unstable scalar LTI onto two Diracs"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
@@ -128,7 +132,8 @@ START = [
      "unicycle from a corner blob, no stage options"),
     ("start/plane", "benchmarks/untuned/plane_start.yaml", [], "plane from a corner blob, no stage options"),
     ("start/plane_norm", "benchmarks/untuned/plane_norm_start.yaml", [],
-     "plane, |u| <= 3, two clusters to a uniform square, no stage options"),
+     "plane, input norm at most 3, two clusters to a uniform square, no stage options"),
+    ("start/torus", "benchmarks/untuned/torus_start.yaml", [], "torus, from a blob across both seams, no stage options"),
 ]
 SUITES = {"shipped": RUNS, "untuned": UNTUNED, "start": START}
 TITLES = {label: title for suite in SUITES.values() for label, _, _, title in suite}

@@ -212,3 +212,24 @@ def test_kl_trains_through_the_saturation(tmp_path):
     # pushed at the bounds the whole way: 0.3 T and 0.2 T (T = 1: inside the walls at 1)
     assert end[:, 0].tolist() == pytest.approx([0.3 * T] * 4)
     assert end[:, 1].tolist() == pytest.approx([0.2 * T] * 4)
+
+
+def test_a_sign_the_bounds_rule_out_is_named_and_no_stretch_is_offered(bounded, load_text):
+    """ux in [0, 1]: no slow-down makes a request ux < 0 deliverable, so the load there is infinite and
+    the warning names the sign (and Algorithm 1) instead of a stretch, which would be wrong."""
+    from diffplan.pipeline.runner import Pipeline
+    from diffplan.stages.train.controller import Saturation
+
+    sat = Saturation(load_text(UNICYCLE.format(controls="{v: [0, 1.5], omega: 3}")).bounds)
+    u = torch.tensor([[-0.1, 0.0], [1.0, -1.5], [3.0, 0.0]], dtype=torch.float64)
+    assert sat.load(u).tolist() == [float("inf"), pytest.approx(2 / 3), 2.0]
+    assert sat.forbidden(u).tolist() == [[True, False], [False, False], [False, False]]
+    _, free = bounded
+    one = Pipeline(load_problem(INTEGRATOR, [*BETTER, "controls={ux: [0, 1], uy: 1}"]), cache=free.cache)
+    art = one.get("rollout")
+    m = art.meta["metrics"]
+    assert 0.05 < m["control_forbidden_share"] < 0.95
+    assert art.meta["unbounded"]["control_load_q99"] is None  # inf, written as null
+    warning = art.meta["bounds_warning"]
+    assert "a sign the bounds rule out (ux < 0 at" in warning and "train.algorithm=kl" in warning
+    assert "rollout.stretch" not in warning

@@ -286,7 +286,8 @@ def test_stable_lti_verdict_and_stationary_covariance():
     assert lti["hurwitz"] and lti["controllable"]
     S = np.array(lti["sigma_inf"])
     np.testing.assert_allclose(-A @ S - S @ A.T + 2 * B @ B.T, 0.0, atol=1e-10)
-    assert r["verdict"]["status"] == "applies" and THM_LTI in r["verdict"]["sentence"]
+    assert r["verdict"]["status"] == "applies" and THM_LTI.removeprefix("the ") in r["verdict"]["sentence"]
+    assert "the paper's the" not in r["verdict"]["sentence"].lower()
 
 
 def test_uncontrollable_lti_exits_1():

@@ -113,6 +113,11 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     # 5: a covariance miss names the entries of the end's covariance where its error lies, and the advice's
     # Algorithm 1 flags are built from AUTO_KL (the default lr no longer spelled out), 2026-12-24)
     torus = {}
+    b = problem.bounds
+    if b is not None and any(v == 0 for v in (*b.lower, *b.upper)):
+        # since 2026-12-25: a request with the sign a one-sided bound rules out has an infinite load,
+        # and the bounds' warning names it instead of a stretch
+        torus["forbidden_sign"] = "infinite load, named"
     if problem.domain.bounded and len(problem.domain.periodic) == problem.d:
         # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
         # e^kappa per coordinate too large: the kl metric, the handover's weight)

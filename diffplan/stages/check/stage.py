@@ -274,8 +274,8 @@ def _verdict(r: dict) -> dict:
             sentence = f"{NO_GUARANTEE[0].upper()}{NO_GUARANTEE[1:]}: " + "; ".join(reasons) + "."
         else:
             status = "applies"
-            sentence = (f"The paper's {THM_LTI} applies: (A, B) is controllable and the forward drift -A is "
-                        "Hurwitz, with stationary noise law N(0, Sigma_inf)"
+            sentence = (f"The paper's {THM_LTI.removeprefix('the ')} applies: (A, B) is controllable and the "
+                        "forward drift -A is Hurwitz, with stationary noise law N(0, Sigma_inf)"
                         + (f" ({caveats[0]})" if caveats else "") + ".")
     else:
         theorems = []

@@ -406,8 +406,12 @@ def _first_leg_check(rmeta: dict[str, Any], plain) -> dict[str, str]:
 def _bounds_check(rmeta: dict[str, Any], plain) -> dict[str, str]:
     """The control bounds' row: how often they cut the law, and what that cost (docs/theory.md#bounded-controls)."""
     metrics, free = rmeta.get("metrics") or {}, rmeta.get("unbounded")
-    cut = (f"The bounds cut the law's request at {metrics.get('saturated_share', 0.0):.1%} of the particle "
-           f"evaluations; it asks up to {metrics.get('control_load_q99') or 0.0:.3g} times them (99% of its inputs). ")
+    cut = f"The bounds cut the law's request at {metrics.get('saturated_share', 0.0):.1%} of the particle evaluations; "
+    if metrics.get("control_forbidden_share"):
+        cut += (f"at {metrics['control_forbidden_share']:.1%} of them it asks for a sign the bounds rule out "
+                "(a control bounded at 0 on one side). ")
+    else:
+        cut += f"it asks up to {metrics.get('control_load_q99') or 0.0:.3g} times them (99% of its inputs). "
     if rmeta.get("bounds_warning"):
         return {"name": "Control bounds", "status": "warning", "text": cut + plain(rmeta["bounds_warning"])}
     if free is None:

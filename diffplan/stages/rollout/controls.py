@@ -11,6 +11,7 @@ bounds cut, and a few particles' load (max_i |u_i| / bound_i, and |u| / norm).
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,8 @@ class ControlRecord:
         self.saturation = saturation
         self.rows: list[tuple[float, np.ndarray, np.ndarray, float]] = []
         self.loads: list[np.ndarray] = []
+        self.forbidden = None  # (m,) requests with a sign the bounds rule out, and their total count
+        self.requests = 0
 
     def __call__(self, t: float, u) -> None:
         import torch
@@ -43,13 +46,24 @@ class ControlRecord:
             load = self.saturation.load(u)
             cut = float((load > 1.0 + 1e-12).double().mean())
             self.loads.append(load[:_LOAD_SAMPLE].cpu().numpy())
+            count = self.saturation.forbidden(u).sum(0).cpu().numpy()
+            self.forbidden = count if self.forbidden is None else self.forbidden + count
+            self.requests += int(u.shape[0])
         self.rows.append((float(t), q.cpu().numpy(), peak.cpu().numpy(), cut))
 
     def load_quantile(self, q: float = LOAD_QUANTILE) -> float | None:
         """The q quantile of the pooled load (how many times beyond the bounds the law asks), or None."""
         if not self.loads:
             return None
-        return float(np.quantile(np.concatenate(self.loads), q))
+        loads = np.concatenate(self.loads)
+        # inf where a sign is ruled out: "higher" does not interpolate between two infs (nan)
+        return float(np.quantile(loads, q, method="higher" if np.isinf(loads).any() else "linear"))
+
+    def forbidden_share(self) -> list[float] | None:
+        """Per control, the share of requests with a sign its bounds rule out, or None."""
+        if self.forbidden is None or not self.requests:
+            return None
+        return (self.forbidden / self.requests).tolist()
 
     def series(self) -> dict[str, Any]:
         """{t, quantiles (T, 3, m), max_abs (T, m), saturated (T,)}: evaluation times sorted, thinned to
@@ -68,6 +82,7 @@ class ControlRecord:
             out["saturated"] = [rows[i][3] for i in keep]
             out["saturated_share"] = float(np.mean([r[3] for r in rows]))
             out["load_q99"] = self.load_quantile()
+            out["forbidden_share"] = self.forbidden_share()
         return out
 
 
@@ -84,6 +99,16 @@ def bounds_warning(problem, bounded: dict[str, Any], unbounded: dict[str, Any] |
     T = float(problem.horizon) * float(problem.rollout.stretch)
     text = (f"warning: rollout: the control bounds ({problem.bounds.describe(problem.controls)}) cost the target: "
             f"energy ratio {eb:.3g} with them, {eu:.3g} without (more than {COST_RATIO:g}x).")
+    forbidden = unbounded.get("forbidden_share") or ()
+    signs = [(u, share, lo) for u, share, lo in zip(problem.controls, forbidden, problem.bounds.lower) if share > 0]
+    if load_q99 is not None and math.isinf(load_q99) and signs:
+        from .diagnose import KL_FROM_SCORE  # the flags `auto` sets where it picks Algorithm 1
+
+        asks = ", ".join(f"{u} {'< 0' if lo == 0 else '> 0'} at {share:.0%}" for u, share, lo in signs)
+        text += (f"\n  The unbounded law asks for a sign the bounds rule out ({asks} of its requests): no slow-down "
+                 f"follows its paths within them. Train through the bounds with Algorithm 1, whose loss is taken "
+                 f"on the saturated rollout ({KL_FROM_SCORE}), or let those controls take both signs.")
+        return text
     if load_q99 is not None and load_q99 > 1.0:
         s = load_q99
         total = float(problem.rollout.stretch) * s

@@ -543,7 +543,9 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     unbounded = None
     if record.saturation is not None:
         metrics["saturated_share"] = controls["saturated_share"]
-        metrics["control_load_q99"] = controls["load_q99"]
+        metrics["control_load_q99"] = controls["load_q99"]  # inf (None in the file): a sign the bounds rule out
+        if any(controls["forbidden_share"]):
+            metrics["control_forbidden_share"] = max(controls["forbidden_share"])
         if not algorithm_of(problem).trains_bounded:  # what the bounds cost: the same law unsaturated
             unbounded = _unbounded(problem, system, controller, replace(plan, start=x0), times, snap_index, max_step,
                                    prepare, dims=dims, tgt=tgt, start=start)
@@ -691,7 +693,8 @@ def _unbounded(problem, system, controller, plan: RolloutPlan, times, snap_index
                             seed=problem.rollout.seed, bandwidth=problem.train.bandwidth)
     m["obstacle_crossed_fraction"] = float((res.crossings.cpu().numpy() > 0).mean())
     out = {k: m[k] for k in UNBOUNDED_METRICS if k in m}
-    out.update({"control_load_q99": record.load_quantile(), "wall_s": time.perf_counter() - tic})
+    out.update({"control_load_q99": record.load_quantile(), "forbidden_share": record.forbidden_share(),
+                "wall_s": time.perf_counter() - tic})
     return out
 
 

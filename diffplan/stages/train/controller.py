@@ -28,12 +28,21 @@ class Saturation:
             u = u * (self.norm / r.clamp_min(self.norm))
         return u
 
+    def forbidden(self, u: torch.Tensor) -> torch.Tensor:
+        """(B, m) True where u_i asks for a sign its interval does not have (a side bounded at 0)."""
+        lo, hi = (b.to(device=u.device, dtype=u.dtype) for b in (self.lower, self.upper))
+        return ((u < 0) & (lo == 0)) | ((u > 0) & (hi == 0))
+
     def load(self, u: torch.Tensor) -> torch.Tensor:
         """(B,) how far u asks beyond what the actuators give: max_i |u_i| / bound_i over the bounded
-        sides, and |u| / norm (<= 1: within the bounds). A driftless system follows the same paths
-        at 1/load of the speed, with inputs divided by load."""
+        sides, and |u| / norm (<= 1: within the bounds); inf where u_i has a sign that its interval
+        rules out (`forbidden`). A driftless system follows the same paths at 1/load of the speed,
+        with inputs divided by load."""
         lo, hi = (b.to(device=u.device, dtype=u.dtype) for b in (self.lower, self.upper))
-        load = torch.where(u > 0, u / hi, u / lo).amax(-1)  # a free side: u / inf = 0; u = 0: 0 / lo = 0
+        ratio = torch.where(u > 0, u / hi, u / lo)  # a free side: u / inf = 0; u = 0: 0 / lo = 0
+        # a sign the bounds rule out (u < 0 with lower bound 0, u > 0 with upper 0): u / 0 is -inf
+        # there, and no slow-down brings it within the bounds: an infinite load
+        load = torch.where(self.forbidden(u), torch.full_like(ratio, float("inf")), ratio).amax(-1)
         if self.norm is not None:
             load = torch.maximum(load, torch.linalg.vector_norm(u, dim=-1) / self.norm)
         return load
