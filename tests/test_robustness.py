@@ -116,6 +116,21 @@ def test_a_parameter_error_moves_the_plant_only(load_text):
     assert torch.allclose(system.velocity(x, u), torch.full((3, 1), 1.0, dtype=torch.float64))
 
 
+def test_only_the_parameters_in_the_dynamics_get_a_series(load_text):
+    """A parameter used as a number alone (here a bound of the domain) does not change the plant: a
+    series of it was rows of one figure, each a whole perturbed rollout."""
+    from diffplan.stages.robustness.perturb import dynamics_parameters
+    from diffplan.stages.robustness.stage import sweep_plan
+
+    text = LINE.format(T=1.0).replace("parameters: {k: 2}", "parameters: {k: 2, L: 3}").replace(
+        "domain: {unbounded: true}", "domain: {box: {x: [-L, L]}}").replace(
+        "noise: {gaussian: {mean: [0], cov: 1}}", "")
+    p = load_text(text)
+    assert dynamics_parameters(p) == ("k",)
+    names = {(kind, name) for kind, name, _ in sweep_plan(p, np.zeros((10, 1)))}
+    assert ("parameter", "k") in names and ("parameter", "L") not in names
+
+
 @pytest.mark.parametrize("entry, message", [
     ("gain.w=0.1", "`gain.w`: expected gain.<name> with a name among u"),
     ("parameter.r=0.1", "`parameter.r`: expected parameter.<name> with a name among k"),

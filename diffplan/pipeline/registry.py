@@ -126,6 +126,16 @@ def _rollout_resolved(problem) -> dict[str, Any]:
             **torus}
 
 
+def _robustness_resolved(problem) -> dict[str, Any]:
+    from ..stages.robustness.perturb import dynamics_parameters
+
+    out = _algorithm_and_plot(problem)
+    if len(dynamics_parameters(problem)) < len(problem.parameters):
+        # since 2026-12-25 a parameter that is not in the dynamics (an obstacle's radius) gets no series
+        out["parameters_swept"] = list(dynamics_parameters(problem))
+    return out
+
+
 def _check_resolved(problem) -> dict[str, Any]:
     # since 2026-12-24 a driftless system's default depth goes on, to 8, where only the singular set
     # lacks rank (a verdict of "not controllable" for g2 = (0, x1^2) in 2-D before); a depth the file
@@ -278,7 +288,7 @@ STAGES: dict[str, Stage] = {s.name: s for s in (
     Stage("rollout", ("forward", "train"), _SYSTEM + ("target", "noise", "horizon", "dt", "rollout"),
           _rollout_resolved, _run_rollout, _load_rollout, wants=_rollout_wants),
     Stage("robustness", ("forward", "train"),
-          _SYSTEM + ("target", "noise", "horizon", "dt", "rollout", "robustness"), _algorithm_and_plot,
+          _SYSTEM + ("target", "noise", "horizon", "dt", "rollout", "robustness"), _robustness_resolved,
           _run_robustness, _meta),
     Stage("report", ("check", "forward", "train", "rollout"), ("report",), _nothing, _run_report, _meta,
           wants=_report_wants),

@@ -30,7 +30,7 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from ..train.controller import Controller
 
-__all__ = ["KINDS", "Perturbation", "parse_combined", "PerturbedResult", "perturbed_plant", "perturbed_rollout"]
+__all__ = ["KINDS", "Perturbation", "parse_combined", "PerturbedResult", "perturbed_plant", "perturbed_rollout", "dynamics_parameters"]
 
 KINDS = ("control_rate", "process_noise", "sensor_noise", "gain", "parameter")
 
@@ -91,6 +91,21 @@ class PerturbedResult:
     crossings: Any  # (N,) int: steps that entered an obstacle and were put back
     steps: int
     evaluations: int  # calls of the law
+
+
+def dynamics_parameters(problem) -> tuple[str, ...]:
+    """The declared parameters that appear in the dynamics (in declaration order): only those change
+    the plant. A parameter used in a numeric field alone (an obstacle's radius, a bound) is a
+    number there, and perturbing it would change nothing."""
+    dyn = problem.parametric
+    if dyn is None:
+        return ()
+    import sympy
+
+    used = set()
+    for e in (*dyn.drift, *(c for g in dyn.inputs for c in g)):
+        used |= {s.name for s in sympy.sympify(e).free_symbols}
+    return tuple(name for name, _ in problem.parameters if name in used)
 
 
 def perturbed_plant(problem, system, pert: Perturbation):

@@ -22,7 +22,7 @@ import numpy as np
 
 from ...jsonutil import jsonable
 from ...progress import log, progress
-from .perturb import Perturbation, parse_combined, perturbed_rollout
+from .perturb import Perturbation, dynamics_parameters, parse_combined, perturbed_rollout
 
 if TYPE_CHECKING:  # annotations only
     from ...numerics.system import CompiledSystem
@@ -67,7 +67,7 @@ def sweep_plan(problem, start) -> list[tuple[str, str, list[float]]]:
     sensor = list(opt.sensor_noise) or [spread * s for s in RELATIVE_NOISE]
     out = [("control_rate", "", sorted(rates, reverse=True)), ("process_noise", "", sorted(noise)),
            ("sensor_noise", "", sorted(sensor))]
-    for kind, names in (("gain", problem.controls), ("parameter", [p for p, _ in problem.parameters])):
+    for kind, names in (("gain", problem.controls), ("parameter", dynamics_parameters(problem))):
         for name in names:  # a series per direction: the actuator or parameter too weak, too strong
             for sign in (-1, 1):
                 sizes = sorted((e for e in opt.gain_error if sign * e > 0), key=abs)
