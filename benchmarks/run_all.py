@@ -133,7 +133,8 @@ START = [
     ("start/plane", "benchmarks/untuned/plane_start.yaml", [], "plane from a corner blob, no stage options"),
     ("start/plane_norm", "benchmarks/untuned/plane_norm_start.yaml", [],
      "plane, input norm at most 3, two clusters to a uniform square, no stage options"),
-    ("start/torus", "benchmarks/untuned/torus_start.yaml", [], "torus, from a blob across both seams, no stage options"),
+    ("start/torus", "benchmarks/untuned/torus_start.yaml", [],
+     "torus, from a blob across both seams, no stage options"),
 ]
 SUITES = {"shipped": RUNS, "untuned": UNTUNED, "start": START}
 TITLES = {label: title for suite in SUITES.values() for label, _, _, title in suite}

@@ -81,6 +81,19 @@ def test_periodic_coordinates_are_wrapped():
     assert M.sliced_w2(a, b, periodic=per) == pytest.approx(0.05, abs=1e-9)
 
 
+def test_moments_of_a_cloud_across_the_references_antipode_are_not_split():
+    # a blob at (3, 3) on the 2-torus, across both seams, against one at the origin: its mean is
+    # (3, 3) away (wrapped differences) and its covariance its own; unrolled in the reference's
+    # window it was split at +-pi (mean error 1.9 in a start-distribution run, covariance huge)
+    per = ((0, 2 * math.pi), (1, 2 * math.pi))
+    wrap = lambda z: (z + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+    blob = wrap(3.0 + 0.2 * _rng(8).standard_normal((4000, 2)))
+    ref = 0.3 * _rng(9).standard_normal((4000, 2))
+    assert M.mean_error(blob, ref, periodic=per) == pytest.approx(3.0 * math.sqrt(2), abs=0.02)
+    assert M.cov_error(blob, 0.2 / 0.3 * ref, periodic=per) < 0.1  # the same spread
+    assert M.mean_error(ref, blob, periodic=per) == pytest.approx(M.mean_error(blob, ref, periodic=per))
+
+
 def _problem(target, d=2, obstacles=(), bounded=False):
     dom = SimpleNamespace(bounded=bounded, lower=(-3.0,) * d, upper=(3.0,) * d, periodic=())
     return SimpleNamespace(target=target, domain=dom, obstacles=obstacles, states=tuple("xyzw"[:d]))

@@ -7,10 +7,13 @@ takes it. How angles are handled:
 - energy distance: pairwise differences of periodic coordinates are wrapped
   into [-period/2, period/2) (the distance on the flat torus), so it is exact;
 - KDE KL: the KDE wraps its kernel differences the same way;
-- sliced W2 and moments (mean, covariance): these need coordinates on a line,
-  so both clouds are unrolled into the window [c - period/2, c + period/2)
-  around the reference cloud's circular mean c. Exact for a reference that is
-  concentrated away from c +- period/2 (every target worth reaching).
+- sliced W2: it needs both clouds on one line, so both are unrolled into the
+  window [c - period/2, c + period/2) around the reference cloud's circular
+  mean c. Exact for a reference that is concentrated away from c +- period/2
+  (every target worth reaching);
+- moments (mean, covariance): each cloud is unrolled around its own circular
+  mean, and a periodic coordinate's mean difference is wrapped into
+  [-period/2, period/2): a cloud across the reference's antipode is not split.
 
 Energy distance convention (Szekely-Rizzo, no square root):
 
@@ -197,15 +200,29 @@ def kde_kl_estimate(q: Any, r: Any, *, periodic: Periodic = (),
     return value if math.isfinite(value) else None
 
 
+def _own_windows(x: np.ndarray, y: np.ndarray, periodic: Periodic) -> tuple[np.ndarray, np.ndarray]:
+    """Each cloud unrolled around its own circular mean: a cloud concentrated across the other's
+    antipode (a start blob on the far side of a torus) is not split by the other's window."""
+    if not periodic:
+        return x, y
+    own = lambda z: unroll(z, periodic, {int(d): circular_mean(z[:, [d]], p) for d, p in periodic})  # noqa: E731
+    return own(x), own(y)
+
+
 def mean_error(x: Any, y: Any, *, periodic: Periodic = ()) -> float:
-    """|mean(X) - mean(Y)|, Euclidean (periodic coordinates unrolled around Y's circular mean)."""
-    x, y = _unroll_pair(_as_np(x), _as_np(y), periodic)
-    return float(np.linalg.norm(x.mean(0) - y.mean(0)))
+    """|mean(X) - mean(Y)|, Euclidean; a periodic coordinate's difference is that of the clouds'
+    circular means (each cloud's mean in its own window), wrapped into [-period/2, period/2)."""
+    x, y = _own_windows(_as_np(x), _as_np(y), periodic)
+    diff = x.mean(0) - y.mean(0)
+    for dim, period in periodic:
+        diff[dim] = (diff[dim] + period / 2.0) % period - period / 2.0
+    return float(np.linalg.norm(diff))
 
 
 def cov_error(x: Any, y: Any, *, periodic: Periodic = ()) -> float | None:
-    """||Cov X - Cov Y||_F / ||Cov Y||_F; None when Cov Y = 0 (a single Dirac)."""
-    x, y = _unroll_pair(_as_np(x), _as_np(y), periodic)
+    """||Cov X - Cov Y||_F / ||Cov Y||_F; None when Cov Y = 0 (a single Dirac). Each cloud's
+    covariance in its own window (periodic coordinates unrolled around its own circular mean)."""
+    x, y = _own_windows(_as_np(x), _as_np(y), periodic)
     cx = np.atleast_2d(np.cov(x, rowvar=False))
     cy = np.atleast_2d(np.cov(y, rowvar=False))
     den = np.linalg.norm(cy)

@@ -112,24 +112,30 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     # for a score or kde law of a driftless system that needs brackets of depth 3 or more, 2026-12-24;
     # 5: a covariance miss names the entries of the end's covariance where its error lies, and the advice's
     # Algorithm 1 flags are built from AUTO_KL (the default lr no longer spelled out), 2026-12-24)
-    torus = {}
+    marks: dict[str, str] = {}
     b = problem.bounds
     if b is not None and any(v == 0 for v in (*b.lower, *b.upper)):
         # since 2026-12-25: a request with the sign a one-sided bound rules out has an infinite load,
         # and the bounds' warning names it instead of a stretch
-        torus["forbidden_sign"] = "infinite load, named"
+        marks["forbidden_sign"] = "infinite load, named"
+    if problem.domain.bounded and problem.domain.periodic:
+        # since 2026-12-25 the mean and covariance errors take each cloud around its own circular
+        # mean (a start across the target's antipode was split by the target's window)
+        marks["periodic_moments"] = "own window"
     if problem.domain.bounded and len(problem.domain.periodic) == problem.d:
         # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
         # e^kappa per coordinate too large: the kl metric, the handover's weight)
-        torus = {"kde_torus": "normalised"}
+        marks["kde_torus"] = "normalised"
     return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 5, **start,
-            **torus}
+            **marks}
 
 
 def _robustness_resolved(problem) -> dict[str, Any]:
     from ..stages.robustness.perturb import dynamics_parameters
 
     out = _algorithm_and_plot(problem)
+    if problem.domain.bounded and problem.domain.periodic:
+        out["periodic_moments"] = "own window"  # as the rollout's, since 2026-12-25
     if len(dynamics_parameters(problem)) < len(problem.parameters):
         # since 2026-12-25 a parameter that is not in the dynamics (an obstacle's radius) gets no series
         out["parameters_swept"] = list(dynamics_parameters(problem))

@@ -30,7 +30,8 @@ if TYPE_CHECKING:  # annotations only
     from ...problem.model import Problem
     from ..train.controller import Controller
 
-__all__ = ["KINDS", "Perturbation", "parse_combined", "PerturbedResult", "perturbed_plant", "perturbed_rollout", "dynamics_parameters"]
+__all__ = ["KINDS", "Perturbation", "parse_combined", "PerturbedResult", "perturbed_plant", "perturbed_rollout",
+           "dynamics_parameters"]
 
 KINDS = ("control_rate", "process_noise", "sensor_noise", "gain", "parameter")
 
