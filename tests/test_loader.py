@@ -293,15 +293,31 @@ def test_samples_target(tmp_path, load_text):
         load_text(text)
 
 
-@pytest.mark.parametrize("like", [None, *SHIPPED], ids=["default", *shipped_ids()])
-def test_render_init_is_a_valid_problem(like, load_text):
+UNTUNED = sorted((ROOT / "benchmarks" / "untuned").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("like", [None, *SHIPPED, *UNTUNED],
+                         ids=["default", *shipped_ids(), *(f"untuned/{p.stem}" for p in UNTUNED)])
+def test_render_init_is_a_valid_problem_with_the_same_keys(like, load_text):
+    from diffplan.pipeline.runner import Pipeline
+
     base = None if like is None else load_problem(like)
     text = render_init("fresh", base)
     assert text.startswith("#") and "train:" in text
     p = load_text(text)
     assert p.name == "fresh"
-    if base is not None:
-        assert p.sections == base.sections
+    if base is None:
+        assert "algorithm: auto" in text  # the example leaves auto to adapt as it is edited
+        return
+    assert p.sections == base.sections
+    # every stage's key: the options `auto` decided are written `auto`, a warm start's score fit and
+    # fine-tune apart (the car's top-level epochs 120 once made its score fit 120 epochs), and the
+    # parameters kept (tan(phi)/L with L = 0.5 read back as 2*tan(phi), another key)
+    stages = ["check", "forward", "train", "rollout", "report", "robustness"]
+    stages += ["start_forward", "start_train"] if base.start is not None else []
+    mine, theirs = Pipeline(p), Pipeline(base)
+    assert {s: mine.key(s) for s in stages} == {s: theirs.key(s) for s in stages}
+    assert dict(p.parameters) == dict(base.parameters)
 
 
 # ------------------------------------------------------------- golden errors

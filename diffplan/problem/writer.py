@@ -39,7 +39,6 @@ target: {gaussian: {mean: [0, 0, 0], cov: 0.2}}
 noise: {uniform: {}}
 horizon: 5.0
 dt: 0.05
-train: {algorithm: score}
 """
 
 
@@ -70,6 +69,54 @@ def _yaml(value: Any) -> str:
     raise TypeError(type(value).__name__)
 
 
+def _line(name: str, text: str, doc: str, commented: bool = False) -> tuple[str, str]:
+    return (("# " if commented else "") + f"{name}: {text}").ljust(27) + " ", doc
+
+
+def _stage_lines(problem: Problem, sec: str, cls: type) -> list[tuple[str, str]]:
+    """One (line, doc) per option of the section, read back to the same options as `problem`'s:
+
+    - an option `auto` decided is written `auto` (with what it decides now), so the file keeps
+      adapting when it is edited into another system;
+    - an option `auto` set while picking Algorithm 1 (`train.init`, `train.loss`;
+      `stage_options.AUTO_KL`) is left out (commented), as the file it came from left it, and the
+      top-level `epochs` are the score fit's (auto sets the fine-tune's);
+    - with a warm start (train.init = score) the top of `train` is the score fit's options
+      (`problem.train_init`) and a `kl` block holds the fine-tune's that differ from them."""
+    from .auto import AUTO
+
+    opts = getattr(problem, sec)
+    fields = dataclasses.fields(cls)
+    decided: dict[str, Any] = {}  # option name -> what auto gave it (any of train, train.init, train.kl)
+    for path, value, _ in problem.resolved:
+        parts = path.split(".")
+        if parts[0] == sec:
+            decided.setdefault(parts[-1], value)
+    warm = problem.train_init if sec == "train" else None
+    top = warm if warm is not None else opts
+    lines, block = [], []
+    for f in fields:
+        doc = f.metadata["doc"]
+        if f.name in decided:
+            now = _yaml(decided[f.name])
+            if f.default == AUTO:
+                lines.append(_line(f.name, "auto", f"{doc} [auto now: {now}]"))
+            elif f.name == "epochs":  # the top-level epochs are the score fit's; auto sets the fine-tune's
+                lines.append(_line(f.name, _yaml(getattr(top, f.name)),
+                                   f"{doc} [the score fit's; Algorithm 1's fine-tune: {now}, set by auto]"))
+            else:  # set by auto's pick of Algorithm 1: left to it again
+                lines.append(_line(f.name, _yaml(f.default), f"{doc} [left to auto, which sets {now} with "
+                                   "Algorithm 1]", commented=True))
+            continue
+        value = getattr(opts, f.name) if f.name == "algorithm" else getattr(top, f.name)
+        lines.append(_line(f.name, _yaml(value), doc))
+        if warm is not None and f.name != "algorithm" and getattr(opts, f.name) != getattr(warm, f.name):
+            block.append(f"{f.name}: {_yaml(getattr(opts, f.name))}")
+    if block:
+        lines.append(_line("kl", "{" + ", ".join(block) + "}", "the fine-tune's options (Algorithm 1)"))
+    return lines
+
+
 def _expr_yaml(e: sympy.Expr) -> Any:
     """Numbers stay YAML numbers; other expressions become their text."""
     if e.is_Integer:
@@ -92,13 +139,9 @@ def render_init(name: str, like: Problem | None = None) -> str:
     import jinja2
 
     problem = like if like is not None else load_problem_text(_DEFAULT_PROBLEM, file="<init>")
-    dyn = problem.dynamics
+    dyn = problem.parametric if problem.parametric is not None else problem.dynamics
     states = problem.states
-    stages = []
-    for sec, cls in STAGE_OPTIONS.items():
-        opts = getattr(problem, sec)
-        stages.append((sec, [(f"{f.name}: {_yaml(getattr(opts, f.name))}".ljust(27) + " ", f.metadata["doc"])
-                             for f in dataclasses.fields(cls)]))
+    stages = [(sec, _stage_lines(problem, sec, cls)) for sec, cls in STAGE_OPTIONS.items()]
     domain = problem.domain
     ctx = {
         "name": _yaml(name),
@@ -108,6 +151,7 @@ def render_init(name: str, like: Problem | None = None) -> str:
                           {u: b if b[0] is not None else None
                            for u, b in problem.bounds.content(problem.controls)["controls"].items()}),
         "control_norm": None if problem.bounds is None or problem.bounds.norm is None else _yaml(problem.bounds.norm),
+        "parameters": _yaml({k: int_or_float(v) for k, v in problem.parameters}) if problem.parameters else None,
         "lti": dyn.is_lti,
         "A": [_yaml([int_or_float(v) for v in row]) for row in dyn.A] if dyn.is_lti else [],
         "B": [_yaml([int_or_float(v) for v in row]) for row in dyn.B] if dyn.is_lti else [],
