@@ -320,6 +320,38 @@ def test_a_box_that_wraps_in_all_coordinates_but_one_has_no_edges():
     assert box["verdict"]["status"] == "up_to_measure_zero"
 
 
+def test_fields_that_are_not_real_on_part_of_the_domain_fail_the_check_by_name():
+    # log(x) on [-1, 1] is nan for x < 0: read as a rank drop, the verdict said "not controllable"
+    r = make("x y", [("log(x)", "0"), ("0", "1")], lower=(-1, -1), upper=(1, 1))
+    f = r["finite"]
+    assert not f["ok"] and 0.3 < f["fraction_bad"] < 0.7 and all(p[0] < 0 for p in f["points"])
+    assert f["fields"] == ["u1's x component log(x)"]
+    assert check_exit_code(r) == 1
+    why = check_failure(r)
+    assert why.startswith("the dynamics are not finite (or not real)") and "log(x)" in why
+    assert "restrict the domain" in why
+    assert "not controllable" not in check_summary(r)
+    # on x in [0.5, 2] the same fields are fine
+    ok = make("x y", [("log(x)", "0"), ("0", "1")], lower=(0.5, -1), upper=(2, 1))
+    assert ok["finite"]["ok"] and "finite" not in check_summary(ok)
+
+
+def test_a_field_singular_at_the_target_centre_gets_a_verdict(tmp_path):
+    # auto's noise rate at the target's centre evaluated 1/x at x = 0 in Python floats: ZeroDivisionError
+    from diffplan.problem.loader import load_problem_text as text
+
+    p = text("""
+states: [x, y]
+controls: [u, v]
+dynamics: {inputs: {u: [1/x, 0], v: [0, 1]}}
+domain: {box: {x: [-1, 1], y: [-1, 1]}}
+target: {gaussian: {mean: [0, 0], cov: 0.1}}
+horizon: 2.0
+dt: 0.05
+""")
+    assert run_check(p, compile_system(p))["verdict"]["status"] in ("applies", "up_to_measure_zero", "none")
+
+
 def test_general_drift_has_no_guarantee():
     r = make("q p", [("0", "1")], drift=("p", "-sin(q)"), lower=(-3, -3), upper=(3, 3),
              noise=GaussianNoise((0.0, 0.0), ((1.0, 0.0), (0.0, 1.0))))

@@ -148,6 +148,9 @@ def _check_resolved(problem) -> dict[str, Any]:
     # sets is kept. Since the same day (the same key) abs is shown as abs, and abs(f) = 0 as f = 0.
     # Whether the system is driftless is check's own finding, so the marker does not ask it
     out = {} if problem.check.depth else {"lie_depth": "driftless: extended where only the singular set lacks rank"}
+    # since 2026-12-25 the dynamics are tested finite and real at the samples first (log(x) on a domain
+    # with x < 0 read as a rank drop before)
+    out["finite"] = "tested at the samples"
     # since 2026-12-25 a box whose coordinates all wrap but at most one (a torus, a slab) has no edges
     # and corners, so the verdict no longer says it is not C^2 (the key moves for those problems only)
     dom = problem.domain

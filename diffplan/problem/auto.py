@@ -118,8 +118,8 @@ def gram_eigenvalue(points: Sequence[Sequence[float]], inputs: Sequence[Sequence
     fn = sympy.lambdify(syms, G, modules="numpy")
     lam = 1.0
     for x in points:
-        with np.errstate(all="ignore"):
-            g = np.array(fn(*[float(v) for v in x]), dtype=float).reshape(len(states), -1)
+        with np.errstate(all="ignore"):  # numpy floats: 1/x at x = 0 is inf, not a ZeroDivisionError
+            g = np.array(fn(*[np.float64(v) for v in x]), dtype=float).reshape(len(states), -1)
         if np.isfinite(g).all():
             lam = max(lam, float(np.linalg.eigvalsh(g @ g.T).max()))
     return lam

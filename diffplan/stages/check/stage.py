@@ -108,6 +108,35 @@ def _classify(system: CompiledSystem, points: np.ndarray, tol: float, guard: Sym
         return bool(np.all(np.abs(np.nan_to_num(vals)) < tol)), str(exc)
 
 
+def _finiteness(problem: Problem, system: CompiledSystem, points: np.ndarray) -> dict[str, Any]:
+    """Where the drift and the input fields are finite and real at the sample points: log(x) or
+    sqrt(x) on a domain with x < 0 are not (numpy gives nan there), and every other test would read
+    those points as a rank drop."""
+    if points.shape[0] == 0:
+        return {"ok": True, "fraction_bad": 0.0, "points": [], "fields": []}
+    with np.errstate(all="ignore"):
+        g0 = system.numpy_fn(system.g0)(points)[:, :, 0]  # (N, d)
+        G = system.numpy_fn(system.G)(points)  # (N, d, m)
+    cols = [("drift", g0)] + [(u, G[:, :, j]) for j, u in enumerate(problem.controls)]
+    bad = np.zeros(points.shape[0], dtype=bool)
+    fields = []
+    for name, vals in cols:
+        for i, state in enumerate(problem.states):
+            off = ~np.isfinite(vals[:, i])
+            if off.any():
+                bad |= off
+                expr = system.g0[i] if name == "drift" else system.g[problem.controls.index(name)][i]
+                fields.append(f"{name}'s {state} component {show(expr)}")
+    return {"ok": not bad.any(), "fraction_bad": float(bad.mean()),
+            "points": [[float(v) for v in p] for p in points[bad][:3]], "fields": fields}
+
+
+def _finite_phrase(f: dict) -> str:
+    where = ", ".join(format_point(p) for p in f["points"][:2])
+    return (f"the dynamics are not finite (or not real) at {f['fraction_bad']:.0%} of the sample points "
+            f"({'; '.join(f['fields'][:3])}; e.g. at {where})")
+
+
 def _run_check(problem: Problem, system: CompiledSystem) -> dict:
     opts = problem.check
     timing: dict[str, float] = {}
@@ -191,6 +220,7 @@ def _run_check(problem: Problem, system: CompiledSystem) -> dict:
         "lti": lti_res,
         "boundary": boundary,
         "densities": _densities(problem),
+        "finite": _finiteness(problem, system, points),
     }
     result["verdict"] = _verdict(result)
     result["exit_code"] = check_exit_code(result)
@@ -220,9 +250,12 @@ def _verdict(r: dict) -> dict:
     b, dens, ctrl = r["boundary"], r["densities"], r["controllability"]
     reasons: list[str] = []
     caveats: list[str] = []
+    finite = r.get("finite", {"ok": True})
+    if not finite["ok"]:
+        reasons.append(_finite_phrase(finite))
     if cls == "driftless":
         theorems = [THM_ALG2 + " (Algorithm 2)", THM_ALG1 + " (Algorithm 1)"]
-        if not ctrl["controllable"]:
+        if not ctrl["controllable"] and finite["ok"]:  # else the rank "drops" where the fields are nan
             reasons.append(_not_controllable(ctrl["lie"], d))
         if not b["bounded"]:
             reasons.append('the domain is not compact (Assumption "Compact Domain")')
@@ -282,7 +315,7 @@ def _verdict(r: dict) -> dict:
         status = "none"
         reasons.append("the system has a general drift, and the paper proves guarantees only for driftless "
                        "and LTI systems")
-        if not ctrl["controllable"]:
+        if not ctrl["controllable"] and finite["ok"]:
             reasons.append(_not_controllable(ctrl["lie"], d).replace("the system is not controllable",
                                                                       "the system is not even accessible"))
         if b["positive_measure_failures"]:
@@ -297,6 +330,10 @@ def check_failure(result: dict, strict: bool = False) -> str | None:
     """Why `check_exit_code` is 1, in one sentence with what to change; None when it is 0."""
     if check_exit_code(result, strict) == EXIT_OK:
         return None
+    finite = result.get("finite", {"ok": True})
+    if not finite["ok"]:
+        return (_finite_phrase(finite) + ": restrict the domain to where the fields are defined (log and "
+                "sqrt need a positive argument), or write fields that are defined on the whole domain")
     ctrl, b = result["controllability"], result["boundary"]
     if not ctrl["controllable"]:
         lti = result.get("lti")
@@ -313,7 +350,10 @@ def check_failure(result: dict, strict: bool = False) -> str | None:
 
 
 def check_exit_code(result: dict, strict: bool = False) -> int:
-    """1 when not controllable or the boundary fails on positive measure; strict: any boundary failure."""
+    """1 when the dynamics are not finite at some sample points, not controllable, or the boundary
+    fails on positive measure; strict: any boundary failure."""
+    if not result.get("finite", {"ok": True})["ok"]:
+        return EXIT_CHECK_FAILED
     if not result["controllability"]["controllable"]:
         return EXIT_CHECK_FAILED
     b = result["boundary"]
