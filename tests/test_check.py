@@ -352,6 +352,18 @@ dt: 0.05
     assert run_check(p, compile_system(p))["verdict"]["status"] in ("applies", "up_to_measure_zero", "none")
 
 
+def test_an_obstacle_no_input_crosses_gets_advice_about_obstacles_not_walls():
+    # a double integrator with a disc in its positions: the inputs move the velocities only; the
+    # advice was "make the coordinate periodic or the domain unbounded" (it is unbounded already)
+    r = make("x vx y vy", [("0", "1", "0", "0"), ("0", "0", "0", "1")], drift=("vx", "0", "vy", "0"),
+             obstacles=[Ball((0, 2), (1.0, 0.0), 0.5)],
+             noise=GaussianNoise((0.0,) * 4, tuple(tuple(float(i == j) for j in range(4)) for i in range(4))))
+    assert check_exit_code(r) == 1
+    why = check_failure(r)
+    assert "obstacle 1" in why and "(the inputs move vx, vy directly)" in why and "nothing keeps" in why
+    assert "periodic" not in why
+
+
 def test_general_drift_has_no_guarantee():
     r = make("q p", [("0", "1")], drift=("p", "-sin(q)"), lower=(-3, -3), upper=(3, 3),
              noise=GaussianNoise((0.0, 0.0), ((1.0, 0.0), (0.0, 1.0))))

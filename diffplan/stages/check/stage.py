@@ -343,10 +343,29 @@ def check_failure(result: dict, strict: bool = False) -> str | None:
         return (_not_controllable(ctrl["lie"], result["system"]["d"])
                 + ": add an input field, or check the fields for a typo")
     fails = b["positive_measure_failures"] if b["positive_measure_failures"] else b["failures"]
-    return (f"the boundary is characteristic on {', '.join(fails)}: no input moves the state across "
-            f"{'it' if len(fails) == 1 else 'them'} there, so the forward noise cannot reflect off "
-            f"{'that wall' if len(fails) == 1 else 'those walls'}; where no wall is meant, make the coordinate "
-            "periodic or the domain unbounded (`domain: {unbounded: true}`)")
+    kinds = {s["surface"]: s.get("kind", "face") for s in b["surfaces"]}
+    walls = [f for f in fails if kinds.get(f, "face") == "face"]
+    obstacles = [f for f in fails if kinds.get(f, "face") != "face"]
+    parts = []
+    if walls:
+        parts.append(f"the boundary is characteristic on {', '.join(walls)}: no input moves the state across "
+                     f"{'it' if len(walls) == 1 else 'them'} there, so the forward noise cannot reflect off "
+                     f"{'that wall' if len(walls) == 1 else 'those walls'}; where no wall is meant, make the "
+                     "coordinate periodic or the domain unbounded (`domain: {unbounded: true}`)")
+    if obstacles:
+        moved = [x for x, row in zip(result["states"], _moved_states(result)) if row]
+        parts.append(f"the boundary is characteristic on {', '.join(obstacles)}: no input moves the state "
+                     f"across {'it' if len(obstacles) == 1 else 'them'} there (the inputs move "
+                     f"{', '.join(moved) or 'no state'} directly), so the forward noise cannot reflect off "
+                     f"{'that obstacle' if len(obstacles) == 1 else 'those obstacles'} and nothing keeps the "
+                     "particles out; state an obstacle in coordinates an input moves, or leave it out")
+    return "; and ".join(parts)
+
+
+def _moved_states(result: dict) -> list[bool]:
+    """Per state, whether some input field has a component there that is not identically 0."""
+    fields = list(result["system"]["inputs"].values())
+    return [any(str(g[i]) != "0" for g in fields) for i in range(result["system"]["d"])]
 
 
 def check_exit_code(result: dict, strict: bool = False) -> int:
