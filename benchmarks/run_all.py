@@ -121,6 +121,9 @@ UNTUNED = [
      "unicycle that only drives forward (v in [0, 1.5])"),
     ("untuned/two_unicycles", "benchmarks/untuned/two_unicycles.yaml", [], "two unicycles as one 6-D system"),
     ("untuned/lti1_diracs", "benchmarks/untuned/lti1_diracs.yaml", [], "unstable scalar LTI onto two Diracs"),
+    ("untuned/quad2d", "benchmarks/untuned/quad2d.yaml", [], "planar quadrotor (gravity as the drift) on R^6"),
+    ("untuned/quad2d_short", "benchmarks/untuned/quad2d.yaml", ["horizon=0.5"],
+     "planar quadrotor, horizon halved twice as its miss warnings name"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options

@@ -324,3 +324,28 @@ dt: 0.05
     assert put_back_warning(box, {"obstacle_crossed_fraction": 0.01}, steps=100) is None
     free = load_text(SQUARE % (0.05, 20), name="free.yaml")  # no obstacles: nothing to put back from
     assert put_back_warning(free, {"obstacle_crossed_fraction": 0.5}, steps=100) is None
+
+
+QUAD_LINE = """
+states: [x, v]
+controls: [u]
+dynamics: {drift: [v, 0], inputs: {u: [0, 1]}}
+domain: {unbounded: true}
+target: {gaussian: {mean: [0, 0], cov: 0.05}}
+horizon: 2.0
+dt: 0.02
+"""
+
+
+def test_an_early_miss_from_the_forward_terminal_law_asks_for_a_shorter_horizon(load_text):
+    """With `noise: forward` nothing mixes and the reverse undoes all of the forward law's spread (a
+    planar quadrotor at horizon 2 ended with covariance error 141, at 0.5 0.28): an early stray gets
+    a shorter horizon, not the longer one a p_n start would want."""
+    def advice(text, name):
+        q = load_text(text, [], name=name)
+        return target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.6, 1.6, 1.6]),
+                           horizon=2.0)["advice"]
+
+    got = advice(QUAD_LINE, "line.yaml")
+    assert "strays from the forward law early" in got and "--set horizon=1" in got and "shorter" in got
+    assert "longer horizon" in advice(UNICYCLE, "unicycle.yaml")

@@ -118,6 +118,9 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         # since 2026-12-25: a request with the sign a one-sided bound rules out has an infinite load,
         # and the bounds' warning names it instead of a stretch
         marks["forbidden_sign"] = "infinite load, named"
+    if not problem.noise.has_density:
+        # since 2026-12-25 an early miss from the forward terminal law asks for a shorter horizon
+        marks["early_miss"] = "shorter horizon"
     if problem.domain.bounded and problem.domain.periodic:
         # since 2026-12-25 the mean and covariance errors take each cloud around its own circular
         # mean (a start across the target's antipode was split by the target's window)

@@ -490,7 +490,12 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
         tips = []
         if has_walls(problem.domain) and algorithm_of(problem).score_targets and problem.train.walls == "none":
             tips.append("--set train.walls=renormalize (the KDE near the walls pulls particles inwards)")
-        tips.append("a longer horizon if the forward stage warned that its law had not mixed")
+        if problem.noise.has_density:
+            tips.append("a longer horizon if the forward stage warned that its law had not mixed")
+        else:  # the reverse starts from p^f_T itself: nothing mixes, and all of its spread must be undone
+            short = float(f"{problem.horizon / 2:.2g}")
+            tips.append(f"a shorter horizon (with `noise: forward` the reverse starts from the forward law at T, "
+                        f"which need not mix, and undoes all of its spread): --set horizon={short:g}")
         return (f"the rollout strays from the forward law early, in the first half of the path, where the forward "
                 f"law is far from the target: {'; '.join(tips)}; else {more}")
     if where == "middle":
