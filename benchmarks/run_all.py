@@ -123,7 +123,7 @@ UNTUNED = [
     ("untuned/lti1_diracs", "benchmarks/untuned/lti1_diracs.yaml", [], "unstable scalar LTI onto two Diracs"),
     ("untuned/quad2d", "benchmarks/untuned/quad2d.yaml", [], "planar quadrotor (gravity as the drift) on R^6"),
     ("untuned/quad2d_short", "benchmarks/untuned/quad2d.yaml", ["horizon=0.5"],
-     "planar quadrotor, horizon halved twice as its miss warnings name"),
+     "planar quadrotor at horizon 0.5, a quarter of the file's"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
