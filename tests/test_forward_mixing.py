@@ -79,9 +79,13 @@ def test_the_room_behind_two_walls_is_not_mixed_at_horizon_5_and_says_so(room):
     assert mix["energy"][0] > mix["energy"][-1] > 0
     s = mix["suggest"]
     assert not s["at_least"] and s["rate"] > 0 and s["horizon"] > 2 * problem.horizon
-    text = mixing_warning(mix, problem.horizon)
-    assert len(text.splitlines()) == 2
+    text = mixing_warning(mix, problem.horizon, seconds=2.0)
+    assert len(text.splitlines()) == 3
     assert "coordinate x" in text and f"horizon to about {s['horizon']:g}" in text
+    # how to measure it before training, and what that costs (the stage's time scaled to the horizon)
+    cost = max(1.0, 2.0 * s["horizon"] / problem.horizon)
+    measure = f"`diffplan forward FILE --set horizon={s['horizon']:g}`; its simulation takes about {cost:.2g} s here)"
+    assert measure in text
 
 
 def test_the_suggested_horizon_mixes_the_room(room, tmp_path):

@@ -165,9 +165,10 @@ def _ratios(energy: list[float]) -> np.ndarray:
     return e / e[0] if e[0] > 0 else np.zeros(len(e))
 
 
-def mixing_warning(mixing: dict[str, Any], horizon: float, leg: str = "") -> str | None:
-    """The one- or two-line warning for an unmixed forward law, None when mixed or unknown (leg "start":
-    the forward law of a `start`, whose first leg must end at p_n: the fix is start.horizon)."""
+def mixing_warning(mixing: dict[str, Any], horizon: float, leg: str = "", seconds: float | None = None) -> str | None:
+    """The warning for an unmixed forward law, None when mixed or unknown (leg "start": the forward
+    law of a `start`, whose first leg must end at p_n: the fix is start.horizon). seconds: what this
+    forward stage took, for the cost of measuring the suggested horizon with the forward stage alone."""
     if not mixing or mixing.get("mixed") is not False:
         return None
     worst = mixing.get("worst_coordinate")
@@ -176,10 +177,17 @@ def mixing_warning(mixing: dict[str, Any], horizon: float, leg: str = "") -> str
     how = (f"at least {s['horizon']:g} (the ratio does not decay over the later snapshots)" if s["at_least"]
            else f"about {s['horizon']:g} (log ratio fitted over t in [{s['fit_times'][0]:.3g}, "
                 f"{s['fit_times'][1]:.3g}])")
+    key = "start.horizon" if leg == "start" else "horizon"
+    cost = "" if seconds is None else \
+        f"; its simulation takes about {max(1.0, seconds * s['horizon'] / max(horizon, 1e-9)):.2g} s here"
+    # the fit extrapolates the last quarter's decay, which is not yet the slowest mode's: on a 40 x 40
+    # plane it named 57 from T = 5, where 130 to 190 were needed (docs/theory.md#does-the-forward-law-reach-p_n)
+    check = (f"\n  That is an extrapolation, which can be off by 2x either way: the forward stage alone measures it "
+             f"(`diffplan forward FILE --set {key}={s['horizon']:g}`{cost}) before anything is trained.")
     if leg == "start":
         return (f"warning: forward (start): the forward law of p_start has not reached p_n: energy distance to p_n "
                 f"at T1 = {horizon:g} is {mixing['ratio']:.2g} of p_start's{coord} (threshold "
-                f"{mixing['threshold']:g}).\n  The first leg must end at p_n: raise start.horizon to {how}.")
+                f"{mixing['threshold']:g}).\n  The first leg must end at p_n: raise start.horizon to {how}.{check}")
     return (f"warning: forward: p^f_T has not reached p_n: energy distance to p_n at T = {horizon:g} is "
             f"{mixing['ratio']:.2g} of p_target's{coord} (threshold {mixing['threshold']:g}).\n"
-            f"  The reverse starts from p_n: raise horizon to {how}.")
+            f"  The reverse starts from p_n: raise horizon to {how}.{check}")

@@ -349,7 +349,7 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
     recorded = np.load(path, mmap_mode="r")
     mixing = measure_mixing(problem, geo, times, recorded.__getitem__)
     del recorded
-    warning = mixing_warning(mixing, problem.horizon, problem.leg)
+    warning = mixing_warning(mixing, problem.horizon, problem.leg, seconds=elapsed)
     if warning:
         log(warning)
     meta: dict[str, Any] = {
