@@ -122,6 +122,9 @@ UNTUNED = [
     ("untuned/two_unicycles", "benchmarks/untuned/two_unicycles.yaml", [], "two unicycles as one 6-D system"),
     ("untuned/lti1_diracs", "benchmarks/untuned/lti1_diracs.yaml", [], "unstable scalar LTI onto two Diracs"),
     ("untuned/quad2d", "benchmarks/untuned/quad2d.yaml", [], "planar quadrotor (gravity as the drift) on R^6"),
+    ("untuned/big_plane", "benchmarks/untuned/big_plane.yaml", [], "fully actuated plane on a 40 x 40 field"),
+    ("untuned/big_plane_190", "benchmarks/untuned/big_plane.yaml", ["horizon=190"],
+     "the same at horizon 190, where its forward law mixes"),
     ("untuned/quad2d_short", "benchmarks/untuned/quad2d.yaml", ["horizon=0.5"],
      "planar quadrotor at horizon 0.5, a quarter of the file's"),
 ]
