@@ -94,6 +94,22 @@ def test_moments_of_a_cloud_across_the_references_antipode_are_not_split():
     assert M.mean_error(ref, blob, periodic=per) == pytest.approx(M.mean_error(blob, ref, periodic=per))
 
 
+def test_a_near_uniform_periodic_marginal_is_compared_in_one_window():
+    # the heading on a ring is uniform and tied to the position: two windows cut it in two places,
+    # and a ring run's covariance error went 0.08 -> 0.67 and its mean error 0.08 -> 1.4 with them
+    per = ((2, 2 * math.pi),)
+    wrap = lambda z: (z + math.pi) % (2 * math.pi) - math.pi  # noqa: E731
+
+    def ring(seed, n=4000):
+        rng = _rng(seed)
+        ang = rng.uniform(-math.pi, math.pi, n)
+        return np.c_[1.5 * np.cos(ang), 1.5 * np.sin(ang), wrap(ang + math.pi / 2 + 0.2 * rng.standard_normal(n))]
+
+    a, b = ring(10), ring(11)
+    assert M.mean_error(a, b, periodic=per) < 0.1
+    assert M.cov_error(a, b, periodic=per) < 0.1
+
+
 def _problem(target, d=2, obstacles=(), bounded=False):
     dom = SimpleNamespace(bounded=bounded, lower=(-3.0,) * d, upper=(3.0,) * d, periodic=())
     return SimpleNamespace(target=target, domain=dom, obstacles=obstacles, states=tuple("xyzw"[:d]))

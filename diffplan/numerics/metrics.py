@@ -11,9 +11,12 @@ takes it. How angles are handled:
   window [c - period/2, c + period/2) around the reference cloud's circular
   mean c. Exact for a reference that is concentrated away from c +- period/2
   (every target worth reaching);
-- moments (mean, covariance): each cloud is unrolled around its own circular
-  mean, and a periodic coordinate's mean difference is wrapped into
-  [-period/2, period/2): a cloud across the reference's antipode is not split.
+- moments (mean, covariance): where both clouds are concentrated in a periodic
+  coordinate (mean resultant length >= 0.5), each is unrolled around its own
+  circular mean and the mean difference wrapped into [-period/2, period/2): a
+  cloud across the reference's antipode is not split; elsewhere both are
+  unrolled around the reference's circular mean, one window for both (a
+  near-uniform marginal has no mean of its own).
 
 Energy distance convention (Szekely-Rizzo, no square root):
 
@@ -200,29 +203,46 @@ def kde_kl_estimate(q: Any, r: Any, *, periodic: Periodic = (),
     return value if math.isfinite(value) else None
 
 
-def _own_windows(x: np.ndarray, y: np.ndarray, periodic: Periodic) -> tuple[np.ndarray, np.ndarray]:
-    """Each cloud unrolled around its own circular mean: a cloud concentrated across the other's
-    antipode (a start blob on the far side of a torus) is not split by the other's window."""
+CONCENTRATED = 0.5  # mean resultant length from which a periodic marginal has a mean worth its own window
+
+
+def _resultant(z: np.ndarray, period: float) -> float:
+    a = 2.0 * math.pi * z / period
+    return float(np.hypot(np.cos(a).mean(), np.sin(a).mean()))
+
+
+def _own_windows(x: np.ndarray, y: np.ndarray, periodic: Periodic) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Both clouds unrolled for their moments, and the periodic coordinates unrolled apart. Where
+    both clouds are concentrated in a periodic coordinate (mean resultant length >= CONCENTRATED),
+    each is unrolled around its own circular mean: a cloud across the other's antipode (a start blob
+    on the far side of a torus) is not split by the other's window. Elsewhere both are unrolled
+    around the reference's circular mean, one window for both: a near-uniform marginal (the heading
+    on a ring) has no mean of its own, and two windows would cut it in two places."""
     if not periodic:
-        return x, y
-    own = lambda z: unroll(z, periodic, {int(d): circular_mean(z[:, [d]], p) for d, p in periodic})  # noqa: E731
-    return own(x), own(y)
+        return x, y, []
+    apart = [int(d) for d, p in periodic
+             if min(_resultant(x[:, int(d)], p), _resultant(y[:, int(d)], p)) >= CONCENTRATED]
+    ref = {int(d): circular_mean(y[:, [d]], p) for d, p in periodic}
+    cx = {d: (circular_mean(x[:, [d]], p) if int(d) in apart else ref[int(d)]) for d, p in periodic}
+    return unroll(x, periodic, cx), unroll(y, periodic, ref), apart
 
 
 def mean_error(x: Any, y: Any, *, periodic: Periodic = ()) -> float:
-    """|mean(X) - mean(Y)|, Euclidean; a periodic coordinate's difference is that of the clouds'
-    circular means (each cloud's mean in its own window), wrapped into [-period/2, period/2)."""
-    x, y = _own_windows(_as_np(x), _as_np(y), periodic)
+    """|mean(X) - mean(Y)|, Euclidean; where both clouds are concentrated in a periodic coordinate
+    its difference is that of their circular means, wrapped into [-period/2, period/2)
+    (`_own_windows`)."""
+    x, y, apart = _own_windows(_as_np(x), _as_np(y), periodic)
     diff = x.mean(0) - y.mean(0)
     for dim, period in periodic:
-        diff[dim] = (diff[dim] + period / 2.0) % period - period / 2.0
+        if int(dim) in apart:
+            diff[dim] = (diff[dim] + period / 2.0) % period - period / 2.0
     return float(np.linalg.norm(diff))
 
 
 def cov_error(x: Any, y: Any, *, periodic: Periodic = ()) -> float | None:
-    """||Cov X - Cov Y||_F / ||Cov Y||_F; None when Cov Y = 0 (a single Dirac). Each cloud's
-    covariance in its own window (periodic coordinates unrolled around its own circular mean)."""
-    x, y = _own_windows(_as_np(x), _as_np(y), periodic)
+    """||Cov X - Cov Y||_F / ||Cov Y||_F; None when Cov Y = 0 (a single Dirac). The clouds unrolled
+    as `_own_windows` does."""
+    x, y, _ = _own_windows(_as_np(x), _as_np(y), periodic)
     cx = np.atleast_2d(np.cov(x, rowvar=False))
     cy = np.atleast_2d(np.cov(y, rowvar=False))
     den = np.linalg.norm(cy)

@@ -124,7 +124,7 @@ def _rollout_resolved(problem) -> dict[str, Any]:
     if problem.domain.bounded and problem.domain.periodic:
         # since 2026-12-25 the mean and covariance errors take each cloud around its own circular
         # mean (a start across the target's antipode was split by the target's window)
-        marks["periodic_moments"] = "own window"
+        marks["periodic_moments"] = "own window where both are concentrated"
     if problem.domain.bounded and len(problem.domain.periodic) == problem.d:
         # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
         # e^kappa per coordinate too large: the kl metric, the handover's weight)
@@ -138,7 +138,7 @@ def _robustness_resolved(problem) -> dict[str, Any]:
 
     out = _algorithm_and_plot(problem)
     if problem.domain.bounded and problem.domain.periodic:
-        out["periodic_moments"] = "own window"  # as the rollout's, since 2026-12-25
+        out["periodic_moments"] = "own window where both are concentrated"  # as the rollout's
     if len(dynamics_parameters(problem)) < len(problem.parameters):
         # since 2026-12-25 a parameter that is not in the dynamics (an obstacle's radius) gets no series
         out["parameters_swept"] = list(dynamics_parameters(problem))
