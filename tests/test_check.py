@@ -336,6 +336,16 @@ def test_fields_that_are_not_real_on_part_of_the_domain_fail_the_check_by_name()
     assert ok["finite"]["ok"] and "finite" not in check_summary(ok)
 
 
+def test_fields_with_abs_or_sign_are_not_called_smooth():
+    # sign(y) switches on y = 0: the theorems' smooth fields hold only up to that set (measure zero)
+    torus = dict(lower=(-math.pi, -math.pi), upper=(math.pi, math.pi), periodic=(0, 1))
+    r = make("a b", [("sign(b)", "0"), ("0", "1")], **torus)
+    assert r["nonsmooth"] == ["u1's a component sign(b)"]
+    assert r["verdict"]["status"] == "up_to_measure_zero" and "not smooth where abs or sign" in check_summary(r)
+    smooth = make("a b", [("cos(b)", "0"), ("0", "1")], **torus)
+    assert smooth["nonsmooth"] == [] and "not smooth" not in check_summary(smooth)
+
+
 def test_a_field_singular_at_the_target_centre_gets_a_verdict(tmp_path):
     # auto's noise rate at the target's centre evaluated 1/x at x = 0 in Python floats: ZeroDivisionError
     from diffplan.problem.loader import load_problem_text as text

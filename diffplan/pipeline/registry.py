@@ -153,7 +153,7 @@ def _check_resolved(problem) -> dict[str, Any]:
     out = {} if problem.check.depth else {"lie_depth": "driftless: extended where only the singular set lacks rank"}
     # since 2026-12-25 the dynamics are tested finite and real at the samples first (log(x) on a domain
     # with x < 0 read as a rank drop before)
-    out["finite"] = "tested at the samples"
+    out["finite"] = "tested at the samples; fields with abs or sign named as not smooth"
     # since 2026-12-25 a box whose coordinates all wrap but at most one (a torus, a slab) has no edges
     # and corners, so the verdict no longer says it is not C^2 (the key moves for those problems only)
     dom = problem.domain

@@ -131,6 +131,20 @@ def _finiteness(problem: Problem, system: CompiledSystem, points: np.ndarray) ->
             "points": [[float(v) for v in p] for p in points[bad][:3]], "fields": fields}
 
 
+def _nonsmooth(problem: Problem, system: CompiledSystem) -> list[str]:
+    """The drift and input components that use abs or sign: not smooth where their argument is 0,
+    while the theorems assume smooth fields (the switching set has measure zero)."""
+    import sympy
+
+    out = []
+    named = [("drift", system.g0)] + [(u, g) for u, g in zip(problem.controls, system.g)]
+    for name, field in named:
+        for state, e in zip(problem.states, field):
+            if sympy.sympify(e).has(sympy.Abs, sympy.sign):
+                out.append(f"{name}'s {state} component {show(e)}")
+    return out
+
+
 def _finite_phrase(f: dict) -> str:
     where = ", ".join(format_point(p) for p in f["points"][:2])
     return (f"the dynamics are not finite (or not real) at {f['fraction_bad']:.0%} of the sample points "
@@ -221,6 +235,7 @@ def _run_check(problem: Problem, system: CompiledSystem) -> dict:
         "boundary": boundary,
         "densities": _densities(problem),
         "finite": _finiteness(problem, system, points),
+        "nonsmooth": _nonsmooth(problem, system),
     }
     result["verdict"] = _verdict(result)
     result["exit_code"] = check_exit_code(result)
@@ -267,6 +282,9 @@ def _verdict(r: dict) -> dict:
             reasons.append('Assumption "Smoothness of Density" fails (' + ", ".join(bad) + ")")
         if b["failures"] and not b["positive_measure_failures"]:
             caveats.append(_boundary_phrase(b) + ", a set of measure zero")
+        if r.get("nonsmooth"):
+            caveats.append("the fields are not smooth where abs or sign switches ("
+                           + "; ".join(r["nonsmooth"][:3]) + "), which the theorems assume")
         if b.get("box_edges", b["bounded"]):
             caveats.append("a box is not a C^2 boundary (its edges and corners)")
         elif not b["c2_boundary"]:
