@@ -348,4 +348,14 @@ def test_an_early_miss_from_the_forward_terminal_law_asks_for_a_shorter_horizon(
 
     got = advice(QUAD_LINE, "line.yaml")
     assert "strays from the forward law early" in got and "--set horizon=1" in got and "shorter" in got
+    assert got.count("shorter horizon") == 1
     assert "longer horizon" in advice(UNICYCLE, "unicycle.yaml")
+    # a late miss too: a unicycle on the open plane ended 2.1 times too wide in y at horizon 5 (cov error
+    # 0.70), 0.35 at 2.5 and 0.89 with 16000 forward particles, the advice for a late miss otherwise
+    q = load_text(QUAD_LINE, [], name="late.yaml")
+    late = target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.6]),
+                       horizon=2.0)["advice"]
+    assert "last quarter" in late and late.index("--set horizon=1") < late.index("more forward.particles")
+    q = load_text(UNICYCLE, [], name="late-u.yaml")
+    assert "shorter horizon" not in target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001},
+                                                _series([1.0, 1.0, 1.0, 1.6]), horizon=2.0)["advice"]

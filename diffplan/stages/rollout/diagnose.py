@@ -483,6 +483,12 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     deep = _deep_brackets(problem)
     if deep:
         more = f"{deep}; or {more}"
+    short = None
+    if not problem.noise.has_density:  # the reverse starts from p^f_T itself: nothing mixes, its spread is undone
+        short = (f"a shorter horizon (with `noise: forward` the reverse starts from the forward law at T, which need "
+                 f"not mix, and undoes all of its spread): --set horizon={float(f'{problem.horizon / 2:.2g}'):g}")
+        if where != "early":
+            more = f"{short}; or {more}"
     if where == "late":
         return (f"the rollout follows the forward law until the last quarter of the path, where the scores are "
                 f"sharpest and a KDE of few particles smooths them most: {more}")
@@ -490,12 +496,7 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
         tips = []
         if has_walls(problem.domain) and algorithm_of(problem).score_targets and problem.train.walls == "none":
             tips.append("--set train.walls=renormalize (the KDE near the walls pulls particles inwards)")
-        if problem.noise.has_density:
-            tips.append("a longer horizon if the forward stage warned that its law had not mixed")
-        else:  # the reverse starts from p^f_T itself: nothing mixes, and all of its spread must be undone
-            short = float(f"{problem.horizon / 2:.2g}")
-            tips.append(f"a shorter horizon (with `noise: forward` the reverse starts from the forward law at T, "
-                        f"which need not mix, and undoes all of its spread): --set horizon={short:g}")
+        tips.append(short or "a longer horizon if the forward stage warned that its law had not mixed")
         return (f"the rollout strays from the forward law early, in the first half of the path, where the forward "
                 f"law is far from the target: {'; '.join(tips)}; else {more}")
     if where == "middle":
