@@ -217,10 +217,12 @@ def drift_escape_time(system: CompiledSystem, x0: np.ndarray, span: float, h: fl
         radial = np.einsum("nd,nd->n", np.asarray(x0, dtype=np.float64) - c, out)
     if not (np.nan_to_num(radial, nan=-1.0) > 0).mean() > 0.5:
         return None
+    def f(y):
+        return -system.drift(y)
+
     found = []
     for step in (h, h / 8):
         x = torch.as_tensor(np.asarray(x0, dtype=np.float64))
-        f = lambda y: -system.drift(y)  # noqa: E731
         n = int(np.ceil(span / step))
         hit = None
         with torch.no_grad(), np.errstate(all="ignore"):
