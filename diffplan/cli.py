@@ -211,7 +211,9 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
     from .stages.check.stage import check_exit_code
 
     art = pipe.get("check")
-    result = art.meta
+    # the key leaves out the name: a cached verdict of another file with the same system is this
+    # file's verdict, under this file's name
+    result = {**art.meta, "problem": pipe.problem.name}
     if json_:
         _emit(result)
     else:

@@ -70,6 +70,17 @@ def test_bad_override_exits_2(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+def test_a_cached_check_of_another_file_shows_this_files_name(tmp_path):
+    """Two files with the same system share the check's artifact (the name is not in its key);
+    the second file's check is titled with its own name, not the first's."""
+    other = tmp_path / "other.yaml"
+    other.write_text("name: my-robot\n" + UNICYCLE.read_text())
+    assert diffplan("check", str(UNICYCLE), cwd=tmp_path).returncode == 0
+    out = diffplan("check", str(other), cwd=tmp_path)
+    assert out.returncode == 0 and "check cached" in out.stderr
+    assert "check: my-robot" in out.stdout and "check: unicycle" not in out.stdout
+
+
 def test_check_json_status_and_staleness(tmp_path):
     out = diffplan("check", str(UNICYCLE), "--json", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
