@@ -56,6 +56,18 @@ def error_of(text, overrides=()) -> str:
 
 
 # ------------------------------------------------------------ shipped problems
+def test_a_mean_on_a_periodic_coordinate_is_taken_modulo_its_period():
+    """A heading of -0.3 on a window [0, 2 pi] is the point 2 pi - 0.3 of the circle: the same
+    problem (and keys) as that written out, where it was refused as outside the domain."""
+    seam = BASE.replace("theta: [-pi, pi]}", "theta: [0, 2*pi]}")
+    a = load(seam.replace("mean: [0, 0, 0]", "mean: [0, 0, -0.3]"))
+    b = load(seam.replace("mean: [0, 0, 0]", f"mean: [0, 0, {2 * np.pi - 0.3!r}]"))
+    assert a.target.mean[2] == pytest.approx(2 * np.pi - 0.3, abs=1e-12)
+    assert a.fingerprint("rollout") == b.fingerprint("rollout")
+    # a linear coordinate is not wrapped
+    assert "x = 7 is not in [-3, 3]" in error_of(seam.replace("mean: [0, 0, 0]", "mean: [7, 0, -0.3]"))
+
+
 def test_every_shipped_problem_is_here():
     assert shipped_ids() == ["five_d_bilinear", "lti_bistable", "plane_box", "unicycle", "unicycle_obstacles",
                             "unstable_oscillator"]
@@ -350,6 +362,13 @@ GOLDEN = [
      "the domain (x in [-3, 3], y in [-3, 3])"),
     ("target outside", BASE.replace("mean: [0, 0, 0]", "mean: [4, 0, 0]"),
      "p.yaml:10:27: target.gaussian.mean: (4, 0, 0) lies outside the domain: x = 4 is not in [-3, 3]"),
+    ("uniform across a seam", BASE.replace("theta: [-pi, pi]}", "theta: [0, 2*pi]}").replace(
+        "target: {gaussian: {mean: [0, 0, 0], cov: 0.2}}",
+        "target: {uniform: {box: {x: [-1, 1], y: [-1, 1], theta: [-0.5, 0.5]}}}"),
+     "p.yaml:10:57: target.uniform.box.theta: [-0.5, 0.5] reaches outside the domain: theta = -0.5 is not "
+     "in [0, 6.28318530718]; `theta` wraps, but a uniform interval must lie inside its window "
+     "[0, 6.28318530718]: to straddle the seam at 0, shift the window in domain.box (for example "
+     "theta: [-3.14159265359, 3.14159265359])"),
     ("target in obstacle", BASE + "obstacles:\n  - {box: {lower: {x: -1, y: -1}, upper: {x: 1, y: 1}}}\n",
      "p.yaml:10:27: target.gaussian.mean: (0, 0, 0) lies inside obstacles[0]"),
     ("state without bounds", BASE.replace(", theta: [-pi, pi]", ""),

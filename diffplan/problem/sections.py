@@ -487,6 +487,15 @@ class ProblemReader(NodeReader):
         d = self.domain
         return ", ".join(f"{self.states[i]} in [{fmt(d.lower[i])}, {fmt(d.upper[i])}]" for i in dims)
 
+    def wrap_periodic(self, point: Sequence[float]) -> tuple[float, ...]:
+        """A full state with each periodic coordinate moved into the domain's window by whole
+        periods (a heading of -0.3 on [0, 2 pi] is 2 pi - 0.3): the same point of the circle."""
+        d, out = self.domain, [float(v) for v in point]
+        for i, P in d.periods():
+            if not d.lower[i] <= out[i] <= d.upper[i]:
+                out[i] = float(d.lower[i] + np.mod(out[i] - d.lower[i], P))
+        return tuple(out)
+
     def outside(self, point: Sequence[float], dims: Sequence[int]) -> str | None:
         """Why `point` (coordinates `dims`) is outside the bounded domain, or None."""
         d = self.domain
@@ -536,7 +545,7 @@ class ProblemReader(NodeReader):
         return tuple(tuple(float(v) for v in row) for row in mat)
 
     def mean(self, node: Node, path: str, obstacles: Sequence = ()) -> tuple[float, ...]:
-        m = self.vector(node, path)
+        m = self.wrap_periodic(self.vector(node, path))
         why = self.outside(m, range(len(m)))
         if why:
             raise node.error(path, f"{fmt_vec(m)} lies outside the domain: {why}")

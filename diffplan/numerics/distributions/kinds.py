@@ -246,6 +246,13 @@ class UniformTarget(_TargetKind):
                 n, q = box[i]
                 lo, hi = r.interval(n, q)
                 why = r.outside((lo, hi), (i, i))
+                if why and i in r.domain.periodic:
+                    dlo, dhi = r.domain.lower[i], r.domain.upper[i]
+                    raise n.error(q, f"[{r.fmt(lo)}, {r.fmt(hi)}] reaches outside the domain: {why}; `{s}` "
+                                     f"wraps, but a uniform interval must lie inside its window "
+                                     f"[{r.fmt(dlo)}, {r.fmt(dhi)}]: to straddle the seam at {r.fmt(dlo)}, "
+                                     f"shift the window in domain.box (for example {s}: "
+                                     f"[{r.fmt(dlo - (dhi - dlo) / 2)}, {r.fmt(dhi - (dhi - dlo) / 2)}])")
                 if why:
                     raise n.error(q, f"[{r.fmt(lo)}, {r.fmt(hi)}] reaches outside the domain: {why}")
             elif r.domain.bounded:
