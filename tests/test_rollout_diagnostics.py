@@ -359,3 +359,74 @@ def test_an_early_miss_from_the_forward_terminal_law_asks_for_a_shorter_horizon(
     q = load_text(UNICYCLE, [], name="late-u.yaml")
     assert "shorter horizon" not in target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001},
                                                 _series([1.0, 1.0, 1.0, 1.6]), horizon=2.0)["advice"]
+
+
+TWO_SPOTS = """
+states: [x, theta]
+controls: [u, w]
+dynamics: {inputs: {u: [1, 0], w: [0, 1]}}
+domain: {box: {x: [-3, 3], theta: [-pi, pi]}, periodic: [theta]}
+target:
+  mixture:
+    - {weight: 2, mean: [-1.5, 3.0], cov: [0.05, 0.05]}
+    - {weight: 1, mean: [1.5, 0], cov: [0.1, 0.02]}
+horizon: 1.0
+dt: 0.05
+"""
+
+
+def test_a_mixtures_split_counts_each_point_at_its_likeliest_component(load_text):
+    from diffplan.numerics.distributions.laws import target_distribution
+    from diffplan.numerics.metrics import component_shares, component_stats
+
+    p = load_text(TWO_SPOTS)
+    fresh = target_distribution(p).sample(20000, torch.Generator().manual_seed(0)).numpy()
+    assert component_shares(p, fresh) == pytest.approx([2 / 3, 1 / 3], abs=0.01)  # well apart: the weights
+    # and each component's points have its variances, the heading's around 3.0 across the seam
+    assert np.ravel(component_stats(p, fresh)["variance"]) == pytest.approx([0.05, 0.05, 0.1, 0.02], rel=0.05)
+    # a point across the seam from the first component's heading (3.0) is that component's
+    assert component_shares(p, np.array([[-1.5, -3.1], [1.4, 0.1], [-1.4, 3.1]])) == pytest.approx([2 / 3, 1 / 3])
+    # a Gaussian target, and a mixture with a Dirac, have no split (dirac_fraction counts Diracs)
+    assert component_shares(load_text(SQUARE % (0.05, 20)), fresh) is None
+    assert component_shares(load_text(TWO_SPOTS.replace("cov: [0.1, 0.02]", "cov: 0")), fresh) is None
+    # the rollouts cached before these figures are recomputed, where the target has them
+    from diffplan.pipeline.registry import _rollout_resolved
+
+    assert "mixture_split" in _rollout_resolved(p)
+    assert "mixture_split" not in _rollout_resolved(load_text(TWO_SPOTS.replace("cov: [0.1, 0.02]", "cov: 0")))
+
+
+def test_a_miss_on_a_mixture_gives_the_split_only_where_it_is_off(load_text):
+    p = load_text(TWO_SPOTS)
+    floor = {"energy_ratio": 0.004, "cov_error": 0.05, "component_share": [0.66, 0.34],
+             "component_variance": [[0.05, 0.05], [0.1, 0.02]]}
+    off = target_miss(p, {"energy_ratio": 0.046, "cov_error": 0.07, "component_share": [0.55, 0.45],
+                          "component_weight": [2 / 3, 1 / 3]}, floor, None, horizon=1.0)
+    assert off["split"]["off"] is True
+    assert ("The end holds 55.0%, 45.0% of the particles at the target's components, against 66.0%, 34.0% for a "
+            "fresh target sample (weights 66.7%, 33.3%; each point counted at the component of the largest weighted "
+            "density): the split between the components is off.") in target_miss_warning(off)
+    near = target_miss(p, {"energy_ratio": 0.046, "cov_error": 0.07, "component_share": [0.63, 0.37],
+                           "component_weight": [2 / 3, 1 / 3], "component_variance": [[0.25, 0.06], [0.1, 0.01]]},
+                       floor, None, horizon=1.0)
+    assert near["split"]["off"] is False and "within 5% of it in every component." in target_miss_warning(near)
+    # the whole mixture's moments can be right while each component is too wide: its variances name it
+    assert ("Within the components the end's variances are off a fresh target sample's (times theirs): "
+            "component 1 (weight 67%) x 5; component 2 (weight 33%) theta 0.5.") in target_miss_warning(near)
+    assert "Within the components" not in target_miss_warning(off)  # no variances measured
+    # a Gaussian target has no split
+    assert target_miss(load_text(SQUARE % (0.05, 20)), {"energy_ratio": 0.046, "cov_error": 0.07}, floor, None,
+                       horizon=1.0)["split"] is None
+
+
+def test_a_rollout_onto_a_mixture_measures_the_split_beside_a_fresh_samples(tmp_path):
+    text = SQUARE % (0.05, 20)
+    text = text.replace("target: {gaussian: {mean: [0.5, 0.5], cov: 0.05}}",
+                        "target: {mixture: [{weight: 3, mean: [0.5, 0.5], cov: 0.02},"
+                        " {mean: [-0.5, -0.5], cov: 0.02}]}")
+    meta = rollout(text, tmp_path)
+    m, split = meta["metrics"], meta["target_miss"]["split"]
+    assert len(m["component_share"]) == 2 and sum(m["component_share"]) == pytest.approx(1.0)
+    assert m["component_weight"] == pytest.approx([0.75, 0.25])
+    assert split["fresh"] == pytest.approx([0.75, 0.25], abs=0.06)  # 300 fresh samples
+    assert len(split["variance_ratio"]) == 2 and all(len(r) == 2 for r in split["variance_ratio"])

@@ -40,7 +40,7 @@ __all__ = [
     "Periodic", "restrict_periodic", "circular_mean", "unroll", "energy_distance", "sliced_w2",
     "is_degenerate", "kde_kl_estimate", "mean_error", "cov_error", "DISTANCES", "distribution_metrics",
     "ratio", "target_set_metrics", "problem_periodic", "inside_obstacle", "outside_domain",
-    "compare_to_target", "moments",
+    "compare_to_target", "moments", "component_shares", "component_stats",
 ]
 
 Periodic = Sequence[tuple[int, float]]
@@ -323,6 +323,46 @@ def target_set_metrics(problem, x: Any, *, dirac_radius: float, level: float = 0
     return problem.target.target_set(x, member, dirac_radius)
 
 
+def component_shares(problem, x: Any) -> list[float] | None:
+    """The share of a cloud at each component of a mixture target of two or more Gaussian
+    components (every one with a density), each point counted at the component of the largest
+    weighted density, log w_k + log N(x; m_k, C_k), its periodic differences wrapped; None for any
+    other target (a Dirac has no density: `dirac_fraction` counts those). A fresh target sample
+    scores the weights up to the components' overlap (docs/theory.md#rollout-diagnostics)."""
+    stats = component_stats(problem, x)
+    return None if stats is None else stats["share"]
+
+
+def component_stats(problem, x: Any) -> dict[str, Any] | None:
+    """`component_shares` and, per component, the variance of each coordinate of the points counted
+    at it (periodic differences to the component's mean wrapped; None for a component with fewer
+    than two points): {"share": (K,), "variance": (K, d)}; None where `component_shares` is."""
+    t = problem.target
+    if getattr(t, "kind", None) != "mixture" or len(t.means) < 2:
+        return None
+    covs = [np.array(c, dtype=float) for c in t.covs]
+    if any(np.linalg.eigvalsh(c).min() <= 0 for c in covs):
+        return None
+    x = _as_np(x)
+    if len(x) == 0:
+        return None
+    periods = _periods_vector(x.shape[1], problem_periodic(problem))
+    wrap = periods > 0
+    scores, diffs = [], []
+    for w, m, c in zip(t.weights, t.means, covs):
+        diff = x - np.array(m, dtype=float)
+        diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
+        chol = np.linalg.cholesky(c)
+        z = np.linalg.solve(chol, diff.T)
+        scores.append(math.log(w) - np.log(np.diag(chol)).sum() - 0.5 * (z ** 2).sum(0))
+        diffs.append(diff)
+    k = np.argmax(np.stack(scores), 0)
+    share = [float((k == j).mean()) for j in range(len(t.means))]
+    variance = [[float(v) for v in diffs[j][k == j].var(0, ddof=1)] if (k == j).sum() >= 2 else None
+                for j in range(len(t.means))]
+    return {"share": share, "variance": variance}
+
+
 def problem_periodic(problem) -> tuple[tuple[int, float], ...]:
     """The problem's periodic coordinates as (dim, period) pairs."""
     return Domain.periods(problem.domain)
@@ -358,7 +398,8 @@ def compare_to_target(problem, terminal: Any, start: Any, target: Any, *, plot_d
     energy_distance, energy_distance_start, energy_ratio); the three distances
     distances again on the plot coordinates with a `_plot` suffix
     (energy_ratio_plot, cov_error_plot, ...); the target-set fractions (in_target,
-    in_target_start, dirac_*); in_obstacle_final, outside_domain_final.
+    in_target_start, dirac_*); for a mixture of Gaussians component_share (and _start),
+    component_weight and component_variance; in_obstacle_final, outside_domain_final.
     """
     terminal, start, target = _as_np(terminal), _as_np(start), _as_np(target)
     periodic = problem_periodic(problem)
@@ -382,6 +423,12 @@ def compare_to_target(problem, terminal: Any, start: Any, target: Any, *, plot_d
     for key, value in target_set_metrics(problem, start, dirac_radius=dirac_radius).items():
         if key != "dirac_weight":
             out[f"{key}_start"] = value
+    stats = component_stats(problem, terminal)
+    if stats is not None:
+        out["component_share"] = stats["share"]
+        out["component_share_start"] = component_shares(problem, start)
+        out["component_weight"] = [float(w) for w in problem.target.weights]
+        out["component_variance"] = stats["variance"]
     out["in_obstacle_final"] = float(inside_obstacle(problem, terminal).mean())
     out["outside_domain_final"] = float(outside_domain(problem, terminal).mean())
     return out

@@ -129,6 +129,13 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
         # e^kappa per coordinate too large: the kl metric, the handover's weight)
         marks["kde_torus"] = "normalised"
+    import numpy as np
+
+    t = problem.target
+    if t.kind == "mixture" and len(t.means) > 1 and all(np.linalg.eigvalsh(np.array(c)).min() > 0 for c in t.covs):
+        # since 2026-12-25: the end's share and variances at each Gaussian component (`component_share`,
+        # `component_variance`), and a miss gives them beside a fresh target sample's
+        marks["mixture_split"] = "largest weighted density"
     return {**_algorithm_and_plot(problem), "kl_series": "mean of w - 1 - log w", "target_miss": 5, **start,
             **marks}
 

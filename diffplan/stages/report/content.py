@@ -121,6 +121,8 @@ OTHER_DOCS = {  # metrics of a `start` (docs/theory.md#start-distributions)
     "first_leg_energy_distance_start": "energy distance of p_start to fresh p_n samples",
     "first_leg_energy_ratio": "the first leg's end against p_n: its energy distance over p_start's",
     "energy_ratio_noise": "the end's energy distance to the target over that of fresh p_n samples",
+    "component_weight": "the weights of the target's Gaussian components (normalised)",
+    "component_variance": "per Gaussian component, the variance of each coordinate of the end's points counted at it",
 }
 
 
@@ -128,6 +130,7 @@ PAIRED_DOCS = {
     "in_target": "fraction inside the target set (95% ellipsoid / Dirac radius / box)",
     "dirac_fraction": "fraction within rollout.dirac_radius of each Dirac",
     "dirac_distance_median": "median distance to the nearest Dirac",
+    "component_share": "share at each Gaussian component of the target (largest weighted density)",
 }
 
 

@@ -54,6 +54,9 @@ def summary_table(metrics: dict[str, Any]):
                       format_value(metrics.get("dirac_fraction_start")), "")
         table.add_row("dirac_distance_median", format_value(metrics.get("dirac_distance_median")),
                       format_value(metrics.get("dirac_distance_median_start")), "")
+    if metrics.get("component_share") is not None:
+        table.add_row("component_share", format_value(metrics.get("component_share")),
+                      format_value(metrics.get("component_share_start")), "")
     if "first_leg_energy_distance" in metrics:  # a `start`: the first leg's end against p_n
         table.add_row("first leg vs p_n (energy)", format_value(metrics["first_leg_energy_distance"]),
                       format_value(metrics.get("first_leg_energy_distance_start")),

@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -61,6 +61,7 @@ MISS_FLOOR = 2.0  # a figure counts as missed only above this many times a fresh
 PATH_DEVIATION = 0.15  # where the path strays: mean or covariance deviation from p^f_{T-t} above this
 LATE_SHARE = 0.25  # a stray that starts in the last quarter of the path (s = T - t <= this x T): "late"
 EARLY_SHARE = 0.5  # one that starts in the first half (s = T - t >= this x T): "early"; between: "middle"
+SPLIT_OFF = 0.05  # a mixture miss calls the split off where a share is off a fresh sample's by more
 COORDINATE_SPREAD = 1.5  # a miss names the coordinates whose end variance is this many times the target's, or 1 / this
 # a covariance miss names the entries of the end's covariance that make up this share of its squared
 # difference from the target's, at most COV_PARTS of them (`covariance_parts`)
@@ -462,7 +463,16 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
     if path is not None:  # the coordinates whose spread at the end is off the target's, by name
         path["states"] = list(problem.states)
         path["coordinate_spread"] = COORDINATE_SPREAD
-    out = {"missed": bool(failed), "failed": failed, "path": path, "where": where,
+    split = None
+    share, fresh = metrics.get("component_share"), floor.get("component_share")
+    if share is not None and fresh is not None:
+        split = {"share": [float(v) for v in share], "fresh": [float(v) for v in fresh],
+                 "weights": [float(w) for w in metrics.get("component_weight") or ()], "threshold": SPLIT_OFF,
+                 "off": bool(max(abs(a - b) for a, b in zip(share, fresh)) > SPLIT_OFF),
+                 "variance_ratio": _component_variance_ratio(metrics.get("component_variance"),
+                                                             floor.get("component_variance"))}
+    out = {"missed": bool(failed), "failed": failed, "path": path, "where": where, "split": split,
+           "states": list(problem.states),
            "thresholds": {name: threshold for name, threshold in checks}, "floor_factor": MISS_FLOOR,
            "definition": (f"a miss: the end's energy ratio above {MISS_ENERGY_RATIO:g} or its covariance error above "
                           f"{MISS_COV_ERROR:g}, and above {MISS_FLOOR:g} times a fresh target sample's of the "
@@ -471,6 +481,29 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
     if failed:
         out["advice"] = _miss_advice(problem, where, path)
     return out
+
+
+def _component_variance_ratio(end, fresh) -> list | None:
+    """(K, d): each component's variance of each coordinate at the end over a fresh target sample's
+    (None where either has too few points there, or a fresh variance is 0)."""
+    if not end or not fresh:
+        return None
+    return [None if a is None or b is None else [float(u / v) if v > 0 else None for u, v in zip(a, b)]
+            for a, b in zip(end, fresh)]
+
+
+def _component_spread_text(split: dict[str, Any], states: Sequence[str]) -> str:
+    """'component 1 (weight 67%): x 4.7, y 2 times; component 2 ...': the coordinates of each
+    component whose variance at the end is off a fresh sample's by more than COORDINATE_SPREAD."""
+    parts = []
+    for k, (w, ratios) in enumerate(zip(split["weights"], split.get("variance_ratio") or ())):
+        if ratios is None:
+            continue
+        off = [(n, r) for n, r in zip(states, ratios)
+               if r is not None and not 1 / COORDINATE_SPREAD <= r <= COORDINATE_SPREAD]
+        if off:
+            parts.append(f"component {k + 1} (weight {w:.0%}) " + ", ".join(f"{n} {r:.2g}" for n, r in off))
+    return "; ".join(parts)
 
 
 def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str:
@@ -595,6 +628,18 @@ def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
     by_state = _off_coordinates(path)
     if by_state:
         text += f"\n  At the end, {by_state}."
+    split = miss.get("split")
+    if split:
+        pct = lambda v: ", ".join(f"{x:.1%}" for x in v)  # noqa: E731
+        verdict = ("the split between the components is off" if split["off"] else
+                   f"within {split['threshold']:.0%} of it in every component")
+        text += (f"\n  The end holds {pct(split['share'])} of the particles at the target's components, against "
+                 f"{pct(split['fresh'])} for a fresh target sample (weights {pct(split['weights'])}; each point "
+                 f"counted at the component of the largest weighted density): {verdict}.")
+        spread = _component_spread_text(split, miss.get("states") or ())
+        if spread:
+            text += (f"\n  Within the components the end's variances are off a fresh target sample's (times "
+                     f"theirs): {spread}.")
     if any(f["name"] == "cov_error" for f in miss["failed"]):
         parts = _cov_parts_text(path)
         if parts:

@@ -635,7 +635,8 @@ def _sampling_floor(problem, tgt: np.ndarray, metrics: dict[str, Any]) -> dict[s
     periodic = M.problem_periodic(problem)
     return {"energy_ratio": M.ratio(M.energy_distance(fresh, tgt, periodic=periodic),
                                     metrics.get("energy_distance_start")),
-            "cov_error": M.cov_error(fresh, tgt, periodic=periodic)}
+            "cov_error": M.cov_error(fresh, tgt, periodic=periodic),
+            **{f"component_{k}": v for k, v in (M.component_stats(problem, fresh) or {}).items()}}
 
 
 def _target_leg(series: dict[str, Any], split: float | None) -> dict[str, Any]:
