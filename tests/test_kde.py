@@ -229,6 +229,31 @@ def test_bandwidth_rules():
         GaussianKDE(_gauss(10, 0), bandwidth=-1.0)
 
 
+def test_a_kernel_whitened_within_groups_has_the_modes_own_spread_and_a_closer_score():
+    """Two modes 6 apart, each N(., 0.05 I) (x wrapping on a circle too): whitened by the whole
+    cloud, the kernel in x is as wide as the distance between them; by the pooled covariance
+    within the modes, their own width. The grouped estimate's score is then closer to the exact one."""
+    g = torch.Generator().manual_seed(0)
+    n = 4000
+    lab = (torch.rand(n, generator=g) < 2 / 3).long()
+    centre = torch.stack([torch.where(lab == 1, -3.0, 3.0), torch.zeros(n)], 1).double()
+    x = centre + math.sqrt(0.05) * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    plain = GaussianKDE(x, bandwidth="scott")
+    grouped = GaussianKDE(x, bandwidth="scott", groups=lab)
+    cov_of = lambda k: torch.linalg.inv(k.W.T @ k.W)  # noqa: E731  W Sigma W^T = I
+    assert float(cov_of(plain)[0, 0]) == pytest.approx(0.05 + 9 * 8 / 9, rel=0.05)  # 0.05 + the modes' spread
+    assert np.diag(cov_of(grouped).numpy()) == pytest.approx([0.05, 0.05], rel=0.06)
+    q = x[:500]
+    exact = -(q - centre[:500]) / 0.05  # the modes do not overlap
+    err = lambda k: float((k.score(q, leave_one_out=True) - exact).norm(dim=1).mean())  # noqa: E731
+    assert err(grouped) < 0.7 * err(plain)  # 0.54 times measured
+    # a periodic coordinate is centred on each group's circular mean: one mode at 0, one across the seam at pi
+    y = x.clone()
+    y[:, 1] = torch.remainder(y[:, 1] + torch.where(lab == 1, math.pi, 0.0) + math.pi, 2 * math.pi) - math.pi
+    per = GaussianKDE(y, bandwidth="scott", periodic=((1, 2 * math.pi),), groups=lab)
+    assert 1 / float(per.W[1, 1]) ** 2 == pytest.approx(0.05, rel=0.06)
+
+
 def test_bandwidth_scale_narrows_the_kernel_and_its_bias():
     """The KDE of N(0, 1) with kernel N(0, h^2) is N(0, 1 + h^2) in expectation: its score at x
     is -x / (1 + h^2), so scale 0.5 (h = 0.25 from 0.5) moves it from -0.8 x to -0.94 x."""
@@ -405,3 +430,30 @@ def test_the_kde_law_renormalised_at_the_obstacles_is_the_exported_modules_law(n
     assert float((module(torch.full((3,), t, dtype=torch.float64), x) - u).abs().max()) < 1e-5
     moved = (u - box_only.evaluate(t, x)).norm(dim=1)
     assert float(moved[:2].min()) > 0.1 and float(moved[2]) < 1e-3, moved
+
+
+def test_the_score_targets_group_a_mixtures_particles_by_the_component_they_start_at():
+    from types import SimpleNamespace
+
+    from diffplan.pipeline.registry import _algorithm
+    from diffplan.problem.loader import load_problem_text
+    from diffplan.stages.train.score import kde_groups
+
+    text = """
+states: [x, y]
+controls: [u, v]
+dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
+domain: {box: {x: [-2, 2], y: [-2, 2]}}
+target: {mixture: [{weight: 2, mean: [-1, 0], cov: 0.05}, {mean: [1, 0.5], cov: 0.05}]}
+horizon: 1.0
+dt: 0.05
+"""
+    p = load_problem_text(text)
+    start = np.array([[-1.1, 0.1], [0.9, 0.4], [-0.2, 0.0], [0.3, 0.3]])
+    later = np.zeros_like(start)  # the labels come from the first snapshot alone
+    forward = SimpleNamespace(times=np.array([0.0, 0.5]), particles=np.stack([start, later]))
+    assert kde_groups(p, forward).tolist() == [0, 1, 0, 1]
+    assert _algorithm(p)["kde_groups"] == "mixture components"
+    mixture = "target: {mixture: [{weight: 2, mean: [-1, 0], cov: 0.05}, {mean: [1, 0.5], cov: 0.05}]}"
+    one = load_problem_text(text.replace(mixture, "target: {gaussian: {mean: [0, 0], cov: 0.05}}"))
+    assert kde_groups(one, forward) is None and "kde_groups" not in _algorithm(one)

@@ -68,10 +68,33 @@ def _wrap(diff: torch.Tensor, period: torch.Tensor) -> torch.Tensor:
     return diff - period * torch.round(diff / period)
 
 
-def _whitening(points: torch.Tensor, periodic: dict[int, float]) -> torch.Tensor:
-    """W (d, d) with W Sigma W^T = I; periodic coordinates are scaled only (circular spread)."""
+def _group_centred(x: torch.Tensor, groups: torch.Tensor | None, periodic: dict[int, float]) -> torch.Tensor:
+    """The points less their group's mean (a periodic coordinate: less its circular mean, wrapped):
+    one group (None) centres them on the cloud's mean, which the linear block then subtracts again."""
+    if groups is None:
+        return x
+    out = x.clone()
+    for g in torch.unique(groups):
+        sel = groups == g
+        xs = x[sel]
+        for i in range(x.shape[1]):
+            if i in periodic:
+                P = periodic[i]
+                ang = xs[:, i] * (2 * math.pi / P)
+                centre = torch.atan2(torch.sin(ang).mean(), torch.cos(ang).mean()) * (P / (2 * math.pi))
+                out[sel, i] = _wrap(xs[:, i] - centre, torch.tensor(P, dtype=x.dtype, device=x.device))
+            else:
+                out[sel, i] = xs[:, i] - xs[:, i].mean()
+    return out
+
+
+def _whitening(points: torch.Tensor, periodic: dict[int, float], groups: torch.Tensor | None = None) -> torch.Tensor:
+    """W (d, d) with W Sigma W^T = I; periodic coordinates are scaled only (circular spread).
+    With `groups` (N,) labels, Sigma is the pooled covariance within the groups: a cloud of
+    several separate modes is whitened by the modes' own spread, not by the distance between
+    them (docs/theory.md#kde-score-estimates)."""
     n, d = points.shape
-    x = points.detach()
+    x = _group_centred(points.detach(), groups, periodic)
     per = sorted(periodic)
     rest = [i for i in range(d) if i not in periodic]
     W = torch.zeros(d, d, dtype=x.dtype, device=x.device)
@@ -89,7 +112,8 @@ def _whitening(points: torch.Tensor, periodic: dict[int, float]) -> torch.Tensor
     for i in per:
         P = periodic[i]
         ang = x[:, i] * (2 * math.pi / P)
-        centre = torch.atan2(torch.sin(ang).mean(), torch.cos(ang).mean()) * (P / (2 * math.pi))
+        centre = (torch.atan2(torch.sin(ang).mean(), torch.cos(ang).mean()) * (P / (2 * math.pi))
+                  if groups is None else 0.0)  # grouped: already each group's wrapped difference
         spread = _wrap(x[:, i] - centre, torch.tensor(P, dtype=x.dtype, device=x.device))
         var = float((spread ** 2).mean().clamp_min(1e-12 * P * P))
         W[i, i] = 1.0 / math.sqrt(var)
@@ -275,10 +299,12 @@ class GaussianKDE:
 
     def __init__(self, points: torch.Tensor, bandwidth: Bandwidth = "scott",
                  periodic: Sequence[tuple[int, float]] = (), memory_mb: float = 256.0,
-                 scale: float = 1.0, kernel_of: GaussianKDE | None = None):
+                 scale: float = 1.0, kernel_of: GaussianKDE | None = None, groups: torch.Tensor | None = None):
         """kernel_of: another KDE whose kernel (h, whitening W, periodic coordinates) this one
         uses as it is, bandwidth and scale aside: a subsample's estimate with the full cloud's
-        kernel (the score fit's noise floor, docs/theory.md#is-the-score-fit-good)."""
+        kernel (the score fit's noise floor, docs/theory.md#is-the-score-fit-good).
+        groups: (N,) labels of the points' modes (a mixture target's components); a rule bandwidth
+        then whitens by the pooled covariance within them (`_whitening`)."""
         if points.ndim != 2 or points.shape[0] < 2:
             raise ValueError(f"points must be of shape (N >= 2, d), got {tuple(points.shape)}")
         self.points = points
@@ -289,7 +315,7 @@ class GaussianKDE:
             self.W = kernel_of.W.to(dtype=points.dtype, device=points.device)
             self.bandwidth, self.scale = kernel_of.bandwidth, kernel_of.scale
         else:
-            self._own_kernel(points, bandwidth, periodic, scale)
+            self._own_kernel(points, bandwidth, periodic, scale, groups)
         self._per_idx = sorted(self.periodic)
         self._per_period = (torch.tensor([[self.periodic[i] * float(self.W[i, i]) for i in self._per_idx]],
                                          dtype=points.dtype, device=points.device)
@@ -297,12 +323,13 @@ class GaussianKDE:
         self._zp = (points @ self.W.T)[None]
         self._logdetW = float(torch.log(torch.abs(torch.diagonal(self.W))).sum())
 
-    def _own_kernel(self, points, bandwidth: Bandwidth, periodic, scale: float) -> None:
-        """h and the whitening W from the points: a rule on their covariance, or a number (W = I)."""
+    def _own_kernel(self, points, bandwidth: Bandwidth, periodic, scale: float, groups=None) -> None:
+        """h and the whitening W from the points: a rule on their covariance (pooled within
+        `groups` when given), or a number (W = I)."""
         self.periodic = _parse_periodic(periodic, self.d)
         if isinstance(bandwidth, str):
             self.h = bandwidth_factor(bandwidth, self.n, self.d)
-            self.W = _whitening(points, self.periodic)
+            self.W = _whitening(points, self.periodic, groups)
         else:
             if not float(bandwidth) > 0:
                 raise ValueError(f"bandwidth must be 'scott', 'silverman' or a positive number, got {bandwidth!r}")

@@ -40,7 +40,7 @@ __all__ = [
     "Periodic", "restrict_periodic", "circular_mean", "unroll", "energy_distance", "sliced_w2",
     "is_degenerate", "kde_kl_estimate", "mean_error", "cov_error", "DISTANCES", "distribution_metrics",
     "ratio", "target_set_metrics", "problem_periodic", "inside_obstacle", "outside_domain",
-    "compare_to_target", "moments", "component_shares", "component_stats",
+    "compare_to_target", "moments", "component_labels", "component_shares", "component_stats",
 ]
 
 Periodic = Sequence[tuple[int, float]]
@@ -333,10 +333,9 @@ def component_shares(problem, x: Any) -> list[float] | None:
     return None if stats is None else stats["share"]
 
 
-def component_stats(problem, x: Any) -> dict[str, Any] | None:
-    """`component_shares` and, per component, the variance of each coordinate of the points counted
-    at it (periodic differences to the component's mean wrapped; None for a component with fewer
-    than two points): {"share": (K,), "variance": (K, d)}; None where `component_shares` is."""
+def component_labels(problem, x: Any) -> np.ndarray | None:
+    """(N,) the component of the largest weighted density at each point (`component_shares`), or
+    None where the target is not a mixture of two or more Gaussian components with densities."""
     t = problem.target
     if getattr(t, "kind", None) != "mixture" or len(t.means) < 2:
         return None
@@ -348,15 +347,32 @@ def component_stats(problem, x: Any) -> dict[str, Any] | None:
         return None
     periods = _periods_vector(x.shape[1], problem_periodic(problem))
     wrap = periods > 0
-    scores, diffs = [], []
+    scores = []
     for w, m, c in zip(t.weights, t.means, covs):
         diff = x - np.array(m, dtype=float)
         diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
         chol = np.linalg.cholesky(c)
         z = np.linalg.solve(chol, diff.T)
         scores.append(math.log(w) - np.log(np.diag(chol)).sum() - 0.5 * (z ** 2).sum(0))
+    return np.argmax(np.stack(scores), 0)
+
+
+def component_stats(problem, x: Any) -> dict[str, Any] | None:
+    """`component_shares` and, per component, the variance of each coordinate of the points counted
+    at it (periodic differences to the component's mean wrapped; None for a component with fewer
+    than two points): {"share": (K,), "variance": (K, d)}; None where `component_shares` is."""
+    k = component_labels(problem, x)
+    if k is None:
+        return None
+    x = _as_np(x)
+    t = problem.target
+    periods = _periods_vector(x.shape[1], problem_periodic(problem))
+    wrap = periods > 0
+    diffs = []
+    for m in t.means:
+        diff = x - np.array(m, dtype=float)
+        diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
         diffs.append(diff)
-    k = np.argmax(np.stack(scores), 0)
     share = [float((k == j).mean()) for j in range(len(t.means))]
     variance = [[float(v) for v in diffs[j][k == j].var(0, ddof=1)] if (k == j).sum() >= 2 else None
                 for j in range(len(t.means))]

@@ -66,12 +66,24 @@ def _walls_at(problem) -> dict[str, Any]:
     return {"walls_at": "box and obstacles", **exact}
 
 
+def _gaussian_mixture(problem) -> bool:
+    """The target is a mixture of two or more Gaussian components, each with a density."""
+    import numpy as np
+
+    t = problem.target
+    return (t.kind == "mixture" and len(t.means) > 1
+            and all(np.linalg.eigvalsh(np.array(c)).min() > 0 for c in t.covs))
+
+
 def _algorithm(problem) -> dict[str, Any]:
     from ..stages.train.registry import algorithm_of
 
     algo = algorithm_of(problem)
+    # since 2026-12-25 the score targets' kernel on a mixture of Gaussians is whitened within the
+    # components the forward particles start at (`score.kde_groups`)
+    groups = {"kde_groups": "mixture components"} if algo.name in ("score", "kl") and _gaussian_mixture(problem) else {}
     return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {}),  # kl trains through them
-            **_walls_at(problem)}
+            **_walls_at(problem), **groups}
 
 
 def _algorithm_and_plot(problem) -> dict[str, Any]:
@@ -129,10 +141,7 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
         # e^kappa per coordinate too large: the kl metric, the handover's weight)
         marks["kde_torus"] = "normalised"
-    import numpy as np
-
-    t = problem.target
-    if t.kind == "mixture" and len(t.means) > 1 and all(np.linalg.eigvalsh(np.array(c)).min() > 0 for c in t.covs):
+    if _gaussian_mixture(problem):
         # since 2026-12-25: the end's share and variances at each Gaussian component (`component_share`,
         # `component_variance`), and a miss gives them beside a fresh target sample's
         marks["mixture_split"] = "largest weighted density"

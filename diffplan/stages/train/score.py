@@ -71,9 +71,20 @@ class ScoreNetController(Controller):
         return u - self.noise_score(x) if self.noise_score is not None else u
 
 
+def kde_groups(problem, forward):
+    """(N,) the component of a mixture target of Gaussians each forward particle starts at (the
+    largest weighted density at its first snapshot, the target sample), or None with no such target."""
+    from ...numerics.metrics import component_labels
+
+    if float(np.asarray(forward.times)[0]) != 0.0:
+        return None
+    return component_labels(problem, np.asarray(forward.particles[0]))
+
+
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
                   label="train: KDE targets", deconvolve: bool = False, queries=None,
-                  bandwidth_scale: float = 1.0, fit: int = 0, workers: int = 1, walls=None) -> np.ndarray:
+                  bandwidth_scale: float = 1.0, fit: int = 0, workers: int = 1, walls=None,
+                  groups=None) -> np.ndarray:
     """s_i(t_k, X_j) = Y_i log phat_{t_k}(X_j), leave-one-out, every snapshot: (K, N, m) float32;
     with queries (K, M, d), also at those points (no point left out), after the particles':
     (K, N + M, m). fit > 0: the targets only at the first `fit` particles of each snapshot (still
@@ -91,6 +102,11 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     (docs/theory.md#kde-near-the-walls): the score minus
     grad log C. Near a wall the plain KDE misses the mass its kernels put outside the box, and
     its score points inwards even where the density is flat.
+
+    groups: (N,) labels of the particles' modes (`metrics.component_labels` of a mixture target's
+    samples, the particles keeping their order over the snapshots), or None: each snapshot's
+    kernel is then h^2 times the covariance within the modes, not the whole cloud's, which on
+    separate modes is mostly the distance between them (docs/theory.md#kde-score-estimates).
 
     deconvolve: for a rule bandwidth (kernel h^2 Sigma on whitened coordinates) multiply the
     score, renormalised first where there are walls, by the Gaussian deconvolution factor
@@ -110,7 +126,7 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     def one(k: int) -> None:
         pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
         kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
-                          scale=bandwidth_scale)
+                          scale=bandwidth_scale, groups=None if groups is None else torch.as_tensor(groups))
         at = pts[:N]
         s = kde.score(at, leave_one_out=True).double()
         if M:
@@ -227,6 +243,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     else:
         targets = None
     queries = extra_queries(problem, parts, M, opts.seed) if M else None
+    groups = kde_groups(problem, forward)
     world, rank = distributed_world()
     if targets is None:
         def targets_of(ks):
@@ -235,7 +252,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
                                  memory_mb=opts.kde_memory_mb, device=device, deconvolve=True,
                                  queries=None if queries is None else queries[ks],
                                  bandwidth_scale=opts.bandwidth_scale, workers=workers,
-                                 walls=_kde_walls(problem))
+                                 walls=_kde_walls(problem), groups=groups)
 
         targets = targets_of(slice(None)) if world == 1 else _gathered_targets(targets_of, K, world, rank, device)
     save_npy(out / TARGETS, targets)
