@@ -127,6 +127,15 @@ UNTUNED = [
      "the same at horizon 190, where its forward law mixes"),
     ("untuned/quad2d_short", "benchmarks/untuned/quad2d.yaml", ["horizon=0.5"],
      "planar quadrotor at horizon 0.5, a quarter of the file's"),
+    # three more on 2026-12-25 (docs/results.md#mixtures-a-heading-window-and-a-current-2026-12-25)
+    ("untuned/unicycle_seam", "benchmarks/untuned/unicycle_seam.yaml", [],
+     "unicycle, heading on [0, 2 pi], parked across the seam"),
+    ("untuned/unicycle_parking", "benchmarks/untuned/unicycle_parking.yaml", [],
+     "unicycle to two parking spots (a Gaussian mixture)"),
+    ("untuned/unicycle_current", "benchmarks/untuned/unicycle_current.yaml", [],
+     "unicycle in a current (a drift), horizon 3"),
+    ("untuned/unicycle_current_075", "benchmarks/untuned/unicycle_current.yaml", ["horizon=0.75"],
+     "the same at horizon 0.75, where its misses' advice led"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options

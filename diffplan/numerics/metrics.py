@@ -336,19 +336,15 @@ def component_shares(problem, x: Any) -> list[float] | None:
 def component_labels(problem, x: Any) -> np.ndarray | None:
     """(N,) the component of the largest weighted density at each point (`component_shares`), or
     None where the target is not a mixture of two or more Gaussian components with densities."""
-    t = problem.target
-    if getattr(t, "kind", None) != "mixture" or len(t.means) < 2:
-        return None
-    covs = [np.array(c, dtype=float) for c in t.covs]
-    if any(np.linalg.eigvalsh(c).min() <= 0 for c in covs):
-        return None
+    modes = problem.target.separate_modes()
     x = _as_np(x)
-    if len(x) == 0:
+    if modes is None or len(x) == 0:
         return None
     periods = _periods_vector(x.shape[1], problem_periodic(problem))
     wrap = periods > 0
     scores = []
-    for w, m, c in zip(t.weights, t.means, covs):
+    for w, m, c in zip(*modes):
+        c = np.array(c, dtype=float)
         diff = x - np.array(m, dtype=float)
         diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
         chol = np.linalg.cholesky(c)
@@ -365,17 +361,17 @@ def component_stats(problem, x: Any) -> dict[str, Any] | None:
     if k is None:
         return None
     x = _as_np(x)
-    t = problem.target
+    means = problem.target.separate_modes()[1]
     periods = _periods_vector(x.shape[1], problem_periodic(problem))
     wrap = periods > 0
     diffs = []
-    for m in t.means:
+    for m in means:
         diff = x - np.array(m, dtype=float)
         diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
         diffs.append(diff)
-    share = [float((k == j).mean()) for j in range(len(t.means))]
+    share = [float((k == j).mean()) for j in range(len(means))]
     variance = [[float(v) for v in diffs[j][k == j].var(0, ddof=1)] if (k == j).sum() >= 2 else None
-                for j in range(len(t.means))]
+                for j in range(len(means))]
     return {"share": share, "variance": variance}
 
 

@@ -68,11 +68,7 @@ def _walls_at(problem) -> dict[str, Any]:
 
 def _gaussian_mixture(problem) -> bool:
     """The target is a mixture of two or more Gaussian components, each with a density."""
-    import numpy as np
-
-    t = problem.target
-    return (t.kind == "mixture" and len(t.means) > 1
-            and all(np.linalg.eigvalsh(np.array(c)).min() > 0 for c in t.covs))
+    return problem.target.separate_modes() is not None
 
 
 def _algorithm(problem) -> dict[str, Any]:

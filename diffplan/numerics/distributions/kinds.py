@@ -80,6 +80,12 @@ class _TargetKind:
         """What the report draws: [(mean, cov)] components (a zero cov is a Dirac), a (lower, upper) box."""
         return [], None
 
+    def separate_modes(self):
+        """(weights, means, covs) of a mixture of two or more Gaussian components each with a
+        density, whose points the metrics and the score targets' kernel count by component
+        (docs/theory.md#kde-score-estimates), or None for any other law."""
+        return None
+
     def atoms(self) -> tuple[tuple[float, ...], ...]:
         """The points where p_target has a Dirac (or degenerate: singular covariance) component."""
         return ()
@@ -221,6 +227,11 @@ class MixtureTarget(_TargetKind):
 
     def outline(self):
         return list(zip(self.means, self.covs)), None
+
+    def separate_modes(self):
+        if len(self.means) < 2 or any(_singular(c) for c in self.covs):
+            return None
+        return self.weights, self.means, self.covs
 
     def init_value(self, states) -> Any:
         return {"mixture": [{"weight": w, "mean": list(m), "cov": _cov_init(c)}

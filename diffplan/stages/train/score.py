@@ -21,7 +21,7 @@ from .controller import Controller
 from .fit_quality import measure_score_fit, normalised_noise, score_fit_warning
 from .loop import fit
 
-__all__ = ["ScoreNetController", "score_targets", "extra_queries", "train_score"]
+__all__ = ["ScoreNetController", "score_targets", "extra_queries", "train_score", "kde_groups"]
 
 
 class _NoiseScore:
