@@ -457,3 +457,12 @@ dt: 0.05
     mixture = "target: {mixture: [{weight: 2, mean: [-1, 0], cov: 0.05}, {mean: [1, 0.5], cov: 0.05}]}"
     one = load_problem_text(text.replace(mixture, "target: {gaussian: {mean: [0, 0], cov: 0.05}}"))
     assert kde_groups(one, forward) is None and "kde_groups" not in _algorithm(one)
+    # the `kde` law and the handover's field (one builder) whiten their snapshots the same way
+    from diffplan.numerics.system import compile_system
+    from diffplan.stages.train.stage import _kde_controller
+
+    law = _kde_controller(p, compile_system(p), forward, "cpu", None, 1.0)
+    assert law.groups.tolist() == [0, 1, 0, 1]
+    assert torch.equal(law._kde(0).W, GaussianKDE(torch.as_tensor(start, dtype=torch.float32),
+                                                  groups=law.groups).W)
+    assert _kde_controller(one, compile_system(one), forward, "cpu", None, 1.0).groups is None

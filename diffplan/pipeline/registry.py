@@ -75,9 +75,9 @@ def _algorithm(problem) -> dict[str, Any]:
     from ..stages.train.registry import algorithm_of
 
     algo = algorithm_of(problem)
-    # since 2026-12-25 the score targets' kernel on a mixture of Gaussians is whitened within the
-    # components the forward particles start at (`score.kde_groups`)
-    groups = {"kde_groups": "mixture components"} if algo.name in ("score", "kl") and _gaussian_mixture(problem) else {}
+    # since 2026-12-25 the KDE's kernel on a mixture of Gaussians (the score targets', the `kde` law's,
+    # the handover's) is whitened within the components the forward particles start at (`score.kde_groups`)
+    groups = {"kde_groups": "mixture components"} if algo.name != "gramian" and _gaussian_mixture(problem) else {}
     return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {}),  # kl trains through them
             **_walls_at(problem), **groups}
 

@@ -58,7 +58,7 @@ def _deconvolved(s: torch.Tensor, kde: GaussianKDE, deconvolve: bool) -> torch.T
 
 def target_noise(system, particles: np.ndarray, points: list[tuple[int, np.ndarray, np.ndarray]], *,
                  bandwidth, periodic, memory_mb: float, bandwidth_scale: float, deconvolve: bool = True,
-                 device: str = "cpu") -> list[np.ndarray]:
+                 device: str = "cpu", modes: np.ndarray | None = None) -> list[np.ndarray]:
     """The KDE targets' noise variance at given points: per point |s_A - s_B|^2 / 4, s_A and s_B
     the nonholonomic KDE scores of the even and odd particles of the snapshot with the whole
     cloud's kernel (a point that is a particle is left out of its own half).
@@ -70,6 +70,8 @@ def target_noise(system, particles: np.ndarray, points: list[tuple[int, np.ndarr
         bandwidth, periodic, memory_mb, bandwidth_scale: the KDE's settings (train options).
         deconvolve: multiply by 1 + h^2 as the targets do.
         device: the torch device.
+        modes: (N,) the particles' mixture components, as the targets' kernel is whitened within
+            them (`score.kde_groups`), or None.
 
     Returns:
         Per entry of `points`, the noise variance of each output (particles first, then the other
@@ -78,7 +80,8 @@ def target_noise(system, particles: np.ndarray, points: list[tuple[int, np.ndarr
     out = []
     for k, js, extra in points:
         pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
-        full = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
+        full = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale,
+                           groups=None if modes is None else torch.as_tensor(modes))
         n = pts.shape[0]
         is_query = np.zeros(n, dtype=bool)
         is_query[js] = True
@@ -108,7 +111,8 @@ def target_noise(system, particles: np.ndarray, points: list[tuple[int, np.ndarr
 
 
 def normalised_noise(system, particles: np.ndarray, queries: np.ndarray | None, per_snapshot: int, fit: int,
-                     scale: np.ndarray, opts, periodic, device: str = "cpu") -> Callable[[np.ndarray], np.ndarray]:
+                     scale: np.ndarray, opts, periodic, device: str = "cpu",
+                     modes: np.ndarray | None = None) -> Callable[[np.ndarray], np.ndarray]:
     """Flat sample indices -> the targets' noise variance there in the normalised units of the
     loss, sum_i var(s_i) / sigma_{k,i}^2: (n,). Sample j of snapshot k is particle j for j < fit,
     else extra query j - fit.
@@ -123,6 +127,7 @@ def normalised_noise(system, particles: np.ndarray, queries: np.ndarray | None, 
         opts: the train options (bandwidth, bandwidth_scale, kde_memory_mb).
         periodic: the problem's periodic coordinates, (index, period) pairs.
         device: the torch device.
+        modes: (N,) the particles' mixture components (`target_noise`), or None.
 
     Returns:
         The function.
@@ -138,7 +143,8 @@ def normalised_noise(system, particles: np.ndarray, queries: np.ndarray | None, 
             groups.append((int(k), j_of[part], q))
             where.append(np.concatenate([part, extra]))
         var = target_noise(system, particles, groups, bandwidth=opts.bandwidth, periodic=periodic,
-                           memory_mb=opts.kde_memory_mb, bandwidth_scale=opts.bandwidth_scale, device=device)
+                           memory_mb=opts.kde_memory_mb, bandwidth_scale=opts.bandwidth_scale, device=device,
+                           modes=modes)
         out = np.empty(len(flat))
         for (k, _, _), pos, v in zip(groups, where, var):
             out[pos] = (v / np.asarray(scale[k], dtype=np.float64) ** 2).sum(-1)

@@ -21,7 +21,7 @@ class KDEController(Controller):
     algorithm = "kde"
 
     def __init__(self, system, times, particles, horizon: float, *, bandwidth, periodic, memory_mb,
-                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0, walls=None):
+                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0, walls=None, groups=None):
         self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
         # (lower, upper, obstacles): `common._kde_walls`
         self.walls = None if walls is None else (tuple(map(float, walls[0])), tuple(map(float, walls[1])),
@@ -29,6 +29,8 @@ class KDEController(Controller):
         self.times = np.asarray(times, dtype=np.float64)
         self.particles = particles
         self.kw = dict(bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb, scale=bandwidth_scale)
+        # (N,) the particles' mixture components: each snapshot's kernel whitened within them (`score.kde_groups`)
+        self.groups = None if groups is None else torch.as_tensor(np.asarray(groups))
         self.device = device
         self._kdes: dict[tuple[int, torch.dtype], GaussianKDE] = {}
 
@@ -36,7 +38,7 @@ class KDEController(Controller):
         """Snapshot k's KDE, its sums in dtype (float32 for the law itself)."""
         if (k, dtype) not in self._kdes:
             pts = torch.as_tensor(np.array(self.particles[k]), dtype=dtype, device=self.device)
-            self._kdes[k, dtype] = GaussianKDE(pts, **self.kw)
+            self._kdes[k, dtype] = GaussianKDE(pts, **self.kw, groups=self.groups)
         return self._kdes[k, dtype]
 
     def score_factor(self, kde: GaussianKDE) -> float:

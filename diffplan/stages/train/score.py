@@ -321,7 +321,8 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
         rel = float((pred - true).norm() / true.norm().clamp_min(1e-30))
         rel_norm = float((net(Tm[idx], X[idx]) - Y[idx]).norm() / Y[idx].norm().clamp_min(1e-30))
     t2 = time.perf_counter()
-    noise = normalised_noise(system, np.asarray(forward.particles), queries, N, n_fit, scale, opts, periodic, device)
+    noise = normalised_noise(system, np.asarray(forward.particles), queries, N, n_fit, scale, opts, periodic, device,
+                             modes=groups)
     quality = measure_score_fit(lambda i: net(Tm[i], X[i]), Y, times, N, val_idx, train_idx, noise)
     quality["elapsed_s"] = time.perf_counter() - t2
     warning = score_fit_warning(quality, asdict(opts), label)

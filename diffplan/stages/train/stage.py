@@ -151,12 +151,15 @@ def _handover(ctrl: Controller, problem, system, forward, device: str) -> Handov
 
 def _kde_controller(problem, system, forward, device: str, noise_score, bandwidth_scale: float) -> KDEController:
     """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale, renormalised at
-    the walls and obstacles as train.walls says (`common._kde_walls`)."""
+    the walls and obstacles as train.walls says (`common._kde_walls`), on a mixture of Gaussians
+    whitened within its components as the score targets are (`score.kde_groups`)."""
+    from .score import kde_groups
+
     opts = problem.train
     return KDEController(system, forward.times, forward.particles, problem.horizon,
                          bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
                          noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale,
-                         walls=_kde_walls(problem))
+                         walls=_kde_walls(problem), groups=kde_groups(problem, forward))
 
 
 def _subtracts(meta: dict, problem) -> bool:
