@@ -430,3 +430,17 @@ def test_a_rollout_onto_a_mixture_measures_the_split_beside_a_fresh_samples(tmp_
     assert m["component_weight"] == pytest.approx([0.75, 0.25])
     assert split["fresh"] == pytest.approx([0.75, 0.25], abs=0.06)  # 300 fresh samples
     assert len(split["variance_ratio"]) == 2 and all(len(r) == 2 for r in split["variance_ratio"])
+
+
+def test_a_miss_on_diracs_says_how_near_the_end_came(load_text):
+    p = load_text(TWO_SPOTS.replace("cov: [0.05, 0.05]", "cov: 0").replace("cov: [0.1, 0.02]", "cov: 0"))
+    floor = {"energy_ratio": 0.004, "cov_error": 0.05}
+    miss = target_miss(p, {"energy_ratio": 0.154, "cov_error": 0.1, "dirac_fraction": [0.0005, 0.0],
+                           "dirac_weight": [2 / 3, 1 / 3], "dirac_distance_median": 0.496}, floor, None, horizon=1.0)
+    assert ("At the end, 0.1%, 0.0% of the particles lie within rollout.dirac_radius = 0.05 of the target's "
+            "Diracs (weights 66.7%, 33.3%); the median distance to the nearest is 0.5.") in target_miss_warning(miss)
+    gauss = target_miss(load_text(TWO_SPOTS), {"energy_ratio": 0.154, "cov_error": 0.1}, floor, None, horizon=1.0)
+    assert gauss["diracs"] is None and "Diracs" not in target_miss_warning(gauss)
+    from diffplan.pipeline.registry import _rollout_resolved
+
+    assert "dirac_miss" in _rollout_resolved(p) and "dirac_miss" not in _rollout_resolved(load_text(TWO_SPOTS))

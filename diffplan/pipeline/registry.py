@@ -137,6 +137,10 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         # since 2026-12-25: a KDE none of whose coordinates is linear is normalised (its density was
         # e^kappa per coordinate too large: the kl metric, the handover's weight)
         marks["kde_torus"] = "normalised"
+    if problem.target.atoms():
+        # since 2026-12-25 a miss on a target with Diracs says how much of the end lies within
+        # rollout.dirac_radius of each, and how far the median particle is
+        marks["dirac_miss"] = "fractions and median distance named"
     if _gaussian_mixture(problem):
         # since 2026-12-25: the end's share and variances at each Gaussian component (`component_share`,
         # `component_variance`), and a miss gives them beside a fresh target sample's

@@ -471,8 +471,14 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
                  "off": bool(max(abs(a - b) for a, b in zip(share, fresh)) > SPLIT_OFF),
                  "variance_ratio": _component_variance_ratio(metrics.get("component_variance"),
                                                              floor.get("component_variance"))}
+    diracs = None
+    if metrics.get("dirac_fraction") is not None:  # a target with Dirac components: how near the end came
+        diracs = {"fraction": [float(v) for v in metrics["dirac_fraction"]],
+                  "weights": [float(w) for w in metrics.get("dirac_weight") or ()],
+                  "radius": float(problem.rollout.dirac_radius),
+                  "median_distance": metrics.get("dirac_distance_median")}
     out = {"missed": bool(failed), "failed": failed, "path": path, "where": where, "split": split,
-           "states": list(problem.states),
+           "diracs": diracs, "states": list(problem.states),
            "thresholds": {name: threshold for name, threshold in checks}, "floor_factor": MISS_FLOOR,
            "definition": (f"a miss: the end's energy ratio above {MISS_ENERGY_RATIO:g} or its covariance error above "
                           f"{MISS_COV_ERROR:g}, and above {MISS_FLOOR:g} times a fresh target sample's of the "
@@ -640,6 +646,14 @@ def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
         if spread:
             text += (f"\n  Within the components the end's variances are off a fresh target sample's (times "
                      f"theirs): {spread}.")
+    diracs = miss.get("diracs")
+    if diracs:
+        pct = ", ".join(f"{v:.1%}" for v in diracs["fraction"])
+        weights = ", ".join(f"{w:.1%}" for w in diracs["weights"])
+        med = diracs.get("median_distance")
+        text += (f"\n  At the end, {pct} of the particles lie within rollout.dirac_radius = {diracs['radius']:g} of "
+                 f"the target's Diracs (weights {weights})"
+                 + (f"; the median distance to the nearest is {med:.2g}" if med is not None else "") + ".")
     if any(f["name"] == "cov_error" for f in miss["failed"]):
         parts = _cov_parts_text(path)
         if parts:
