@@ -68,14 +68,13 @@ def _wrap(diff: torch.Tensor, period: torch.Tensor) -> torch.Tensor:
     return diff - period * torch.round(diff / period)
 
 
-def _group_centred(x: torch.Tensor, groups: torch.Tensor | None, periodic: dict[int, float]) -> torch.Tensor:
-    """The points less their group's mean (a periodic coordinate: less its circular mean, wrapped):
-    one group (None) centres them on the cloud's mean, which the linear block then subtracts again."""
-    if groups is None:
-        return x
+def _centred(x: torch.Tensor, periodic: dict[int, float], groups: torch.Tensor | None) -> torch.Tensor:
+    """Each periodic coordinate as its wrapped difference from its circular mean; with `groups` (N,)
+    labels, each group's points taken from the group's own means (circular where periodic), so
+    that their covariance is the pooled one within the groups. Linear coordinates of one group are
+    left as they are (the covariance subtracts their mean)."""
     out = x.clone()
-    for g in torch.unique(groups):
-        sel = groups == g
+    for sel in ([slice(None)] if groups is None else [groups == g for g in torch.unique(groups)]):
         xs = x[sel]
         for i in range(x.shape[1]):
             if i in periodic:
@@ -83,7 +82,7 @@ def _group_centred(x: torch.Tensor, groups: torch.Tensor | None, periodic: dict[
                 ang = xs[:, i] * (2 * math.pi / P)
                 centre = torch.atan2(torch.sin(ang).mean(), torch.cos(ang).mean()) * (P / (2 * math.pi))
                 out[sel, i] = _wrap(xs[:, i] - centre, torch.tensor(P, dtype=x.dtype, device=x.device))
-            else:
+            elif groups is not None:
                 out[sel, i] = xs[:, i] - xs[:, i].mean()
     return out
 
@@ -94,7 +93,7 @@ def _whitening(points: torch.Tensor, periodic: dict[int, float], groups: torch.T
     several separate modes is whitened by the modes' own spread, not by the distance between
     them (docs/theory.md#kde-score-estimates)."""
     n, d = points.shape
-    x = _group_centred(points.detach(), groups, periodic)
+    x = _centred(points.detach(), periodic, groups)
     per = sorted(periodic)
     rest = [i for i in range(d) if i not in periodic]
     W = torch.zeros(d, d, dtype=x.dtype, device=x.device)
@@ -109,13 +108,9 @@ def _whitening(points: torch.Tensor, periodic: dict[int, float], groups: torch.T
                                              upper=False)
         idx = torch.tensor(rest, device=x.device)
         W[idx.unsqueeze(1), idx.unsqueeze(0)] = Winv
-    for i in per:
+    for i in per:  # x[:, i] is already the wrapped spread about the (group's) circular mean
         P = periodic[i]
-        ang = x[:, i] * (2 * math.pi / P)
-        centre = (torch.atan2(torch.sin(ang).mean(), torch.cos(ang).mean()) * (P / (2 * math.pi))
-                  if groups is None else 0.0)  # grouped: already each group's wrapped difference
-        spread = _wrap(x[:, i] - centre, torch.tensor(P, dtype=x.dtype, device=x.device))
-        var = float((spread ** 2).mean().clamp_min(1e-12 * P * P))
+        var = float((x[:, i] ** 2).mean().clamp_min(1e-12 * P * P))
         W[i, i] = 1.0 / math.sqrt(var)
     return W
 

@@ -282,6 +282,14 @@ def ratio(value: float | None, baseline: float | None) -> float | None:
 
 
 # ------------------------------------------------------------------ target set
+def _wrapped_difference(x: np.ndarray, mean, periods: np.ndarray) -> np.ndarray:
+    """x - mean, each periodic coordinate (period > 0 in `periods`, (d,)) its nearest image."""
+    diff = x - np.asarray(mean, dtype=float)
+    wrap = periods > 0
+    diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
+    return diff
+
+
 def _component_membership(x: np.ndarray, mean: np.ndarray, cov: np.ndarray, level: float,
                           radius: float, periods: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(inside, distance) for one Gaussian component; a Dirac (cov = 0) is a ball of `radius`.
@@ -289,9 +297,7 @@ def _component_membership(x: np.ndarray, mean: np.ndarray, cov: np.ndarray, leve
     Inside: Mahalanobis^2 <= chi2 quantile on the covariance's range, and within
     `radius` across its null space (so degenerate covariances still make sense).
     """
-    diff = x - mean
-    wrap = periods > 0
-    diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
+    diff = _wrapped_difference(x, mean, periods)
     ev, vec = np.linalg.eigh(cov)
     tol = 1e-12 * max(ev.max(initial=0.0), 1e-300)
     rng = ev > tol
@@ -333,45 +339,43 @@ def component_shares(problem, x: Any) -> list[float] | None:
     return None if stats is None else stats["share"]
 
 
-def component_labels(problem, x: Any) -> np.ndarray | None:
-    """(N,) the component of the largest weighted density at each point (`component_shares`), or
-    None where the target is not a mixture of two or more Gaussian components with densities."""
+def _assigned(problem, x: Any) -> tuple[np.ndarray, list[np.ndarray]] | None:
+    """(labels (N,), each component's wrapped differences x - m_k (N, d)), or None where the
+    target has no separate modes (`separate_modes`) or the cloud is empty."""
     modes = problem.target.separate_modes()
     x = _as_np(x)
     if modes is None or len(x) == 0:
         return None
     periods = _periods_vector(x.shape[1], problem_periodic(problem))
-    wrap = periods > 0
-    scores = []
+    scores, diffs = [], []
     for w, m, c in zip(*modes):
-        c = np.array(c, dtype=float)
-        diff = x - np.array(m, dtype=float)
-        diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
-        chol = np.linalg.cholesky(c)
+        diff = _wrapped_difference(x, m, periods)
+        chol = np.linalg.cholesky(np.array(c, dtype=float))
         z = np.linalg.solve(chol, diff.T)
         scores.append(math.log(w) - np.log(np.diag(chol)).sum() - 0.5 * (z ** 2).sum(0))
-    return np.argmax(np.stack(scores), 0)
+        diffs.append(diff)
+    return np.argmax(np.stack(scores), 0), diffs
+
+
+def component_labels(problem, x: Any) -> np.ndarray | None:
+    """(N,) the component of the largest weighted density at each point (`component_shares`), or
+    None where the target is not a mixture of two or more Gaussian components with densities."""
+    got = _assigned(problem, x)
+    return None if got is None else got[0]
 
 
 def component_stats(problem, x: Any) -> dict[str, Any] | None:
-    """`component_shares` and, per component, the variance of each coordinate of the points counted
-    at it (periodic differences to the component's mean wrapped; None for a component with fewer
-    than two points): {"share": (K,), "variance": (K, d)}; None where `component_shares` is."""
-    k = component_labels(problem, x)
-    if k is None:
+    """The share of the cloud at each component (`component_shares`) and, per component, the
+    variance of each coordinate of the points counted at it (periodic differences to the
+    component's mean wrapped; None for a component with fewer than two points):
+    {"share": (K,), "variance": (K, d)}; None where the target has no separate modes."""
+    got = _assigned(problem, x)
+    if got is None:
         return None
-    x = _as_np(x)
-    means = problem.target.separate_modes()[1]
-    periods = _periods_vector(x.shape[1], problem_periodic(problem))
-    wrap = periods > 0
-    diffs = []
-    for m in means:
-        diff = x - np.array(m, dtype=float)
-        diff[:, wrap] -= periods[wrap] * np.round(diff[:, wrap] / periods[wrap])
-        diffs.append(diff)
-    share = [float((k == j).mean()) for j in range(len(means))]
+    k, diffs = got
+    share = [float((k == j).mean()) for j in range(len(diffs))]
     variance = [[float(v) for v in diffs[j][k == j].var(0, ddof=1)] if (k == j).sum() >= 2 else None
-                for j in range(len(means))]
+                for j in range(len(diffs))]
     return {"share": share, "variance": variance}
 
 

@@ -489,6 +489,11 @@ def target_miss(problem, metrics: dict[str, Any], floor: dict[str, Any], series:
     return out
 
 
+def _percents(values) -> str:
+    """'55.0%, 45.0%'."""
+    return ", ".join(f"{v:.1%}" for v in values)
+
+
 def _component_variance_ratio(end, fresh) -> list | None:
     """(K, d): each component's variance of each coordinate at the end over a fresh target sample's
     (None where either has too few points there, or a fresh variance is 0)."""
@@ -636,11 +641,11 @@ def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
         text += f"\n  At the end, {by_state}."
     split = miss.get("split")
     if split:
-        pct = lambda v: ", ".join(f"{x:.1%}" for x in v)  # noqa: E731
         verdict = ("the split between the components is off" if split["off"] else
                    f"within {split['threshold']:.0%} of it in every component")
-        text += (f"\n  The end holds {pct(split['share'])} of the particles at the target's components, against "
-                 f"{pct(split['fresh'])} for a fresh target sample (weights {pct(split['weights'])}; each point "
+        text += (f"\n  The end holds {_percents(split['share'])} of the particles at the target's components, "
+                 f"against {_percents(split['fresh'])} for a fresh target sample (weights "
+                 f"{_percents(split['weights'])}; each point "
                  f"counted at the component of the largest weighted density): {verdict}.")
         spread = _component_spread_text(split, miss.get("states") or ())
         if spread:
@@ -648,11 +653,9 @@ def target_miss_warning(miss: dict[str, Any] | None) -> str | None:
                      f"theirs): {spread}.")
     diracs = miss.get("diracs")
     if diracs:
-        pct = ", ".join(f"{v:.1%}" for v in diracs["fraction"])
-        weights = ", ".join(f"{w:.1%}" for w in diracs["weights"])
         med = diracs.get("median_distance")
-        text += (f"\n  At the end, {pct} of the particles lie within rollout.dirac_radius = {diracs['radius']:g} of "
-                 f"the target's Diracs (weights {weights})"
+        text += (f"\n  At the end, {_percents(diracs['fraction'])} of the particles lie within rollout.dirac_radius = "
+                 f"{diracs['radius']:g} of the target's Diracs (weights {_percents(diracs['weights'])})"
                  + (f"; the median distance to the nearest is {med:.2g}" if med is not None else "") + ".")
     if any(f["name"] == "cov_error" for f in miss["failed"]):
         parts = _cov_parts_text(path)

@@ -122,11 +122,12 @@ def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, d
     N = min(fit, N_all) if fit else N_all  # targets at the first N particles, KDE of all of them
     M = 0 if queries is None else queries.shape[1]
     out = np.empty((K, N + M, system.m), dtype=np.float32)
+    groups = None if groups is None else torch.as_tensor(np.asarray(groups))
 
     def one(k: int) -> None:
         pts = torch.as_tensor(np.array(particles[k]), dtype=torch.float32, device=device)
         kde = GaussianKDE(pts, bandwidth=bandwidth, periodic=periodic, memory_mb=memory_mb,
-                          scale=bandwidth_scale, groups=None if groups is None else torch.as_tensor(groups))
+                          scale=bandwidth_scale, groups=groups)
         at = pts[:N]
         s = kde.score(at, leave_one_out=True).double()
         if M:
