@@ -73,9 +73,19 @@ def _stdout():
 _DEBUG = {"on": False}
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        typer.echo(f"diffplan {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
 def _options(debug: bool = typer.Option(False, "--debug", envvar="DIFFPLAN_DEBUG",
-                                        help="Show the traceback of an internal error instead of one line.")):
+                                        help="Show the traceback of an internal error instead of one line."),
+             version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                          help="Print diffplan's version and exit.")):
     _DEBUG["on"] = debug
 
 

@@ -44,6 +44,17 @@ def test_a_mistake_in_the_file_is_reported_before_torch_is_imported(tmp_path, co
     assert not (tmp_path / "c").exists()
 
 
+def test_version_prints_the_packages_version_on_stdout_without_torch():
+    from diffplan import __version__
+
+    code = ("import sys\nimport diffplan.cli as c\nsys.argv = ['diffplan', '--version']\n"
+            "try:\n    c.main()\nexcept SystemExit as e:\n    print('EXIT', e.code, file=sys.stderr)\n"
+            "print('TORCH' if 'torch' in sys.modules else 'NO-TORCH', file=sys.stderr)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == f"diffplan {__version__}"
+    assert "EXIT 0" in out.stderr and "NO-TORCH" in out.stderr
+
+
 def test_every_command_has_help(tmp_path):
     for cmd in ("check", "forward", "train", "rollout", "report", "run", "export", "robustness", "status",
                 "clean", "init"):
