@@ -72,6 +72,7 @@ RUNS = [
     ("lti_bistable/gramian", "lti_bistable.yaml", [], "lti_bistable, `gramian` (shipped)"),
     ("unstable_oscillator/gramian", "unstable_oscillator.yaml", [], "unstable_oscillator, `gramian` (shipped)"),
     ("plane_box/score", "plane_box.yaml", [], "plane_box, `score` (shipped)"),
+    ("car/kl", "car.yaml", [], "car, `kl` from the score fit (shipped)"),
 ]
 # Problems nobody tuned (issue 18): files written from docs/problem-format.md alone, with no stage
 # option; what the defaults reach on them, and which warnings they print.

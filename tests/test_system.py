@@ -269,7 +269,16 @@ def _plane_by_hand(x):  # problems/plane_box.yaml: xdot = u
     return np.zeros_like(x), np.broadcast_to(np.eye(2), (len(x), 2, 2)), np.zeros((len(x), 2)), np.zeros_like(x)
 
 
-HAND_FIELDS = {"plane_box": _plane_by_hand, "unicycle": _unicycle_by_hand, "unicycle_obstacles": _unicycle_by_hand,
+def _car_by_hand(x):  # problems/car.yaml: g_v = (cos th, sin th, tan(phi) / L, 0), g_w = (0, 0, 0, 1), L = 0.5
+    n, th, phi = len(x), x[:, 2], x[:, 3]
+    z, o = np.zeros(n), np.ones(n)
+    G = np.stack([np.stack([np.cos(th), np.sin(th), np.tan(phi) / 0.5, z], 1), np.stack([z, z, z, o], 1)], 2)
+    # both fields divergence-free; (Dg_v) g_v = d g_v / d theta * tan(phi) / L, g_w constant
+    corr = np.stack([-np.sin(th) * np.tan(phi) / 0.5, np.cos(th) * np.tan(phi) / 0.5, z, z], 1)
+    return np.zeros_like(x), G, np.zeros((n, 2)), corr
+
+
+HAND_FIELDS = {"car": _car_by_hand, "plane_box": _plane_by_hand, "unicycle": _unicycle_by_hand, "unicycle_obstacles": _unicycle_by_hand,
                "five_d_bilinear": _five_d_by_hand, "lti_bistable": _lti_by_hand,
                "unstable_oscillator": _oscillator_by_hand}
 
