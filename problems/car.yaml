@@ -5,8 +5,8 @@
 # is the default's (`diffplan status problems/car.yaml`).
 #
 # dt is the one thing set by a measurement: at dt = 0.05 the end is too wide in the heading
-# (covariance error 0.32 to 0.38 over seeds 0-2, against 0.3); at 0.025, 0.16 to 0.29
-# (docs/results.md#the-kinematic-car-at-a-finer-dt-2026-12-25).
+# (covariance error 0.32 to 0.38 over seeds 0-2, against issue 18's 0.3); at 0.025, 0.16 to 0.29
+# on seeds 0-2 and 4, 0.36 on seed 3, which warns (docs/results.md#the-kinematic-car-at-a-finer-dt-2026-12-25).
 description: >-
   Kinematic car (x, y, heading theta, steering angle phi; inputs speed v and steering rate w,
   wheelbase L = 0.5, |phi| <= 0.6) carried from uniform noise to N(0, diag(0.2, 0.2, 0.2, 0.02)).

@@ -289,6 +289,24 @@ def test_the_miss_of_a_score_law_that_needs_deep_brackets_names_algorithm_1_from
     assert KL_FROM_SCORE not in advice(UNICYCLE, name="unicycle.yaml")
 
 
+def test_the_miss_of_a_kl_law_on_a_target_narrower_than_one_dt_names_a_finer_dt(load_text):
+    """The car's steering angle (variance 0.02, one input: tau = 0.01) against dt = 0.05: Algorithm 1's
+    grid steps over it, and the advice names dt / 2; not at a dt below tau, nor for a score law (whose
+    forward stage `auto` refines instead), nor for the unicycle (tau = 0.1)."""
+    def advice(text, overrides=(), name="car.yaml"):
+        q = load_text(text, list(overrides), name=name)
+        return target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.6]),
+                           horizon=5.0)["advice"]
+
+    got = advice(CAR, ["train.algorithm=kl"], name="car-kl.yaml")
+    assert "a finer dt" in got and "5 times the target's time scale tau = 0.01" in got and "--set dt=0.025" in got
+    assert got.index("--set dt=0.025") < got.index("more forward.particles")
+    assert "--set dt=0.0125" in advice(CAR, ["train.algorithm=kl", "dt=0.025"], name="car-kl-fine.yaml")
+    assert "finer dt" not in advice(CAR, ["train.algorithm=kl", "dt=0.005"], name="car-kl-finest.yaml")
+    assert "finer dt" not in advice(CAR, ["train.algorithm=score"], name="car-score.yaml")
+    assert "finer dt" not in advice(UNICYCLE, ["train.algorithm=kl"], name="unicycle-kl.yaml")
+
+
 def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renormalised_it_does_far_less(tmp_path,
                                                                                                          capsys):
     # the square's target spreads to the walls by T: the plain KDE's score there points inwards

@@ -527,6 +527,9 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     deep = _deep_brackets(problem)
     if deep:
         more = f"{deep}; or {more}"
+    finer = _finer_dt(problem)
+    if finer:
+        more = f"{finer}; or {more}"
     short = None
     if not problem.noise.has_density:  # the reverse starts from p^f_T itself: nothing mixes, its spread is undone
         short = (f"a shorter horizon (with `noise: forward` the reverse starts from the forward law at T, which need "
@@ -582,6 +585,24 @@ def _deep_brackets(problem) -> str:
     return (f"its input fields span every direction only with Lie brackets of depth {depth}, which a law "
             f"fitted to KDE scores steers weakly (the KDE smooths the correlations that drive them): Algorithm 1 "
             f"from the score network, which fits the rollout's end itself, {KL_FROM_SCORE}")
+
+
+def _finer_dt(problem) -> str:
+    """The advice for a `kl` law whose target's time scale tau is below dt, '' otherwise: Algorithm 1
+    fits its law on the dt grid, whose first step from the target steps over tau (the kinematic car,
+    tau = 0.01: covariance error 0.32-0.38 over seeds 0-2 at dt = 0.05, 0.16-0.29 at 0.025;
+    docs/results.md#the-kinematic-car-at-a-finer-dt-2026-12-25)."""
+    from ...problem.auto import target_time_scale
+    from ..train.registry import algorithm_of
+
+    if algorithm_of(problem).name != "kl":
+        return ""
+    tau = target_time_scale(problem.target, problem.dynamics.inputs, problem.states)
+    dt = float(problem.dt)
+    if tau is None or tau >= dt:
+        return ""
+    return (f"a finer dt (Algorithm 1 fits its law on the dt grid, whose first step from the target is "
+            f"{dt / tau:.2g} times the target's time scale tau = {tau:.2g}): --set dt={dt / 2:g}")
 
 
 def _off_coordinates(path: dict[str, Any] | None) -> str:
