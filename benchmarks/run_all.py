@@ -137,6 +137,12 @@ UNTUNED = [
      "unicycle in a current (a drift), horizon 3"),
     ("untuned/unicycle_current_075", "benchmarks/untuned/unicycle_current.yaml", ["horizon=0.75"],
      "the same at horizon 0.75, where its misses' advice led"),
+    # two more on 2026-12-25 (docs/results.md#a-predator-prey-system-and-a-rolling-disc-2026-12-25)
+    ("untuned/lotka_volterra", "benchmarks/untuned/lotka_volterra.yaml", [],
+     "predator-prey (a drift, state-scaled inputs), horizon 5"),
+    ("untuned/lotka_volterra_12", "benchmarks/untuned/lotka_volterra.yaml", ["horizon=1.2"],
+     "the same at horizon 1.2, where its misses' advice led"),
+    ("untuned/rolling_disc", "benchmarks/untuned/rolling_disc.yaml", [], "rolling disc (4-D, depth 3)"),
 ]
 # Start distributions (issue 22): p_start -> p_n -> p_target, the two examples with the shipped
 # problems' settings and two files with no stage options
