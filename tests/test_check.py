@@ -362,6 +362,23 @@ dt: 0.05
     assert run_check(p, compile_system(p))["verdict"]["status"] in ("applies", "up_to_measure_zero", "none")
 
 
+def test_a_wall_where_the_fields_vanish_only_on_it_gets_the_wall_moved_inside():
+    # sqrt(x) on x in [0, 1]: no input crosses x = 0, but every one crosses x = 0.05 (a new user's
+    # file was told "make the coordinate periodic or the domain unbounded", where sqrt(x) is not real)
+    r = make("x y", [("sqrt(x)", "0"), ("0", "1")], lower=(0, -1), upper=(1, 1))
+    assert check_exit_code(r) == 1
+    face = next(s for s in r["boundary"]["surfaces"] if s["surface"] == "x = 0")
+    assert face["inset"] == {"state": "x", "value": 0.05, "interval": [0.05, 1.0]}
+    assert "so move it there, x: [0.05, 1]" in check_failure(r)
+    # sqrt(1 - x): the same at the upper wall, moved down to 0.95
+    upper = make("x y", [("sqrt(1 - x)", "0"), ("0", "1")], lower=(0, -1), upper=(1, 1))
+    assert "so move it there, x: [0, 0.95]" in check_failure(upper)
+    # a coordinate no input moves: no wall parallel to it is crossed, so nothing is moved
+    none = make("x y", [("1", "0")], lower=(-1, -1), upper=(1, 1))
+    assert all("inset" not in s for s in none["boundary"]["surfaces"])
+    assert "move it there" not in (check_failure(none) or "")
+
+
 def test_an_obstacle_no_input_crosses_gets_advice_about_obstacles_not_walls():
     # a double integrator with a disc in its positions: the inputs move the velocities only; the
     # advice was "make the coordinate periodic or the domain unbounded" (it is unbounded already)

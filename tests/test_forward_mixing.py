@@ -106,6 +106,27 @@ def test_a_well_mixed_forward_law_has_ratio_near_0_and_no_warning(tmp_path, caps
     assert "warning" not in capsys.readouterr().err
 
 
+def test_a_target_that_is_the_noise_itself_says_the_particles_start_where_they_end(tmp_path, capsys):
+    """A uniform target on the whole square is p_n: E_0 is within the floor, and the forward stage
+    says the rollout's energy ratio divides two sampling noises (a new user's run printed an energy
+    ratio of 1.67 and no word). The square's Gaussian target is far above the floor: no such warning,
+    nor in the report's words."""
+    from diffplan.stages.forward.mixing import target_noise_warning
+    from diffplan.stages.report.content import forward_mixing
+
+    whole = SQUARE.replace("target: {gaussian: {mean: [0.5, 0.5], cov: 0.02}}",
+                           "target: {uniform: {box: {x: [-1, 1], y: [-1, 1]}}}")
+    mix = forward(load_problem_text(whole % 0.5), tmp_path, "whole")["mixing"]
+    assert mix["target_is_noise"] is True and mix["energy"][0] <= mix["floor"]
+    err = capsys.readouterr().err
+    assert err.startswith("warning: forward: p_target is indistinguishable from p_n") and "two sampling noises" in err
+    assert forward_mixing(mix, 0.5)["status"] == "target_is_noise"
+    gauss = forward(load_problem_text(SQUARE % 2.0), tmp_path, "gauss")["mixing"]
+    assert gauss["target_is_noise"] is False and gauss["energy"][0] > 10 * gauss["floor"]
+    assert target_noise_warning(gauss) is None and "indistinguishable" not in capsys.readouterr().err
+    assert forward_mixing(gauss, 2.0)["status"] == "mixed"
+
+
 def test_a_coordinate_whose_target_marginal_is_near_p_ns_is_not_unmixed_on_sampling_noise(tmp_path, capsys):
     """The target's x marginal is close to uniform already, so E_0 of x is small, while the
     unbiased estimate of E_T at 500 particles spreads by about 0.005 whether or not the law has

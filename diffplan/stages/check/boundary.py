@@ -25,6 +25,7 @@ from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy, zero_
 __all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis"]
 
 HOLDS, MEASURE_ZERO, POSITIVE = "holds", "fails on a set of measure zero", "fails on a set of positive measure"
+INSET = 0.05  # a face where every input vanishes: is it crossed this share of its interval inside the domain?
 
 
 def _num(v: float) -> str:
@@ -85,6 +86,11 @@ class Surface:
     project: Callable[[np.ndarray], np.ndarray]
     valid: Callable[[np.ndarray], np.ndarray]  # on the part of the surface that bounds Omega
     flat: bool = True  # a face: its `n . g_i = 0` equations are worth factoring
+    # a face of the domain's box: its coordinate, and that coordinate a small step inside the domain
+    # (`INSET` of the interval), where `check_surface` looks whether the inputs cross a parallel wall
+    axis: int | None = None
+    inset: float | None = None
+    inset_interval: tuple[float, float] | None = None  # the coordinate's interval with that wall moved there
 
 
 def _face(region: Region, x, G: sympy.Matrix, k: int, c: float, name: str, kind: str,
@@ -118,8 +124,10 @@ def surfaces(problem: Problem, system: CompiledSystem, region: Region) -> list[S
             for c, sign in ((lo[k], -1), (hi[k], 1)):
                 def valid(p, k=k):
                     return region.in_box(p) & region.outside_obstacles(p)
-                out.append(_face(region, x, G, k, float(c), f"{x[k]} = {_num(c)}", "face", lo, hi, valid,
-                                 sign))
+                face = _face(region, x, G, k, float(c), f"{x[k]} = {_num(c)}", "face", lo, hi, valid, sign)
+                face.axis, face.inset = k, float(c - sign * INSET * (hi[k] - lo[k]))
+                face.inset_interval = ((face.inset, float(hi[k])) if sign < 0 else (float(lo[k]), face.inset))
+                out.append(face)
     for j, ob in enumerate(problem.obstacles, start=1):
         out += _OBSTACLE_SURFACES[ob.kind](region, x, G, j, ob)
     return out
@@ -241,6 +249,13 @@ def check_surface(s: Surface, system: CompiledSystem, n: int, rng: np.random.Gen
     if all(zero):
         entry.update(status=POSITIVE, method="symbolic" if numerical is None else prefix + "sampled",
                      failing_set=f"{s.equation} (everywhere: n . g_i = 0 for every input)", points=_few(pts))
+        if s.axis is not None:  # does some input cross a wall a little inside? (sqrt(x) at x = 0 does)
+            inner = pts.copy()
+            inner[:, s.axis] = s.inset
+            crossed = np.abs(np.nan_to_num(residual(inner), nan=0.0)).max(axis=1) >= tol
+            if crossed.size and np.mean(crossed) >= 0.99:
+                entry["inset"] = {"state": str(system.x[s.axis]), "value": float(s.inset),
+                                  "interval": [float(v) for v in s.inset_interval]}
         return entry
     if numerical is None and any(e.is_number and e != 0 for e in restricted):
         i = next(i for i, e in enumerate(restricted) if e.is_number and e != 0)

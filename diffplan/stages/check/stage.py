@@ -20,7 +20,7 @@ import numpy as np
 from ...errors import EXIT_CHECK_FAILED, EXIT_OK
 from ...numerics.system import CompiledSystem
 from ...problem.model import Problem
-from .boundary import HOLDS, Region, boundary_analysis
+from .boundary import HOLDS, Region, _num, boundary_analysis
 from .lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
 from .lti import format_complex, lti_analysis
 
@@ -366,10 +366,14 @@ def check_failure(result: dict, strict: bool = False) -> str | None:
     obstacles = [f for f in fails if kinds.get(f, "face") != "face"]
     parts = []
     if walls:
+        insets = [s["inset"] for s in b["surfaces"] if s["surface"] in walls and s.get("inset")]
+        inward = ("; the inputs do cross a parallel wall a little inside, so move it there, "
+                  + ", ".join(f"{i['state']}: [{_num(i['interval'][0])}, {_num(i['interval'][1])}]"
+                              for i in insets)) if insets else ""
         parts.append(f"the boundary is characteristic on {', '.join(walls)}: no input moves the state across "
                      f"{'it' if len(walls) == 1 else 'them'} there, so the forward noise cannot reflect off "
-                     f"{'that wall' if len(walls) == 1 else 'those walls'}; where no wall is meant, make the "
-                     "coordinate periodic or the domain unbounded (`domain: {unbounded: true}`)")
+                     f"{'that wall' if len(walls) == 1 else 'those walls'}{inward}; where no wall is meant, make "
+                     "the coordinate periodic or the domain unbounded (`domain: {unbounded: true}`)")
     if obstacles:
         moved = [x for x, row in zip(result["states"], _moved_states(result)) if row]
         parts.append(f"the boundary is characteristic on {', '.join(obstacles)}: no input moves the state "

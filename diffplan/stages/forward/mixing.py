@@ -24,7 +24,8 @@ from ...numerics.metrics import energy_distance, problem_periodic, restrict_peri
 from ...problem.model import Problem
 
 __all__ = ["MIXING_THRESHOLD", "MIXING_PARTICLES", "MIXING_TIMES", "NEGLIGIBLE_COORDINATE", "NULL_DRAWS", "NULL_FACTOR",
-           "mixing_threshold", "mixing_snapshots", "suggest_horizon", "measure_mixing", "mixing_warning"]
+           "mixing_threshold", "mixing_snapshots", "suggest_horizon", "measure_mixing", "mixing_warning",
+           "target_noise_warning"]
 
 MIXING_THRESHOLD = 0.1  # E_T / E_0 above this: p^f_T is not p_n (calibration: docs/theory.md)
 MIXING_PARTICLES = 500  # of p^f_t and of p_n per measurement: ~0.05 s per snapshot in 3-D
@@ -146,6 +147,8 @@ def measure_mixing(problem: Problem, geo: Geometry, times: np.ndarray,
         "floor": float(floor),
         "floor_per_coordinate": {s: float(v) for s, v in floor_per.items()},
         "worst_coordinate": worst,
+        # p_target itself within the floor of p_n: the particles start where they are to end
+        "target_is_noise": bool(energy[0] <= floor),
         "threshold": threshold,
         "mixed": mixed,
         "suggest": None if mixed else suggest_horizon(t, slowest, threshold),
@@ -163,6 +166,21 @@ def _ratios(energy: list[float]) -> np.ndarray:
     """E_t / E_0; zeros when p_target is already indistinguishable from p_n (unbiased E_0 <= 0)."""
     e = np.array(energy)
     return e / e[0] if e[0] > 0 else np.zeros(len(e))
+
+
+def target_noise_warning(mixing: dict[str, Any], leg: str = "") -> str | None:
+    """The warning for a p_target that a sample of p_n cannot be told from at the measurement's size,
+    None otherwise (and for a `start`'s leg: a p_start that is p_n is the default's start): the
+    particles then start where they are to end, and the rollout's energy ratio divides one sampling
+    noise by another."""
+    if leg == "start" or not mixing or not mixing.get("target_is_noise"):
+        return None
+    return (f"warning: forward: p_target is indistinguishable from p_n, the noise the reverse starts from: their "
+            f"energy distance is within the floor of fresh samples of p_n (unbiased estimate "
+            f"{mixing['energy'][0]:.2g}, floor {mixing['floor']:.2g}, {mixing['particles']} particles of each)."
+            f"\n  The particles already start "
+            f"where they are to end, and the rollout's energy ratio divides two sampling noises: a narrower "
+            f"target, or a `noise:` law it differs from.")
 
 
 def mixing_warning(mixing: dict[str, Any], horizon: float, leg: str = "", seconds: float | None = None) -> str | None:

@@ -43,7 +43,7 @@ from ...progress import log, progress
 from ...solvers.grids import dense_start_levels
 from ...solvers.lti import lti_exact_step
 from ...solvers.sde import euler_maruyama
-from .mixing import measure_mixing, mixing_warning
+from .mixing import measure_mixing, mixing_warning, target_noise_warning
 from .processes import PROCESSES, resolve_process
 
 __all__ = [
@@ -351,9 +351,10 @@ def run_forward(problem: Problem, system: CompiledSystem, out: Path, *, device: 
     recorded = np.load(path, mmap_mode="r")
     mixing = measure_mixing(problem, geo, times, recorded.__getitem__)
     del recorded
-    warning = mixing_warning(mixing, problem.horizon, problem.leg, seconds=elapsed)
-    if warning:
-        log(warning)
+    for warning in (target_noise_warning(mixing, problem.leg),
+                    mixing_warning(mixing, problem.horizon, problem.leg, seconds=elapsed)):
+        if warning:
+            log(warning)
     meta: dict[str, Any] = {
         "process": process,
         "sde": sde.description,

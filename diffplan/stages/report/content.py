@@ -249,13 +249,16 @@ def forward_mixing(mixing: dict[str, Any] | None, horizon: float) -> dict[str, s
         horizon: the problem's T.
 
     Returns:
-        {"status": "mixed" | "not_mixed" | "unknown", "text": one or two sentences}.
+        {"status": "mixed" | "not_mixed" | "target_is_noise" | "unknown", "text": one or two sentences}.
     """
-    from ..forward.mixing import mixing_warning
+    from ..forward.mixing import mixing_warning, target_noise_warning
 
     if not mixing or mixing.get("mixed") is None:
         reason = (mixing or {}).get("reason") or "not measured (a forward artifact of an earlier version)"
         return {"status": "unknown", "text": f"Not measured: {reason}."}
+    noise = target_noise_warning(mixing)
+    if noise:
+        return {"status": "target_is_noise", "text": noise.removeprefix("warning: forward: ").replace("\n  ", " ")}
     if mixing["mixed"]:
         return {"status": "mixed", "text": (
             f"p^f_T reached p_n: at T = {horizon:g} its energy distance to p_n is {mixing['ratio']:.2g} of "
