@@ -373,6 +373,13 @@ def test_a_wall_where_the_fields_vanish_only_on_it_gets_the_wall_moved_inside():
     # sqrt(1 - x): the same at the upper wall, moved down to 0.95
     upper = make("x y", [("sqrt(1 - x)", "0"), ("0", "1")], lower=(0, -1), upper=(1, 1))
     assert "so move it there, x: [0, 0.95]" in check_failure(upper)
+    # 1 - x^2 vanishes on both walls x = -1, 1 only: the Lie rank drops there, and the advice moves
+    # both inside instead of asking for another input; x vanishes inside, at x = 0: no walls to move
+    walls = check_failure(make("x y", [("1 - x**2", "0"), ("0", "1")], lower=(-1, -1), upper=(1, 1)))
+    assert walls.startswith("the system is not controllable") and "on the domain's walls x = -1, x = 1" in walls
+    assert walls.endswith("so move the walls inside, x: [-0.9, 0.9]") and "add an input" not in walls
+    inner = check_failure(make("x y", [("x", "0"), ("0", "1")], lower=(-1, -1), upper=(1, 1)))
+    assert "walls" not in inner and inner.endswith("add an input field, or check the fields for a typo")
     # a coordinate no input moves: no wall parallel to it is crossed, so nothing is moved
     none = make("x y", [("1", "0")], lower=(-1, -1), upper=(1, 1))
     assert all("inset" not in s for s in none["boundary"]["surfaces"])

@@ -22,7 +22,7 @@ from ...numerics.system import CompiledSystem
 from ...problem.model import Problem
 from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy, zero_form
 
-__all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis"]
+__all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis", "walls_moved_inside"]
 
 HOLDS, MEASURE_ZERO, POSITIVE = "holds", "fails on a set of measure zero", "fails on a set of positive measure"
 INSET = 0.05  # a face where every input vanishes: is it crossed this share of its interval inside the domain?
@@ -110,6 +110,30 @@ def _face(region: Region, x, G: sympy.Matrix, k: int, c: float, name: str, kind:
         return region.wrap(p)
 
     return Surface(name, f"{x[k]} = {_num(c)}", kind, exprs, restricted, display, sample, project, valid)
+
+
+def walls_moved_inside(region: Region, points, states) -> list[dict] | None:
+    """Where every point lies on a face of the domain's box (not a periodic coordinate's): per
+    coordinate with such faces, those walls and its interval with them moved `INSET` of it inside, as
+    {"state", "walls", "interval"}; None where some point is inside the box or on no face."""
+    if not region.bounded or not len(points):
+        return None
+    lo, hi = region.lower, region.upper
+    faces: dict[int, set[int]] = {}
+    for p in np.asarray(points, dtype=float):
+        on = [(k, side) for k in range(region.d) if k not in region.periodic
+              for side, c in ((-1, lo[k]), (1, hi[k])) if abs(p[k] - c) <= 1e-9 * max(1.0, abs(c))]
+        if not on:
+            return None
+        for k, side in on:
+            faces.setdefault(k, set()).add(side)
+    out = []
+    for k in sorted(faces):
+        step = INSET * (hi[k] - lo[k])
+        out.append({"state": str(states[k]),
+                    "walls": [float(c) for side, c in ((-1, lo[k]), (1, hi[k])) if side in faces[k]],
+                    "interval": [float(lo[k] + step * (-1 in faces[k])), float(hi[k] - step * (1 in faces[k]))]})
+    return out
 
 
 def surfaces(problem: Problem, system: CompiledSystem, region: Region) -> list[Surface]:

@@ -20,7 +20,7 @@ import numpy as np
 from ...errors import EXIT_CHECK_FAILED, EXIT_OK
 from ...numerics.system import CompiledSystem
 from ...problem.model import Problem
-from .boundary import HOLDS, Region, _num, boundary_analysis
+from .boundary import HOLDS, Region, _num, boundary_analysis, walls_moved_inside
 from .lie import Symbolic, SymbolicFailed, lie_rank_analysis, show
 from .lti import format_complex, lti_analysis
 
@@ -182,6 +182,11 @@ def _run_check(problem: Problem, system: CompiledSystem) -> dict:
         lie = lie_rank_analysis(system, points, depth, opts.tol, guard=Symbolic(per_step=0), **lie_args)
         lie["method_reasons"].insert(0, f"the symbolic route failed ({type(exc).__name__}: "
                                         f"{str(exc).splitlines()[0][:120] if str(exc) else ''})")
+    drop = lie.get("rank_drop") or {}
+    if drop.get("found") and not drop.get("everywhere"):  # only on walls? then they can move inside
+        moved = walls_moved_inside(region, drop.get("points") or [], problem.states)
+        if moved:
+            drop["walls_moved_inside"] = moved
     if classify_reason:
         lie["method_reasons"].insert(0, classify_reason + " (drift tested at the samples)")
         lie["method"] = "numerical"
@@ -254,10 +259,19 @@ def _boundary_phrase(boundary: dict) -> str:
 def _not_controllable(lie: dict, d: int) -> str:
     drop = lie["rank_drop"]
     if lie["generic_rank"] == d and drop["found"]:
-        where = "; ".join(drop["equations"]) or "the points " + ", ".join(map(format_point, drop["points"][:3]))
+        moved = drop.get("walls_moved_inside")
+        where = ("the domain's walls " + ", ".join(f"{w['state']} = {_num(c)}" for w in moved for c in w["walls"])
+                 if moved else "; ".join(drop["equations"]) or
+                 "the points " + ", ".join(map(format_point, drop["points"][:3])))
         return (f"the system is not controllable (the Lie bracket rank drops to {lie['rank']} < {d} on {where}, "
                 f"up to depth {lie['max_depth']}; Chow-Rashevsky needs full rank everywhere)")
     return f"the system is not controllable (Lie bracket rank {lie['rank']} < {d} up to depth {lie['max_depth']})"
+
+
+def _walls_inside(lie: dict) -> str:
+    """The fix for a rank that drops on the domain's walls only: the intervals with them moved inside."""
+    moved = (lie.get("rank_drop") or {}).get("walls_moved_inside")
+    return ", ".join(f"{w['state']}: [{_num(w['interval'][0])}, {_num(w['interval'][1])}]" for w in moved or ())
 
 
 def _verdict(r: dict) -> dict:
@@ -358,8 +372,10 @@ def check_failure(result: dict, strict: bool = False) -> str | None:
         if lti is not None and not lti.get("controllable", True):
             return (f"(A, B) is not controllable (Kalman rank {lti['kalman_rank']} < {result['system']['d']}): "
                     "no feedback reaches every target; add an input that moves the missing directions")
+        inside = _walls_inside(ctrl["lie"])
         return (_not_controllable(ctrl["lie"], result["system"]["d"])
-                + ": add an input field, or check the fields for a typo")
+                + (f": it drops only there, so move the walls inside, {inside}" if inside else
+                   ": add an input field, or check the fields for a typo"))
     fails = b["positive_measure_failures"] if b["positive_measure_failures"] else b["failures"]
     kinds = {s["surface"]: s.get("kind", "face") for s in b["surfaces"]}
     walls = [f for f in fails if kinds.get(f, "face") == "face"]
