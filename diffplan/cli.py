@@ -218,16 +218,19 @@ def check(problem: Path = ProblemArg, set_: Optional[List[str]] = SetOpt, json_:
     """
     pipe = _pipeline(problem, set_, cache_dir, force=("check",) if force else (), measure=False)
     from .stages.check.render import render_check
-    from .stages.check.stage import check_exit_code
+    from .stages.check.stage import check_exit_code, check_failure
 
     art = pipe.get("check")
     # the key leaves out the name: a cached verdict of another file with the same system is this
-    # file's verdict, under this file's name
+    # file's verdict, under this file's name; `failure`: why the exit code is 1, and what to change
     result = {**art.meta, "problem": pipe.problem.name}
+    why = check_failure(result, strict=strict)
     if json_:
-        _emit(result)
+        _emit({**result, "failure": why})
     else:
         render_check(result, _stdout())
+    if why is not None:
+        _stderr().print(f"check failed: {why}", markup=False)
     raise typer.Exit(check_exit_code(result, strict=strict))
 
 

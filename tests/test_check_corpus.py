@@ -30,6 +30,7 @@ Known answers (d = states):
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -454,6 +455,10 @@ def test_the_cli_exit_code_follows_the_verdict(tmp_path):
         out = runner.invoke(app, ["check", str(path), "--json", "--cache-dir", str(tmp_path / "cache")])
         assert "internal error" not in out.output, out.output
         assert out.exit_code == case.exit_code, (case.name, out.output[-2000:])
+        # what to change comes with a failure: in the JSON, and on stderr ("check failed: ...")
+        failure = json.loads(out.stdout)["failure"]
+        assert (failure is not None) == (case.exit_code == 1), (case.name, failure)
+        assert ("check failed: " in out.stderr) == (case.exit_code == 1), (case.name, out.stderr)
 
 
 def test_a_field_with_abs_is_shown_as_the_file_writes_it_and_its_zeros_as_equations(results):
