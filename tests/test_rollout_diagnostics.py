@@ -300,6 +300,11 @@ def test_the_miss_of_a_kl_law_on_a_target_narrower_than_one_dt_names_a_finer_dt(
 
     got = advice(CAR, ["train.algorithm=kl"], name="car-kl.yaml")
     assert "a finer dt" in got and "5 times the target's time scale tau = 0.01" in got and "--set dt=0.025" in got
+    q = load_text(CAR, ["train.algorithm=kl"], name="car-kl.yaml")  # a stray in the last quarter
+    late = target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.6]),
+                       horizon=4.0)
+    assert late["where"] == "late" and "Algorithm 1's dt grid is coarsest" in late["advice"]
+    assert "KDE" not in late["advice"]  # a kl law is no KDE fit
     assert got.index("--set dt=0.025") < got.index("more forward.particles")
     assert "--set dt=0.0125" in advice(CAR, ["train.algorithm=kl", "dt=0.025"], name="car-kl-fine.yaml")
     assert "finer dt" not in advice(CAR, ["train.algorithm=kl", "dt=0.005"], name="car-kl-finest.yaml")

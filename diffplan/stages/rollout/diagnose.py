@@ -537,8 +537,10 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
         if where != "early":
             more = f"{short}; or {more}"
     if where == "late":
-        return (f"the rollout follows the forward law until the last quarter of the path, where the scores are "
-                f"sharpest and a KDE of few particles smooths them most: {more}")
+        why = ("the forward law narrows fastest towards the target and Algorithm 1's dt grid is coarsest "
+               "against it" if algorithm_of(problem).name == "kl" else
+               "the scores are sharpest and a KDE of few particles smooths them most")
+        return f"the rollout follows the forward law until the last quarter of the path, where {why}: {more}"
     if where == "early":
         tips = []
         if has_walls(problem.domain) and algorithm_of(problem).score_targets and problem.train.walls == "none":
