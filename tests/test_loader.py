@@ -286,6 +286,25 @@ def test_targets():
     assert p.target.covs[1][0] == (1.0, 0.5, 0.0)
 
 
+def test_a_csv_header_names_the_columns_in_any_order(tmp_path, load_text):
+    """A header row of the state names takes the columns by name (it was refused unless in the
+    states' order); a header that misses a state or names another is an error that says which."""
+    pts = np.random.default_rng(1).uniform(-1, 1, size=(20, 3))
+    text = BASE.replace("target: {gaussian: {mean: [0, 0, 0], cov: 0.2}}", "target: {samples: pts.csv}")
+    rows = lambda cols: "\n".join(",".join(repr(float(pts[i, j])) for j in cols) for i in range(len(pts)))  # noqa: E731
+    (tmp_path / "pts.csv").write_text("theta,x,y\n" + rows([2, 0, 1]) + "\n")
+    assert np.array_equal(load_text(text).target.samples, pts)
+    (tmp_path / "pts.csv").write_text("x,y,theta\n" + rows([0, 1, 2]) + "\n")
+    assert np.array_equal(load_text(text).target.samples, pts)
+    (tmp_path / "pts.csv").write_text("x,y,z\n" + rows([0, 1, 2]) + "\n")
+    with pytest.raises(ProblemError, match=r"the header 'x,y,z' does not name each state once: not a state: z; "
+                                           r"missing: theta \(the states: x, y, theta\)"):
+        load_text(text)
+    (tmp_path / "pts.csv").write_text("x,x,y\n" + rows([0, 1, 2]) + "\n")
+    with pytest.raises(ProblemError, match="missing: theta"):
+        load_text(text)
+
+
 def test_samples_target(tmp_path, load_text):
     pts = np.random.default_rng(0).uniform(-1, 1, size=(50, 3))
     np.save(tmp_path / "pts.npy", pts)

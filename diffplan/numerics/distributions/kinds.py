@@ -399,7 +399,7 @@ class SamplesTarget(_TargetKind):
 
 def _read_csv(raw: bytes, states: Sequence[str]) -> np.ndarray:
     """The rows of a CSV file of states (parsed as numbers, never evaluated); a first row of the
-    state names, in order, is a header."""
+    state names, in any order, is a header, and the columns are taken in the states' order."""
     import csv
 
     try:
@@ -407,8 +407,20 @@ def _read_csv(raw: bytes, states: Sequence[str]) -> np.ndarray:
     except UnicodeDecodeError as exc:
         raise ValueError(f"not UTF-8 text (byte {exc.start})") from None
     rows = [row for row in csv.reader(io.StringIO(text)) if row and any(c.strip() for c in row)]
-    if rows and [c.strip() for c in rows[0]] == list(states):
-        rows = rows[1:]
+    order = None
+    if rows:
+        head = [c.strip() for c in rows[0]]
+        if sorted(head) == sorted(states) and len(set(head)) == len(head):
+            order = [head.index(name) for name in states]
+            rows = rows[1:]
+        elif any(c in states for c in head) and not _numbers(head):
+            unknown = [c for c in head if c not in states]
+            missing = [c for c in states if c not in head]
+            raise ValueError(f"the header {','.join(head)!r} does not name each state once: "
+                             + "; ".join([*([f"not a state: {', '.join(unknown)}"] if unknown else []),
+                                          *([f"missing: {', '.join(missing)}"] if missing else []),
+                                          *(["a name twice"] if not unknown and not missing else [])])
+                             + f" (the states: {', '.join(states)})")
     out = []
     for i, row in enumerate(rows, 1):
         if len(row) != len(states):
@@ -417,9 +429,19 @@ def _read_csv(raw: bytes, states: Sequence[str]) -> np.ndarray:
         try:
             out.append([float(c) for c in row])
         except ValueError:
-            raise ValueError(f"row {i} is not numbers: {','.join(row)!r} (a header must name the states "
-                             f"in order: {','.join(states)})") from None
-    return np.array(out, dtype=np.float64).reshape(len(out), len(states))
+            raise ValueError(f"row {i} is not numbers: {','.join(row)!r} (a header must name the states, "
+                             f"{','.join(states)}, in any order)") from None
+    arr = np.array(out, dtype=np.float64).reshape(len(out), len(states))
+    return arr[:, order] if order is not None else arr
+
+
+def _numbers(cells: Sequence[str]) -> bool:
+    """Whether every cell parses as a number (a data row, not a header)."""
+    try:
+        [float(c) for c in cells]
+    except ValueError:
+        return False
+    return True
 
 
 Target = Union[GaussianTarget, MixtureTarget, UniformTarget, SamplesTarget]
