@@ -186,7 +186,7 @@ def test_the_page_shows_the_training_verdict(problem, tmp_path):
                                     "tail_from_epoch": 16, "still_falling": 0.1}}
     build_report(problem, inputs, tmp_path, fmt="md")
     md = (tmp_path / "report.md").read_text()
-    assert "## Training\n\n**poor**: The kl loss is still falling" in md and "Raise train.epochs (now 30)" in md
+    assert "## Training\n\n**poor**: The kl loss is still falling" in md and "Raise train.kl.epochs (now 30)" in md
 
 
 def _rollout_diagnostics(jump=None, left=False, cov_error=0.1):

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import PROBLEMS
 from typer.testing import CliRunner
 
 from diffplan.cli import app
@@ -182,14 +183,29 @@ def test_a_kl_loss_still_falling_at_the_end_warns_to_raise_the_epochs():
     assert conv["verdict"] == "still_falling" and conv["tail_share"] == pytest.approx(0.2)
     assert conv["tail_from_epoch"] == 90
     text = convergence_warning(conv, {"epochs": 100})
-    assert text.startswith("warning: train: the kl loss is still falling") and "train.epochs (now 100)" in text
+    assert text.startswith("warning: train: the kl loss is still falling") and "Raise train.kl.epochs (now 100)" in text
     assert train_fit({"algorithm": "kl", "convergence": conv, "settings": {"epochs": 100}})["status"] == "poor"
+
+
+def test_the_epochs_the_convergence_warning_names_set_the_fine_tune_and_leave_its_warm_start_alone():
+    """Warm-started (auto's kl), `train.epochs` sets the score fit's epochs too (2000 -> 240 on the
+    car): the advice of the warning, followed, starved the warm start. `train.kl.epochs` moves the
+    fine-tune alone, and also where there is no warm start."""
+    from diffplan.problem.loader import load_problem
+
+    car = PROBLEMS / "car.yaml"
+    base = load_problem(car)
+    kl = load_problem(car, ["train.kl.epochs=240"])
+    assert (kl.train.epochs, kl.train_init.epochs) == (240, base.train_init.epochs)
+    assert load_problem(car, ["train.epochs=240"]).train_init.epochs == 240  # what the old advice did
+    cold = load_problem(car, ["train.algorithm=kl", "train.init=none", "train.kl.epochs=240"])
+    assert cold.train.epochs == 240 and cold.train.init == "none"
 
 
 def test_a_kl_loss_rising_at_the_end_warns_to_lower_the_learning_rate():
     conv = measure_convergence(_history([10, 5, 2, 1, 1, 3, 6, 8]), _opts(70))
     assert conv["verdict"] == "rising" and conv["rise"] == pytest.approx(7 / 9)
-    assert "Lower train.lr (now 0.003)" in convergence_warning(conv, {"lr": 0.003})
+    assert "Lower train.kl.lr (now 0.003)" in convergence_warning(conv, {"lr": 0.003})
 
 
 def test_a_non_finite_kl_validation_loss_is_a_numerical_error():

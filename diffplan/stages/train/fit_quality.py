@@ -300,14 +300,16 @@ def measure_convergence(history: list[dict[str, Any]], opts, label: str = "train
 
 
 def convergence_warning(conv: dict[str, Any] | None, settings: dict[str, Any], label: str = "train") -> str | None:
-    """The one- or two-line warning for a kl loss that has not converged, None when it has or unknown."""
+    """The one- or two-line warning for a kl loss that has not converged, None when it has or unknown.
+    It names the `kl` block's keys, which set Algorithm 1's own epochs and rate whether or not it is
+    warm-started (warm-started, `train.epochs` and `train.lr` set the score fit's too)."""
     if not conv or conv.get("verdict") not in ("still_falling", "rising"):
         return None
     if conv["verdict"] == "still_falling":
         return (f"warning: {label}: the kl loss is still falling: the epochs from {conv['tail_from_epoch']} on (the "
                 f"last {conv['tail']:.0%} of the learning-rate time) made {conv['tail_share']:.0%} of its improvement "
                 f"(threshold {conv['still_falling']:.0%}).\n"
-                f"  Raise train.epochs (now {settings.get('epochs')}).")
+                f"  Raise train.kl.epochs (now {settings.get('epochs')}).")
     return (f"warning: {label}: the kl loss is rising at the end: the final loss is above the best by "
             f"{conv['rise']:.0%} of the improvement (threshold {conv['rise_threshold']:.0%}; the best network "
-            f"is kept).\n  Lower train.lr (now {settings.get('lr')}).")
+            f"is kept).\n  Lower train.kl.lr (now {settings.get('lr')}).")
