@@ -116,6 +116,10 @@ def test_overfitting_is_a_training_error_far_below_the_held_out_one():
     assert fit["excess"]["overall"] == pytest.approx(0.76, rel=1e-5)
     text = score_fit_warning(fit, {"epochs": 900, "extra_queries": 0, "hidden": [64]})
     assert "(overfitting)" in text and "raise forward.particles" in text and "train.epochs (now 900)" in text
+    # a kl warm start's fit names its own block: train.epochs would set the fine-tune's epochs too
+    warm = score_fit_warning(fit, {"epochs": 900}, "train: the warm start", keys="train.score")
+    assert "fewer train.score.epochs (now 900)" in warm and "train.score.extra_queries" in warm
+    assert " train.epochs" not in warm
     # the same errors on the training points too: underfitting
     fit = measure_score_fit(lambda i: 0.1 * Y[i], Y, np.linspace(0, 1, K), N, val, tr, lambda i: np.zeros(len(i)))
     assert fit["verdict"] == "underfitting" and fit["gap_ratio"] == pytest.approx(1.0, abs=0.2)

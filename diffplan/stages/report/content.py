@@ -284,14 +284,14 @@ def train_fit(train: dict[str, Any]) -> dict[str, str]:
     if algo in ("gramian", "kde"):
         return {"status": "none", "text": f"Nothing fitted: the {algo} law is computed, not learned."}
     # kl with train.init: score also has its warm start's fit, whose settings the meta does not keep
-    fit, fit_settings = train.get("fit"), settings
-    if fit is None:
-        fit, fit_settings = (train.get("init") or {}).get("fit"), {}
+    fit, fit_settings, keys = train.get("fit"), settings, "train"
+    if fit is None:  # the warm start's own options are the `train.score` block's
+        fit, fit_settings, keys = (train.get("init") or {}).get("fit"), {}, "train.score"
     conv = train.get("convergence")
     texts, poor, known = [], False, False
     if fit and fit.get("verdict"):
         known = True
-        warning = score_fit_warning(fit, fit_settings)
+        warning = score_fit_warning(fit, fit_settings, keys=keys)
         poor |= warning is not None
         worst = fit.get("worst_band")
         texts.append(_one_line(warning) if warning else (

@@ -230,7 +230,8 @@ def measure_score_fit(predict: Callable[[torch.Tensor], torch.Tensor], Y: torch.
     }
 
 
-def score_fit_warning(fit: dict[str, Any] | None, settings: dict[str, Any], label: str = "train") -> str | None:
+def score_fit_warning(fit: dict[str, Any] | None, settings: dict[str, Any], label: str = "train",
+                      keys: str = "train") -> str | None:
     """The one- or two-line warning for a poor score fit, None when good or unknown."""
     if not fit or fit.get("verdict") not in ("underfitting", "overfitting"):
         return None
@@ -243,11 +244,13 @@ def score_fit_warning(fit: dict[str, Any] | None, settings: dict[str, Any], labe
         v = settings.get(key)
         return "" if v is None else f" (now {list(v) if isinstance(v, (list, tuple)) else v})"
 
+    # keys "train.score": a kl warm start's own options (its train.epochs is the fine-tune's too); the
+    # network's width is the fine-tune's network's, train.hidden either way
     if fit["verdict"] == "overfitting":
-        how = (f"more data: raise forward.particles, train.fit_particles or train.extra_queries{now('extra_queries')}, "
-               f"or fewer train.epochs{now('epochs')}")
+        how = (f"more data: raise forward.particles, {keys}.fit_particles or {keys}.extra_queries"
+               f"{now('extra_queries')}, or fewer {keys}.epochs{now('epochs')}")
     else:
-        how = f"train longer or wider: raise train.epochs{now('epochs')} or widen train.hidden{now('hidden')}"
+        how = f"train longer or wider: raise {keys}.epochs{now('epochs')} or widen train.hidden{now('hidden')}"
     return f"warning: {what}\n  To fit better, {how}."
 
 

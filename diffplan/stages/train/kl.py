@@ -352,7 +352,7 @@ def _warm_start(problem, system, forward, out: Path, device: str, resume: Path |
         if prev is not None and not (prev / CHECKPOINT).exists():
             prev = None
         meta = train_score(replace(problem, train=warm), system, forward, init_dir, device, prev,
-                           label="train: the warm start (train.init: score)")
+                           label="train: the warm start (train.init: score)", keys="train.score")
     if not meta.get("_complete", True):
         return None, meta
     net = MLP(NetConfig.from_json(meta["net"])).to(device)

@@ -213,19 +213,20 @@ def _bounded_extra(targets: np.ndarray, n_fit: int, scale: np.ndarray) -> np.nda
 
 
 def train_score(problem, system, forward, out: Path, device: str, resume: Path | None,
-                label: str = "train") -> dict:
+                label: str = "train", keys: str = "train") -> dict:
     """Algorithm 2's artifact; the fit's quality in meta["fit"], a warning on stderr when it is
-    poor (docs/theory.md#is-the-score-fit-good). label: what the warning names. On a CPU the
-    targets run one snapshot per core and the fit on the count `compute_threads` measures
-    (both `--threads` when given)."""
+    poor (docs/theory.md#is-the-score-fit-good). label: what the warning names; keys: the block
+    whose options it names (`train.score` for a kl warm start, whose `train.epochs` is the
+    fine-tune's too). On a CPU the targets run one snapshot per core and the fit on the count
+    `compute_threads` measures (both `--threads` when given)."""
     with compute_threads(device) as threads:
-        meta = _train_score(problem, system, forward, out, device, resume, label, threads["workers"])
+        meta = _train_score(problem, system, forward, out, device, resume, label, threads["workers"], keys)
     meta["timing"]["threads"] = threads
     return meta
 
 
 def _train_score(problem, system, forward, out: Path, device: str, resume: Path | None, label: str,
-                 workers: int) -> dict:
+                 workers: int, keys: str = "train") -> dict:
     opts = problem.train
     times = np.asarray(forward.times, dtype=np.float64)
     K, N, d = np.shape(forward.particles)
@@ -326,7 +327,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
                              modes=groups)
     quality = measure_score_fit(lambda i: net(Tm[i], X[i]), Y, times, N, val_idx, train_idx, noise)
     quality["elapsed_s"] = time.perf_counter() - t2
-    warning = score_fit_warning(quality, asdict(opts), label)
+    warning = score_fit_warning(quality, asdict(opts), label, keys)
     if warning:
         log(warning)
     return {
