@@ -312,6 +312,25 @@ def test_the_miss_of_a_kl_law_on_a_target_narrower_than_one_dt_names_a_finer_dt(
     assert "finer dt" not in advice(UNICYCLE, ["train.algorithm=kl"], name="unicycle-kl.yaml")
 
 
+def test_the_forward_cloud_advice_names_the_epochs_of_the_laws_own_block(load_text):
+    """A rollout that ends off the forward cloud is told more epochs: `train.kl.epochs` for a kl
+    law (on a warm-started kl `train.epochs` also sets the score fit's), `train.epochs` otherwise."""
+    from types import SimpleNamespace
+
+    from diffplan.stages.rollout.diagnose import leaving_forward_cloud
+
+    rng = np.random.default_rng(0)
+    times = np.array([0.0, 2.5, 5.0])
+    parts = rng.normal(0.0, 0.3, (3, 400, 4))
+    fwd = SimpleNamespace(times=times, particles=parts)
+    snaps = parts[::-1].copy()  # the rollout at t is the forward law at T - t ...
+    snaps[-1] += 2.0  # ... but its end lies far off the target
+    for algorithm, epochs in (("kl", "more train.kl.epochs"), ("score", "more train.epochs")):
+        q = load_text(CAR, [f"train.algorithm={algorithm}"], name=f"car-{algorithm}.yaml")
+        out = leaving_forward_cloud(q, snaps, times, fwd, whole_path=algorithm != "kl")
+        assert out["left"] and out["t"][out["worst"]] == 5.0 and epochs in out["advice"], out["advice"]
+
+
 def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renormalised_it_does_far_less(tmp_path,
                                                                                                          capsys):
     # the square's target spreads to the walls by T: the plain KDE's score there points inwards

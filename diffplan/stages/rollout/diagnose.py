@@ -348,8 +348,11 @@ def leaving_forward_cloud(problem, snaps: np.ndarray, snap_times: np.ndarray, fo
         out["advice"] = ("the start draws of p_n are not where p^f_T is: raise horizon until the forward stage's "
                          "mixing check passes")
     else:
+        from ..train.registry import algorithm_of
+
+        epochs = "train.kl.epochs" if algorithm_of(problem).name == "kl" else "train.epochs"  # kl: its own block
         out["advice"] = ("the rollout drifts off the forward law: try more forward.particles or rollout.steps; a "
-                         "score or kl law, more train.epochs or (with a noise density) the handover to the KDE "
+                         f"score or kl law, more {epochs} or (with a noise density) the handover to the KDE "
                          "field, rollout.handover=0.1")
     return out
 
