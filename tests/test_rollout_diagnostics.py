@@ -247,6 +247,15 @@ def test_a_miss_needs_both_the_threshold_and_twice_the_sampling_floor(load_text)
                         horizon=4.0)
     assert early["where"] == "early" and "narrower than the target" in target_miss_warning(early)
     assert "in the first half of the path" in target_miss_warning(early)
+    assert "start.horizon" not in early["advice"]
+    # with a start, the target's leg begins where the first leg ends: its early stray names start.horizon
+    started = load_text((SQUARE % (0.05, 20)).replace("noise:", "start: {gaussian: {mean: [-0.5, -0.5], cov: 0.01}}"
+                                                                "\nnoise:"), ["train.algorithm=score"],
+                        name="started.yaml")
+    lead = target_miss(started, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 0.7, 0.5, 0.4]),
+                       horizon=4.0)["advice"]
+    assert "a longer start.horizon if the forward (start) stage warned" in lead
+    assert lead.index("start.horizon") < lead.index("a longer horizon")
     # T = 5: a stray from t = 3 (s = 2, between a quarter and a half of T) is in the middle; with an
     # obstacle and no handover the advice of a score law names the handover, with it on it does not
     middle = target_miss(p, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.5]),

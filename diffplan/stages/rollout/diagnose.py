@@ -548,6 +548,9 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
         tips = []
         if has_walls(problem.domain) and algorithm_of(problem).score_targets and problem.train.walls == "none":
             tips.append("--set train.walls=renormalize (the KDE near the walls pulls particles inwards)")
+        if problem.start is not None:  # the target's leg starts where the first leg ends, not at p_n
+            tips.append("a longer start.horizon if the forward (start) stage warned that the forward law of "
+                        "p_start had not reached p_n: the second leg starts where the first one ends")
         tips.append(short or "a longer horizon if the forward stage warned that its law had not mixed")
         return (f"the rollout strays from the forward law early, in the first half of the path, where the forward "
                 f"law is far from the target: {'; '.join(tips)}; else {more}")
