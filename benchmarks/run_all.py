@@ -73,6 +73,7 @@ RUNS = [
     ("unstable_oscillator/gramian", "unstable_oscillator.yaml", [], "unstable_oscillator, `gramian` (shipped)"),
     ("plane_box/score", "plane_box.yaml", [], "plane_box, `score` (shipped)"),
     ("car/kl", "car.yaml", [], "car, `kl` from the score fit (shipped)"),
+    ("room/score", "room.yaml", [], "room, `score` (shipped)"),
 ]
 # Problems nobody tuned (issue 18): files written from docs/problem-format.md alone, with no stage
 # option; what the defaults reach on them, and which warnings they print.

@@ -69,8 +69,8 @@ def test_a_mean_on_a_periodic_coordinate_is_taken_modulo_its_period():
 
 
 def test_every_shipped_problem_is_here():
-    assert shipped_ids() == ["car", "five_d_bilinear", "lti_bistable", "plane_box", "unicycle", "unicycle_obstacles",
-                            "unstable_oscillator"]
+    assert shipped_ids() == ["car", "five_d_bilinear", "lti_bistable", "plane_box", "room", "unicycle",
+                            "unicycle_obstacles", "unstable_oscillator"]
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=shipped_ids())

@@ -278,7 +278,8 @@ def _car_by_hand(x):  # problems/car.yaml: g_v = (cos th, sin th, tan(phi) / L, 
     return np.zeros_like(x), G, np.zeros((n, 2)), corr
 
 
-HAND_FIELDS = {"car": _car_by_hand, "plane_box": _plane_by_hand, "unicycle": _unicycle_by_hand,
+HAND_FIELDS = {"car": _car_by_hand, "plane_box": _plane_by_hand, "room": _plane_by_hand,
+               "unicycle": _unicycle_by_hand,
                "unicycle_obstacles": _unicycle_by_hand,
                "five_d_bilinear": _five_d_by_hand, "lti_bistable": _lti_by_hand,
                "unstable_oscillator": _oscillator_by_hand}
