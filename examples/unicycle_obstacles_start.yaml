@@ -72,11 +72,12 @@ train:
   # weights, 300 epochs at lr 3e-3 (what fits in 10 minutes) reached 0.021 and 0.86 (0.038 and
   # 1.93 without the handover)
   kl: {init: score, epochs: 120, lr: 1.0e-4}
-# 400 rk4 steps, not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
+# The rollout: 400 rk4 steps (`auto` gives them with the handover at obstacles since 2026-12-25; set
+# here for the first leg, which runs without the handover and would take horizon / dt), not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
 # put back from a disc (one, held on a disc's outer cap, crossed it in the last step, where the
 # field is strongest); with 400, and the obstacle guard's rate doubled with them, none.
-# handover: where the forward density at T - t is below 0.1 times the uniform p_n (behind the
-# discs, far from the target late in the rollout) the law blends into the KDE field at kernel
+# The handover, rollout.handover 0.1: where the forward density at T - t is below 0.1 times the
+# uniform p_n (behind the discs, far from the target late in the rollout) the law blends into the KDE field at kernel
 # 0.35, a network's weak spot: the 74 of 2000 particles the network left more than 1.5 from the
 # origin come home, and the covariance error (x, y) goes from 0.50 to 0.13 with `score`
 # (energy ratio 0.0070 -> 0.0058), from 0.65 to 0.11 with `kl`; one particle of 2000 put back
@@ -86,5 +87,5 @@ train:
 # The first leg runs without the handover, its inputs held to its law's own on the start's
 # forward clouds (docs/theory.md#start-distributions): with the handover 5.35% of the
 # particles were put back from a disc on it, now none (docs/results.md)
-rollout: {steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
+rollout: {steps: 400}
 report: {plot: [x, y]}

@@ -65,11 +65,12 @@ train:
   # 1.93 without the handover). Measured from the score network of 20000 particles and 1500
   # epochs; not measured since
   kl: {init: score, epochs: 120, lr: 1.0e-4}
+# The rollout (what `auto` gives at obstacles since 2026-12-25; this file set it until then):
 # 400 rk4 steps, not horizon / dt = 200: with 200, 0.05% to 0.10% of the particles had to be
 # put back from a disc (one, held on a disc's outer cap, crossed it in the last step, where the
 # field is strongest); with 400, and the obstacle guard's rate doubled with them, none.
-# handover: where the forward density at T - t is below 0.1 times the uniform p_n (behind the
-# discs, far from the target late in the rollout) the law blends into the KDE field at kernel
+# The handover, rollout.handover 0.1: where the forward density at T - t is below 0.1 times the
+# uniform p_n (behind the discs, far from the target late in the rollout) the law blends into the KDE field at kernel
 # 0.35, a network's weak spot: the 74 of 2000 particles the network left more than 1.5 from the
 # origin come home, and the covariance error (x, y) goes from 0.50 to 0.13 with `score`
 # (energy ratio 0.0070 -> 0.0058), from 0.65 to 0.11 with `kl`; one particle of 2000 put back
@@ -77,5 +78,4 @@ train:
 # forward particles). The rollout took 278 s instead of 24 s on a 2-core VM (110 s since its
 # screen adds the kernels in tiers, 2026-12-23; 26 s with the 8000 particles' densities,
 # 2026-12-24). The README has the variants (level, kernel, seeds)
-rollout: {steps: 400, handover: 0.1, handover_bandwidth_scale: 0.35}
 report: {plot: [x, y]}

@@ -89,7 +89,8 @@ def test_auto_resolves_to_the_same_keys_as_the_values_written_out(load_text):
     written = lti(load_text, overrides=["rollout.eps=7.8e-5", "rollout.grid=dense_end", "forward.snapshots=50",
                                         "forward.substeps=1", "forward.spacing=uniform", "train.extra_queries=0",
                                         "train.walls=none", "forward.particles=2000", "train.algorithm=gramian",
-                                        "train.bandwidth_scale=1.0"])
+                                        "train.bandwidth_scale=1.0", "rollout.handover=0", "rollout.steps=0",
+                                        "rollout.handover_bandwidth_scale=0"])
     for section in ("forward", "train", "rollout"):
         assert auto.fingerprint(section) == written.fingerprint(section)
     assert written.resolved == ()
@@ -135,7 +136,8 @@ def test_status_and_report_show_what_auto_chose(tmp_path):
     out = diffplan("status", str(src), "--json", "--cache-dir", str(tmp_path / "c"), cwd=ROOT)
     assert out.returncode == 0, out.stderr
     rows = {r["stage"]: r for r in json.loads(out.stdout)}
-    assert [a["option"] for a in rows["rollout"]["auto"]] == ["rollout.eps", "rollout.grid"]
+    assert [a["option"] for a in rows["rollout"]["auto"]] == ["rollout.eps", "rollout.grid", "rollout.handover",
+                                                              "rollout.steps", "rollout.handover_bandwidth_scale"]
     assert [a["option"] for a in rows["forward"]["auto"]] == ["forward.particles", "forward.substeps",
                                                               "forward.spacing", "forward.snapshots"]
     # the closed form: train.algorithm is decided (gramian); its lti process is no value a file writes
@@ -366,3 +368,57 @@ def test_a_score_fit_is_renormalised_at_box_obstacles_and_at_the_domains_walls_a
     assert warm.train_init.walls == "domain"
     assert load_problem(PROBLEMS / "plane_box.yaml", ["train.algorithm=kl", "train.init=score"]
                         ).train_init.walls == "renormalize"
+
+
+OBSTACLE = DRIFTLESS.replace("horizon: 2.0", "obstacles:\n  - {ball: {center: {x: 0.5, y: 0.5}, radius: 0.2}}\n"
+                                             "horizon: 2.0")
+
+
+def test_the_handover_is_on_by_default_where_obstacles_are_present_and_off_elsewhere(load_text):
+    """Issue 18: with obstacles the defaults use what held particles back least (the handover to the
+    KDE field, on its narrower kernel); resolved in place, so a file that writes the values out
+    keeps its keys, and a file without obstacles keeps the keys it had (off)."""
+    ob = load_text(OBSTACLE)
+    assert (ob.rollout.handover, ob.rollout.handover_bandwidth_scale) == (A.HANDOVER, A.HANDOVER_BANDWIDTH_SCALE)
+    assert "obstacles" in resolved(ob)["rollout.handover"][1]
+    written = load_text(OBSTACLE, [f"rollout.handover={A.HANDOVER}",
+                                   f"rollout.handover_bandwidth_scale={A.HANDOVER_BANDWIDTH_SCALE}"])
+    assert written.fingerprint("rollout") == ob.fingerprint("rollout")
+    assert load_text(OBSTACLE, ["rollout.handover=0"]).fingerprint("rollout") != ob.fingerprint("rollout")
+    # Algorithm 1 hands over too; the kde law is the KDE field already
+    assert load_text(OBSTACLE, ["train.algorithm=kl"]).rollout.handover == A.HANDOVER
+    kde = load_text(OBSTACLE, ["train.algorithm=kde"])
+    assert kde.rollout.handover == 0 and "no learned law" in resolved(kde)["rollout.handover"][1]
+    # no obstacles: off, and the key of a file that says so
+    free = load_text(DRIFTLESS)
+    assert (free.rollout.handover, free.rollout.handover_bandwidth_scale) == (0, 0)
+    assert resolved(free)["rollout.handover"][1] == "no obstacles"
+    off = load_text(DRIFTLESS, ["rollout.handover=0", "rollout.handover_bandwidth_scale=0"])
+    assert off.fingerprint("rollout") == free.fingerprint("rollout")
+    # by hand: the handover's kernel follows it, unless set too
+    assert load_text(DRIFTLESS, ["rollout.handover=0.2"]).rollout.handover_bandwidth_scale == A.HANDOVER_BANDWIDTH_SCALE
+    assert load_text(OBSTACLE, ["rollout.handover_bandwidth_scale=0.5"]).rollout.handover_bandwidth_scale == 0.5
+    assert load_text(OBSTACLE, ["rollout.handover=0"]).rollout.handover_bandwidth_scale == 0
+
+
+def test_the_handover_stays_off_by_default_where_p_n_has_no_density(load_text):
+    """`noise: forward` has no density to compare the forward density with: auto leaves the
+    handover off (set by hand it is refused, with the reason)."""
+    text = OBSTACLE.replace("horizon: 2.0", "noise: forward\nhorizon: 2.0")
+    fwd = load_text(text)
+    assert fwd.rollout.handover == 0 and "no density" in resolved(fwd)["rollout.handover"][1]
+    with pytest.raises(Exception, match="rollout.handover"):
+        load_text(text, ["rollout.handover=0.1"])
+
+
+def test_a_start_problems_first_leg_runs_without_the_handover_and_keeps_its_keys(load_text):
+    text = OBSTACLE.replace("horizon: 2.0", "noise: {uniform: {}}\nhorizon: 2.0\n"
+                                            "start: {gaussian: {mean: [-0.5, -0.5], cov: 0.02}}")
+    p = load_text(text)
+    assert p.rollout.handover == A.HANDOVER
+    leg = p.start_problem
+    assert (leg.rollout.handover, leg.rollout.handover_bandwidth_scale) == (0, 0)
+    assert [k for k, _, _ in leg.resolved].count("rollout.handover") == 1
+    for sets in (["rollout.handover=0", "rollout.handover_bandwidth_scale=0", "rollout.steps=0"],
+                 ["rollout.handover=0.1"]):  # off, and on by hand: the first leg's keys are auto's
+        assert load_text(text, sets).start_problem.fingerprint("rollout") == leg.fingerprint("rollout")

@@ -215,7 +215,7 @@ def test_run_rollout_adaptive_with_walls_and_an_obstacle(tmp_path):
     from diffplan.problem.loader import load_problem_text
     from diffplan.stages.rollout.stage import load_rollout, run_rollout
 
-    p = load_problem_text(PROBLEM, file="toy.yaml", overrides=["rollout.integrator=dopri5"])
+    p = load_problem_text(PROBLEM, file="toy.yaml", overrides=["rollout.integrator=dopri5", "rollout.handover=0"])
     meta = run_rollout(p, compile_system(p), _ToController(), None, tmp_path)
     m = meta["metrics"]
     assert m["energy_ratio"] < 0.2 and m["in_obstacle_final"] == 0.0 and m["outside_domain_final"] == 0.0

@@ -334,5 +334,6 @@ def test_the_first_leg_runs_without_the_handover_and_status_says_why():
     assert rows["first leg: rollout.handover"]["value"] == 0.0
     assert "tails" in rows["first leg: rollout.handover"]["reason"]
     assert rows["first leg: rollout.eps"]["value"] == pytest.approx(0.01 * 0.09 / 2)
-    plain = load_problem_text(PLANE.format(start=START))  # without a handover there is nothing to turn off
-    assert "rollout.handover" not in [k for k, _, _ in plain.start_problem.resolved]
+    plain = load_problem_text(PLANE.format(start=START))  # no obstacles: auto's handover is off on both legs
+    assert {k: why for k, _, why in plain.start_problem.resolved}["rollout.handover"] == "no obstacles"
+    assert plain.rollout.handover == 0.0

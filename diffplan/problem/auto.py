@@ -39,6 +39,12 @@ The rules (each constant is stated in the docs):
 - `train.algorithm`: `gramian` for an LTI system on R^d with no obstacles; `kl` from the score
   network (`stage_options.AUTO_KL`) for a driftless system that needs Lie brackets of depth
   `KL_DEPTH` (3) or more (`bracket_depth`), where a law fitted to KDE scores steers weakly; else `score`.
+- `rollout.handover`, `rollout.handover_bandwidth_scale`: `HANDOVER` and `HANDOVER_BANDWIDTH_SCALE`
+  where obstacles are present, the law is `score` or `kl` and p_n has a density: behind an obstacle
+  few forward particles go, and a network fitted to them knows little there; else 0 (off). A
+  handover set by hand gets the narrower kernel too. `rollout.steps`: `HANDOVER_STEPS` x horizon / dt
+  where the handover is on at obstacles, else 0 (horizon / dt). Measured on the problems with obstacles
+  (docs/results.md#the-handover-by-default-at-obstacles-2026-12-25).
 - `rollout.grid`: `dense_end` (steps refined towards T - eps) when eps > 0, else `uniform`:
   near a Dirac the field grows like 1/(T - t), which a uniform explicit grid does not resolve.
   With an adaptive integrator (dopri5), which chooses its own steps, `uniform` (unused).
@@ -59,7 +65,7 @@ from ..stages.forward.processes import PROCESSES
 __all__ = ["AUTO", "DEFAULT_PARTICLES", "DEFAULT_SNAPSHOTS", "DIRAC_SPREAD", "MAX_EPS_FRACTION", "SCORE_PARTICLES",
            "SCORE_SUBSTEPS", "SCORE_EXTRA_QUERIES", "SCORE_BANDWIDTH_SCALE", "Resolved", "resolve_auto",
            "dirac_eps", "gram_eigenvalue", "bracket_depth", "target_time_scale", "MAX_SUBSTEPS",
-           "FINE_START_MIN_SNAPSHOTS"]
+           "FINE_START_MIN_SNAPSHOTS", "HANDOVER", "HANDOVER_BANDWIDTH_SCALE", "HANDOVER_STEPS"]
 
 AUTO = "auto"
 DEFAULT_SNAPSHOTS = 50
@@ -79,6 +85,17 @@ DEFAULT_PARTICLES = 2000  # forward particles of a law that is not fitted to KDE
 SCORE_PARTICLES = 8000  # forward particles where the law is fitted to KDE scores (score, kde, kl from score):
 # on the untuned unicycle 2000 left the end 1.9 times too wide in x and y (covariance error 0.37), 8000 met
 # every target (docs/results.md#problems-nobody-tuned)
+
+HANDOVER = 0.1  # rollout.handover where obstacles are present: the KDE field takes over where the forward
+# density is below this times p_n's
+HANDOVER_STEPS = 2  # rollout.steps where the handover is on at obstacles, times horizon / dt (the obstacle
+# unicycle's tuned 400): on the plane around a box (seed 0) horizon / dt put 0.4% of the particles back from the
+# box, twice that 0.05%. Four times was tried and not kept: the yard put 2.2% back there, 0 at twice
+# (benchmarks/results/2026-12-25-handover-default.md)
+HANDOVER_BANDWIDTH_SCALE = 0.35  # its kernel: train.bandwidth times this. On the obstacle unicycle with no
+# tuning key (seed 0) the covariance error went 0.86 -> 0.47 with the handover at the fit's kernel (0.35% of
+# the particles put back from a disc) and -> 0.32 with this one (none put back)
+# (docs/results.md#the-handover-by-default-at-obstacles-2026-12-25)
 
 DOMAIN_WALLS_REASON = ("with obstacles that are not all boxes, renormalised at the domain's walls only (`domain`): a "
                        "ball's kernel mass is a flat-face approximation, and with it the end was further off on "
@@ -190,7 +207,7 @@ def bracket_depth(inputs: Sequence[Sequence[sympy.Expr]], states: Sequence[str],
 
 def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, target: Any, horizon: float,
                  dt: float, states: Sequence[str], closed_form: bool, walls: bool = False, obstacles: Sequence = (),
-                 depth=None,
+                 depth=None, noise_density: bool = True, no_handover: str = "",
                  auto_kl: Sequence[tuple[str, Any]] = ()) -> tuple[dict[str, Any], Any, tuple[Resolved, ...]]:
     """Every `auto` option of the stage options, resolved.
 
@@ -207,6 +224,9 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
             does not wrap around), for `train.walls: auto`.
         obstacles: the problem's obstacle shapes, for `train.walls: auto` (`domain` for a score fit
             unless every one's kernel mass is exact, `Shape.kernel_mass_exact`: boxes).
+        noise_density: p_n has a density (not `noise: forward`), for `rollout.handover: auto`, which
+            compares the forward density with it.
+        no_handover: why `rollout.handover: auto` is 0 whatever the problem (a start's first leg), or "".
         depth: a callable giving the bracket depth of a driftless system (None with a drift), for
             `train.algorithm: auto` (kl from the score network at `KL_DEPTH` or more); None: not asked.
         auto_kl: (option, value) of each of Algorithm 1's settings the reader set because auto
@@ -318,6 +338,36 @@ def resolve_auto(stages: Mapping[str, Any], train_init: Any, *, dynamics: Any, t
                                                 "the field of a Dirac target grows like 1 / (T - t)")
         else:
             put("rollout", "grid", "uniform", "eps = 0: the field stays bounded up to T")
+    if ro.handover == AUTO:
+        if not obstacles:
+            put("rollout", "handover", 0.0, "no obstacles")
+        elif no_handover:
+            put("rollout", "handover", 0.0, no_handover)
+        elif not algo.handover:
+            put("rollout", "handover", 0.0, f"train.algorithm {algo.name}: no learned law to hand over from")
+        elif not noise_density:
+            put("rollout", "handover", 0.0, "noise: forward has no density p_n to compare the forward density with")
+        else:
+            put("rollout", "handover", HANDOVER,
+                f"obstacles, and a train.algorithm {algo.name} network, which knows little where few forward "
+                f"particles go (behind them): there the law hands over to the KDE field")
+        ro = out["rollout"]
+    if ro.steps == AUTO:
+        if ro.handover > 0 and obstacles:
+            put("rollout", "steps", HANDOVER_STEPS * max(1, int(round(horizon / dt))),
+                f"the handover at obstacles: its KDE field turns faster than the network's, so {HANDOVER_STEPS} x "
+                "horizon / dt steps (and the obstacle guard's rate with them) keep the particles out")
+        else:
+            put("rollout", "steps", 0, "horizon / dt")
+        ro = out["rollout"]
+    if ro.handover_bandwidth_scale == AUTO:
+        if ro.handover > 0:
+            put("rollout", "handover_bandwidth_scale", HANDOVER_BANDWIDTH_SCALE,
+                "the handover's KDE field: with the fit's kernel more particles were put back from the "
+                "obstacles (measured)")
+        else:
+            put("rollout", "handover_bandwidth_scale", 0.0, "no handover: unused")
+        ro = out["rollout"]
     # last, so that the rules above read `auto` where they ask which algorithm was chosen; in place,
     # so that writing the chosen value in the file changes no key
     if out["train"].algorithm == AUTO:

@@ -211,7 +211,7 @@ class Problem:
             {n: getattr(self, n) for n in names}, self.train_init, dynamics=self.dynamics, target=self.target,
             horizon=self.horizon, dt=self.dt, states=self.states,
             closed_form=closed_form_applies(self.dynamics, self.domain, self.obstacles),
-            walls=has_walls(self.domain), obstacles=tuple(self.obstacles))
+            walls=has_walls(self.domain), obstacles=tuple(self.obstacles), noise_density=self.noise.has_density)
         for n in names:
             object.__setattr__(self, n, stages[n])
         object.__setattr__(self, "train_init", init)

@@ -114,8 +114,9 @@ class RolloutOptions:
                           "error control (rtol, atol)", choices=ODE_SCHEMES)
     grid: str = opt("auto", "time grid of the fixed-step schemes: uniform, or dense_end (refined near T); "
                     "auto: dense_end when eps > 0, else uniform", choices=("auto", "uniform", "dense_end"))
-    steps: int = opt(0, "integration steps (0: horizon / dt); the adaptive schemes' largest step is "
-                     "horizon / steps where walls or obstacles reflect", min=0)
+    steps: Any = opt("auto", "integration steps (0: horizon / dt); the adaptive schemes' largest step is "
+                     "horizon / steps where walls or obstacles reflect; auto: 2 horizon / dt where the handover "
+                     "is on at obstacles, else 0", choices=("auto",), min=0, integer=True)
     rtol: float = opt(1.0e-4, "adaptive schemes: relative tolerance of each step's error", gt=0.0)
     atol: float = opt(1.0e-6, "adaptive schemes: absolute tolerance of each step's error", gt=0.0)
     max_step: float = opt(0.0, "adaptive schemes: the largest step (0: horizon / steps where walls or "
@@ -129,11 +130,13 @@ class RolloutOptions:
     target_samples: int = opt(2000, "fresh target samples the metrics compare against", min=2)
     dirac_radius: float = opt(0.05, "a particle within this of a Dirac counts as on it", gt=0.0)
     snapshots: int = opt(11, "times at which the time-resolved metrics are taken", min=2)
-    handover: float = opt(0.0, "score and kl laws: where the KDE density of the forward snapshots at "
-                          "T - t is below this times the noise density p_n, blend into the KDE field "
-                          "(all of it below 1/e of that); 0: off", min=0.0)
-    handover_bandwidth_scale: float = opt(0.0, "the handover KDE's bandwidth: train.bandwidth times this "
-                                          "(0: train.bandwidth_scale)", min=0.0)
+    handover: Any = opt("auto", "score and kl laws: where the KDE density of the forward snapshots at "
+                        "T - t is below this times the noise density p_n, blend into the KDE field "
+                        "(all of it below 1/e of that); 0: off; auto: 0.1 where obstacles are present and "
+                        "p_n has a density, else 0", choices=("auto",), min=0.0)
+    handover_bandwidth_scale: Any = opt("auto", "the handover KDE's bandwidth: train.bandwidth times this "
+                                        "(0: train.bandwidth_scale); auto: 0.35 where the handover is on, "
+                                        "else 0", choices=("auto",), min=0.0)
     stretch: float = opt(1.0, "driftless systems: the law run s times slower over s (T - eps), inputs divided by s "
                               "(the same paths: what bounded controls need to restore the target)", gt=0.0)
 

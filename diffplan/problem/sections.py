@@ -19,7 +19,7 @@ import sympy
 from ..geometry.shapes import SHAPES
 from ..numerics.distributions.kinds import NOISES, TARGETS, default_noise
 from . import expr as _expr
-from .auto import resolve_auto
+from .auto import AUTO, resolve_auto
 from .canon import section_contents
 from .model import ControlBounds, Domain, Dynamics, Problem, Start, closed_form_applies, has_walls
 from .nodes import NodeReader, close, fmt, fmt_vec, int_or_float, join, names_list
@@ -151,7 +151,8 @@ class ProblemReader(NodeReader):
         stages, train_init, resolved = resolve_auto(declared, declared_init, dynamics=dynamics, target=target,
                                                     horizon=horizon, dt=dt, states=self.states,
                                                     closed_form=closed_form, walls=has_walls(domain),
-                                                    obstacles=tuple(obstacles), depth=depth, auto_kl=auto_kl)
+                                                    obstacles=tuple(obstacles), depth=depth, auto_kl=auto_kl,
+                                                    noise_density=noise.has_density)
         if stages["rollout"].stretch != 1.0 and not dynamics.is_driftless:
             raise self.option_node(top, "rollout", "stretch").error(
                 "rollout.stretch", "slows the law down along the same paths, which only a driftless system does "
@@ -214,18 +215,20 @@ class ProblemReader(NodeReader):
         """The first leg's problem: the start law as its target over the start's horizon, the
         declared stage options resolved for it (its own eps; no extra queries, no handover)."""
         s_declared, eps_note = self.start_eps(declared, start, common["dynamics"])
+        handover_note: tuple = ()
+        if s_declared["rollout"].handover not in (AUTO, 0.0):  # set by hand: none on the first leg either
+            s_declared = {**s_declared, "rollout": dataclasses.replace(s_declared["rollout"], handover=0.0)}
+            handover_note = (("rollout.handover", 0.0, START_HANDOVER_REASON),)
         stages, init, resolved = resolve_auto(s_declared, declared_init, dynamics=common["dynamics"],
                                               target=start.law, horizon=start.horizon, dt=common["dt"],
                                               states=self.states, closed_form=closed_form,
                                               walls=has_walls(common["domain"]),
-                                              obstacles=tuple(common.get("obstacles") or ()))
-        resolved = (*eps_note, *resolved)
+                                              obstacles=tuple(common.get("obstacles") or ()),
+                                              no_handover=START_HANDOVER_REASON)
+        resolved = (*eps_note, *handover_note, *resolved)
         if stages["train"].extra_queries:  # far-field targets at small tau swamp the first leg's start
             stages["train"] = dataclasses.replace(stages["train"], extra_queries=0)
             resolved = (*resolved, ("train.extra_queries", 0, START_QUERIES_REASON))
-        if stages["rollout"].handover:  # no handover on the first leg
-            stages["rollout"] = dataclasses.replace(stages["rollout"], handover=0.0)
-            resolved = (*resolved, ("rollout.handover", 0.0, START_HANDOVER_REASON))
         problem = Problem(
             name=name, leg="start", target=start.law, horizon=float(start.horizon), **common, **stages,
             train_init=init, resolved=resolved,
