@@ -353,10 +353,7 @@ def test_the_kde_near_the_walls_contracts_the_swarm_the_miss_says_so_and_renorma
     assert ratio < 0.5 and fixed["target_miss"]["path"]["trace_ratio"] > 0.3  # 0.28 and 0.52 measured
 
 
-def test_particles_put_back_from_an_obstacle_warn_above_one_percent(load_text):
-    from diffplan.stages.rollout.diagnose import PUT_BACK_FRACTION, put_back_warning
-
-    box = load_text("""
+BOX_TEXT = """
 states: [x, y]
 controls: [ux, uy]
 dynamics: {inputs: {ux: [1, 0], uy: [0, 1]}}
@@ -365,11 +362,21 @@ obstacles: [{box: {lower: {x: -0.4, y: -1.5}, upper: {x: 0.4, y: 1.5}}}]
 target: {gaussian: {mean: [1.6, 0], cov: 0.1}}
 horizon: 5.0
 dt: 0.05
-""", name="box.yaml")
+"""
+
+
+def test_particles_put_back_from_an_obstacle_warn_above_one_percent(load_text):
+    from diffplan.stages.rollout.diagnose import PUT_BACK_FRACTION, put_back_warning
+
+    box = load_text(BOX_TEXT, name="box.yaml")
     assert PUT_BACK_FRACTION == 0.01
     warning = put_back_warning(box, {"obstacle_crossed_fraction": 0.3135}, steps=100)  # the double integrator's
     assert warning.startswith("warning: rollout: 31.4% of the particles stepped into an obstacle")
     assert "more rollout.steps (now 100)" in warning and "diffplan check" in warning
+    # the handover (on by default at obstacles) put more back wherever measured: the warning says how to turn it off
+    assert box.rollout.handover > 0 and "--set rollout.handover=0 puts fewer back there" in warning
+    off = load_text(BOX_TEXT + "rollout: {handover: 0}\n", name="off.yaml")
+    assert "rollout.handover" not in put_back_warning(off, {"obstacle_crossed_fraction": 0.3135}, steps=100)
     # the shipped obstacle unicycle's worst seed (0.2%) and the threshold itself do not warn
     assert put_back_warning(box, {"obstacle_crossed_fraction": 0.002}, steps=100) is None
     assert put_back_warning(box, {"obstacle_crossed_fraction": 0.01}, steps=100) is None

@@ -263,14 +263,22 @@ def put_back_warning(problem, metrics: dict[str, Any], steps: int,
     steps: the rollout grid's steps (what the advice names).
     The end's figures do not show it (every particle is outside the obstacles at T), but each
     put-back is a step the law and the guard did not keep free (docs/theory.md#rollout-diagnostics)."""
+    from ..train.registry import algorithm_of
+
     share = float(metrics.get("obstacle_crossed_fraction") or 0.0)
     if not problem.obstacles or share <= threshold:
         return None
+    handover = ""
+    if problem.rollout.handover > 0 and algorithm_of(problem).handover:  # its KDE field put more back where measured
+        handover = (f" With the handover to the KDE field on (rollout.handover = {problem.rollout.handover:g}, the "
+                    "default at obstacles), most obstacle problems measured put more back than without it: --set "
+                    "rollout.handover=0 puts fewer back there, and fetches fewer particles from behind the "
+                    "obstacles (docs/results.md#the-handover-by-default-at-obstacles-2026-12-25).")
     return (f"warning: rollout: {share:.1%} of the particles stepped into an obstacle and were put back at least once "
             f"(threshold {threshold:.0%}).\n"
             f"  The law steers them into it faster than a step resolves, or no input can turn them away from its "
             f"faces (`diffplan check` names characteristic faces): more rollout.steps (now {steps}), or keep the "
-            f"obstacle out of the path the particles must take.")
+            f"obstacle out of the path the particles must take.{handover}")
 
 
 # ---------------------------------------------------------- after the rollout
