@@ -22,7 +22,7 @@ from ...numerics.system import CompiledSystem
 from ...problem.model import Problem
 from .lie import Symbolic, SymbolicFailed, _few, newton_zeros, show, tidy, zero_form
 
-__all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis", "walls_moved_inside"]
+__all__ = ["Region", "Surface", "surfaces", "check_surface", "boundary_analysis", "moved_inside", "walls_moved_inside"]
 
 HOLDS, MEASURE_ZERO, POSITIVE = "holds", "fails on a set of measure zero", "fails on a set of positive measure"
 INSET = 0.05  # a face where every input vanishes: is it crossed this share of its interval inside the domain?
@@ -112,6 +112,12 @@ def _face(region: Region, x, G: sympy.Matrix, k: int, c: float, name: str, kind:
     return Surface(name, f"{x[k]} = {_num(c)}", kind, exprs, restricted, display, sample, project, valid)
 
 
+def moved_inside(lo: float, hi: float, lower: bool, upper: bool) -> tuple[float, float]:
+    """The interval [lo, hi] with its lower and/or upper wall moved `INSET` of it inside."""
+    step = INSET * (hi - lo)
+    return float(lo + step * lower), float(hi - step * upper)
+
+
 def walls_moved_inside(region: Region, points, states) -> list[dict] | None:
     """Where every point lies on a face of the domain's box (not a periodic coordinate's): per
     coordinate with such faces, those walls and its interval with them moved `INSET` of it inside, as
@@ -127,13 +133,9 @@ def walls_moved_inside(region: Region, points, states) -> list[dict] | None:
             return None
         for k, side in on:
             faces.setdefault(k, set()).add(side)
-    out = []
-    for k in sorted(faces):
-        step = INSET * (hi[k] - lo[k])
-        out.append({"state": str(states[k]),
-                    "walls": [float(c) for side, c in ((-1, lo[k]), (1, hi[k])) if side in faces[k]],
-                    "interval": [float(lo[k] + step * (-1 in faces[k])), float(hi[k] - step * (1 in faces[k]))]})
-    return out
+    return [{"state": str(states[k]),
+             "walls": [float(c) for side, c in ((-1, lo[k]), (1, hi[k])) if side in faces[k]],
+             "interval": list(moved_inside(lo[k], hi[k], -1 in faces[k], 1 in faces[k]))} for k in sorted(faces)]
 
 
 def surfaces(problem: Problem, system: CompiledSystem, region: Region) -> list[Surface]:
@@ -149,8 +151,8 @@ def surfaces(problem: Problem, system: CompiledSystem, region: Region) -> list[S
                 def valid(p, k=k):
                     return region.in_box(p) & region.outside_obstacles(p)
                 face = _face(region, x, G, k, float(c), f"{x[k]} = {_num(c)}", "face", lo, hi, valid, sign)
-                face.axis, face.inset = k, float(c - sign * INSET * (hi[k] - lo[k]))
-                face.inset_interval = ((face.inset, float(hi[k])) if sign < 0 else (float(lo[k]), face.inset))
+                face.axis, face.inset_interval = k, moved_inside(lo[k], hi[k], sign < 0, sign > 0)
+                face.inset = face.inset_interval[0 if sign < 0 else 1]
                 out.append(face)
     for j, ob in enumerate(problem.obstacles, start=1):
         out += _OBSTACLE_SURFACES[ob.kind](region, x, G, j, ob)

@@ -268,10 +268,14 @@ def _not_controllable(lie: dict, d: int) -> str:
     return f"the system is not controllable (Lie bracket rank {lie['rank']} < {d} up to depth {lie['max_depth']})"
 
 
+def _intervals(items) -> str:
+    """'x: [0.05, 1], y: [-0.9, 0.9]': each {"state", "interval"} as a domain box writes it."""
+    return ", ".join(f"{w['state']}: [{_num(w['interval'][0])}, {_num(w['interval'][1])}]" for w in items or ())
+
+
 def _walls_inside(lie: dict) -> str:
     """The fix for a rank that drops on the domain's walls only: the intervals with them moved inside."""
-    moved = (lie.get("rank_drop") or {}).get("walls_moved_inside")
-    return ", ".join(f"{w['state']}: [{_num(w['interval'][0])}, {_num(w['interval'][1])}]" for w in moved or ())
+    return _intervals((lie.get("rank_drop") or {}).get("walls_moved_inside"))
 
 
 def _verdict(r: dict) -> dict:
@@ -383,9 +387,8 @@ def check_failure(result: dict, strict: bool = False) -> str | None:
     parts = []
     if walls:
         insets = [s["inset"] for s in b["surfaces"] if s["surface"] in walls and s.get("inset")]
-        inward = ("; the inputs do cross a parallel wall a little inside, so move it there, "
-                  + ", ".join(f"{i['state']}: [{_num(i['interval'][0])}, {_num(i['interval'][1])}]"
-                              for i in insets)) if insets else ""
+        inward = f"; the inputs do cross a parallel wall a little inside, so move it there, {_intervals(insets)}" \
+            if insets else ""
         parts.append(f"the boundary is characteristic on {', '.join(walls)}: no input moves the state across "
                      f"{'it' if len(walls) == 1 else 'them'} there, so the forward noise cannot reflect off "
                      f"{'that wall' if len(walls) == 1 else 'those walls'}{inward}; where no wall is meant, make "
