@@ -60,6 +60,15 @@ RUNS = [
                                       "train.extra_queries=5000"],
      "unicycle, `kl` (energy loss)"),
     ("unicycle_obstacles/score", "unicycle_obstacles.yaml", [], "unicycle_obstacles, `score` (shipped)"),
+    # the file's score-fit keys set back to the defaults' (what the file would be without them)
+    ("unicycle_obstacles/defaults", "unicycle_obstacles.yaml",
+     ["train.epochs=2000", "train.batch_size=4096", "train.lr=1e-3", "train.extra_queries=auto",
+      "train.bandwidth_scale=auto", "train.walls=auto"],
+     "unicycle_obstacles, `score`, the file's train keys at the defaults"),
+    # only the fit's length and step (epochs, batch, lr) and its extra queries at the defaults'
+    ("unicycle_obstacles/default-fit", "unicycle_obstacles.yaml",
+     ["train.epochs=2000", "train.batch_size=4096", "train.lr=1e-3", "train.extra_queries=auto"],
+     "unicycle_obstacles, `score`, the file's epochs, batch, lr and extra queries at the defaults"),
     ("unicycle_obstacles/kl", "unicycle_obstacles.yaml", ["train.algorithm=kl"],
      "unicycle_obstacles, `kl` (energy loss, from the score network)"),
     # Algorithm 1 from random weights (no warm start), at the settings it was shipped with before

@@ -5,9 +5,8 @@
 # The horizon is the one thing set by what the tool said: at 5 the forward stage warned that
 # p^f_T had not reached the uniform noise (the box slows the spread into its lee; energy
 # distance 0.19 of the target's, threshold 0.1) and named a horizon of about 12. With 12, over
-# seeds 0-4: energy ratio 0.0021 to 0.0052, covariance error 0.11 to 0.28, none inside the box,
-# up to 0.25% of the particles put back from it (none before the handover became the default at
-# obstacles; docs/results.md#the-handover-by-default-at-obstacles-2026-12-25).
+# seeds 0-4: energy ratio 0.0021 to 0.0052, covariance error 0.11 to 0.28, none inside the box
+# and none put back from it (docs/results.md#steps-retaken-round-an-obstacle-2026-12-25).
 description: >-
   Fully actuated point robots (xdot = u) on [-3, 3]^2 around a 0.8 x 3 box, from uniform
   noise to an anisotropic Gaussian right of the box.

@@ -7,8 +7,8 @@
 # The horizon is the one thing set by what the tool said: at 5 the forward stage warned that
 # p^f_T had not reached the uniform noise (the passage slows the spread from one half into the
 # other) and named a horizon of about 12. With 12, over seeds 0-4: energy ratio 0.015 to 0.024,
-# covariance error 0.15 to 0.28, none inside the wall, 0.75% of the particles put back from it on
-# seed 2 and up to 0.2% on the others (docs/results.md#the-handover-by-default-at-obstacles-2026-12-25).
+# covariance error 0.15 to 0.29, none inside the wall and none put back from it
+# (docs/results.md#steps-retaken-round-an-obstacle-2026-12-25).
 description: >-
   Fully actuated point robots (xdot = u) in the room [0, 4]^2, split at x = 2 by a wall 0.4
   thick with a passage for y in [1.7, 2.3], from uniform noise to a Gaussian beyond the passage.

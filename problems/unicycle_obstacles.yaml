@@ -36,7 +36,11 @@ dt: 0.05
 # 0 to 0.2% put back from a disc (median 0.05%), 77 s on a 2-core VM; 20000 particles and 1500
 # epochs gave 0.0019 and 0.069 (one seed, 966 s while other benchmarks shared the cores);
 # 12000 particles, 0.0032 to 0.0058 and 0.063 to 0.17, 0 to 0.15% put back
-# (docs/results.md#issue-19-a-cheaper-obstacle-unicycle-2026-12-24)
+# (docs/results.md#issue-19-a-cheaper-obstacle-unicycle-2026-12-24). Since the steps that enter a
+# disc are retaken in substeps (2026-12-25), seeds 0-4: energy ratio 0.0049 to 0.0062, cov error
+# 0.14 to 0.22 ((x, y) 0.10 to 0.17), none put back. The train keys below stay: at the defaults'
+# the median cov error was 34% worse (only epochs, batch, lr and extra queries: the energy ratio
+# 26% worse; docs/results.md#steps-retaken-round-an-obstacle-2026-12-25)
 train:
   algorithm: score
   # 1000 Adam steps on 16384-sample minibatches (lr 3e-3, cosine)

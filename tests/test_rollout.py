@@ -153,6 +153,64 @@ def test_reflection_counts_obstacle_crossings():
     assert 0 < first[2] < every[2]  # 30 of 90 measured
 
 
+def test_a_step_whose_chord_cuts_an_obstacle_is_retaken_in_substeps_round_it():
+    # a fast rotation about the origin, a quarter turn per step, past a box inside the unit circle
+    # (its far corner at radius 0.85): the flow from (1, 0) never comes near the box, but rk4's chord
+    # of a quarter turn passes through (0.5, 0.5), inside it
+    from diffplan.geometry.shapes import Box
+    from diffplan.stages.rollout.stage import RETAKE_SUBSTEPS
+
+    geo = Geometry(2, (-3.0, -3.0), (3.0, 3.0), obstacles=(Box(dims=(0, 1), lower=(0.3, 0.3), upper=(0.6, 0.6)),))
+    omega = math.pi / 2  # per unit time: a quarter turn in a step of 1
+
+    def spin(t, x):
+        v = omega * torch.stack([-x[:, 1], x[:, 0]], 1)
+        return v, v
+
+    # the others' chords miss the box; 16 particles make a budget of 4 particle substeps for the one step
+    x0 = torch.tensor([[1.0, 0.0]] + [[2.0, 0.0]] * 15, dtype=torch.float64)
+    res = reverse_rollout(spin, x0, uniform_grid(1.0, 1, 1.0), integrator="rk4", geometry=geo)
+    assert res.crossings.tolist() == [0] * 16  # the substeps went round: nothing put back
+    assert res.steps["retaken"] == 1  # only the first particle's step, at the coarsest substeps
+    # it followed the rotation: a quarter turn, on the unit circle (rk4 at 4 steps of pi / 8: 3e-4 off;
+    # the one step of a quarter turn ends at (0.02, 0.93), and mirrored back from the box elsewhere)
+    assert torch.allclose(res.terminal[0], torch.tensor([0.0, 1.0], dtype=torch.float64), atol=1e-3)
+    # the one step of the second particle is the plain rk4 step, untouched
+    plain = INTEGRATORS["rk4"].step(spin, 0.0, x0[1:], 1.0)[0][0]
+    assert torch.equal(res.terminal[1], plain)
+    # the effort is the substeps' own: |u|^2 = omega^2 on the unit circle, over a time of 1
+    assert abs(float(res.effort[0]) - omega ** 2) < 1e-2  # the one step of dt: 3.4
+    # a field straight into the box is put back however fine the substeps: counted, as without them;
+    # the 399 others, far from the box, pay for the retake's budget (a quarter of the particle steps)
+    push = lambda t, x: (torch.tensor([[1.0, 1.0]], dtype=x.dtype).expand_as(x), x * 0 + 1)  # noqa: E731
+    x0 = torch.cat([torch.tensor([[0.1, 0.1]]), torch.full((399, 2), -2.5)]).double()
+    into = reverse_rollout(push, x0, uniform_grid(0.5, 1, 0.5), integrator="rk4", geometry=geo)
+    assert into.crossings.tolist() == [1] + [0] * 399 and into.steps["retaken"] == len(RETAKE_SUBSTEPS)
+    assert not geo.in_obstacle(into.terminal).any()
+    # the three levels spent every substep batch a grid of one step has (4 + 16 + 64)
+    assert into.steps["retake_budget_left"] == 0.0
+
+
+def test_the_retake_stops_at_its_budget_and_a_field_into_an_obstacle_ends_as_without_it(monkeypatch):
+    # pressed into a box at every step: each retake enters too, so the end and the counts are those of
+    # the plain steps, and the retakes stop once they would spend more than RETAKE_BUDGET of the steps
+    from diffplan.geometry.shapes import Box
+    from diffplan.stages.rollout import stage
+
+    geo = Geometry(2, (-3.0, -3.0), (3.0, 3.0), obstacles=(Box(dims=(0, 1), lower=(0.3, 0.3), upper=(0.6, 0.6)),))
+    push = lambda t, x: (torch.tensor([[1.0, 1.0]], dtype=x.dtype).expand_as(x), x * 0 + 1)  # noqa: E731
+    x0 = torch.cat([torch.full((5, 2), 0.1), torch.full((35, 2), -2.5)]).double()
+    grid = uniform_grid(1.0, 40, 1.0)
+    res = reverse_rollout(push, x0, grid, integrator="rk4", geometry=geo)
+    monkeypatch.setattr(stage, "RETAKE_SUBSTEPS", ())
+    plain = reverse_rollout(push, x0, grid, integrator="rk4", geometry=geo)
+    assert torch.equal(res.terminal, plain.terminal) and torch.equal(res.crossings, plain.crossings)
+    assert int(res.crossings[0]) >= 10 and plain.steps["retaken"] == 0  # 12 measured
+    # 0.25 x 40 steps x 40 particles = 400 particle substeps; the five pressed particles hit together:
+    # 5 x 4 + 5 x 16 = 100 a step (5 x 64 more would overspend it), so four steps' hits are retaken twice
+    assert res.steps["retaken"] == 4 * 2 * 5 and res.steps["retake_budget_left"] == 0.0
+
+
 PROBLEM = """
 name: toy-rollout
 states: [x, y]

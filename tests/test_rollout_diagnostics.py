@@ -373,8 +373,15 @@ def test_particles_put_back_from_an_obstacle_warn_above_one_percent(load_text):
     warning = put_back_warning(box, {"obstacle_crossed_fraction": 0.3135}, steps=100)  # the double integrator's
     assert warning.startswith("warning: rollout: 31.4% of the particles stepped into an obstacle")
     assert "more rollout.steps (now 100)" in warning and "diffplan check" in warning
-    # the handover (on by default at obstacles) put more back wherever measured: the warning says how to turn it off
-    assert box.rollout.handover > 0 and "--set rollout.handover=0 puts fewer back there" in warning
+    assert "retaken" not in warning  # an adaptive rollout's metrics: its steps are not retaken
+    # the handover (on by default at obstacles) turns faster: the warning says how to turn it off
+    assert box.rollout.handover > 0 and "--set rollout.handover=0 is the law without it" in warning
+    # a fixed scheme's steps that entered were retaken first; where its budget ran out, it says so
+    fixed = {"obstacle_crossed_fraction": 0.3135, "obstacle_steps_retaken": 4000}
+    assert "retaken in substeps down to 1/64 of it and still entered:" in put_back_warning(box, fixed, steps=100)
+    spent = put_back_warning(box, {**fixed, "obstacle_retake_budget_left": 0.0}, steps=100)
+    assert "still entered (until the retake's budget ran out: the later ones were not)" in spent
+    assert "ran out" not in put_back_warning(box, {**fixed, "obstacle_retake_budget_left": 0.5}, steps=100)
     off = load_text(BOX_TEXT + "rollout: {handover: 0}\n", name="off.yaml")
     assert "rollout.handover" not in put_back_warning(off, {"obstacle_crossed_fraction": 0.3135}, steps=100)
     # the shipped obstacle unicycle's worst seed (0.2%) and the threshold itself do not warn

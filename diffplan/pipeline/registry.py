@@ -103,6 +103,13 @@ def _algorithm_and_plot(problem) -> dict[str, Any]:
     return out
 
 
+def _fixed_scheme(problem) -> bool:
+    from ..solvers import INTEGRATORS
+
+    scheme = INTEGRATORS.get(problem.rollout.integrator)
+    return scheme is not None and scheme.pair is None
+
+
 def _start_problem(problem) -> "Problem | None":
     return problem.start_problem
 
@@ -141,6 +148,10 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         # since 2026-12-25 a miss on a target with Diracs says how much of the end lies within
         # rollout.dirac_radius of each, and how far the median particle is
         marks["dirac_miss"] = "fractions and median distance named"
+    if problem.obstacles and _fixed_scheme(problem):
+        # since 2026-12-25 a fixed step that enters an obstacle is retaken in 4, 16, 64 substeps for the
+        # particles it put in (it was mirrored back and counted put back); `stage._retake`
+        marks["obstacle_steps"] = "retaken in 4, 16, 64 substeps"
     if _gaussian_mixture(problem):
         # since 2026-12-25: the end's share and variances at each Gaussian component (`component_share`,
         # `component_variance`), and a miss gives them beside a fresh target sample's

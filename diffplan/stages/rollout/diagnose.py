@@ -55,6 +55,7 @@ OUTSIDE_QUANTILE = 0.01  # "almost no mass": below this quantile of the forward 
 OUTSIDE_FRACTION = 0.1  # a snapshot with more rollout particles than this share below it: a warning
 OUTSIDE_PARTICLES = 500  # seeded subsample of each cloud (forward snapshot, rollout snapshot): the cost is quadratic
 PUT_BACK_FRACTION = 0.01  # more of the particles than this put back from an obstacle at least once: a warning
+RETAKE_SPENT = 0.01  # the retake's budget left below this share: the warning says it ran out
 MISS_ENERGY_RATIO = 0.03  # the end's energy ratio above this (and above the sampling floor): a miss
 MISS_COV_ERROR = 0.3  # its covariance error above this (and above the sampling floor): a miss
 MISS_FLOOR = 2.0  # a figure counts as missed only above this many times a fresh target sample's
@@ -269,16 +270,27 @@ def put_back_warning(problem, metrics: dict[str, Any], steps: int,
     if not problem.obstacles or share <= threshold:
         return None
     handover = ""
-    if problem.rollout.handover > 0 and algorithm_of(problem).handover:  # its KDE field put more back where measured
+    if problem.rollout.handover > 0 and algorithm_of(problem).handover:  # before the retake it put more back
         handover = (f" With the handover to the KDE field on (rollout.handover = {problem.rollout.handover:g}, the "
-                    "default at obstacles), most obstacle problems measured put more back than without it: --set "
-                    "rollout.handover=0 puts fewer back there, and fetches fewer particles from behind the "
+                    "default at obstacles), whose narrow kernel turns faster near an obstacle than the network: "
+                    "--set rollout.handover=0 is the law without it, which fetches fewer particles from behind the "
                     "obstacles (docs/results.md#the-handover-by-default-at-obstacles-2026-12-25).")
+    from .stage import RETAKE_SUBSTEPS  # here: stage imports this module
+
+    # a fixed scheme: the steps that entered were retaken first
+    if "obstacle_steps_retaken" in metrics and RETAKE_SUBSTEPS:
+        budget = metrics.get("obstacle_retake_budget_left")
+        spent = (" (until the retake's budget ran out: the later ones were not)"
+                 if budget is not None and budget < RETAKE_SPENT else "")
+        why = (f"Each such step was retaken in substeps down to 1/{RETAKE_SUBSTEPS[-1]} of it and still "
+               f"entered{spent}: the law steers them into the obstacle")
+    else:
+        why = "The law steers them into it faster than a step resolves"
     return (f"warning: rollout: {share:.1%} of the particles stepped into an obstacle and were put back at least once "
             f"(threshold {threshold:.0%}).\n"
-            f"  The law steers them into it faster than a step resolves, or no input can turn them away from its "
-            f"faces (`diffplan check` names characteristic faces): more rollout.steps (now {steps}), or keep the "
-            f"obstacle out of the path the particles must take.{handover}")
+            f"  {why}, or no input can turn them away from its faces (`diffplan check` names characteristic faces): "
+            f"more rollout.steps (now {steps}), or keep the obstacle out of the path the particles must "
+            f"take.{handover}")
 
 
 # ---------------------------------------------------------- after the rollout

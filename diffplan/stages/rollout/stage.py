@@ -134,12 +134,17 @@ class _Path:
         self.times, self.traj = [float(t0)], [x0[:n_traj].clone()]
         self.snaps = {0: (0, x0.clone())} if 0 in snap_stops else {}
 
-    def step(self, stop: int, t_new: float, x, x_new, de):
+    def step(self, stop: int, t_new: float, x, x_new, de, settled=None):
         """The step x -> x_new (stop: the index of the stop it lands on, or -1) -> (the state the
-        integration goes on from, the (B,) mask of particles the reflection moved, or None)."""
+        integration goes on from, the (B,) mask of particles the reflection moved, or None).
+        settled: a (B,) mask of particles whose step was retaken in substeps, each reflected
+        already (`_retake`): their x_new is kept as it is."""
         moved = None
         if self.geometry is not None:
             x_ref, hit = self.geometry.reflect(x, x_new)
+            if settled is not None and bool(settled.any()):
+                x_ref[settled] = self.geometry.wrap(x_new[settled])
+                hit = hit & ~settled
             moved = (x_ref != self.geometry.wrap(x_new)).any(1)
             self.crossings += hit.long()
             if self.first_crossings is not None and self.times[-1] < self.split:
@@ -174,7 +179,7 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
                     rtol: float = 1e-5, atol: float = 1e-6, max_step: float | None = None,
                     prepare: Callable[[np.ndarray], None] | None = None,
                     watch: Callable[[float, float, Any, Any], None] | None = None,
-                    split: float | None = None) -> RolloutResult:
+                    split: float | None = None, retake: Field | None = None) -> RolloutResult:
     """Integrate xdot = f(t, x) over `times` from x0, reflecting each step
     (docs/theory.md#the-reverse-rollout).
 
@@ -201,6 +206,8 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
             state (reflected) and its effort per particle; it may raise (`diagnose.RolloutWatch`).
         split: a time of `times` (a start's first leg ends there): the obstacle crossings of the
             steps before it are counted apart too (`RolloutResult.first_crossings`).
+        retake: the field a fixed scheme's step that enters an obstacle is retaken with, in
+            RETAKE_SUBSTEPS substeps for those particles only (None: f itself; `_retake`).
 
     Returns:
         `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort, the times
@@ -223,24 +230,89 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
         evaluations[0] += 1
         return f(t, x if geometry is None else geometry.wrap(x))
 
+    def retake_f(t, x):
+        evaluations[0] += 1
+        return (retake or f)(t, x if geometry is None else geometry.wrap(x))
+
     path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()), watch, split)
     x = x0.clone()
     with torch.no_grad():
         if scheme.pair is None:
-            x, steps = _fixed_steps(scheme, stage_f, x, times, path, label, prepare)
+            x, steps = _fixed_steps(scheme, stage_f, x, times, path, label, prepare, retake_f)
         else:
             x, steps = _adaptive_steps(scheme.pair, stage_f, x, times, path, label, prepare,
                                        rtol=rtol, atol=atol, max_step=max_step)
     return path.result(x, snap_stops, {**steps, "evaluations": evaluations[0]})
 
 
-def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str, prepare) -> tuple[Any, dict]:
-    """Every step of the grid `times`."""
+# A fixed step that enters an obstacle is retaken, for the particles it put in, in this many
+# substeps (each reflected), then in the next count for those the substeps still put in; only a
+# particle whose finest substeps enter is put back and counted (docs/theory.md#handover-and-obstacle-guard)
+RETAKE_SUBSTEPS = (4, 16, 64)
+# the substeps of a whole rollout at most this share of its particle steps, and their batches at most
+# this share of its steps (plus one step's every level): past either, a step that enters is put back as
+# before (where the field points into an obstacle, a characteristic face, every retake enters too, and
+# 84 substeps a step would multiply the rollout's time)
+RETAKE_BUDGET = 0.25
+
+
+def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
+            budget: list[int]) -> tuple[Any, Any, Any, int]:
+    """The step x -> x_new of the particles it puts into an obstacle, retaken in substeps of the
+    same scheme -> (x_new, de, the (B,) mask of particles retaken without entering, or None,
+    how many particle steps were retaken). budget: [the particle substeps left, the substep batches
+    left]; a level that would overspend either is not taken (nor the finer ones).
+
+    The guard bounds the approach to an obstacle by the distance times a rate (1 / (2 dt)), so the
+    guarded flow stays outside; a step of dt follows it only while the field changes little over
+    the step. Where it does not (the far field of a narrow KDE near T sends a straggler across a
+    wall within one step), the substeps follow the flow round the obstacle instead of mirroring
+    the step back. The substeps see the field without the controls' record (`retake`)."""
+    import torch
+
+    _, hit = geometry.reflect(x, x_new)
+    rows = hit.nonzero().squeeze(1)
+    if not rows.numel():
+        return x_new, de, None, 0
+    settled = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+    retaken = 0
+    x_new, de = x_new.clone(), de.clone()
+    for n in RETAKE_SUBSTEPS:
+        if not rows.numel() or n * int(rows.numel()) > budget[0] or n > budget[1]:
+            break
+        budget[0] -= n * int(rows.numel())
+        budget[1] -= n
+        retaken += int(rows.numel())
+        h = dt / n
+        y, e = x[rows], torch.zeros_like(de[rows])
+        entered = torch.zeros(rows.numel(), dtype=torch.bool, device=x.device)
+        for j in range(n):
+            y_new, ej = scheme.step(f, t + j * h, y, h)
+            bad = ~(torch.isfinite(y_new).all(1) & torch.isfinite(ej))  # such a particle keeps the step of dt
+            y, h_hit = geometry.reflect(y, torch.where(bad.unsqueeze(1), y, y_new))
+            entered |= h_hit | bad
+            e = e + ej
+        ok = ~entered
+        keep = rows[ok]
+        x_new[keep], de[keep] = y[ok].to(x_new.dtype), e[ok].to(de.dtype)
+        settled[keep] = True
+        rows = rows[~ok]
+    return x_new, de, settled, retaken
+
+
+def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str, prepare,
+                 retake: Field | None = None) -> tuple[Any, dict]:
+    """Every step of the grid `times`; with obstacles, a step that enters one is retaken in
+    substeps for the particles it puts in (`_retake`)."""
     import torch
 
     if prepare is not None:
         prepare(evaluation_times(times, scheme))
     n = len(times) - 1
+    obstacles = path.geometry is not None and bool(getattr(path.geometry, "obstacles", ()))
+    # particle substeps, and substep batches (enough for one step's every level however short the grid)
+    full = [int(RETAKE_BUDGET * n * x.shape[0]), int(RETAKE_BUDGET * n) + sum(RETAKE_SUBSTEPS)]
+    retaken, budget = 0, list(full)
     with progress(label, total=n) as bar:
         for k in range(n):
             t, dt = float(times[k]), float(times[k + 1] - times[k])
@@ -251,11 +323,16 @@ def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str
                                      f"{k + 1} (t = {times[k + 1]:.6g}); near a Dirac target try --set "
                                      f"rollout.eps=1e-3 --set rollout.integrator=dopri5, or --set "
                                      f"rollout.grid=dense_end, or more rollout.steps")
-            x, _ = path.step(k + 1, float(times[k + 1]), x, x_new, de)
+            settled = None
+            if obstacles:
+                x_new, de, settled, count = _retake(scheme, retake or f, t, dt, x, x_new, de, path.geometry, budget)
+                retaken += count
+            x, _ = path.step(k + 1, float(times[k + 1]), x, x_new, de, settled)
             bar.advance(1)
     dts = np.diff(times)
     return x, {"accepted": n, "rejected": 0, "h_min": float(dts.min(initial=np.inf)),
-               "h_max": float(dts.max(initial=0.0))}
+               "h_max": float(dts.max(initial=0.0)), "retaken": retaken,
+               "retake_budget_left": min(left / all_ if all_ else 0.0 for left, all_ in zip(budget, full))}
 
 
 # the adaptive rollout's progress bar: the fraction of the time span done, in these units
@@ -508,7 +585,8 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
     res = reverse_rollout(closed_loop(system, controller, record), x0, times, integrator=opt.integrator,
                           geometry=geometry, snapshot_index=np.concatenate([snap_index, frame_index]),
                           n_traj=min(opt.trajectories, opt.particles), rtol=opt.rtol, atol=opt.atol,
-                          max_step=max_step, prepare=prepare, watch=watch, split=split)
+                          max_step=max_step, prepare=prepare, watch=watch, split=split,
+                          retake=closed_loop(system, controller))
     integrate_s = time.perf_counter() - t_int
 
     as_np = lambda a: a.detach().cpu().numpy().astype(np.float64)  # noqa: E731
@@ -529,6 +607,11 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "effort_mean": float(effort.mean()),
         "effort_max": float(effort.max()),
     })
+    if "retaken" in res.steps and problem.obstacles:  # particle steps retaken in substeps (`_retake`)
+        metrics["obstacle_steps_retaken"] = int(res.steps["retaken"])
+        # the share of RETAKE_BUDGET's particle substeps or batches the rollout left unspent, the smaller
+        # (0: it ran out)
+        metrics["obstacle_retake_budget_left"] = float(res.steps["retake_budget_left"])
     if res.first_crossings is not None:  # a start: how many of them the first leg put back
         metrics["obstacle_crossed_fraction_first_leg"] = float((res.first_crossings.cpu().numpy() > 0).mean())
     share = getattr(controller, "share", None)  # rollout.handover: the mean weight of the KDE field
@@ -688,7 +771,8 @@ def _unbounded(problem, system, controller, plan: RolloutPlan, times, snap_index
     tic = time.perf_counter()
     res = reverse_rollout(closed_loop(system, free, record), plan.start, times, integrator=problem.rollout.integrator,
                           geometry=plan.geometry, snapshot_index=snap_index, rtol=problem.rollout.rtol,
-                          atol=problem.rollout.atol, max_step=max_step, prepare=prepare, label="unbounded")
+                          atol=problem.rollout.atol, max_step=max_step, prepare=prepare, label="unbounded",
+                          retake=closed_loop(system, free))
     terminal = res.terminal.detach().cpu().numpy().astype(np.float64)
     m = M.compare_to_target(problem, terminal, start, tgt, plot_dims=dims, dirac_radius=problem.rollout.dirac_radius,
                             seed=problem.rollout.seed, bandwidth=problem.train.bandwidth)
