@@ -26,7 +26,11 @@ horizon: 6.0
 dt: 0.05
 
 # Tuned for a full `diffplan run` in ~3 min on a shared 2-core CPU (measured energy_ratio
-# 0.030 against the target 0.05; training 600 epochs at ~0.25 s). Only the terminal cloud is in the loss (loss_snapshots: 1):
+# 0.030 against the target 0.05; training 600 epochs at ~0.25 s); 1200 epochs since 2026-12-25: over
+# seeds 0-4 the covariance error 0.41 to 0.93 (median 0.62) against 0.92 to 1.17 at 600, energy ratio
+# 0.019 to 0.060 against 0.032 to 0.42, 254 s for seed 0 on one thread beside another run; 2400
+# epochs gave 0.36 on seed 0 in 11 min (docs/results.md#the-5-d-system-with-more-epochs-2026-12-25).
+# The covariance misses issue 18's 0.3 either way. Only the terminal cloud is in the loss (loss_snapshots: 1):
 # the isotropic forward marginals p^f_{T-t} are not paths this nonholonomic system can follow,
 # and tracking them costs terminal accuracy. dt: 0.05 matters: the training rollout is
 # explicit Euler at dt, and at dt = 0.1 the network learns to exploit the Euler steps (energy
@@ -36,7 +40,7 @@ train:
   loss: energy                  # energy distance between clouds instead of the KDE-KL
   loss_snapshots: 1
   particles: 800
-  epochs: 600
+  epochs: 1200
   lr: 2.0e-3
   hidden: [128, 128]
 report: {plot: [x1, x2]}

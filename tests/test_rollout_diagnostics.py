@@ -321,6 +321,25 @@ def test_the_miss_of_a_kl_law_on_a_target_narrower_than_one_dt_names_a_finer_dt(
     assert "finer dt" not in advice(UNICYCLE, ["train.algorithm=kl"], name="unicycle-kl.yaml")
 
 
+def test_the_miss_of_a_kl_law_names_twice_its_epochs(load_text):
+    """Algorithm 1's loss can look converged while more epochs still narrow the end (the 5-D system,
+    seed 0: covariance error 1.04, 0.53, 0.36 at 600, 1200, 2400): a kl law's miss names twice its
+    own epochs, set in the kl block, whether it starts from the score network or from random weights."""
+    def advice(overrides, name):
+        q = load_text(CAR, list(overrides), name=name)
+        got = target_miss(q, {"energy_ratio": 0.05}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.6]),
+                          horizon=5.0)["advice"]
+        return q, got
+
+    for overrides in (["train.algorithm=kl"], ["train.algorithm=kl", "train.init=none", "train.epochs=300"]):
+        q, got = advice(overrides, name="car-kl.yaml")
+        epochs = q.train.epochs
+        assert f"more Algorithm 1 epochs: --set train.kl.epochs={2 * epochs} (now {epochs})" in got, got
+        assert got.index("train.kl.epochs") < got.index("more forward.particles")
+    assert epochs == 300
+    assert "Algorithm 1 epochs" not in advice(["train.algorithm=score"], name="car-score.yaml")[1]
+
+
 def test_the_forward_cloud_advice_names_the_epochs_of_the_laws_own_block(load_text):
     """A rollout that ends off the forward cloud is told more epochs: `train.kl.epochs` for a kl
     law (on a warm-started kl `train.epochs` also sets the score fit's), `train.epochs` otherwise."""

@@ -550,6 +550,9 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     deep = _deep_brackets(problem)
     if deep:
         more = f"{deep}; or {more}"
+    longer = _more_kl_epochs(problem)
+    if longer:
+        more = f"{longer}; or {more}"
     finer = _finer_dt(problem)
     if finer:
         more = f"{finer}; or {more}"
@@ -613,6 +616,19 @@ def _deep_brackets(problem) -> str:
     return (f"its input fields span every direction only with Lie brackets of depth {depth}, which a law "
             f"fitted to KDE scores steers weakly (the KDE smooths the correlations that drive them): Algorithm 1 "
             f"from the score network, which fits the rollout's end itself, {KL_FROM_SCORE}")
+
+
+def _more_kl_epochs(problem) -> str:
+    """The advice for a `kl` law: twice Algorithm 1's epochs, '' for other laws. Its loss can look
+    converged (the cosine schedule's tail makes little of the improvement) while more epochs still
+    narrow the end: the 5-D system's covariance error 1.04, 0.53, 0.36 at 600, 1200, 2400 epochs
+    (seed 0; docs/results.md#the-5-d-system-with-more-epochs-2026-12-25)."""
+    from ..train.registry import algorithm_of
+
+    if algorithm_of(problem).name != "kl":
+        return ""
+    epochs = int(problem.train.epochs)
+    return f"more Algorithm 1 epochs: --set train.kl.epochs={2 * epochs} (now {epochs})"
 
 
 def _finer_dt(problem) -> str:
