@@ -134,17 +134,14 @@ class _Path:
         self.times, self.traj = [float(t0)], [x0[:n_traj].clone()]
         self.snaps = {0: (0, x0.clone())} if 0 in snap_stops else {}
 
-    def step(self, stop: int, t_new: float, x, x_new, de, settled=None):
+    def step(self, stop: int, t_new: float, x, x_new, de, reflected=None):
         """The step x -> x_new (stop: the index of the stop it lands on, or -1) -> (the state the
         integration goes on from, the (B,) mask of particles the reflection moved, or None).
-        settled: a (B,) mask of particles whose step was retaken in substeps, each reflected
-        already (`_retake`): their x_new is kept as it is."""
+        reflected: the step's (reflected state, hit) where the caller has it already (`_retake`),
+        else the geometry's reflection of it."""
         moved = None
         if self.geometry is not None:
-            x_ref, hit = self.geometry.reflect(x, x_new)
-            if settled is not None and bool(settled.any()):
-                x_ref[settled] = self.geometry.wrap(x_new[settled])
-                hit = hit & ~settled
+            x_ref, hit = reflected if reflected is not None else self.geometry.reflect(x, x_new)
             moved = (x_ref != self.geometry.wrap(x_new)).any(1)
             self.crossings += hit.long()
             if self.first_crossings is not None and self.times[-1] < self.split:
@@ -226,13 +223,14 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
     snap_stops = np.array([n] if snapshot_index is None else snapshot_index, dtype=int)
     evaluations = [0]
 
-    def stage_f(t, x):  # intermediate stages see wrapped angles, like the particles
-        evaluations[0] += 1
-        return f(t, x if geometry is None else geometry.wrap(x))
+    def counted(field: Field) -> Field:  # intermediate stages see wrapped angles, like the particles
+        def g(t, x):
+            evaluations[0] += 1
+            return field(t, x if geometry is None else geometry.wrap(x))
+        return g
 
-    def retake_f(t, x):
-        evaluations[0] += 1
-        return (retake or f)(t, x if geometry is None else geometry.wrap(x))
+    stage_f = counted(f)
+    retake_f = stage_f if retake is None else counted(retake)
 
     path = _Path(x0, float(times[0]), geometry, n_traj, set(snap_stops.tolist()), watch, split)
     x = x0.clone()
@@ -257,11 +255,12 @@ RETAKE_BUDGET = 0.25
 
 
 def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
-            budget: list[int]) -> tuple[Any, Any, Any, int]:
+            budget: list[int]) -> tuple[Any, Any, tuple[Any, Any], int]:
     """The step x -> x_new of the particles it puts into an obstacle, retaken in substeps of the
-    same scheme -> (x_new, de, the (B,) mask of particles retaken without entering, or None,
-    how many particle steps were retaken). budget: [the particle substeps left, the substep batches
-    left]; a level that would overspend either is not taken (nor the finer ones).
+    same scheme -> (x_new, de, the step's (reflected state, hit), how many particle steps were
+    retaken): a particle retaken without entering keeps its substeps' end and no hit.
+    budget: [the particle substeps left, the substep batches left]; a level that would overspend
+    either is not taken (nor the finer ones).
 
     The guard bounds the approach to an obstacle by the distance times a rate (1 / (2 dt)), so the
     guarded flow stays outside; a step of dt follows it only while the field changes little over
@@ -270,10 +269,10 @@ def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
     the step back. The substeps see the field without the controls' record (`retake`)."""
     import torch
 
-    _, hit = geometry.reflect(x, x_new)
+    x_ref, hit = geometry.reflect(x, x_new)
     rows = hit.nonzero().squeeze(1)
     if not rows.numel():
-        return x_new, de, None, 0
+        return x_new, de, (x_ref, hit), 0
     settled = torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
     retaken = 0
     x_new, de = x_new.clone(), de.clone()
@@ -297,7 +296,10 @@ def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
         x_new[keep], de[keep] = y[ok].to(x_new.dtype), e[ok].to(de.dtype)
         settled[keep] = True
         rows = rows[~ok]
-    return x_new, de, settled, retaken
+    if bool(settled.any()):  # each substep was reflected already
+        x_ref[settled] = geometry.wrap(x_new[settled])
+        hit = hit & ~settled
+    return x_new, de, (x_ref, hit), retaken
 
 
 def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str, prepare,
@@ -323,11 +325,12 @@ def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str
                                      f"{k + 1} (t = {times[k + 1]:.6g}); near a Dirac target try --set "
                                      f"rollout.eps=1e-3 --set rollout.integrator=dopri5, or --set "
                                      f"rollout.grid=dense_end, or more rollout.steps")
-            settled = None
+            reflected = None  # with obstacles, `_retake` reflects the step (once) and hands it on
             if obstacles:
-                x_new, de, settled, count = _retake(scheme, retake or f, t, dt, x, x_new, de, path.geometry, budget)
+                x_new, de, reflected, count = _retake(scheme, retake or f, t, dt, x, x_new, de, path.geometry,
+                                                      budget)
                 retaken += count
-            x, _ = path.step(k + 1, float(times[k + 1]), x, x_new, de, settled)
+            x, _ = path.step(k + 1, float(times[k + 1]), x, x_new, de, reflected)
             bar.advance(1)
     dts = np.diff(times)
     return x, {"accepted": n, "rejected": 0, "h_min": float(dts.min(initial=np.inf)),
