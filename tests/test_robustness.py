@@ -68,6 +68,56 @@ def test_no_perturbation_is_the_rollout(tmp_path):
     assert res.evaluations == 4 * (len(plan.times) - 1)  # rk4: four stages a step
 
 
+PLANE_BOX = """
+states: [x, y]
+controls: [u1, u2]
+dynamics: {inputs: {u1: [1, 0], u2: [0, 1]}}
+domain: {box: {x: [-3, 3], y: [-3, 3]}}
+obstacles:
+  - {box: {lower: {x: 0.3, y: 0.3}, upper: {x: 0.6, y: 0.6}}}
+target: {gaussian: {mean: [0, 1], cov: 0.1}}
+noise: {uniform: {}}
+horizon: 1.0
+dt: 1.0
+"""
+
+
+def test_a_perturbed_step_round_an_obstacle_is_retaken_as_the_rollouts(load_text):
+    # a quarter turn per step about the origin: rk4's chord from (1, 0) cuts the box inside the unit
+    # circle, the flow does not (tests/test_rollout.py); unperturbed, the sweep's rollout is the rollout's
+    from diffplan.geometry.free_set import Geometry
+    from diffplan.numerics.system import compile_system
+    from diffplan.stages.rollout.stage import closed_loop, reverse_rollout
+
+    p = load_text(PLANE_BOX)
+    geo = Geometry.from_problem(p)
+    spin = Law(lambda t, x: (torch.pi / 2) * torch.stack([-x[:, 1], x[:, 0]], 1))
+    x0 = torch.tensor([[1.0, 0.0]] + [[2.0, 0.0]] * 15, dtype=torch.float64)
+    times = np.array([0.0, 1.0])
+    system = compile_system(p)
+    res = perturbed_rollout(p, system, spin, x0, times, Perturbation(), seed=0, geometry=geo)
+    ref = reverse_rollout(closed_loop(system, spin), x0, times, geometry=geo)
+    assert torch.equal(res.terminal, ref.terminal) and res.crossings.tolist() == [0] * 16
+    assert res.retaken == 1 and torch.allclose(res.terminal[0], torch.tensor([0.0, 1.0], dtype=torch.float64),
+                                               atol=1e-3)
+    # process noise is added after the retaken step, reflected from where the step ended
+    noisy = perturbed_rollout(p, system, spin, x0, times, Perturbation(process_noise=0.01), seed=0, geometry=geo)
+    assert noisy.retaken == 1 and noisy.crossings.tolist() == [0] * 16
+    assert 0 < float((noisy.terminal[0] - res.terminal[0]).norm()) < 0.05
+    # a plant that moves at half speed (a gain error): the chord of a half-quarter turn (to 45 degrees)
+    # misses the box, nothing to retake
+    slow = perturbed_rollout(p, system, spin, x0, times, Perturbation(gains=(("u1", -0.5), ("u2", -0.5))), seed=0,
+                             geometry=geo)
+    assert slow.retaken == 0 and slow.crossings.tolist() == [0] * 16
+    # a held input straight through the box: each level's substeps (of the held input, the particle's
+    # own) enter too, so it is put back, as without the retake; 399 particles far off pay for the budget
+    push = Law(lambda t, x: torch.tensor([[1.0, 0.0]], dtype=x.dtype).expand_as(x))
+    x0 = torch.cat([torch.tensor([[0.0, 0.45]]), torch.full((399, 2), -2.5)]).double()
+    held = perturbed_rollout(p, system, push, x0, times, Perturbation(control_rate=1.0), seed=0, geometry=geo)
+    assert held.crossings.tolist() == [1] + [0] * 399 and held.retaken == 3  # levels of 4, 16 and 64
+    assert not geo.in_obstacle(held.terminal).any()
+
+
 def test_zero_order_hold_and_gain_error_on_a_line(load_text):
     """xdot = k u, u = -x held at rate r: each tick multiplies x by (1 - k / r), whatever the grid."""
     p, system = _line(load_text)

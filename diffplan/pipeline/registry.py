@@ -150,7 +150,7 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         marks["dirac_miss"] = "fractions and median distance named"
     if problem.obstacles and _fixed_scheme(problem):
         # since 2026-12-25 a fixed step that enters an obstacle is retaken in 4, 16, 64 substeps for the
-        # particles it put in (it was mirrored back and counted put back); `stage._retake`
+        # particles it put in (it was mirrored back and counted put back); `stage.retake_step`
         marks["obstacle_steps"] = "retaken in 4, 16, 64 substeps"
     if _gaussian_mixture(problem):
         # since 2026-12-25: the end's share and variances at each Gaussian component (`component_share`,
@@ -169,6 +169,10 @@ def _robustness_resolved(problem) -> dict[str, Any]:
     if len(dynamics_parameters(problem)) < len(problem.parameters):
         # since 2026-12-25 a parameter that is not in the dynamics (an obstacle's radius) gets no series
         out["parameters_swept"] = list(dynamics_parameters(problem))
+    if problem.obstacles:
+        # since 2026-12-25 a perturbed step that enters an obstacle is retaken in 4, 16, 64 substeps, as
+        # the rollout's (its process noise added after the retaken step); the sweep is always fixed-step
+        out["obstacle_steps"] = "retaken in 4, 16, 64 substeps, then the noise"
     return out
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -92,6 +93,8 @@ class PerturbedResult:
     crossings: Any  # (N,) int: steps that entered an obstacle and were put back
     steps: int
     evaluations: int  # calls of the law
+    retaken: int = 0  # particle steps retaken in substeps round an obstacle (`rollout.stage.retake_step`)
+    retake_budget_left: float = 1.0  # the share of the retake's budget left unspent
 
 
 def dynamics_parameters(problem) -> tuple[str, ...]:
@@ -153,6 +156,22 @@ def _merged(times: np.ndarray, ticks: np.ndarray | None) -> tuple[np.ndarray, np
     return grid[order], is_tick
 
 
+def _held_field(plant, held, rows=None):
+    """The plant under the held input `held` (N, m), of the particles `rows` (None: all)."""
+    u = held if rows is None else held[rows]
+    return lambda s, z: (plant.velocity(z, u), u)
+
+
+def _measured_field(plant, law, kick, rows=None):
+    """The plant under the law of the measured state z + kick (N, d), of the particles `rows`."""
+    e = kick if rows is None else kick[rows]
+
+    def f(s, z):
+        u = law(s, z + e)
+        return plant.velocity(z, u), u
+    return f
+
+
 def perturbed_rollout(problem: Problem, system: CompiledSystem, controller: Controller, x0: Any, times: np.ndarray,
                       pert: Perturbation, *, seed: int, geometry: Any = None,
                       integrator: str = "rk4") -> PerturbedResult:
@@ -179,6 +198,7 @@ def perturbed_rollout(problem: Problem, system: CompiledSystem, controller: Cont
 
     from ...solvers import INTEGRATORS
     from ...solvers.ode import evaluation_times
+    from ..rollout.stage import budget_left, has_obstacles, retake_budget, retake_step
 
     scheme = INTEGRATORS[integrator]
     if scheme.pair is not None:  # an adaptive scheme does not step a noisy or held plant: its fixed step
@@ -208,27 +228,38 @@ def perturbed_rollout(problem: Problem, system: CompiledSystem, controller: Cont
     x = x0.clone().to(torch.float64)
     crossings = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
     held = None
+    obstacles = has_obstacles(geometry)
+    full = retake_budget(len(grid) - 1, x.shape[0])
+    budget, retaken = list(full), 0
     with torch.no_grad():
         for k in range(len(grid) - 1):
             t, h = float(grid[k]), float(grid[k + 1] - grid[k])
             if ticks is not None:
                 if held is None or is_tick[k]:
                     held = law(t, noisy(x, pert.sensor_noise))
-                u = held
-                f = lambda s, z: (plant.velocity(z, u), u)  # noqa: E731
+                rows_field = partial(_held_field, plant, held)
             else:
                 kick = noisy(torch.zeros_like(x), pert.sensor_noise)  # one measurement error per step
-
-                def f(s, z):
-                    u = law(s, z + kick)
-                    return plant.velocity(z, u), u
-            x_new = noisy(scheme.step(f, t, x, h)[0], pert.process_noise * h ** 0.5)
+                rows_field = partial(_measured_field, plant, law, kick)
+            f = rows_field(None)
+            x_new, de = scheme.step(f, t, x, h)
             if not bool(torch.isfinite(x_new).all()):
                 bad = int((~torch.isfinite(x_new).all(1)).sum())
                 raise NumericalError(f"the perturbed rollout ({pert.describe()}) diverged: {bad} particles are not "
                                      f"finite at t = {grid[k + 1]:.6g}")
-            if geometry is not None:
-                x_new, hit = geometry.reflect(x, x_new)
+            spread = pert.process_noise * h ** 0.5  # the step's Brownian increment's standard deviation
+            if obstacles:  # as the rollout: a step into an obstacle retaken in substeps, then the noise
+                _, _, (x_new, hit), count = retake_step(scheme, f, t, h, x, x_new, de, geometry, budget, rows_field)
+                retaken += count
+                if spread:
+                    x_new, hit_noise = geometry.reflect(x_new, noisy(x_new, spread))
+                    hit = hit | hit_noise
                 crossings += hit.long()
+            else:
+                x_new = noisy(x_new, spread)
+                if geometry is not None:
+                    x_new, hit = geometry.reflect(x, x_new)
+                    crossings += hit.long()
             x = x_new
-    return PerturbedResult(terminal=x, crossings=crossings, steps=len(grid) - 1, evaluations=calls[0])
+    return PerturbedResult(terminal=x, crossings=crossings, steps=len(grid) - 1, evaluations=calls[0],
+                           retaken=retaken, retake_budget_left=budget_left(budget, full) if obstacles else 1.0)

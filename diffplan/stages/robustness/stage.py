@@ -115,6 +115,9 @@ def run_robustness(problem: Problem, system: CompiledSystem, controller: Control
                "cov_error": M.cov_error(end, tgt, periodic=periodic),
                "in_target": M.target_set_metrics(problem, end, dirac_radius=ro.dirac_radius).get("in_target")}
         row["put_back"] = float((res.crossings.cpu().numpy() > 0).mean())
+        if plan.geometry is not None and plan.geometry.obstacles:  # as the rollout's metrics
+            row["obstacle_steps_retaken"] = int(res.retaken)
+            row["obstacle_retake_budget_left"] = float(res.retake_budget_left)
         row["wall_s"] = time.perf_counter() - tic
         return row
 

@@ -137,7 +137,7 @@ class _Path:
     def step(self, stop: int, t_new: float, x, x_new, de, reflected=None):
         """The step x -> x_new (stop: the index of the stop it lands on, or -1) -> (the state the
         integration goes on from, the (B,) mask of particles the reflection moved, or None).
-        reflected: the step's (reflected state, hit) where the caller has it already (`_retake`),
+        reflected: the step's (reflected state, hit) where the caller has it already (`retake_step`),
         else the geometry's reflection of it."""
         moved = None
         if self.geometry is not None:
@@ -204,7 +204,7 @@ def reverse_rollout(f: Field, x0, times: np.ndarray, *, integrator: str = "rk4",
         split: a time of `times` (a start's first leg ends there): the obstacle crossings of the
             steps before it are counted apart too (`RolloutResult.first_crossings`).
         retake: the field a fixed scheme's step that enters an obstacle is retaken with, in
-            RETAKE_SUBSTEPS substeps for those particles only (None: f itself; `_retake`).
+            RETAKE_SUBSTEPS substeps for those particles only (None: f itself; `retake_step`).
 
     Returns:
         `RolloutResult`: the terminal cloud, snapshots, trajectories, control effort, the times
@@ -254,13 +254,30 @@ RETAKE_SUBSTEPS = (4, 16, 64)
 RETAKE_BUDGET = 0.25
 
 
-def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
-            budget: list[int]) -> tuple[Any, Any, tuple[Any, Any], int]:
+def has_obstacles(geometry) -> bool:
+    """Whether `geometry` has obstacles, whose steps `retake_step` retakes."""
+    return geometry is not None and bool(getattr(geometry, "obstacles", ()))
+
+
+def retake_budget(steps: int, particles: int) -> list[int]:
+    """`retake_step`'s budget for a rollout of `steps` steps of `particles` particles: [particle substeps,
+    substep batches] (enough batches for one step's every level however short the grid)."""
+    return [int(RETAKE_BUDGET * steps * particles), int(RETAKE_BUDGET * steps) + sum(RETAKE_SUBSTEPS)]
+
+
+def budget_left(budget: list[int], full: list[int]) -> float:
+    """The share of `full` that `budget` has left, the smaller of its two."""
+    return min(left / all_ if all_ else 0.0 for left, all_ in zip(budget, full))
+
+
+def retake_step(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry, budget: list[int],
+                rows_field: Callable[[Any], Field] | None = None) -> tuple[Any, Any, tuple[Any, Any], int]:
     """The step x -> x_new of the particles it puts into an obstacle, retaken in substeps of the
     same scheme -> (x_new, de, the step's (reflected state, hit), how many particle steps were
     retaken): a particle retaken without entering keeps its substeps' end and no hit.
     budget: [the particle substeps left, the substep batches left]; a level that would overspend
-    either is not taken (nor the finer ones).
+    either is not taken (nor the finer ones). rows_field(rows): the field of the particles `rows`
+    alone, where f holds something per particle (a held input, a measurement error); None: f.
 
     The guard bounds the approach to an obstacle by the distance times a rate (1 / (2 dt)), so the
     guarded flow stays outside; a step of dt follows it only while the field changes little over
@@ -283,10 +300,11 @@ def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
         budget[1] -= n
         retaken += int(rows.numel())
         h = dt / n
+        f_rows = f if rows_field is None else rows_field(rows)
         y, e = x[rows], torch.zeros_like(de[rows])
         entered = torch.zeros(rows.numel(), dtype=torch.bool, device=x.device)
         for j in range(n):
-            y_new, ej = scheme.step(f, t + j * h, y, h)
+            y_new, ej = scheme.step(f_rows, t + j * h, y, h)
             bad = ~(torch.isfinite(y_new).all(1) & torch.isfinite(ej))  # such a particle keeps the step of dt
             y, h_hit = geometry.reflect(y, torch.where(bad.unsqueeze(1), y, y_new))
             entered |= h_hit | bad
@@ -305,15 +323,14 @@ def _retake(scheme, f: Field, t: float, dt: float, x, x_new, de, geometry,
 def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str, prepare,
                  retake: Field | None = None) -> tuple[Any, dict]:
     """Every step of the grid `times`; with obstacles, a step that enters one is retaken in
-    substeps for the particles it puts in (`_retake`)."""
+    substeps for the particles it puts in (`retake_step`)."""
     import torch
 
     if prepare is not None:
         prepare(evaluation_times(times, scheme))
     n = len(times) - 1
-    obstacles = path.geometry is not None and bool(getattr(path.geometry, "obstacles", ()))
-    # particle substeps, and substep batches (enough for one step's every level however short the grid)
-    full = [int(RETAKE_BUDGET * n * x.shape[0]), int(RETAKE_BUDGET * n) + sum(RETAKE_SUBSTEPS)]
+    obstacles = has_obstacles(path.geometry)
+    full = retake_budget(n, x.shape[0])
     retaken, budget = 0, list(full)
     with progress(label, total=n) as bar:
         for k in range(n):
@@ -325,9 +342,9 @@ def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str
                                      f"{k + 1} (t = {times[k + 1]:.6g}); near a Dirac target try --set "
                                      f"rollout.eps=1e-3 --set rollout.integrator=dopri5, or --set "
                                      f"rollout.grid=dense_end, or more rollout.steps")
-            reflected = None  # with obstacles, `_retake` reflects the step (once) and hands it on
+            reflected = None  # with obstacles, `retake_step` reflects the step (once) and hands it on
             if obstacles:
-                x_new, de, reflected, count = _retake(scheme, retake or f, t, dt, x, x_new, de, path.geometry,
+                x_new, de, reflected, count = retake_step(scheme, retake or f, t, dt, x, x_new, de, path.geometry,
                                                       budget)
                 retaken += count
             x, _ = path.step(k + 1, float(times[k + 1]), x, x_new, de, reflected)
@@ -335,7 +352,7 @@ def _fixed_steps(scheme, f: Field, x, times: np.ndarray, path: _Path, label: str
     dts = np.diff(times)
     return x, {"accepted": n, "rejected": 0, "h_min": float(dts.min(initial=np.inf)),
                "h_max": float(dts.max(initial=0.0)), "retaken": retaken,
-               "retake_budget_left": min(left / all_ if all_ else 0.0 for left, all_ in zip(budget, full))}
+               "retake_budget_left": budget_left(budget, full)}
 
 
 # the adaptive rollout's progress bar: the fraction of the time span done, in these units
@@ -610,7 +627,7 @@ def run_rollout(problem: Problem, system: CompiledSystem, controller: Controller
         "effort_mean": float(effort.mean()),
         "effort_max": float(effort.max()),
     })
-    if "retaken" in res.steps and problem.obstacles:  # particle steps retaken in substeps (`_retake`)
+    if "retaken" in res.steps and problem.obstacles:  # particle steps retaken in substeps (`retake_step`)
         metrics["obstacle_steps_retaken"] = int(res.steps["retaken"])
         # the share of RETAKE_BUDGET's particle substeps or batches the rollout left unspent, the smaller
         # (0: it ran out)
