@@ -133,6 +133,11 @@ UNTUNED = [
     ("untuned/two_unicycles", "benchmarks/untuned/two_unicycles.yaml", [], "two unicycles as one 6-D system"),
     ("untuned/lti1_diracs", "benchmarks/untuned/lti1_diracs.yaml", [], "unstable scalar LTI onto two Diracs"),
     ("untuned/quad2d", "benchmarks/untuned/quad2d.yaml", [], "planar quadrotor (gravity as the drift) on R^6"),
+    # three more on 2026-12-25 (docs/results.md#diracs-for-a-learned-law-2026-12-25)
+    ("untuned/plane_diracs", "benchmarks/untuned/plane_diracs.yaml", [], "fully actuated plane onto two Diracs"),
+    ("untuned/unicycle_dirac", "benchmarks/untuned/unicycle_dirac.yaml", [], "unicycle parked at one point (a Dirac)"),
+    ("untuned/brockett_mixture", "benchmarks/untuned/brockett_mixture.yaml", [],
+     "Brockett integrator, two Gaussians along z"),
     ("untuned/big_plane", "benchmarks/untuned/big_plane.yaml", [], "fully actuated plane on a 40 x 40 field"),
     ("untuned/big_plane_190", "benchmarks/untuned/big_plane.yaml", ["horizon=190"],
      "the same at horizon 190, where its forward law mixes"),

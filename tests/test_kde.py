@@ -21,6 +21,18 @@ def _gauss(n: int, seed: int) -> torch.Tensor:
     return torch.randn(n, 2, dtype=F64, generator=torch.Generator().manual_seed(seed)) * STD
 
 
+def test_a_cloud_of_two_points_in_float32_is_whitened():
+    # a snapshot of a two-Dirac target: its covariance has rank 1, and in float32 the ridge of
+    # 1e-10 of its scale is below the dtype's resolution (Cholesky failed: an internal error in train)
+    x = torch.tensor([[-1.0, 0.0]] * 300 + [[1.0, 0.5]] * 700, dtype=torch.float32)
+    kde = GaussianKDE(x)
+    assert torch.isfinite(kde.W).all()
+    # the whitened cloud's spread is 1 along the line through the two points
+    z = (x - x.mean(0)) @ kde.W.T
+    assert abs(float(z.std(0).norm()) - 1.0) < 1e-3
+    assert torch.isfinite(kde.log_prob(torch.tensor([[0.0, 0.25]]))).all()
+
+
 def _score_error(n: int) -> float:
     """Mean relative error of the KDE score of N(0, diag(1, 4)) particles at fixed queries."""
     q = _gauss(400, 99)

@@ -102,8 +102,11 @@ def _whitening(points: torch.Tensor, periodic: dict[int, float], groups: torch.T
         xc = xr - xr.mean(0)
         cov = xc.T @ xc / max(n - 1, 1)
         # a ridge keeps degenerate clouds (a Dirac snapshot, a flat coordinate) invertible
-        ridge = 1e-10 * float(torch.diagonal(cov).mean().clamp_min(1e-12)) + 1e-12
-        L = torch.linalg.cholesky(cov + ridge * torch.eye(len(rest), dtype=x.dtype, device=x.device))
+        scale = float(torch.diagonal(cov).mean().clamp_min(1e-12))
+        eye = torch.eye(len(rest), dtype=x.dtype, device=x.device)
+        L, info = torch.linalg.cholesky_ex(cov + (1e-10 * scale + 1e-12) * eye)
+        if int(info):  # rank-deficient below the dtype's resolution (a few distinct points: Diracs, float32)
+            L = torch.linalg.cholesky(cov + 1e2 * len(rest) * torch.finfo(x.dtype).eps * scale * eye)
         Winv = torch.linalg.solve_triangular(L, torch.eye(len(rest), dtype=x.dtype, device=x.device),
                                              upper=False)
         idx = torch.tensor(rest, device=x.device)
