@@ -321,6 +321,42 @@ def test_the_miss_of_a_kl_law_on_a_target_narrower_than_one_dt_names_a_finer_dt(
     assert "finer dt" not in advice(UNICYCLE, ["train.algorithm=kl"], name="unicycle-kl.yaml")
 
 
+def test_the_miss_of_a_learned_law_on_diracs_names_a_gaussian_of_half_the_radius(load_text):
+    """A Dirac has no score at T: for a score, kde or kl law the miss names a Gaussian of std
+    dirac_radius / 2 and a stop short of T; not for the LTI closed form, nor for a Gaussian target."""
+    diracs = SQUARE.replace("{gaussian: {mean: [0.5, 0.5], cov: %s}}",
+                            "{mixture: [{weight: 0.5, mean: [0.5, 0.5], cov: 0}, "
+                            "{weight: 0.5, mean: [-0.5, 0], cov: 0}]}")
+
+    def advice(text, overrides, name):
+        q = load_text(text, list(overrides), name=name)
+        return target_miss(q, {"energy_ratio": 0.3}, {"energy_ratio": 0.001}, _series([1.0, 1.0, 1.0, 1.0]),
+                           horizon=5.0)["advice"]
+
+    for algorithm in ("score", "kde"):
+        got = advice(diracs % 20, [f"train.algorithm={algorithm}"], name=f"diracs-{algorithm}.yaml")
+        assert "`cov: 0.000625`" in got and "--set rollout.eps=1e-3" in got, got
+        assert got.index("rollout.eps=1e-3") < got.index("more forward.particles")
+    got = advice(diracs % 20, ["train.algorithm=score", "rollout.dirac_radius=0.1"], name="diracs-wide.yaml")
+    assert "`cov: 0.0025`" in got
+    assert "Diracs" not in advice(SQUARE % (0.05, 20), [], name="gaussian.yaml")
+    lti = load_text(LTI_DIRACS, name="lti.yaml")
+    assert "Diracs" not in target_miss(lti, {"energy_ratio": 0.3}, {"energy_ratio": 0.001},
+                                       _series([1.0, 1.0, 1.0, 1.0]), horizon=5.0)["advice"]
+
+
+LTI_DIRACS = """
+states: [x]
+controls: [u]
+dynamics: {A: [[1]], B: [[1]]}
+domain: {unbounded: true}
+target: {mixture: [{weight: 0.5, mean: [-1], cov: 0}, {weight: 0.5, mean: [1], cov: 0}]}
+noise: forward
+horizon: 2.0
+dt: 0.05
+"""
+
+
 def test_the_miss_of_a_kl_law_names_twice_its_epochs(load_text):
     """Algorithm 1's loss can look converged while more epochs still narrow the end (the 5-D system,
     seed 0: covariance error 1.04, 0.53, 0.36 at 600, 1200, 2400): a kl law's miss names twice its

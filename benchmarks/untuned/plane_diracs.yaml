@@ -3,7 +3,8 @@
 # learned score law `auto` picks (not an LTI system, so no closed form).
 # Until 2026-12-25 train crashed (a float32 Cholesky of the two-point snapshot); it now runs and
 # misses: 0.1% within 0.05 of the Diracs, the median distance 0.32; the score law does not
-# resolve Diracs (docs/results.md#diracs-for-a-learned-law-2026-12-25).
+# resolve Diracs. Its miss names each as a Gaussian of std 0.025 with rollout.eps=1e-3, which reaches
+# energy ratio 0.0075 (docs/results.md#diracs-for-a-learned-law-2026-12-25).
 states: [x, y]
 controls: [ux, uy]
 dynamics:

@@ -148,6 +148,12 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         # since 2026-12-25 a miss on a target with Diracs says how much of the end lies within
         # rollout.dirac_radius of each, and how far the median particle is
         marks["dirac_miss"] = "fractions and median distance named"
+        from ..stages.train.registry import algorithm_of
+
+        if algorithm_of(problem).name != "gramian":
+            # since 2026-12-25 (later) the miss of a law that is not the LTI closed form names each Dirac
+            # as a Gaussian of std dirac_radius / 2 and rollout.eps = 1e-3 (`diagnose._dirac_as_gaussian`)
+            marks["dirac_learned"] = "a Gaussian of half the radius named"
     if problem.obstacles and _fixed_scheme(problem):
         # since 2026-12-25 a fixed step that enters an obstacle is retaken in 4, 16, 64 substeps for the
         # particles it put in (it was mirrored back and counted put back); `stage.retake_step`

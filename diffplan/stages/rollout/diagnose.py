@@ -553,6 +553,9 @@ def _miss_advice(problem, where: str | None, path: dict[str, Any] | None) -> str
     longer = _more_kl_epochs(problem)
     if longer:
         more = f"{longer}; or {more}"
+    point = _dirac_as_gaussian(problem)
+    if point:
+        more = f"{point}; or {more}"
     finer = _finer_dt(problem)
     if finer:
         more = f"{finer}; or {more}"
@@ -629,6 +632,23 @@ def _more_kl_epochs(problem) -> str:
         return ""
     epochs = int(problem.train.epochs)
     return f"more Algorithm 1 epochs: --set train.kl.epochs={2 * epochs} (now {epochs})"
+
+
+def _dirac_as_gaussian(problem) -> str:
+    """The advice for a target with Dirac components under a law other than the LTI closed form,
+    '' otherwise. A law fitted to KDE scores (or fine-tuned from one, or the KDE field itself) is
+    no sharper than those scores, and a Dirac has none at tau = 0: the plane onto two Diracs ended
+    0.32 from them (median), and with each Dirac a Gaussian of std dirac_radius / 2 stopped at
+    eps = 1e-3 at energy ratio 0.0075 (docs/results.md#diracs-for-a-learned-law-2026-12-25)."""
+    from ..train.registry import algorithm_of
+
+    if not problem.target.atoms() or algorithm_of(problem).name == "gramian":
+        return ""
+    cov = (problem.rollout.dirac_radius / 2) ** 2
+    return (f"the target's Diracs have no score at T, and a law fitted to KDE scores is no sharper than they "
+            f"are: give each Dirac the spread the task needs, a Gaussian (for example `cov: {cov:.3g}`, a "
+            f"standard deviation of half rollout.dirac_radius), and stop short of T on a grid refined there: "
+            f"--set rollout.eps=1e-3")
 
 
 def _finer_dt(problem) -> str:
