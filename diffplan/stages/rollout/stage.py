@@ -59,7 +59,7 @@ if TYPE_CHECKING:  # annotations only
 __all__ = [
     "MAX_STORED_TIMES", "RolloutResult", "closed_loop", "reverse_rollout", "start_particles", "time_resolved",
     "rollout_grid", "RolloutPlan", "rollout_plan", "two_leg_plan", "StartLeg", "run_rollout", "RolloutData",
-    "load_rollout",
+    "load_rollout", "RETAKE_SUBSTEPS", "RETAKE_BUDGET", "has_obstacles", "retake_budget", "budget_left", "retake_step",
 ]
 
 # Stored trajectories are thinned to at most this many times (always keeping t = 0 and the end).
