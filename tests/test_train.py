@@ -755,3 +755,36 @@ def test_an_error_in_one_snapshot_stops_the_parallel_targets(forward, monkeypatc
     with pytest.raises(RuntimeError, match="snapshot 2 failed"):
         score_mod.score_targets(compile_system(p), forward.times, forward.particles, bandwidth="scott",
                                 periodic=p.periods, memory_mb=1.0, workers=2)
+
+
+PLANE_DIRACS = """
+states: [x, y]
+controls: [u, v]
+dynamics: {inputs: {u: [1, 0], v: [0, 1]}}
+domain: {box: {x: [-2, 2], y: [-2, 2]}}
+target: {mixture: [{weight: 0.3, mean: [-1, 0], cov: %s}, {weight: 0.7, mean: [1, 0.5], cov: %s}]}
+noise: {uniform: {}}
+horizon: 1.0
+dt: 0.05
+forward: {particles: 300, snapshots: 6, spacing: uniform, substeps: 1}
+train: {epochs: 20, hidden: [16], batch_size: 256, extra_queries: 0}
+"""
+
+
+def test_a_dirac_targets_tau_0_snapshot_is_left_out_of_the_score_fit_and_the_kde_fields(load_text, tmp_path):
+    """The tau = 0 snapshot of a Dirac target is the Diracs themselves (no density): the score fit
+    leaves out its rows and the KDE law (and the handover's field) holds the first snapshot with
+    tau > 0 below its tau; a Gaussian target keeps snapshot 0 (on the plane onto two Diracs the score
+    law's median distance went 0.32 -> 0.15, docs/results.md#diracs-for-a-learned-law-2026-12-25)."""
+    from diffplan.pipeline.cache import Cache
+    from diffplan.pipeline.runner import Pipeline
+
+    for cov, first in (("0", 1), ("0.01", 0)):
+        p = load_text(PLANE_DIRACS % (cov, cov), name=f"diracs-{first}.yaml")
+        pipe = Pipeline(p, cache=Cache(tmp_path / f"cache{first}"))
+        assert pipe.get("train").meta["first_snapshot"] == first
+        kde = Pipeline(replace(p, train=replace(p.train, algorithm="kde")), cache=pipe.cache).load("train")
+        times = np.asarray(pipe.load("forward").times)
+        assert times[0] == 0.0 and kde.first == first
+        assert kde.around(p.horizon) == [(first, 1.0)]  # t = T: tau = 0, held at the first snapshot used
+        assert kde.around(p.horizon - times[2]) == [(2, 1.0)]

@@ -78,6 +78,10 @@ def _algorithm(problem) -> dict[str, Any]:
     # since 2026-12-25 the KDE's kernel on a mixture of Gaussians (the score targets', the `kde` law's,
     # the handover's) is whitened within the components the forward particles start at (`score.kde_groups`)
     groups = {"kde_groups": "mixture components"} if algo.name != "gramian" and _gaussian_mixture(problem) else {}
+    if algo.name != "gramian" and problem.target.atoms():
+        # since 2026-12-25 the score fit and the KDE fields of a target with Diracs leave out the tau = 0
+        # snapshot (the Diracs themselves, no density: `score.first_snapshot`)
+        groups["dirac_snapshot"] = "tau = 0 left out"
     return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {}),  # kl trains through them
             **_walls_at(problem), **groups}
 
@@ -153,7 +157,7 @@ def _rollout_resolved(problem) -> dict[str, Any]:
         if algorithm_of(problem).name != "gramian":
             # since 2026-12-25 (later) the miss of a law that is not the LTI closed form names each Dirac
             # as a Gaussian of std dirac_radius / 2 and rollout.eps = 1e-3 (`diagnose._dirac_as_gaussian`)
-            marks["dirac_learned"] = "a Gaussian of half the radius named"
+            marks["dirac_learned"] = "a Gaussian of half the radius named; KDE fields from tau > 0"
     if problem.obstacles and _fixed_scheme(problem):
         # since 2026-12-25 a fixed step that enters an obstacle is retaken in 4, 16, 64 substeps for the
         # particles it put in (it was mirrored back and counted put back); `stage.retake_step`

@@ -21,8 +21,11 @@ class KDEController(Controller):
     algorithm = "kde"
 
     def __init__(self, system, times, particles, horizon: float, *, bandwidth, periodic, memory_mb,
-                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0, walls=None, groups=None):
+                 noise_score=None, device="cpu", bandwidth_scale: float = 1.0, walls=None, groups=None,
+                 first: int = 0):
         self.system, self.horizon, self.noise_score = system, float(horizon), noise_score
+        # the first snapshot used: below its tau the field is its own (`score.first_snapshot`)
+        self.first = int(first)
         # (lower, upper, obstacles): `common._kde_walls`
         self.walls = None if walls is None else (tuple(map(float, walls[0])), tuple(map(float, walls[1])),
                                                  tuple(walls[2]))
@@ -48,8 +51,9 @@ class KDEController(Controller):
 
     def around(self, t: float) -> list[tuple[int, float]]:
         """The snapshots around tau = T - t and their weights, linear in tau between them (clamped
-        to the recorded times): [(k, 1.0)] when tau is on a snapshot, else [(k, 1 - w), (k + 1, w)]."""
-        tau = min(max(self.horizon - t, self.times[0]), self.times[-1])
+        to the recorded times from the `first`): [(k, 1.0)] when tau is on a snapshot, else
+        [(k, 1 - w), (k + 1, w)]."""
+        tau = min(max(self.horizon - t, self.times[self.first]), self.times[-1])
         i = int(np.clip(np.searchsorted(self.times, tau, side="right"), 1, len(self.times) - 1))
         t0, t1 = self.times[i - 1], self.times[i]
         w = (tau - t0) / (t1 - t0) if t1 > t0 else 0.0

@@ -21,7 +21,7 @@ from .controller import Controller
 from .fit_quality import measure_score_fit, normalised_noise, score_fit_warning
 from .loop import fit
 
-__all__ = ["ScoreNetController", "score_targets", "extra_queries", "train_score", "kde_groups"]
+__all__ = ["ScoreNetController", "score_targets", "extra_queries", "train_score", "kde_groups", "first_snapshot"]
 
 
 class _NoiseScore:
@@ -79,6 +79,14 @@ def kde_groups(problem, forward):
     if float(np.asarray(forward.times)[0]) != 0.0:
         return None
     return component_labels(problem, np.asarray(forward.particles[0]))
+
+
+def first_snapshot(problem, times) -> int:
+    """The first forward snapshot the score fit and the KDE fields use: 1 where the target has Dirac
+    components and snapshot 0 is tau = 0 (the Diracs themselves: no density, and a KDE of a few
+    distinct points whose targets are unbounded; docs/theory.md#kde-score-estimates), else 0."""
+    times = np.asarray(times, dtype=np.float64)
+    return int(bool(problem.target.atoms()) and len(times) > 1 and float(times[0]) == 0.0)
 
 
 def score_targets(system, times, particles, *, bandwidth, periodic, memory_mb, device="cpu",
@@ -275,7 +283,10 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     gen = _generator(opts.seed, 1)
     n_all = K * N
     perm = torch.randperm(n_all, generator=gen)
-    n_val = int(round(opts.val_fraction * n_all))
+    skipped = first_snapshot(problem, times)
+    if skipped:  # rows are snapshot-major: snapshot 0's are the first N
+        perm = perm[perm >= N]
+    n_val = int(round(opts.val_fraction * len(perm)))
     val_idx, train_idx = perm[:n_val], perm[n_val:]
     X = torch.as_tensor(parts.reshape(n_all, d), dtype=torch.float32, device=device)
     Tm = torch.as_tensor(np.repeat(times, N), dtype=torch.float32, device=device)
@@ -337,6 +348,7 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
         "time_map": {"network_time": "forward", "horizon": float(problem.horizon),
                      "controller": "pi(t, x) = sigma(T - t) * net(T - t, x) - grad_c log p_n(x)"},
         "target_scale": {"times": times.tolist(), "scale": scale.tolist()},
+        "first_snapshot": skipped,  # the snapshots before it are not fitted (`first_snapshot`)
         "noise_score": _subtracts_noise_score(problem),
         "history": state.history, "best_epoch": state.best_epoch, "epochs_run": state.epoch,
         "validation": {"relative_error": rel, "relative_error_normalised": rel_norm,

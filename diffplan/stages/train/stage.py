@@ -153,13 +153,14 @@ def _kde_controller(problem, system, forward, device: str, noise_score, bandwidt
     """The `kde` law on the forward snapshots, at train.bandwidth x bandwidth_scale, renormalised at
     the walls and obstacles as train.walls says (`common._kde_walls`), on a mixture of Gaussians
     whitened within its components as the score targets are (`score.kde_groups`)."""
-    from .score import kde_groups
+    from .score import first_snapshot, kde_groups
 
     opts = problem.train
     return KDEController(system, forward.times, forward.particles, problem.horizon,
                          bandwidth=opts.bandwidth, periodic=problem.periods, memory_mb=opts.kde_memory_mb,
                          noise_score=noise_score, device=device, bandwidth_scale=bandwidth_scale,
-                         walls=_kde_walls(problem), groups=kde_groups(problem, forward))
+                         walls=_kde_walls(problem), groups=kde_groups(problem, forward),
+                         first=first_snapshot(problem, forward.times))
 
 
 def _subtracts(meta: dict, problem) -> bool:
