@@ -638,8 +638,9 @@ def _dirac_as_gaussian(problem) -> str:
     """The advice for a target with Dirac components under a law other than the LTI closed form,
     '' otherwise. A law fitted to KDE scores (or fine-tuned from one, or the KDE field itself) is
     no sharper than those scores, and a Dirac has none at tau = 0: the plane onto two Diracs ended
-    0.32 from them (median; 0.15 once the tau = 0 snapshot was left out of its fit), and with each Dirac a Gaussian of std dirac_radius / 2 stopped at
-    eps = 1e-3 at energy ratio 0.0075 (docs/results.md#diracs-for-a-learned-law-2026-12-25)."""
+    0.32 from them (median; 0.15 once the tau = 0 snapshot was left out of its fit), and with each
+    Dirac a Gaussian of std dirac_radius / 2 stopped at eps = 1e-3 at energy ratio 0.0075
+    (docs/results.md#diracs-for-a-learned-law-2026-12-25)."""
     from ..train.registry import algorithm_of
 
     if not problem.target.atoms() or algorithm_of(problem).name == "gramian":
