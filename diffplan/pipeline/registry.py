@@ -81,7 +81,7 @@ def _algorithm(problem) -> dict[str, Any]:
     if algo.name != "gramian" and problem.target.atoms():
         # since 2026-12-25 the score fit and the KDE fields of a target with Diracs leave out the tau = 0
         # snapshot (the Diracs themselves, no density: `score.first_snapshot`)
-        groups["dirac_snapshot"] = "tau = 0 left out"
+        groups["dirac_snapshot"] = "tau = 0 left out of the fit and its scale floor"
     return {"algorithm": algo.name, **(_bounds(problem) if algo.trains_bounded else {}),  # kl trains through them
             **_walls_at(problem), **groups}
 

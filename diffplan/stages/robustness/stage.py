@@ -93,7 +93,7 @@ def run_robustness(problem: Problem, system: CompiledSystem, controller: Control
         (per kind and name: tolerated, breaks_at), `recommended_rate`, `combined`.
     """
     from ...numerics import metrics as M
-    from ..rollout.stage import rollout_grid, rollout_plan
+    from ..rollout.stage import has_obstacles, rollout_grid, rollout_plan
 
     t0 = time.perf_counter()
     opt, ro = problem.robustness, problem.rollout
@@ -115,7 +115,7 @@ def run_robustness(problem: Problem, system: CompiledSystem, controller: Control
                "cov_error": M.cov_error(end, tgt, periodic=periodic),
                "in_target": M.target_set_metrics(problem, end, dirac_radius=ro.dirac_radius).get("in_target")}
         row["put_back"] = float((res.crossings.cpu().numpy() > 0).mean())
-        if plan.geometry is not None and plan.geometry.obstacles:  # as the rollout's metrics
+        if has_obstacles(plan.geometry):  # as the rollout's metrics
             row["obstacle_steps_retaken"] = int(res.retaken)
             row["obstacle_retake_budget_left"] = float(res.retake_budget_left)
         row["wall_s"] = time.perf_counter() - tic

@@ -275,7 +275,8 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     # per-snapshot, per-output RMS: every time gets equal weight in the loss, so the small
     # forward times, where the score is large and changes fast, are not drowned out (or vice versa)
     scale = np.sqrt(np.mean(targets[:, :n_fit].astype(np.float64) ** 2, axis=1))  # (K, m)
-    floor = 1e-3 * max(float(scale.max()), 1e-12)
+    skipped = first_snapshot(problem, times)  # a Dirac target's tau = 0 snapshot: not fitted, nor in the floor
+    floor = 1e-3 * max(float(scale[skipped:].max()), 1e-12)
     scale = np.maximum(scale, floor)
     if M:
         targets = _bounded_extra(targets, n_fit, scale)
@@ -283,7 +284,6 @@ def _train_score(problem, system, forward, out: Path, device: str, resume: Path 
     gen = _generator(opts.seed, 1)
     n_all = K * N
     perm = torch.randperm(n_all, generator=gen)
-    skipped = first_snapshot(problem, times)
     if skipped:  # rows are snapshot-major: snapshot 0's are the first N
         perm = perm[perm >= N]
     n_val = int(round(opts.val_fraction * len(perm)))
